@@ -1,0 +1,2 @@
+//! emcal-log (work in progress).
+#![deny(missing_docs)]

@@ -1,0 +1,10 @@
+//! emcal-math: the calibration mathematics of Wu & Taylor, *A Framework for Calibration of
+//! Electromagnetic Surgical Navigation Systems*, as written out in `method.md`, and beyond it where
+//! noted. Pure computation: no I/O.
+#![deny(missing_docs)]
+
+mod error;
+pub mod pose;
+
+pub use error::{Error, Result};
+pub use pose::{Pose, PoseJson, Stamped};

@@ -1,0 +1,2 @@
+//! emcal-ndi (work in progress).
+#![deny(missing_docs)]

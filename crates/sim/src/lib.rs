@@ -1,0 +1,2 @@
+//! emcal-sim (work in progress).
+#![deny(missing_docs)]
