@@ -1,0 +1,367 @@
+//! The calibration report of `emcal fit --report FILE.html`: one self-contained HTML file (inline
+//! CSS and inline SVG; no scripts, no external resources).
+//!
+//! The renderer is pure: [`render`] turns a [`ReportInput`] of plain numbers into a string, so it is
+//! tested without any fit; `cmd::fit` gathers the numbers.
+
+mod svg;
+
+use std::fmt::Write as _;
+
+use svg::{HeatMap, Marker, Series, esc};
+
+/// The residual-vs-delay curve of the latency search.
+#[derive(Clone, Debug, Default)]
+pub struct LatencyCurve {
+    /// `(delay ms, residual mm)`, sorted by delay.
+    pub points: Vec<(f64, f64)>,
+    /// The chosen latency (ms).
+    pub chosen_ms: f64,
+}
+
+/// One horizontal slice of the volume for the error-magnitude heat maps.
+#[derive(Clone, Debug, Default)]
+pub struct Slice {
+    /// Heading, e.g. `"z = -250.0 mm"`.
+    pub title: String,
+    /// Horizontal axis label with unit.
+    pub x_label: String,
+    /// Vertical axis label with unit.
+    pub y_label: String,
+    /// Horizontal data range (mm).
+    pub x_range: (f64, f64),
+    /// Vertical data range (mm).
+    pub y_range: (f64, f64),
+    /// Row-major values `values[iy * nx + ix]` (mm); `None` where the model has no value.
+    pub values: Vec<Option<f64>>,
+    /// Cells per row.
+    pub nx: usize,
+    /// Sample points near the slice, projected onto it.
+    pub points: Vec<(f64, f64)>,
+}
+
+/// One cross-validation candidate.
+#[derive(Clone, Debug, Default)]
+pub struct CvRow {
+    /// The model in `--model` syntax.
+    pub model: String,
+    /// Mean held-out position error magnitude (mm).
+    pub position_mm: f64,
+    /// Mean held-out orientation error magnitude (degrees).
+    pub orientation_deg: f64,
+    /// Whether this is the model written to the calibration file.
+    pub chosen: bool,
+}
+
+/// Everything the report shows, as plain numbers.
+#[derive(Clone, Debug, Default)]
+pub struct ReportInput {
+    /// Page title.
+    pub title: String,
+    /// Summary rows `(name, value)`, shown first.
+    pub summary: Vec<(String, String)>,
+    /// Mean |registration residual| per axis, mm (Table 1).
+    pub residual_mean_abs_mm: [f64; 3],
+    /// Registration residual RMS and max (mm).
+    pub residual_rms_max_mm: (f64, f64),
+    /// The latency search, when the latency was estimated.
+    pub latency: Option<LatencyCurve>,
+    /// Per-sample registration residuals `E_R(k)` `[x, y, z]` in field-generator coordinates (mm).
+    pub registration_residuals: Vec<[f64; 3]>,
+    /// Position error magnitudes before correction (mm), one per fit frame.
+    pub position_before_mm: Vec<f64>,
+    /// Held-out position error magnitudes after correction (mm).
+    pub position_after_mm: Vec<f64>,
+    /// Orientation error magnitudes before correction (degrees).
+    pub orientation_before_deg: Vec<f64>,
+    /// Held-out orientation error magnitudes after correction (degrees).
+    pub orientation_after_deg: Vec<f64>,
+    /// Heat maps of the fitted error magnitude.
+    pub slices: Vec<Slice>,
+    /// Every cross-validation candidate.
+    pub cv: Vec<CvRow>,
+    /// Notes printed at the end (what was used, warnings).
+    pub notes: Vec<String>,
+}
+
+const CSS: &str = "body{font-family:Helvetica,Arial,sans-serif;font-size:15px;color:#1a1a1a;margin:24px auto;max-width:1320px;padding:0 16px}\
+h1{font-size:26px;margin-bottom:4px}h2{font-size:20px;margin-top:34px;border-bottom:1px solid #ccc;padding-bottom:4px}\
+p.sub{color:#555;margin-top:0}table{border-collapse:collapse;margin:10px 0}th,td{border:1px solid #ccc;padding:5px 12px;text-align:left}\
+th{background:#f2f2f2}td.num{text-align:right;font-variant-numeric:tabular-nums}tr.chosen td{background:#e8f3e8;font-weight:bold}\
+.row{display:flex;flex-wrap:wrap;gap:16px;align-items:flex-start}.row svg{border:1px solid #ddd}\
+.note{color:#444;font-size:14px}";
+
+/// Renders the report as one HTML document.
+pub fn render(r: &ReportInput) -> String {
+    let mut h = String::with_capacity(64 * 1024);
+    let _ = write!(
+        h,
+        "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\"><title>{}</title><style>{CSS}</style></head><body>",
+        esc(&r.title)
+    );
+    let _ = write!(
+        h,
+        "<h1>{}</h1><p class=\"sub\">emcal {} &middot; Wu &amp; Taylor calibration</p>",
+        esc(&r.title),
+        env!("CARGO_PKG_VERSION")
+    );
+
+    // Summary.
+    h.push_str("<h2>Summary</h2><table>");
+    for (k, v) in &r.summary {
+        let _ = write!(h, "<tr><th>{}</th><td>{}</td></tr>", esc(k), esc(v));
+    }
+    h.push_str("</table>");
+
+    // Table 1.
+    let [x, y, z] = r.residual_mean_abs_mm;
+    let _ = write!(
+        h,
+        "<h2>Registration residual (Table 1)</h2><table><tr><th></th><th>x</th><th>y</th><th>z</th><th>RMS</th><th>max</th></tr>\
+         <tr><th>mean |E<sub>R</sub>| (mm)</th><td class=\"num\">{x:.3}</td><td class=\"num\">{y:.3}</td><td class=\"num\">{z:.3}</td>\
+         <td class=\"num\">{:.3}</td><td class=\"num\">{:.3}</td></tr></table>",
+        r.residual_rms_max_mm.0, r.residual_rms_max_mm.1
+    );
+    h.push_str("<div class=\"row\">");
+    let series: [Vec<(f64, f64)>; 3] = std::array::from_fn(|axis| {
+        r.registration_residuals
+            .iter()
+            .enumerate()
+            .map(|(k, e)| (k as f64, e[axis]))
+            .collect()
+    });
+    h.push_str(&svg::line_chart(
+        "Registration residual per axis",
+        "registration sample",
+        "residual E_R (mm)",
+        &[
+            Series {
+                name: "x",
+                points: &series[0],
+            },
+            Series {
+                name: "y",
+                points: &series[1],
+            },
+            Series {
+                name: "z",
+                points: &series[2],
+            },
+        ],
+        None,
+    ));
+    let mags: Vec<f64> = r
+        .registration_residuals
+        .iter()
+        .map(|e| (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt())
+        .collect();
+    h.push_str(&svg::histogram(
+        "Registration residual magnitude",
+        "|E_R| (mm)",
+        &[("|E_R|", &mags)],
+        30,
+    ));
+    h.push_str("</div>");
+
+    // Latency.
+    h.push_str("<h2>Latency</h2>");
+    match &r.latency {
+        Some(curve) => {
+            let label = format!("{:.2} ms", curve.chosen_ms);
+            h.push_str(&svg::line_chart(
+                "Registration residual vs assumed EM delay",
+                "delay (ms; > 0: EM lags)",
+                "RMS residual (mm)",
+                &[Series {
+                    name: "residual",
+                    points: &curve.points,
+                }],
+                Some(&Marker {
+                    x: curve.chosen_ms,
+                    label: &label,
+                }),
+            ));
+        }
+        None => h.push_str(
+            "<p class=\"note\">The latency was fixed on the command line; no search was run.</p>",
+        ),
+    }
+
+    // Errors before / after.
+    h.push_str(
+        "<h2>Error before and after correction</h2><p class=\"note\">Before: every fit frame against the \
+         reference through the registration. After: held-out frames of the chosen model's cross-validation \
+         (each frame corrected by a model that never saw its time block).</p><div class=\"row\">",
+    );
+    h.push_str(&svg::histogram(
+        "Position error magnitude",
+        "|e| (mm)",
+        &[
+            ("before", &r.position_before_mm),
+            ("after (held out)", &r.position_after_mm),
+        ],
+        40,
+    ));
+    h.push_str(&svg::histogram(
+        "Orientation error magnitude",
+        "angle (deg)",
+        &[
+            ("before", &r.orientation_before_deg),
+            ("after (held out)", &r.orientation_after_deg),
+        ],
+        40,
+    ));
+    h.push_str("</div>");
+
+    // Slices.
+    if !r.slices.is_empty() {
+        h.push_str(
+            "<h2>Fitted position error magnitude on slices through the centre</h2><p class=\"note\">\
+             |ê(p)| of the chosen model on three axis-aligned planes through the centre of the calibrated box; \
+             white dots: fit samples within a slab around the plane, projected onto it. One colour scale.</p><div class=\"row\">",
+        );
+        let (lo, hi) = svg::min_max(
+            r.slices
+                .iter()
+                .flat_map(|s| s.values.iter().flatten().copied()),
+        );
+        let scale = (lo.is_finite() && hi > lo).then_some((0.0, hi));
+        for s in &r.slices {
+            h.push_str(&svg::heat_map(&HeatMap {
+                title: &s.title,
+                x_label: &s.x_label,
+                y_label: &s.y_label,
+                value_label: "|ê| (mm)",
+                x_range: s.x_range,
+                y_range: s.y_range,
+                values: &s.values,
+                nx: s.nx,
+                points: &s.points,
+                scale,
+            }));
+        }
+        h.push_str("</div>");
+    }
+
+    // Cross-validation.
+    if !r.cv.is_empty() {
+        h.push_str(
+            "<h2>Cross-validation (5 contiguous time blocks)</h2><table><tr><th>model</th>\
+             <th>held-out position error (mm)</th><th>held-out orientation error (deg)</th></tr>",
+        );
+        for row in &r.cv {
+            let _ = write!(
+                h,
+                "<tr{}><td>{}{}</td><td class=\"num\">{:.4}</td><td class=\"num\">{:.4}</td></tr>",
+                if row.chosen { " class=\"chosen\"" } else { "" },
+                esc(&row.model),
+                if row.chosen { " (chosen)" } else { "" },
+                row.position_mm,
+                row.orientation_deg
+            );
+        }
+        h.push_str("</table>");
+    }
+
+    if !r.notes.is_empty() {
+        h.push_str("<h2>Notes</h2><ul>");
+        for n in &r.notes {
+            let _ = write!(h, "<li class=\"note\">{}</li>", esc(n));
+        }
+        h.push_str("</ul>");
+    }
+    h.push_str("</body></html>\n");
+    h
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample() -> ReportInput {
+        ReportInput {
+            title: "Calibration <test>".into(),
+            summary: vec![("latency".into(), "80.00 ms".into())],
+            residual_mean_abs_mm: [0.43, 0.65, 0.84],
+            residual_rms_max_mm: (1.0, 2.5),
+            latency: Some(LatencyCurve {
+                points: (-30..=30)
+                    .map(|i| (i as f64 * 10.0, 1.0 + ((i - 8) as f64).powi(2) * 0.01))
+                    .collect(),
+                chosen_ms: 80.0,
+            }),
+            registration_residuals: (0..50).map(|k| [k as f64 * 0.01, -0.2, 0.3]).collect(),
+            position_before_mm: vec![2.0, 2.2, 1.8],
+            position_after_mm: vec![0.2, 0.25],
+            orientation_before_deg: vec![0.6, 0.7],
+            orientation_after_deg: vec![0.05, 0.06],
+            slices: vec![Slice {
+                title: "z = 0.0 mm".into(),
+                x_label: "x (mm)".into(),
+                y_label: "y (mm)".into(),
+                x_range: (-100.0, 100.0),
+                y_range: (-100.0, 100.0),
+                values: (0..16).map(|i| Some(i as f64 / 8.0)).collect(),
+                nx: 4,
+                points: vec![(0.0, 0.0)],
+            }],
+            cv: vec![
+                CvRow {
+                    model: "bernstein:3".into(),
+                    position_mm: 0.3,
+                    orientation_deg: 0.06,
+                    chosen: false,
+                },
+                CvRow {
+                    model: "bernstein:4".into(),
+                    position_mm: 0.2,
+                    orientation_deg: 0.05,
+                    chosen: true,
+                },
+            ],
+            notes: vec!["a & b".into()],
+        }
+    }
+
+    #[test]
+    fn report_is_self_contained_and_complete() {
+        let html = render(&sample());
+        assert!(html.starts_with("<!DOCTYPE html>"));
+        assert!(!html.contains("<script"), "no scripts");
+        assert!(
+            !html.contains("http://")
+                || html.matches("http://").count()
+                    == html.matches("xmlns=\"http://www.w3.org/2000/svg\"").count(),
+            "no external resources beyond the SVG namespace"
+        );
+        assert!(!html.contains("https://"));
+        assert!(!html.contains("<link") && !html.contains("<img"));
+        // 2 registration plots, latency, 2 histograms, 1 heat map.
+        assert_eq!(html.matches("<svg").count(), 6);
+        assert!(html.contains("Calibration &lt;test&gt;"));
+        assert!(html.contains("0.430") && html.contains("0.650") && html.contains("0.840"));
+        assert!(html.contains("80.00 ms"));
+        assert!(html.contains("bernstein:4 (chosen)"));
+        assert!(html.contains("a &amp; b"));
+        assert!(html.contains(r#"data-name="after (held out)""#));
+        let body = html
+            .split("<body>")
+            .nth(1)
+            .unwrap()
+            .split("</body>")
+            .next()
+            .unwrap();
+        svg::tests::assert_well_formed(body);
+    }
+
+    #[test]
+    fn fixed_latency_and_empty_parts_render() {
+        let mut r = sample();
+        r.latency = None;
+        r.slices.clear();
+        r.cv.clear();
+        let html = render(&r);
+        assert!(html.contains("fixed on the command line"));
+        assert_eq!(html.matches("<svg").count(), 4);
+    }
+}
