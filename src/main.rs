@@ -10,6 +10,8 @@ use clap::Parser;
 
 mod cli;
 mod cmd;
+mod report;
+mod pty;
 
 fn main() -> ExitCode {
     let args = cli::Args::parse();

@@ -1,0 +1,595 @@
+//! Pseudo-terminals that stand in for a serial port: what `emcal sim` offers its clients, and what
+//! `emcal proxy` offers navigation software.
+//!
+//! [`Pty::open`] makes a pty pair the way real clients need it (ndi-protocol.md §6.5):
+//! - the slave is put in raw mode right after `openpty` (no CR→LF translation, no echo), at 9600 8N1;
+//! - we keep our own slave fd open for the whole life of the pty (otherwise the master sees EIO/hang-up
+//!   between a client's close and its next open), and we never take a lock on it (ndicapi takes an
+//!   exclusive `F_SETLK` write lock on open and fails if someone else holds one);
+//! - the master is non-blocking and in `TIOCPKT` packet mode, so the client's `tcflush` calls show up as
+//!   control packets ([`Packet::Control`]); a serial break does not cross a pty, and [`BreakDetector`]
+//!   infers it from a full flush followed by silence;
+//! - [`Pty::client_line`] reads the line settings the client chose (baud, data bits, parity, stop bits)
+//!   with `tcgetattr` on our own slave fd: a pty stores them but ignores them, so this is the only way to
+//!   know whether the client and the (virtual) device agree on the baud rate.
+//!
+//! [`Pty::publish`] puts a stable symlink in front of the slave (`/dev/pts/N` changes from run to run)
+//! and returns a [`LinkGuard`] that removes it again.
+
+use std::fs;
+use std::io;
+use std::os::fd::{AsFd, AsRawFd, BorrowedFd, OwnedFd};
+use std::os::unix::fs::FileTypeExt;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use nix::errno::Errno;
+use nix::fcntl::{FcntlArg, OFlag, fcntl};
+use nix::poll::{PollFd, PollFlags, PollTimeout, poll};
+use nix::sys::termios::{
+    self, BaudRate, ControlFlags, SetArg, SpecialCharacterIndices, cfmakeraw, cfsetspeed,
+    tcgetattr, tcsetattr,
+};
+
+/// `TIOCPKT` control byte bit: the slave flushed its input queue (`tcflush(TCIFLUSH)`).
+pub const TIOCPKT_FLUSHREAD: u8 = 0x01;
+/// `TIOCPKT` control byte bit: the slave flushed its output queue (`tcflush(TCOFLUSH)`).
+pub const TIOCPKT_FLUSHWRITE: u8 = 0x02;
+
+nix::ioctl_write_ptr_bad!(
+    /// `ioctl(fd, TIOCPKT, &int)`: switch packet mode on (non-zero) or off.
+    tiocpkt,
+    nix::libc::TIOCPKT,
+    nix::libc::c_int
+);
+
+/// One pseudo-terminal pair: the master we serve, and our own slave fd kept open.
+#[derive(Debug)]
+pub struct Pty {
+    master: OwnedFd,
+    slave: OwnedFd,
+    slave_path: PathBuf,
+}
+
+/// What one read from the master gave.
+#[derive(Debug, PartialEq, Eq)]
+pub enum Packet<'b> {
+    /// Bytes the client wrote (never empty).
+    Data(&'b [u8]),
+    /// A `TIOCPKT` control byte: [`TIOCPKT_FLUSHREAD`], [`TIOCPKT_FLUSHWRITE`] (0x03 = `TCIOFLUSH`),
+    /// or the flow-control bits, which we ignore.
+    Control(u8),
+    /// Nothing to read right now.
+    Empty,
+}
+
+/// Parity of a serial line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Parity {
+    /// No parity bit.
+    None,
+    /// Odd parity.
+    Odd,
+    /// Even parity.
+    Even,
+}
+
+/// The line settings a client put on the slave (stored by the pty, without effect on the bytes).
+/// Linux ptys force 8 data bits without parity whatever the client asks, so only the baud, stop
+/// bits and handshake tell anything there.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LineSettings {
+    /// Output baud rate in bit/s (`None` for a rate the table below does not know).
+    pub baud: Option<u32>,
+    /// Data bits (5..=8).
+    pub data_bits: u8,
+    /// Parity.
+    pub parity: Parity,
+    /// Stop bits (1 or 2).
+    pub stop_bits: u8,
+    /// Hardware (RTS/CTS) handshake.
+    pub hardware_handshake: bool,
+}
+
+impl Pty {
+    /// Opens a pty pair: slave raw at 9600 8N1 and kept open by us, master non-blocking in packet
+    /// mode.
+    pub fn open() -> anyhow::Result<Pty> {
+        let pair =
+            nix::pty::openpty(None, None).context("cannot open a pseudo-terminal (openpty)")?;
+        let slave_path = nix::unistd::ttyname(&pair.slave).context("cannot name the pty slave")?;
+        let mut tio = tcgetattr(&pair.slave).context("tcgetattr on the pty slave")?;
+        cfmakeraw(&mut tio);
+        tio.control_flags |= ControlFlags::CLOCAL | ControlFlags::CREAD;
+        tio.control_flags &= !(ControlFlags::CSTOPB | ControlFlags::CRTSCTS);
+        tio.control_chars[SpecialCharacterIndices::VMIN as usize] = 1;
+        tio.control_chars[SpecialCharacterIndices::VTIME as usize] = 0;
+        cfsetspeed(&mut tio, BaudRate::B9600).context("cfsetspeed on the pty slave")?;
+        tcsetattr(&pair.slave, SetArg::TCSANOW, &tio).context("raw mode on the pty slave")?;
+        let flags =
+            fcntl(&pair.master, FcntlArg::F_GETFL).context("fcntl(F_GETFL) on the pty master")?;
+        let flags = OFlag::from_bits_truncate(flags) | OFlag::O_NONBLOCK;
+        fcntl(&pair.master, FcntlArg::F_SETFL(flags)).context("non-blocking pty master")?;
+        let on: nix::libc::c_int = 1;
+        // SAFETY: TIOCPKT takes a pointer to an int that lives across the call; the fd is open.
+        unsafe { tiocpkt(pair.master.as_raw_fd(), &on) }.context("TIOCPKT on the pty master")?;
+        Ok(Pty {
+            master: pair.master,
+            slave: pair.slave,
+            slave_path,
+        })
+    }
+
+    /// The slave device path (`/dev/pts/N`).
+    pub fn slave_path(&self) -> &Path {
+        &self.slave_path
+    }
+
+    /// The master fd, for `poll`.
+    pub fn master_fd(&self) -> BorrowedFd<'_> {
+        self.master.as_fd()
+    }
+
+    /// Reads one packet from the master into `buf` (which must hold at least 2 bytes: the packet
+    /// byte and one data byte). Never blocks.
+    pub fn read_packet<'b>(&self, buf: &'b mut [u8]) -> io::Result<Packet<'b>> {
+        if buf.len() < 2 {
+            return Err(io::Error::new(
+                io::ErrorKind::InvalidInput,
+                "read buffer too small",
+            ));
+        }
+        match nix::unistd::read(&self.master, buf) {
+            Ok(0) => Ok(Packet::Empty),
+            Ok(n) => match buf.split_first() {
+                Some((&0, rest)) if n > 1 => Ok(Packet::Data(&rest[..n - 1])),
+                Some((&0, _)) => Ok(Packet::Empty),
+                Some((&ctrl, _)) => Ok(Packet::Control(ctrl)),
+                None => Ok(Packet::Empty),
+            },
+            Err(Errno::EAGAIN) | Err(Errno::EINTR) => Ok(Packet::Empty),
+            // With our own slave fd open this does not happen; report it as nothing to read.
+            Err(Errno::EIO) => Ok(Packet::Empty),
+            Err(e) => Err(io::Error::from(e)),
+        }
+    }
+
+    /// Writes all of `bytes` to the client, waiting (poll) while the pty buffer is full, at most
+    /// `timeout` in total. Returns the number of bytes written (less than `bytes.len()` only when the
+    /// client has not read for `timeout`: then the rest is dropped, as a serial line would lose it).
+    pub fn write_all(&self, bytes: &[u8], timeout: Duration) -> io::Result<usize> {
+        let deadline = Instant::now() + timeout;
+        let mut done = 0;
+        while done < bytes.len() {
+            match nix::unistd::write(&self.master, &bytes[done..]) {
+                Ok(n) => done += n,
+                Err(Errno::EINTR) => {}
+                Err(Errno::EAGAIN) => {
+                    let left = deadline.saturating_duration_since(Instant::now());
+                    if left.is_zero() {
+                        break;
+                    }
+                    let ms = u16::try_from(left.as_millis().clamp(1, 100)).unwrap_or(100);
+                    let mut fds = [PollFd::new(self.master.as_fd(), PollFlags::POLLOUT)];
+                    match poll(&mut fds, PollTimeout::from(ms)) {
+                        Ok(_) | Err(Errno::EINTR) => {}
+                        Err(e) => return Err(io::Error::from(e)),
+                    }
+                }
+                Err(e) => return Err(io::Error::from(e)),
+            }
+        }
+        Ok(done)
+    }
+
+    /// The line settings the client last set on the slave.
+    pub fn client_line(&self) -> io::Result<LineSettings> {
+        let tio = tcgetattr(&self.slave).map_err(io::Error::from)?;
+        let cflag = tio.control_flags;
+        let data_bits = match cflag & ControlFlags::CSIZE {
+            ControlFlags::CS5 => 5,
+            ControlFlags::CS6 => 6,
+            ControlFlags::CS7 => 7,
+            _ => 8,
+        };
+        let parity = if !cflag.contains(ControlFlags::PARENB) {
+            Parity::None
+        } else if cflag.contains(ControlFlags::PARODD) {
+            Parity::Odd
+        } else {
+            Parity::Even
+        };
+        Ok(LineSettings {
+            baud: baud_bps(termios::cfgetospeed(&tio)),
+            data_bits,
+            parity,
+            stop_bits: if cflag.contains(ControlFlags::CSTOPB) {
+                2
+            } else {
+                1
+            },
+            hardware_handshake: cflag.contains(ControlFlags::CRTSCTS),
+        })
+    }
+
+    /// Puts a symlink at `link` pointing to the slave. A stale symlink there is replaced (one that
+    /// dangles, or that points to a pty slave under `/dev/pts`: pty numbers are reused, so a link
+    /// left by a killed run may point at someone else's terminal); anything else (a file, a
+    /// directory, a symlink to a real device or file) is refused. The link is created under a
+    /// temporary name and renamed into place, so it appears atomically.
+    pub fn publish(&self, link: &Path) -> anyhow::Result<LinkGuard> {
+        check_link_path(link)?;
+        let name = link
+            .file_name()
+            .with_context(|| format!("link path {} has no file name", link.display()))?;
+        let mut tmp_name = std::ffi::OsString::from(".");
+        tmp_name.push(name);
+        tmp_name.push(format!(".emcal-{}.tmp", std::process::id()));
+        let tmp = link.with_file_name(tmp_name);
+        let _ = fs::remove_file(&tmp);
+        std::os::unix::fs::symlink(&self.slave_path, &tmp)
+            .with_context(|| format!("cannot create a symlink at {}", tmp.display()))?;
+        if let Err(e) = fs::rename(&tmp, link) {
+            let _ = fs::remove_file(&tmp);
+            return Err(e).with_context(|| format!("cannot create the link {}", link.display()));
+        }
+        Ok(LinkGuard {
+            link: link.to_path_buf(),
+            target: self.slave_path.clone(),
+        })
+    }
+}
+
+/// Refuses a link path that holds anything but a stale symlink (see [`Pty::publish`]).
+fn check_link_path(link: &Path) -> anyhow::Result<()> {
+    let meta = match fs::symlink_metadata(link) {
+        Ok(m) => m,
+        Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(e).with_context(|| format!("cannot inspect {}", link.display())),
+    };
+    if !meta.file_type().is_symlink() {
+        bail!(
+            "{} exists and is not a symlink; refusing to replace it (remove it or choose another --link)",
+            link.display()
+        );
+    }
+    let target = fs::read_link(link)
+        .with_context(|| format!("cannot read the symlink {}", link.display()))?;
+    let target = if target.is_absolute() {
+        target
+    } else {
+        link.parent().unwrap_or(Path::new(".")).join(target)
+    };
+    match fs::metadata(&target) {
+        Err(e) if e.kind() == io::ErrorKind::NotFound => Ok(()),
+        Err(e) => Err(e).with_context(|| format!("cannot inspect {}", target.display())),
+        Ok(m) if m.file_type().is_char_device() && target.starts_with("/dev/pts") => Ok(()),
+        Ok(_) => bail!(
+            "{} is a symlink to {}, which is not a stale pty link; refusing to replace it",
+            link.display(),
+            target.display()
+        ),
+    }
+}
+
+/// Removes the symlink made by [`Pty::publish`] when dropped (if it still points to our slave).
+#[derive(Debug)]
+pub struct LinkGuard {
+    link: PathBuf,
+    target: PathBuf,
+}
+
+impl LinkGuard {
+    /// The link path.
+    pub fn path(&self) -> &Path {
+        &self.link
+    }
+}
+
+impl Drop for LinkGuard {
+    fn drop(&mut self) {
+        if fs::read_link(&self.link).is_ok_and(|t| t == self.target) {
+            let _ = fs::remove_file(&self.link);
+        }
+    }
+}
+
+/// Baud rate in bit/s of a termios speed code.
+pub fn baud_bps(rate: BaudRate) -> Option<u32> {
+    use BaudRate as B;
+    let bps = match rate {
+        B::B0 => 0,
+        B::B50 => 50,
+        B::B75 => 75,
+        B::B110 => 110,
+        B::B134 => 134,
+        B::B150 => 150,
+        B::B200 => 200,
+        B::B300 => 300,
+        B::B600 => 600,
+        B::B1200 => 1200,
+        B::B1800 => 1800,
+        B::B2400 => 2400,
+        B::B4800 => 4800,
+        B::B9600 => 9600,
+        B::B19200 => 19200,
+        B::B38400 => 38400,
+        B::B57600 => 57600,
+        B::B115200 => 115_200,
+        B::B230400 => 230_400,
+        B::B460800 => 460_800,
+        B::B500000 => 500_000,
+        B::B576000 => 576_000,
+        B::B921600 => 921_600,
+        B::B1000000 => 1_000_000,
+        B::B1152000 => 1_152_000,
+        B::B1500000 => 1_500_000,
+        B::B2000000 => 2_000_000,
+        _ => return None,
+    };
+    Some(bps)
+}
+
+/// The termios speed code of a baud rate in bit/s, if the platform has one.
+pub fn baud_rate(bps: u32) -> Option<BaudRate> {
+    use BaudRate as B;
+    [
+        B::B9600,
+        B::B19200,
+        B::B38400,
+        B::B57600,
+        B::B115200,
+        B::B230400,
+        B::B460800,
+        B::B921600,
+        B::B1200,
+        B::B2400,
+        B::B4800,
+        B::B500000,
+        B::B1000000,
+        B::B2000000,
+    ]
+    .into_iter()
+    .find(|&r| baud_bps(r) == Some(bps))
+}
+
+/// How long the line must stay quiet after a full flush before it counts as a break.
+pub const BREAK_SILENCE: Duration = Duration::from_millis(150);
+
+/// Infers a client's serial break on a pty (ndi-protocol.md §6.5(a)): ndicapi sends a break as
+/// `tcflush(TCIOFLUSH)` + `tcsendbreak` and then waits for `RESETBE6F`. The break itself never
+/// reaches the master, but the flush does, as a control packet with both flush bits (0x03). A 0x03
+/// followed by [`BREAK_SILENCE`] without a byte from the client, while the device is not in the middle
+/// of a reply, is taken as a break. The same flush also comes when a client opens the port, but there
+/// a command follows at once and cancels it; a `RESETBE6F` sent after a spurious detection is flushed
+/// away by the client's next pre-command `TCIFLUSH`.
+#[derive(Debug, Clone, Default)]
+pub struct BreakDetector {
+    pending_since: Option<Instant>,
+    silence: Option<Duration>,
+}
+
+impl BreakDetector {
+    /// A detector with the default silence ([`BREAK_SILENCE`]).
+    pub fn new() -> BreakDetector {
+        BreakDetector::default()
+    }
+
+    /// The same with another silence.
+    pub fn with_silence(mut self, silence: Duration) -> BreakDetector {
+        self.silence = Some(silence);
+        self
+    }
+
+    fn silence(&self) -> Duration {
+        self.silence.unwrap_or(BREAK_SILENCE)
+    }
+
+    /// A control packet arrived at `now`.
+    pub fn on_control(&mut self, ctrl: u8, now: Instant) {
+        let both = TIOCPKT_FLUSHREAD | TIOCPKT_FLUSHWRITE;
+        if ctrl & both == both {
+            self.pending_since = Some(now);
+        }
+    }
+
+    /// Client bytes arrived: whatever the flush was, it was not a break.
+    pub fn on_data(&mut self) {
+        self.pending_since = None;
+    }
+
+    /// Whether a break is to be acted on at `now` (then the detector is disarmed). `device_busy`:
+    /// the device is in the middle of a reply (a real device behind a proxy); the decision waits.
+    pub fn poll(&mut self, now: Instant, device_busy: bool) -> bool {
+        match self.pending_since {
+            Some(t) if !device_busy && now.saturating_duration_since(t) >= self.silence() => {
+                self.pending_since = None;
+                true
+            }
+            _ => false,
+        }
+    }
+
+    /// When [`BreakDetector::poll`] should be called next (for a poll timeout), if a flush is pending.
+    pub fn deadline(&self) -> Option<Instant> {
+        self.pending_since.map(|t| t + self.silence())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nix::sys::termios::FlushArg;
+    use std::io::{Read, Write};
+
+    /// Opens the slave by path the way a client does.
+    fn client(pty: &Pty) -> fs::File {
+        fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .open(pty.slave_path())
+            .expect("open slave")
+    }
+
+    /// Reads packets until one arrives or 1 s passes.
+    fn next_packet(pty: &Pty, buf: &mut Vec<u8>) -> (Vec<u8>, Option<u8>) {
+        let deadline = Instant::now() + Duration::from_secs(1);
+        while Instant::now() < deadline {
+            let mut fds = [PollFd::new(pty.master_fd(), PollFlags::POLLIN)];
+            let _ = poll(&mut fds, PollTimeout::from(50u16));
+            match pty.read_packet(buf).expect("read") {
+                Packet::Data(d) => return (d.to_vec(), None),
+                Packet::Control(c) => return (Vec::new(), Some(c)),
+                Packet::Empty => {}
+            }
+        }
+        panic!("no packet within 1 s");
+    }
+
+    #[test]
+    fn raw_mode_packets_flushes_and_baud_readback() {
+        let pty = Pty::open().expect("pty");
+        assert!(pty.slave_path().starts_with("/dev/pts"));
+        let line = pty.client_line().expect("line");
+        assert_eq!(line.baud, Some(9600));
+        assert_eq!(
+            (line.data_bits, line.parity, line.stop_bits),
+            (8, Parity::None, 1)
+        );
+        let mut c = client(&pty);
+        // CR must arrive as CR (raw mode: no ICRNL on our side, no ONLCR on theirs).
+        c.write_all(b"INIT:E3A5\r").expect("write");
+        let mut buf = vec![0u8; 256];
+        let mut got = Vec::new();
+        while got.len() < 10 {
+            let (d, ctrl) = next_packet(&pty, &mut buf);
+            assert_eq!(ctrl, None);
+            got.extend(d);
+        }
+        assert_eq!(got, b"INIT:E3A5\r");
+        // Bytes to the client arrive unchanged, 8-bit clean, no echo came back to us above.
+        let reply = [0xC4u8, 0xA5, 0x0D, 0x0A, 0x00, 0xFF, b'\r'];
+        assert_eq!(
+            pty.write_all(&reply, Duration::from_secs(1)).expect("w"),
+            reply.len()
+        );
+        let mut back = [0u8; 7];
+        c.read_exact(&mut back).expect("read back");
+        assert_eq!(back, reply);
+        // The client's flushes show up as control packets.
+        termios::tcflush(&c, FlushArg::TCIOFLUSH).expect("flush");
+        let (_, ctrl) = next_packet(&pty, &mut buf);
+        assert_eq!(ctrl.map(|c| c & 0x03), Some(0x03));
+        termios::tcflush(&c, FlushArg::TCIFLUSH).expect("flush");
+        let (_, ctrl) = next_packet(&pty, &mut buf);
+        assert_eq!(ctrl.map(|c| c & 0x03), Some(TIOCPKT_FLUSHREAD));
+        // The baud the client sets is visible on our slave fd.
+        let mut tio = tcgetattr(&c).expect("tcgetattr");
+        cfsetspeed(&mut tio, BaudRate::B115200).expect("speed");
+        tio.control_flags |= ControlFlags::PARENB | ControlFlags::CSTOPB;
+        tcsetattr(&c, SetArg::TCSADRAIN, &tio).expect("tcsetattr");
+        let line = pty.client_line().expect("line");
+        assert_eq!(line.baud, Some(115_200));
+        assert_eq!(line.stop_bits, 2);
+        // Linux ptys force CS8 without parity, whatever the client asks.
+        assert_eq!((line.data_bits, line.parity), (8, Parity::None));
+        // The client closing does not hang up our master (we keep our slave fd).
+        drop(c);
+        assert_eq!(
+            pty.read_packet(&mut buf).expect("after close"),
+            Packet::Empty
+        );
+        let c2 = client(&pty);
+        drop(c2);
+    }
+
+    #[test]
+    fn ndicapi_style_lock_succeeds() {
+        // ndicapi takes an exclusive write lock on open: it must not find one of ours.
+        let pty = Pty::open().expect("pty");
+        let c = client(&pty);
+        let lock = nix::libc::flock {
+            l_type: nix::libc::F_WRLCK as i16,
+            l_whence: nix::libc::SEEK_SET as i16,
+            l_start: 0,
+            l_len: 0,
+            l_pid: 0,
+        };
+        fcntl(&c, FcntlArg::F_SETLK(&lock)).expect("exclusive lock on the slave");
+    }
+
+    #[test]
+    fn publish_replaces_stale_links_and_refuses_files() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let pty = Pty::open().expect("pty");
+        let link = dir.path().join("aurora");
+        // Dangling symlink: replaced.
+        std::os::unix::fs::symlink("/dev/pts/does-not-exist-9999", &link).expect("symlink");
+        let guard = pty.publish(&link).expect("publish over dangling link");
+        assert_eq!(fs::read_link(&link).expect("link"), pty.slave_path());
+        // A link to a live pty (left by an earlier run): replaced.
+        let other = Pty::open().expect("pty 2");
+        let guard2 = other.publish(&link).expect("publish over pty link");
+        assert_eq!(fs::read_link(&link).expect("link"), other.slave_path());
+        drop(guard); // points elsewhere now: must not remove the other's link
+        assert!(fs::symlink_metadata(&link).is_ok());
+        drop(guard2);
+        assert!(fs::symlink_metadata(&link).is_err(), "link removed on drop");
+        // A regular file: refused, untouched.
+        fs::write(&link, b"keep").expect("file");
+        let err = pty.publish(&link).expect_err("must refuse a file");
+        assert!(format!("{err:#}").contains("not a symlink"), "{err:#}");
+        assert_eq!(fs::read(&link).expect("file"), b"keep");
+        fs::remove_file(&link).expect("rm");
+        // A symlink to a real file: refused.
+        let target = dir.path().join("real");
+        fs::write(&target, b"x").expect("file");
+        std::os::unix::fs::symlink(&target, &link).expect("symlink");
+        assert!(pty.publish(&link).is_err());
+        // No temporary files left behind.
+        let names: Vec<_> = fs::read_dir(dir.path())
+            .expect("dir")
+            .map(|e| e.expect("e").file_name())
+            .collect();
+        assert_eq!(names.len(), 2, "{names:?}");
+    }
+
+    #[test]
+    fn break_detector_needs_full_flush_then_silence() {
+        let t0 = Instant::now();
+        let ms = |n| t0 + Duration::from_millis(n);
+        let mut d = BreakDetector::new();
+        assert!(!d.poll(ms(1000), false));
+        // A read flush alone (ndicapi's pre-command TCIFLUSH) is not a break.
+        d.on_control(TIOCPKT_FLUSHREAD, ms(0));
+        assert_eq!(d.deadline(), None);
+        assert!(!d.poll(ms(500), false));
+        // Full flush, then a command at once (client open): not a break.
+        d.on_control(0x03, ms(0));
+        assert_eq!(d.deadline(), Some(ms(150)));
+        d.on_data();
+        assert!(!d.poll(ms(500), false));
+        // Full flush then silence: a break after 150 ms, not before, once only.
+        d.on_control(0x03, ms(1000));
+        assert!(!d.poll(ms(1149), false));
+        assert!(
+            !d.poll(ms(1150), true),
+            "waits while the device is mid-reply"
+        );
+        assert!(d.poll(ms(1151), false));
+        assert!(!d.poll(ms(2000), false));
+        let mut d = BreakDetector::new().with_silence(Duration::from_millis(10));
+        d.on_control(0x03, ms(0));
+        assert!(d.poll(ms(10), false));
+    }
+
+    #[test]
+    fn baud_tables_agree() {
+        for bps in [9600, 19200, 38400, 57600, 115_200, 230_400, 921_600] {
+            let rate = baud_rate(bps).expect("rate");
+            assert_eq!(baud_bps(rate), Some(bps));
+        }
+        assert_eq!(baud_rate(14_400), None);
+    }
+}
