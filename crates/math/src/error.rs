@@ -16,6 +16,89 @@ pub enum Error {
         /// Its norm.
         norm: f64,
     },
+    // --- registration, latency, scoring (engineer A) ---
+    /// Two inputs that must be the same length are not.
+    #[error("{what}: lengths differ ({left} vs {right})")]
+    LengthMismatch {
+        /// What was compared.
+        what: &'static str,
+        /// Length of the first input.
+        left: usize,
+        /// Length of the second input.
+        right: usize,
+    },
+    /// A weight is negative or not finite.
+    #[error("weight {index} is {value}: weights must be finite and non-negative")]
+    BadWeight {
+        /// Index of the weight.
+        index: usize,
+        /// Its value.
+        value: f64,
+    },
+    /// Too few points (with positive weight) for a closed-form fit.
+    #[error("{what}: need at least {need} with positive weight, got {got}")]
+    TooFewPoints {
+        /// What was counted.
+        what: &'static str,
+        /// How many are needed.
+        need: usize,
+        /// How many there are.
+        got: usize,
+    },
+    /// The input does not determine the answer.
+    #[error("degenerate input: {what}")]
+    Degenerate {
+        /// Which degeneracy.
+        what: &'static str,
+    },
+    /// Too few pose pairs for a registration.
+    #[error("too few poses for a registration: need at least {need}, got {got}; record more poses")]
+    TooFewPoses {
+        /// How many are needed.
+        need: usize,
+        /// How many there are.
+        got: usize,
+    },
+    /// The tool hardly rotated, so the registration is undetermined.
+    #[error(
+        "too little rotation: the largest relative rotation is {max_deg:.2}°, need at least {need_deg:.2}°; rotate the tool more (about two different axes)"
+    )]
+    TooLittleRotation {
+        /// The largest relative rotation found, degrees.
+        max_deg: f64,
+        /// The required minimum, degrees.
+        need_deg: f64,
+    },
+    /// All relative rotations share nearly one axis.
+    #[error(
+        "the tool rotated about a single axis only (axis spread {spread_deg:.2}°, need {need_deg:.2}°): rotate the tool about a second axis"
+    )]
+    SingleAxisRotation {
+        /// The spread of the rotation axes, degrees.
+        spread_deg: f64,
+        /// The required minimum spread, degrees.
+        need_deg: f64,
+    },
+    /// An option value is out of its range.
+    #[error("invalid option {what}: {value}")]
+    BadOption {
+        /// The option.
+        what: &'static str,
+        /// Its value.
+        value: f64,
+    },
+    /// No EM frame could be paired with the reference at any candidate latency.
+    #[error(
+        "no EM frame overlaps the reference track (within {max_gap_ms} ms gaps) at any latency in [{min_ms}, {max_ms}] ms"
+    )]
+    NoOverlap {
+        /// Smallest candidate latency, ms.
+        min_ms: f64,
+        /// Largest candidate latency, ms.
+        max_ms: f64,
+        /// Longest reference gap interpolated across, ms.
+        max_gap_ms: f64,
+    },
 }
 
 /// `Result` with [`Error`].

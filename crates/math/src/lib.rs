@@ -4,7 +4,14 @@
 #![deny(missing_docs)]
 
 mod error;
+pub mod horn;
 pub mod pose;
+pub mod registration;
 
 pub use error::{Error, Result};
 pub use pose::{Pose, PoseJson, Stamped};
+pub use horn::{horn, horn_rotation};
+pub use registration::{
+    PosePair, Registration, RegistrationOptions, ResidualStats, RobustLoss, register, residual_stats,
+    truth_pose,
+};

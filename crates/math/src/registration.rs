@@ -1,0 +1,889 @@
+//! Registration of the EM tracker to the optical reference: the unknown `F_A` (field generator `G`
+//! into reference `W`) and `F_B` (sensor `S` into marker body `B`) of `F_A · F_m(k) = F_OT(k) · F_B`
+//! (`method.md` [1]).
+//!
+//! The steps follow `method.md` "Registration":
+//! 1. relative motions [2-4], taken against several *anchor* samples spread over the recording
+//!    (not only sample 0): a single anchor that happens to be a glitch or sits at one end of the
+//!    motion spoils every motion, while eight anchors give every sample several partners and leave
+//!    the initial estimate dominated by good data;
+//! 2. the initial rotation `R_A` from the weighted rotation axes [6-12] with Horn's method, skipping
+//!    motions whose angle is too small to carry an axis;
+//! 3. iterative linearised least squares for `R_A`, `p_A` [13-15] (faer, column-pivoted QR);
+//! 4. `F_B` by Horn from points [16-19];
+//! 5. beyond the paper: a joint Levenberg-Marquardt refinement of `F_A` and `F_B` (12 parameters)
+//!    on the position residual [30] plus the orientation residual `log(R*ᵀ R_m)`, with a robust loss
+//!    (Cauchy or Huber, scale from the median residual) applied by iteratively reweighted least
+//!    squares, so that glitches do not pull the result.
+//!
+//! Motion that cannot determine the transforms is refused with a message naming what is missing
+//! (too few poses, too little rotation, rotation about a single axis).
+
+use faer::prelude::*;
+use nalgebra::{Matrix3, Point3, SMatrix, SVector, UnitQuaternion, Vector3};
+
+use crate::horn::{horn, horn_rotation};
+use crate::{Error, Pose, Result};
+
+#[cfg(test)]
+pub(crate) mod testgen;
+
+/// One sample `k`: the EM sensor pose `F_m(k)` (sensor `S` in `G`) and the reference pose
+/// `F_OT(k)` (body `B` in `W`) of the same physical instant.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PosePair {
+    /// `F_m(k)`: EM sensor in field-generator coordinates.
+    pub em: Pose,
+    /// `F_OT(k)`: reference marker body in reference coordinates.
+    pub reference: Pose,
+}
+
+/// The robust loss of the joint refinement, on residuals normalised by the robust scale (the median
+/// residual norm, so that a typical good sample has `z ≈ 1`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[non_exhaustive]
+pub enum RobustLoss {
+    /// Plain least squares.
+    None,
+    /// Huber: weight 1 up to `k`, then `k / z`.
+    Huber {
+        /// Threshold in units of the scale.
+        k: f64,
+    },
+    /// Cauchy (Lorentzian): weight `1 / (1 + (z / c)²)`.
+    Cauchy {
+        /// Width in units of the scale.
+        c: f64,
+    },
+}
+
+impl RobustLoss {
+    /// The IRLS weight of a normalised residual `z >= 0`.
+    pub fn weight(&self, z: f64) -> f64 {
+        match *self {
+            RobustLoss::None => 1.0,
+            RobustLoss::Huber { k } => {
+                if z <= k {
+                    1.0
+                } else {
+                    k / z
+                }
+            }
+            RobustLoss::Cauchy { c } => 1.0 / (1.0 + (z / c) * (z / c)),
+        }
+    }
+}
+
+/// Options of [`register`]. `Default` gives the values documented on each field.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RegistrationOptions {
+    /// Stop the iteration [14-15] when the rotation update `|a|` falls below this (radians). 1e-12.
+    pub eps: f64,
+    /// Most iterations of [14-15]. 100.
+    pub max_iter: usize,
+    /// Joint Levenberg-Marquardt refinement of `F_A`, `F_B` (step 5). true.
+    pub refine: bool,
+    /// Most Levenberg-Marquardt iterations per robust round. 50.
+    pub lm_max_iter: usize,
+    /// Robust loss of the refinement. Cauchy with c = 4.
+    pub robust: RobustLoss,
+    /// Most reweighting rounds of the robust refinement. 8.
+    pub robust_rounds: usize,
+    /// Weight of the orientation residual in mm per radian; `None` (default) balances it against the
+    /// position residual by their robust scales (clamped to 1..10⁴ mm/rad).
+    pub orientation_weight_mm_per_rad: Option<f64>,
+    /// The constant `r` of the axis weights [10-11]. 1000.
+    pub r: f64,
+    /// Relative motions with a smaller rotation angle carry no axis information and are skipped in
+    /// [12] (degrees). 2.
+    pub min_angle_deg: f64,
+    /// Refuse when no relative rotation reaches this angle (degrees). 5.
+    pub min_total_rotation_deg: f64,
+    /// Refuse when the rotation axes spread less than this about their mean line (degrees). 2.
+    pub min_axis_spread_deg: f64,
+    /// Refuse fewer pose pairs than this (at least 3 are always needed). 6.
+    pub min_poses: usize,
+    /// Number of anchor samples for the relative motions [2-4]. 8.
+    pub anchors: usize,
+}
+
+impl Default for RegistrationOptions {
+    fn default() -> Self {
+        RegistrationOptions {
+            eps: 1e-12,
+            max_iter: 100,
+            refine: true,
+            lm_max_iter: 50,
+            robust: RobustLoss::Cauchy { c: 4.0 },
+            robust_rounds: 8,
+            orientation_weight_mm_per_rad: None,
+            r: 1000.0,
+            min_angle_deg: 2.0,
+            min_total_rotation_deg: 5.0,
+            min_axis_spread_deg: 2.0,
+            min_poses: 6,
+            anchors: 8,
+        }
+    }
+}
+
+impl RegistrationOptions {
+    /// Sets [`eps`](Self::eps).
+    pub fn with_eps(mut self, eps: f64) -> Self {
+        self.eps = eps;
+        self
+    }
+    /// Sets [`max_iter`](Self::max_iter).
+    pub fn with_max_iter(mut self, max_iter: usize) -> Self {
+        self.max_iter = max_iter;
+        self
+    }
+    /// Sets [`refine`](Self::refine).
+    pub fn with_refine(mut self, refine: bool) -> Self {
+        self.refine = refine;
+        self
+    }
+    /// Sets [`lm_max_iter`](Self::lm_max_iter).
+    pub fn with_lm_max_iter(mut self, lm_max_iter: usize) -> Self {
+        self.lm_max_iter = lm_max_iter;
+        self
+    }
+    /// Sets [`robust`](Self::robust).
+    pub fn with_robust(mut self, robust: RobustLoss) -> Self {
+        self.robust = robust;
+        self
+    }
+    /// Sets [`robust_rounds`](Self::robust_rounds).
+    pub fn with_robust_rounds(mut self, rounds: usize) -> Self {
+        self.robust_rounds = rounds;
+        self
+    }
+    /// Sets [`orientation_weight_mm_per_rad`](Self::orientation_weight_mm_per_rad).
+    pub fn with_orientation_weight_mm_per_rad(mut self, weight: Option<f64>) -> Self {
+        self.orientation_weight_mm_per_rad = weight;
+        self
+    }
+    /// Sets the constant [`r`](Self::r) of [10-11].
+    pub fn with_r(mut self, r: f64) -> Self {
+        self.r = r;
+        self
+    }
+    /// Sets [`min_angle_deg`](Self::min_angle_deg).
+    pub fn with_min_angle_deg(mut self, deg: f64) -> Self {
+        self.min_angle_deg = deg;
+        self
+    }
+    /// Sets [`min_total_rotation_deg`](Self::min_total_rotation_deg).
+    pub fn with_min_total_rotation_deg(mut self, deg: f64) -> Self {
+        self.min_total_rotation_deg = deg;
+        self
+    }
+    /// Sets [`min_axis_spread_deg`](Self::min_axis_spread_deg).
+    pub fn with_min_axis_spread_deg(mut self, deg: f64) -> Self {
+        self.min_axis_spread_deg = deg;
+        self
+    }
+    /// Sets [`min_poses`](Self::min_poses).
+    pub fn with_min_poses(mut self, n: usize) -> Self {
+        self.min_poses = n;
+        self
+    }
+    /// Sets [`anchors`](Self::anchors).
+    pub fn with_anchors(mut self, anchors: usize) -> Self {
+        self.anchors = anchors;
+        self
+    }
+
+    fn validate(&self) -> Result<()> {
+        let checks: [(&'static str, f64, bool); 7] = [
+            ("eps", self.eps, self.eps > 0.0),
+            ("r", self.r, self.r >= 0.0),
+            (
+                "min_angle_deg",
+                self.min_angle_deg,
+                self.min_angle_deg > 0.0,
+            ),
+            (
+                "min_total_rotation_deg",
+                self.min_total_rotation_deg,
+                self.min_total_rotation_deg >= 0.0,
+            ),
+            (
+                "min_axis_spread_deg",
+                self.min_axis_spread_deg,
+                self.min_axis_spread_deg >= 0.0,
+            ),
+            ("anchors", self.anchors as f64, self.anchors >= 1),
+            (
+                "orientation_weight_mm_per_rad",
+                self.orientation_weight_mm_per_rad.unwrap_or(1.0),
+                self.orientation_weight_mm_per_rad.is_none_or(|w| w > 0.0),
+            ),
+        ];
+        for (what, value, ok) in checks {
+            if !ok || !value.is_finite() {
+                return Err(Error::BadOption { what, value });
+            }
+        }
+        match self.robust {
+            RobustLoss::Huber { k: v } | RobustLoss::Cauchy { c: v } if !(v > 0.0) => {
+                Err(Error::BadOption {
+                    what: "robust loss constant",
+                    value: v,
+                })
+            }
+            _ => Ok(()),
+        }
+    }
+}
+
+/// Position residual statistics in field-generator coordinates `G` (`method.md` [30-31]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ResidualStats {
+    /// Mean of `|E_R,x|`, `|E_R,y|`, `|E_R,z|` (mm) [31].
+    pub mean_abs_mm: [f64; 3],
+    /// Root mean square of `|E_R|` (mm).
+    pub rms_mm: f64,
+    /// Largest `|E_R|` (mm).
+    pub max_mm: f64,
+    /// Number of samples.
+    pub n: usize,
+}
+
+/// The result of [`register`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct Registration {
+    /// `F_A`: field generator `G` into reference coordinates `W`.
+    pub f_a: Pose,
+    /// `F_B`: EM sensor `S` into the reference marker body `B`.
+    pub f_b: Pose,
+    /// Position residual [30-31] over all samples (unweighted).
+    pub residual: ResidualStats,
+    /// Mean orientation residual `|log(R*ᵀ R_m)|` over all samples (degrees).
+    pub orientation_residual_deg: f64,
+    /// Iterations of the linearised least squares [14-15].
+    pub initial_iterations: usize,
+    /// Levenberg-Marquardt iterations of the joint refinement, over all robust rounds.
+    pub refine_iterations: usize,
+    /// Robust reweighting rounds run.
+    pub robust_rounds: usize,
+    /// Final robust weight of every sample, in input order (1 = full inlier, near 0 = rejected;
+    /// all 1 without refinement or with [`RobustLoss::None`]).
+    pub weights: Vec<f64>,
+    /// Robust-weighted RMS of the position residual (mm); the objective of the latency search.
+    pub weighted_rms_mm: f64,
+    /// Relative motions used for the initial rotation [12].
+    pub motions_used: usize,
+}
+
+/// The true sensor pose of a reference pose: `F* = F_A⁻¹ · F_OT · F_B`  [35].
+pub fn truth_pose(f_a: &Pose, f_b: &Pose, reference: &Pose) -> Pose {
+    f_a.inverse() * reference * f_b
+}
+
+/// The position residual `E_R(k) = p_m(k) − (F_A⁻¹ · F_OT(k) · F_B) · 0` in `G`  [30].
+pub fn position_residual(f_a: &Pose, f_b: &Pose, pair: &PosePair) -> Vector3<f64> {
+    pair.em.translation.vector - truth_pose(f_a, f_b, &pair.reference).translation.vector
+}
+
+/// Residual statistics [30-31] of a registration on some pairs. Empty input gives `n = 0` and zeros.
+pub fn residual_stats(f_a: &Pose, f_b: &Pose, pairs: &[PosePair]) -> ResidualStats {
+    let mut sum_abs = Vector3::zeros();
+    let mut sum_sq = 0.0;
+    let mut max: f64 = 0.0;
+    for pair in pairs {
+        let e = position_residual(f_a, f_b, pair);
+        sum_abs += e.abs();
+        sum_sq += e.norm_squared();
+        max = max.max(e.norm());
+    }
+    let n = pairs.len();
+    let d = n.max(1) as f64;
+    ResidualStats {
+        mean_abs_mm: [sum_abs.x / d, sum_abs.y / d, sum_abs.z / d],
+        rms_mm: (sum_sq / d).sqrt(),
+        max_mm: max,
+        n,
+    }
+}
+
+/// Registers the EM tracker to the reference: estimates `F_A` and `F_B` from pose pairs
+/// (`method.md` "Registration", steps 1-5; see the module documentation).
+///
+/// Errors: [`Error::TooFewPoses`], [`Error::TooLittleRotation`], [`Error::SingleAxisRotation`],
+/// [`Error::NonFinite`], [`Error::BadOption`], and [`Error::Degenerate`] if a closed-form step
+/// still finds the data degenerate.
+pub fn register(pairs: &[PosePair], options: &RegistrationOptions) -> Result<Registration> {
+    options.validate()?;
+    let need = options.min_poses.max(3);
+    if pairs.len() < need {
+        return Err(Error::TooFewPoses {
+            need,
+            got: pairs.len(),
+        });
+    }
+    if pairs
+        .iter()
+        .any(|p| !pose_is_finite(&p.em) || !pose_is_finite(&p.reference))
+    {
+        return Err(Error::NonFinite { what: "pose pairs" });
+    }
+    let motions = relative_motions(pairs, options.anchors);
+    let (r_a0, motions_used) = initial_rotation(&motions, options)?;
+    let (f_a, initial_iterations) = iterate_rotation_translation(&motions, r_a0, options)?;
+    let f_b = solve_f_b(pairs, &f_a, None)?;
+    let mut reg = Registration {
+        f_a,
+        f_b,
+        residual: residual_stats(&f_a, &f_b, pairs),
+        orientation_residual_deg: 0.0,
+        initial_iterations,
+        refine_iterations: 0,
+        robust_rounds: 0,
+        weights: vec![1.0; pairs.len()],
+        weighted_rms_mm: 0.0,
+        motions_used,
+    };
+    if options.refine {
+        refine(pairs, &mut reg, options);
+    }
+    reg.residual = residual_stats(&reg.f_a, &reg.f_b, pairs);
+    let mut sum_rot = 0.0;
+    let mut sum_w = 0.0;
+    let mut sum_wsq = 0.0;
+    for (pair, &w) in pairs.iter().zip(&reg.weights) {
+        let (ep, er) = residuals(&reg.f_a, &reg.f_b, pair);
+        sum_rot += er.norm();
+        sum_w += w;
+        sum_wsq += w * ep.norm_squared();
+    }
+    reg.orientation_residual_deg = (sum_rot / pairs.len() as f64).to_degrees();
+    reg.weighted_rms_mm = if sum_w > 0.0 {
+        (sum_wsq / sum_w).sqrt()
+    } else {
+        reg.residual.rms_mm
+    };
+    Ok(reg)
+}
+
+fn pose_is_finite(p: &Pose) -> bool {
+    p.translation.vector.iter().all(|v| v.is_finite())
+        && p.rotation.coords.iter().all(|v| v.is_finite())
+}
+
+/// A relative motion pair (`F_C`, `F_D`) of [2-4].
+struct Motion {
+    c: Pose,
+    d: Pose,
+}
+
+/// Relative motions against `anchors` samples spread evenly over the recording [2-4]:
+/// `F_C = F_m(k) · F_m(a)⁻¹`, `F_D = F_OT(k) · F_OT(a)⁻¹` for every anchor `a` and sample `k ≠ a`.
+fn relative_motions(pairs: &[PosePair], anchors: usize) -> Vec<Motion> {
+    let n = pairs.len();
+    let anchors = anchors.clamp(1, n);
+    let mut out = Vec::with_capacity(anchors * n);
+    for i in 0..anchors {
+        let a = (2 * i + 1) * n / (2 * anchors);
+        let Some(anchor) = pairs.get(a) else { continue };
+        let m_inv = anchor.em.inverse();
+        let ot_inv = anchor.reference.inverse();
+        for (k, pair) in pairs.iter().enumerate() {
+            if k != a {
+                out.push(Motion {
+                    c: pair.em * m_inv,
+                    d: pair.reference * ot_inv,
+                });
+            }
+        }
+    }
+    out
+}
+
+/// The initial rotation [6-12], with the motion checks that refuse undetermined input.
+fn initial_rotation(
+    motions: &[Motion],
+    options: &RegistrationOptions,
+) -> Result<(UnitQuaternion<f64>, usize)> {
+    let min_angle = options.min_angle_deg.to_radians();
+    // Axes near 180° lose their sign; they are rare and skipped.
+    let max_angle = 175f64.to_radians();
+    let mut max_seen: f64 = 0.0;
+    let mut a = Vec::new();
+    let mut b = Vec::new();
+    let mut w = Vec::new();
+    let mut scatter = Matrix3::zeros();
+    for m in motions {
+        let (qc, qd) = (m.c.rotation.angle(), m.d.rotation.angle());
+        max_seen = max_seen.max(qc);
+        if qc < min_angle || qd < min_angle || qc > max_angle || qd > max_angle {
+            continue;
+        }
+        let (Some(rc), Some(rd)) = (m.c.rotation.axis(), m.d.rotation.axis()) else {
+            continue;
+        };
+        // [10-11]: weight by how well the two rotation angles agree.
+        let ratio = (qd - qc) / (qd + qc);
+        let wk = 1.0 / (1.0 + options.r * ratio * ratio);
+        scatter += qc * rc.into_inner() * rc.into_inner().transpose();
+        a.push(rc.into_inner());
+        b.push(rd.into_inner());
+        w.push(wk);
+    }
+    let need_deg = options.min_total_rotation_deg.max(options.min_angle_deg);
+    if a.is_empty() || max_seen.to_degrees() < options.min_total_rotation_deg {
+        return Err(Error::TooLittleRotation {
+            max_deg: max_seen.to_degrees(),
+            need_deg,
+        });
+    }
+    let mut ev: Vec<f64> = scatter.symmetric_eigenvalues().iter().copied().collect();
+    ev.sort_by(|x, y| y.total_cmp(x));
+    let spread_deg = if ev[0] > 0.0 {
+        (ev[1].max(0.0) / ev[0]).sqrt().atan().to_degrees()
+    } else {
+        0.0
+    };
+    if spread_deg < options.min_axis_spread_deg {
+        return Err(Error::SingleAxisRotation {
+            spread_deg,
+            need_deg: options.min_axis_spread_deg,
+        });
+    }
+    // [12]: w q̄ = R_A w r̄, solved by Horn.
+    let r = horn_rotation(&a, &b, Some(&w))?;
+    Ok((r, a.len()))
+}
+
+fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
+    Matrix3::new(0.0, -v.z, v.y, v.z, 0.0, -v.x, -v.y, v.x, 0.0)
+}
+
+/// Iterative linearised least squares for `R_A`, `p_A` [13-15].
+fn iterate_rotation_translation(
+    motions: &[Motion],
+    r_a0: UnitQuaternion<f64>,
+    options: &RegistrationOptions,
+) -> Result<(Pose, usize)> {
+    let rows = 3 * motions.len();
+    let mut r_a = r_a0;
+    let mut p_a = Vector3::zeros();
+    let mut iterations = 0;
+    for _ in 0..options.max_iter.max(1) {
+        iterations += 1;
+        let r0 = r_a.to_rotation_matrix().into_inner();
+        let mut a_mat = Mat::<f64>::zeros(rows, 6);
+        let mut rhs = Mat::<f64>::zeros(rows, 1);
+        for (k, m) in motions.iter().enumerate() {
+            let rd = m.d.rotation.to_rotation_matrix().into_inner();
+            let pc = m.c.translation.vector;
+            let pd = m.d.translation.vector;
+            // [14]: (R_D − I) p_A + R_A^reg skew(p_C) a = R_A^reg p_C − p_D
+            let left = rd - Matrix3::identity();
+            let right = r0 * skew(&pc);
+            let b = r0 * pc - pd;
+            for i in 0..3 {
+                for j in 0..3 {
+                    a_mat[(3 * k + i, j)] = left[(i, j)];
+                    a_mat[(3 * k + i, 3 + j)] = right[(i, j)];
+                }
+                rhs[(3 * k + i, 0)] = b[i];
+            }
+        }
+        let x = a_mat.col_piv_qr().solve_lstsq(&rhs);
+        let p = Vector3::new(x[(0, 0)], x[(1, 0)], x[(2, 0)]);
+        let step = Vector3::new(x[(3, 0)], x[(4, 0)], x[(5, 0)]);
+        if p.iter().chain(step.iter()).any(|v| !v.is_finite()) {
+            return Err(Error::NonFinite {
+                what: "linearised registration [14]",
+            });
+        }
+        p_a = p;
+        // [15]: R_A ← R_A · exp(a)
+        r_a *= UnitQuaternion::from_scaled_axis(step);
+        if step.norm() < options.eps {
+            break;
+        }
+    }
+    Ok((Pose::from_parts(p_a.into(), r_a), iterations))
+}
+
+/// `F_B` by Horn from the points of [19]: `p̄_1(k) = F_B · p̄_2(k)` with `(R_1, p̄_1) = F_OT(k)⁻¹ F_A`
+/// and `(R_2, p̄_2) = F_m(k)⁻¹`.
+fn solve_f_b(pairs: &[PosePair], f_a: &Pose, w: Option<&[f64]>) -> Result<Pose> {
+    let mut src = Vec::with_capacity(pairs.len());
+    let mut dst = Vec::with_capacity(pairs.len());
+    for pair in pairs {
+        src.push(Point3::from(pair.em.inverse().translation.vector));
+        dst.push(Point3::from(
+            (pair.reference.inverse() * f_a).translation.vector,
+        ));
+    }
+    horn(&src, &dst, w)
+}
+
+/// Position residual in `G` and orientation residual `log(R*ᵀ R_m)` of one pair.
+fn residuals(f_a: &Pose, f_b: &Pose, pair: &PosePair) -> (Vector3<f64>, Vector3<f64>) {
+    let truth = truth_pose(f_a, f_b, &pair.reference);
+    let ep = pair.em.translation.vector - truth.translation.vector;
+    let er = (truth.rotation.inverse() * pair.em.rotation).scaled_axis();
+    (ep, er)
+}
+
+/// Inverse of the right Jacobian of SO(3) at `phi`.
+fn right_jacobian_inv(phi: &Vector3<f64>) -> Matrix3<f64> {
+    let theta = phi.norm();
+    let s = skew(phi);
+    let coef = if theta < 1e-4 {
+        1.0 / 12.0 + theta * theta / 720.0
+    } else {
+        1.0 / (theta * theta) - (1.0 + theta.cos()) / (2.0 * theta * theta.sin())
+    };
+    Matrix3::identity() + 0.5 * s + coef * s * s
+}
+
+fn median(values: &mut [f64]) -> f64 {
+    if values.is_empty() {
+        return 0.0;
+    }
+    values.sort_by(f64::total_cmp);
+    let n = values.len();
+    if n % 2 == 1 {
+        values[n / 2]
+    } else {
+        0.5 * (values[n / 2 - 1] + values[n / 2])
+    }
+}
+
+type Mat12 = SMatrix<f64, 12, 12>;
+type Vec12 = SVector<f64, 12>;
+
+/// Weighted cost `Σ w (|e_p|²/σ_p² + |e_r|²/σ_r²)`.
+fn cost(f_a: &Pose, f_b: &Pose, pairs: &[PosePair], w: &[f64], sp: f64, sr: f64) -> f64 {
+    pairs
+        .iter()
+        .zip(w)
+        .map(|(pair, &wk)| {
+            let (ep, er) = residuals(f_a, f_b, pair);
+            wk * (ep.norm_squared() / (sp * sp) + er.norm_squared() / (sr * sr))
+        })
+        .sum()
+}
+
+/// Applies a 12-vector update `[α, β, γ, δ]`: `R_A ← R_A exp(α)`, `p_A += β`, `R_B ← R_B exp(γ)`,
+/// `p_B += δ`.
+fn apply(f_a: &Pose, f_b: &Pose, d: &Vec12) -> (Pose, Pose) {
+    let v = |i: usize| Vector3::new(d[i], d[i + 1], d[i + 2]);
+    let a = Pose::from_parts(
+        (f_a.translation.vector + v(3)).into(),
+        f_a.rotation * UnitQuaternion::from_scaled_axis(v(0)),
+    );
+    let b = Pose::from_parts(
+        (f_b.translation.vector + v(9)).into(),
+        f_b.rotation * UnitQuaternion::from_scaled_axis(v(6)),
+    );
+    (a, b)
+}
+
+/// Step 5: joint robust Levenberg-Marquardt refinement of `F_A`, `F_B`.
+fn refine(pairs: &[PosePair], reg: &mut Registration, options: &RegistrationOptions) {
+    let n = pairs.len();
+    let rounds = if options.robust == RobustLoss::None {
+        1
+    } else {
+        options.robust_rounds.max(1)
+    };
+    let mut weights = vec![1.0; n];
+    for _ in 0..rounds {
+        reg.robust_rounds += 1;
+        // Robust scales: median residual norms (floored so that noise-free data stays finite).
+        let mut np = Vec::with_capacity(n);
+        let mut nr = Vec::with_capacity(n);
+        for pair in pairs {
+            let (ep, er) = residuals(&reg.f_a, &reg.f_b, pair);
+            np.push(ep.norm());
+            nr.push(er.norm());
+        }
+        let mp = median(&mut np.clone()).max(1e-9);
+        let mr = median(&mut nr.clone()).max(1e-11);
+        let sp = mp;
+        let sr = match options.orientation_weight_mm_per_rad {
+            Some(wmm) => sp / wmm,
+            None => sp / (mp / mr).clamp(1.0, 1e4),
+        };
+        let new_weights: Vec<f64> = np
+            .iter()
+            .zip(&nr)
+            .map(|(&p, &r)| {
+                let z = (0.5 * ((p / mp).powi(2) + (r / mr).powi(2))).sqrt();
+                options.robust.weight(z)
+            })
+            .collect();
+        let change = new_weights
+            .iter()
+            .zip(&weights)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        weights = new_weights;
+        if reg.robust_rounds > 1 && change < 1e-3 {
+            break;
+        }
+        reg.refine_iterations += levenberg_marquardt(pairs, reg, &weights, sp, sr, options);
+    }
+    // A final weight-only update so that the reported weights match the final solution.
+    let mut np = Vec::with_capacity(n);
+    let mut nr = Vec::with_capacity(n);
+    for pair in pairs {
+        let (ep, er) = residuals(&reg.f_a, &reg.f_b, pair);
+        np.push(ep.norm());
+        nr.push(er.norm());
+    }
+    let mp = median(&mut np.clone()).max(1e-9);
+    let mr = median(&mut nr.clone()).max(1e-11);
+    reg.weights = np
+        .iter()
+        .zip(&nr)
+        .map(|(&p, &r)| {
+            options
+                .robust
+                .weight((0.5 * ((p / mp).powi(2) + (r / mr).powi(2))).sqrt())
+        })
+        .collect();
+}
+
+/// Levenberg-Marquardt on the weighted cost; returns the iterations run.
+fn levenberg_marquardt(
+    pairs: &[PosePair],
+    reg: &mut Registration,
+    w: &[f64],
+    sp: f64,
+    sr: f64,
+    options: &RegistrationOptions,
+) -> usize {
+    let mut mu = 1e-6;
+    let mut current = cost(&reg.f_a, &reg.f_b, pairs, w, sp, sr);
+    let mut iterations = 0;
+    for _ in 0..options.lm_max_iter {
+        iterations += 1;
+        let mut h = Mat12::zeros();
+        let mut g = Vec12::zeros();
+        let ra_t = reg
+            .f_a
+            .rotation
+            .to_rotation_matrix()
+            .into_inner()
+            .transpose();
+        let pb = reg.f_b.translation.vector;
+        let pa = reg.f_a.translation.vector;
+        for (pair, &wk) in pairs.iter().zip(w) {
+            if wk <= 0.0 {
+                continue;
+            }
+            let rot = pair.reference.rotation.to_rotation_matrix().into_inner();
+            let rm_t = pair
+                .em
+                .rotation
+                .to_rotation_matrix()
+                .into_inner()
+                .transpose();
+            let v = rot * pb + pair.reference.translation.vector - pa;
+            let u = ra_t * v;
+            let ep = pair.em.translation.vector - u;
+            let truth_rot = reg.f_a.rotation.inverse() * pair.reference.rotation * reg.f_b.rotation;
+            let e_rot = truth_rot.inverse() * pair.em.rotation;
+            let er = e_rot.scaled_axis();
+            let jinv = right_jacobian_inv(&er);
+            let e_t = e_rot.to_rotation_matrix().into_inner().transpose();
+            let mut jp = SMatrix::<f64, 3, 12>::zeros();
+            jp.fixed_view_mut::<3, 3>(0, 0).copy_from(&(-skew(&u)));
+            jp.fixed_view_mut::<3, 3>(0, 3).copy_from(&ra_t);
+            jp.fixed_view_mut::<3, 3>(0, 9).copy_from(&(-(ra_t * rot)));
+            let mut jr = SMatrix::<f64, 3, 12>::zeros();
+            jr.fixed_view_mut::<3, 3>(0, 0).copy_from(&(jinv * rm_t));
+            jr.fixed_view_mut::<3, 3>(0, 6).copy_from(&(-(jinv * e_t)));
+            let cp = wk / (sp * sp);
+            let cr = wk / (sr * sr);
+            h += cp * jp.transpose() * jp + cr * jr.transpose() * jr;
+            g += cp * jp.transpose() * ep + cr * jr.transpose() * er;
+        }
+        let mut improved = false;
+        let mut small_step = false;
+        for _ in 0..10 {
+            let mut damped = h;
+            for i in 0..12 {
+                damped[(i, i)] += mu * h[(i, i)].max(1e-12);
+            }
+            let Some(chol) = damped.cholesky() else {
+                mu *= 10.0;
+                continue;
+            };
+            let step = -chol.solve(&g);
+            let (a, b) = apply(&reg.f_a, &reg.f_b, &step);
+            let c = cost(&a, &b, pairs, w, sp, sr);
+            let rot_step = Vector3::new(step[0], step[1], step[2])
+                .norm()
+                .max(Vector3::new(step[6], step[7], step[8]).norm());
+            let pos_step = Vector3::new(step[3], step[4], step[5])
+                .norm()
+                .max(Vector3::new(step[9], step[10], step[11]).norm());
+            small_step = rot_step < options.eps && pos_step < options.eps * 1e3;
+            if c <= current {
+                let gain = current - c;
+                reg.f_a = a;
+                reg.f_b = b;
+                current = c;
+                mu = (mu / 3.0).max(1e-12);
+                improved = gain > 1e-15 * current.max(1e-300);
+                break;
+            }
+            mu *= 4.0;
+            if small_step {
+                break;
+            }
+        }
+        if !improved || small_step {
+            break;
+        }
+    }
+    iterations
+}
+
+#[cfg(test)]
+mod tests {
+    use super::testgen::{Noise, generate};
+    use super::*;
+
+    fn rot_err_deg(a: &Pose, b: &Pose) -> f64 {
+        a.rotation.angle_to(&b.rotation).to_degrees()
+    }
+    fn pos_err(a: &Pose, b: &Pose) -> f64 {
+        (a.translation.vector - b.translation.vector).norm()
+    }
+
+    #[test]
+    fn noise_free_recovery() {
+        let g = generate(60, 1, Noise::none());
+        let reg = register(&g.pairs, &RegistrationOptions::default()).unwrap();
+        assert!(rot_err_deg(&reg.f_a, &g.f_a).to_radians() < 1e-9);
+        assert!(rot_err_deg(&reg.f_b, &g.f_b).to_radians() < 1e-9);
+        assert!(
+            pos_err(&reg.f_a, &g.f_a) < 1e-9,
+            "{}",
+            pos_err(&reg.f_a, &g.f_a)
+        );
+        assert!(pos_err(&reg.f_b, &g.f_b) < 1e-9);
+        assert!(reg.residual.rms_mm < 1e-9);
+    }
+
+    #[test]
+    fn paper_steps_alone_recover_noise_free() {
+        let g = generate(40, 2, Noise::none());
+        let reg = register(&g.pairs, &RegistrationOptions::default().with_refine(false)).unwrap();
+        assert!(rot_err_deg(&reg.f_a, &g.f_a).to_radians() < 1e-9);
+        assert!(pos_err(&reg.f_a, &g.f_a) < 1e-9);
+        assert!(pos_err(&reg.f_b, &g.f_b) < 1e-9);
+        assert!(reg.initial_iterations >= 1);
+    }
+
+    #[test]
+    fn default_noise_300_poses() {
+        for seed in [3, 4] {
+            let g = generate(300, seed, Noise::default());
+            let reg = register(&g.pairs, &RegistrationOptions::default()).unwrap();
+            let (ra, rb) = (rot_err_deg(&reg.f_a, &g.f_a), rot_err_deg(&reg.f_b, &g.f_b));
+            let (pa, pb) = (pos_err(&reg.f_a, &g.f_a), pos_err(&reg.f_b, &g.f_b));
+            assert!(ra < 0.05 && rb < 0.05, "rotation errors {ra} {rb} deg");
+            assert!(pa < 0.1 && pb < 0.1, "translation errors {pa} {pb} mm");
+            // Residual is about the combined noise (EM 0.06 + optical 0.03 per axis, mm).
+            let expect = (3.0f64 * (0.06f64.powi(2) + 0.03f64.powi(2))).sqrt();
+            assert!(
+                (reg.residual.rms_mm - expect).abs() < 0.5 * expect,
+                "rms {} vs {expect}",
+                reg.residual.rms_mm
+            );
+        }
+    }
+
+    #[test]
+    fn glitches_do_not_pull_the_robust_result() {
+        let clean = generate(300, 5, Noise::default());
+        let mut dirty = clean.pairs.clone();
+        let glitched = testgen::add_glitches(&mut dirty, 0.05, 20.0, 10.0, 77);
+        assert_eq!(glitched.len(), 15);
+        let opts = RegistrationOptions::default();
+        let a = register(&clean.pairs, &opts).unwrap();
+        let b = register(&dirty, &opts).unwrap();
+        let (dra, drb) = (rot_err_deg(&a.f_a, &b.f_a), rot_err_deg(&a.f_b, &b.f_b));
+        let (dpa, dpb) = (pos_err(&a.f_a, &b.f_a), pos_err(&a.f_b, &b.f_b));
+        assert!(dra < 0.05 && drb < 0.05, "rotation moved {dra} {drb} deg");
+        assert!(dpa < 0.1 && dpb < 0.1, "translation moved {dpa} {dpb} mm");
+        for &k in &glitched {
+            assert!(b.weights[k] < 0.05, "glitch {k} weight {}", b.weights[k]);
+        }
+        let good = b
+            .weights
+            .iter()
+            .enumerate()
+            .filter(|(k, _)| !glitched.contains(k));
+        let mean_good: f64 = good.map(|(_, w)| w).sum::<f64>() / 285.0;
+        assert!(mean_good > 0.8, "{mean_good}");
+        // Plain least squares is pulled much further: the robust loss is doing the work.
+        let plain = register(&dirty, &opts.clone().with_robust(RobustLoss::None)).unwrap();
+        assert!(pos_err(&a.f_a, &plain.f_a) > 3.0 * dpa.max(0.01));
+    }
+
+    #[test]
+    fn single_axis_rotation_is_refused() {
+        let g = testgen::generate_single_axis(100, 6);
+        let err = register(&g.pairs, &RegistrationOptions::default()).unwrap_err();
+        assert!(matches!(err, Error::SingleAxisRotation { .. }), "{err}");
+        assert!(
+            err.to_string()
+                .contains("rotate the tool about a second axis")
+        );
+    }
+
+    #[test]
+    fn too_few_poses_and_too_little_rotation_are_refused() {
+        let g = generate(5, 7, Noise::default());
+        let err = register(&g.pairs, &RegistrationOptions::default()).unwrap_err();
+        assert!(
+            matches!(err, Error::TooFewPoses { need: 6, got: 5 }),
+            "{err}"
+        );
+        let still = testgen::generate_translation_only(50, 8);
+        let err = register(&still.pairs, &RegistrationOptions::default()).unwrap_err();
+        assert!(matches!(err, Error::TooLittleRotation { .. }), "{err}");
+        assert!(err.to_string().contains("rotate the tool more"));
+    }
+
+    #[test]
+    fn residual_stats_of_known_offsets() {
+        let g = generate(10, 9, Noise::none());
+        let mut pairs = g.pairs.clone();
+        // Shift every EM position by +1 mm in x and −2 mm in z (in G).
+        for p in &mut pairs {
+            p.em.translation.vector += Vector3::new(1.0, 0.0, -2.0);
+        }
+        let s = residual_stats(&g.f_a, &g.f_b, &pairs);
+        assert!((s.mean_abs_mm[0] - 1.0).abs() < 1e-9);
+        assert!(s.mean_abs_mm[1].abs() < 1e-9);
+        assert!((s.mean_abs_mm[2] - 2.0).abs() < 1e-9);
+        assert!((s.rms_mm - 5f64.sqrt()).abs() < 1e-9);
+        assert_eq!(s.n, 10);
+    }
+
+    #[test]
+    fn right_jacobian_inverse_matches_finite_differences() {
+        let phi = Vector3::new(0.3, -0.5, 0.2);
+        let jinv = right_jacobian_inv(&phi);
+        let r = UnitQuaternion::from_scaled_axis(phi);
+        let h = 1e-6;
+        for i in 0..3 {
+            let mut d = Vector3::zeros();
+            d[i] = h;
+            let col = ((r * UnitQuaternion::from_scaled_axis(d)).scaled_axis() - phi) / h;
+            assert!((col - jinv.column(i)).norm() < 1e-5);
+        }
+    }
+}
