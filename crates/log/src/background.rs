@@ -1,0 +1,361 @@
+//! [`BackgroundWriter`]: a logger thread behind a bounded queue that never blocks its caller.
+
+use std::collections::BTreeMap;
+use std::io::{Seek, Write};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use crossbeam_channel::{Receiver, RecvTimeoutError, Sender, TrySendError};
+
+use crate::schema::{Event, FrameRecord, FrameTopic, SerialDirection};
+use crate::writer::LogWriter;
+use crate::{Error, Result};
+
+/// Largest run of serial bytes one queued record holds; longer runs are split.
+pub const SERIAL_CHUNK: usize = 256;
+
+/// Options of a [`BackgroundWriter`].
+#[derive(Debug, Clone)]
+pub struct BackgroundOptions {
+    /// Records the queue holds (preallocated; each is about 1.7 kB).
+    pub capacity: usize,
+    /// How often the idle logger thread wakes to close an old chunk.
+    pub poll_interval: Duration,
+}
+
+impl Default for BackgroundOptions {
+    fn default() -> Self {
+        BackgroundOptions {
+            capacity: 4096,
+            poll_interval: Duration::from_millis(100),
+        }
+    }
+}
+
+impl BackgroundOptions {
+    /// Sets [`BackgroundOptions::capacity`] (at least 1).
+    pub fn with_capacity(mut self, capacity: usize) -> Self {
+        self.capacity = capacity.max(1);
+        self
+    }
+    /// Sets [`BackgroundOptions::poll_interval`].
+    pub fn with_poll_interval(mut self, interval: Duration) -> Self {
+        self.poll_interval = interval;
+        self
+    }
+}
+
+/// What a [`BackgroundWriter`] did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct WriterStats {
+    /// Records written (frames, serial pieces, events; Foxglove mirrors not counted).
+    pub written: u64,
+    /// Records dropped because the queue was full or the logger had stopped.
+    pub dropped: u64,
+    /// `records_dropped` events the logger wrote.
+    pub drop_events: u64,
+    /// Records refused because they broke the contract (e.g. a NaN coordinate); not written.
+    pub rejected: u64,
+}
+
+#[derive(Clone, Copy)]
+enum Item {
+    Frame(FrameTopic, FrameRecord),
+    Serial {
+        direction: SerialDirection,
+        log_time: u64,
+        len: usize,
+        bytes: [u8; SERIAL_CHUNK],
+    },
+    Event(u64, Event),
+}
+
+impl Item {
+    fn log_time(&self) -> u64 {
+        match self {
+            Item::Frame(_, f) => f.log_time,
+            Item::Serial { log_time, .. } | Item::Event(log_time, _) => *log_time,
+        }
+    }
+}
+
+enum Control {
+    Metadata(String, BTreeMap<String, String>),
+    Attachment {
+        log_time: u64,
+        name: String,
+        media_type: String,
+        data: Vec<u8>,
+    },
+}
+
+#[derive(Debug, Default)]
+struct Shared {
+    written: AtomicU64,
+    dropped: AtomicU64,
+    drop_events: AtomicU64,
+    rejected: AtomicU64,
+    failed: AtomicBool,
+}
+
+/// Logs from a dedicated thread. The `try_*` methods copy a fixed-size record into a
+/// preallocated bounded queue and return at once: they never block and never allocate. When the
+/// queue is full the record is dropped and counted; once the queue has drained to half its
+/// capacity the logger writes a [`Event::RecordsDropped`] event with the count. The logger thread
+/// closes a chunk at least every second (see [`LogWriter`]). [`BackgroundWriter::finish`] writes
+/// the summary and returns the counts, or the write error that stopped the logger.
+pub struct BackgroundWriter {
+    items: Option<Sender<Item>>,
+    control: Option<Sender<Control>>,
+    shared: Arc<Shared>,
+    thread: Option<JoinHandle<Result<()>>>,
+}
+
+impl std::fmt::Debug for BackgroundWriter {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("BackgroundWriter")
+            .field("stats", &self.stats())
+            .finish_non_exhaustive()
+    }
+}
+
+impl BackgroundWriter {
+    /// Moves `writer` to a new logger thread.
+    pub fn spawn<W>(writer: LogWriter<W>, options: BackgroundOptions) -> Result<Self>
+    where
+        W: Write + Seek + Send + 'static,
+    {
+        let capacity = options.capacity.max(1);
+        let (items, items_rx) = crossbeam_channel::bounded(capacity);
+        let (control, control_rx) = crossbeam_channel::bounded(64);
+        let shared = Arc::new(Shared::default());
+        let thread_shared = Arc::clone(&shared);
+        let poll = options.poll_interval;
+        let thread = std::thread::Builder::new()
+            .name("emcal-log".to_owned())
+            .spawn(move || {
+                let result = run(
+                    writer,
+                    &items_rx,
+                    &control_rx,
+                    &thread_shared,
+                    capacity,
+                    poll,
+                );
+                if result.is_err() {
+                    thread_shared.failed.store(true, Ordering::SeqCst);
+                }
+                result
+            })
+            .map_err(|e| Error::Thread(e.to_string()))?;
+        Ok(BackgroundWriter {
+            items: Some(items),
+            control: Some(control),
+            shared,
+            thread: Some(thread),
+        })
+    }
+
+    fn push(&self, item: Item) -> bool {
+        let sent = match &self.items {
+            Some(tx) => match tx.try_send(item) {
+                Ok(()) => true,
+                Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) => false,
+            },
+            None => false,
+        };
+        if !sent {
+            self.shared.dropped.fetch_add(1, Ordering::Relaxed);
+        }
+        sent
+    }
+
+    /// Queues a tracker frame (and, per the writer's options, its Foxglove mirror); `false` if it
+    /// was dropped.
+    pub fn try_frame(&self, topic: FrameTopic, frame: FrameRecord) -> bool {
+        self.push(Item::Frame(topic, frame))
+    }
+
+    /// Queues raw serial bytes, split into records of [`SERIAL_CHUNK`] bytes with the same
+    /// `log_time`; `false` if any piece was dropped.
+    pub fn try_serial(&self, direction: SerialDirection, log_time: u64, bytes: &[u8]) -> bool {
+        let mut all = true;
+        for piece in bytes.chunks(SERIAL_CHUNK) {
+            let mut buf = [0u8; SERIAL_CHUNK];
+            if let Some(dst) = buf.get_mut(..piece.len()) {
+                dst.copy_from_slice(piece);
+            }
+            all &= self.push(Item::Serial {
+                direction,
+                log_time,
+                len: piece.len(),
+                bytes: buf,
+            });
+        }
+        all
+    }
+
+    /// Queues a session event; `false` if it was dropped.
+    pub fn try_event(&self, log_time: u64, event: Event) -> bool {
+        self.push(Item::Event(log_time, event))
+    }
+
+    /// Queues a metadata record (allocates; not for the per-frame path). `false` if its small
+    /// queue was full or the logger stopped.
+    pub fn try_metadata(&self, name: &str, map: BTreeMap<String, String>) -> bool {
+        self.control
+            .as_ref()
+            .is_some_and(|tx| tx.try_send(Control::Metadata(name.to_owned(), map)).is_ok())
+    }
+
+    /// Queues an attachment (allocates; not for the per-frame path). `false` if its small queue
+    /// was full or the logger stopped.
+    pub fn try_attachment(
+        &self,
+        log_time: u64,
+        name: &str,
+        media_type: &str,
+        data: Vec<u8>,
+    ) -> bool {
+        self.control.as_ref().is_some_and(|tx| {
+            tx.try_send(Control::Attachment {
+                log_time,
+                name: name.to_owned(),
+                media_type: media_type.to_owned(),
+                data,
+            })
+            .is_ok()
+        })
+    }
+
+    /// Counters so far.
+    pub fn stats(&self) -> WriterStats {
+        WriterStats {
+            written: self.shared.written.load(Ordering::Relaxed),
+            dropped: self.shared.dropped.load(Ordering::Relaxed),
+            drop_events: self.shared.drop_events.load(Ordering::Relaxed),
+            rejected: self.shared.rejected.load(Ordering::Relaxed),
+        }
+    }
+
+    /// Whether the logger stopped on a write error (records are then dropped and counted).
+    pub fn failed(&self) -> bool {
+        self.shared.failed.load(Ordering::SeqCst)
+    }
+
+    /// Stops the logger after it has written everything queued, finishes the log (summary and
+    /// index) and returns the counts; the error that stopped the logger, if any.
+    pub fn finish(mut self) -> Result<WriterStats> {
+        self.stop()?;
+        Ok(self.stats())
+    }
+
+    fn stop(&mut self) -> Result<()> {
+        self.items = None;
+        self.control = None;
+        match self.thread.take() {
+            Some(handle) => handle
+                .join()
+                .map_err(|_| Error::Thread("the logger thread panicked".to_owned()))?,
+            None => Ok(()),
+        }
+    }
+}
+
+impl Drop for BackgroundWriter {
+    fn drop(&mut self) {
+        // Finish the log even when the owner forgot to; errors have nowhere to go here.
+        let _ = self.stop();
+    }
+}
+
+fn write_item<W: Write + Seek>(writer: &mut LogWriter<W>, item: &Item) -> Result<()> {
+    match item {
+        Item::Frame(topic, frame) => writer.frame(*topic, frame),
+        Item::Serial {
+            direction,
+            log_time,
+            len,
+            bytes,
+        } => writer.serial(*direction, *log_time, bytes.get(..*len).unwrap_or(&[])),
+        Item::Event(log_time, event) => writer.event(*log_time, event),
+    }
+}
+
+fn write_control<W: Write + Seek>(writer: &mut LogWriter<W>, control: Control) -> Result<()> {
+    match control {
+        Control::Metadata(name, map) => writer.metadata(&name, &map),
+        Control::Attachment {
+            log_time,
+            name,
+            media_type,
+            data,
+        } => writer.attachment(log_time, &name, &media_type, &data),
+    }
+}
+
+fn report_drops<W: Write + Seek>(
+    writer: &mut LogWriter<W>,
+    shared: &Shared,
+    reported: &mut u64,
+    log_time: u64,
+) -> Result<()> {
+    let dropped = shared.dropped.load(Ordering::Relaxed);
+    if dropped > *reported {
+        writer.event(
+            log_time,
+            &Event::RecordsDropped {
+                count: dropped - *reported,
+            },
+        )?;
+        *reported = dropped;
+        shared.drop_events.fetch_add(1, Ordering::Relaxed);
+    }
+    Ok(())
+}
+
+fn run<W: Write + Seek>(
+    mut writer: LogWriter<W>,
+    items: &Receiver<Item>,
+    control: &Receiver<Control>,
+    shared: &Shared,
+    capacity: usize,
+    poll: Duration,
+) -> Result<()> {
+    let mut reported = 0u64;
+    let mut last_log_time = 0u64;
+    loop {
+        while let Ok(c) = control.try_recv() {
+            write_control(&mut writer, c)?;
+        }
+        match items.recv_timeout(poll) {
+            Ok(item) => {
+                last_log_time = last_log_time.max(item.log_time());
+                match write_item(&mut writer, &item) {
+                    Ok(()) => {
+                        shared.written.fetch_add(1, Ordering::Relaxed);
+                    }
+                    // A record that breaks the contract is refused, the log goes on.
+                    Err(Error::InvalidRecord { .. } | Error::TooManyTools { .. }) => {
+                        shared.rejected.fetch_add(1, Ordering::Relaxed);
+                    }
+                    Err(e) => return Err(e),
+                }
+            }
+            Err(RecvTimeoutError::Timeout) => {}
+            Err(RecvTimeoutError::Disconnected) => break,
+        }
+        if items.len() <= capacity / 2 {
+            report_drops(&mut writer, shared, &mut reported, last_log_time)?;
+        }
+        writer.maybe_flush(Instant::now())?;
+    }
+    while let Ok(c) = control.try_recv() {
+        write_control(&mut writer, c)?;
+    }
+    report_drops(&mut writer, shared, &mut reported, last_log_time)?;
+    writer.finish()?;
+    Ok(())
+}
