@@ -785,3 +785,85 @@ fn every_reply_decodes_and_re_encodes_with_the_codecs() {
     check(&mut d, "OKAY", cmd("TSTOP", ""), ms(7000));
     check(&mut d, "PHINF:0001", cmd("PHINF", "0a0001"), ms(7000));
 }
+
+mod properties {
+    use super::*;
+    use crate::{ReplyEvent, ReplyExpectation, ReplyFramer};
+    use proptest::prelude::*;
+
+    const NAMES: &[&str] = &[
+        "INIT", "COMM", "VER", "APIREV", "BEEP", "ECHO", "RESET", "TSTOP", "TSTART", "PHSR",
+        "PHINF", "PHF", "PINIT", "PENA", "PDIS", "BX", "TX", "PHRQ", "PVWR", "GETINFO", "XYZ",
+        "bx", "phsr",
+    ];
+
+    /// One command line: a name, parameters from a protocol-ish alphabet, either form, and a CRC
+    /// that is sometimes wrong.
+    fn command() -> impl Strategy<Value = Vec<u8>> {
+        (
+            0..NAMES.len(),
+            "[0-9a-fA-FSDBs* ]{0,8}",
+            any::<bool>(),
+            prop::option::weighted(0.1, any::<u16>()),
+        )
+            .prop_map(|(i, params, colon, bad_crc)| {
+                let mut c = encode_command(NAMES[i], params.trim(), colon);
+                if let (true, Some(x)) = (colon, bad_crc) {
+                    let n = c.len();
+                    c[n - 5..n - 1].copy_from_slice(format!("{x:04X}").as_bytes());
+                }
+                c
+            })
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(64))]
+
+        /// Whatever a client sends, each command line gets exactly one well-formed reply with a
+        /// correct CRC, and nothing panics.
+        #[test]
+        fn every_command_gets_one_framed_reply(
+            script in prop::collection::vec((command(), 0u64..200), 1..60),
+            pacing in prop_oneof![Just(Pacing::Clock), Just(Pacing::Unpaced)],
+        ) {
+            let config = DeviceConfig::aurora()
+                .with_pacing(pacing)
+                .with_port(PortConfig::new(1, six(1)).with_unplug_at(ms(3000)).with_plug_at(ms(6000)))
+                .with_port(PortConfig::new(2, dual()));
+            let mut d = VirtualDevice::new(config, Recorder::default()).unwrap();
+            // Start from a tracking device half of the time so that BX/TX paths are reached.
+            let mut now = ms(0);
+            if script.len() % 2 == 0 {
+                setup_and_enable(&mut d, now);
+                send(&mut d, b"TSTART:5423\r", now);
+            }
+            for (line, dt) in script {
+                now += ms(dt);
+                let out = d.on_command_bytes(&line, now);
+                let binary = line.len() >= 2 && line[..2].eq_ignore_ascii_case(b"BX");
+                let mut f = ReplyFramer::new();
+                f.expect(if binary { ReplyExpectation::Binary } else { ReplyExpectation::Ascii });
+                f.push(&out.reply);
+                match f.next_event() {
+                    ReplyEvent::Complete { len, crc_ok, .. } => {
+                        prop_assert_eq!(len, out.reply.len(), "{:?}", String::from_utf8_lossy(&line));
+                        prop_assert!(crc_ok);
+                    }
+                    other => prop_assert!(false, "{:?} -> {:?}", String::from_utf8_lossy(&line), other),
+                }
+                for s in &out.sent {
+                    prop_assert!(d.config().ports.iter().any(|p| p.port == s.sensor.port));
+                }
+            }
+        }
+
+        /// Arbitrary bytes never panic the device.
+        #[test]
+        fn arbitrary_bytes_do_not_panic(chunks in prop::collection::vec(prop::collection::vec(any::<u8>(), 0..64), 0..20)) {
+            let mut d = aurora();
+            for (i, c) in chunks.iter().enumerate() {
+                d.on_command_bytes(c, ms(i as u64 * 10));
+            }
+        }
+    }
+}
