@@ -99,6 +99,89 @@ pub enum Error {
         /// Longest reference gap interpolated across, ms.
         max_gap_ms: f64,
     },
+    // --- error fields, correction, calibration file (engineer B) ---
+    /// A `--model` specification that cannot be parsed or is out of range.
+    #[error("bad model {input:?}: {reason}")]
+    BadModelSpec {
+        /// The text or specification given.
+        input: String,
+        /// What is wrong and what is accepted.
+        reason: String,
+    },
+    /// A fit sample holds a NaN or infinite number.
+    #[error("error sample {index} holds a non-finite number")]
+    NonFiniteSample {
+        /// Index of the sample.
+        index: usize,
+    },
+    /// Too few samples to fit a model.
+    #[error("{what}: need at least {need} samples, got {got}")]
+    TooFewSamples {
+        /// What was to be fitted.
+        what: &'static str,
+        /// How many are needed.
+        need: usize,
+        /// How many there are.
+        got: usize,
+    },
+    /// A least-squares system could not be factorised.
+    #[error("cannot solve the least-squares system of {what}: not positive definite")]
+    Singular {
+        /// Which system.
+        what: &'static str,
+    },
+    /// A model's contents are inconsistent (sizes, indices, bounds).
+    #[error("invalid model: {reason}")]
+    InvalidModel {
+        /// What is wrong.
+        reason: String,
+    },
+    /// The calibration file is not complete JSON.
+    #[error("calibration file is truncated (JSON ends at line {line}, column {column})")]
+    CalibrationTruncated {
+        /// Line of the end.
+        line: usize,
+        /// Column of the end.
+        column: usize,
+    },
+    /// The calibration file holds a non-finite number (or a `null` where a number must be).
+    #[error("calibration file holds a non-finite number: {detail}")]
+    CalibrationNonFinite {
+        /// Where, as serde or the validator reports it.
+        detail: String,
+    },
+    /// The calibration file's `"format"` is not `"emcal-calibration"`.
+    #[error("not an emcal calibration file: \"format\" is {found}, expected \"emcal-calibration\"")]
+    CalibrationFormat {
+        /// The value found (JSON text), or `missing`.
+        found: String,
+    },
+    /// The calibration file's `"version"` is not one this emcal reads.
+    #[error("unknown calibration file version {found} (this emcal reads version {supported})")]
+    CalibrationVersion {
+        /// The value found (JSON text), or `missing`.
+        found: String,
+        /// The version supported.
+        supported: u32,
+    },
+    /// The calibration file has no `"sha256"` field.
+    #[error("calibration file has no \"sha256\" checksum field")]
+    CalibrationMissingChecksum,
+    /// The calibration file's checksum does not match its contents.
+    #[error("calibration file checksum mismatch: stored {stored}, computed {computed} (the file was altered or damaged)")]
+    CalibrationChecksum {
+        /// The stored value.
+        stored: String,
+        /// The SHA-256 of the canonical form.
+        computed: String,
+    },
+    /// The calibration file is not valid JSON or does not match the schema (unknown field, missing
+    /// field, wrong type, wrong sizes).
+    #[error("invalid calibration file: {message}")]
+    CalibrationInvalid {
+        /// The parser's or validator's message, naming the field.
+        message: String,
+    },
 }
 
 /// `Result` with [`Error`].

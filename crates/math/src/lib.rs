@@ -3,7 +3,9 @@
 //! noted. Pure computation: no I/O.
 #![deny(missing_docs)]
 
+pub mod correction;
 mod error;
+pub mod field;
 pub mod horn;
 pub mod pose;
 pub mod registration;
@@ -15,3 +17,8 @@ pub use registration::{
     PosePair, Registration, RegistrationOptions, ResidualStats, RobustLoss, register, residual_stats,
     truth_pose,
 };
+pub use field::{
+    Aabb, BernsteinModel, CvReport, CvScore, ErrorField, ErrorSample, FitOptions, KdTreeModel,
+    KdTreeOptions, Model, ModelSpec, cross_validate, error_of, fit_model,
+};
+pub use correction::{Corrector, Outcome, SafetyBound};

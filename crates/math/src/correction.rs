@@ -1,0 +1,362 @@
+//! Live correction of EM poses by a fitted error field (`method.md` [32-33]).
+//!
+//! For a measured pose `(R, p)` and predicted errors `ê(p)`, `r̂(p)`, the corrected pose is
+//! `p_c = p − ê(p)`, `R_c = R · exp(−r̂(p))` (undoing `R = R*·R_err`). The corrected quaternion keeps
+//! the sign hemisphere of the raw one, so downstream filters see no sign flips.
+//!
+//! Safety: emcal never extrapolates. A position outside the model's box is passed unchanged
+//! ([`Outcome::OutsideBox`]) unless clamping was asked for; a correction larger than the
+//! [`SafetyBound`] is not applied ([`Outcome::BoundExceeded`]). Uncorrected poses are returned
+//! bit-identical. The per-frame path ([`Corrector::correct`], [`Corrector::correct_ndi`])
+//! allocates nothing (tested with a counting allocator).
+
+use nalgebra::{Point3, Quaternion, Translation3, UnitQuaternion, Vector3};
+use serde::{Deserialize, Serialize};
+
+use crate::Pose;
+use crate::field::{ErrorField, ErrorSample, Model};
+use crate::pose::same_hemisphere;
+
+/// How much larger than the largest error seen in the fit data a correction may be: factor.
+pub const BOUND_FACTOR: f64 = 1.5;
+/// Added to the position bound (mm), so that a nearly error-free fit still corrects its noise.
+pub const BOUND_MARGIN_MM: f64 = 1.0;
+/// Added to the orientation bound (degrees).
+pub const BOUND_MARGIN_DEG: f64 = 0.5;
+
+/// The largest correction the proxy applies (magnitudes of `ê` in mm and of `r̂` in degrees).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SafetyBound {
+    /// Largest position correction `|ê(p)|` applied, mm.
+    pub position_mm: f64,
+    /// Largest rotation correction `|r̂(p)|` applied, degrees.
+    pub orientation_deg: f64,
+}
+
+impl SafetyBound {
+    /// The bound derived from fit data: `BOUND_FACTOR ×` the largest error magnitude seen, plus
+    /// [`BOUND_MARGIN_MM`] / [`BOUND_MARGIN_DEG`]. A model asking for more than anything in its
+    /// own data (plus half again) is extrapolating wildly: the frame is better left raw.
+    pub fn from_samples(samples: &[ErrorSample]) -> SafetyBound {
+        let finite = samples.iter().filter(|s| s.is_finite());
+        let (mut p, mut o) = (0.0f64, 0.0f64);
+        for s in finite {
+            p = p.max(s.e.norm());
+            o = o.max(s.r.norm().to_degrees());
+        }
+        SafetyBound {
+            position_mm: BOUND_FACTOR * p + BOUND_MARGIN_MM,
+            orientation_deg: BOUND_FACTOR * o + BOUND_MARGIN_DEG,
+        }
+    }
+
+    /// Whether a predicted error `[e; r]` (mm, rad) lies within the bound.
+    pub fn allows(&self, pred: &[f64; 6]) -> bool {
+        let e = Vector3::new(pred[0], pred[1], pred[2]).norm();
+        let r = Vector3::new(pred[3], pred[4], pred[5]).norm().to_degrees();
+        e <= self.position_mm && r <= self.orientation_deg
+    }
+}
+
+/// What [`Corrector::correct`] did with a pose.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[non_exhaustive]
+pub enum Outcome {
+    /// The pose was corrected.
+    Corrected,
+    /// The position lies outside the model's box; the pose is unchanged.
+    OutsideBox,
+    /// The model asked for more than the safety bound; the pose is unchanged.
+    BoundExceeded,
+    /// The raw pose was not a pose (non-finite numbers, zero quaternion); unchanged. Report it as
+    /// `not_ok`.
+    Invalid,
+}
+
+/// Applies a fitted error field to poses.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Corrector {
+    /// The error field.
+    pub model: Model,
+    /// The largest correction applied.
+    pub bound: SafetyBound,
+    /// Outside the box, correct with the field at the nearest point of the box instead of passing
+    /// the pose unchanged.
+    pub clamp_outside: bool,
+}
+
+impl Corrector {
+    /// A corrector that passes poses outside the box unchanged.
+    pub fn new(model: Model, bound: SafetyBound) -> Corrector {
+        Corrector {
+            model,
+            bound,
+            clamp_outside: false,
+        }
+    }
+
+    /// Sets [`Corrector::clamp_outside`].
+    pub fn with_clamp_outside(mut self, clamp: bool) -> Corrector {
+        self.clamp_outside = clamp;
+        self
+    }
+
+    /// The predicted error to apply at `p`, or why none is applied.
+    #[inline]
+    fn prediction(&self, p: &Point3<f64>) -> Result<[f64; 6], Outcome> {
+        if !p.iter().all(|v| v.is_finite()) {
+            return Err(Outcome::Invalid);
+        }
+        let pred = match self.model.eval(p) {
+            Some(pred) => pred,
+            None if self.clamp_outside => self.model.eval_clamped(p),
+            None => return Err(Outcome::OutsideBox),
+        };
+        if !self.bound.allows(&pred) {
+            return Err(Outcome::BoundExceeded);
+        }
+        Ok(pred)
+    }
+
+    /// Corrects a pose: `p − ê(p)`, `R · exp(−r̂(p))`. Uncorrected poses come back unchanged.
+    /// Allocation-free.
+    pub fn correct(&self, pose: &Pose) -> (Pose, Outcome) {
+        let p = Point3::from(pose.translation.vector);
+        match self.prediction(&p) {
+            Ok(pred) => {
+                let t = pose.translation.vector - Vector3::new(pred[0], pred[1], pred[2]);
+                let dr = UnitQuaternion::from_scaled_axis(-Vector3::new(pred[3], pred[4], pred[5]));
+                (
+                    Pose::from_parts(Translation3::from(t), pose.rotation * dr),
+                    Outcome::Corrected,
+                )
+            }
+            Err(outcome) => (*pose, outcome),
+        }
+    }
+
+    /// Corrects a pose in the NDI convention (`q = [w, x, y, z]`, `t` mm). The corrected quaternion
+    /// lies in the hemisphere of the raw one. Uncorrected poses come back bit-identical.
+    /// Allocation-free.
+    pub fn correct_ndi(&self, q: [f64; 4], t: [f64; 3]) -> ([f64; 4], [f64; 3], Outcome) {
+        let raw = Quaternion::new(q[0], q[1], q[2], q[3]);
+        let norm = raw.norm();
+        if !(norm.is_finite() && norm > 1e-6) {
+            return (q, t, Outcome::Invalid);
+        }
+        match self.prediction(&Point3::new(t[0], t[1], t[2])) {
+            Ok(pred) => {
+                let dr = UnitQuaternion::from_scaled_axis(-Vector3::new(pred[3], pred[4], pred[5]));
+                let c = UnitQuaternion::new_unchecked(raw / norm) * dr;
+                let cq = same_hemisphere([c.w, c.i, c.j, c.k], q);
+                (
+                    cq,
+                    [t[0] - pred[0], t[1] - pred[1], t[2] - pred[2]],
+                    Outcome::Corrected,
+                )
+            }
+            Err(outcome) => (q, t, outcome),
+        }
+    }
+
+    /// [`Corrector::correct_ndi`] for single-precision poses (BX replies). Computed in `f64`.
+    pub fn correct_ndi_f32(&self, q: [f32; 4], t: [f32; 3]) -> ([f32; 4], [f32; 3], Outcome) {
+        let (cq, ct, outcome) = self.correct_ndi(q.map(f64::from), t.map(f64::from));
+        if outcome == Outcome::Corrected {
+            (cq.map(|v| v as f32), ct.map(|v| v as f32), outcome)
+        } else {
+            (q, t, outcome)
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::field::test_fields::{samples, smooth};
+    use crate::field::{FitOptions, ModelSpec, fit_model};
+    use std::alloc::{GlobalAlloc, Layout, System};
+    use std::cell::Cell;
+
+    struct Counting;
+    thread_local! {
+        static ALLOCATIONS: Cell<usize> = const { Cell::new(0) };
+    }
+    // SAFETY: forwards to the system allocator; only counts (per thread) on the side.
+    unsafe impl GlobalAlloc for Counting {
+        unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+            ALLOCATIONS.with(|a| a.set(a.get() + 1));
+            // SAFETY: same contract as ours.
+            unsafe { System.alloc(layout) }
+        }
+        unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+            // SAFETY: same contract as ours.
+            unsafe { System.dealloc(ptr, layout) }
+        }
+    }
+    #[global_allocator]
+    static GLOBAL: Counting = Counting;
+
+    fn allocations() -> usize {
+        ALLOCATIONS.with(|a| a.get())
+    }
+
+    fn corrector(spec: &str) -> (Corrector, Vec<ErrorSample>) {
+        let s = samples(1500, 31, 0.0, smooth);
+        let model = fit_model(
+            &spec.parse::<ModelSpec>().unwrap(),
+            &s,
+            &FitOptions::default(),
+        )
+        .unwrap();
+        (Corrector::new(model, SafetyBound::from_samples(&s)), s)
+    }
+
+    fn pose(q: UnitQuaternion<f64>, t: Vector3<f64>) -> Pose {
+        Pose::from_parts(Translation3::from(t), q)
+    }
+
+    #[test]
+    fn correction_undoes_the_exact_field() {
+        let (c, _) = corrector("bernstein:6");
+        let f = |p: &Vector3<f64>| smooth(&Point3::from(*p));
+        for (i, truth_t) in [
+            Vector3::new(10.0, -20.0, -180.0),
+            Vector3::new(-60.0, 40.0, -250.0),
+        ]
+        .iter()
+        .enumerate()
+        {
+            let truth_r = UnitQuaternion::from_euler_angles(0.2 * i as f64, -0.4, 1.1);
+            // The measured frame: p = p* + e(p*), R = R* · exp(r(p*)).
+            let e = f(truth_t);
+            let meas_t = truth_t + Vector3::new(e[0], e[1], e[2]);
+            let meas_r = truth_r * UnitQuaternion::from_scaled_axis(Vector3::new(e[3], e[4], e[5]));
+            let (corr, outcome) = c.correct(&pose(meas_r, meas_t));
+            assert_eq!(outcome, Outcome::Corrected);
+            // The field is evaluated at p, not p*: the error is the field's change over |e|,
+            // estimated numerically with a central difference along e.
+            let e_vec = Vector3::new(e[0], e[1], e[2]);
+            let h = 1e-3;
+            let dir = e_vec.normalize();
+            let ep = f(&(truth_t + dir * h));
+            let em = f(&(truth_t - dir * h));
+            let grad = Vector3::new(ep[0] - em[0], ep[1] - em[1], ep[2] - em[2]) / (2.0 * h);
+            let expected = grad.norm() * e_vec.norm();
+            let got = (corr.translation.vector - truth_t).norm();
+            assert!(
+                got <= 1.5 * expected + 0.02,
+                "position off by {got}, field variation {expected}"
+            );
+            assert!(
+                got < 0.5 * e_vec.norm(),
+                "no better than uncorrected: {got} vs {}",
+                e_vec.norm()
+            );
+            let rot_err = (truth_r.inverse() * corr.rotation).angle().to_degrees();
+            let raw_err = (truth_r.inverse() * meas_r).angle().to_degrees();
+            assert!(
+                rot_err < 0.2 * raw_err + 0.005,
+                "rotation {rot_err}° vs raw {raw_err}°"
+            );
+        }
+    }
+
+    #[test]
+    fn uncorrected_poses_are_bit_identical() {
+        let (c, _) = corrector("bernstein:3");
+        let q = UnitQuaternion::from_euler_angles(0.1, 0.2, 0.3);
+        let outside = pose(q, Vector3::new(0.1 + c.model.bounds().max[0], 0.0, -200.0));
+        let (out, outcome) = c.correct(&outside);
+        assert_eq!(outcome, Outcome::OutsideBox);
+        assert_eq!(out, outside);
+        let (qn, tn) = crate::pose::pose_to_ndi(&outside);
+        assert_eq!(c.correct_ndi(qn, tn), (qn, tn, Outcome::OutsideBox));
+        // A bound of zero refuses every correction.
+        let strict = Corrector::new(
+            c.model.clone(),
+            SafetyBound {
+                position_mm: 0.0,
+                orientation_deg: 0.0,
+            },
+        );
+        let inside = pose(q, Vector3::new(0.0, 0.0, -200.0));
+        let (out, outcome) = strict.correct(&inside);
+        assert_eq!(outcome, Outcome::BoundExceeded);
+        assert_eq!(out, inside);
+        let (qn, tn) = crate::pose::pose_to_ndi(&inside);
+        assert_eq!(strict.correct_ndi(qn, tn), (qn, tn, Outcome::BoundExceeded));
+        let q32 = qn.map(|v| v as f32);
+        let t32 = tn.map(|v| v as f32);
+        assert_eq!(
+            strict.correct_ndi_f32(q32, t32),
+            (q32, t32, Outcome::BoundExceeded)
+        );
+        assert_eq!(c.correct_ndi([0.0; 4], tn).2, Outcome::Invalid);
+        assert_eq!(c.correct_ndi(qn, [f64::NAN, 0.0, 0.0]).2, Outcome::Invalid);
+    }
+
+    #[test]
+    fn clamping_corrects_outside_the_box() {
+        let (c, _) = corrector("bernstein:3");
+        let c = c.with_clamp_outside(true);
+        let b = *c.model.bounds();
+        let q = UnitQuaternion::identity();
+        let (out, outcome) = c.correct(&pose(q, Vector3::new(b.max[0] + 5.0, 0.0, -200.0)));
+        assert_eq!(outcome, Outcome::Corrected);
+        let at_edge = c.model.eval(&Point3::new(b.max[0], 0.0, -200.0)).unwrap();
+        assert!((out.translation.vector.x - (b.max[0] + 5.0 - at_edge[0])).abs() < 1e-12);
+    }
+
+    #[test]
+    fn hemisphere_is_kept() {
+        let (c, _) = corrector("bernstein:3");
+        let q = UnitQuaternion::from_euler_angles(0.5, -0.3, 2.9);
+        let (qn, tn) = crate::pose::pose_to_ndi(&pose(q, Vector3::new(5.0, 5.0, -200.0)));
+        for raw in [qn, qn.map(|v| -v)] {
+            let (cq, _, outcome) = c.correct_ndi(raw, tn);
+            assert_eq!(outcome, Outcome::Corrected);
+            let dot: f64 = cq.iter().zip(raw).map(|(a, b)| a * b).sum();
+            assert!(dot > 0.9, "dot {dot}");
+            let norm: f64 = cq.iter().map(|v| v * v).sum::<f64>().sqrt();
+            assert!((norm - 1.0).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn per_frame_path_does_not_allocate() {
+        for spec in ["bernstein:8", "kdtree"] {
+            let (c, s) = corrector(spec);
+            let poses: Vec<Pose> = s
+                .iter()
+                .take(200)
+                .map(|s| pose(UnitQuaternion::identity(), s.p.coords))
+                .collect();
+            let before = allocations();
+            let mut sum = 0.0;
+            for p in &poses {
+                let (out, _) = c.correct(p);
+                sum += out.translation.vector.x;
+                let (q, t, _) = c.correct_ndi(
+                    [1.0, 0.0, 0.0, 0.0],
+                    [p.translation.x, p.translation.y, p.translation.z],
+                );
+                sum += q[0] + t[0];
+                sum += c.model.eval_clamped(&Point3::new(1e4, 0.0, 0.0))[0];
+            }
+            assert_eq!(allocations() - before, 0, "{spec} allocated");
+            assert!(sum.is_finite());
+        }
+    }
+
+    #[test]
+    fn bound_from_samples() {
+        let (_, s) = corrector("bernstein:1");
+        let b = SafetyBound::from_samples(&s);
+        let max = s.iter().map(|s| s.e.norm()).fold(0.0, f64::max);
+        assert!((b.position_mm - (1.5 * max + 1.0)).abs() < 1e-12);
+        assert!(b.allows(&[max, 0.0, 0.0, 0.0, 0.0, 0.0]));
+        assert!(!b.allows(&[2.0 * max + 1.0, 0.0, 0.0, 0.0, 0.0, 0.0]));
+    }
+}

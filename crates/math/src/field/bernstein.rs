@@ -1,0 +1,594 @@
+//! Tensor-product Bernstein polynomial error fields (`method.md` [27-29]).
+//!
+//! Each axis is normalised over the box of the fit data, `x̄ = (x − x_min)/(x_max − x_min)`, and
+//! the six outputs share one basis `B_{N,j}(x̄) B_{N,k}(ȳ) B_{N,l}(z̄)`, `j, k, l = 0..N`, with
+//! coefficient index `(j·(N+1) + k)·(N+1) + l`.
+//!
+//! # Least squares: normal equations, accumulated in blocks
+//! The fit minimises `‖A c − Y‖² + λ_s ‖D c‖² + λ_r ‖c‖²` for all six columns of `Y` at once. We
+//! accumulate `AᵀA` and `AᵀY` block by block (512 rows at a time, one faer matrix product per
+//! block), so memory stays `O((N+1)⁶)` whatever the number of samples, and factorise the
+//! `(N+1)³`-square system once by Cholesky for all six outputs. Normal equations square the
+//! condition number, which a QR would not; we accept that because (a) the Bernstein basis on
+//! `[0, 1]` is far better conditioned than monomials, (b) the smoothness penalty bounds the
+//! smallest eigenvalue away from zero where data are sparse, and (c) sums of normal matrices
+//! make cross-validation cheap: the training system of a fold is `total − fold block`, so the
+//! design matrix is built once per degree (see [`crate::field::cv`]). Tests check that a
+//! polynomial of the model's own degree is reproduced to 1e-9.
+//!
+//! # Regularisation
+//! `D` stacks the second differences of the coefficient net along x, y and z. Bernstein
+//! coefficients form a control net that follows the function, so the penalty asks a corner with no
+//! data to continue the net linearly instead of swinging wildly; it does not penalise linear
+//! fields at all. Its weight is relative (`λ_s = smoothing · trace(AᵀA)/trace(DᵀD)`, see
+//! [`FitOptions`]), hence independent of sample count and units. A tiny ridge keeps the system
+//! definite when an axis holds no spread at all.
+//!
+//! # Degenerate axes
+//! An axis whose fit data span less than [`MIN_AXIS_WIDTH_MM`] is widened to that width around its
+//! centre, so normalisation never divides by zero; the penalty and the ridge then fix the
+//! polynomial along that axis.
+
+use faer::linalg::matmul::matmul;
+use faer::{Accum, Mat, MatRef, Par, Side};
+use nalgebra::Point3;
+use serde::{Deserialize, Serialize};
+
+use super::{Aabb, ErrorField, ErrorSample, FitOptions, MAX_DEGREE, ModelSpec};
+use crate::{Error, Result};
+
+/// An axis of the fit box narrower than this (mm) is widened to it around its centre.
+pub const MIN_AXIS_WIDTH_MM: f64 = 1.0;
+
+/// Rows of the design matrix built at a time while accumulating the normal equations.
+const BLOCK_ROWS: usize = 512;
+
+const MAX_BASIS: usize = MAX_DEGREE as usize + 1;
+
+/// Binomial coefficients `C(n, k)` for `n ≤ 8`.
+const BINOMIAL: [[f64; MAX_BASIS]; MAX_BASIS] = {
+    let mut t = [[0.0; MAX_BASIS]; MAX_BASIS];
+    let mut n = 0;
+    while n < MAX_BASIS {
+        t[n][0] = 1.0;
+        let mut k = 1;
+        while k <= n {
+            t[n][k] = t[n - 1][k - 1] + if k < n { t[n - 1][k] } else { 0.0 };
+            k += 1;
+        }
+        n += 1;
+    }
+    t
+};
+
+/// The Bernstein basis `B_{n,k}(u) = C(n,k) (1−u)^(n−k) u^k`, `k = 0..n`, into `out[..=n]`.
+#[inline]
+fn basis(n: usize, u: f64, out: &mut [f64; MAX_BASIS]) {
+    let mut up = [1.0; MAX_BASIS];
+    let mut vp = [1.0; MAX_BASIS];
+    for k in 1..=n {
+        up[k] = up[k - 1] * u;
+        vp[k] = vp[k - 1] * (1.0 - u);
+    }
+    for k in 0..=n {
+        out[k] = BINOMIAL[n][k] * vp[n - k] * up[k];
+    }
+}
+
+/// A Bernstein polynomial field: degree, box, and `(N+1)³` coefficient sextuples.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(try_from = "BernsteinFile", into = "BernsteinFile")]
+pub struct BernsteinModel {
+    degree: u32,
+    bounds: Aabb,
+    /// `[e_x, e_y, e_z, r_x, r_y, r_z]` per basis function.
+    coef: Vec<[f64; 6]>,
+}
+
+/// The calibration file's form of a Bernstein model.
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct BernsteinFile {
+    degree: u32,
+    #[serde(rename = "box")]
+    bounds: Aabb,
+    /// Position-error coefficients (mm), `(N+1)³` triples.
+    position: Vec<[f64; 3]>,
+    /// Rotation-error coefficients (rad), `(N+1)³` triples.
+    rotation: Vec<[f64; 3]>,
+}
+
+impl TryFrom<BernsteinFile> for BernsteinModel {
+    type Error = Error;
+
+    fn try_from(f: BernsteinFile) -> Result<Self> {
+        let need = coefficient_count(f.degree).ok_or_else(|| Error::InvalidModel {
+            reason: format!("bernstein degree {} is not in 1..=8", f.degree),
+        })?;
+        for (what, len) in [
+            ("position", f.position.len()),
+            ("rotation", f.rotation.len()),
+        ] {
+            if len != need {
+                return Err(Error::InvalidModel {
+                    reason: format!(
+                        "a bernstein model of degree {} needs (N+1)³ = {need} {what} coefficients, found {len}",
+                        f.degree
+                    ),
+                });
+            }
+        }
+        let coef = f
+            .position
+            .iter()
+            .zip(&f.rotation)
+            .map(|(p, r)| [p[0], p[1], p[2], r[0], r[1], r[2]])
+            .collect();
+        BernsteinModel::from_coefficients(f.degree, f.bounds, coef)
+    }
+}
+
+impl From<BernsteinModel> for BernsteinFile {
+    fn from(m: BernsteinModel) -> Self {
+        BernsteinFile {
+            degree: m.degree,
+            bounds: m.bounds,
+            position: m.coef.iter().map(|c| [c[0], c[1], c[2]]).collect(),
+            rotation: m.coef.iter().map(|c| [c[3], c[4], c[5]]).collect(),
+        }
+    }
+}
+
+/// `(N+1)³` for a valid degree.
+fn coefficient_count(degree: u32) -> Option<usize> {
+    (1..=MAX_DEGREE)
+        .contains(&degree)
+        .then(|| (degree as usize + 1).pow(3))
+}
+
+/// The box used to normalise a fit: the data's box with narrow axes widened (see the module docs).
+pub(crate) fn fit_box(samples: &[ErrorSample]) -> Result<Aabb> {
+    let mut b = Aabb::from_points(samples.iter().map(|s| &s.p)).ok_or(Error::TooFewSamples {
+        what: "error field",
+        need: 1,
+        got: 0,
+    })?;
+    for i in 0..3 {
+        if b.max[i] - b.min[i] < MIN_AXIS_WIDTH_MM {
+            let c = 0.5 * (b.min[i] + b.max[i]);
+            b.min[i] = c - 0.5 * MIN_AXIS_WIDTH_MM;
+            b.max[i] = c + 0.5 * MIN_AXIS_WIDTH_MM;
+        }
+    }
+    Ok(b)
+}
+
+impl BernsteinModel {
+    /// Fits a degree-`degree` field to `samples` by regularised least squares (module docs).
+    pub fn fit(degree: u32, samples: &[ErrorSample], options: &FitOptions) -> Result<Self> {
+        let bounds = fit_box(samples)?;
+        let normal = NormalEquations::accumulate(degree, &bounds, samples)?;
+        normal.solve(&bounds, options)
+    }
+
+    /// Builds a model from its coefficients (`[e_x, e_y, e_z, r_x, r_y, r_z]` per basis function,
+    /// index `(j·(N+1) + k)·(N+1) + l`), checking degree, count, box and finiteness.
+    pub fn from_coefficients(degree: u32, bounds: Aabb, coef: Vec<[f64; 6]>) -> Result<Self> {
+        let need = coefficient_count(degree).ok_or_else(|| Error::InvalidModel {
+            reason: format!("bernstein degree {degree} is not in 1..=8"),
+        })?;
+        if coef.len() != need {
+            return Err(Error::InvalidModel {
+                reason: format!(
+                    "a bernstein model of degree {degree} needs {need} coefficients, found {}",
+                    coef.len()
+                ),
+            });
+        }
+        if !bounds.is_valid() || bounds.widths().iter().any(|w| *w <= 0.0) {
+            return Err(Error::InvalidModel {
+                reason: format!("bernstein box {bounds:?} is empty or not finite"),
+            });
+        }
+        if coef.iter().flatten().any(|v| !v.is_finite()) {
+            return Err(Error::NonFinite {
+                what: "bernstein coefficients",
+            });
+        }
+        Ok(BernsteinModel {
+            degree,
+            bounds,
+            coef,
+        })
+    }
+
+    /// The degree `N`.
+    pub fn degree(&self) -> u32 {
+        self.degree
+    }
+
+    /// The coefficients, `(N+1)³` sextuples `[e_x, e_y, e_z, r_x, r_y, r_z]`.
+    pub fn coefficients(&self) -> &[[f64; 6]] {
+        &self.coef
+    }
+
+    /// `(N+1)³`.
+    pub fn coefficient_count(&self) -> usize {
+        self.coef.len()
+    }
+}
+
+impl ErrorField for BernsteinModel {
+    fn bounds(&self) -> &Aabb {
+        &self.bounds
+    }
+
+    fn eval_unbounded(&self, p: &Point3<f64>) -> [f64; 6] {
+        let n = self.degree as usize;
+        let n1 = n + 1;
+        let mut b = [[0.0; MAX_BASIS]; 3];
+        for (i, bi) in b.iter_mut().enumerate() {
+            let u = (p[i] - self.bounds.min[i]) / (self.bounds.max[i] - self.bounds.min[i]);
+            basis(n, u, bi);
+        }
+        let mut out = [0.0; 6];
+        // `coef` has exactly n1³ entries (checked at construction); chunks keep indexing proven.
+        for (j, plane) in self.coef.chunks_exact(n1 * n1).enumerate() {
+            let bj = b[0][j];
+            for (k, line) in plane.chunks_exact(n1).enumerate() {
+                let bjk = bj * b[1][k];
+                for (l, c) in line.iter().enumerate() {
+                    let w = bjk * b[2][l];
+                    for o in 0..6 {
+                        out[o] += w * c[o];
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    fn spec(&self) -> ModelSpec {
+        ModelSpec::Bernstein {
+            degree: self.degree,
+        }
+    }
+}
+
+/// The normal equations `AᵀA`, `AᵀY` of a set of samples for one degree and box.
+#[derive(Clone, Debug)]
+pub(crate) struct NormalEquations {
+    degree: u32,
+    /// `AᵀA`, `m × m`, `m = (N+1)³`.
+    gram: Mat<f64>,
+    /// `AᵀY`, `m × 6`.
+    rhs: Mat<f64>,
+    /// Number of samples summed.
+    n: usize,
+}
+
+impl NormalEquations {
+    /// Sums the normal equations of `samples` (blocked; module docs).
+    pub(crate) fn accumulate(degree: u32, bounds: &Aabb, samples: &[ErrorSample]) -> Result<Self> {
+        let m = coefficient_count(degree).ok_or_else(|| Error::BadModelSpec {
+            input: format!("bernstein:{degree}"),
+            reason: "degree is not in 1..=8".into(),
+        })?;
+        let n = degree as usize;
+        let n1 = n + 1;
+        let mut gram = Mat::<f64>::zeros(m, m);
+        let mut rhs = Mat::<f64>::zeros(m, 6);
+        let mut a = vec![0.0; BLOCK_ROWS * m];
+        let mut y = vec![0.0; BLOCK_ROWS * 6];
+        for block in samples.chunks(BLOCK_ROWS) {
+            let rows = block.len();
+            for (s, (arow, yrow)) in block
+                .iter()
+                .zip(a.chunks_exact_mut(m).zip(y.chunks_exact_mut(6)))
+            {
+                let mut b = [[0.0; MAX_BASIS]; 3];
+                for (i, bi) in b.iter_mut().enumerate() {
+                    let u = (s.p[i] - bounds.min[i]) / (bounds.max[i] - bounds.min[i]);
+                    basis(n, u, bi);
+                }
+                for (idx, v) in arow.iter_mut().enumerate() {
+                    let (j, k, l) = (idx / (n1 * n1), (idx / n1) % n1, idx % n1);
+                    *v = b[0][j] * b[1][k] * b[2][l];
+                }
+                yrow.copy_from_slice(&s.outputs());
+            }
+            let ab = MatRef::from_row_major_slice(&a[..rows * m], rows, m);
+            let yb = MatRef::from_row_major_slice(&y[..rows * 6], rows, 6);
+            matmul(gram.as_mut(), Accum::Add, ab.transpose(), ab, 1.0, Par::Seq);
+            matmul(rhs.as_mut(), Accum::Add, ab.transpose(), yb, 1.0, Par::Seq);
+        }
+        Ok(NormalEquations {
+            degree,
+            gram,
+            rhs,
+            n: samples.len(),
+        })
+    }
+
+    /// `self − other` (the training system of a fold: total minus the fold's block).
+    pub(crate) fn minus(&self, other: &NormalEquations) -> NormalEquations {
+        NormalEquations {
+            degree: self.degree,
+            gram: &self.gram - &other.gram,
+            rhs: &self.rhs - &other.rhs,
+            n: self.n.saturating_sub(other.n),
+        }
+    }
+
+    /// `self + other`.
+    pub(crate) fn plus(&self, other: &NormalEquations) -> NormalEquations {
+        NormalEquations {
+            degree: self.degree,
+            gram: &self.gram + &other.gram,
+            rhs: &self.rhs + &other.rhs,
+            n: self.n + other.n,
+        }
+    }
+
+    /// Solves the regularised system for the coefficients of a model on `bounds`.
+    pub(crate) fn solve(&self, bounds: &Aabb, options: &FitOptions) -> Result<BernsteinModel> {
+        if self.n == 0 {
+            return Err(Error::TooFewSamples {
+                what: "bernstein fit",
+                need: 1,
+                got: 0,
+            });
+        }
+        if !(options.smoothing >= 0.0 && options.smoothing.is_finite()) {
+            return Err(Error::BadOption {
+                what: "smoothing",
+                value: options.smoothing,
+            });
+        }
+        if !(options.ridge >= 0.0 && options.ridge.is_finite()) {
+            return Err(Error::BadOption {
+                what: "ridge",
+                value: options.ridge,
+            });
+        }
+        let m = self.gram.nrows();
+        let n1 = self.degree as usize + 1;
+        let trace: f64 = (0..m).map(|i| self.gram[(i, i)]).sum();
+        let mut h = self.gram.clone();
+        if options.smoothing > 0.0 && n1 >= 3 {
+            let k = second_difference_gram(n1);
+            let tr_k: f64 = (0..n1).map(|i| k[i * n1 + i]).sum();
+            // trace(P) for P = K⊗I⊗I + I⊗K⊗I + I⊗I⊗K.
+            let tr_p = 3.0 * tr_k * (n1 * n1) as f64;
+            let lambda = options.smoothing * trace / tr_p;
+            add_penalty(&mut h, &k, n1, lambda);
+        }
+        let ridge = options.ridge * trace / m as f64;
+        for i in 0..m {
+            h[(i, i)] += ridge;
+        }
+        let llt = h.llt(Side::Lower).map_err(|_| Error::Singular {
+            what: "the bernstein fit",
+        })?;
+        let c = faer::linalg::solvers::Solve::solve(&llt, self.rhs.as_ref());
+        let coef: Vec<[f64; 6]> = (0..m)
+            .map(|i| {
+                [
+                    c[(i, 0)],
+                    c[(i, 1)],
+                    c[(i, 2)],
+                    c[(i, 3)],
+                    c[(i, 4)],
+                    c[(i, 5)],
+                ]
+            })
+            .collect();
+        if coef.iter().flatten().any(|v| !v.is_finite()) {
+            return Err(Error::Singular {
+                what: "the bernstein fit",
+            });
+        }
+        BernsteinModel::from_coefficients(self.degree, *bounds, coef)
+    }
+}
+
+/// `K = D₂ᵀD₂` for the second-difference operator on `n1` points (row-major `n1 × n1`).
+fn second_difference_gram(n1: usize) -> Vec<f64> {
+    let mut k = vec![0.0; n1 * n1];
+    for r in 0..n1.saturating_sub(2) {
+        let d = [(r, 1.0), (r + 1, -2.0), (r + 2, 1.0)];
+        for &(i, a) in &d {
+            for &(j, b) in &d {
+                k[i * n1 + j] += a * b;
+            }
+        }
+    }
+    k
+}
+
+/// `h += λ (K⊗I⊗I + I⊗K⊗I + I⊗I⊗K)` for coefficient index `(j·n1 + k)·n1 + l`.
+fn add_penalty(h: &mut Mat<f64>, k: &[f64], n1: usize, lambda: f64) {
+    let idx = |j: usize, kk: usize, l: usize| (j * n1 + kk) * n1 + l;
+    for a in 0..n1 {
+        for b in 0..n1 {
+            let kab = k[a * n1 + b];
+            if kab == 0.0 {
+                continue;
+            }
+            for u in 0..n1 {
+                for v in 0..n1 {
+                    h[(idx(a, u, v), idx(b, u, v))] += lambda * kab;
+                    h[(idx(u, a, v), idx(u, b, v))] += lambda * kab;
+                    h[(idx(u, v, a), idx(u, v, b))] += lambda * kab;
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::field::test_fields::{samples, smooth};
+    use nalgebra::Vector3;
+
+    fn mean_error(
+        m: &BernsteinModel,
+        s: &[ErrorSample],
+        f: impl Fn(&Point3<f64>) -> [f64; 6],
+    ) -> f64 {
+        s.iter()
+            .map(|s| {
+                let e = m.eval(&s.p).unwrap();
+                let t = f(&s.p);
+                Vector3::new(e[0] - t[0], e[1] - t[1], e[2] - t[2]).norm()
+            })
+            .sum::<f64>()
+            / s.len() as f64
+    }
+
+    #[test]
+    fn basis_is_a_partition_of_unity() {
+        let mut b = [0.0; MAX_BASIS];
+        for n in 1..=8 {
+            for u in [0.0, 0.13, 0.5, 0.99, 1.0] {
+                basis(n, u, &mut b);
+                let s: f64 = b[..=n].iter().sum();
+                assert!((s - 1.0).abs() < 1e-14, "n {n} u {u} sum {s}");
+            }
+        }
+        assert_eq!(BINOMIAL[8][4], 70.0);
+    }
+
+    #[test]
+    fn reproduces_polynomials_of_its_own_degree() {
+        for degree in [1u32, 3, 5] {
+            let d = degree as i32;
+            // A polynomial of total degree ≤ N per axis: x^N y^(N-1) z + ...
+            let f = move |p: &Point3<f64>| {
+                let (x, y, z) = (p.x / 100.0, p.y / 80.0, (p.z + 200.0) / 100.0);
+                let a = 0.5 + x.powi(d) * y.powi(d - 1) - 2.0 * z.powi(d) + x * y * z;
+                let b = y.powi(d) - 0.3 * x * z.powi(d);
+                [a, b, a - b, 0.01 * a, -0.02 * b, 0.005 * x.powi(d)]
+            };
+            let s = samples(1500, 7 + degree as u64, 0.0, f);
+            let opts = FitOptions::default().with_smoothing(0.0).with_ridge(0.0);
+            let m = BernsteinModel::fit(degree, &s, &opts).unwrap();
+            let check = samples(200, 99, 0.0, f);
+            for c in &check {
+                let Some(e) = m.eval(&c.p) else { continue };
+                let t = f(&c.p);
+                for o in 0..6 {
+                    assert!(
+                        (e[o] - t[o]).abs() < 1e-9,
+                        "degree {degree} output {o}: {} vs {}",
+                        e[o],
+                        t[o]
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn higher_degree_beats_lower_on_a_smooth_field() {
+        let s = samples(2000, 3, 0.0, smooth);
+        let check = samples(500, 4, 0.0, smooth);
+        let check: Vec<_> = {
+            let b = fit_box(&s).unwrap();
+            check.into_iter().filter(|c| b.contains(&c.p)).collect()
+        };
+        let opts = FitOptions::default();
+        let err: Vec<f64> = [2u32, 4, 6]
+            .iter()
+            .map(|&d| mean_error(&BernsteinModel::fit(d, &s, &opts).unwrap(), &check, smooth))
+            .collect();
+        assert!(
+            err[1] < 0.5 * err[0],
+            "degree 4 {} vs degree 2 {}",
+            err[1],
+            err[0]
+        );
+        assert!(
+            err[2] < 0.5 * err[1],
+            "degree 6 {} vs degree 4 {}",
+            err[2],
+            err[1]
+        );
+        assert!(err[1] < 0.05, "degree 4 error {}", err[1]);
+    }
+
+    #[test]
+    fn eval_outside_box_is_none_and_clamped_matches() {
+        let s = samples(500, 5, 0.0, smooth);
+        let m = BernsteinModel::fit(3, &s, &FitOptions::default()).unwrap();
+        let b = *m.bounds();
+        let outside = Point3::new(b.max[0] + 1.0, 0.0, -200.0);
+        assert!(m.eval(&outside).is_none());
+        assert!(m.eval(&Point3::new(0.0, b.min[1] - 0.01, -200.0)).is_none());
+        let clamped = m.eval_clamped(&outside);
+        let at = m.eval(&Point3::new(b.max[0], 0.0, -200.0)).unwrap();
+        assert_eq!(clamped, at);
+        let corner = Point3::new(b.min[0], b.min[1], b.min[2]);
+        assert!(m.eval(&corner).is_some());
+    }
+
+    #[test]
+    fn degenerate_axis_is_guarded() {
+        // All samples on the plane z = -200: the z axis has no width.
+        let mut s = samples(400, 6, 0.0, smooth);
+        for x in &mut s {
+            x.p.z = -200.0;
+        }
+        let m = BernsteinModel::fit(3, &s, &FitOptions::default()).unwrap();
+        let w = m.bounds().widths();
+        assert!((w[2] - MIN_AXIS_WIDTH_MM).abs() < 1e-12);
+        let e = m.eval(&Point3::new(10.0, 5.0, -200.0)).unwrap();
+        assert!(e.iter().all(|v| v.is_finite()));
+    }
+
+    #[test]
+    fn sparse_corner_stays_bounded() {
+        // Data in a ball leave the box corners empty: degree 8 must not blow up there.
+        let s: Vec<_> = samples(3000, 8, 0.05, smooth)
+            .into_iter()
+            .filter(|s| {
+                (s.p.x / 100.0).powi(2) + (s.p.y / 80.0).powi(2) + ((s.p.z + 200.0) / 100.0).powi(2)
+                    < 1.0
+            })
+            .collect();
+        let max_seen = s.iter().map(|s| s.e.norm()).fold(0.0, f64::max);
+        let m = BernsteinModel::fit(8, &s, &FitOptions::default()).unwrap();
+        let b = *m.bounds();
+        for c in 0..8 {
+            let p = Point3::new(
+                if c & 1 == 0 { b.min[0] } else { b.max[0] },
+                if c & 2 == 0 { b.min[1] } else { b.max[1] },
+                if c & 4 == 0 { b.min[2] } else { b.max[2] },
+            );
+            let e = m.eval(&p).unwrap();
+            let mag = Vector3::new(e[0], e[1], e[2]).norm();
+            assert!(
+                mag < 3.0 * max_seen,
+                "corner {c}: {mag} mm vs max seen {max_seen}"
+            );
+        }
+    }
+
+    #[test]
+    fn serde_checks_coefficient_count() {
+        let s = samples(300, 9, 0.0, smooth);
+        let m = BernsteinModel::fit(2, &s, &FitOptions::default()).unwrap();
+        let mut v = serde_json::to_value(&m).unwrap();
+        let back: BernsteinModel = serde_json::from_value(v.clone()).unwrap();
+        assert_eq!(back, m);
+        v["position"].as_array_mut().unwrap().pop();
+        let err = serde_json::from_value::<BernsteinModel>(v)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("needs (N+1)³ = 27 position coefficients, found 26"),
+            "{err}"
+        );
+    }
+}

@@ -1,0 +1,335 @@
+//! Model selection by cross-validation with contiguous time blocks as folds.
+//!
+//! Samples arrive in time order; fold `f` of `k` is the contiguous block
+//! `[f·n/k, (f+1)·n/k)` ([`fold_ranges`]), so that neighbouring (correlated) frames never sit on
+//! both sides of a fold. Each candidate is fitted on the other folds and scored on the held-out
+//! block by the mean magnitude of the residual error after correction ([`super::residual_after`]):
+//! position in mm and orientation in degrees.
+//!
+//! Bernstein candidates share work: the normal equations of each fold are accumulated once per
+//! degree, and the training system of fold `f` is `total − fold f`, so `k` folds cost one pass over
+//! the data plus `k` Cholesky factorisations. Polynomials are normalised over the box of all
+//! samples, so held-out samples are always inside the normalisation range.
+//!
+//! # Selection rule
+//! With `P_i`, `O_i` the candidates' position and orientation scores and `P*`, `O*` their minima,
+//! the combined score is `S_i = (P_i/P* + O_i/O*) / 2` (1 for a candidate that is best at both).
+//! Among the candidates within [`SELECTION_TOLERANCE`] of the smallest `S`, the one with the fewest
+//! fitted parameters wins (the simplest model that is as good as the best: it extrapolates least
+//! wildly between samples); ties go to the smaller `S`.
+
+use std::ops::Range;
+
+use serde::{Deserialize, Serialize};
+
+use super::bernstein::{NormalEquations, fit_box};
+use super::{
+    ErrorField, ErrorSample, FitOptions, KdTreeModel, KdTreeOptions, ModelSpec, residual_after,
+};
+use crate::{Error, Result};
+
+/// Candidates whose combined score is within this fraction of the best count as equally good.
+pub const SELECTION_TOLERANCE: f64 = 0.01;
+
+/// The default number of folds.
+pub const DEFAULT_FOLDS: usize = 5;
+
+/// One candidate's held-out scores.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CvScore {
+    /// The candidate.
+    pub spec: ModelSpec,
+    /// Mean held-out position error magnitude after correction (mm).
+    pub position_mm: f64,
+    /// Mean held-out orientation error magnitude after correction (degrees).
+    pub orientation_deg: f64,
+    /// Fitted parameters per output (mean over folds for KD-trees).
+    pub parameters: usize,
+}
+
+/// The result of [`cross_validate`]: every candidate's score and the chosen one.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CvReport {
+    /// Number of folds.
+    pub folds: usize,
+    /// Number of samples.
+    pub samples: usize,
+    /// Mean error magnitude before correction (mm).
+    pub uncorrected_position_mm: f64,
+    /// Mean orientation error magnitude before correction (degrees).
+    pub uncorrected_orientation_deg: f64,
+    /// Every candidate that could be fitted, in the order given.
+    pub scores: Vec<CvScore>,
+    /// The chosen candidate (module docs, "Selection rule").
+    pub best: ModelSpec,
+}
+
+impl CvReport {
+    /// The score of the chosen candidate.
+    pub fn best_score(&self) -> Option<&CvScore> {
+        self.scores.iter().find(|s| s.spec == self.best)
+    }
+}
+
+/// The default candidates: Bernstein degrees 1 to 8 and four KD-tree leaf sizes.
+pub fn default_candidates() -> Vec<ModelSpec> {
+    let mut v: Vec<ModelSpec> = (1..=8)
+        .map(|degree| ModelSpec::Bernstein { degree })
+        .collect();
+    for min_points in [16, 48, 128, 384] {
+        v.push(ModelSpec::KdTree(
+            KdTreeOptions::default().with_min_points(min_points),
+        ));
+    }
+    v
+}
+
+/// The `k` contiguous folds of `n` samples: `[f·n/k, (f+1)·n/k)`.
+pub fn fold_ranges(n: usize, k: usize) -> Vec<Range<usize>> {
+    (0..k).map(|f| f * n / k..(f + 1) * n / k).collect()
+}
+
+/// [`cross_validate_with`] with default [`FitOptions`].
+pub fn cross_validate(
+    samples: &[ErrorSample],
+    specs: &[ModelSpec],
+    folds: usize,
+) -> Result<CvReport> {
+    cross_validate_with(samples, specs, folds, &FitOptions::default())
+}
+
+/// Scores every candidate by `folds`-fold cross-validation with contiguous folds over `samples`
+/// (in time order) and chooses one (module docs). Candidates whose fit fails are left out of the
+/// report; if none can be fitted, the first failure is returned.
+pub fn cross_validate_with(
+    samples: &[ErrorSample],
+    specs: &[ModelSpec],
+    folds: usize,
+    options: &FitOptions,
+) -> Result<CvReport> {
+    if folds < 2 {
+        return Err(Error::BadOption {
+            what: "cross-validation folds",
+            value: folds as f64,
+        });
+    }
+    let need = 4 * folds;
+    if samples.len() < need {
+        return Err(Error::TooFewSamples {
+            what: "cross-validation",
+            need,
+            got: samples.len(),
+        });
+    }
+    if let Some(i) = samples.iter().position(|s| !s.is_finite()) {
+        return Err(Error::NonFiniteSample { index: i });
+    }
+    for s in specs {
+        s.validate()?;
+    }
+    let ranges = fold_ranges(samples.len(), folds);
+    let n = samples.len() as f64;
+    let uncorrected = samples.iter().fold((0.0, 0.0), |acc, s| {
+        let (p, o) = residual_after(s, &[0.0; 6]);
+        (acc.0 + p, acc.1 + o)
+    });
+    let mut scores = Vec::new();
+    let mut first_error = None;
+    let bbox = fit_box(samples)?;
+    for spec in specs {
+        let result = match spec {
+            ModelSpec::Bernstein { degree } => {
+                score_bernstein(*degree, samples, &ranges, &bbox, options)
+            }
+            ModelSpec::KdTree(o) => score_kdtree(o, samples, &ranges),
+        };
+        match result {
+            Ok((p, o, parameters)) => scores.push(CvScore {
+                spec: *spec,
+                position_mm: p / n,
+                orientation_deg: o / n,
+                parameters,
+            }),
+            Err(e) => {
+                first_error.get_or_insert(e);
+            }
+        }
+    }
+    let best = choose(&scores).ok_or_else(|| {
+        first_error.unwrap_or(Error::BadOption {
+            what: "cross-validation candidates",
+            value: 0.0,
+        })
+    })?;
+    Ok(CvReport {
+        folds,
+        samples: samples.len(),
+        uncorrected_position_mm: uncorrected.0 / n,
+        uncorrected_orientation_deg: uncorrected.1 / n,
+        scores,
+        best,
+    })
+}
+
+/// Sums of held-out residuals (position mm, orientation deg) and the parameter count.
+fn score_bernstein(
+    degree: u32,
+    samples: &[ErrorSample],
+    ranges: &[Range<usize>],
+    bbox: &super::Aabb,
+    options: &FitOptions,
+) -> Result<(f64, f64, usize)> {
+    let mut blocks = Vec::with_capacity(ranges.len());
+    for r in ranges {
+        blocks.push(NormalEquations::accumulate(
+            degree,
+            bbox,
+            samples.get(r.clone()).unwrap_or(&[]),
+        )?);
+    }
+    let mut total = blocks.first().cloned().ok_or(Error::TooFewSamples {
+        what: "cross-validation",
+        need: 2,
+        got: 0,
+    })?;
+    for b in blocks.iter().skip(1) {
+        total = total.plus(b);
+    }
+    let (mut sp, mut so) = (0.0, 0.0);
+    for (r, b) in ranges.iter().zip(&blocks) {
+        let model = total.minus(b).solve(bbox, options)?;
+        for s in samples.get(r.clone()).unwrap_or(&[]) {
+            let (p, o) = residual_after(s, &model.eval_unbounded(&s.p));
+            sp += p;
+            so += o;
+        }
+    }
+    Ok((sp, so, (degree as usize + 1).pow(3)))
+}
+
+fn score_kdtree(
+    options: &KdTreeOptions,
+    samples: &[ErrorSample],
+    ranges: &[Range<usize>],
+) -> Result<(f64, f64, usize)> {
+    let (mut sp, mut so, mut params) = (0.0, 0.0, 0usize);
+    for r in ranges {
+        let train: Vec<ErrorSample> = samples
+            .get(..r.start)
+            .unwrap_or(&[])
+            .iter()
+            .chain(samples.get(r.end..).unwrap_or(&[]))
+            .copied()
+            .collect();
+        let model = KdTreeModel::fit(options, &train)?;
+        params += 4 * model.leaf_count();
+        for s in samples.get(r.clone()).unwrap_or(&[]) {
+            let (p, o) = residual_after(s, &model.eval_unbounded(&s.p));
+            sp += p;
+            so += o;
+        }
+    }
+    Ok((sp, so, params / ranges.len().max(1)))
+}
+
+/// The selection rule of the module docs.
+fn choose(scores: &[CvScore]) -> Option<ModelSpec> {
+    let best_p = scores
+        .iter()
+        .map(|s| s.position_mm)
+        .fold(f64::INFINITY, f64::min)
+        .max(1e-12);
+    let best_o = scores
+        .iter()
+        .map(|s| s.orientation_deg)
+        .fold(f64::INFINITY, f64::min)
+        .max(1e-12);
+    let combined = |s: &CvScore| 0.5 * (s.position_mm / best_p + s.orientation_deg / best_o);
+    let min_c = scores.iter().map(combined).fold(f64::INFINITY, f64::min);
+    scores
+        .iter()
+        .filter(|s| combined(s) <= min_c * (1.0 + SELECTION_TOLERANCE))
+        .min_by(|a, b| {
+            a.parameters
+                .cmp(&b.parameters)
+                .then(combined(a).total_cmp(&combined(b)))
+        })
+        .map(|s| s.spec)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::field::test_fields::{quadratic, samples};
+
+    #[test]
+    fn folds_are_contiguous_and_cover_everything() {
+        for (n, k) in [(10, 5), (11, 5), (1003, 5), (7, 3)] {
+            let r = fold_ranges(n, k);
+            assert_eq!(r.len(), k);
+            assert_eq!(r[0].start, 0);
+            assert_eq!(r[k - 1].end, n);
+            for w in r.windows(2) {
+                assert_eq!(w[0].end, w[1].start);
+            }
+            let sizes: Vec<usize> = r.iter().map(|x| x.len()).collect();
+            assert!(
+                sizes.iter().max().unwrap() - sizes.iter().min().unwrap() <= 1,
+                "{sizes:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn picks_a_moderate_degree_on_a_noisy_quadratic() {
+        let s = samples(1500, 21, 0.05, quadratic);
+        let specs: Vec<ModelSpec> = (1..=8)
+            .map(|degree| ModelSpec::Bernstein { degree })
+            .collect();
+        let report = cross_validate(&s, &specs, 5).unwrap();
+        assert_eq!(report.scores.len(), 8);
+        let ModelSpec::Bernstein { degree } = report.best else {
+            panic!("{:?}", report.best)
+        };
+        assert!(
+            (2..8).contains(&degree),
+            "chose degree {degree}: {:?}",
+            report.scores
+        );
+        let best = report.best_score().unwrap();
+        // Noise of 0.05 mm per axis: held-out error near its magnitude (≈ 0.08 mm), far below the field.
+        assert!(best.position_mm < 0.12, "{best:?}");
+        assert!(report.uncorrected_position_mm > 1.0, "{report:?}");
+        let linear = report.scores[0];
+        assert!(
+            linear.position_mm > 2.0 * best.position_mm,
+            "{linear:?} vs {best:?}"
+        );
+    }
+
+    #[test]
+    fn kdtree_candidates_are_scored() {
+        let s = samples(800, 22, 0.05, quadratic);
+        let specs = [
+            ModelSpec::KdTree(KdTreeOptions::default()),
+            ModelSpec::Bernstein { degree: 2 },
+        ];
+        let report = cross_validate(&s, &specs, 5).unwrap();
+        assert_eq!(report.scores.len(), 2);
+        let kd = report.scores[0];
+        assert!(kd.position_mm.is_finite() && kd.position_mm < 0.5, "{kd:?}");
+        assert!(kd.parameters >= 4, "{kd:?}");
+        assert_eq!(report.best, ModelSpec::Bernstein { degree: 2 });
+    }
+
+    #[test]
+    fn refuses_too_few_samples() {
+        let s = samples(10, 23, 0.0, quadratic);
+        assert!(matches!(
+            cross_validate(&s, &default_candidates(), 5),
+            Err(Error::TooFewSamples { .. })
+        ));
+    }
+}
