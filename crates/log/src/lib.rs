@@ -59,3 +59,6 @@ pub use writer::{
     CALIBRATION_ATTACHMENT, CALIBRATION_MEDIA_TYPE, Compression, LogOptions, LogWriter, RawChannel,
     SESSION_METADATA, SessionInfo,
 };
+
+#[cfg(test)]
+pub(crate) mod test_util;

@@ -499,3 +499,355 @@ impl<W: Write + Seek> LogWriter<W> {
         Ok(sink)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::schema::{
+        AURORA_CORRECTED, AURORA_FRAMES, FOXGLOVE_CORRECTED, FOXGLOVE_RAW, Port, REFERENCE_FRAMES,
+        Reason, ToolSample, ToolStatus,
+    };
+    use crate::test_util::{em_frame, read_all, write_log};
+    use crate::{LogReader, LogRecord, NoSeek, ReaderOptions};
+    use std::io::Cursor;
+
+    fn every_status_frame(log_time: u64) -> FrameRecord {
+        let mut partial =
+            ToolSample::ok(0x0C, [0.0, 1.0, 0.0, 0.0], [-1.5, 2.0, 1e-9], 0.2, 0x91, 4);
+        partial.partially_out_of_volume = true;
+        FrameRecord::from_tools(
+            log_time,
+            &[
+                ToolSample::ok(
+                    0x0A,
+                    [1.0, 0.0, 0.0, 0.0],
+                    [12.5, -3.25, -250.0],
+                    0.05,
+                    0x71,
+                    10231,
+                ),
+                ToolSample::missing(0x0B, 0x11, 10231),
+                partial,
+                ToolSample::disabled(0x0D),
+                ToolSample::unoccupied(0xFF),
+            ],
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn round_trip_every_field_and_status() {
+        let raw = every_status_frame(1_000);
+        let mut corrected = raw;
+        let reasons = [
+            None,
+            Some(Reason::NotOk),
+            Some(Reason::OutsideBox),
+            Some(Reason::NotSelected),
+            Some(Reason::BoundExceeded),
+        ];
+        for (tool, reason) in corrected.tools_mut().iter_mut().zip(reasons) {
+            *tool = tool.with_correction(reason.is_none(), reason);
+        }
+        corrected.tools_mut()[0].t[0] -= 0.5;
+        let bytes = write_log(LogOptions::default(), |w| {
+            w.frame(FrameTopic::AuroraFrames, &raw)?;
+            w.frame(FrameTopic::AuroraCorrected, &corrected)?;
+            w.frame(FrameTopic::ReferenceFrames, &raw)?;
+            w.frame(FrameTopic::TruthAurora, &raw)?;
+            w.frame(FrameTopic::TruthReference, &raw)
+        });
+        let (messages, reader) = read_all(&bytes);
+        assert!(reader.truncation().is_none());
+        let topics: Vec<&str> = messages.iter().map(|m| m.topic()).collect();
+        assert_eq!(
+            topics,
+            [
+                AURORA_FRAMES,
+                FOXGLOVE_RAW,
+                AURORA_CORRECTED,
+                FOXGLOVE_CORRECTED,
+                REFERENCE_FRAMES,
+                "/truth/aurora",
+                "/truth/reference"
+            ]
+        );
+        for m in &messages {
+            assert_eq!(m.log_time, 1_000);
+            assert_eq!(m.publish_time, 1_000);
+            if m.topic().starts_with("/foxglove") {
+                assert_eq!(m.schema_name(), "foxglove.FrameTransforms");
+                continue;
+            }
+            assert_eq!(m.schema_name(), "emcal.TrackerFrame");
+            assert_eq!(m.channel.message_encoding, "json");
+            assert_eq!(m.channel.schema.as_ref().unwrap().encoding, "jsonschema");
+            let frame = m.tracker_frame().unwrap();
+            let with_correction = m.topic() == AURORA_CORRECTED;
+            let source = if with_correction { &corrected } else { &raw };
+            let back = frame.to_record(m.log_time).unwrap();
+            assert_eq!(back.len(), 5);
+            for (a, b) in back.tools().iter().zip(source.tools()) {
+                assert_eq!(a.handle, b.handle);
+                assert_eq!(a.status, b.status);
+                assert_eq!(a.out_of_volume, b.out_of_volume);
+                assert_eq!(a.partially_out_of_volume, b.partially_out_of_volume);
+                if b.status == ToolStatus::Ok {
+                    assert_eq!((a.q, a.t, a.rms), (b.q, b.t, b.rms));
+                }
+                if matches!(b.status, ToolStatus::Ok | ToolStatus::Missing) {
+                    assert_eq!((a.port_status, a.frame), (b.port_status, b.frame));
+                } else {
+                    assert_eq!((a.port_status, a.frame), (None, None));
+                }
+                if with_correction {
+                    assert_eq!((a.corrected, a.reason), (b.corrected, b.reason));
+                } else {
+                    assert_eq!((a.corrected, a.reason), (None, None));
+                }
+            }
+        }
+        let corrected_frame = messages[2].tracker_frame().unwrap();
+        assert_eq!(corrected_frame.tools[0].t, Some([12.0, -3.25, -250.0]));
+        assert_eq!(corrected_frame.tools[0].corrected, Some(true));
+        assert_eq!(corrected_frame.tools[1].reason, Some(Reason::NotOk));
+    }
+
+    #[test]
+    fn sequences_count_per_channel_and_schemas_are_registered_once() {
+        let bytes = write_log(LogOptions::default().with_foxglove(false), |w| {
+            for i in 0..5 {
+                w.frame(FrameTopic::AuroraFrames, &em_frame(i * 25, i as u32))?;
+                w.frame(FrameTopic::ReferenceFrames, &em_frame(i * 25 + 3, i as u32))?;
+            }
+            Ok(())
+        });
+        let (messages, _) = read_all(&bytes);
+        let seq: Vec<(String, u32)> = messages
+            .iter()
+            .map(|m| (m.topic().to_owned(), m.sequence))
+            .collect();
+        assert_eq!(seq[8], (AURORA_FRAMES.to_owned(), 4));
+        assert_eq!(seq[9], (REFERENCE_FRAMES.to_owned(), 4));
+        let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+        assert_eq!(summary.schemas.len(), 1);
+        assert_eq!(summary.channels.len(), 2);
+        assert_eq!(summary.stats.unwrap().message_count, 10);
+    }
+
+    #[test]
+    fn serial_events_metadata_attachment_round_trip() {
+        let info = SessionInfo {
+            device_version: Some("Aurora\nNDI S/N: P6-00012".to_owned()),
+            device_serial: Some("P6-00012".to_owned()),
+            emcal_version: Some("0.1.0".to_owned()),
+            calibration_sha256: Some("ab".repeat(32)),
+            extra: BTreeMap::new(),
+        };
+        let bytes = write_log(LogOptions::default(), |w| {
+            w.session(&info)?;
+            w.calibration(5, "{\"format\":\"emcal-calibration\"}")?;
+            w.serial(SerialDirection::FromDevice, 10, b"OKAYA896\r")?;
+            w.event(11, &Event::DeviceLost { port: Port::Aurora })?;
+            w.event(
+                12,
+                &Event::DeviceReconnected {
+                    port: Port::Aurora,
+                    gap_ns: 5,
+                },
+            )
+        });
+        let mut reader = LogReader::new(Cursor::new(&bytes[..]), ReaderOptions::default());
+        let records: Vec<LogRecord> = std::iter::from_fn(|| reader.next_record())
+            .collect::<crate::Result<_>>()
+            .unwrap();
+        assert_eq!(records.len(), 5);
+        let LogRecord::Metadata { name, map } = &records[0] else {
+            panic!("{:?}", records[0])
+        };
+        assert_eq!(name, SESSION_METADATA);
+        assert_eq!(
+            map.get("device_serial").map(String::as_str),
+            Some("P6-00012")
+        );
+        assert_eq!(
+            map.get("device_version").map(String::as_str),
+            Some("Aurora\nNDI S/N: P6-00012")
+        );
+        assert_eq!(map.get("calibration_sha256").map(String::len), Some(64));
+        assert_eq!(map.get("emcal_version").map(String::as_str), Some("0.1.0"));
+        let LogRecord::Attachment {
+            name,
+            media_type,
+            data,
+            log_time,
+            ..
+        } = &records[1]
+        else {
+            panic!()
+        };
+        assert_eq!(
+            (name.as_str(), media_type.as_str(), *log_time),
+            (CALIBRATION_ATTACHMENT, CALIBRATION_MEDIA_TYPE, 5)
+        );
+        assert_eq!(data, b"{\"format\":\"emcal-calibration\"}");
+        let LogRecord::Message(serial) = &records[2] else {
+            panic!()
+        };
+        assert_eq!(serial.topic(), SERIAL);
+        let s = SerialMessage::decode(serial.topic(), serial.log_time, &serial.data).unwrap();
+        assert_eq!(
+            (s.direction, s.bytes.as_slice()),
+            (SerialDirection::FromDevice, &b"OKAYA896\r"[..])
+        );
+        let LogRecord::Message(ev) = &records[4] else {
+            panic!()
+        };
+        assert_eq!(ev.topic(), EVENTS);
+        assert_eq!(
+            Event::decode(ev.topic(), ev.log_time, &ev.data).unwrap(),
+            Event::DeviceReconnected {
+                port: Port::Aurora,
+                gap_ns: 5
+            }
+        );
+    }
+
+    #[test]
+    fn chunks_close_every_second_of_log_time() {
+        // 40 Hz for 10 s: one chunk per second of log time (not one for the whole log).
+        let bytes = write_log(LogOptions::default().with_foxglove(false), |w| {
+            for i in 0..400u64 {
+                w.frame(
+                    FrameTopic::AuroraFrames,
+                    &em_frame(i * 25_000_000, i as u32),
+                )?;
+            }
+            Ok(())
+        });
+        let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+        assert_eq!(summary.chunk_indexes.len(), 10);
+        for c in &summary.chunk_indexes {
+            assert!(c.message_end_time - c.message_start_time <= 1_000_000_000);
+            assert_eq!(c.compression, "lz4");
+        }
+    }
+
+    #[test]
+    fn wall_clock_closes_an_idle_chunk() {
+        let options = LogOptions::default().with_chunk_wall_interval(Duration::from_millis(0));
+        let mut w = LogWriter::new(Cursor::new(Vec::new()), options).unwrap();
+        // Interval 0: every write closes its chunk at once.
+        w.frame(FrameTopic::ReferenceFrames, &em_frame(0, 0))
+            .unwrap();
+        assert!(!w.maybe_flush(Instant::now()).unwrap(), "nothing left open");
+        let bytes = w.finish().unwrap().into_inner();
+        assert_eq!(
+            mcap::Summary::read(&bytes)
+                .unwrap()
+                .unwrap()
+                .chunk_indexes
+                .len(),
+            1
+        );
+
+        let mut w = LogWriter::new(Cursor::new(Vec::new()), LogOptions::default()).unwrap();
+        w.frame(FrameTopic::ReferenceFrames, &em_frame(0, 0))
+            .unwrap();
+        assert!(!w.maybe_flush(Instant::now()).unwrap());
+        assert!(
+            w.maybe_flush(Instant::now() + Duration::from_secs(2))
+                .unwrap()
+        );
+    }
+
+    #[test]
+    fn zstd_and_uncompressed_and_non_seeking_logs_read_back() {
+        for options in [
+            LogOptions::default().with_compression(Compression::Zstd),
+            LogOptions::default().with_compression(Compression::None),
+        ] {
+            let bytes = write_log(options, |w| {
+                w.frame(FrameTopic::AuroraFrames, &em_frame(7, 1))
+            });
+            let (messages, reader) = read_all(&bytes);
+            assert_eq!(messages.len(), 2);
+            assert!(reader.truncation().is_none());
+        }
+        let mut w = LogWriter::new(
+            NoSeek::new(Vec::new()),
+            LogOptions::default().with_seekable(false),
+        )
+        .unwrap();
+        for i in 0..100u64 {
+            w.frame(
+                FrameTopic::AuroraFrames,
+                &em_frame(i * 25_000_000, i as u32),
+            )
+            .unwrap();
+        }
+        let bytes = w.finish().unwrap().into_inner();
+        let (messages, reader) = read_all(&bytes);
+        assert_eq!(messages.len(), 200);
+        assert!(reader.truncation().is_none());
+        assert_eq!(
+            messages[198].tracker_frame().unwrap().tools[0].frame,
+            Some(99)
+        );
+    }
+
+    /// A sink that fails every write after `budget` bytes.
+    struct FailingSink {
+        inner: Cursor<Vec<u8>>,
+        budget: usize,
+    }
+    impl Write for FailingSink {
+        fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+            if self.inner.get_ref().len() + buf.len() > self.budget {
+                return Err(std::io::Error::other("disk full"));
+            }
+            self.inner.write(buf)
+        }
+        fn flush(&mut self) -> std::io::Result<()> {
+            Ok(())
+        }
+    }
+    impl Seek for FailingSink {
+        fn seek(&mut self, pos: std::io::SeekFrom) -> std::io::Result<u64> {
+            self.inner.seek(pos)
+        }
+    }
+
+    #[test]
+    fn write_failure_is_an_error_value_not_a_panic() {
+        for budget in [0usize, 10, 100, 2_000, 20_000] {
+            let sink = FailingSink {
+                inner: Cursor::new(Vec::new()),
+                budget,
+            };
+            let Ok(mut w) = LogWriter::new(sink, LogOptions::default().with_chunk_size(512)) else {
+                assert!(budget < 100, "header fits in {budget} bytes");
+                continue;
+            };
+            let mut first_error = None;
+            for i in 0..200u64 {
+                if let Err(e) = w.frame(
+                    FrameTopic::AuroraFrames,
+                    &em_frame(i * 25_000_000, i as u32),
+                ) {
+                    first_error = Some(i);
+                    // Every later call is refused as closed, never panics.
+                    let again = w
+                        .frame(FrameTopic::AuroraFrames, &em_frame(0, 0))
+                        .unwrap_err();
+                    assert!(matches!(again, Error::Closed(_)), "{again}; first: {e}");
+                    assert!(w.metadata("x", &BTreeMap::new()).is_err());
+                    assert!(w.flush().is_err());
+                    break;
+                }
+            }
+            assert!(first_error.is_some(), "budget {budget} must run out");
+            assert!(w.finish().is_err());
+        }
+    }
+}
