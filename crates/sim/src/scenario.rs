@@ -1,0 +1,940 @@
+//! The scenario: everything a simulated lab is made of, read from TOML (`docs/scenario.md`).
+//!
+//! Every key has a default, so an empty file is the default scenario; unknown keys are refused
+//! with the key named. [`Scenario::from_toml_str`] parses and then [`Scenario::validate`]s.
+
+use emcal_math::PoseJson;
+use serde::{Deserialize, Serialize};
+
+use crate::{Error, Result};
+
+/// A whole simulated lab (`docs/scenario.md`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Scenario {
+    /// Seed of everything random (rig, field, trajectories, noise, clocks). `--seed` overrides it.
+    pub seed: u64,
+    /// True latency in milliseconds: EM frames reach the host this much later than the reference
+    /// frames of the same physical instant (`interfaces.md`).
+    pub latency_ms: f64,
+    /// The calibration volume and the tracker's measurement volume.
+    pub volume: VolumeConfig,
+    /// The unknown transforms `F_A`, `F_B` and the optional reference base body.
+    pub rig: RigConfig,
+    /// The distortion field.
+    pub field: FieldConfig,
+    /// Measurement noise of both trackers.
+    pub noise: NoiseConfig,
+    /// The EM tracker's clock.
+    pub em: ClockConfig,
+    /// The optical reference tracker: clock, handles, base body.
+    pub reference: ReferenceConfig,
+    /// The registration session's trajectory (default: 300 static poses).
+    pub registration: TrajectoryConfig,
+    /// The calibration session's trajectory (default: a 60 s hand-held sweep).
+    pub calibration: TrajectoryConfig,
+    /// The validation session's trajectory (default: a 25 s sweep on another path).
+    pub validation: TrajectoryConfig,
+    /// The EM tools (default: one 6DOF sensor).
+    pub tools: Vec<ToolConfig>,
+}
+
+impl Default for Scenario {
+    fn default() -> Self {
+        Scenario {
+            seed: 1,
+            latency_ms: 83.7,
+            volume: VolumeConfig::default(),
+            rig: RigConfig::default(),
+            field: FieldConfig::default(),
+            noise: NoiseConfig::default(),
+            em: ClockConfig::default(),
+            reference: ReferenceConfig::default(),
+            registration: TrajectoryConfig::default(),
+            calibration: TrajectoryConfig::default(),
+            validation: TrajectoryConfig::default(),
+            tools: vec![ToolConfig::default()],
+        }
+    }
+}
+
+/// The calibration cube and the tracker's measurement volume, in field-generator coordinates.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct VolumeConfig {
+    /// Centre of the calibration cube (mm).
+    pub centre_mm: [f64; 3],
+    /// Edge of the calibration cube (mm); trajectories stay inside it unless their `extent_mm` is larger.
+    pub size_mm: f64,
+    /// Lower corner of the tracker's measurement volume (mm); outside it frames are flagged
+    /// `out_of_volume`.
+    pub tracker_min_mm: [f64; 3],
+    /// Upper corner of the tracker's measurement volume (mm).
+    pub tracker_max_mm: [f64; 3],
+    /// Within this distance inside the measurement volume's boundary frames are flagged
+    /// `partially_out_of_volume` (mm).
+    pub partial_margin_mm: f64,
+}
+
+impl Default for VolumeConfig {
+    fn default() -> Self {
+        // The Aurora planar field generator's cube volume: 500 mm wide, from 50 mm to 550 mm in front.
+        VolumeConfig {
+            centre_mm: [0.0, 0.0, -250.0],
+            size_mm: 200.0,
+            tracker_min_mm: [-250.0, -250.0, -550.0],
+            tracker_max_mm: [250.0, 250.0, -50.0],
+            partial_margin_mm: 10.0,
+        }
+    }
+}
+
+/// The rig's unknown transforms. Absent transforms are drawn from the seed.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RigConfig {
+    /// `F_A` (field generator → reference coordinates); random when absent.
+    pub f_a: Option<PoseJson>,
+    /// Length of the random `F_A`'s translation (mm): how far the camera is from the field
+    /// generator, or the base body when `reference.base_body` is set. Default 1500 (camera),
+    /// 150 (base body).
+    pub reference_distance_mm: Option<f64>,
+    /// Length of the random `F_B` translations (mm): how far each EM sensor sits from the marker
+    /// body's origin.
+    pub sensor_offset_mm: f64,
+}
+
+impl Default for RigConfig {
+    fn default() -> Self {
+        RigConfig {
+            f_a: None,
+            reference_distance_mm: None,
+            sensor_offset_mm: 80.0,
+        }
+    }
+}
+
+/// The distortion field: families and their magnitudes.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FieldConfig {
+    /// `smooth`, `bump` (smooth + bumps), `ripple` (smooth + ripple), `none`, or a sum such as
+    /// `bump+ripple`.
+    pub family: String,
+    /// Mean position error magnitude over the calibration cube (mm).
+    pub position_mm: f64,
+    /// Mean orientation error magnitude over the calibration cube (degrees).
+    pub orientation_deg: f64,
+    /// The smooth part.
+    pub smooth: SmoothConfig,
+    /// The bumps.
+    pub bump: BumpConfig,
+    /// The ripple.
+    pub ripple: RippleConfig,
+}
+
+impl Default for FieldConfig {
+    fn default() -> Self {
+        FieldConfig {
+            family: "smooth".to_owned(),
+            position_mm: 2.0,
+            orientation_deg: 0.6,
+            smooth: SmoothConfig::default(),
+            bump: BumpConfig::default(),
+            ripple: RippleConfig::default(),
+        }
+    }
+}
+
+/// A polynomial of low total degree in the normalised position (no constant term).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SmoothConfig {
+    /// Highest total degree (1..=6).
+    pub degree: u32,
+    /// Relative weight of this part before the whole field is scaled.
+    pub weight: f64,
+}
+
+impl Default for SmoothConfig {
+    fn default() -> Self {
+        SmoothConfig {
+            degree: 3,
+            weight: 1.0,
+        }
+    }
+}
+
+/// Gaussian bumps, as a piece of metal near the volume makes.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BumpConfig {
+    /// How many bumps.
+    pub count: u32,
+    /// Width (standard deviation) of each bump (mm).
+    pub sigma_mm: f64,
+    /// Relative weight of the bumps (the smooth part has its own).
+    pub weight: f64,
+}
+
+impl Default for BumpConfig {
+    fn default() -> Self {
+        BumpConfig {
+            count: 2,
+            sigma_mm: 50.0,
+            weight: 1.0,
+        }
+    }
+}
+
+/// Plane-wave ripples finer than the error models can follow.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RippleConfig {
+    /// How many plane waves.
+    pub count: u32,
+    /// Their wavelength (mm).
+    pub wavelength_mm: f64,
+    /// Relative weight of the ripple.
+    pub weight: f64,
+}
+
+impl Default for RippleConfig {
+    fn default() -> Self {
+        RippleConfig {
+            count: 2,
+            wavelength_mm: 30.0,
+            weight: 0.3,
+        }
+    }
+}
+
+/// Gaussian measurement noise, standard deviation per axis.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct NoiseConfig {
+    /// EM position noise (mm per axis).
+    pub em_position_mm: f64,
+    /// EM orientation noise (degrees per axis).
+    pub em_orientation_deg: f64,
+    /// Optical body position noise (mm per axis).
+    pub reference_position_mm: f64,
+    /// Optical body orientation noise (degrees per axis).
+    pub reference_orientation_deg: f64,
+}
+
+impl Default for NoiseConfig {
+    fn default() -> Self {
+        NoiseConfig {
+            em_position_mm: 0.06,
+            em_orientation_deg: 0.02,
+            reference_position_mm: 0.03,
+            reference_orientation_deg: 0.01,
+        }
+    }
+}
+
+/// A tracker's clock: frame rate, rate error and host receive-time jitter.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ClockConfig {
+    /// Nominal frame rate (Hz).
+    pub rate_hz: f64,
+    /// Rate error of the device clock (parts per million; > 0 runs fast).
+    pub drift_ppm: f64,
+    /// Standard deviation of the host receive-time jitter (ms; Gaussian, clipped at 3σ).
+    pub jitter_ms: f64,
+}
+
+impl Default for ClockConfig {
+    fn default() -> Self {
+        ClockConfig {
+            rate_hz: 40.0,
+            drift_ppm: 30.0,
+            jitter_ms: 1.0,
+        }
+    }
+}
+
+/// The optical reference tracker.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ReferenceConfig {
+    /// Nominal frame rate (Hz).
+    pub rate_hz: f64,
+    /// Rate error (ppm).
+    pub drift_ppm: f64,
+    /// Receive-time jitter (ms).
+    pub jitter_ms: f64,
+    /// The reference's own delay from the physical instant to the host (ms); the EM tracker's is
+    /// this plus the scenario's `latency_ms`.
+    pub latency_ms: f64,
+    /// Port handle of the marker body on the calibration object (two hex digits).
+    pub handle: String,
+    /// Whether a base body is fixed to the field generator (then `F_OT = T_base⁻¹ · T_tool`).
+    pub base_body: bool,
+    /// Port handle of the base body.
+    pub base_handle: String,
+    /// Pose of the base body in the camera (`T_W_base`); random when absent.
+    pub camera_base: Option<PoseJson>,
+}
+
+impl Default for ReferenceConfig {
+    fn default() -> Self {
+        ReferenceConfig {
+            rate_hz: 60.0,
+            drift_ppm: -20.0,
+            jitter_ms: 0.5,
+            latency_ms: 0.0,
+            handle: "01".to_owned(),
+            base_body: false,
+            base_handle: "02".to_owned(),
+            camera_base: None,
+        }
+    }
+}
+
+/// The kind of a trajectory.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TrajectoryKind {
+    /// Registration poses: hold each, move between them with rotations about all axes.
+    Static,
+    /// A semi-static robot grid: move, settle, hold.
+    Grid,
+    /// A continuous hand-held sweep with rotation (smooth random path).
+    Sweep,
+    /// A fast periodic sweep on a slowly wandering path (for latency tests).
+    Periodic,
+}
+
+impl TrajectoryKind {
+    /// The lowercase name used in TOML.
+    pub fn name(self) -> &'static str {
+        match self {
+            TrajectoryKind::Static => "static",
+            TrajectoryKind::Grid => "grid",
+            TrajectoryKind::Sweep => "sweep",
+            TrajectoryKind::Periodic => "periodic",
+        }
+    }
+}
+
+/// One session's trajectory. Absent keys take the defaults of the phase and the kind
+/// (`docs/scenario.md`).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrajectoryConfig {
+    /// The kind; default `static` for registration, `sweep` otherwise.
+    pub kind: Option<TrajectoryKind>,
+    /// Number of static poses (default 300).
+    pub poses: Option<u32>,
+    /// Hold time at each static pose or grid point (s; default 1.0 static, 0.5 grid).
+    pub hold_s: Option<f64>,
+    /// Move time between poses or grid points (s; default 0.7 static, 0.4 grid).
+    pub move_s: Option<f64>,
+    /// Grid points per axis (default 5).
+    pub grid_points: Option<u32>,
+    /// Rotation amplitude about each axis (degrees; default 40 static, 20 grid, 30 sweep, 15 periodic).
+    pub rotation_deg: Option<f64>,
+    /// Duration of a sweep or periodic trajectory (s; default 60 calibration, 25 otherwise).
+    pub duration_s: Option<f64>,
+    /// Frequency of the periodic sweep (Hz; default 2.5).
+    pub frequency_hz: Option<f64>,
+    /// Amplitude of the periodic sweep (mm; default 40).
+    pub amplitude_mm: Option<f64>,
+    /// Edge of the cube the trajectory covers (mm; default the volume's `size_mm`). Larger than
+    /// `size_mm` puts frames outside the calibrated box.
+    pub extent_mm: Option<f64>,
+    /// Centre of that cube (mm; default the volume's `centre_mm`).
+    pub centre_mm: Option<[f64; 3]>,
+}
+
+/// The kind of an EM tool.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum ToolKind {
+    /// One 6DOF sensor.
+    #[serde(rename = "6dof")]
+    SixDof,
+    /// One 5DOF sensor (no roll about its axis).
+    #[serde(rename = "5dof")]
+    FiveDof,
+    /// A dual-5DOF port: two 5DOF sensors on one tool, two handles.
+    #[serde(rename = "dual-5dof")]
+    Dual5Dof,
+}
+
+/// An EM tool on the calibration object.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ToolConfig {
+    /// The tool's kind.
+    pub kind: ToolKind,
+    /// Port handle of its (first) sensor, two hex digits; default the next free handle from `0A`.
+    pub handle: Option<String>,
+    /// `F_B` of its (first) sensor; random when absent.
+    pub f_b: Option<PoseJson>,
+    /// Random missing episodes per minute (Poisson).
+    pub missing_per_min: f64,
+    /// Random out-of-volume episodes per minute (Poisson).
+    pub out_of_volume_per_min: f64,
+    /// Mean duration of the random episodes (s; exponential).
+    pub episode_mean_s: f64,
+    /// Explicit episodes.
+    pub episodes: Vec<EpisodeConfig>,
+}
+
+impl Default for ToolConfig {
+    fn default() -> Self {
+        ToolConfig {
+            kind: ToolKind::SixDof,
+            handle: None,
+            f_b: None,
+            missing_per_min: 0.0,
+            out_of_volume_per_min: 0.0,
+            episode_mean_s: 0.5,
+            episodes: Vec::new(),
+        }
+    }
+}
+
+/// What happens to a tool during an episode.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EpisodeKind {
+    /// The tool is not seen (status missing).
+    Missing,
+    /// The tool is out of the measurement volume (port status 0x40).
+    OutOfVolume,
+    /// The tool is partially out of the volume (port status 0x80).
+    PartiallyOutOfVolume,
+}
+
+/// A session: which trajectory and which part of the truth.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Phase {
+    /// Registration (and latency) data.
+    Registration,
+    /// Calibration (field fit) data.
+    Calibration,
+    /// Validation data, on another path.
+    Validation,
+}
+
+impl Phase {
+    /// All phases in session order.
+    pub const ALL: [Phase; 3] = [Phase::Registration, Phase::Calibration, Phase::Validation];
+
+    /// The lowercase name (also the log's file stem in `simulate-log`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Phase::Registration => "registration",
+            Phase::Calibration => "calibration",
+            Phase::Validation => "validation",
+        }
+    }
+
+    pub(crate) fn index(self) -> u64 {
+        match self {
+            Phase::Registration => 0,
+            Phase::Calibration => 1,
+            Phase::Validation => 2,
+        }
+    }
+}
+
+/// An explicit episode of a tool.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EpisodeConfig {
+    /// What happens.
+    pub kind: EpisodeKind,
+    /// Start, seconds after the session's start.
+    pub start_s: f64,
+    /// Duration (s).
+    pub duration_s: f64,
+    /// The session it happens in; every session when absent.
+    #[serde(default)]
+    pub phase: Option<Phase>,
+}
+
+/// A trajectory with every default resolved for its phase.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ResolvedTrajectory {
+    /// The kind.
+    pub kind: TrajectoryKind,
+    /// Static poses.
+    pub poses: u32,
+    /// Hold time (s).
+    pub hold_s: f64,
+    /// Move time (s).
+    pub move_s: f64,
+    /// Grid points per axis.
+    pub grid_points: u32,
+    /// Rotation amplitude (radians).
+    pub rotation_rad: f64,
+    /// Duration of sweep / periodic (s).
+    pub duration_s: f64,
+    /// Periodic frequency (Hz).
+    pub frequency_hz: f64,
+    /// Periodic amplitude (mm).
+    pub amplitude_mm: f64,
+    /// Cube edge (mm).
+    pub extent_mm: f64,
+    /// Cube centre (mm).
+    pub centre_mm: [f64; 3],
+}
+
+impl Scenario {
+    /// Parses a scenario from TOML text and validates it. Unknown keys are refused with their name.
+    pub fn from_toml_str(text: &str) -> Result<Scenario> {
+        let scenario: Scenario = toml::from_str(text).map_err(|e| Error::Toml {
+            message: e.to_string().trim_end().replace('\n', " "),
+        })?;
+        scenario.validate()?;
+        Ok(scenario)
+    }
+
+    /// The scenario as TOML text (every key written).
+    pub fn to_toml_string(&self) -> String {
+        // Serialising plain structs of numbers, strings and options cannot fail.
+        toml::to_string(self).unwrap_or_default()
+    }
+
+    /// The trajectory of a phase, with every default resolved.
+    pub fn trajectory(&self, phase: Phase) -> ResolvedTrajectory {
+        let c = match phase {
+            Phase::Registration => &self.registration,
+            Phase::Calibration => &self.calibration,
+            Phase::Validation => &self.validation,
+        };
+        let kind = c.kind.unwrap_or(match phase {
+            Phase::Registration => TrajectoryKind::Static,
+            _ => TrajectoryKind::Sweep,
+        });
+        let (hold, mv, rot) = match kind {
+            TrajectoryKind::Static => (1.0, 0.7, 40.0),
+            TrajectoryKind::Grid => (0.5, 0.4, 20.0),
+            TrajectoryKind::Sweep => (0.0, 0.0, 30.0),
+            TrajectoryKind::Periodic => (0.0, 0.0, 15.0),
+        };
+        ResolvedTrajectory {
+            kind,
+            poses: c.poses.unwrap_or(300),
+            hold_s: c.hold_s.unwrap_or(hold),
+            move_s: c.move_s.unwrap_or(mv),
+            grid_points: c.grid_points.unwrap_or(5),
+            rotation_rad: c.rotation_deg.unwrap_or(rot).to_radians(),
+            duration_s: c.duration_s.unwrap_or(match phase {
+                Phase::Calibration => 60.0,
+                _ => 25.0,
+            }),
+            frequency_hz: c.frequency_hz.unwrap_or(2.5),
+            amplitude_mm: c.amplitude_mm.unwrap_or(40.0),
+            extent_mm: c.extent_mm.unwrap_or(self.volume.size_mm),
+            centre_mm: c.centre_mm.unwrap_or(self.volume.centre_mm),
+        }
+    }
+
+    /// Checks every value's range; the error names the key.
+    pub fn validate(&self) -> Result<()> {
+        fn check(key: &str, v: f64, ok: bool, reason: &'static str) -> Result<()> {
+            if ok && v.is_finite() {
+                Ok(())
+            } else {
+                Err(Error::Invalid {
+                    key: key.to_owned(),
+                    value: v.to_string(),
+                    reason,
+                })
+            }
+        }
+        const POS: &str = "must be a finite number > 0";
+        const NONNEG: &str = "must be a finite number >= 0";
+        const FIN: &str = "must be a finite number";
+        check(
+            "latency_ms",
+            self.latency_ms,
+            self.latency_ms.abs() < 5000.0,
+            "must be finite, |latency| < 5000 ms",
+        )?;
+        let v = &self.volume;
+        for i in 0..3 {
+            check("volume.centre_mm", v.centre_mm[i], true, FIN)?;
+            check(
+                "volume.tracker_max_mm",
+                v.tracker_max_mm[i],
+                v.tracker_max_mm[i] > v.tracker_min_mm[i],
+                "must exceed tracker_min_mm on every axis",
+            )?;
+            check("volume.tracker_min_mm", v.tracker_min_mm[i], true, FIN)?;
+        }
+        check("volume.size_mm", v.size_mm, v.size_mm > 0.0, POS)?;
+        check(
+            "volume.partial_margin_mm",
+            v.partial_margin_mm,
+            v.partial_margin_mm >= 0.0,
+            NONNEG,
+        )?;
+        let r = &self.rig;
+        if let Some(d) = r.reference_distance_mm {
+            check("rig.reference_distance_mm", d, d >= 0.0, NONNEG)?;
+        }
+        check(
+            "rig.sensor_offset_mm",
+            r.sensor_offset_mm,
+            r.sensor_offset_mm >= 0.0,
+            NONNEG,
+        )?;
+        if let Some(p) = &r.f_a {
+            p.to_pose().map_err(|source| Error::Pose {
+                key: "rig.f_a".into(),
+                source,
+            })?;
+        }
+        let f = &self.field;
+        crate::field::parse_family(&f.family)?;
+        check(
+            "field.position_mm",
+            f.position_mm,
+            f.position_mm >= 0.0,
+            NONNEG,
+        )?;
+        check(
+            "field.orientation_deg",
+            f.orientation_deg,
+            f.orientation_deg >= 0.0,
+            NONNEG,
+        )?;
+        check(
+            "field.smooth.degree",
+            f64::from(f.smooth.degree),
+            (1..=6).contains(&f.smooth.degree),
+            "must be 1..=6",
+        )?;
+        check(
+            "field.smooth.weight",
+            f.smooth.weight,
+            f.smooth.weight >= 0.0,
+            NONNEG,
+        )?;
+        check(
+            "field.bump.count",
+            f64::from(f.bump.count),
+            f.bump.count <= 64,
+            "must be at most 64",
+        )?;
+        check(
+            "field.bump.sigma_mm",
+            f.bump.sigma_mm,
+            f.bump.sigma_mm > 0.0,
+            POS,
+        )?;
+        check(
+            "field.bump.weight",
+            f.bump.weight,
+            f.bump.weight >= 0.0,
+            NONNEG,
+        )?;
+        check(
+            "field.ripple.count",
+            f64::from(f.ripple.count),
+            f.ripple.count <= 64,
+            "must be at most 64",
+        )?;
+        check(
+            "field.ripple.wavelength_mm",
+            f.ripple.wavelength_mm,
+            f.ripple.wavelength_mm > 0.0,
+            POS,
+        )?;
+        check(
+            "field.ripple.weight",
+            f.ripple.weight,
+            f.ripple.weight >= 0.0,
+            NONNEG,
+        )?;
+        let n = &self.noise;
+        check(
+            "noise.em_position_mm",
+            n.em_position_mm,
+            n.em_position_mm >= 0.0,
+            NONNEG,
+        )?;
+        check(
+            "noise.em_orientation_deg",
+            n.em_orientation_deg,
+            n.em_orientation_deg >= 0.0,
+            NONNEG,
+        )?;
+        check(
+            "noise.reference_position_mm",
+            n.reference_position_mm,
+            n.reference_position_mm >= 0.0,
+            NONNEG,
+        )?;
+        check(
+            "noise.reference_orientation_deg",
+            n.reference_orientation_deg,
+            n.reference_orientation_deg >= 0.0,
+            NONNEG,
+        )?;
+        for (name, c) in [("em", &self.em), ("reference", &self.reference.clock())] {
+            check(
+                &format!("{name}.rate_hz"),
+                c.rate_hz,
+                c.rate_hz > 0.0 && c.rate_hz <= 1000.0,
+                "must be in (0, 1000] Hz",
+            )?;
+            check(
+                &format!("{name}.drift_ppm"),
+                c.drift_ppm,
+                c.drift_ppm.abs() <= 10_000.0,
+                "must be within ±10000 ppm",
+            )?;
+            check(
+                &format!("{name}.jitter_ms"),
+                c.jitter_ms,
+                c.jitter_ms >= 0.0,
+                NONNEG,
+            )?;
+        }
+        check(
+            "reference.latency_ms",
+            self.reference.latency_ms,
+            self.reference.latency_ms >= 0.0,
+            NONNEG,
+        )?;
+        if self.reference.latency_ms + self.latency_ms < 0.0 {
+            return Err(Error::Invalid {
+                key: "latency_ms".into(),
+                value: self.latency_ms.to_string(),
+                reason: "reference.latency_ms + latency_ms (the EM tracker's own delay) must be >= 0",
+            });
+        }
+        let body = parse_handle("reference.handle", &self.reference.handle)?;
+        if self.reference.base_body {
+            let base = parse_handle("reference.base_handle", &self.reference.base_handle)?;
+            if base == body {
+                return Err(Error::Invalid {
+                    key: "reference.base_handle".into(),
+                    value: self.reference.base_handle.clone(),
+                    reason: "must differ from reference.handle",
+                });
+            }
+        }
+        if let Some(p) = &self.reference.camera_base {
+            p.to_pose().map_err(|source| Error::Pose {
+                key: "reference.camera_base".into(),
+                source,
+            })?;
+        }
+        for phase in Phase::ALL {
+            let t = self.trajectory(phase);
+            let k = |s: &str| format!("{}.{s}", phase.name());
+            check(
+                &k("poses"),
+                f64::from(t.poses),
+                (2..=100_000).contains(&t.poses),
+                "must be 2..=100000",
+            )?;
+            check(&k("hold_s"), t.hold_s, t.hold_s >= 0.0, NONNEG)?;
+            check(
+                &k("move_s"),
+                t.move_s,
+                t.move_s > 0.0
+                    || t.kind == TrajectoryKind::Sweep
+                    || t.kind == TrajectoryKind::Periodic,
+                POS,
+            )?;
+            check(
+                &k("grid_points"),
+                f64::from(t.grid_points),
+                (2..=50).contains(&t.grid_points),
+                "must be 2..=50",
+            )?;
+            check(
+                &k("rotation_deg"),
+                t.rotation_rad,
+                (0.0..=std::f64::consts::PI).contains(&t.rotation_rad),
+                "must be 0..=180",
+            )?;
+            check(
+                &k("duration_s"),
+                t.duration_s,
+                t.duration_s > 0.0 && t.duration_s <= 86_400.0,
+                "must be in (0, 86400] s",
+            )?;
+            check(
+                &k("frequency_hz"),
+                t.frequency_hz,
+                t.frequency_hz > 0.0,
+                POS,
+            )?;
+            check(
+                &k("amplitude_mm"),
+                t.amplitude_mm,
+                t.amplitude_mm >= 0.0,
+                NONNEG,
+            )?;
+            check(&k("extent_mm"), t.extent_mm, t.extent_mm > 0.0, POS)?;
+            for c in t.centre_mm {
+                check(&k("centre_mm"), c, true, FIN)?;
+            }
+        }
+        if self.tools.is_empty() {
+            return Err(Error::Invalid {
+                key: "tools".into(),
+                value: "[]".into(),
+                reason: "at least one tool is needed",
+            });
+        }
+        let mut handles = Vec::new();
+        for (i, t) in self.tools.iter().enumerate() {
+            let k = |s: &str| format!("tools[{i}].{s}");
+            if let Some(h) = &t.handle {
+                handles.push(parse_handle(&k("handle"), h)?);
+            }
+            if let Some(p) = &t.f_b {
+                p.to_pose().map_err(|source| Error::Pose {
+                    key: k("f_b"),
+                    source,
+                })?;
+            }
+            check(
+                &k("missing_per_min"),
+                t.missing_per_min,
+                t.missing_per_min >= 0.0,
+                NONNEG,
+            )?;
+            check(
+                &k("out_of_volume_per_min"),
+                t.out_of_volume_per_min,
+                t.out_of_volume_per_min >= 0.0,
+                NONNEG,
+            )?;
+            check(
+                &k("episode_mean_s"),
+                t.episode_mean_s,
+                t.episode_mean_s > 0.0,
+                POS,
+            )?;
+            for (j, e) in t.episodes.iter().enumerate() {
+                check(&k(&format!("episodes[{j}].start_s")), e.start_s, true, FIN)?;
+                check(
+                    &k(&format!("episodes[{j}].duration_s")),
+                    e.duration_s,
+                    e.duration_s >= 0.0,
+                    NONNEG,
+                )?;
+            }
+        }
+        Ok(())
+    }
+}
+
+impl ReferenceConfig {
+    /// The reference tracker's clock settings.
+    pub fn clock(&self) -> ClockConfig {
+        ClockConfig {
+            rate_hz: self.rate_hz,
+            drift_ppm: self.drift_ppm,
+            jitter_ms: self.jitter_ms,
+        }
+    }
+}
+
+/// Parses a port handle written as two hex digits (either case).
+pub fn parse_handle(key: &str, text: &str) -> Result<u8> {
+    if text.len() == 2
+        && let Ok(h) = u8::from_str_radix(text, 16)
+    {
+        return Ok(h);
+    }
+    Err(Error::Invalid {
+        key: key.to_owned(),
+        value: format!("{text:?}"),
+        reason: "must be two hex digits, e.g. \"0A\"",
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn empty_file_is_the_default() {
+        let s = Scenario::from_toml_str("").unwrap();
+        assert_eq!(s, Scenario::default());
+        assert_eq!(
+            s.trajectory(Phase::Registration).kind,
+            TrajectoryKind::Static
+        );
+        assert_eq!(s.trajectory(Phase::Registration).poses, 300);
+        assert_eq!(s.trajectory(Phase::Calibration).kind, TrajectoryKind::Sweep);
+        assert_eq!(s.trajectory(Phase::Calibration).duration_s, 60.0);
+        assert_eq!(s.tools.len(), 1);
+    }
+
+    #[test]
+    fn unknown_keys_are_named() {
+        for (text, key) in [
+            ("sed = 3", "sed"),
+            ("[noise]\nem_position = 0.1", "em_position"),
+            ("[[tools]]\nkind = \"6dof\"\ncolour = 1", "colour"),
+            ("[calibration]\nkind = \"sweep\"\nspeed = 3", "speed"),
+            ("[field.bump]\nwidth = 3", "width"),
+        ] {
+            let err = Scenario::from_toml_str(text).unwrap_err().to_string();
+            assert!(err.contains(&format!("`{key}`")), "{text:?} gave {err}");
+        }
+    }
+
+    #[test]
+    fn bad_values_are_named() {
+        for (text, key) in [
+            ("[em]\nrate_hz = 0", "em.rate_hz"),
+            ("[field]\nfamily = \"wobbly\"", "field.family"),
+            ("[calibration]\nduration_s = -1", "calibration.duration_s"),
+            ("[reference]\nhandle = \"XYZ\"", "reference.handle"),
+            ("tools = []", "tools"),
+            (
+                "[[tools]]\nkind = \"6dof\"\nf_b = { q = [2.0, 0.0, 0.0, 0.0], t = [0.0, 0.0, 0.0] }",
+                "tools[0].f_b",
+            ),
+        ] {
+            let err = Scenario::from_toml_str(text).unwrap_err().to_string();
+            assert!(err.contains(key), "{text:?} gave {err}");
+        }
+        let err = Scenario::from_toml_str("[em]\nrate_hz = \"fast\"")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("rate_hz"), "{err}");
+    }
+
+    #[test]
+    fn round_trips_through_toml() {
+        let mut s = Scenario::default();
+        s.calibration.kind = Some(TrajectoryKind::Grid);
+        s.tools.push(ToolConfig {
+            kind: ToolKind::Dual5Dof,
+            episodes: vec![EpisodeConfig {
+                kind: EpisodeKind::Missing,
+                start_s: 1.0,
+                duration_s: 2.0,
+                phase: Some(Phase::Validation),
+            }],
+            ..ToolConfig::default()
+        });
+        let back = Scenario::from_toml_str(&s.to_toml_string()).unwrap();
+        assert_eq!(back, s);
+    }
+
+    #[test]
+    fn handles_parse() {
+        assert_eq!(parse_handle("k", "0a").unwrap(), 0x0A);
+        assert_eq!(parse_handle("k", "FF").unwrap(), 0xFF);
+        assert!(parse_handle("k", "1").is_err());
+    }
+}
