@@ -10,6 +10,24 @@
 //!
 //! Poses come from a [`ToolSource`], asked once per (sensor, frame).
 //!
+//! ```
+//! use std::time::Duration;
+//! use emcal_ndi::device::{DeviceConfig, StaticSource, VirtualDevice};
+//!
+//! let mut aurora = VirtualDevice::new(DeviceConfig::default(), StaticSource).unwrap();
+//! let t = Duration::from_millis;
+//! assert_eq!(aurora.on_power_up(t(0)).reply, b"RESETBE6F\r");
+//! assert_eq!(aurora.on_command_bytes(b"INIT:E3A5\r", t(10)).reply, b"OKAYA896\r");
+//! assert_eq!(aurora.on_command_bytes(b"PHSR:02E17E\r", t(20)).reply, b"010A001C1B5\r");
+//! for c in [&b"PINIT 0A\r"[..], b"PENA 0AD\r", b"TSTART \r"] {
+//!     assert_eq!(aurora.on_command_bytes(c, t(30)).reply, b"OKAYA896\r");
+//! }
+//! // 40 Hz: one second after power-up the latest frame is number 40.
+//! let out = aurora.on_command_bytes(b"BX:080100EC\r", t(1000));
+//! assert_eq!(&out.reply[..2], &[0xC4, 0xA5]);
+//! assert_eq!((out.sent[0].handle, out.sent[0].frame), (0x0A, 40));
+//! ```
+//!
 //! # Line settings
 //! The device keeps its own [`CommSettings`] (9600 8N1 after reset; `COMM` changes them right
 //! after its `OKAY`). The transport may tell the device what the client's port is set to with
@@ -609,20 +627,26 @@ impl<S: ToolSource> VirtualDevice<S> {
         epoch + Duration::from_secs_f64(frames / self.period_rate())
     }
 
-    /// Moves the counter's epoch to `now` keeping the count (before a rate change).
+    /// Moves the counter's epoch to the latest frame instant, keeping the count and the frames'
+    /// phase (before a rate change). Unpaced: to `now`, counting on from the last reported frame.
     fn rebase(&mut self, now: Duration) {
-        let count = match self.config.pacing {
-            Pacing::Clock => self.counter(now),
-            Pacing::Unpaced => self.last_reported.map_or(self.base, |k| k + 1),
+        let (count, epoch) = match self.config.pacing {
+            Pacing::Clock => {
+                let count = self.counter(now);
+                (count, self.instant(count))
+            }
+            Pacing::Unpaced => (self.last_reported.map_or(self.base, |k| k + 1), now),
         };
         self.base = count;
-        self.epoch = Some(now);
+        self.epoch = Some(epoch);
     }
 
     fn start_tracking(&mut self, now: Duration, reset_counter: bool, fast: bool) {
         self.rebase(now);
         if reset_counter {
+            // `TSTART 80`: frame 0 is the instant tracking starts.
             self.base = 0;
+            self.epoch = Some(now);
             self.last_reported = None;
         }
         self.fast = fast;

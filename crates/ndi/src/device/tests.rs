@@ -422,6 +422,11 @@ fn frames_advance_at_40_hz_of_the_callers_clock() {
     assert_eq!(send(&mut d, b"TSTOP:2C14\r", ms(12_000)), ascii("OKAY"));
     assert_eq!(send(&mut d, b"TSTART:5423\r", ms(13_000)), ascii("OKAY"));
     assert_eq!(bx_frame(&mut d, ms(13_000)), 520);
+    // A TSTART off the frame grid keeps the frames' phase (frame k at k · 25 ms after power-up).
+    assert_eq!(send(&mut d, b"TSTOP:2C14\r", ms(13_010)), ascii("OKAY"));
+    assert_eq!(send(&mut d, b"TSTART:5423\r", ms(13_020)), ascii("OKAY"));
+    assert_eq!(bx_frame(&mut d, ms(13_024)), 520);
+    assert_eq!(bx_frame(&mut d, ms(13_025)), 521);
     assert_eq!(send(&mut d, b"TSTOP:2C14\r", ms(14_000)), ascii("OKAY"));
     assert_eq!(
         send(&mut d, &cmd("TSTART", "80"), ms(15_000)),
@@ -429,6 +434,8 @@ fn frames_advance_at_40_hz_of_the_callers_clock() {
     );
     assert_eq!(bx_frame(&mut d, ms(15_000)), 0);
     assert_eq!(bx_frame(&mut d, ms(15_100)), 4);
+    let (_, frame, t) = *d.source().calls.last().unwrap();
+    assert_eq!((frame, t), (4, ms(15_100)));
     // TSTART 40: faster mode, 15 ms frames.
     assert_eq!(send(&mut d, b"TSTOP:2C14\r", ms(16_000)), ascii("OKAY"));
     assert_eq!(
