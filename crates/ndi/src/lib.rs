@@ -1,2 +1,43 @@
-//! emcal-ndi (work in progress).
+//! emcal-ndi: the NDI Combined API (Aurora / Polaris serial protocol), sans-IO.
+//!
+//! - [`crc16`] / [`Crc16`]: CRC-16/ARC as the protocol uses it.
+//! - [`CommandFramer`], [`parse_command`], [`encode_command`]: commands from a client, both forms.
+//! - [`ReplyFramer`]: replies from a device, binary by length, ASCII up to CR, unsolicited resets.
+//! - [`codec`]: typed replies (OKAY, ERROR, WARNING, VER, APIREV, PHSR, PHINF, BEEP, BX, TX).
+//! - [`PoseRewriter`]: cut-through rewriting of BX/TX poses for the correcting proxy.
+//!
+//! Nothing here touches a port, a thread or a clock.
+//!
+//! ```
+//! use emcal_ndi::codec::{Reply, bx::{BxReply, BxHandle, HandleData}};
+//! let reply = BxReply {
+//!     handles: vec![BxHandle { handle: 0x0A, data: HandleData::Missing { port_status: 0x31, frame: 7 } }],
+//!     system_status: 0,
+//! };
+//! let bytes = reply.to_bytes().unwrap();
+//! assert_eq!(&bytes[..2], &[0xC4, 0xA5]);
+//! assert_eq!(BxReply::decode(&bytes).unwrap(), reply);
+//! ```
 #![deny(missing_docs)]
+
+pub mod codec;
+pub mod command;
+pub mod crc;
+pub mod device;
+pub mod error;
+mod hex;
+pub mod reply;
+pub mod rewrite;
+
+pub use codec::Reply;
+pub use command::{
+    Baud, CommSettings, Command, CommandForm, CommandFramer, DataBits, MAX_COMMAND_LEN, Parity,
+    StopBits, encode_command, parse_command,
+};
+pub use crc::{Crc16, crc16};
+pub use error::{Error, Result};
+pub use reply::{
+    FrameProblem, FramerOptions, RESET_REPLY, ReplyEvent, ReplyExpectation, ReplyFramer, ReplyKind,
+    ascii_crc_ok,
+};
+pub use rewrite::{PoseRewriter, RewriteFormat};

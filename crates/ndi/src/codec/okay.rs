@@ -1,0 +1,127 @@
+//! `OKAY`, `ERROR<xx>` and `WARNING<xx>` (ndi-protocol.md §5).
+
+use super::{Cursor, Reply, ascii_text, finish_ascii, push_hex};
+use crate::error::{Error, Result};
+
+/// `OKAYA896\r`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Okay;
+
+/// `ERROR<2 hex>`: the device's error code (e.g. 0x04 bad command CRC, 0x0C invalid in current mode).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ErrorReply(pub u8);
+
+/// `WARNING<2 hex>`: the command was carried out with a warning.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Warning(pub u8);
+
+fn unexpected(text: &[u8]) -> Error {
+    Error::UnexpectedReply(String::from_utf8_lossy(text).into_owned())
+}
+
+impl Reply for Okay {
+    fn encode(&self, out: &mut Vec<u8>) -> Result<()> {
+        let start = out.len();
+        out.extend_from_slice(b"OKAY");
+        finish_ascii(out, start);
+        Ok(())
+    }
+
+    fn decode(bytes: &[u8]) -> Result<Self> {
+        let text = ascii_text(bytes)?;
+        if text == b"OKAY" {
+            Ok(Okay)
+        } else {
+            Err(unexpected(text))
+        }
+    }
+}
+
+fn encode_code(out: &mut Vec<u8>, prefix: &[u8], code: u8) {
+    let start = out.len();
+    out.extend_from_slice(prefix);
+    push_hex(out, u32::from(code), 2);
+    finish_ascii(out, start);
+}
+
+fn decode_code(bytes: &[u8], prefix: &[u8]) -> Result<u8> {
+    let text = ascii_text(bytes)?;
+    let mut c = Cursor::new(text);
+    if !c.eat(prefix) {
+        return Err(unexpected(text));
+    }
+    let code = c.hex(2)?;
+    c.end()?;
+    // Two hex digits always fit in a u8.
+    Ok(code as u8)
+}
+
+impl Reply for ErrorReply {
+    fn encode(&self, out: &mut Vec<u8>) -> Result<()> {
+        encode_code(out, b"ERROR", self.0);
+        Ok(())
+    }
+
+    fn decode(bytes: &[u8]) -> Result<Self> {
+        decode_code(bytes, b"ERROR").map(ErrorReply)
+    }
+}
+
+impl Reply for Warning {
+    fn encode(&self, out: &mut Vec<u8>) -> Result<()> {
+        encode_code(out, b"WARNING", self.0);
+        Ok(())
+    }
+
+    fn decode(bytes: &[u8]) -> Result<Self> {
+        decode_code(bytes, b"WARNING").map(Warning)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    #[test]
+    fn worked_examples() {
+        assert_eq!(Okay.to_bytes().unwrap(), b"OKAYA896\r");
+        assert_eq!(Okay::decode(b"OKAYA896\r"), Ok(Okay));
+        assert_eq!(Okay::decode(b"OKAYA896"), Ok(Okay));
+        assert_eq!(ErrorReply(0x01).to_bytes().unwrap(), b"ERROR016BC2\r");
+        assert_eq!(ErrorReply(0x0C).to_bytes().unwrap(), b"ERROR0C4E42\r");
+        assert_eq!(ErrorReply::decode(b"ERROR0C4E42\r"), Ok(ErrorReply(0x0C)));
+        assert_eq!(
+            Okay::decode(b"OKAYA897\r"),
+            Err(Error::BadCrc {
+                expected: 0xA897,
+                computed: 0xA896
+            })
+        );
+        assert!(matches!(
+            Okay::decode(b"ERROR016BC2\r"),
+            Err(Error::UnexpectedReply(_))
+        ));
+        assert!(matches!(
+            ErrorReply::decode(b"OKAYA896\r"),
+            Err(Error::UnexpectedReply(_))
+        ));
+        assert_eq!(
+            Okay::decode(b"OK\r"),
+            Err(Error::Truncated { need: 5, have: 3 })
+        );
+    }
+
+    proptest! {
+        #[test]
+        fn round_trip(code: u8) {
+            for bytes in [ErrorReply(code).to_bytes().unwrap(), Warning(code).to_bytes().unwrap()] {
+                let e = ErrorReply::decode(&bytes).map(|e| e.to_bytes().unwrap());
+                let w = Warning::decode(&bytes).map(|w| w.to_bytes().unwrap());
+                prop_assert!(e.as_ref() == Ok(&bytes) || w.as_ref() == Ok(&bytes));
+            }
+            prop_assert_eq!(ErrorReply::decode(&ErrorReply(code).to_bytes().unwrap()), Ok(ErrorReply(code)));
+            prop_assert_eq!(Warning::decode(&Warning(code).to_bytes().unwrap()), Ok(Warning(code)));
+        }
+    }
+}

@@ -1,0 +1,574 @@
+//! Cut-through rewriting of the poses in BX and TX replies, for the correcting proxy.
+//!
+//! The rewriter is fed the bytes of one reply in arbitrary chunks, as they arrive from the device, and
+//! writes bytes into the caller's buffer as early as allowed: bytes that need no change go out at once;
+//! the seven pose fields of a valid tool are held only until that tool's pose is complete, then the
+//! corrector is called and the (possibly rewritten) fields go out; the CRC is held until the body ends.
+//! The length never changes. The outgoing CRC is `crc_in ⊕ CRC(body_in) ⊕ CRC(body_out)`: CRC-16/ARC
+//! with init 0 and no final XOR is linear over messages of equal length, so a right CRC stays right and
+//! a device's wrong CRC stays exactly as wrong.
+//!
+//! Anything that is not a well-formed reply (an ASCII `ERROR` to BX, a bad header CRC, an implausible
+//! length, an unknown status) passes through unchanged until [`PoseRewriter::start`] is called for the
+//! next reply. With a corrector that changes nothing the output equals the input byte for byte, for
+//! every input. No allocation, no panics.
+//!
+//! ```
+//! use emcal_ndi::{PoseRewriter, RewriteFormat, codec::Reply, codec::bx::*};
+//! let reply = BxReply {
+//!     handles: vec![BxHandle { handle: 0x0A, data: HandleData::Valid {
+//!         q: [1.0, 0.0, 0.0, 0.0], t: [1.0, 2.0, 3.0], rms: 0.0, port_status: 0x31, frame: 1 } }],
+//!     system_status: 0,
+//! };
+//! let input = reply.to_bytes().unwrap();
+//! let mut rw = PoseRewriter::new();
+//! rw.start(RewriteFormat::Bx);
+//! let mut out = [0u8; 256];
+//! let n = rw.push(&input, &mut out, &mut |_h, _q, t| { t[0] += 0.5; true }).unwrap();
+//! let fixed = BxReply::decode(&out[..n]).unwrap(); // CRC right
+//! assert!(matches!(fixed.handles[0].data, HandleData::Valid { t: [1.5, 2.0, 3.0], .. }));
+//! ```
+
+use crate::codec::bx::{HEADER_LEN, START, STATUS_DISABLED, STATUS_MISSING, STATUS_VALID};
+use crate::codec::tx::{POSE_TEXT_LEN, parse_pose_text, write_pose_text};
+use crate::crc::{Crc16, crc16};
+use crate::error::{Error, Result};
+use crate::hex::{parse_hex, write_hex};
+
+/// The most bytes the rewriter ever holds back; `push` needs `input.len() + held()` bytes of output
+/// room, which is at most `input.len() + MAX_HELD`.
+pub const MAX_HELD: usize = 64;
+
+/// BX pose: 7 little-endian f32.
+const BX_POSE_LEN: usize = 28;
+/// Bytes after the BX pose of a valid handle: RMS, port status, frame.
+const BX_AFTER_POSE: usize = 12;
+/// Plausible BX body lengths (as the reply framer's defaults).
+const MIN_BODY: usize = 3;
+const MAX_BODY: usize = 32 * 1024;
+
+/// What kind of reply the rewriter is about to see.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RewriteFormat {
+    /// A reply to BX (binary, or an ASCII error that passes through).
+    Bx,
+    /// A reply to TX.
+    Tx,
+    /// Not a pose reply: everything passes through.
+    Passthrough,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum BxBody {
+    Count,
+    Handle { left: u8 },
+    Status { left: u8, handle: u8 },
+    Pose { left: u8, handle: u8, got: usize },
+    Skip { left: u8, n: usize },
+    Tail,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum TxBody {
+    Count { got: usize, value: u8 },
+    Handle { left: u8, got: usize, value: u8 },
+    First { left: u8, handle: u8 },
+    Pose { left: u8, handle: u8, got: usize },
+    ToLf { left: u8 },
+    Tail,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum State {
+    Passthrough,
+    BxHeader { got: usize },
+    BxBody { n: usize, pos: usize, parse: BxBody },
+    BxCrc { got: usize },
+    Tx(TxBody),
+}
+
+/// Rewrites the poses of BX and TX replies as their bytes stream through. See the module docs.
+#[derive(Clone)]
+pub struct PoseRewriter {
+    state: State,
+    header: [u8; HEADER_LEN],
+    /// Held pose bytes (BX floats or TX text).
+    pose: [u8; POSE_TEXT_LEN],
+    crc_bytes: [u8; 2],
+    crc_in: Crc16,
+    crc_out: Crc16,
+    /// TX: the last (up to) 4 input and output bytes, not yet in `crc_in` / `crc_out`.
+    ring_in: Ring,
+    ring_out: Ring,
+    changed: bool,
+    complete: bool,
+}
+
+impl std::fmt::Debug for PoseRewriter {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PoseRewriter")
+            .field("state", &self.state)
+            .field("held", &self.held())
+            .field("changed", &self.changed)
+            .field("complete", &self.complete)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Default for PoseRewriter {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+#[derive(Debug, Clone, Copy, Default)]
+struct Ring {
+    bytes: [u8; 4],
+    len: usize,
+}
+
+impl Ring {
+    /// Push a byte; the byte that falls out (if the ring was full) is returned.
+    fn push(&mut self, b: u8) -> Option<u8> {
+        if self.len < 4 {
+            self.bytes[self.len] = b;
+            self.len += 1;
+            None
+        } else {
+            let old = self.bytes[0];
+            self.bytes.copy_within(1.., 0);
+            self.bytes[3] = b;
+            Some(old)
+        }
+    }
+    fn as_slice(&self) -> &[u8] {
+        &self.bytes[..self.len]
+    }
+    fn clear(&mut self) {
+        self.len = 0;
+    }
+}
+
+/// Output cursor over the caller's buffer (its size was checked up front).
+struct Out<'a> {
+    buf: &'a mut [u8],
+    n: usize,
+}
+
+impl Out<'_> {
+    fn put(&mut self, b: u8) {
+        if let Some(slot) = self.buf.get_mut(self.n) {
+            *slot = b;
+            self.n += 1;
+        }
+    }
+    fn put_all(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.put(b);
+        }
+    }
+}
+
+impl PoseRewriter {
+    /// A rewriter in pass-through mode.
+    pub fn new() -> Self {
+        Self {
+            state: State::Passthrough,
+            header: [0; HEADER_LEN],
+            pose: [0; POSE_TEXT_LEN],
+            crc_bytes: [0; 2],
+            crc_in: Crc16::new(),
+            crc_out: Crc16::new(),
+            ring_in: Ring::default(),
+            ring_out: Ring::default(),
+            changed: false,
+            complete: false,
+        }
+    }
+
+    /// Get ready for the reply to the command just sent. Call [`flush`](Self::flush) first if the
+    /// previous reply may be incomplete (held bytes would otherwise be lost; `start` keeps them out of
+    /// the new reply's state but the caller must have emitted them).
+    pub fn start(&mut self, format: RewriteFormat) {
+        self.state = match format {
+            RewriteFormat::Bx => State::BxHeader { got: 0 },
+            RewriteFormat::Tx => State::Tx(TxBody::Count { got: 0, value: 0 }),
+            RewriteFormat::Passthrough => State::Passthrough,
+        };
+        self.crc_in = Crc16::new();
+        self.crc_out = Crc16::new();
+        self.ring_in.clear();
+        self.ring_out.clear();
+        self.changed = false;
+        self.complete = false;
+    }
+
+    /// Bytes currently held back.
+    pub fn held(&self) -> usize {
+        let pose = match self.state {
+            State::BxBody {
+                parse: BxBody::Pose { got, .. },
+                ..
+            } => got,
+            State::BxCrc { got } => got,
+            State::Tx(TxBody::Pose { got, .. }) => got,
+            _ => 0,
+        };
+        pose + self.ring_out.len
+    }
+
+    /// Whether the reply has ended (body CRC or final CR seen).
+    pub fn is_complete(&self) -> bool {
+        self.complete
+    }
+
+    /// Whether any output byte of this reply differs from its input byte so far.
+    pub fn changed(&self) -> bool {
+        self.changed
+    }
+
+    /// Emit every held byte unchanged (e.g. the reply was cut short) and pass everything through
+    /// from here on. Returns the bytes written; `out` needs [`held`](Self::held) bytes.
+    pub fn flush(&mut self, out: &mut [u8]) -> Result<usize> {
+        let need = self.held();
+        if out.len() < need {
+            return Err(Error::OutputTooSmall {
+                need,
+                have: out.len(),
+            });
+        }
+        let mut o = Out { buf: out, n: 0 };
+        match self.state {
+            State::BxBody {
+                parse: BxBody::Pose { got, .. },
+                ..
+            }
+            | State::Tx(TxBody::Pose { got, .. }) => {
+                o.put_all(&self.pose[..got]);
+            }
+            State::BxCrc { got } => o.put_all(&self.crc_bytes[..got]),
+            _ => {}
+        }
+        o.put_all(self.ring_out.as_slice());
+        self.ring_out.clear();
+        self.ring_in.clear();
+        self.state = State::Passthrough;
+        Ok(o.n)
+    }
+
+    /// Feed reply bytes; the bytes that may go out are written to `out` and their count returned.
+    /// `out` must have room for `input.len() + held()` bytes ([`Error::OutputTooSmall`] otherwise,
+    /// with nothing consumed). `corrector(handle, q, t)` is called once per valid tool with its pose
+    /// (quaternion scalar first, mm) and returns whether it changed it.
+    pub fn push<F>(&mut self, input: &[u8], out: &mut [u8], corrector: &mut F) -> Result<usize>
+    where
+        F: FnMut(u8, &mut [f64; 4], &mut [f64; 3]) -> bool,
+    {
+        let need = input.len() + self.held();
+        if out.len() < need {
+            return Err(Error::OutputTooSmall {
+                need,
+                have: out.len(),
+            });
+        }
+        let mut o = Out { buf: out, n: 0 };
+        for &b in input {
+            self.byte(b, &mut o, corrector);
+        }
+        Ok(o.n)
+    }
+
+    fn byte<F>(&mut self, b: u8, o: &mut Out<'_>, corrector: &mut F)
+    where
+        F: FnMut(u8, &mut [f64; 4], &mut [f64; 3]) -> bool,
+    {
+        match self.state {
+            State::Passthrough => o.put(b),
+            State::BxHeader { got } => {
+                o.put(b);
+                self.header[got] = b;
+                let got = got + 1;
+                self.state = if got <= 2 && b != START[got - 1] {
+                    State::Passthrough
+                } else if got < HEADER_LEN {
+                    State::BxHeader { got }
+                } else {
+                    let h = self.header;
+                    let n = usize::from(u16::from_le_bytes([h[2], h[3]]));
+                    let ok = crc16(&h[..4]) == u16::from_le_bytes([h[4], h[5]]);
+                    if ok && (MIN_BODY..=MAX_BODY).contains(&n) {
+                        State::BxBody {
+                            n,
+                            pos: 0,
+                            parse: BxBody::Count,
+                        }
+                    } else {
+                        State::Passthrough
+                    }
+                };
+            }
+            State::BxBody { n, pos, parse } => {
+                self.crc_in.update_byte(b);
+                let parse = self.bx_body(b, parse, o, corrector);
+                let pos = pos + 1;
+                if pos == n {
+                    if let BxBody::Pose { got, .. } = parse {
+                        // The body ended inside a pose: let it out unchanged.
+                        let held = self.pose;
+                        self.bx_emit(&held[..got], o);
+                    }
+                    self.state = State::BxCrc { got: 0 };
+                } else {
+                    self.state = State::BxBody { n, pos, parse };
+                }
+            }
+            State::BxCrc { got } => {
+                self.crc_bytes[got] = b;
+                if got == 0 {
+                    self.state = State::BxCrc { got: 1 };
+                } else {
+                    let sent = u16::from_le_bytes(self.crc_bytes);
+                    let crc = sent ^ self.crc_in.value() ^ self.crc_out.value();
+                    o.put_all(&crc.to_le_bytes());
+                    self.complete = true;
+                    self.state = State::Passthrough;
+                }
+            }
+            State::Tx(parse) => self.tx_byte(b, parse, o, corrector),
+        }
+    }
+
+    fn bx_emit(&mut self, bytes: &[u8], o: &mut Out<'_>) {
+        self.crc_out.update(bytes);
+        o.put_all(bytes);
+    }
+
+    fn bx_body<F>(&mut self, b: u8, parse: BxBody, o: &mut Out<'_>, corrector: &mut F) -> BxBody
+    where
+        F: FnMut(u8, &mut [f64; 4], &mut [f64; 3]) -> bool,
+    {
+        let next_handle = |left: u8| {
+            if left <= 1 {
+                BxBody::Tail
+            } else {
+                BxBody::Handle { left: left - 1 }
+            }
+        };
+        if !matches!(parse, BxBody::Pose { .. }) {
+            self.bx_emit(&[b], o);
+        }
+        match parse {
+            BxBody::Count => {
+                if b == 0 {
+                    BxBody::Tail
+                } else {
+                    BxBody::Handle { left: b }
+                }
+            }
+            BxBody::Handle { left } => BxBody::Status { left, handle: b },
+            BxBody::Status { left, handle } => match b {
+                STATUS_VALID => BxBody::Pose {
+                    left,
+                    handle,
+                    got: 0,
+                },
+                STATUS_MISSING => BxBody::Skip { left, n: 8 },
+                STATUS_DISABLED => next_handle(left),
+                _ => BxBody::Tail,
+            },
+            BxBody::Pose { left, handle, got } => {
+                self.pose[got] = b;
+                let got = got + 1;
+                if got < BX_POSE_LEN {
+                    return BxBody::Pose { left, handle, got };
+                }
+                let mut raw = [0u8; BX_POSE_LEN];
+                raw.copy_from_slice(&self.pose[..BX_POSE_LEN]);
+                let f = |i: usize| {
+                    f64::from(f32::from_le_bytes([
+                        raw[4 * i],
+                        raw[4 * i + 1],
+                        raw[4 * i + 2],
+                        raw[4 * i + 3],
+                    ]))
+                };
+                let mut q = [f(0), f(1), f(2), f(3)];
+                let mut t = [f(4), f(5), f(6)];
+                let mut fields = raw;
+                if corrector(handle, &mut q, &mut t) {
+                    for (i, v) in q.iter().chain(&t).enumerate() {
+                        // Narrowing to the wire's f32 is the point here.
+                        #[allow(clippy::cast_possible_truncation)]
+                        fields[4 * i..4 * i + 4].copy_from_slice(&(*v as f32).to_le_bytes());
+                    }
+                    self.changed |= fields != raw;
+                }
+                self.bx_emit(&fields, o);
+                BxBody::Skip {
+                    left,
+                    n: BX_AFTER_POSE,
+                }
+            }
+            BxBody::Skip { left, n } => {
+                if n <= 1 {
+                    next_handle(left)
+                } else {
+                    BxBody::Skip { left, n: n - 1 }
+                }
+            }
+            BxBody::Tail => BxBody::Tail,
+        }
+    }
+
+    /// TX output goes through a 4-byte delay line so that the CRC (the last 4 characters before CR)
+    /// can be fixed when the CR arrives.
+    fn tx_emit(&mut self, b: u8, o: &mut Out<'_>) {
+        if let Some(old) = self.ring_out.push(b) {
+            self.crc_out.update_byte(old);
+            o.put(old);
+        }
+    }
+
+    fn tx_byte<F>(&mut self, b: u8, parse: TxBody, o: &mut Out<'_>, corrector: &mut F)
+    where
+        F: FnMut(u8, &mut [f64; 4], &mut [f64; 3]) -> bool,
+    {
+        if b == b'\r' {
+            self.tx_end(parse, o);
+            return;
+        }
+        if let Some(old) = self.ring_in.push(b) {
+            self.crc_in.update_byte(old);
+        }
+        let hex = char::from(b).to_digit(16);
+        let next_handle = |left: u8| {
+            if left <= 1 {
+                TxBody::Tail
+            } else {
+                TxBody::Handle {
+                    left: left - 1,
+                    got: 0,
+                    value: 0,
+                }
+            }
+        };
+        if !matches!(parse, TxBody::Pose { .. } | TxBody::First { .. }) {
+            self.tx_emit(b, o);
+        }
+        let parse = match parse {
+            TxBody::Count { got, value } => match hex {
+                // One hex digit fits a u8 nibble.
+                Some(d) if got == 0 => TxBody::Count {
+                    got: 1,
+                    value: d as u8,
+                },
+                Some(d) => {
+                    let n = (value << 4) | d as u8;
+                    if n == 0 {
+                        TxBody::Tail
+                    } else {
+                        TxBody::Handle {
+                            left: n,
+                            got: 0,
+                            value: 0,
+                        }
+                    }
+                }
+                None => TxBody::Tail,
+            },
+            TxBody::Handle { left, got, value } => match hex {
+                Some(d) if got == 0 => TxBody::Handle {
+                    left,
+                    got: 1,
+                    value: d as u8,
+                },
+                Some(d) => TxBody::First {
+                    left,
+                    handle: (value << 4) | d as u8,
+                },
+                None => TxBody::Tail,
+            },
+            TxBody::First { left, handle } => {
+                if b == b'+' || b == b'-' {
+                    self.pose[0] = b;
+                    TxBody::Pose {
+                        left,
+                        handle,
+                        got: 1,
+                    }
+                } else {
+                    self.tx_emit(b, o);
+                    if b == b'\n' {
+                        next_handle(left)
+                    } else {
+                        TxBody::ToLf { left }
+                    }
+                }
+            }
+            TxBody::Pose { left, handle, got } => {
+                self.pose[got] = b;
+                let got = got + 1;
+                if got < POSE_TEXT_LEN {
+                    TxBody::Pose { left, handle, got }
+                } else {
+                    let raw = self.pose;
+                    let mut fields = raw;
+                    let parsed = parse_pose_text(&raw);
+                    if let Some((mut q, mut t)) = parsed
+                        && corrector(handle, &mut q, &mut t)
+                    {
+                        write_pose_text(&mut fields, q, t);
+                        self.changed |= fields != raw;
+                    }
+                    for &c in &fields {
+                        self.tx_emit(c, o);
+                    }
+                    if parsed.is_some() {
+                        TxBody::ToLf { left }
+                    } else {
+                        TxBody::Tail
+                    }
+                }
+            }
+            TxBody::ToLf { left } => {
+                if b == b'\n' {
+                    next_handle(left)
+                } else {
+                    TxBody::ToLf { left }
+                }
+            }
+            TxBody::Tail => TxBody::Tail,
+        };
+        self.state = State::Tx(parse);
+    }
+
+    fn tx_end(&mut self, parse: TxBody, o: &mut Out<'_>) {
+        if let TxBody::Pose { got, .. } = parse {
+            // The reply ended inside a pose: let it out unchanged (it is also the input).
+            let held = self.pose;
+            for &c in &held[..got] {
+                self.tx_emit(c, o);
+            }
+        }
+        let mut tail = [0u8; 4];
+        let len = self.ring_out.len;
+        tail[..len].copy_from_slice(self.ring_out.as_slice());
+        let delta = self.crc_in.value() ^ self.crc_out.value();
+        if delta != 0
+            && len == 4
+            && let Some(sent) = parse_hex(&tail)
+        {
+            // Four hex digits fit a u16.
+            write_hex(&mut tail, u32::from(sent as u16 ^ delta));
+        }
+        o.put_all(&tail[..len]);
+        o.put(b'\r');
+        self.ring_out.clear();
+        self.ring_in.clear();
+        self.complete = true;
+        self.state = State::Passthrough;
+    }
+}
+
+#[cfg(test)]
+mod tests;

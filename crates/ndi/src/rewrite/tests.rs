@@ -1,0 +1,320 @@
+use super::*;
+use crate::codec::Reply;
+use crate::codec::bx::tests::{bx_reply, guide_example_bytes};
+use crate::codec::bx::{BxHandle, BxReply, HandleData};
+use crate::codec::tx::tests::{OBSERVED, tx_reply};
+use crate::codec::tx::{TxData, TxReply};
+use proptest::prelude::*;
+
+/// Run `input` through a fresh rewriter in chunks cut at `cuts`, then flush.
+fn run<F>(format: RewriteFormat, input: &[u8], cuts: &[usize], mut corrector: F) -> (Vec<u8>, bool)
+where
+    F: FnMut(u8, &mut [f64; 4], &mut [f64; 3]) -> bool,
+{
+    let mut rw = PoseRewriter::new();
+    rw.start(format);
+    let mut cuts: Vec<usize> = cuts.iter().map(|&c| c.min(input.len())).collect();
+    cuts.sort_unstable();
+    let mut out = Vec::new();
+    let mut buf = [0u8; 512 + MAX_HELD];
+    let mut last = 0;
+    for c in cuts.into_iter().chain([input.len()]) {
+        for piece in input[last..c].chunks(512) {
+            let n = rw.push(piece, &mut buf, &mut corrector).unwrap();
+            out.extend_from_slice(&buf[..n]);
+        }
+        last = c;
+    }
+    let complete = rw.is_complete();
+    let n = rw.flush(&mut buf).unwrap();
+    out.extend_from_slice(&buf[..n]);
+    (out, complete)
+}
+
+fn identity(_: u8, _: &mut [f64; 4], _: &mut [f64; 3]) -> bool {
+    false
+}
+
+/// Adds (1, -2, 0.5) mm and flips the quaternion's sign convention-free part slightly.
+fn shift(_: u8, q: &mut [f64; 4], t: &mut [f64; 3]) -> bool {
+    t[0] += 1.0;
+    t[1] -= 2.0;
+    t[2] += 0.5;
+    q[1] += 0.01;
+    true
+}
+
+#[test]
+fn bx_correction_keeps_length_and_fixes_crc() {
+    let input = guide_example_bytes();
+    let mut seen = Vec::new();
+    let (out, complete) = run(RewriteFormat::Bx, &input, &[3, 17, 40], |h, q, t| {
+        seen.push((h, *q, *t));
+        shift(h, q, t)
+    });
+    assert!(complete);
+    assert_eq!(out.len(), input.len());
+    assert_eq!(&out[..6], &input[..6]);
+    assert_eq!(seen.len(), 2);
+    assert_eq!(seen[0].0, 0x01);
+    assert_eq!(seen[1].0, 0x02);
+    let before = BxReply::decode(&input).unwrap();
+    let after = BxReply::decode(&out).unwrap(); // body CRC right
+    for (b, a) in before.handles.iter().zip(&after.handles) {
+        let (
+            HandleData::Valid {
+                q: qb,
+                t: tb,
+                rms: rb,
+                port_status: pb,
+                frame: fb,
+            },
+            HandleData::Valid {
+                q: qa,
+                t: ta,
+                rms: ra,
+                port_status: pa,
+                frame: fa,
+            },
+        ) = (b.data, a.data)
+        else {
+            panic!("not valid");
+        };
+        assert_eq!(ta[0], (f64::from(tb[0]) + 1.0) as f32);
+        assert_eq!(ta[1], (f64::from(tb[1]) - 2.0) as f32);
+        assert_eq!(ta[2], (f64::from(tb[2]) + 0.5) as f32);
+        assert_eq!(qa[1], (f64::from(qb[1]) + 0.01) as f32);
+        assert_eq!((qa[0], qa[2], qa[3]), (qb[0], qb[2], qb[3]));
+        assert_eq!((ra, pa, fa), (rb, pb, fb));
+    }
+    assert_eq!(after.system_status, before.system_status);
+}
+
+#[test]
+fn bx_wrong_crc_stays_exactly_as_wrong() {
+    let mut input = guide_example_bytes();
+    let n = input.len();
+    input[n - 2] ^= 0x5A;
+    let (out, _) = run(RewriteFormat::Bx, &input, &[], shift);
+    let body = |b: &[u8]| crc16(&b[6..n - 2]);
+    let carried = |b: &[u8]| u16::from_le_bytes([b[n - 2], b[n - 1]]);
+    assert_ne!(body(&out), body(&input));
+    assert_eq!(carried(&out) ^ body(&out), carried(&input) ^ body(&input));
+    assert_eq!(carried(&out) ^ body(&out), 0x005A);
+}
+
+#[test]
+fn bx_cut_through_holds_only_the_pose() {
+    let input = guide_example_bytes();
+    let mut rw = PoseRewriter::new();
+    rw.start(RewriteFormat::Bx);
+    let mut out = [0u8; 256];
+    let mut calls = 0;
+    let mut c = |h: u8, q: &mut [f64; 4], t: &mut [f64; 3]| {
+        calls += 1;
+        shift(h, q, t)
+    };
+    // Header, count, handle, status and 27 of 28 pose bytes: all but the pose go out.
+    let n = rw.push(&input[..9 + 27], &mut out, &mut c).unwrap();
+    assert_eq!(n, 9);
+    assert_eq!(&out[..9], &input[..9]);
+    assert_eq!(rw.held(), 27);
+    // The last pose byte releases the (rewritten) pose; then RMS etc. stream through.
+    let n = rw.push(&input[36..40], &mut out, &mut c).unwrap();
+    assert_eq!(n, 28 + 3);
+    assert_eq!(rw.held(), 0);
+    assert_eq!(&out[28..31], &input[37..40]);
+    // The body CRC is held until both bytes are in.
+    let n = rw.push(&input[40..94], &mut out, &mut c).unwrap();
+    assert_eq!(n, 54 - 1);
+    assert!(!rw.is_complete());
+    let n = rw.push(&input[94..], &mut out, &mut c).unwrap();
+    assert_eq!(n, 2);
+    assert!(rw.is_complete());
+    assert!(rw.changed());
+    assert_eq!(calls, 2);
+}
+
+#[test]
+fn invalid_replies_pass_through_untouched() {
+    let good = guide_example_bytes();
+    let mut bad_header = good.clone();
+    bad_header[4] ^= 1;
+    let mut bad_len = good.clone();
+    bad_len[2] = 2; // length 2 with a matching header CRC below
+    let c = crc16(&bad_len[..4]).to_le_bytes();
+    bad_len[4..6].copy_from_slice(&c);
+    let inputs: [&[u8]; 4] = [&bad_header, &bad_len, b"ERROR0C4E42\r", b"RESETBE6F\r"];
+    for input in inputs {
+        for format in [
+            RewriteFormat::Bx,
+            RewriteFormat::Tx,
+            RewriteFormat::Passthrough,
+        ] {
+            let mut calls = 0;
+            let (out, _) = run(format, input, &[1, 5], |h, q, t| {
+                calls += 1;
+                shift(h, q, t)
+            });
+            assert_eq!(out, input, "{format:?}");
+            assert_eq!(calls, 0);
+        }
+    }
+    // Missing and disabled handles are never handed to the corrector.
+    let r = BxReply {
+        handles: vec![
+            BxHandle {
+                handle: 0x0A,
+                data: HandleData::Missing {
+                    port_status: 0x31,
+                    frame: 1,
+                },
+            },
+            BxHandle {
+                handle: 0x0B,
+                data: HandleData::Disabled,
+            },
+        ],
+        system_status: 0,
+    };
+    let input = r.to_bytes().unwrap();
+    let (out, complete) = run(RewriteFormat::Bx, &input, &[], |_, _, _| panic!("called"));
+    assert_eq!(out, input);
+    assert!(complete);
+}
+
+#[test]
+fn tx_correction_reencodes_fixed_width_and_fixes_crc() {
+    let (out, complete) = run(RewriteFormat::Tx, OBSERVED, &[10, 30, 60], shift);
+    assert!(complete);
+    assert_eq!(out.len(), OBSERVED.len());
+    let r = TxReply::decode(&out).unwrap(); // CRC right
+    let TxData::Valid {
+        q,
+        t,
+        err,
+        port_status,
+        frame,
+    } = r.handles[0].data
+    else {
+        panic!()
+    };
+    assert_eq!(t, [11.5, -22.25, -149.5]);
+    // (1, 0.01, 0, 0) renormalised is (0.9999500, 0.0099995, 0, 0): ×10⁴ rounds to 10000 and 100.
+    assert_eq!(q, [1.0, 0.01, 0.0, 0.0]);
+    assert_eq!((err, port_status, frame), (0.123, 0x31, 0x1235));
+    assert_eq!(
+        r.handles[1].data,
+        TxData::Missing {
+            port_status: 0x31,
+            frame: 0x1235
+        }
+    );
+    // A wrong TX CRC stays exactly as wrong.
+    let mut bad = OBSERVED.to_vec();
+    let n = bad.len();
+    bad[n - 2] = b'F'; // B74E -> B74F
+    let (out, _) = run(RewriteFormat::Tx, &bad, &[], shift);
+    let text = &out[..n - 5];
+    let carried =
+        u16::from_str_radix(std::str::from_utf8(&out[n - 5..n - 1]).unwrap(), 16).unwrap();
+    assert_eq!(carried ^ crc16(text), 0x0001);
+}
+
+#[test]
+fn tx_cut_through() {
+    let mut rw = PoseRewriter::new();
+    rw.start(RewriteFormat::Tx);
+    let mut out = [0u8; 256];
+    // "020A" then 44 of the 45 pose characters: only "020A" minus the 4-byte CRC delay line is out.
+    let n = rw
+        .push(&OBSERVED[..4 + 44], &mut out, &mut identity)
+        .unwrap();
+    assert_eq!(n, 0);
+    assert_eq!(rw.held(), 44 + 4);
+    let n = rw.push(&OBSERVED[48..49], &mut out, &mut identity).unwrap();
+    // The whole pose is released; the last 4 characters wait in the CRC delay line.
+    assert_eq!(n, 45);
+    assert_eq!(&out[..45], &OBSERVED[..45]);
+    assert_eq!(rw.held(), 4);
+    assert!(
+        rw.push(&OBSERVED[49..], &mut [0u8; 10], &mut identity)
+            .is_err()
+    );
+}
+
+fn mutate(mut bytes: Vec<u8>, edits: &[(usize, u8)]) -> Vec<u8> {
+    if !bytes.is_empty() {
+        for &(i, v) in edits {
+            let n = bytes.len();
+            bytes[i % n] = v;
+        }
+    }
+    bytes
+}
+
+proptest! {
+    #[test]
+    fn identity_is_byte_exact_bx(
+        r in bx_reply(),
+        edits in proptest::collection::vec((any::<usize>(), any::<u8>()), 0..3),
+        cuts in proptest::collection::vec(0usize..400, 0..6),
+        extra in proptest::collection::vec(any::<u8>(), 0..8),
+    ) {
+        let mut input = mutate(r.to_bytes().unwrap(), &edits);
+        input.extend_from_slice(&extra);
+        for format in [RewriteFormat::Bx, RewriteFormat::Tx] {
+            let (out, _) = run(format, &input, &cuts, identity);
+            prop_assert_eq!(&out, &input);
+        }
+    }
+
+    #[test]
+    fn identity_is_byte_exact_tx(
+        r in tx_reply(),
+        edits in proptest::collection::vec((any::<usize>(), any::<u8>()), 0..3),
+        cuts in proptest::collection::vec(0usize..400, 0..6),
+    ) {
+        let input = mutate(r.to_bytes().unwrap(), &edits);
+        for format in [RewriteFormat::Tx, RewriteFormat::Bx] {
+            let (out, _) = run(format, &input, &cuts, identity);
+            prop_assert_eq!(&out, &input);
+        }
+    }
+
+    #[test]
+    fn identity_is_byte_exact_random(
+        input in proptest::collection::vec(any::<u8>(), 0..300),
+        cuts in proptest::collection::vec(0usize..300, 0..6),
+    ) {
+        for format in [RewriteFormat::Bx, RewriteFormat::Tx, RewriteFormat::Passthrough] {
+            let (out, _) = run(format, &input, &cuts, identity);
+            prop_assert_eq!(&out, &input);
+            // Any corrector: same length, no panic.
+            let (out, _) = run(format, &input, &cuts, shift);
+            prop_assert_eq!(out.len(), input.len());
+        }
+    }
+
+    /// A rewritten valid reply is a valid reply with the corrected poses; chunking does not matter.
+    #[test]
+    fn correction_is_valid_and_chunk_independent(
+        r in bx_reply(),
+        t in tx_reply(),
+        cuts in proptest::collection::vec(0usize..400, 0..6),
+    ) {
+        let input = r.to_bytes().unwrap();
+        let (whole, done) = run(RewriteFormat::Bx, &input, &[], shift);
+        let (chunked, _) = run(RewriteFormat::Bx, &input, &cuts, shift);
+        prop_assert!(done);
+        prop_assert_eq!(&whole, &chunked);
+        prop_assert!(BxReply::decode(&whole).is_ok());
+        let input = t.to_bytes().unwrap();
+        let (whole, done) = run(RewriteFormat::Tx, &input, &[], shift);
+        let (chunked, _) = run(RewriteFormat::Tx, &input, &cuts, shift);
+        prop_assert!(done);
+        prop_assert_eq!(&whole, &chunked);
+        let back = TxReply::decode(&whole).unwrap();
+        prop_assert_eq!(back.handles.len(), t.handles.len());
+    }
+}
