@@ -102,6 +102,9 @@ pub struct PoseRewriter {
     ring_out: Ring,
     changed: bool,
     complete: bool,
+    /// Bytes still held from the previous reply when `start` was called; they go out first.
+    pending: [u8; MAX_HELD],
+    pending_len: usize,
 }
 
 impl std::fmt::Debug for PoseRewriter {
@@ -183,13 +186,22 @@ impl PoseRewriter {
             ring_out: Ring::default(),
             changed: false,
             complete: false,
+            pending: [0; MAX_HELD],
+            pending_len: 0,
         }
     }
 
-    /// Get ready for the reply to the command just sent. Call [`flush`](Self::flush) first if the
-    /// previous reply may be incomplete (held bytes would otherwise be lost; `start` keeps them out of
-    /// the new reply's state but the caller must have emitted them).
+    /// Get ready for the reply to the command just sent. Bytes still held from an unfinished previous
+    /// reply are not lost: they go out unchanged, first, at the next `push` or `flush`.
     pub fn start(&mut self, format: RewriteFormat) {
+        let mut pending = self.pending;
+        let mut o = Out {
+            buf: &mut pending[self.pending_len..],
+            n: 0,
+        };
+        self.drain_held(&mut o);
+        self.pending_len += o.n;
+        self.pending = pending;
         self.state = match format {
             RewriteFormat::Bx => State::BxHeader { got: 0 },
             RewriteFormat::Tx => State::Tx(TxBody::Count { got: 0, value: 0 }),
@@ -214,7 +226,7 @@ impl PoseRewriter {
             State::Tx(TxBody::Pose { got, .. }) => got,
             _ => 0,
         };
-        pose + self.ring_out.len
+        self.pending_len + pose + self.ring_out.len
     }
 
     /// Whether the reply has ended (body CRC or final CR seen).
@@ -238,6 +250,14 @@ impl PoseRewriter {
             });
         }
         let mut o = Out { buf: out, n: 0 };
+        o.put_all(&self.pending[..self.pending_len]);
+        self.pending_len = 0;
+        self.drain_held(&mut o);
+        Ok(o.n)
+    }
+
+    /// Write the bytes held by the current reply unchanged and switch to pass-through.
+    fn drain_held(&mut self, o: &mut Out<'_>) {
         match self.state {
             State::BxBody {
                 parse: BxBody::Pose { got, .. },
@@ -253,7 +273,6 @@ impl PoseRewriter {
         self.ring_out.clear();
         self.ring_in.clear();
         self.state = State::Passthrough;
-        Ok(o.n)
     }
 
     /// Feed reply bytes; the bytes that may go out are written to `out` and their count returned.
@@ -272,6 +291,8 @@ impl PoseRewriter {
             });
         }
         let mut o = Out { buf: out, n: 0 };
+        o.put_all(&self.pending[..self.pending_len]);
+        self.pending_len = 0;
         for &b in input {
             self.byte(b, &mut o, corrector);
         }
