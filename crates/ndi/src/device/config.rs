@@ -9,7 +9,7 @@ use crate::codec::apirev::ApiRev;
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum DeviceKind {
     /// An NDI Aurora electromagnetic tracker: port handles from `0A`, 40 Hz, four sensor ports,
-    /// `PHRQ`/`PVWR` rejected as Polaris-only commands.
+    /// `PHRQ` rejected as a Polaris-only command.
     Aurora,
     /// A Polaris-like optical tracker (the virtual optical reference): port handles from `01`, 60 Hz,
     /// `PHRQ` + `PVWR` + `PINIT` load passive tools.

@@ -46,7 +46,10 @@
 //!
 //! # Error codes chosen where the notes leave a choice
 //! - `GETINFO` is unknown to the Aurora firmware this device plays: `ERROR01`.
-//! - `PHRQ`/`PVWR` on an Aurora: `ERROR01` (Polaris-only commands).
+//! - `PHRQ` on an Aurora: `ERROR01` (a Polaris-only command). `PVWR` (virtual SROM upload) is
+//!   accepted on both kinds: PLUS sends it to wired Aurora tools configured with a ROM file.
+//! - Leading spaces before a command name are skipped (PLUS sends `" VER 0"` between `PVWR`
+//!   blocks as a keep-alive).
 //! - A colon-form command with a wrong or missing CRC: `ERROR04`; overlong input: `ERROR02`.
 //! - Malformed or missing parameters: `ERROR07`; a numeric parameter outside its set
 //!   (`VER 3`, `PHSR 07`, `BEEP 0`, BX/TX reply options other than 0001/0800/0801): `ERROR23`;
@@ -306,7 +309,8 @@ impl<S: ToolSource> VirtualDevice<S> {
     }
 
     fn on_line(&mut self, line: &[u8], now: Duration, out: &mut Output) {
-        let cmd = match parse_command(line) {
+        let start = line.iter().take_while(|&&b| b == b' ').count();
+        let cmd = match parse_command(&line[start..]) {
             Ok(c) => c,
             Err(_) => return wire::error(code::INVALID_COMMAND, &mut out.reply),
         };
@@ -345,7 +349,8 @@ impl<S: ToolSource> VirtualDevice<S> {
                 | "PDIS"
                 | "BX"
                 | "TX"
-        ) || (polaris && matches!(cmd.name.as_str(), "PHRQ" | "PVWR"));
+                | "PVWR"
+        ) || (polaris && cmd.name == "PHRQ");
         if !known {
             return Err(code::INVALID_COMMAND);
         }

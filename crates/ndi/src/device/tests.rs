@@ -874,3 +874,97 @@ mod properties {
         }
     }
 }
+
+/// The handle list of a PHSR reply.
+fn phsr_handles(reply: &[u8]) -> Vec<String> {
+    let text = std::str::from_utf8(&reply[..reply.len() - 5]).unwrap();
+    let n = usize::from_str_radix(&text[..2], 16).unwrap();
+    (0..n)
+        .map(|i| text[2 + 5 * i..4 + 5 * i].to_string())
+        .collect()
+}
+
+/// PLUS's NDI tracker (`EnableToolPorts`, ndicapi's `ndiCommand` with the colon form): free, init
+/// (looping for split ports), enable with PHINF 0001, read PHINF 0025 locations, track with
+/// TX:0801, and re-run the whole setup when the system status says a tool was plugged in.
+#[test]
+fn plus_style_session_with_replug() {
+    let config = DeviceConfig::aurora()
+        .with_port(
+            PortConfig::new(1, six(0x11))
+                .with_unplug_at(ms(2000))
+                .with_plug_at(ms(4000)),
+        )
+        .with_port(PortConfig::new(2, dual()));
+    let mut d = VirtualDevice::new(config, Recorder::default()).unwrap();
+    let enable_tool_ports = |d: &mut VirtualDevice<Recorder>, now: Duration| {
+        for h in phsr_handles(&send(d, &cmd("PHSR", "01"), now)) {
+            assert_eq!(send(d, &cmd("PHF", &h), now), ascii("OKAY"));
+        }
+        loop {
+            let hs = phsr_handles(&send(d, &cmd("PHSR", "02"), now));
+            if hs.is_empty() {
+                break;
+            }
+            for h in hs {
+                assert_eq!(send(d, &cmd("PINIT", &h), now), ascii("OKAY"));
+            }
+        }
+        for h in phsr_handles(&send(d, &cmd("PHSR", "03"), now)) {
+            let info = send(d, &cmd("PHINF", &format!("{h}0001")), now);
+            assert_eq!(info.len(), 33 + 5);
+            assert_eq!(send(d, &cmd("PENA", &format!("{h}D")), now), ascii("OKAY"));
+        }
+        let mut locations = Vec::new();
+        for h in phsr_handles(&send(d, &cmd("PHSR", "00"), now)) {
+            let r = send(d, &cmd("PHINF", &format!("{h}0025")), now);
+            let text = std::str::from_utf8(&r).unwrap();
+            assert_eq!(text.len(), 33 + 20 + 14 + 5);
+            // Port status (2 hex at 31..33) says enabled; location port and channel at 63..67.
+            assert_eq!(&text[31..33], "31");
+            locations.push((h, text[63..65].to_string(), text[65..67].to_string()));
+        }
+        locations
+    };
+    assert_eq!(send(&mut d, b"INIT:E3A5\r", ms(0)), ascii("OKAY"));
+    assert_eq!(send(&mut d, &cmd("COMM", "50000"), ms(0)), ascii("OKAY"));
+    let loc = enable_tool_ports(&mut d, ms(100));
+    let want = |a: &str| {
+        vec![
+            (a.to_string(), "01".to_string(), "00".to_string()),
+            ("0B".into(), "02".into(), "00".into()),
+            ("0C".into(), "02".into(), "01".into()),
+        ]
+    };
+    assert_eq!(loc, want("0A"));
+    assert_eq!(send(&mut d, b"TSTART:5423\r", ms(200)), ascii("OKAY"));
+    let tx = |d: &mut VirtualDevice<Recorder>, now| d.on_command_bytes(b"TX:0801C19B\r", now);
+    let out = tx(&mut d, ms(1000));
+    assert!(
+        out.sent
+            .iter()
+            .all(|s| matches!(s.status, SentStatus::Valid { .. }))
+    );
+    let out = tx(&mut d, ms(2500));
+    assert_eq!(out.sent[0].status, SentStatus::Disabled);
+    assert_eq!(out.sent[0].system_status, 0x80);
+    assert_eq!(tx(&mut d, ms(2525)).sent[0].system_status, 0);
+    // Plugged in again: bit 6 once, then PLUS stops, re-runs the setup and starts again.
+    let out = tx(&mut d, ms(4100));
+    assert_eq!(out.sent[0].system_status, 0x40);
+    assert_eq!(send(&mut d, b"TSTOP:2C14\r", ms(4110)), ascii("OKAY"));
+    // The replugged tool got a new handle at the first PHSR (while 0A still waited to be freed).
+    let mut again = want("0D");
+    again.rotate_left(1);
+    assert_eq!(enable_tool_ports(&mut d, ms(4120)), again);
+    assert_eq!(send(&mut d, b"TSTART:5423\r", ms(4130)), ascii("OKAY"));
+    let out = tx(&mut d, ms(4200));
+    assert_eq!(out.sent.len(), 3);
+    assert!(
+        out.sent
+            .iter()
+            .all(|s| matches!(s.status, SentStatus::Valid { .. }))
+    );
+    assert_eq!(send(&mut d, b"COMM:00000\r", ms(5000)), ascii("ERROR04"));
+    assert_eq!(send(&mut d, &cmd("COMM", "00000"), ms(5000)), ascii("OKAY"));
+}
