@@ -8,7 +8,7 @@ mod svg;
 
 use std::fmt::Write as _;
 
-use svg::{HeatMap, Marker, Series, esc};
+use svg::{HeatMap, Marker, Series, Style, esc};
 
 /// The residual-vs-delay curve of the latency search.
 #[derive(Clone, Debug, Default)]
@@ -138,14 +138,17 @@ pub fn render(r: &ReportInput) -> String {
             Series {
                 name: "x",
                 points: &series[0],
+                style: Style::Dots,
             },
             Series {
                 name: "y",
                 points: &series[1],
+                style: Style::Dots,
             },
             Series {
                 name: "z",
                 points: &series[2],
+                style: Style::Dots,
             },
         ],
         None,
@@ -168,6 +171,11 @@ pub fn render(r: &ReportInput) -> String {
     match &r.latency {
         Some(curve) => {
             let label = format!("{:.2} ms", curve.chosen_ms);
+            let marker = Marker {
+                x: curve.chosen_ms,
+                label: &label,
+            };
+            h.push_str("<div class=\"row\">");
             h.push_str(&svg::line_chart(
                 "Registration residual vs assumed EM delay",
                 "delay (ms; > 0: EM lags)",
@@ -175,12 +183,31 @@ pub fn render(r: &ReportInput) -> String {
                 &[Series {
                     name: "residual",
                     points: &curve.points,
+                    style: Style::Line,
                 }],
-                Some(&Marker {
-                    x: curve.chosen_ms,
-                    label: &label,
-                }),
+                Some(&marker),
             ));
+            // The neighbourhood of the minimum, where the refinement evaluated densely.
+            let near: Vec<(f64, f64)> = curve
+                .points
+                .iter()
+                .copied()
+                .filter(|p| (p.0 - curve.chosen_ms).abs() <= 12.5)
+                .collect();
+            if near.len() >= 4 {
+                h.push_str(&svg::line_chart(
+                    "Near the minimum (±12.5 ms)",
+                    "delay (ms)",
+                    "RMS residual (mm)",
+                    &[Series {
+                        name: "residual",
+                        points: &near,
+                        style: Style::Line,
+                    }],
+                    Some(&marker),
+                ));
+            }
+            h.push_str("</div>");
         }
         None => h.push_str(
             "<p class=\"note\">The latency was fixed on the command line; no search was run.</p>",

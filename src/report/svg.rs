@@ -137,6 +137,7 @@ impl Frame {
 
 /// Opens an `<svg>` with a title, a frame and both axes with ticks, labels and grid lines.
 fn open(out: &mut String, f: &Frame, width: f64, height: f64, title: &str, xl: &str, yl: &str) {
+    let xticks = if width < 500.0 { 5 } else { 8 };
     let _ = write!(
         out,
         r##"<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" viewBox="0 0 {width} {height}" font-family="Helvetica, Arial, sans-serif" font-size="13">"##
@@ -147,7 +148,7 @@ fn open(out: &mut String, f: &Frame, width: f64, height: f64, title: &str, xl: &
         (f.left + f.right) / 2.0,
         esc(title)
     );
-    let xt = nice_ticks(f.x0, f.x1, 8);
+    let xt = nice_ticks(f.x0, f.x1, xticks);
     let yt = nice_ticks(f.y0, f.y1, 6);
     for &x in &xt {
         let p = f.px(x);
@@ -221,13 +222,24 @@ fn legend(out: &mut String, f: &Frame, names: &[(&str, &str)]) {
     }
 }
 
-/// One line series.
+/// How a series is drawn.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Style {
+    /// A polyline (dots too when there are few points).
+    Line,
+    /// Dots only (for scattered samples such as residuals).
+    Dots,
+}
+
+/// One series of a chart.
 #[derive(Clone, Debug)]
 pub struct Series<'a> {
     /// Legend name.
     pub name: &'a str,
     /// Points in data coordinates.
     pub points: &'a [(f64, f64)],
+    /// How it is drawn.
+    pub style: Style,
 }
 
 /// A vertical marker line with a label.
@@ -281,21 +293,33 @@ pub fn line_chart(
             );
             pen_up = false;
         }
-        let _ = write!(
-            out,
-            r##"<path class="series" data-name="{}" d="{}" fill="none" stroke="{colour}" stroke-width="1.6"/>"##,
-            esc(s.name),
-            d.trim_end()
-        );
-        if s.points.len() <= 60 {
+        if s.style == Style::Line {
+            let _ = write!(
+                out,
+                r##"<path class="series" data-name="{}" d="{}" fill="none" stroke="{colour}" stroke-width="1.6"/>"##,
+                esc(s.name),
+                d.trim_end()
+            );
+        } else {
+            let _ = write!(
+                out,
+                r##"<g class="series" data-name="{}" fill="{colour}" fill-opacity="0.75">"##,
+                esc(s.name)
+            );
+        }
+        if s.style == Style::Dots || s.points.len() <= 60 {
+            let r = if s.style == Style::Dots { 1.8 } else { 2.2 };
             for &(x, y) in s.points.iter().filter(|p| finite(p.0) && finite(p.1)) {
                 let _ = write!(
                     out,
-                    r##"<circle cx="{:.1}" cy="{:.1}" r="2.2" fill="{colour}"/>"##,
+                    r##"<circle cx="{:.1}" cy="{:.1}" r="{r}" fill="{colour}"/>"##,
                     f.px(x),
                     f.py(y)
                 );
             }
+        }
+        if s.style == Style::Dots {
+            out.push_str("</g>");
         }
     }
     if let Some(m) = marker
@@ -465,7 +489,7 @@ pub fn viridis(t: f64) -> String {
 pub fn heat_map(h: &HeatMap<'_>) -> String {
     const W: f64 = 420.0;
     const H: f64 = 400.0;
-    const BAR: f64 = 90.0;
+    const BAR: f64 = 100.0;
     let nx = h.nx.max(1);
     let ny = h.values.len() / nx;
     let (vlo, vhi) = h
@@ -481,7 +505,7 @@ pub fn heat_map(h: &HeatMap<'_>) -> String {
     open(&mut out, &f, W, H, h.title, h.x_label, h.y_label);
     let cw = (h.x_range.1 - h.x_range.0) / nx as f64;
     let ch = (h.y_range.1 - h.y_range.0) / ny.max(1) as f64;
-    out.push_str(r##"<g class="cells">"##);
+    out.push_str(r##"<g class="cells" shape-rendering="crispEdges">"##);
     for iy in 0..ny {
         for ix in 0..nx {
             let Some(Some(v)) = h.values.get(iy * nx + ix) else {
@@ -550,7 +574,7 @@ pub fn heat_map(h: &HeatMap<'_>) -> String {
     let _ = write!(
         out,
         r##"<text transform="translate({:.1} {:.1}) rotate(-90)" text-anchor="middle">{}</text>"##,
-        bx - 5.0,
+        W - 8.0,
         (f.top + f.bottom) / 2.0,
         esc(h.value_label)
     );
@@ -640,6 +664,7 @@ pub(crate) mod tests {
             &[Series {
                 name: "residual",
                 points: &pts,
+                style: Style::Line,
             }],
             Some(&Marker {
                 x: 40.0,
@@ -721,6 +746,7 @@ pub(crate) mod tests {
             &[Series {
                 name: "s",
                 points: &[],
+                style: Style::Dots,
             }],
             None,
         );
