@@ -3,6 +3,7 @@
 //! noted. Pure computation: no I/O.
 #![deny(missing_docs)]
 
+pub mod calibration;
 pub mod correction;
 mod error;
 pub mod field;
@@ -22,3 +23,4 @@ pub use field::{
     KdTreeOptions, Model, ModelSpec, cross_validate, error_of, fit_model,
 };
 pub use correction::{Corrector, Outcome, SafetyBound};
+pub use calibration::Calibration;

@@ -171,6 +171,8 @@ pub struct KdSplit {
 /// A node of the tree, written `{"split": {...}}` or `{"leaf": {...}}`; the root is node 0.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
+// Leaves are about half the nodes, so boxing them would save little and cost a pointer chase.
+#[allow(clippy::large_enum_variant)]
 pub enum KdNode {
     /// An inner node.
     Split(KdSplit),
@@ -443,8 +445,8 @@ fn centroid(samples: &[ErrorSample], idx: &[u32]) -> [f64; 3] {
     let mut c = [0.0; 3];
     let mut n = 0.0;
     for s in idx.iter().filter_map(|&i| samples.get(i as usize)) {
-        for a in 0..3 {
-            c[a] += s.p[a];
+        for (ca, pa) in c.iter_mut().zip(s.p.iter()) {
+            *ca += pa;
         }
         n += 1.0;
     }

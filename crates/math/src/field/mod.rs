@@ -543,6 +543,54 @@ mod tests {
         );
     }
 
+    fn fitted(spec: &str) -> &'static Model {
+        use std::sync::OnceLock;
+        static B8: OnceLock<Model> = OnceLock::new();
+        static KD: OnceLock<Model> = OnceLock::new();
+        let cell = if spec == "kdtree" { &KD } else { &B8 };
+        cell.get_or_init(|| {
+            let s = test_fields::samples(1200, 51, 0.05, test_fields::smooth);
+            fit_model(&spec.parse().unwrap(), &s, &FitOptions::default()).unwrap()
+        })
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(200))]
+        #[test]
+        fn eval_is_finite_anywhere_in_the_box(
+            u in proptest::array::uniform3(0.0f64..=1.0),
+            corner in proptest::bool::ANY,
+            kd in proptest::bool::ANY,
+        ) {
+            let m = fitted(if kd { "kdtree" } else { "bernstein:8" });
+            let b = m.bounds();
+            let u = if corner { u.map(|v| v.round()) } else { u };
+            let p = Point3::new(
+                b.min[0] + u[0] * (b.max[0] - b.min[0]),
+                b.min[1] + u[1] * (b.max[1] - b.min[1]),
+                b.min[2] + u[2] * (b.max[2] - b.min[2]),
+            );
+            let e = m.eval(&p);
+            proptest::prop_assert!(e.is_some(), "{:?} outside {:?}", p, b);
+            let e = e.unwrap_or([f64::NAN; 6]);
+            proptest::prop_assert!(e.iter().all(|v| v.is_finite()), "{:?} at {:?}", e, p);
+            // Bounded too: nothing beyond ten times the field's size (a few mm, a few 0.01 rad).
+            proptest::prop_assert!(e[..3].iter().all(|v| v.abs() < 50.0), "{:?} at {:?}", e, p);
+        }
+
+        #[test]
+        fn model_spec_text_round_trips(
+            degree in 1u32..=8,
+            min_points in 1usize..500,
+            residual in 0.0f64..1.0,
+        ) {
+            let b = ModelSpec::Bernstein { degree };
+            proptest::prop_assert_eq!(b.to_string().parse::<ModelSpec>().ok(), Some(b));
+            let k = ModelSpec::KdTree(KdTreeOptions::default().with_min_points(min_points).with_residual_mm(residual));
+            proptest::prop_assert_eq!(k.to_string().parse::<ModelSpec>().ok(), Some(k));
+        }
+    }
+
     #[test]
     fn fit_refuses_non_finite_samples() {
         let mut s = test_fields::samples(50, 1, 0.0, test_fields::quadratic);
