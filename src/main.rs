@@ -12,6 +12,7 @@ mod cli;
 mod cmd;
 mod report;
 mod pty;
+mod simsource;
 
 fn main() -> ExitCode {
     let args = cli::Args::parse();

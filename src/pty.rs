@@ -219,26 +219,32 @@ impl Pty {
     /// directory, a symlink to a real device or file) is refused. The link is created under a
     /// temporary name and renamed into place, so it appears atomically.
     pub fn publish(&self, link: &Path) -> anyhow::Result<LinkGuard> {
-        check_link_path(link)?;
-        let name = link
-            .file_name()
-            .with_context(|| format!("link path {} has no file name", link.display()))?;
-        let mut tmp_name = std::ffi::OsString::from(".");
-        tmp_name.push(name);
-        tmp_name.push(format!(".emcal-{}.tmp", std::process::id()));
-        let tmp = link.with_file_name(tmp_name);
-        let _ = fs::remove_file(&tmp);
-        std::os::unix::fs::symlink(&self.slave_path, &tmp)
-            .with_context(|| format!("cannot create a symlink at {}", tmp.display()))?;
-        if let Err(e) = fs::rename(&tmp, link) {
-            let _ = fs::remove_file(&tmp);
-            return Err(e).with_context(|| format!("cannot create the link {}", link.display()));
-        }
-        Ok(LinkGuard {
-            link: link.to_path_buf(),
-            target: self.slave_path.clone(),
-        })
+        publish_link(&self.slave_path, link)
     }
+}
+
+/// Puts a symlink at `link` pointing to `target` (a pty slave), with the rules of [`Pty::publish`]
+/// (for a caller that has moved the [`Pty`] into another thread and kept its slave path).
+pub fn publish_link(target: &Path, link: &Path) -> anyhow::Result<LinkGuard> {
+    check_link_path(link)?;
+    let name = link
+        .file_name()
+        .with_context(|| format!("link path {} has no file name", link.display()))?;
+    let mut tmp_name = std::ffi::OsString::from(".");
+    tmp_name.push(name);
+    tmp_name.push(format!(".emcal-{}.tmp", std::process::id()));
+    let tmp = link.with_file_name(tmp_name);
+    let _ = fs::remove_file(&tmp);
+    std::os::unix::fs::symlink(target, &tmp)
+        .with_context(|| format!("cannot create a symlink at {}", tmp.display()))?;
+    if let Err(e) = fs::rename(&tmp, link) {
+        let _ = fs::remove_file(&tmp);
+        return Err(e).with_context(|| format!("cannot create the link {}", link.display()));
+    }
+    Ok(LinkGuard {
+        link: link.to_path_buf(),
+        target: target.to_path_buf(),
+    })
 }
 
 /// Refuses a link path that holds anything but a stale symlink (see [`Pty::publish`]).

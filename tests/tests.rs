@@ -1,1 +1,7 @@
-//! Process-boundary tests.
+//! Process-boundary tests: the built `emcal` binary driven from outside (one module per file).
+
+mod util;
+
+mod sim_ndicapi;
+mod sim_protocol;
+mod sim_sksurgery;
