@@ -475,24 +475,26 @@ impl<S: ToolSource> VirtualDevice<S> {
             }
             "PHF" => {
                 self.setup_only()?;
-                let id = handle_param(params)?;
+                let id = hex_u8(params)?;
                 self.handle(id)?;
                 self.handles.retain(|h| h.id != id);
                 wire::okay(&mut out.reply);
             }
             "PINIT" => {
                 self.setup_only()?;
-                let id = handle_param(params)?;
-                let h = self.handle_mut(id)?;
+                let id = hex_u8(params)?;
+                let ports = &self.config.ports;
+                let h = self
+                    .handles
+                    .iter_mut()
+                    .find(|h| h.id == id)
+                    .ok_or(code::INVALID_HANDLE)?;
                 if !h.occupied {
                     return Err(code::NO_TOOL);
                 }
-                let passive_without_rom = !h.rom_loaded;
-                let idx = h.port_idx;
-                if matches!(self.config.ports[idx].tool, Tool::Passive(_)) && passive_without_rom {
+                if matches!(ports[h.port_idx].tool, Tool::Passive(_)) && !h.rom_loaded {
                     return Err(code::CANNOT_INIT_HANDLE);
                 }
-                let h = self.handle_mut(id)?;
                 h.initialized = true;
                 h.enabled = false;
                 wire::okay(&mut out.reply);
@@ -519,7 +521,7 @@ impl<S: ToolSource> VirtualDevice<S> {
             }
             "PDIS" => {
                 self.setup_only()?;
-                let id = handle_param(params)?;
+                let id = hex_u8(params)?;
                 let h = self.handle_mut(id)?;
                 if !h.initialized {
                     return Err(code::NOT_INITIALIZED);
@@ -890,20 +892,18 @@ impl<S: ToolSource> VirtualDevice<S> {
     }
 }
 
+/// Exactly two hex digits (either case).
 fn hex_u8(s: &str) -> Result<u8, u8> {
-    if s.len() != 2 {
+    if s.len() != 2 || !s.bytes().all(|b| b.is_ascii_hexdigit()) {
         return Err(code::PARAMETERS);
     }
     u8::from_str_radix(s, 16).map_err(|_| code::PARAMETERS)
 }
 
+/// Exactly four hex digits (either case).
 fn hex_u16(s: &str) -> Result<u16, u8> {
     if s.len() != 4 || !s.bytes().all(|b| b.is_ascii_hexdigit()) {
         return Err(code::PARAMETERS);
     }
     u16::from_str_radix(s, 16).map_err(|_| code::PARAMETERS)
-}
-
-fn handle_param(params: &str) -> Result<u8, u8> {
-    hex_u8(params)
 }

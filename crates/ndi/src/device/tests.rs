@@ -367,6 +367,7 @@ fn error_paths() {
     assert_eq!(send(&mut d, &cmd("PINIT", "ff"), ms(0)), ascii("ERROR08"));
     assert_eq!(send(&mut d, &cmd("PINIT", "0"), ms(0)), ascii("ERROR07"));
     assert_eq!(send(&mut d, &cmd("PINIT", "zz"), ms(0)), ascii("ERROR07"));
+    assert_eq!(send(&mut d, &cmd("PINIT", "+a"), ms(0)), ascii("ERROR07"));
     // Not initialised / not enabled.
     assert_eq!(send(&mut d, &cmd("PENA", "0aD"), ms(0)), ascii("ERROR0E"));
     assert_eq!(send(&mut d, &cmd("PDIS", "0a"), ms(0)), ascii("ERROR0E"));
