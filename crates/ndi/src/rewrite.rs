@@ -258,6 +258,8 @@ impl PoseRewriter {
 
     /// Write the bytes held by the current reply unchanged and switch to pass-through.
     fn drain_held(&mut self, o: &mut Out<'_>) {
+        // The delay line holds older bytes than a held pose.
+        o.put_all(self.ring_out.as_slice());
         match self.state {
             State::BxBody {
                 parse: BxBody::Pose { got, .. },
@@ -269,7 +271,6 @@ impl PoseRewriter {
             State::BxCrc { got } => o.put_all(&self.crc_bytes[..got]),
             _ => {}
         }
-        o.put_all(self.ring_out.as_slice());
         self.ring_out.clear();
         self.ring_in.clear();
         self.state = State::Passthrough;

@@ -338,3 +338,17 @@ fn start_mid_reply_loses_nothing() {
     got.extend_from_slice(&out[..n]);
     assert_eq!(got, [&input[..20], OBSERVED].concat());
 }
+
+/// Found by the `rewriter` fuzz target: a TX reply cut inside a pose came out of `flush` with the
+/// delay-line bytes after the held pose bytes.
+#[test]
+fn regression_flush_keeps_order_of_delay_line_and_held_pose() {
+    for cut in 1..OBSERVED.len() {
+        let (out, _) = run(RewriteFormat::Tx, &OBSERVED[..cut], &[cut / 2], shift);
+        if cut < 4 + POSE_TEXT_LEN {
+            assert_eq!(out, &OBSERVED[..cut], "cut {cut}");
+        }
+        let (out, _) = run(RewriteFormat::Tx, &OBSERVED[..cut], &[cut / 3], identity);
+        assert_eq!(out, &OBSERVED[..cut], "cut {cut}");
+    }
+}
