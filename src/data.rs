@@ -333,16 +333,144 @@ pub fn session_tracks(
     Ok((em, reference))
 }
 
-/// Reads the tracker topics of one log.
+/// Reads the tracker topics of one log. A truncated log, a malformed message or a log without
+/// `/aurora/frames` or `/reference/frames` is refused with a message that names the problem.
 pub fn load_log(path: &Path) -> anyhow::Result<LogData> {
-    crate::data::reader::read(path).with_context(|| format!("reading {}", path.display()))
+    reader::read(path).with_context(|| format!("reading {}", path.display()))
+}
+
+/// Copies `input` into `output` with `/aurora/corrected` and `/foxglove/corrected` replaced by
+/// `correct(raw)` of every `/aurora/frames` message (written right after it, same `log_time`).
+pub fn correct_log<F>(
+    input: &Path,
+    output: &Path,
+    correct: F,
+) -> anyhow::Result<crate::cmd::correct::CorrectStats>
+where
+    F: FnMut(
+        &emcal_log::FrameRecord,
+        &mut crate::cmd::correct::CorrectStats,
+    ) -> emcal_log::FrameRecord,
+{
+    reader::correct_log(input, output, correct)
 }
 
 mod reader {
     use super::*;
+    use crate::cmd::correct::CorrectStats;
+    use emcal_log::{
+        AURORA_CORRECTED, AURORA_FRAMES, FOXGLOVE_CORRECTED, FrameRecord, FrameTopic, LogOptions,
+        LogReader, LogRecord, LogWriter, REFERENCE_FRAMES, ToolStatus, TrackerFrame,
+    };
 
-    pub(super) fn read(_path: &Path) -> anyhow::Result<LogData> {
-        bail!("log reading is not wired yet")
+    fn obs(frame: &TrackerFrame) -> Vec<ToolObs> {
+        frame
+            .tools
+            .iter()
+            .map(|t| {
+                let ok = t.status == ToolStatus::Ok;
+                ToolObs {
+                    handle: t.handle,
+                    ok: ok && t.q.is_some() && t.t.is_some(),
+                    flagged: t.out_of_volume || t.partially_out_of_volume,
+                    q: t.q.unwrap_or([f64::NAN; 4]),
+                    t: t.t.unwrap_or([f64::NAN; 3]),
+                }
+            })
+            .collect()
+    }
+
+    fn truncated(t: &Option<emcal_log::Truncation>) -> anyhow::Result<()> {
+        match t {
+            Some(t) => bail!("{t}; refusing to calibrate from a damaged log"),
+            None => Ok(()),
+        }
+    }
+
+    pub(super) fn read(path: &Path) -> anyhow::Result<LogData> {
+        let topics = emcal_log::read_frame_topics(path, &[AURORA_FRAMES, REFERENCE_FRAMES])?;
+        let mut log = LogData {
+            path: path.to_path_buf(),
+            ..Default::default()
+        };
+        for (name, frames) in topics {
+            truncated(&frames.truncated)?;
+            let converted: Vec<FrameObs> = frames
+                .frames
+                .iter()
+                .map(|(t, f)| FrameObs {
+                    log_time: *t,
+                    tools: obs(f),
+                })
+                .collect();
+            if frames.duplicates_dropped > 0 {
+                tracing::info!(topic = %name, dropped = frames.duplicates_dropped, "repeated frames ignored");
+            }
+            if name == AURORA_FRAMES {
+                log.em = converted;
+            } else {
+                log.reference = converted;
+            }
+        }
+        for (topic, frames) in [(AURORA_FRAMES, &log.em), (REFERENCE_FRAMES, &log.reference)] {
+            if frames.is_empty() {
+                bail!("the log has no messages on {topic}");
+            }
+        }
+        log.serial = read_serial(path)?;
+        Ok(log)
+    }
+
+    /// The serial number in the log's metadata: `device_serial` of `emcal.session`, else an
+    /// `NDI S/N` line in any metadata value (a `VER 0` reply).
+    fn read_serial(path: &Path) -> anyhow::Result<Option<String>> {
+        let mut reader = LogReader::open(path)?;
+        let mut from_text = None;
+        while let Some(record) = reader.next_record() {
+            if let LogRecord::Metadata { map, .. } = record? {
+                if let Some(s) = map.get("device_serial").filter(|s| !s.trim().is_empty()) {
+                    return Ok(Some(s.trim().to_string()));
+                }
+                if from_text.is_none() {
+                    from_text = map.values().find_map(|v| serial_from_text(v));
+                }
+            }
+        }
+        Ok(from_text)
+    }
+
+    pub(super) fn correct_log<F>(
+        input: &Path,
+        output: &Path,
+        mut correct: F,
+    ) -> anyhow::Result<CorrectStats>
+    where
+        F: FnMut(&FrameRecord, &mut CorrectStats) -> FrameRecord,
+    {
+        let mut reader = LogReader::open(input)?;
+        let mut writer = LogWriter::create(output, LogOptions::default())
+            .with_context(|| format!("creating {}", output.display()))?;
+        let mut stats = CorrectStats::default();
+        let copy = emcal_log::copy_through(
+            &mut reader,
+            &mut writer,
+            &[AURORA_CORRECTED, FOXGLOVE_CORRECTED],
+            |m, w| {
+                if m.topic() != AURORA_FRAMES {
+                    return Ok(());
+                }
+                let raw = m.tracker_frame()?.to_record(m.log_time)?;
+                let corrected = correct(&raw, &mut stats);
+                // `frame` mirrors the corrected frame onto /foxglove/corrected.
+                w.frame(FrameTopic::AuroraCorrected, &corrected)
+            },
+        )?;
+        truncated(&copy.truncated)?;
+        writer.finish()?;
+        if stats.frames == 0 {
+            bail!("the log has no messages on {AURORA_FRAMES}");
+        }
+        Ok(stats)
     }
 }
 

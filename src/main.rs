@@ -8,8 +8,10 @@ use std::process::ExitCode;
 
 use clap::Parser;
 
+mod calibfile;
 mod cli;
 mod cmd;
+mod data;
 mod report;
 mod pty;
 mod simsource;

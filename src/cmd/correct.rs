@@ -1,12 +1,197 @@
-//! `emcal correct` (being built: see the issue that owns it).
+//! `emcal correct`: offline correction of a recorded log (`interfaces.md`, "emcal correct").
+//!
+//! OUT holds every record of LOG (topics, metadata, attachments) except `/aurora/corrected` and
+//! `/foxglove/corrected`, which are replaced by the new correction: exactly one corrected message per
+//! raw `/aurora/frames` message, same `log_time`, the same tools in the same order, each with
+//! `corrected` and, when false, `reason`.
+//!
+//! The model was fitted for one EM sensor (the calibration's `em_tool`); by the contract every `ok`
+//! tool is corrected unless `--tools` restricts them, since sensors in the same field see nearly the
+//! same distortion. Restrict with `--tools` when other sensors should pass raw.
 
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
+
+use anyhow::Context as _;
+use emcal_log::{FrameRecord, Reason, ToolStatus};
+use emcal_math::correction::{Corrector, Outcome};
+use emcal_math::pose::{pose_from_ndi, pose_to_ndi, same_hemisphere};
+
+use crate::data::{Handle, parse_handle};
 
 /// Flags of `emcal correct`.
 #[derive(Debug, clap::Args)]
-pub struct CorrectArgs {}
+pub struct CorrectArgs {
+    /// The log to correct (MCAP with /aurora/frames).
+    #[arg(value_name = "LOG.mcap")]
+    pub log: PathBuf,
+    /// The calibration file made by `emcal fit`.
+    #[arg(long, value_name = "CALIB.json")]
+    pub calib: PathBuf,
+    /// Where to write the corrected log (must differ from LOG).
+    #[arg(long, value_name = "OUT.mcap")]
+    pub out: PathBuf,
+    /// Correct only these tools (comma-separated hex handles, e.g. 0A,0B); the others are copied
+    /// with reason "not_selected". Default: every ok tool.
+    #[arg(long, value_name = "HANDLES", value_delimiter = ',', value_parser = parse_handle)]
+    pub tools: Vec<u8>,
+    /// Outside the calibrated box, correct with the model at the nearest point of the box instead
+    /// of passing the frame raw.
+    #[arg(long)]
+    pub clamp: bool,
+    /// Print the counts as one JSON object on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Counts of what the correction did, per tool sample.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct CorrectStats {
+    /// Raw messages read (= corrected messages written).
+    pub frames: u64,
+    /// Tool samples corrected.
+    pub corrected: u64,
+    /// Passed raw: outside the calibrated box.
+    pub outside_box: u64,
+    /// Passed raw: the correction exceeded the safety bound.
+    pub bound_exceeded: u64,
+    /// Passed raw: the tool was not ok.
+    pub not_ok: u64,
+    /// Passed raw: not selected by `--tools`.
+    pub not_selected: u64,
+}
+
+/// Which tools to correct.
+#[derive(Clone, Debug, Default)]
+pub struct Selection(Vec<u8>);
+
+impl Selection {
+    /// Every tool (empty list) or only these.
+    pub fn new(tools: Vec<u8>) -> Self {
+        Selection(tools)
+    }
+
+    fn selects(&self, handle: u8) -> bool {
+        self.0.is_empty() || self.0.contains(&handle)
+    }
+}
+
+/// Corrects one raw frame: the same tools in the same order, each with its outcome. Allocation-free
+/// (the proxy can call it per frame).
+pub fn correct_record(
+    raw: &FrameRecord,
+    corrector: &Corrector,
+    selection: &Selection,
+    stats: &mut CorrectStats,
+) -> FrameRecord {
+    let mut out = *raw;
+    stats.frames += 1;
+    for tool in out.tools_mut() {
+        if tool.status != ToolStatus::Ok {
+            stats.not_ok += 1;
+            *tool = tool.with_correction(false, Some(Reason::NotOk));
+            continue;
+        }
+        if !selection.selects(tool.handle) {
+            stats.not_selected += 1;
+            *tool = tool.with_correction(false, Some(Reason::NotSelected));
+            continue;
+        }
+        let Ok(pose) = pose_from_ndi(tool.q, tool.t) else {
+            // A pose the device marked ok but that is not a rigid transform: pass it raw.
+            stats.not_ok += 1;
+            *tool = tool.with_correction(false, Some(Reason::NotOk));
+            continue;
+        };
+        let (corrected, outcome) = corrector.correct(&pose);
+        match outcome {
+            Outcome::Corrected => {
+                let (q, t) = pose_to_ndi(&corrected);
+                tool.q = same_hemisphere(q, tool.q);
+                tool.t = t;
+                stats.corrected += 1;
+                *tool = tool.with_correction(true, None);
+            }
+            Outcome::OutsideBox => {
+                stats.outside_box += 1;
+                *tool = tool.with_correction(false, Some(Reason::OutsideBox));
+            }
+            Outcome::BoundExceeded => {
+                stats.bound_exceeded += 1;
+                *tool = tool.with_correction(false, Some(Reason::BoundExceeded));
+            }
+            _ => {
+                // Outcome::Invalid: not a usable pose.
+                stats.not_ok += 1;
+                *tool = tool.with_correction(false, Some(Reason::NotOk));
+            }
+        }
+    }
+    out
+}
+
+/// Corrects the log `input` into `output` with `corrector` (the file pipeline of `emcal correct`,
+/// reused by `demo`). A failed run removes the partial output.
+pub fn correct_file(
+    input: &Path,
+    output: &Path,
+    corrector: &Corrector,
+    selection: &Selection,
+) -> anyhow::Result<CorrectStats> {
+    let same = match (input.canonicalize(), output.canonicalize()) {
+        (Ok(a), Ok(b)) => a == b,
+        _ => false,
+    };
+    if same {
+        anyhow::bail!(
+            "--out {} is the input log; write elsewhere",
+            output.display()
+        );
+    }
+    let pb = crate::cmd::fit::spinner(&format!("correcting {}", input.display()));
+    let result = crate::data::correct_log(input, output, |raw, stats| {
+        correct_record(raw, corrector, selection, stats)
+    })
+    .with_context(|| format!("correcting {} into {}", input.display(), output.display()));
+    pb.finish_and_clear();
+    if result.is_err() {
+        let _ = std::fs::remove_file(output);
+    }
+    result
+}
 
 /// Runs `emcal correct`.
-pub fn run(_args: CorrectArgs) -> anyhow::Result<ExitCode> {
-    anyhow::bail!("`emcal correct` is not implemented yet")
+pub fn run(args: CorrectArgs) -> anyhow::Result<ExitCode> {
+    let calibration = crate::calibfile::load(&args.calib)?;
+    let corrector = crate::calibfile::corrector(&calibration, args.clamp)?;
+    let selection = Selection::new(args.tools.clone());
+    let stats = correct_file(&args.log, &args.out, &corrector, &selection)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&stats)?);
+    } else {
+        println!(
+            "{} frames: {} tool samples corrected; passed raw: {} outside the box, {} over the \
+             safety bound, {} not ok, {} not selected{}",
+            stats.frames,
+            stats.corrected,
+            stats.outside_box,
+            stats.bound_exceeded,
+            stats.not_ok,
+            stats.not_selected,
+            if args.tools.is_empty() {
+                String::new()
+            } else {
+                format!(
+                    " (tools {})",
+                    args.tools
+                        .iter()
+                        .map(|h| Handle(*h).to_string())
+                        .collect::<Vec<_>>()
+                        .join(",")
+                )
+            }
+        );
+        println!("corrected log written to {}", args.out.display());
+    }
+    Ok(ExitCode::SUCCESS)
 }
