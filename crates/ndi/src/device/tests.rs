@@ -969,3 +969,43 @@ fn plus_style_session_with_replug() {
     assert_eq!(send(&mut d, b"COMM:00000\r", ms(5000)), ascii("ERROR04"));
     assert_eq!(send(&mut d, &cmd("COMM", "00000"), ms(5000)), ascii("OKAY"));
 }
+
+/// A source that unplugs port 1 from frame 50 on and reports it plugged again from 3 s on.
+#[derive(Debug, Default)]
+struct Flaky;
+
+impl ToolSource for Flaky {
+    fn sample(&mut self, sensor: SensorId, frame: u32, t: Duration) -> Reading {
+        if sensor.port == 1 && frame >= 50 && t < ms(3000) {
+            Reading::Unplugged
+        } else {
+            StaticSource.sample(sensor, frame, t)
+        }
+    }
+
+    fn plugged(&mut self, port: u8, t: Duration) -> bool {
+        !(port == 1 && (ms(1250)..ms(3000)).contains(&t))
+    }
+}
+
+#[test]
+fn source_reported_unplug_disables_the_handle() {
+    let config = DeviceConfig::aurora()
+        .with_port(PortConfig::new(1, six(1)))
+        .with_port(PortConfig::new(2, six(2)));
+    let mut d = VirtualDevice::new(config, Flaky).unwrap();
+    d.on_power_up(ms(0));
+    assert_eq!(setup_and_enable(&mut d, ms(0)), vec![0x0A, 0x0B]);
+    send(&mut d, b"TSTART:5423\r", ms(0));
+    let (h, _) = parse_bx(&send(&mut d, b"BX:080100EC\r", ms(1225)));
+    assert_eq!((h[0].1, h[1].1), (0x01, 0x01));
+    let (h, sys) = parse_bx(&send(&mut d, b"BX:080100EC\r", ms(1250)));
+    assert_eq!((h[0].1, h[1].1, sys), (0x04, 0x01, 0x80));
+    // Stays disabled (no further sample is asked for it); PHSR 01 lists it to be freed.
+    let (h, sys) = parse_bx(&send(&mut d, b"BX:080100EC\r", ms(2000)));
+    assert_eq!((h[0].1, sys), (0x04, 0));
+    send(&mut d, b"TSTOP:2C14\r", ms(2000));
+    assert_eq!(send(&mut d, &cmd("PHSR", "01"), ms(2000)), ascii("010A030"));
+    // The source says it is back: the next PHSR gives it a new handle.
+    assert_eq!(send(&mut d, &cmd("PHSR", "02"), ms(3000)), ascii("010C001"));
+}
