@@ -217,10 +217,15 @@ fn bench_decode(c: &mut Criterion) {
     g.finish();
 }
 
+fn unit_pose(q: [f64; 4], t: [f64; 3]) -> Pose {
+    let n = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+    pose_from_ndi(q.map(|v| v / n), t).expect("finite pose")
+}
+
 fn registration_pairs(n: usize) -> Vec<PosePair> {
     let mut rng = ChaCha8Rng::seed_from_u64(21);
-    let f_a = pose_from_ndi([0.9, 0.1, -0.3, 0.2], [300.0, -50.0, 1200.0]).expect("pose");
-    let f_b = pose_from_ndi([0.95, 0.2, 0.1, -0.1], [10.0, 25.0, -40.0]).expect("pose");
+    let f_a = unit_pose([0.9, 0.1, -0.3, 0.2], [300.0, -50.0, 1200.0]);
+    let f_b = unit_pose([0.95, 0.2, 0.1, -0.1], [10.0, 25.0, -40.0]);
     (0..n)
         .map(|_| {
             let em = random_pose(&mut rng);
