@@ -9,6 +9,8 @@ use std::ops::Range;
 use crate::crc::crc16;
 use crate::error::{Error, Result};
 use crate::hex::{parse_hex, write_hex};
+use crate::reply::ReplyExpectation;
+use crate::rewrite::RewriteFormat;
 
 /// How a command was written.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -95,6 +97,39 @@ impl Command {
         parse_hex(s.as_bytes()).ok_or(Error::BadHex {
             offset: range.start,
         })
+    }
+
+    /// How the reply to this command is framed: binary-or-ASCII for `BX`, `BX2`, `GETLOG` and `VGET`
+    /// (as ndicapi decides), ASCII otherwise.
+    pub fn reply_expectation(&self) -> ReplyExpectation {
+        match self.name.as_str() {
+            "BX" | "BX2" | "GETLOG" | "VGET" => ReplyExpectation::Binary,
+            _ => ReplyExpectation::Ascii,
+        }
+    }
+
+    /// Which pose rewriting the reply needs: `BX` and `TX` replies carry poses, nothing else does.
+    pub fn rewrite_format(&self) -> RewriteFormat {
+        match self.name.as_str() {
+            "BX" => RewriteFormat::Bx,
+            "TX" => RewriteFormat::Tx,
+            _ => RewriteFormat::Passthrough,
+        }
+    }
+
+    /// The reply option of `BX`/`TX` (4 hex digits; 0x0001 when none is given).
+    pub fn reply_option(&self) -> Result<u16> {
+        if self.params.is_empty() {
+            Ok(0x0001)
+        } else {
+            if self.params.len() != 4 {
+                return Err(Error::BadParameter {
+                    what: "reply option (4 hex digits)",
+                    value: self.params.clone(),
+                });
+            }
+            self.param_hex_u16(0..4)
+        }
     }
 
     /// COMM's five parameter characters (`COMM 50000` → 115200 8N1, no handshake).
@@ -607,6 +642,26 @@ mod tests {
         assert_eq!(
             c.param_hex_u8(1..4),
             Err(Error::Truncated { need: 4, have: 2 })
+        );
+    }
+
+    #[test]
+    fn reply_kind_and_option() {
+        let c = parse_command(b"BX:080100EC\r").unwrap();
+        assert_eq!(c.reply_expectation(), ReplyExpectation::Binary);
+        assert_eq!(c.rewrite_format(), RewriteFormat::Bx);
+        assert_eq!(c.reply_option(), Ok(0x0801));
+        let c = parse_command(b"tx \r").unwrap();
+        assert_eq!(c.reply_expectation(), ReplyExpectation::Ascii);
+        assert_eq!(c.rewrite_format(), RewriteFormat::Tx);
+        assert_eq!(c.reply_option(), Ok(0x0001));
+        let c = parse_command(b"GETLOG 1\r").unwrap();
+        assert_eq!(c.reply_expectation(), ReplyExpectation::Binary);
+        assert!(c.reply_option().is_err());
+        let c = parse_command(b"PHSR:02E17E\r").unwrap();
+        assert_eq!(
+            (c.reply_expectation(), c.rewrite_format()),
+            (ReplyExpectation::Ascii, RewriteFormat::Passthrough)
         );
     }
 
