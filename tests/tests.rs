@@ -5,3 +5,7 @@ mod util;
 mod sim_ndicapi;
 mod sim_protocol;
 mod sim_sksurgery;
+
+mod util;
+
+mod simulate_log;

@@ -1,0 +1,218 @@
+//! `emcal simulate-log`: the files interfaces.md names, their topics, and their truth.
+
+use std::collections::BTreeSet;
+use std::path::Path;
+use std::time::Duration;
+
+use crate::util::{emcal, run_with_timeout};
+
+const SCENARIO: &str = r#"
+latency_ms = 70.0
+[registration]
+poses = 12
+hold_s = 0.5
+move_s = 0.3
+[calibration]
+kind = "grid"
+grid_points = 3
+hold_s = 0.2
+move_s = 0.2
+[validation]
+duration_s = 3.0
+[reference]
+base_body = true
+[[tools]]
+kind = "6dof"
+[[tools]]
+kind = "dual-5dof"
+episodes = [{ kind = "missing", start_s = 1.0, duration_s = 0.5, phase = "validation" }]
+"#;
+
+const TIMEOUT: Duration = Duration::from_secs(60);
+
+fn simulate(dir: &Path, scenario: &Path, seed: &str) -> std::process::Output {
+    let mut cmd = emcal(&["simulate-log", "--out"]);
+    cmd.arg(dir)
+        .arg("--scenario")
+        .arg(scenario)
+        .args(["--seed", seed]);
+    run_with_timeout(cmd, TIMEOUT)
+}
+
+fn read_json(path: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(path).expect("truth.json");
+    serde_json::from_str(&text).expect("truth.json is JSON")
+}
+
+#[test]
+fn simulate_log_writes_the_contract_files() {
+    let tmp = tempfile::tempdir().unwrap();
+    let scenario = tmp.path().join("scenario.toml");
+    std::fs::write(&scenario, SCENARIO).unwrap();
+    let out = tmp.path().join("logs");
+    let run = simulate(&out, &scenario, "5");
+    assert!(
+        run.status.success(),
+        "simulate-log failed: {}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+
+    let truth = read_json(&out.join("truth.json"));
+    assert_eq!(truth["format"], "emcal-sim-truth");
+    assert_eq!(truth["seed"], 5);
+    assert_eq!(truth["latency_ms"], 70.0);
+    assert_eq!(truth["f_a"]["q"].as_array().map(Vec::len), Some(4));
+    assert_eq!(truth["f_b"]["t"].as_array().map(Vec::len), Some(3));
+    assert_eq!(truth["noise"]["em_position_mm"], 0.06);
+    assert_eq!(truth["field"]["family"], "smooth");
+    assert_eq!(truth["sensors"].as_array().map(Vec::len), Some(3));
+    assert_eq!(truth["reference"]["base_handle"], "02");
+    let sessions = truth["sessions"].as_array().expect("sessions");
+    assert_eq!(sessions.len(), 3);
+
+    for (i, phase) in ["registration", "calibration", "validation"]
+        .iter()
+        .enumerate()
+    {
+        let log = out.join(format!("{phase}.mcap"));
+        let counts = emcal_log::topic_counts(&log).expect("log reads");
+        assert!(counts.truncated.is_none(), "{phase} log is complete");
+        let n = |topic: &str| counts.topics.get(topic).map_or(0, |(_, n)| *n);
+        for topic in [
+            emcal_log::AURORA_FRAMES,
+            emcal_log::REFERENCE_FRAMES,
+            emcal_log::TRUTH_AURORA,
+        ] {
+            assert_eq!(
+                counts.topics.get(topic).map(|(s, _)| s.as_str()),
+                Some("emcal.TrackerFrame"),
+                "{phase}: {topic}"
+            );
+        }
+        let em = n(emcal_log::AURORA_FRAMES);
+        assert_eq!(em, sessions[i]["em_frames"].as_u64().unwrap(), "{phase}");
+        assert_eq!(
+            n(emcal_log::REFERENCE_FRAMES),
+            sessions[i]["reference_frames"].as_u64().unwrap()
+        );
+        assert_eq!(n(emcal_log::TRUTH_AURORA), em);
+        // 40 Hz EM and 60 Hz reference over the session's length.
+        let duration = sessions[i]["duration_s"].as_f64().unwrap();
+        assert!(
+            (em as f64 - 40.0 * duration).abs() <= 2.0,
+            "{phase}: {em} in {duration} s"
+        );
+
+        let frames = emcal_log::read_frame_topics(
+            &log,
+            &[
+                emcal_log::AURORA_FRAMES,
+                emcal_log::TRUTH_AURORA,
+                emcal_log::REFERENCE_FRAMES,
+            ],
+        )
+        .unwrap();
+        let raw = &frames[emcal_log::AURORA_FRAMES].frames;
+        let truth_frames = &frames[emcal_log::TRUTH_AURORA].frames;
+        assert_eq!(raw.len(), truth_frames.len());
+        let mut handles = BTreeSet::new();
+        let mut missing = 0;
+        for ((t_raw, f_raw), (t_truth, f_truth)) in raw.iter().zip(truth_frames) {
+            assert_eq!(t_raw, t_truth, "{phase}: /truth/aurora shares log_time");
+            assert_eq!(f_raw.tools.len(), 3);
+            for (a, b) in f_raw.tools.iter().zip(&f_truth.tools) {
+                handles.insert(a.handle);
+                assert_eq!((a.handle, a.frame), (b.handle, b.frame));
+                match (a.t, b.t) {
+                    (Some(p), Some(q)) => {
+                        let d: f64 = (0..3).map(|k| (p[k] - q[k]).powi(2)).sum::<f64>().sqrt();
+                        assert!(d < 20.0, "{phase}: measured {d} mm from the truth");
+                    }
+                    (None, Some(_)) => missing += 1,
+                    _ => panic!("{phase}: the truth always has a pose"),
+                }
+            }
+        }
+        assert_eq!(handles, BTreeSet::from([0x0A, 0x0B, 0x0C]));
+        // The dual-5DOF tool's missing episode (0.5 s = 20 frames, both sensors) in validation.
+        if *phase == "validation" {
+            assert!((38..=42).contains(&missing), "{missing} missing samples");
+        } else {
+            assert_eq!(missing, 0);
+        }
+        let reference = &frames[emcal_log::REFERENCE_FRAMES].frames;
+        let ref_handles: BTreeSet<u8> = reference
+            .iter()
+            .flat_map(|(_, f)| f.tools.iter().map(|t| t.handle))
+            .collect();
+        assert_eq!(ref_handles, BTreeSet::from([0x01, 0x02]));
+        // The EM frames arrive about `latency` after the reference frames of the same instant:
+        // the first EM reply comes at least latency − 3σ jitter after the session start.
+        let start = sessions[i]["start_ns"].as_i64().unwrap() as u64;
+        assert!(raw[0].0 >= start + 70_000_000 - 3_000_000);
+        assert!(reference[0].0 < start + 1_000_000_000 / 60 + 2_000_000);
+    }
+}
+
+#[test]
+fn simulate_log_is_deterministic_by_seed() {
+    let tmp = tempfile::tempdir().unwrap();
+    let scenario = tmp.path().join("scenario.toml");
+    std::fs::write(&scenario, SCENARIO).unwrap();
+    let (a, b, c) = (
+        tmp.path().join("a"),
+        tmp.path().join("b"),
+        tmp.path().join("c"),
+    );
+    for (dir, seed) in [(&a, "9"), (&b, "9"), (&c, "10")] {
+        let run = simulate(dir, &scenario, seed);
+        assert!(
+            run.status.success(),
+            "{}",
+            String::from_utf8_lossy(&run.stderr)
+        );
+    }
+    let text = |d: &Path| std::fs::read_to_string(d.join("truth.json")).unwrap();
+    assert_eq!(text(&a), text(&b));
+    assert_ne!(text(&a), text(&c));
+    let frames = |d: &Path| {
+        emcal_log::read_frames(d.join("validation.mcap"), emcal_log::AURORA_FRAMES)
+            .unwrap()
+            .frames
+    };
+    assert_eq!(frames(&a), frames(&b));
+    assert_ne!(frames(&a), frames(&c));
+}
+
+#[test]
+fn simulate_log_refuses_bad_input_in_one_line() {
+    let tmp = tempfile::tempdir().unwrap();
+    let scenario = tmp.path().join("bad.toml");
+    std::fs::write(&scenario, "[noise]\nem_position = 0.1\n").unwrap();
+    let run = simulate(&tmp.path().join("out"), &scenario, "1");
+    assert_eq!(run.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    assert!(
+        err.contains("em_position") && err.contains("bad.toml"),
+        "{err}"
+    );
+
+    let run = simulate(
+        &tmp.path().join("out"),
+        &tmp.path().join("absent.toml"),
+        "1",
+    );
+    assert_eq!(run.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(err.contains("cannot read the scenario"), "{err}");
+
+    // An output path that is a file.
+    let file = tmp.path().join("file");
+    std::fs::write(&file, "x").unwrap();
+    std::fs::write(&scenario, "").unwrap();
+    let run = simulate(&file, &scenario, "1");
+    assert_eq!(run.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(err.contains("output directory"), "{err}");
+}
