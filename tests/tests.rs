@@ -5,7 +5,4 @@ mod util;
 mod sim_ndicapi;
 mod sim_protocol;
 mod sim_sksurgery;
-
-mod util;
-
 mod simulate_log;
