@@ -223,9 +223,8 @@ impl Pty {
     }
 }
 
-/// Puts a symlink at `link` pointing to `target` (a pty slave), with the rules of [`Pty::publish`]
-/// (for a caller that has moved the [`Pty`] into another thread and kept its slave path).
-pub fn publish_link(target: &Path, link: &Path) -> anyhow::Result<LinkGuard> {
+/// Puts a symlink at `link` pointing to `target` (a pty slave), with the rules of [`Pty::publish`].
+fn publish_link(target: &Path, link: &Path) -> anyhow::Result<LinkGuard> {
     check_link_path(link)?;
     let name = link
         .file_name()
@@ -291,6 +290,11 @@ impl LinkGuard {
     pub fn path(&self) -> &Path {
         &self.link
     }
+
+    /// The pty slave the link points to.
+    pub fn target(&self) -> &Path {
+        &self.target
+    }
 }
 
 impl Drop for LinkGuard {
@@ -337,29 +341,6 @@ pub fn baud_bps(rate: BaudRate) -> Option<u32> {
     Some(bps)
 }
 
-/// The termios speed code of a baud rate in bit/s, if the platform has one.
-pub fn baud_rate(bps: u32) -> Option<BaudRate> {
-    use BaudRate as B;
-    [
-        B::B9600,
-        B::B19200,
-        B::B38400,
-        B::B57600,
-        B::B115200,
-        B::B230400,
-        B::B460800,
-        B::B921600,
-        B::B1200,
-        B::B2400,
-        B::B4800,
-        B::B500000,
-        B::B1000000,
-        B::B2000000,
-    ]
-    .into_iter()
-    .find(|&r| baud_bps(r) == Some(bps))
-}
-
 /// How long the line must stay quiet after a full flush before it counts as a break.
 pub const BREAK_SILENCE: Duration = Duration::from_millis(150);
 
@@ -373,23 +354,12 @@ pub const BREAK_SILENCE: Duration = Duration::from_millis(150);
 #[derive(Debug, Clone, Default)]
 pub struct BreakDetector {
     pending_since: Option<Instant>,
-    silence: Option<Duration>,
 }
 
 impl BreakDetector {
-    /// A detector with the default silence ([`BREAK_SILENCE`]).
+    /// A detector waiting [`BREAK_SILENCE`].
     pub fn new() -> BreakDetector {
         BreakDetector::default()
-    }
-
-    /// The same with another silence.
-    pub fn with_silence(mut self, silence: Duration) -> BreakDetector {
-        self.silence = Some(silence);
-        self
-    }
-
-    fn silence(&self) -> Duration {
-        self.silence.unwrap_or(BREAK_SILENCE)
     }
 
     /// A control packet arrived at `now`.
@@ -409,7 +379,7 @@ impl BreakDetector {
     /// the device is in the middle of a reply (a real device behind a proxy); the decision waits.
     pub fn poll(&mut self, now: Instant, device_busy: bool) -> bool {
         match self.pending_since {
-            Some(t) if !device_busy && now.saturating_duration_since(t) >= self.silence() => {
+            Some(t) if !device_busy && now.saturating_duration_since(t) >= BREAK_SILENCE => {
                 self.pending_since = None;
                 true
             }
@@ -419,7 +389,7 @@ impl BreakDetector {
 
     /// When [`BreakDetector::poll`] should be called next (for a poll timeout), if a flush is pending.
     pub fn deadline(&self) -> Option<Instant> {
-        self.pending_since.map(|t| t + self.silence())
+        self.pending_since.map(|t| t + BREAK_SILENCE)
     }
 }
 
@@ -439,7 +409,7 @@ mod tests {
     }
 
     /// Reads packets until one arrives or 1 s passes.
-    fn next_packet(pty: &Pty, buf: &mut Vec<u8>) -> (Vec<u8>, Option<u8>) {
+    fn next_packet(pty: &Pty, buf: &mut [u8]) -> (Vec<u8>, Option<u8>) {
         let deadline = Instant::now() + Duration::from_secs(1);
         while Instant::now() < deadline {
             let mut fds = [PollFd::new(pty.master_fd(), PollFlags::POLLIN)];
@@ -585,17 +555,19 @@ mod tests {
         );
         assert!(d.poll(ms(1151), false));
         assert!(!d.poll(ms(2000), false));
-        let mut d = BreakDetector::new().with_silence(Duration::from_millis(10));
-        d.on_control(0x03, ms(0));
-        assert!(d.poll(ms(10), false));
     }
 
     #[test]
     fn baud_tables_agree() {
-        for bps in [9600, 19200, 38400, 57600, 115_200, 230_400, 921_600] {
-            let rate = baud_rate(bps).expect("rate");
+        use BaudRate as B;
+        let table = [
+            (B::B9600, 9600),
+            (B::B19200, 19200),
+            (B::B115200, 115_200),
+            (B::B921600, 921_600),
+        ];
+        for (rate, bps) in table {
             assert_eq!(baud_bps(rate), Some(bps));
         }
-        assert_eq!(baud_rate(14_400), None);
     }
 }

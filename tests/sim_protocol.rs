@@ -179,9 +179,8 @@ fn every_comm_rate_then_mismatch_then_break() {
             ascii("hello"),
             "after COMM {code}"
         );
-        assert_eq!(
+        assert!(
             c.command(&colon("VER:4")).starts_with(b"Rev 00"),
-            true,
             "VER at {code}"
         );
     }
@@ -241,6 +240,165 @@ fn a_flush_followed_by_a_command_is_not_a_break() {
         "no spurious RESET"
     );
     assert_eq!(c.command(b"ECHO x"), ascii("x"));
+    drop(c);
+    sim.stop_ok();
+}
+
+/// Sets a client up for tracking: INIT, every wired (Aurora) or passive (PHRQ + PVWR, Polaris)
+/// tool initialised and enabled, TSTART. Returns the handles.
+fn start_tracking(c: &mut Client, passive: usize) -> Vec<u8> {
+    assert_eq!(c.command(&colon("INIT:")), ascii("OKAY"));
+    let mut handles = Vec::new();
+    for _ in 0..passive {
+        let reply = c.command(&colon("PHRQ:*********1****"));
+        let h = u8::from_str_radix(std::str::from_utf8(&reply[..2]).expect("ascii"), 16)
+            .expect("handle");
+        let rom = "00".repeat(64);
+        assert_eq!(
+            c.command(&colon(&format!("PVWR:{h:02X}0000{rom}"))),
+            ascii("OKAY")
+        );
+        handles.push(h);
+    }
+    loop {
+        let reply = c.command(&colon("PHSR:02"));
+        let n = usize::from_str_radix(std::str::from_utf8(&reply[..2]).expect("ascii"), 16)
+            .expect("count");
+        if n == 0 {
+            break;
+        }
+        for i in 0..n {
+            let at = 2 + 5 * i;
+            let h = u8::from_str_radix(std::str::from_utf8(&reply[at..at + 2]).expect("ascii"), 16)
+                .expect("h");
+            assert_eq!(c.command(&colon(&format!("PINIT:{h:02X}"))), ascii("OKAY"));
+            if !handles.contains(&h) {
+                handles.push(h);
+            }
+        }
+    }
+    let reply = c.command(&colon("PHSR:03"));
+    let n =
+        usize::from_str_radix(std::str::from_utf8(&reply[..2]).expect("ascii"), 16).expect("count");
+    for i in 0..n {
+        let at = 2 + 5 * i;
+        let h = u8::from_str_radix(std::str::from_utf8(&reply[at..at + 2]).expect("ascii"), 16)
+            .expect("h");
+        assert_eq!(c.command(&colon(&format!("PENA:{h:02X}D"))), ascii("OKAY"));
+        if !handles.contains(&h) {
+            handles.push(h);
+        }
+    }
+    assert_eq!(c.command(&colon("TSTART:")), ascii("OKAY"));
+    handles
+}
+
+/// The frame number and position of the first handle of a BX reply (which must be valid).
+fn bx_first(reply: &[u8]) -> (u32, [f32; 3]) {
+    assert!(
+        complete(reply) && reply.starts_with(&[0xC4, 0xA5]),
+        "BX reply {reply:02X?}"
+    );
+    let body = &reply[6..reply.len() - 2];
+    assert_eq!(body[2], 0x01, "first handle valid");
+    let f = |at: usize| f32::from_le_bytes([body[at], body[at + 1], body[at + 2], body[at + 3]]);
+    let p = [f(3 + 16), f(3 + 20), f(3 + 24)];
+    let frame = u32::from_le_bytes([body[3 + 36], body[3 + 37], body[3 + 38], body[3 + 39]]);
+    (frame, p)
+}
+
+#[test]
+fn reference_device_and_truth_log_topics() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let reference = dir.path().join("reference");
+    let truth = dir.path().join("truth.mcap");
+    let mut args: Vec<&str> = vec!["--reference-link", reference.to_str().expect("utf-8")];
+    args.extend(["--truth-log", truth.to_str().expect("utf-8")]);
+    let (mut sim, link) = start_sim(dir.path(), None, &args);
+    sim.wait_ready(&reference, Duration::from_secs(5));
+    // The reference: a Polaris-like device; its passive tool needs PHRQ + PVWR.
+    let mut r = Client::open(&reference);
+    assert!(r.command(&colon("VER:0")).starts_with(b"Polaris"));
+    let ref_handles = start_tracking(&mut r, 1);
+    assert_eq!(ref_handles, vec![0x01], "reference handles count from 01");
+    // The Aurora at the same time.
+    let mut a = Client::open(&link);
+    let em_handles = start_tracking(&mut a, 0);
+    assert_eq!(em_handles, vec![0x0A]);
+    std::thread::sleep(Duration::from_millis(100));
+    let (rf, rp) = bx_first(&r.command(&colon("BX:0801")));
+    let (af, ap) = bx_first(&a.command(&colon("BX:0801")));
+    // The camera is ~1.5 m away (default rig); the Aurora sensor is in front of the generator.
+    let dist = rp.iter().map(|v| f64::from(*v).powi(2)).sum::<f64>().sqrt();
+    assert!(dist > 800.0, "reference tool {dist} mm from the camera");
+    assert!(ap[2] < -50.0 && ap[2] > -550.0, "aurora z {}", ap[2]);
+    assert_eq!(a.command(&colon("TSTOP:")), ascii("OKAY"));
+    assert_eq!(r.command(&colon("TSTOP:")), ascii("OKAY"));
+    drop((a, r));
+    sim.stop_ok();
+    assert!(
+        std::fs::symlink_metadata(&reference).is_err(),
+        "reference link removed"
+    );
+    let topics = emcal_log::read_frame_topics(
+        &truth,
+        &[
+            emcal_log::AURORA_FRAMES,
+            emcal_log::TRUTH_AURORA,
+            emcal_log::REFERENCE_FRAMES,
+            emcal_log::TRUTH_REFERENCE,
+        ],
+    )
+    .expect("truth log");
+    let find = |topic: &str, handle: u8, frame: u32| {
+        topics[topic]
+            .frames
+            .iter()
+            .flat_map(|(_, f)| f.tools.iter())
+            .find(|t| t.handle == handle && t.frame == Some(frame))
+            .cloned()
+    };
+    let sent = find(emcal_log::REFERENCE_FRAMES, 0x01, rf).expect("reference frame logged");
+    let sent_t = sent.t.expect("pose");
+    for i in 0..3 {
+        assert_eq!(sent_t[i], f64::from(rp[i]), "logged = sent (float32)");
+    }
+    let truth_ref = find(emcal_log::TRUTH_REFERENCE, 0x01, rf)
+        .expect("reference truth")
+        .t
+        .expect("t");
+    let off: f64 = (0..3)
+        .map(|i| (truth_ref[i] - sent_t[i]).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    assert!(
+        off < 0.5,
+        "reference measurement {off} mm from its truth (noise 0.03 mm/axis)"
+    );
+    let sent = find(emcal_log::AURORA_FRAMES, 0x0A, af).expect("aurora frame logged");
+    assert_eq!(sent.t.expect("t")[2], f64::from(ap[2]));
+    assert!(
+        find(emcal_log::TRUTH_AURORA, 0x0A, af).is_some(),
+        "aurora truth logged"
+    );
+}
+
+#[test]
+fn rate_max_gives_a_new_frame_per_bx() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (sim, link) = start_sim(dir.path(), None, &["--rate", "max"]);
+    let mut c = Client::open(&link);
+    start_tracking(&mut c, 0);
+    let frames: Vec<u32> = (0..50)
+        .map(|_| bx_first(&c.command(&colon("BX:0801"))).0)
+        .collect();
+    for w in frames.windows(2) {
+        assert_eq!(
+            w[1],
+            w[0] + 1,
+            "unpaced: one frame more per BX ({frames:?})"
+        );
+    }
     drop(c);
     sim.stop_ok();
 }

@@ -126,20 +126,28 @@ pub fn run(args: SimArgs) -> anyhow::Result<ExitCode> {
             role,
             truth.as_ref().and_then(TruthLog::sink),
         );
-        let pty = Pty::open()?;
+        let pty = Arc::new(Pty::open()?);
+        tracing::debug!("{}: pty slave {}", role.name(), pty.slave_path().display());
         let (ready_tx, ready_rx) = mpsc::channel();
         let stop = Arc::clone(&stop);
         let name = role.name();
+        let thread_pty = Arc::clone(&pty);
         let handle = thread::Builder::new()
             .name(format!("device-{name}"))
-            .spawn(move || device_loop(pty, config, source, clock, &stop, ready_tx))
+            .spawn(move || device_loop(&thread_pty, config, source, clock, &stop, ready_tx))
             .context("cannot start a device thread")?;
-        // The pty travels into the thread; it sends back the slave path once it polls.
-        let slave = ready_rx
+        // The link appears only once the device loop polls its master.
+        ready_rx
             .recv_timeout(Duration::from_secs(10))
             .context("the device loop did not start")??;
         threads.push((name, handle));
-        guards.push(crate::pty::publish_link(&slave, &link)?);
+        let guard = pty.publish(&link)?;
+        tracing::info!(
+            "{name}: {} -> {}",
+            guard.path().display(),
+            guard.target().display()
+        );
+        guards.push(guard);
         ready_links.push(link);
     }
     {
@@ -252,12 +260,12 @@ impl std::fmt::Display for LoopStats {
 
 /// One device: poll the master, feed the device, write its replies, infer breaks.
 fn device_loop(
-    pty: Pty,
+    pty: &Pty,
     config: DeviceConfig,
     source: SimSource,
     clock: Clock,
     stop: &AtomicBool,
-    ready: mpsc::Sender<anyhow::Result<PathBuf>>,
+    ready: mpsc::Sender<anyhow::Result<()>>,
 ) -> anyhow::Result<LoopStats> {
     let mut device = match VirtualDevice::new(config, source) {
         Ok(d) => d,
@@ -271,7 +279,7 @@ fn device_loop(
     let mut breaks = BreakDetector::new();
     let mut buf = vec![0u8; 4096];
     let mut out = Output::default();
-    let _ = ready.send(Ok(pty.slave_path().to_path_buf()));
+    let _ = ready.send(Ok(()));
     drop(ready);
     while !stop.load(Ordering::SeqCst) {
         let wait = match breaks.deadline() {
@@ -302,7 +310,7 @@ fn device_loop(
                     let now = clock.elapsed();
                     out.clear();
                     device.on_command_bytes_into(bytes, now, &mut out);
-                    send(&pty, &mut device, &out, &clock, &mut stats)?;
+                    send(pty, &mut device, &out, &clock, &mut stats)?;
                 }
             }
         }
@@ -310,7 +318,7 @@ fn device_loop(
             stats.breaks += 1;
             tracing::info!("client break inferred (full flush, then silence): device reset");
             let out = device.on_break(clock.elapsed());
-            send(&pty, &mut device, &out, &clock, &mut stats)?;
+            send(pty, &mut device, &out, &clock, &mut stats)?;
         }
     }
     Ok(stats)
