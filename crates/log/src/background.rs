@@ -60,6 +60,8 @@ pub struct WriterStats {
     pub rejected: u64,
 }
 
+// Every queued record is fixed-size on purpose: boxing the frame would allocate per frame.
+#[allow(clippy::large_enum_variant)]
 #[derive(Clone, Copy)]
 enum Item {
     Frame(FrameTopic, FrameRecord),
@@ -358,4 +360,194 @@ fn run<W: Write + Seek>(
     report_drops(&mut writer, shared, &mut reported, last_log_time)?;
     writer.finish()?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::schema::{AURORA_FRAMES, EVENTS, SERIAL, SerialMessage};
+    use crate::test_util::{FailingSink, em_frame};
+    use crate::{LogOptions, LogReader, Message};
+    use std::fs::File;
+    use std::io::BufWriter;
+
+    /// A file sink that sleeps on every write: a disk that cannot keep up.
+    struct SlowFile {
+        file: BufWriter<File>,
+        delay: Duration,
+    }
+    impl Write for SlowFile {
+        fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+            std::thread::sleep(self.delay);
+            self.file.write(buf)
+        }
+        fn flush(&mut self) -> std::io::Result<()> {
+            self.file.flush()
+        }
+    }
+    impl Seek for SlowFile {
+        fn seek(&mut self, pos: std::io::SeekFrom) -> std::io::Result<u64> {
+            self.file.seek(pos)
+        }
+    }
+
+    fn read_messages(path: &std::path::Path) -> Vec<Message> {
+        LogReader::open(path)
+            .unwrap()
+            .collect::<Result<_>>()
+            .unwrap()
+    }
+
+    #[test]
+    fn logs_frames_serial_events_metadata_in_the_background() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("bg.mcap");
+        let writer = LogWriter::create(&path, LogOptions::default().with_foxglove(false)).unwrap();
+        let bg = BackgroundWriter::spawn(writer, BackgroundOptions::default()).unwrap();
+        assert!(bg.try_metadata("emcal.session", BTreeMap::new()));
+        for i in 0..100u64 {
+            assert!(bg.try_frame(FrameTopic::AuroraFrames, em_frame(i * 25_000_000, i as u32)));
+        }
+        let long: Vec<u8> = (0..=255u8).cycle().take(SERIAL_CHUNK * 2 + 10).collect();
+        assert!(bg.try_serial(SerialDirection::FromDevice, 5, &long));
+        assert!(bg.try_event(6, Event::ClientDisconnected));
+        let stats = bg.finish().unwrap();
+        assert_eq!(
+            stats,
+            WriterStats {
+                written: 104,
+                dropped: 0,
+                drop_events: 0,
+                rejected: 0
+            }
+        );
+        let messages = read_messages(&path);
+        assert_eq!(
+            messages
+                .iter()
+                .filter(|m| m.topic() == AURORA_FRAMES)
+                .count(),
+            100
+        );
+        let serial: Vec<u8> = messages
+            .iter()
+            .filter(|m| m.topic() == SERIAL)
+            .flat_map(|m| {
+                SerialMessage::decode(m.topic(), m.log_time, &m.data)
+                    .unwrap()
+                    .bytes
+            })
+            .collect();
+        assert_eq!(serial, long, "split runs join back in order");
+        assert_eq!(messages.iter().filter(|m| m.topic() == SERIAL).count(), 3);
+        assert!(
+            mcap::Summary::read(&std::fs::read(&path).unwrap())
+                .unwrap()
+                .is_some(),
+            "finished with a summary"
+        );
+    }
+
+    #[test]
+    fn full_queue_drops_counts_and_reports_never_blocks() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("slow.mcap");
+        let sink = SlowFile {
+            file: BufWriter::new(File::create(&path).unwrap()),
+            delay: Duration::from_millis(2),
+        };
+        // Unbuffered chunk writes: every message reaches the slow sink.
+        let writer = LogWriter::new(
+            sink,
+            LogOptions::default().with_compression(crate::Compression::None),
+        )
+        .unwrap();
+        let bg =
+            BackgroundWriter::spawn(writer, BackgroundOptions::default().with_capacity(4)).unwrap();
+        let total = 400u64;
+        let mut refused = 0;
+        for i in 0..total {
+            // A non-blocking API: a blocking queue would never refuse anything here.
+            if !bg.try_frame(FrameTopic::AuroraFrames, em_frame(i * 1_000_000, i as u32)) {
+                refused += 1;
+            }
+        }
+        let live = bg.stats();
+        assert_eq!(live.dropped, refused);
+        assert!(
+            refused > total / 2,
+            "only {refused} of {total} dropped behind a 2 ms/write sink"
+        );
+        let stats = bg.finish().unwrap();
+        assert_eq!(stats.written + stats.dropped, total);
+        assert!(stats.drop_events >= 1);
+        let messages = read_messages(&path);
+        let frames = messages
+            .iter()
+            .filter(|m| m.topic() == AURORA_FRAMES)
+            .count() as u64;
+        assert_eq!(frames, stats.written);
+        let reported: u64 = messages
+            .iter()
+            .filter(|m| m.topic() == EVENTS)
+            .map(
+                |m| match Event::decode(m.topic(), m.log_time, &m.data).unwrap() {
+                    Event::RecordsDropped { count } => count,
+                    other => panic!("{other:?}"),
+                },
+            )
+            .sum();
+        assert_eq!(reported, stats.dropped, "every drop is reported in the log");
+    }
+
+    #[test]
+    fn write_failure_stops_the_logger_with_an_error_and_callers_go_on() {
+        let sink = FailingSink::new(4_000);
+        let writer = LogWriter::new(sink, LogOptions::default().with_chunk_size(256)).unwrap();
+        let bg =
+            BackgroundWriter::spawn(writer, BackgroundOptions::default().with_capacity(8)).unwrap();
+        let mut i = 0u64;
+        while !bg.failed() && i < 1_000_000 {
+            let _ = bg.try_frame(FrameTopic::AuroraFrames, em_frame(i, i as u32));
+            i += 1;
+            if i.is_multiple_of(64) {
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        }
+        assert!(bg.failed(), "the budget must run out");
+        // After the failure, calls still return at once, refusing (and counting) their records
+        // once the logger thread is gone.
+        let refused = (0..200).any(|_| {
+            std::thread::sleep(Duration::from_millis(1));
+            !bg.try_frame(FrameTopic::AuroraFrames, em_frame(0, 0))
+        });
+        assert!(refused);
+        assert!(bg.stats().dropped >= 1);
+        let err = bg.finish().unwrap_err();
+        assert!(
+            err.to_string().contains("disk full") || err.to_string().contains("MCAP"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn invalid_records_are_refused_and_logging_goes_on() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("nan.mcap");
+        let writer = LogWriter::create(&path, LogOptions::default()).unwrap();
+        let bg = BackgroundWriter::spawn(writer, BackgroundOptions::default()).unwrap();
+        let mut bad = em_frame(1, 1);
+        bad.tools_mut()[0].t[1] = f64::NAN;
+        assert!(bg.try_frame(FrameTopic::AuroraFrames, bad));
+        assert!(bg.try_frame(FrameTopic::AuroraFrames, em_frame(2, 2)));
+        let stats = bg.finish().unwrap();
+        assert_eq!((stats.written, stats.rejected), (1, 1));
+        assert_eq!(
+            read_messages(&path)
+                .iter()
+                .filter(|m| m.topic() == AURORA_FRAMES)
+                .count(),
+            1
+        );
+    }
 }

@@ -330,20 +330,18 @@ impl<R: Read> LogReader<R> {
                                 })
                             });
                         }
-                        Record::Channel(channel) => {
-                            if !self.channels.contains_key(&channel.id) {
-                                let schema = self.schemas.get(&channel.schema_id).cloned();
-                                self.channels.insert(
-                                    channel.id,
-                                    Arc::new(ChannelInfo {
-                                        id: channel.id,
-                                        topic: channel.topic,
-                                        message_encoding: channel.message_encoding,
-                                        metadata: channel.metadata,
-                                        schema,
-                                    }),
-                                );
-                            }
+                        Record::Channel(channel) if !self.channels.contains_key(&channel.id) => {
+                            let schema = self.schemas.get(&channel.schema_id).cloned();
+                            self.channels.insert(
+                                channel.id,
+                                Arc::new(ChannelInfo {
+                                    id: channel.id,
+                                    topic: channel.topic,
+                                    message_encoding: channel.message_encoding,
+                                    metadata: channel.metadata,
+                                    schema,
+                                }),
+                            );
                         }
                         Record::Message { header, data } => {
                             let Some(channel) = self.channels.get(&header.channel_id) else {
@@ -680,4 +678,543 @@ where
 /// Whether `topic` is one of the contract's tracker frame topics.
 pub fn is_frame_topic(topic: &str) -> bool {
     FrameTopic::from_name(topic).is_some()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::schema::{
+        AURORA_CORRECTED, AURORA_FRAMES, FOXGLOVE_CORRECTED, FOXGLOVE_RAW, REFERENCE_FRAMES,
+        ToolSample, ToolStatus,
+    };
+    use crate::test_util::{em_frame, read_all, write_log};
+    use crate::{FrameRecord, LogOptions};
+    use std::io::Cursor;
+
+    const SAMPLE: &str = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../tests/data/contract-sample.mcap"
+    );
+
+    #[test]
+    fn reads_the_foreign_contract_sample() {
+        let counts = topic_counts(SAMPLE).unwrap();
+        assert!(counts.truncated.is_none());
+        assert_eq!(counts.topics.len(), 2);
+        assert_eq!(
+            counts.topics[AURORA_FRAMES],
+            ("emcal.TrackerFrame".to_owned(), 3200)
+        );
+        assert_eq!(
+            counts.topics[REFERENCE_FRAMES],
+            ("emcal.TrackerFrame".to_owned(), 4800)
+        );
+
+        let all = read_frame_topics(SAMPLE, &[AURORA_FRAMES, REFERENCE_FRAMES]).unwrap();
+        for (topic, handle, hz) in [(AURORA_FRAMES, 0x0A, 40.0), (REFERENCE_FRAMES, 0x01, 60.0)] {
+            let frames = &all[topic].frames;
+            assert!(frames.iter().all(|(_, f)| f.tools.len() == 1
+                && f.tools[0].handle == handle
+                && f.tools[0].status == ToolStatus::Ok));
+            let span_s = (frames.last().unwrap().0 - frames[0].0) as f64 * 1e-9;
+            let rate = (frames.len() - 1) as f64 / span_s;
+            assert!((rate - hz).abs() < 0.1, "{topic}: {rate} Hz");
+            assert!((79.0..81.0).contains(&span_s), "{span_s}");
+            assert!(frames.windows(2).all(|w| w[0].0 <= w[1].0));
+        }
+        let (t0, em0) = &all[AURORA_FRAMES].frames[0];
+        assert_eq!(*t0, 1_700_000_000_000_000_000);
+        let tool = &em0.tools[0];
+        assert_eq!(tool.frame, Some(1000));
+        assert_eq!(tool.port_status, Some(49));
+        assert_eq!(tool.rms, Some(0.05));
+        assert_eq!(
+            tool.t,
+            Some([63.7660680592193, 17.703293763879454, -340.2443108145517])
+        );
+        assert_eq!(
+            tool.q,
+            Some([
+                0.9776540396905232,
+                -0.11665962978533087,
+                -0.14972497779123262,
+                -0.09036338019665495
+            ])
+        );
+        let (t1, ref0) = &all[REFERENCE_FRAMES].frames[0];
+        assert_eq!(*t1, 1_700_000_000_001_998_569);
+        assert_eq!(
+            ref0.tools[0].t,
+            Some([-54.42545869946909, -35.28908892251944, -1558.4539171688527])
+        );
+        assert_eq!(ref0.tools[0].frame, Some(50000));
+    }
+
+    // A log of `n` EM frames at 40 Hz, with metadata and an attachment in the middle.
+    fn multi_chunk_log(n: u64) -> Vec<u8> {
+        write_log(LogOptions::default().with_foxglove(false), |w| {
+            w.metadata(
+                "emcal.session",
+                &BTreeMap::from([("a".to_owned(), "b".to_owned())]),
+            )?;
+            for i in 0..n {
+                if i == n / 2 {
+                    w.attachment(
+                        i * 25_000_000,
+                        "calibration.json",
+                        "application/json",
+                        b"{}",
+                    )?;
+                }
+                w.frame(
+                    FrameTopic::AuroraFrames,
+                    &em_frame(i * 25_000_000, i as u32),
+                )?;
+            }
+            Ok(())
+        })
+    }
+
+    #[test]
+    fn truncated_logs_yield_their_complete_chunks() {
+        let bytes = multi_chunk_log(400);
+        let (full, _) = read_all(&bytes);
+        assert_eq!(full.len(), 400);
+        let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+        assert!(summary.chunk_indexes.len() >= 10);
+        let data_end = summary
+            .chunk_indexes
+            .iter()
+            .map(|c| c.chunk_start_offset + c.chunk_length)
+            .max()
+            .unwrap();
+        // Cut points: inside every chunk (start, middle, last byte), between chunks, inside the
+        // summary, and a few bytes short of the end.
+        let mut cuts = vec![
+            0,
+            5,
+            8,
+            20,
+            data_end,
+            data_end + 3,
+            bytes.len() as u64 - 1,
+            bytes.len() as u64 - 8,
+        ];
+        for c in &summary.chunk_indexes {
+            let start = c.chunk_start_offset;
+            cuts.extend([
+                start,
+                start + 1,
+                start + 30,
+                start + c.chunk_length / 2,
+                start + c.chunk_length - 1,
+                start + c.chunk_length,
+            ]);
+        }
+        for cut in cuts {
+            let part = &bytes[..cut as usize];
+            let mut reader = LogReader::new(Cursor::new(part), ReaderOptions::default());
+            let got: Vec<Message> = reader
+                .by_ref()
+                .collect::<Result<_>>()
+                .unwrap_or_else(|e| panic!("cut {cut}: {e}"));
+            // Every chunk that ends at or before the cut is read. Of the chunk the cut falls in,
+            // messages appear only if all of its content decompressed and passed its CRC (an LZ4
+            // frame may lose its end mark and still hold every byte), never a part of it.
+            let chunk_messages = |t: Option<u64>| {
+                full.iter()
+                    .filter(|m| t.is_some_and(|t| m.log_time <= t))
+                    .count()
+            };
+            let complete_until = summary
+                .chunk_indexes
+                .iter()
+                .filter(|c| c.chunk_start_offset + c.chunk_length <= cut)
+                .map(|c| c.message_end_time)
+                .max();
+            let started_until = summary
+                .chunk_indexes
+                .iter()
+                .filter(|c| c.chunk_start_offset < cut)
+                .map(|c| c.message_end_time)
+                .max();
+            let (at_least, at_most) = (
+                chunk_messages(complete_until),
+                chunk_messages(started_until),
+            );
+            let chunk_counts: Vec<usize> = summary
+                .chunk_indexes
+                .iter()
+                .map(|c| {
+                    full.iter()
+                        .filter(|m| {
+                            (c.message_start_time..=c.message_end_time).contains(&m.log_time)
+                        })
+                        .count()
+                })
+                .collect();
+            assert!(
+                got.len() == at_least || got.len() == at_most,
+                "cut at {cut}: {} messages, expected {at_least} or {at_most} (chunks {chunk_counts:?})",
+                got.len()
+            );
+            assert_eq!(
+                got[..],
+                full[..got.len()],
+                "cut at {cut}: a prefix of the full log"
+            );
+            let note = reader
+                .truncation()
+                .unwrap_or_else(|| panic!("cut {cut} must be reported"));
+            assert!(note.to_string().contains("truncated"), "{note}");
+        }
+    }
+
+    // Writes 7.3 s of EM (40 Hz) and reference (60 Hz) frames and returns what a `kill -9` at
+    // that moment leaves on disk (the bytes handed to the OS), plus the last log_time.
+    fn killed_log<W: Write + Seek>(mut writer: LogWriter<W>, path: &Path) -> (Vec<u8>, u64) {
+        writer.session(&Default::default()).unwrap();
+        let mut last = 0;
+        for i in 0..(7300 / 5) {
+            let t = i * 5_000_000;
+            if i % 5 == 0 {
+                writer
+                    .frame(FrameTopic::AuroraFrames, &em_frame(t, i as u32))
+                    .unwrap();
+            }
+            if i % 3 == 0 {
+                writer
+                    .frame(FrameTopic::ReferenceFrames, &em_frame(t, i as u32))
+                    .unwrap();
+            }
+            last = t;
+        }
+        let on_disk = std::fs::read(path).unwrap();
+        drop(writer);
+        (on_disk, last)
+    }
+
+    #[test]
+    fn killed_writer_log_reads_back_all_but_the_last_second() {
+        let dir = tempfile::tempdir().unwrap();
+        let buffered = dir.path().join("buffered.mcap");
+        let direct = dir.path().join("direct.mcap");
+        let runs = [
+            killed_log(
+                LogWriter::create(&buffered, LogOptions::default()).unwrap(),
+                &buffered,
+            ),
+            // Unbuffered: the unfinished chunk (with its placeholder header) is on disk too.
+            killed_log(
+                LogWriter::new(File::create(&direct).unwrap(), LogOptions::default()).unwrap(),
+                &direct,
+            ),
+        ];
+        for (on_disk, last) in runs {
+            let mut reader = LogReader::new(Cursor::new(&on_disk[..]), ReaderOptions::default());
+            let got: Vec<Message> = reader.by_ref().collect::<Result<_>>().unwrap();
+            assert!(reader.truncation().is_some());
+            for topic in [AURORA_FRAMES, REFERENCE_FRAMES, FOXGLOVE_RAW] {
+                let newest = got
+                    .iter()
+                    .filter(|m| m.topic() == topic)
+                    .map(|m| m.log_time)
+                    .max()
+                    .unwrap();
+                assert!(
+                    last - newest <= 1_000_000_000,
+                    "{topic}: newest {newest}, last {last}"
+                );
+            }
+            let em = got.iter().filter(|m| m.topic() == AURORA_FRAMES).count();
+            let older = (0..(7300 / 5))
+                .filter(|i| i % 5 == 0 && last - i * 5_000_000 > 1_000_000_000)
+                .count();
+            assert!(em >= older, "{em} < {older}");
+        }
+    }
+
+    fn bad_channel_log(
+        topic: &str,
+        schema: Option<(&str, &str, &[u8])>,
+        bodies: &[&[u8]],
+    ) -> Vec<u8> {
+        let metadata = BTreeMap::new();
+        write_log(LogOptions::default(), |w| {
+            w.frame(FrameTopic::AuroraFrames, &em_frame(1, 1))?;
+            for (i, body) in bodies.iter().enumerate() {
+                let channel = RawChannel {
+                    topic,
+                    message_encoding: "json",
+                    metadata: &metadata,
+                    schema,
+                };
+                w.raw_message(channel, 1_000 + i as u64, 1_000 + i as u64, body)?;
+            }
+            Ok(())
+        })
+    }
+
+    #[test]
+    fn malformed_messages_give_errors_naming_topic_and_log_time() {
+        let schema = Some(("emcal.TrackerFrame", "jsonschema", &b"{}"[..]));
+        let cases: [(&[u8], &str); 4] = [
+            (b"not json", "bad JSON"),
+            (br#"{"tools":[{"handle":"0A","status":"ok","t":[1,2,3],"rms":0.1,"port_status":49,"frame":2}]}"#, "no \"q\""),
+            (br#"{"tools":[{"handle":"A","status":"missing","port_status":49,"frame":2}]}"#, "bad handle"),
+            (br#"{"tools":[{"handle":"0A","status":"missing","port_status":49}]}"#, "no \"frame\""),
+        ];
+        for (body, needle) in cases {
+            let bytes = bad_channel_log("/reference/frames", schema, &[body]);
+            let err = FrameStream::new(
+                LogReader::new(Cursor::new(&bytes[..]), Default::default()),
+                &[AURORA_FRAMES, REFERENCE_FRAMES],
+            )
+            .collect::<Result<Vec<_>>>()
+            .unwrap_err();
+            let text = err.to_string();
+            assert!(
+                matches!(err, Error::Malformed { ref topic, log_time: 1000, .. } if topic == "/reference/frames"),
+                "{text}"
+            );
+            assert!(
+                text.contains("/reference/frames")
+                    && text.contains("1000")
+                    && text.contains(needle),
+                "{text}"
+            );
+        }
+        // The same bodies on a topic nobody asked for are ignored.
+        let bytes = bad_channel_log("/other", schema, &[b"not json"]);
+        let frames = FrameStream::new(
+            LogReader::new(Cursor::new(&bytes[..]), Default::default()),
+            &[AURORA_FRAMES],
+        )
+        .collect::<Result<Vec<_>>>()
+        .unwrap();
+        assert_eq!(frames.len(), 1);
+    }
+
+    #[test]
+    fn wrong_schema_is_an_error() {
+        let good = br#"{"tools":[]}"#;
+        for schema in [None, Some(("foo.Bar", "jsonschema", &b"{}"[..]))] {
+            let bytes = bad_channel_log(AURORA_CORRECTED, schema, &[good]);
+            let err = FrameStream::new(
+                LogReader::new(Cursor::new(&bytes[..]), Default::default()),
+                &[AURORA_CORRECTED],
+            )
+            .collect::<Result<Vec<_>>>()
+            .unwrap_err();
+            assert!(
+                matches!(err, Error::WrongSchema { log_time: 1000, .. }),
+                "{err}"
+            );
+            assert!(err.to_string().contains("/aurora/corrected"), "{err}");
+        }
+    }
+
+    #[test]
+    fn unknown_channel_and_garbage_are_errors_not_panics() {
+        let garbage = b"\x89MCAP0\r\n\x01\xff\xff\xff\xff\xff\xff\xff\x7fxx";
+        let mut reader = LogReader::new(Cursor::new(&garbage[..]), ReaderOptions::default());
+        let out: Vec<_> = reader.by_ref().collect();
+        assert!(out.len() <= 1);
+        let mut reader = LogReader::new(
+            Cursor::new(&b"not an mcap file at all"[..]),
+            ReaderOptions::default(),
+        );
+        assert!(matches!(reader.next(), Some(Err(Error::Mcap(_)))));
+        assert!(reader.next().is_none(), "fused after an error");
+    }
+
+    fn frame_of(log_time: u64, tools: &[(u8, Option<u32>)]) -> FrameRecord {
+        let tools: Vec<ToolSample> = tools
+            .iter()
+            .map(|&(h, n)| match n {
+                Some(n) => ToolSample::ok(
+                    h,
+                    [1.0, 0.0, 0.0, 0.0],
+                    [f64::from(n), 0.0, 0.0],
+                    0.1,
+                    0x31,
+                    n,
+                ),
+                None => ToolSample::disabled(h),
+            })
+            .collect();
+        FrameRecord::from_tools(log_time, &tools).unwrap()
+    }
+
+    #[test]
+    fn repeated_frames_are_dropped_first_arrival_kept() {
+        let bytes = write_log(LogOptions::default(), |w| {
+            let em = FrameTopic::AuroraFrames;
+            w.frame(em, &frame_of(10, &[(0x0A, Some(1))]))?;
+            w.frame(em, &frame_of(11, &[(0x0A, Some(1))]))?; // repeat: whole message dropped
+            w.frame(
+                FrameTopic::ReferenceFrames,
+                &frame_of(12, &[(0x0A, Some(1))]),
+            )?; // other topic: kept
+            w.frame(em, &frame_of(13, &[(0x0A, Some(2)), (0x0B, Some(2))]))?;
+            w.frame(
+                em,
+                &frame_of(14, &[(0x0A, Some(2)), (0x0B, Some(3)), (0x0C, None)]),
+            )?; // 0A repeat dropped
+            w.frame(em, &frame_of(15, &[(0x0B, Some(1))]))?; // 0B's frame 1 is new for 0B
+            Ok(())
+        });
+        let stream = FrameStream::new(
+            LogReader::new(Cursor::new(&bytes[..]), Default::default()),
+            &[AURORA_FRAMES, REFERENCE_FRAMES],
+        );
+        let got: Vec<FrameMessage> = stream.collect::<Result<_>>().unwrap();
+        type Seen = Vec<(u8, Option<u32>)>;
+        let summary: Vec<(u64, Seen)> = got
+            .iter()
+            .map(|m| {
+                (
+                    m.log_time,
+                    m.frame.tools.iter().map(|t| (t.handle, t.frame)).collect(),
+                )
+            })
+            .collect();
+        assert_eq!(
+            summary,
+            vec![
+                (10, vec![(0x0A, Some(1))]),
+                (12, vec![(0x0A, Some(1))]),
+                (13, vec![(0x0A, Some(2)), (0x0B, Some(2))]),
+                (14, vec![(0x0B, Some(3)), (0x0C, None)]),
+                (15, vec![(0x0B, Some(1))]),
+            ]
+        );
+        // The kept record is the first arrival (its log_time and pose), not the repeat.
+        assert_eq!(got[0].frame.tools[0].t, Some([1.0, 0.0, 0.0]));
+        let frames = {
+            let dir = tempfile::tempdir().unwrap();
+            let path = dir.path().join("dup.mcap");
+            std::fs::write(&path, &bytes).unwrap();
+            read_frames(&path, AURORA_FRAMES).unwrap()
+        };
+        assert_eq!(frames.frames.len(), 4);
+        assert_eq!(frames.duplicates_dropped, 2);
+        assert!(frames.truncated.is_none());
+    }
+
+    #[test]
+    fn frame_counter_restart_after_a_reset_is_not_a_repeat() {
+        let bytes = write_log(LogOptions::default().with_foxglove(false), |w| {
+            for n in 0..200u32 {
+                w.frame(
+                    FrameTopic::AuroraFrames,
+                    &frame_of(u64::from(n), &[(1, Some(n))]),
+                )?;
+            }
+            for n in 0..10u32 {
+                w.frame(
+                    FrameTopic::AuroraFrames,
+                    &frame_of(1000 + u64::from(n), &[(1, Some(n))]),
+                )?;
+            }
+            Ok(())
+        });
+        let stream = FrameStream::new(
+            LogReader::new(Cursor::new(&bytes[..]), Default::default()),
+            &[AURORA_FRAMES],
+        );
+        assert_eq!(stream.count(), 210);
+    }
+
+    #[test]
+    fn copy_through_replaces_named_topics_and_keeps_everything_else() {
+        let source = write_log(LogOptions::default(), |w| {
+            w.metadata(
+                "emcal.session",
+                &BTreeMap::from([("device_serial".to_owned(), "P6".to_owned())]),
+            )?;
+            for i in 0..50u64 {
+                let raw = em_frame(i * 25_000_000, i as u32);
+                w.frame(FrameTopic::AuroraFrames, &raw)?;
+                let mut old = raw;
+                for t in old.tools_mut() {
+                    *t = t.with_correction(false, Some(crate::Reason::NotSelected));
+                }
+                w.frame(FrameTopic::AuroraCorrected, &old)?;
+                if i == 10 {
+                    w.calibration(i * 25_000_000, "{\"v\":1}")?;
+                    w.event(i * 25_000_000, &crate::Event::ClientConnected)?;
+                }
+                w.frame(
+                    FrameTopic::ReferenceFrames,
+                    &em_frame(i * 25_000_000 + 1, i as u32),
+                )?;
+            }
+            Ok(())
+        });
+        let mut reader = LogReader::new(Cursor::new(&source[..]), ReaderOptions::default());
+        let mut writer = LogWriter::new(Cursor::new(Vec::new()), LogOptions::default()).unwrap();
+        let stats = copy_through(
+            &mut reader,
+            &mut writer,
+            &[AURORA_CORRECTED, FOXGLOVE_CORRECTED],
+            |m, w| {
+                if m.topic() == AURORA_FRAMES {
+                    let mut frame = m.tracker_frame()?.to_record(m.log_time)?;
+                    for t in frame.tools_mut() {
+                        let ok = t.status == ToolStatus::Ok;
+                        if ok {
+                            t.t[0] -= 1.0;
+                        }
+                        *t = t.with_correction(ok, Some(crate::Reason::NotOk));
+                    }
+                    w.frame(FrameTopic::AuroraCorrected, &frame)?;
+                }
+                Ok(())
+            },
+        )
+        .unwrap();
+        assert_eq!(
+            (stats.replaced, stats.metadata, stats.attachments),
+            (100, 1, 1)
+        );
+        assert_eq!(stats.copied, 50 * 3 + 1);
+        let out = writer.finish().unwrap().into_inner();
+        let (src, _) = read_all(&source);
+        let (dst, _) = read_all(&out);
+        assert_eq!(src.len(), dst.len());
+        // The output is in log_time order.
+        assert!(dst.windows(2).all(|w| w[0].log_time <= w[1].log_time));
+        // Same messages with the same log times; only the corrected ones differ.
+        let key = |m: &Message| (m.log_time, m.topic().to_owned());
+        let (mut src, mut dst) = (src, dst);
+        src.sort_by_key(key);
+        dst.sort_by_key(key);
+        for (a, b) in src.iter().zip(&dst) {
+            assert_eq!((a.topic(), a.log_time), (b.topic(), b.log_time));
+            if a.topic() == AURORA_CORRECTED {
+                let tools = b.tracker_frame().unwrap().tools;
+                assert_eq!(tools[0].corrected, Some(true));
+                assert_eq!(tools[1].reason, Some(crate::Reason::NotOk));
+                let raw = src
+                    .iter()
+                    .find(|m| m.topic() == AURORA_FRAMES && m.log_time == a.log_time)
+                    .unwrap();
+                let raw_t = raw.tracker_frame().unwrap().tools[0].t.unwrap();
+                assert_eq!(tools[0].t.unwrap()[0], raw_t[0] - 1.0);
+            } else if a.topic() != FOXGLOVE_CORRECTED {
+                assert_eq!(a.data, b.data);
+                assert_eq!(a.channel.schema, b.channel.schema);
+            }
+        }
+        let mut reader = LogReader::new(Cursor::new(&out[..]), ReaderOptions::default());
+        let others: Vec<LogRecord> = std::iter::from_fn(|| reader.next_record())
+            .filter_map(|r| r.ok())
+            .filter(|r| !matches!(r, LogRecord::Message(_)))
+            .collect();
+        assert_eq!(others.len(), 2);
+        assert!(
+            matches!(&others[1], LogRecord::Attachment { name, .. } if name == "calibration.json")
+        );
+    }
 }

@@ -212,7 +212,9 @@ impl FoxgloveTopic {
 }
 
 /// A tool's status in one frame.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize, Default,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum ToolStatus {
     /// A valid pose.
@@ -227,7 +229,7 @@ pub enum ToolStatus {
 }
 
 /// Why a tool on `/aurora/corrected` was not corrected.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Reason {
     /// Outside the calibrated volume.
@@ -823,7 +825,7 @@ impl SerialMessage {
         let json: SerialJson<'_> =
             serde_json::from_slice(data).map_err(|e| malformed(format!("bad JSON: {e}")))?;
         let hex = json.hex.as_bytes();
-        if hex.len() % 2 != 0 {
+        if !hex.len().is_multiple_of(2) {
             return Err(malformed("odd number of hex digits".to_owned()));
         }
         let mut bytes = Vec::with_capacity(hex.len() / 2);

@@ -1,6 +1,6 @@
 //! Helpers shared by the unit tests.
 
-use std::io::Cursor;
+use std::io::{Cursor, Seek, Write};
 
 use crate::{FrameRecord, LogOptions, LogReader, LogWriter, Message, ReaderOptions, ToolSample};
 
@@ -42,4 +42,38 @@ pub fn read_all(bytes: &[u8]) -> (Vec<Message>, LogReader<Cursor<&[u8]>>) {
         .collect::<crate::Result<Vec<_>>>()
         .expect("messages");
     (messages, reader)
+}
+
+/// A sink that fails every write once `budget` bytes are used ("disk full").
+pub struct FailingSink {
+    inner: Cursor<Vec<u8>>,
+    budget: usize,
+}
+
+impl FailingSink {
+    /// A sink that accepts `budget` bytes.
+    pub fn new(budget: usize) -> Self {
+        FailingSink {
+            inner: Cursor::new(Vec::new()),
+            budget,
+        }
+    }
+}
+
+impl Write for FailingSink {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        if self.inner.get_ref().len() + buf.len() > self.budget {
+            return Err(std::io::Error::other("disk full"));
+        }
+        self.inner.write(buf)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+impl Seek for FailingSink {
+    fn seek(&mut self, pos: std::io::SeekFrom) -> std::io::Result<u64> {
+        self.inner.seek(pos)
+    }
 }

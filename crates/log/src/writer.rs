@@ -507,7 +507,7 @@ mod tests {
         AURORA_CORRECTED, AURORA_FRAMES, FOXGLOVE_CORRECTED, FOXGLOVE_RAW, Port, REFERENCE_FRAMES,
         Reason, ToolSample, ToolStatus,
     };
-    use crate::test_util::{em_frame, read_all, write_log};
+    use crate::test_util::{FailingSink, em_frame, read_all, write_log};
     use crate::{LogReader, LogRecord, NoSeek, ReaderOptions};
     use std::io::Cursor;
 
@@ -796,35 +796,10 @@ mod tests {
         );
     }
 
-    /// A sink that fails every write after `budget` bytes.
-    struct FailingSink {
-        inner: Cursor<Vec<u8>>,
-        budget: usize,
-    }
-    impl Write for FailingSink {
-        fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
-            if self.inner.get_ref().len() + buf.len() > self.budget {
-                return Err(std::io::Error::other("disk full"));
-            }
-            self.inner.write(buf)
-        }
-        fn flush(&mut self) -> std::io::Result<()> {
-            Ok(())
-        }
-    }
-    impl Seek for FailingSink {
-        fn seek(&mut self, pos: std::io::SeekFrom) -> std::io::Result<u64> {
-            self.inner.seek(pos)
-        }
-    }
-
     #[test]
     fn write_failure_is_an_error_value_not_a_panic() {
         for budget in [0usize, 10, 100, 2_000, 20_000] {
-            let sink = FailingSink {
-                inner: Cursor::new(Vec::new()),
-                budget,
-            };
+            let sink = FailingSink::new(budget);
             let Ok(mut w) = LogWriter::new(sink, LogOptions::default().with_chunk_size(512)) else {
                 assert!(budget < 100, "header fits in {budget} bytes");
                 continue;
