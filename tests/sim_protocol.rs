@@ -261,29 +261,18 @@ fn start_tracking(c: &mut Client, passive: usize) -> Vec<u8> {
         handles.push(h);
     }
     loop {
-        let reply = c.command(&colon("PHSR:02"));
-        let n = usize::from_str_radix(std::str::from_utf8(&reply[..2]).expect("ascii"), 16)
-            .expect("count");
-        if n == 0 {
+        let fresh = phsr_handles(&c.command(&colon("PHSR:02")));
+        if fresh.is_empty() {
             break;
         }
-        for i in 0..n {
-            let at = 2 + 5 * i;
-            let h = u8::from_str_radix(std::str::from_utf8(&reply[at..at + 2]).expect("ascii"), 16)
-                .expect("h");
+        for h in fresh {
             assert_eq!(c.command(&colon(&format!("PINIT:{h:02X}"))), ascii("OKAY"));
             if !handles.contains(&h) {
                 handles.push(h);
             }
         }
     }
-    let reply = c.command(&colon("PHSR:03"));
-    let n =
-        usize::from_str_radix(std::str::from_utf8(&reply[..2]).expect("ascii"), 16).expect("count");
-    for i in 0..n {
-        let at = 2 + 5 * i;
-        let h = u8::from_str_radix(std::str::from_utf8(&reply[at..at + 2]).expect("ascii"), 16)
-            .expect("h");
+    for h in phsr_handles(&c.command(&colon("PHSR:03"))) {
         assert_eq!(c.command(&colon(&format!("PENA:{h:02X}D"))), ascii("OKAY"));
         if !handles.contains(&h) {
             handles.push(h);
@@ -291,6 +280,17 @@ fn start_tracking(c: &mut Client, passive: usize) -> Vec<u8> {
     }
     assert_eq!(c.command(&colon("TSTART:")), ascii("OKAY"));
     handles
+}
+
+/// The handles of a PHSR reply (`<nn>` then `<hh><sss>` per handle).
+fn phsr_handles(reply: &[u8]) -> Vec<u8> {
+    let hex = |at: usize, len: usize| {
+        let text = std::str::from_utf8(&reply[at..at + len]).expect("ascii PHSR reply");
+        usize::from_str_radix(text, 16).expect("hex in PHSR reply")
+    };
+    (0..hex(0, 2))
+        .map(|i| u8::try_from(hex(2 + 5 * i, 2)).expect("u8"))
+        .collect()
 }
 
 /// The frame number and position of the first handle of a BX reply (which must be valid).
