@@ -369,7 +369,7 @@ mod tests {
     use crate::test_util::{FailingSink, em_frame};
     use crate::{LogOptions, LogReader, Message};
     use std::fs::File;
-    use std::io::BufWriter;
+    use std::io::{BufWriter, Cursor};
 
     /// A file sink that sleeps on every write: a disk that cannot keep up.
     struct SlowFile {
@@ -528,6 +528,29 @@ mod tests {
             err.to_string().contains("disk full") || err.to_string().contains("MCAP"),
             "{err}"
         );
+    }
+
+    #[test]
+    fn idle_logger_closes_its_chunk_within_about_a_second() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("idle.mcap");
+        let writer = LogWriter::create(&path, LogOptions::default()).unwrap();
+        let bg = BackgroundWriter::spawn(writer, BackgroundOptions::default()).unwrap();
+        // Three frames within 50 ms of log time: no log-time rule closes their chunk.
+        for i in 0..3u64 {
+            assert!(bg.try_frame(FrameTopic::AuroraFrames, em_frame(i * 25_000_000, i as u32)));
+        }
+        std::thread::sleep(Duration::from_millis(1300));
+        // The log is still open (as if the process were killed now): the frames are on disk.
+        let on_disk = std::fs::read(&path).unwrap();
+        let mut reader = LogReader::new(Cursor::new(&on_disk[..]), Default::default());
+        let frames = reader
+            .by_ref()
+            .filter(|m| m.as_ref().is_ok_and(|m| m.topic() == AURORA_FRAMES))
+            .count();
+        assert_eq!(frames, 3);
+        assert!(reader.truncation().is_some());
+        bg.finish().unwrap();
     }
 
     #[test]
