@@ -9,7 +9,7 @@
 //!    the initial estimate dominated by good data;
 //! 2. the initial rotation `R_A` from the weighted rotation axes [6-12] with Horn's method, skipping
 //!    motions whose angle is too small to carry an axis;
-//! 3. iterative linearised least squares for `R_A`, `p_A` [13-15] (faer, column-pivoted QR);
+//! 3. iterative linearised least squares for `R_A`, `p_A` [13-15] (scaled normal equations);
 //! 4. `F_B` by Horn from points [16-19];
 //! 5. beyond the paper: a joint Levenberg-Marquardt refinement of `F_A` and `F_B` (12 parameters)
 //!    on the position residual [30] plus the orientation residual `log(R*ᵀ R_m)`, with a robust loss
@@ -19,7 +19,6 @@
 //! Motion that cannot determine the transforms is refused with a message naming what is missing
 //! (too few poses, too little rotation, rotation about a single axis).
 
-use faer::prelude::*;
 use nalgebra::{Matrix3, Point3, SMatrix, SVector, UnitQuaternion, Vector3};
 
 use crate::horn::{horn, horn_rotation};
@@ -77,7 +76,8 @@ impl RobustLoss {
 /// Options of [`register`]. `Default` gives the values documented on each field.
 #[derive(Clone, Debug, PartialEq)]
 pub struct RegistrationOptions {
-    /// Stop the iteration [14-15] when the rotation update `|a|` falls below this (radians). 1e-12.
+    /// Stop the iteration [14-15] and the refinement when the rotation update falls below this
+    /// (radians; translation updates are compared with `100 · eps` mm). 1e-10.
     pub eps: f64,
     /// Most iterations of [14-15]. 100.
     pub max_iter: usize,
@@ -110,7 +110,7 @@ pub struct RegistrationOptions {
 impl Default for RegistrationOptions {
     fn default() -> Self {
         RegistrationOptions {
-            eps: 1e-12,
+            eps: 1e-10,
             max_iter: 100,
             refine: true,
             lm_max_iter: 50,
@@ -226,7 +226,7 @@ impl RegistrationOptions {
             }
         }
         match self.robust {
-            RobustLoss::Huber { k: v } | RobustLoss::Cauchy { c: v } if !(v > 0.0) => {
+            RobustLoss::Huber { k: v } | RobustLoss::Cauchy { c: v } if v.is_nan() || v <= 0.0 => {
                 Err(Error::BadOption {
                     what: "robust loss constant",
                     value: v,
@@ -347,12 +347,60 @@ pub fn register(pairs: &[PosePair], options: &RegistrationOptions) -> Result<Reg
     if options.refine {
         refine(pairs, &mut reg, options);
     }
+    Ok(finish(pairs, reg))
+}
+
+/// Refines a known registration (`f_a`, `f_b`, e.g. from a neighbouring latency candidate or an
+/// earlier fit) by the joint robust Levenberg-Marquardt step alone, skipping the closed-form steps
+/// 1-4: fast, but it converges only from a start near the solution. The motion checks of
+/// [`register`] are not repeated. Errors: [`Error::TooFewPoses`] (fewer than 3),
+/// [`Error::NonFinite`], [`Error::BadOption`].
+pub fn refine_registration(
+    pairs: &[PosePair],
+    f_a: &Pose,
+    f_b: &Pose,
+    options: &RegistrationOptions,
+) -> Result<Registration> {
+    options.validate()?;
+    if pairs.len() < 3 {
+        return Err(Error::TooFewPoses {
+            need: 3,
+            got: pairs.len(),
+        });
+    }
+    if pairs
+        .iter()
+        .any(|p| !pose_is_finite(&p.em) || !pose_is_finite(&p.reference))
+        || !pose_is_finite(f_a)
+        || !pose_is_finite(f_b)
+    {
+        return Err(Error::NonFinite { what: "pose pairs" });
+    }
+    let mut reg = Registration {
+        f_a: *f_a,
+        f_b: *f_b,
+        residual: residual_stats(f_a, f_b, pairs),
+        orientation_residual_deg: 0.0,
+        initial_iterations: 0,
+        refine_iterations: 0,
+        robust_rounds: 0,
+        weights: vec![1.0; pairs.len()],
+        weighted_rms_mm: 0.0,
+        motions_used: 0,
+    };
+    refine(pairs, &mut reg, options);
+    Ok(finish(pairs, reg))
+}
+
+/// Fills the residual figures of a registration.
+fn finish(pairs: &[PosePair], mut reg: Registration) -> Registration {
     reg.residual = residual_stats(&reg.f_a, &reg.f_b, pairs);
     let mut sum_rot = 0.0;
     let mut sum_w = 0.0;
     let mut sum_wsq = 0.0;
+    let f_a_inv = reg.f_a.inverse();
     for (pair, &w) in pairs.iter().zip(&reg.weights) {
-        let (ep, er) = residuals(&reg.f_a, &reg.f_b, pair);
+        let (ep, er) = residuals_inv(&f_a_inv, &reg.f_b, pair);
         sum_rot += er.norm();
         sum_w += w;
         sum_wsq += w * ep.norm_squared();
@@ -363,7 +411,7 @@ pub fn register(pairs: &[PosePair], options: &RegistrationOptions) -> Result<Reg
     } else {
         reg.residual.rms_mm
     };
-    Ok(reg)
+    reg
 }
 
 fn pose_is_finite(p: &Pose) -> bool {
@@ -460,39 +508,71 @@ fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
 }
 
 /// Iterative linearised least squares for `R_A`, `p_A` [13-15].
+///
+/// Each iteration solves the stacked system [14] through its 6×6 normal equations with Jacobi
+/// column scaling (Cholesky, falling back to an SVD pseudo-inverse). The rows are accumulated as
+/// they are built, so the cost is one pass over the motions; a dense QR of the `3M × 6` system
+/// (tried with faer) gave the same answers but dominated unoptimised test builds, where generic
+/// solver code is compiled at this crate's opt-level. The accuracy of this step does not bound the
+/// final answer: the joint refinement iterates on the exact residual.
+///
+/// Stops when the rotation update falls below `eps`, when it stops shrinking (inconsistent data,
+/// e.g. a wrong latency candidate, where Gauss-Newton only oscillates at the noise level), or after
+/// `max_iter` iterations.
 fn iterate_rotation_translation(
     motions: &[Motion],
     r_a0: UnitQuaternion<f64>,
     options: &RegistrationOptions,
 ) -> Result<(Pose, usize)> {
-    let rows = 3 * motions.len();
+    // The parts of [14] that do not depend on R_A^reg: (R_D − I), skew(p_C), p_C, p_D.
+    type Fixed = (Matrix3<f64>, Matrix3<f64>, Vector3<f64>, Vector3<f64>);
+    let fixed: Vec<Fixed> = motions
+        .iter()
+        .map(|m| {
+            let pc = m.c.translation.vector;
+            (
+                m.d.rotation.to_rotation_matrix().into_inner() - Matrix3::identity(),
+                skew(&pc),
+                pc,
+                m.d.translation.vector,
+            )
+        })
+        .collect();
     let mut r_a = r_a0;
     let mut p_a = Vector3::zeros();
     let mut iterations = 0;
+    let mut previous = f64::INFINITY;
     for _ in 0..options.max_iter.max(1) {
         iterations += 1;
         let r0 = r_a.to_rotation_matrix().into_inner();
-        let mut a_mat = Mat::<f64>::zeros(rows, 6);
-        let mut rhs = Mat::<f64>::zeros(rows, 1);
-        for (k, m) in motions.iter().enumerate() {
-            let rd = m.d.rotation.to_rotation_matrix().into_inner();
-            let pc = m.c.translation.vector;
-            let pd = m.d.translation.vector;
+        let mut ata = [[0.0f64; 6]; 6];
+        let mut atb = [0.0f64; 6];
+        for (left, skew_pc, pc, pd) in &fixed {
             // [14]: (R_D − I) p_A + R_A^reg skew(p_C) a = R_A^reg p_C − p_D
-            let left = rd - Matrix3::identity();
-            let right = r0 * skew(&pc);
+            let right = r0 * skew_pc;
             let b = r0 * pc - pd;
             for i in 0..3 {
-                for j in 0..3 {
-                    a_mat[(3 * k + i, j)] = left[(i, j)];
-                    a_mat[(3 * k + i, 3 + j)] = right[(i, j)];
+                let row = [
+                    left[(i, 0)],
+                    left[(i, 1)],
+                    left[(i, 2)],
+                    right[(i, 0)],
+                    right[(i, 1)],
+                    right[(i, 2)],
+                ];
+                for (r, &v) in row.iter().enumerate() {
+                    atb[r] += v * b[i];
+                    for (c, &w) in row.iter().enumerate().skip(r) {
+                        ata[r][c] += v * w;
+                    }
                 }
-                rhs[(3 * k + i, 0)] = b[i];
             }
         }
-        let x = a_mat.col_piv_qr().solve_lstsq(&rhs);
-        let p = Vector3::new(x[(0, 0)], x[(1, 0)], x[(2, 0)]);
-        let step = Vector3::new(x[(3, 0)], x[(4, 0)], x[(5, 0)]);
+        let x = solve_normal_6(&ata, &atb).ok_or(Error::Degenerate {
+            what: "the linearised registration [14] is rank deficient",
+        })?;
+        let p = Vector3::new(x[0], x[1], x[2]);
+        let step = Vector3::new(x[3], x[4], x[5]);
         if p.iter().chain(step.iter()).any(|v| !v.is_finite()) {
             return Err(Error::NonFinite {
                 what: "linearised registration [14]",
@@ -501,11 +581,49 @@ fn iterate_rotation_translation(
         p_a = p;
         // [15]: R_A ← R_A · exp(a)
         r_a *= UnitQuaternion::from_scaled_axis(step);
-        if step.norm() < options.eps {
+        let size = step.norm();
+        if size < options.eps || (size >= previous && size < 1e-6) {
             break;
         }
+        previous = size;
     }
     Ok((Pose::from_parts(p_a.into(), r_a), iterations))
+}
+
+/// Solves the symmetric 6×6 normal equations (upper triangle given) with Jacobi scaling.
+fn solve_normal_6(ata: &[[f64; 6]; 6], atb: &[f64; 6]) -> Option<[f64; 6]> {
+    let mut m = SMatrix::<f64, 6, 6>::zeros();
+    for r in 0..6 {
+        for c in r..6 {
+            m[(r, c)] = ata[r][c];
+            m[(c, r)] = ata[r][c];
+        }
+    }
+    let d: Vec<f64> = (0..6)
+        .map(|i| {
+            if m[(i, i)] > 0.0 {
+                1.0 / m[(i, i)].sqrt()
+            } else {
+                1.0
+            }
+        })
+        .collect();
+    let mut rhs = SVector::<f64, 6>::zeros();
+    for r in 0..6 {
+        rhs[r] = atb[r] * d[r];
+        for c in 0..6 {
+            m[(r, c)] *= d[r] * d[c];
+        }
+    }
+    let y = match m.cholesky() {
+        Some(ch) => ch.solve(&rhs),
+        None => m.svd(true, true).solve(&rhs, 1e-12).ok()?,
+    };
+    let mut x = [0.0; 6];
+    for i in 0..6 {
+        x[i] = y[i] * d[i];
+    }
+    Some(x)
 }
 
 /// `F_B` by Horn from the points of [19]: `p̄_1(k) = F_B · p̄_2(k)` with `(R_1, p̄_1) = F_OT(k)⁻¹ F_A`
@@ -522,9 +640,9 @@ fn solve_f_b(pairs: &[PosePair], f_a: &Pose, w: Option<&[f64]>) -> Result<Pose> 
     horn(&src, &dst, w)
 }
 
-/// Position residual in `G` and orientation residual `log(R*ᵀ R_m)` of one pair.
-fn residuals(f_a: &Pose, f_b: &Pose, pair: &PosePair) -> (Vector3<f64>, Vector3<f64>) {
-    let truth = truth_pose(f_a, f_b, &pair.reference);
+/// Position residual in `G` and orientation residual `log(R*ᵀ R_m)` of one pair, with `F_A⁻¹` given.
+fn residuals_inv(f_a_inv: &Pose, f_b: &Pose, pair: &PosePair) -> (Vector3<f64>, Vector3<f64>) {
+    let truth = f_a_inv * pair.reference * f_b;
     let ep = pair.em.translation.vector - truth.translation.vector;
     let er = (truth.rotation.inverse() * pair.em.rotation).scaled_axis();
     (ep, er)
@@ -560,11 +678,13 @@ type Vec12 = SVector<f64, 12>;
 
 /// Weighted cost `Σ w (|e_p|²/σ_p² + |e_r|²/σ_r²)`.
 fn cost(f_a: &Pose, f_b: &Pose, pairs: &[PosePair], w: &[f64], sp: f64, sr: f64) -> f64 {
+    let f_a_inv = f_a.inverse();
     pairs
         .iter()
         .zip(w)
+        .filter(|(_, wk)| **wk > 0.0)
         .map(|(pair, &wk)| {
-            let (ep, er) = residuals(f_a, f_b, pair);
+            let (ep, er) = residuals_inv(&f_a_inv, f_b, pair);
             wk * (ep.norm_squared() / (sp * sp) + er.norm_squared() / (sr * sr))
         })
         .sum()
@@ -599,8 +719,9 @@ fn refine(pairs: &[PosePair], reg: &mut Registration, options: &RegistrationOpti
         // Robust scales: median residual norms (floored so that noise-free data stays finite).
         let mut np = Vec::with_capacity(n);
         let mut nr = Vec::with_capacity(n);
+        let f_a_inv = reg.f_a.inverse();
         for pair in pairs {
-            let (ep, er) = residuals(&reg.f_a, &reg.f_b, pair);
+            let (ep, er) = residuals_inv(&f_a_inv, &reg.f_b, pair);
             np.push(ep.norm());
             nr.push(er.norm());
         }
@@ -633,8 +754,9 @@ fn refine(pairs: &[PosePair], reg: &mut Registration, options: &RegistrationOpti
     // A final weight-only update so that the reported weights match the final solution.
     let mut np = Vec::with_capacity(n);
     let mut nr = Vec::with_capacity(n);
+    let f_a_inv = reg.f_a.inverse();
     for pair in pairs {
-        let (ep, er) = residuals(&reg.f_a, &reg.f_b, pair);
+        let (ep, er) = residuals_inv(&f_a_inv, &reg.f_b, pair);
         np.push(ep.norm());
         nr.push(er.norm());
     }
@@ -694,17 +816,43 @@ fn levenberg_marquardt(
             let er = e_rot.scaled_axis();
             let jinv = right_jacobian_inv(&er);
             let e_t = e_rot.to_rotation_matrix().into_inner().transpose();
-            let mut jp = SMatrix::<f64, 3, 12>::zeros();
-            jp.fixed_view_mut::<3, 3>(0, 0).copy_from(&(-skew(&u)));
-            jp.fixed_view_mut::<3, 3>(0, 3).copy_from(&ra_t);
-            jp.fixed_view_mut::<3, 3>(0, 9).copy_from(&(-(ra_t * rot)));
-            let mut jr = SMatrix::<f64, 3, 12>::zeros();
-            jr.fixed_view_mut::<3, 3>(0, 0).copy_from(&(jinv * rm_t));
-            jr.fixed_view_mut::<3, 3>(0, 6).copy_from(&(-(jinv * e_t)));
+            // Rows of the 6×12 Jacobian as plain arrays (cheap in unoptimised builds too).
+            let mut jac = [[0.0f64; 12]; 6];
+            let blocks: [(usize, usize, Matrix3<f64>); 5] = [
+                (0, 0, -skew(&u)),
+                (0, 3, ra_t),
+                (0, 9, -(ra_t * rot)),
+                (3, 0, jinv * rm_t),
+                (3, 6, -(jinv * e_t)),
+            ];
+            for (r0, c0, m) in blocks {
+                for i in 0..3 {
+                    for j in 0..3 {
+                        jac[r0 + i][c0 + j] = m[(i, j)];
+                    }
+                }
+            }
+            let res = [ep.x, ep.y, ep.z, er.x, er.y, er.z];
             let cp = wk / (sp * sp);
             let cr = wk / (sr * sr);
-            h += cp * jp.transpose() * jp + cr * jr.transpose() * jr;
-            g += cp * jp.transpose() * ep + cr * jr.transpose() * er;
+            for (r, row) in jac.iter().enumerate() {
+                let c = if r < 3 { cp } else { cr };
+                for i in 0..12 {
+                    if row[i] == 0.0 {
+                        continue;
+                    }
+                    let ci = c * row[i];
+                    g[i] += ci * res[r];
+                    for j in i..12 {
+                        h[(i, j)] += ci * row[j];
+                    }
+                }
+            }
+        }
+        for i in 0..12 {
+            for j in 0..i {
+                h[(i, j)] = h[(j, i)];
+            }
         }
         let mut improved = false;
         let mut small_step = false;
@@ -726,14 +874,14 @@ fn levenberg_marquardt(
             let pos_step = Vector3::new(step[3], step[4], step[5])
                 .norm()
                 .max(Vector3::new(step[9], step[10], step[11]).norm());
-            small_step = rot_step < options.eps && pos_step < options.eps * 1e3;
+            small_step = rot_step < options.eps && pos_step < options.eps * 1e2;
             if c <= current {
                 let gain = current - c;
                 reg.f_a = a;
                 reg.f_b = b;
                 current = c;
                 mu = (mu / 3.0).max(1e-12);
-                improved = gain > 1e-15 * current.max(1e-300);
+                improved = gain > 1e-12 * current;
                 break;
             }
             mu *= 4.0;
