@@ -56,17 +56,12 @@ static ALLOCATOR: Counting = Counting;
 const FRAMES: u32 = 60_000;
 const READ_BOUND: usize = 8 * 1024 * 1024;
 
-#[test]
-fn reading_a_large_log_keeps_memory_bounded() {
-    let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join("large.mcap");
-    let mut writer = LogWriter::create(
-        &path,
-        LogOptions::default().with_compression(emcal_log::Compression::None),
-    )
-    .unwrap();
+// Writes `frames` EM frames (two tools each, with Foxglove mirrors) to `path`.
+fn write_large_log(path: &std::path::Path, frames: u32, compression: emcal_log::Compression) {
+    let mut writer =
+        LogWriter::create(path, LogOptions::default().with_compression(compression)).unwrap();
     let mut frame = FrameRecord::new(0);
-    for n in 0..FRAMES {
+    for n in 0..frames {
         frame.clear();
         frame.log_time = u64::from(n) * 25_000_000;
         let x = f64::from(n) * 1e-3;
@@ -84,6 +79,13 @@ fn reading_a_large_log_keeps_memory_bounded() {
         writer.frame(FrameTopic::AuroraFrames, &frame).unwrap();
     }
     writer.finish().unwrap();
+}
+
+#[test]
+fn reading_a_large_log_keeps_memory_bounded() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("large.mcap");
+    write_large_log(&path, FRAMES, emcal_log::Compression::None);
     let file_len = std::fs::metadata(&path).unwrap().len();
 
     let base = LIVE.load(Ordering::Relaxed);
@@ -119,4 +121,43 @@ fn reading_a_large_log_keeps_memory_bounded() {
     eprintln!(
         "log {file_len} bytes ({FRAMES} EM frames + Foxglove), reader peak heap {peak} bytes"
     );
+}
+
+fn vm_hwm_kib() -> u64 {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap();
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .unwrap()
+}
+
+/// The contract's figure: a 1 GB log reads in well under 100 MB of resident memory (VmHWM, the
+/// process's peak resident set, covering writing and reading). Slow, so ignored by default:
+///
+/// `EMCAL_LOG_GB_FRAMES=1500000 cargo test -p emcal-log --release --test memory -- --ignored --nocapture`
+///
+/// (1.5 million frames are about 1 GB uncompressed; the default is that. Measured: a 1.01 GB log,
+/// VmHWM 22.7 MB, in a debug build.)
+#[test]
+#[ignore = "writes and reads a 1 GB log; run explicitly (see the doc comment)"]
+fn a_1gb_log_reads_in_well_under_100_mb() {
+    let frames: u32 = std::env::var("EMCAL_LOG_GB_FRAMES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(1_500_000);
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("gigabyte.mcap");
+    write_large_log(&path, frames, emcal_log::Compression::None);
+    let file_len = std::fs::metadata(&path).unwrap().len();
+    let stream = FrameStream::open(&path, &[AURORA_FRAMES]).unwrap();
+    let mut count = 0;
+    for m in stream {
+        m.unwrap();
+        count += 1;
+    }
+    assert_eq!(count, frames as usize);
+    let hwm = vm_hwm_kib();
+    eprintln!("log {file_len} bytes, {count} frames read, VmHWM {hwm} kB");
+    assert!(hwm < 100 * 1024, "peak resident {hwm} kB");
 }
