@@ -148,7 +148,7 @@ impl World {
                     }
                 }
                 DeviceConfig::aurora()
-                    .with_frame_rate_hz(scenario.em.rate_hz)
+                    .with_frame_rate_hz(drifted(scenario.em.rate_hz, scenario.em.drift_ppm))
                     .with_pacing(pacing)
                     .with_ports(ports)
             }
@@ -162,12 +162,20 @@ impl World {
                     })
                     .collect();
                 DeviceConfig::polaris()
-                    .with_frame_rate_hz(scenario.reference.rate_hz)
+                    .with_frame_rate_hz(drifted(
+                        scenario.reference.rate_hz,
+                        scenario.reference.drift_ppm,
+                    ))
                     .with_pacing(pacing)
                     .with_ports(ports)
             }
         }
     }
+}
+
+/// A device's frame rate as the host clock sees it: the nominal rate with the device clock's drift.
+fn drifted(rate_hz: f64, drift_ppm: f64) -> f64 {
+    rate_hz * (1.0 + drift_ppm * 1e-6)
 }
 
 /// The true pose behind one (sensor, frame), kept for the truth log.
