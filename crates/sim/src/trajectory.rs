@@ -4,10 +4,11 @@
 //! - `static`: random registration poses in the cube, each held, with minimum-jerk moves between
 //!   them; orientations within ±`rotation_deg` about every axis.
 //! - `grid`: a serpentine robot grid (`grid_points`³), move, settle, hold; small random rotations.
-//! - `sweep`: a smooth random hand-held path: per axis a sum of three sines with incommensurate
-//!   frequencies (0.03-0.2 Hz), staying inside the cube, with rotations of the same kind.
+//! - `sweep`: a smooth random hand-held path: per axis a rounded triangle wave plus two small
+//!   sines with incommensurate frequencies (0.05-0.2 Hz), covering the cube about evenly and
+//!   staying inside it, with rotations made of three sines per axis (0.02-0.15 Hz).
 //! - `periodic`: a fast sine (`frequency_hz`, `amplitude_mm`, also in rotation) along a random
-//!   direction on top of a slow sweep, for latency estimation.
+//!   direction on top of a slow sweep (0.05-0.08 Hz), for latency estimation.
 
 use nalgebra::{Point3, Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
@@ -26,16 +27,27 @@ struct Key {
     pose: Pose,
 }
 
-/// Sum of sines per coordinate: `Σ a sin(2π f t + φ)`.
+/// Sum of periodic terms per coordinate: `Σ a w(2π f t + φ)`, where `w` is `sin`, or for the first
+/// term of an even-coverage path a rounded triangle wave `asin(0.97 sin x) / asin(0.97)`, which
+/// spends about equal time at every position between its extremes (a plain sum of sines lingers
+/// near the centre and leaves the cube's outer shell empty).
 #[derive(Clone, Debug, PartialEq)]
 struct Sines {
     /// Per coordinate: (amplitude, frequency Hz, phase rad).
     terms: [Vec<(f64, f64, f64)>; 3],
+    /// Whether the first term of each coordinate is the rounded triangle wave.
+    even: bool,
 }
 
+const ROUNDING: f64 = 0.97;
+
 impl Sines {
-    fn random(rng: &mut ChaCha8Rng, amplitude: f64, f_min: f64, f_max: f64) -> Sines {
-        let shares = [0.5, 0.3, 0.2];
+    fn random(rng: &mut ChaCha8Rng, amplitude: f64, f_min: f64, f_max: f64, even: bool) -> Sines {
+        let shares: &[f64] = if even {
+            &[0.9, 0.06, 0.04]
+        } else {
+            &[0.5, 0.3, 0.2]
+        };
         let terms = [0, 1, 2].map(|_| {
             shares
                 .iter()
@@ -48,14 +60,22 @@ impl Sines {
                 })
                 .collect()
         });
-        Sines { terms }
+        Sines { terms, even }
     }
 
     fn at(&self, t: f64) -> Vector3<f64> {
         let v = |terms: &Vec<(f64, f64, f64)>| {
             terms
                 .iter()
-                .map(|(a, f, p)| a * (std::f64::consts::TAU * f * t + p).sin())
+                .enumerate()
+                .map(|(i, (a, f, p))| {
+                    let x = std::f64::consts::TAU * f * t + p;
+                    if self.even && i == 0 {
+                        a * (ROUNDING * x.sin()).asin() / ROUNDING.asin()
+                    } else {
+                        a * x.sin()
+                    }
+                })
                 .sum::<f64>()
         };
         Vector3::new(v(&self.terms[0]), v(&self.terms[1]), v(&self.terms[2]))
@@ -196,8 +216,10 @@ impl Trajectory {
                     Some((d, _, _)) => (half - d.norm()).max(0.2 * half),
                     None => half,
                 };
-                let position = Sines::random(&mut rng, 0.95 * slow, 0.03, 0.2);
-                let rotation = Sines::random(&mut rng, config.rotation_rad, 0.02, 0.15);
+                // The periodic trajectory's slow part wanders slowly, so its fast part dominates.
+                let f_max = if fast.is_some() { 0.08 } else { 0.2 };
+                let position = Sines::random(&mut rng, 0.95 * slow, 0.05, f_max, true);
+                let rotation = Sines::random(&mut rng, config.rotation_rad, 0.02, 0.15, false);
                 (
                     Path::Continuous {
                         centre,
@@ -321,6 +343,35 @@ mod tests {
                 max_rot_step < 0.05,
                 "{kind:?} rotation jumped {max_rot_step} rad"
             );
+        }
+    }
+
+    #[test]
+    fn sweeps_cover_the_cube_evenly() {
+        // Every axis spends a fair share of time in its outer fifths, not only near the centre.
+        for seed in [1, 2, 3] {
+            let r = resolved(TrajectoryKind::Sweep);
+            let traj = Trajectory::new(&r, UnitQuaternion::identity(), seed);
+            let mut outer = [0usize; 3];
+            let mut n = 0usize;
+            let mut t = 0.0;
+            while t < traj.duration_s() {
+                let c = traj.pose_at(t).translation.vector - Vector3::new(0.0, 0.0, -250.0);
+                for (o, v) in outer.iter_mut().zip(c.iter()) {
+                    if v.abs() > 60.0 {
+                        *o += 1;
+                    }
+                }
+                n += 1;
+                t += 0.025;
+            }
+            for o in outer {
+                let share = o as f64 / n as f64;
+                assert!(
+                    share > 0.2,
+                    "seed {seed}: {share} of the time beyond ±60 mm"
+                );
+            }
         }
     }
 
