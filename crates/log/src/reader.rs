@@ -220,7 +220,12 @@ impl<R: Read> std::fmt::Debug for LogReader<R> {
 impl LogReader<File> {
     /// Opens the log at `path`.
     pub fn open(path: impl AsRef<Path>) -> Result<Self> {
-        Ok(LogReader::new(File::open(path)?, ReaderOptions::default()))
+        LogReader::open_with(path, ReaderOptions::default())
+    }
+
+    /// Opens the log at `path` with `options`.
+    pub fn open_with(path: impl AsRef<Path>, options: ReaderOptions) -> Result<Self> {
+        Ok(LogReader::new(File::open(path)?, options))
     }
 }
 
