@@ -410,3 +410,174 @@ impl TruthLog {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use emcal_ndi::device::ReplyFormat;
+
+    const THREE_TOOLS: &str = "seed = 3\n[[tools]]\nkind = \"6dof\"\n[[tools]]\nkind = \"dual-5dof\"\n[[tools]]\nkind = \"5dof\"\n";
+
+    fn world(text: &str) -> Arc<World> {
+        World::new(&Scenario::from_toml_str(text).expect("scenario")).expect("world")
+    }
+
+    #[test]
+    fn tools_map_to_ports_and_channels() {
+        let w = world(THREE_TOOLS);
+        let em = w.device_config(Role::Em, false);
+        assert_eq!(em.ports.len(), 3);
+        assert_eq!(
+            (em.ports[0].port, em.ports[1].port, em.ports[2].port),
+            (1, 2, 3)
+        );
+        assert!(matches!(em.ports[0].tool, Tool::SixDof(_)));
+        assert!(matches!(em.ports[1].tool, Tool::DualFiveDof(..)));
+        assert!(matches!(em.ports[2].tool, Tool::FiveDof(_)));
+        assert!(em.validate().is_ok());
+        assert_eq!(em.pacing, Pacing::Clock);
+        assert!(
+            (em.frame_rate_hz - 40.0).abs() < 0.01,
+            "{}",
+            em.frame_rate_hz
+        );
+        let slots: Vec<SensorId> = w.em_slots.iter().map(|s| s.id).collect();
+        let id = |port, channel| SensorId { port, channel };
+        assert_eq!(slots, vec![id(1, 0), id(2, 0), id(2, 1), id(3, 0)]);
+        let reference = w.device_config(Role::Reference, true);
+        assert_eq!(reference.pacing, Pacing::Unpaced);
+        assert!(matches!(reference.ports[0].tool, Tool::Passive(_)));
+        assert!((reference.frame_rate_hz - 60.0).abs() < 0.01);
+        // More than four EM tools do not fit an Aurora.
+        let five = "[[tools]]\nkind = \"6dof\"\n".repeat(5);
+        assert!(World::new(&Scenario::from_toml_str(&five).expect("scenario")).is_err());
+    }
+
+    #[test]
+    fn samples_are_deterministic_per_frame_and_lag_the_reference() {
+        let w = world(THREE_TOOLS);
+        let mut a = SimSource::new(Arc::clone(&w), Role::Em, None);
+        let mut b = SimSource::new(Arc::clone(&w), Role::Em, None);
+        let s = SensorId {
+            port: 1,
+            channel: 0,
+        };
+        let t = Duration::from_millis(2500);
+        let first = a.sample(s, 100, t);
+        let _ = b.sample(
+            SensorId {
+                port: 2,
+                channel: 1,
+            },
+            7,
+            Duration::from_secs(1),
+        );
+        assert_eq!(
+            b.sample(s, 100, t),
+            first,
+            "same (sensor, frame, t): same reading"
+        );
+        assert_ne!(a.sample(s, 101, t), first, "another frame: other noise");
+        // The EM truth at t is the scene's truth at t − (reference latency + latency).
+        let lag = w.scenario().latency_ms + w.scenario().reference.latency_ms;
+        let expected = w
+            .scene
+            .sample_em(
+                0,
+                t.as_secs_f64() - lag / 1000.0,
+                &mut ChaCha8Rng::seed_from_u64(0),
+            )
+            .expect("sample")
+            .truth;
+        let truth = a.truth_of(s, 100).expect("remembered");
+        assert!((truth.translation.vector - expected.translation.vector).norm() < 1e-9);
+        match first {
+            Reading::Valid { rms, .. } => assert!(rms > 0.0 && rms < 1.0, "6DOF indicator {rms}"),
+            other => panic!("expected a pose, got {other:?}"),
+        }
+        match a.sample(
+            SensorId {
+                port: 3,
+                channel: 0,
+            },
+            100,
+            t,
+        ) {
+            Reading::Valid {
+                rms,
+                partially_out_of_volume,
+                ..
+            } => {
+                assert_eq!(rms, 0.0, "5DOF sensors report no indicator");
+                assert!(!partially_out_of_volume);
+            }
+            other => panic!("expected a pose, got {other:?}"),
+        }
+        assert_eq!(
+            a.sample(
+                SensorId {
+                    port: 4,
+                    channel: 0
+                },
+                100,
+                t
+            ),
+            Reading::Missing
+        );
+    }
+
+    #[test]
+    fn sent_frames_go_to_the_truth_log_one_message_per_reply() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("truth.mcap");
+        let w = world(THREE_TOOLS);
+        let log = TruthLog::create(&path, &w).expect("log");
+        let mut src = SimSource::new(Arc::clone(&w), Role::Em, log.sink());
+        let s0 = SensorId {
+            port: 1,
+            channel: 0,
+        };
+        let s1 = SensorId {
+            port: 2,
+            channel: 0,
+        };
+        let t = Duration::from_secs(3);
+        let mut sent = Vec::new();
+        for (handle, sensor) in [(0x0A, s0), (0x0B, s1)] {
+            let Reading::Valid { q, t: p, rms, .. } = src.sample(sensor, 120, t) else {
+                panic!("pose expected");
+            };
+            sent.push(SentFrame {
+                format: ReplyFormat::Bx,
+                handle,
+                sensor,
+                frame: 120,
+                instant: t,
+                port_status: Some(0x31),
+                status: SentStatus::Valid { q, t: p, rms },
+                system_status: 0,
+            });
+        }
+        // Two replies in one output (the handle repeats): two messages per topic.
+        let mut two = sent.clone();
+        two.extend(sent.iter().copied());
+        src.record_sent(&two, 1_700_000_000_000_000_000);
+        drop(src);
+        let stats = log.finish().expect("finish");
+        assert_eq!(stats.written, 4);
+        assert_eq!(stats.dropped, 0);
+        let mut counts = std::collections::BTreeMap::new();
+        for m in emcal_log::LogReader::open(&path).expect("open") {
+            let m = m.expect("message");
+            if !emcal_log::is_frame_topic(m.topic()) {
+                continue; // the Foxglove mirror
+            }
+            let frame = m.tracker_frame().expect("frame");
+            assert_eq!(frame.tools.len(), 2);
+            assert_eq!(frame.tools[0].frame, Some(120));
+            *counts.entry(m.topic().to_owned()).or_insert(0) += 1;
+        }
+        assert_eq!(counts.get(emcal_log::AURORA_FRAMES), Some(&2));
+        assert_eq!(counts.get(emcal_log::TRUTH_AURORA), Some(&2));
+    }
+}

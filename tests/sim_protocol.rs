@@ -121,6 +121,25 @@ fn link_lifecycle_stale_links_and_refusals() {
         "{stderr}"
     );
     assert_eq!(std::fs::read(&link).expect("file"), b"precious");
+
+    // A scenario with an unknown key: refused, naming the key; no link is made.
+    let scenario = dir.path().join("bad.toml");
+    std::fs::write(&scenario, "seed = 1\nno_such_key = 2\n").expect("scenario");
+    let other = dir.path().join("other");
+    let out = run_with_timeout(
+        emcal(&[
+            "sim",
+            "--link",
+            other.to_str().expect("utf-8"),
+            "--scenario",
+            scenario.to_str().expect("utf-8"),
+        ]),
+        Duration::from_secs(20),
+    );
+    assert_eq!(out.status.code(), Some(1), "{out:?}");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("no_such_key"), "{stderr}");
+    assert!(std::fs::symlink_metadata(&other).is_err());
 }
 
 #[test]

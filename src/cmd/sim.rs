@@ -134,7 +134,14 @@ pub fn run(args: SimArgs) -> anyhow::Result<ExitCode> {
         let thread_pty = Arc::clone(&pty);
         let handle = thread::Builder::new()
             .name(format!("device-{name}"))
-            .spawn(move || device_loop(&thread_pty, config, source, clock, &stop, ready_tx))
+            .spawn(move || {
+                let result = device_loop(&thread_pty, config, source, clock, &stop, ready_tx);
+                if result.is_err() {
+                    // One device failing stops the other too (and `run` reports the error).
+                    stop.store(true, Ordering::SeqCst);
+                }
+                result
+            })
             .context("cannot start a device thread")?;
         // The link appears only once the device loop polls its master.
         ready_rx
@@ -382,4 +389,44 @@ fn send(
         device.source_mut().record_sent(&out.sent, log_time);
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pty::Parity;
+
+    #[test]
+    fn client_line_to_comm_settings() {
+        let line = |baud, stop_bits| LineSettings {
+            baud,
+            data_bits: 8,
+            parity: Parity::None,
+            stop_bits,
+            hardware_handshake: false,
+        };
+        let device = CommSettings::default();
+        let c = client_comm(&line(Some(115_200), 1), device);
+        assert_eq!(c.baud, Baud::B115200);
+        assert_eq!(c.stop_bits, StopBits::One);
+        assert_eq!(
+            client_comm(&line(Some(230_400), 2), device).stop_bits,
+            StopBits::Two
+        );
+        // A rate without a COMM code never matches the device.
+        assert_ne!(client_comm(&line(Some(4800), 1), device).baud, device.baud);
+        let fast = CommSettings {
+            baud: Baud::B921600,
+            ..device
+        };
+        assert_ne!(client_comm(&line(Some(4800), 1), fast).baud, fast.baud);
+        // Unknown: assume it matches.
+        assert_eq!(client_comm(&line(None, 1), fast).baud, Baud::B921600);
+        // Data bits and parity are not visible on a pty: taken from the device.
+        let seven = CommSettings {
+            data_bits: emcal_ndi::DataBits::Seven,
+            ..device
+        };
+        assert_eq!(client_comm(&line(Some(9600), 1), seven), seven);
+    }
 }
