@@ -21,12 +21,15 @@ use std::io;
 use std::os::fd::{AsFd, AsRawFd, BorrowedFd, OwnedFd};
 use std::os::unix::fs::FileTypeExt;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use nix::errno::Errno;
 use nix::fcntl::{FcntlArg, OFlag, fcntl};
 use nix::poll::{PollFd, PollFlags, PollTimeout, poll};
+use nix::sys::signal::{SigSet, Signal};
 use nix::sys::termios::{
     self, BaudRate, ControlFlags, SetArg, SpecialCharacterIndices, cfmakeraw, cfsetspeed,
     tcgetattr, tcsetattr,
@@ -339,6 +342,30 @@ pub fn baud_bps(rate: BaudRate) -> Option<u32> {
         _ => return None,
     };
     Some(bps)
+}
+
+/// Blocks SIGINT and SIGTERM in the calling thread (and so in every thread it spawns afterwards)
+/// and starts a thread that waits for either and then sets the returned flag. A pty server (`emcal
+/// sim`, `emcal proxy`) calls it first, polls the flag in its loops, and cleans up (links, logs)
+/// when it is set.
+pub fn stop_on_signals() -> anyhow::Result<Arc<AtomicBool>> {
+    let mut signals = SigSet::empty();
+    signals.add(Signal::SIGINT);
+    signals.add(Signal::SIGTERM);
+    signals
+        .thread_block()
+        .context("cannot block SIGINT/SIGTERM")?;
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = Arc::clone(&stop);
+    std::thread::Builder::new()
+        .name("signals".into())
+        .spawn(move || {
+            if signals.wait().is_ok() {
+                flag.store(true, Ordering::SeqCst);
+            }
+        })
+        .context("cannot start the signal thread")?;
+    Ok(stop)
 }
 
 /// How long the line must stay quiet after a full flush before it counts as a break.

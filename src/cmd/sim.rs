@@ -23,7 +23,6 @@ use anyhow::{Context, bail};
 use emcal_ndi::device::{DeviceConfig, Effect, Output, VirtualDevice};
 use emcal_ndi::{Baud, CommSettings, StopBits};
 use nix::poll::{PollFd, PollFlags, PollTimeout, poll};
-use nix::sys::signal::{SigSet, Signal};
 
 use crate::pty::{BreakDetector, LineSettings, Packet, Pty};
 use crate::simsource::{Role, SimSource, TruthLog, World};
@@ -85,25 +84,7 @@ pub fn run(args: SimArgs) -> anyhow::Result<ExitCode> {
         }
     }
 
-    // Signals: blocked in every thread (inherited), taken by one waiter thread.
-    let mut signals = SigSet::empty();
-    signals.add(Signal::SIGINT);
-    signals.add(Signal::SIGTERM);
-    signals
-        .thread_block()
-        .context("cannot block SIGINT/SIGTERM")?;
-    let stop = Arc::new(AtomicBool::new(false));
-    {
-        let stop = Arc::clone(&stop);
-        thread::Builder::new()
-            .name("signals".into())
-            .spawn(move || {
-                if signals.wait().is_ok() {
-                    stop.store(true, Ordering::SeqCst);
-                }
-            })
-            .context("cannot start the signal thread")?;
-    }
+    let stop = crate::pty::stop_on_signals()?;
 
     let clock = Clock::now();
     let world = World::new(&scenario)?;
