@@ -179,6 +179,7 @@ fn ndicapi_reads_exactly_what_the_device_sent() {
         // 40 Hz of wall time, measured on the client's clock over the run of this kind.
         let (t0, f0) = first.expect("frames");
         let rate = (last.1 - f0) / (last.0 - t0);
+        eprintln!("{kind}: frames advance at {rate:.3} Hz of the client's clock");
         assert!(
             (rate - 40.0).abs() < 2.0,
             "{kind}: frames advance at {rate:.2} Hz"
@@ -186,6 +187,9 @@ fn ndicapi_reads_exactly_what_the_device_sent() {
     }
     assert_eq!(checked, 400 * 4);
     let rms_z = (sum_sq / axes as f64).sqrt();
+    eprintln!(
+        "position residual rms {rms_z:.3} σ over {axes} axis samples, {beyond_4sigma} beyond 4σ"
+    );
     assert!(
         (0.7..1.3).contains(&rms_z),
         "position noise is {rms_z:.3} σ (rms), expected ~1"
