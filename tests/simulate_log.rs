@@ -216,3 +216,103 @@ fn simulate_log_refuses_bad_input_in_one_line() {
     let err = String::from_utf8_lossy(&run.stderr);
     assert!(err.contains("output directory"), "{err}");
 }
+
+fn pose_of(q: &serde_json::Value, t: &serde_json::Value) -> nalgebra::Isometry3<f64> {
+    let f = |v: &serde_json::Value, i: usize| v[i].as_f64().expect("number");
+    nalgebra::Isometry3::from_parts(
+        nalgebra::Translation3::new(f(t, 0), f(t, 1), f(t, 2)),
+        nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+            f(q, 0),
+            f(q, 1),
+            f(q, 2),
+            f(q, 3),
+        )),
+    )
+}
+
+fn record_pose(tool: &emcal_log::ToolRecord) -> Option<nalgebra::Isometry3<f64>> {
+    let (q, t) = (tool.q?, tool.t?);
+    Some(nalgebra::Isometry3::from_parts(
+        nalgebra::Translation3::new(t[0], t[1], t[2]),
+        nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+            q[0], q[1], q[2], q[3],
+        )),
+    ))
+}
+
+/// The contract's latency convention, through the files only: with no field, noise or jitter,
+/// the EM pose logged at `t` is `F_A⁻¹ · F_OT(t − latency) · F_B`, with `F_OT` interpolated
+/// from `/reference/frames` and `F_A`, `F_B`, latency from truth.json.
+#[test]
+fn simulate_log_latency_convention_holds_in_the_files() {
+    let tmp = tempfile::tempdir().unwrap();
+    let scenario = tmp.path().join("clean.toml");
+    std::fs::write(
+        &scenario,
+        "[field]\nfamily = \"none\"\n\
+         [noise]\nem_position_mm = 0.0\nem_orientation_deg = 0.0\n\
+         reference_position_mm = 0.0\nreference_orientation_deg = 0.0\n\
+         [em]\njitter_ms = 0.0\n[reference]\njitter_ms = 0.0\nlatency_ms = 4.0\n\
+         [registration]\nposes = 30\n[calibration]\nduration_s = 2.0\n[validation]\nduration_s = 2.0\n",
+    )
+    .unwrap();
+    let out = tmp.path().join("logs");
+    let run = simulate(&out, &scenario, "3");
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let truth = read_json(&out.join("truth.json"));
+    let f_a = pose_of(&truth["f_a"]["q"], &truth["f_a"]["t"]);
+    let f_b = pose_of(&truth["f_b"]["q"], &truth["f_b"]["t"]);
+    let latency_ns = (truth["latency_ms"].as_f64().unwrap() * 1e6).round() as i64;
+    let frames = emcal_log::read_frame_topics(
+        out.join("registration.mcap"),
+        &[emcal_log::AURORA_FRAMES, emcal_log::REFERENCE_FRAMES],
+    )
+    .unwrap();
+    let reference: Vec<(i64, nalgebra::Isometry3<f64>)> = frames[emcal_log::REFERENCE_FRAMES]
+        .frames
+        .iter()
+        .filter_map(|(t, f)| Some((*t as i64, record_pose(f.tools.first()?)?)))
+        .collect();
+    let interpolate = |t: i64| {
+        let i = reference.partition_point(|(tr, _)| *tr <= t);
+        let ((t0, a), (t1, b)) = (reference.get(i.checked_sub(1)?)?, reference.get(i)?);
+        let s = (t - t0) as f64 / (t1 - t0) as f64;
+        let p = a.translation.vector.lerp(&b.translation.vector, s);
+        Some(nalgebra::Isometry3::from_parts(
+            nalgebra::Translation3::from(p),
+            a.rotation.slerp(&b.rotation, s),
+        ))
+    };
+    let mean_error = |shift_ns: i64| {
+        let (mut sum, mut n) = (0.0, 0.0);
+        for (t, f) in &frames[emcal_log::AURORA_FRAMES].frames {
+            let Some(measured) = f.tools.first().and_then(record_pose) else {
+                continue;
+            };
+            let Some(f_ot) = interpolate(*t as i64 - latency_ns + shift_ns) else {
+                continue;
+            };
+            let predicted = f_a.inverse() * f_ot * f_b;
+            sum += (predicted.translation.vector - measured.translation.vector).norm();
+            n += 1.0;
+        }
+        sum / n
+    };
+    let at_truth = mean_error(0);
+    // Linear interpolation of 60 Hz frames during minimum-jerk moves leaves a few µm.
+    assert!(
+        at_truth < 0.01,
+        "mean error {at_truth} mm at the true latency"
+    );
+    for shift_ms in [-3, -1, 1, 3] {
+        let off = mean_error(shift_ms * 1_000_000);
+        assert!(
+            off > 3.0 * at_truth,
+            "{shift_ms} ms off: {off} mm vs {at_truth} mm"
+        );
+    }
+}
