@@ -1,12 +1,737 @@
-//! `emcal proxy` (being built: see the issue that owns it).
+//! `emcal proxy`: the transparent correcting proxy between an NDI Aurora and navigation software
+//! (`interfaces.md`, "emcal proxy"; ndi-protocol.md §8).
+//!
+//! One thread runs the I/O loop: `poll` on the client's pty master, the device port and an
+//! inotify watch of the pty slave (client opens and closes), with a short timeout for the timers.
+//! What the ports give goes to the sans-IO [`Relay`], which forwards, corrects and frames; logging
+//! goes through a [`BackgroundWriter`] (bounded queue, never blocks, drops counted). The device may
+//! vanish (unplugged, virtual device restarted): that is a gap, logged, and the port is reopened when
+//! its path returns (`--device-timeout` ends the wait). SIGINT/SIGTERM finalise the log and print a
+//! summary on stdout.
 
+use std::ffi::CString;
+use std::io::Write as _;
+use std::os::fd::{AsFd, AsRawFd, BorrowedFd, FromRawFd, OwnedFd};
+use std::os::unix::ffi::OsStrExt;
+use std::os::unix::fs::PermissionsExt;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use anyhow::{Context, bail};
+use emcal_log::{
+    BackgroundOptions, BackgroundWriter, CALIBRATION_ATTACHMENT, CALIBRATION_MEDIA_TYPE, Event,
+    FrameRecord, FrameTopic, LogOptions, LogWriter, Port, SESSION_METADATA, SerialDirection,
+    SessionInfo,
+};
+use nix::poll::{PollFd, PollFlags, PollTimeout, poll};
+
+use crate::data::parse_handle;
+use crate::pty::{BreakDetector, Packet, Pty};
+use crate::relay::{DEFAULT_BAUD, Relay, RelayIo, RelayOptions};
+use crate::serial::{DevicePort, DeviceRead};
 
 /// Flags of `emcal proxy`.
 #[derive(Debug, clap::Args)]
-pub struct ProxyArgs {}
-
-/// Runs `emcal proxy`.
-pub fn run(_args: ProxyArgs) -> anyhow::Result<ExitCode> {
-    anyhow::bail!("`emcal proxy` is not implemented yet")
+pub struct ProxyArgs {
+    /// The device's serial port (e.g. /dev/ttyUSB0, or the link of `emcal sim`).
+    #[arg(long, value_name = "PATH")]
+    pub device: PathBuf,
+    /// Where to put the symlink to the pty that clients open instead of the device (a stale
+    /// symlink there is replaced; any other existing file is refused).
+    #[arg(long, value_name = "PATH")]
+    pub link: PathBuf,
+    /// Calibration file made by `emcal fit`; without it the proxy is a transparent logger.
+    #[arg(long, value_name = "FILE")]
+    pub calib: Option<PathBuf>,
+    /// Record raw and corrected frames, serial bytes and events to this MCAP file.
+    #[arg(long, value_name = "FILE.mcap")]
+    pub log: Option<PathBuf>,
+    /// Baud rates the device port supports (comma-separated bit/s); a COMM to another rate is
+    /// refused with ERROR06. Default: the COMM rates the port accepts.
+    #[arg(long, value_name = "LIST", value_delimiter = ',')]
+    pub device_bauds: Vec<u32>,
+    /// Exit after this many seconds without the device (at start or after it vanished).
+    /// Default: wait for ever.
+    #[arg(long, value_name = "S")]
+    pub device_timeout: Option<f64>,
+    /// Give this group read/write access to the client pty (mode 0660); default: mode 0600.
+    #[arg(long, value_name = "GROUP")]
+    pub link_group: Option<String>,
+    /// Use the calibration even if it was made for another device (serial number of VER 0).
+    #[arg(long)]
+    pub force_device: bool,
+    /// Correct only these tools (comma-separated hex handles, e.g. 0A,0B); others pass raw.
+    #[arg(long, value_name = "HANDLES", value_delimiter = ',', value_parser = parse_handle)]
+    pub tools: Vec<u8>,
+    /// Forward client commands even while the client's pty baud differs from the device's (a
+    /// real line would garble them; by default they are not forwarded).
+    #[arg(long)]
+    pub ignore_client_baud: bool,
 }
+
+/// One `poll` waits at most this long (bounds the reaction to a stop request).
+const POLL_SLICE: Duration = Duration::from_millis(20);
+/// A write to the client gives up (drops the rest, as a line would) after this.
+const CLIENT_WRITE_TIMEOUT: Duration = Duration::from_secs(2);
+/// How often a vanished device's path is tried.
+const REOPEN_INTERVAL: Duration = Duration::from_millis(200);
+/// How long the start-up `VER 0` query waits for the device.
+const QUERY_TIMEOUT: Duration = Duration::from_millis(1000);
+
+/// Runs `emcal proxy` until SIGINT/SIGTERM.
+pub fn run(args: ProxyArgs) -> anyhow::Result<ExitCode> {
+    if let Some(s) = args.device_timeout
+        && !(s.is_finite() && s >= 0.0)
+    {
+        bail!("--device-timeout must be a number of seconds ≥ 0, not {s}");
+    }
+    let device_timeout = args.device_timeout.map(Duration::from_secs_f64);
+    crate::cmd::sim::check_link_arg(&args.link)?;
+    let group = match &args.link_group {
+        Some(g) => Some(group_id(g)?),
+        None => None,
+    };
+
+    let calibration = match &args.calib {
+        Some(path) => {
+            let c = crate::calibfile::load(path)?;
+            let text = std::fs::read(path)
+                .with_context(|| format!("reading the calibration file {}", path.display()))?;
+            Some((c, text))
+        }
+        None => None,
+    };
+    let corrector = match &calibration {
+        Some((c, _)) => Some(crate::calibfile::corrector(c, false)?),
+        None => None,
+    };
+    let calib_serial = calibration
+        .as_ref()
+        .and_then(|(c, _)| c.device.serial.clone());
+
+    let stop = crate::pty::stop_on_signals()?;
+
+    // The device, before any client: wait for it, check who it is.
+    let started = Instant::now();
+    let mut device = loop {
+        match DevicePort::open(&args.device, DEFAULT_BAUD) {
+            Ok(d) => break d,
+            Err(e) => {
+                if device_timeout.is_some_and(|t| started.elapsed() >= t) {
+                    return Err(e.context("the device did not appear within --device-timeout"));
+                }
+                if stop.load(Ordering::SeqCst) {
+                    return Ok(ExitCode::from(130));
+                }
+                tracing::debug!("waiting for the device: {e:#}");
+                std::thread::sleep(REOPEN_INTERVAL);
+            }
+        }
+    };
+    let mut info = SessionInfo {
+        emcal_version: Some(env!("CARGO_PKG_VERSION").to_owned()),
+        calibration_sha256: calibration.as_ref().map(|(c, _)| c.sha256.clone()),
+        ..SessionInfo::default()
+    };
+    if calibration.is_some() {
+        match query_version(&mut device) {
+            Some(text) => {
+                info.device_serial = crate::data::serial_from_text(&text);
+                info.device_version = Some(text);
+                check_device(
+                    calib_serial.as_deref(),
+                    info.device_serial.as_deref(),
+                    args.force_device,
+                )?;
+            }
+            None => tracing::warn!(
+                "the device did not answer VER 0 at 9600 baud; its serial number is checked \
+                 against the calibration when a client asks for VER 0"
+            ),
+        }
+    }
+    let device_bauds = if args.device_bauds.is_empty() {
+        device.supported_bauds()
+    } else {
+        args.device_bauds.clone()
+    };
+    tracing::info!("device bauds: {device_bauds:?}");
+
+    let log = match &args.log {
+        Some(path) => {
+            let writer = LogWriter::create(path, LogOptions::default())
+                .with_context(|| format!("cannot create the log {}", path.display()))?;
+            let bg = BackgroundWriter::spawn(writer, BackgroundOptions::default())
+                .context("cannot start the log writer")?;
+            bg.try_metadata(SESSION_METADATA, info.to_map());
+            if let Some((_, text)) = &calibration {
+                bg.try_attachment(
+                    wall_ns(),
+                    CALIBRATION_ATTACHMENT,
+                    CALIBRATION_MEDIA_TYPE,
+                    text.clone(),
+                );
+            }
+            bg.try_event(wall_ns(), Event::SessionStarted);
+            Some(bg)
+        }
+        None => None,
+    };
+
+    let pty = Pty::open()?;
+    set_slave_access(pty.slave_path(), group)?;
+    let watch = SlaveWatch::new(pty.slave_path());
+    if watch.is_none() {
+        tracing::warn!("cannot watch the pty for client opens/closes; they will not be logged");
+    }
+    let guard = pty.publish(&args.link)?;
+    tracing::info!(
+        "link {} -> {}",
+        guard.path().display(),
+        guard.target().display()
+    );
+    {
+        let mut out = std::io::stdout().lock();
+        writeln!(out, "ready {}", args.link.display())?;
+        out.flush()?;
+    }
+
+    let options = RelayOptions::default()
+        .with_device_bauds(device_bauds)
+        .with_check_client_baud(!args.ignore_client_baud)
+        .with_tools(args.tools.clone());
+    let mut relay = Relay::new(options, corrector, DEFAULT_BAUD);
+    let mut state = Session {
+        calib_serial,
+        force_device: args.force_device,
+        info,
+        version_seen: None,
+        client_drops: 0,
+    };
+    let outcome = io_loop(
+        &args,
+        &pty,
+        device,
+        &mut relay,
+        log.as_ref(),
+        watch.as_ref(),
+        &mut state,
+        &stop,
+        device_timeout,
+    );
+    drop(guard);
+
+    if let Some(bg) = &log {
+        bg.try_event(wall_ns(), Event::SessionStopped);
+    }
+    let log_stats = match log {
+        Some(bg) => Some(bg.finish().context("finishing the log")?),
+        None => None,
+    };
+    print_summary(&relay, log_stats, state.client_drops)?;
+    outcome?;
+    Ok(ExitCode::SUCCESS)
+}
+
+/// What the loop learns about the session.
+struct Session {
+    calib_serial: Option<String>,
+    force_device: bool,
+    info: SessionInfo,
+    version_seen: Option<String>,
+    client_drops: u64,
+}
+
+#[allow(clippy::too_many_arguments)]
+fn io_loop(
+    args: &ProxyArgs,
+    pty: &Pty,
+    device: DevicePort,
+    relay: &mut Relay,
+    log: Option<&BackgroundWriter>,
+    watch: Option<&SlaveWatch>,
+    session: &mut Session,
+    stop: &AtomicBool,
+    device_timeout: Option<Duration>,
+) -> anyhow::Result<()> {
+    let mut breaks = BreakDetector::new();
+    let mut client_buf = vec![0u8; 4096];
+    let mut device_buf = vec![0u8; 4096];
+    let mut openers: i64 = 0;
+    // The device port, or since when it is gone.
+    let mut dev: Option<DevicePort> = Some(device);
+    let mut gone_since = Instant::now();
+    let mut last_try = Instant::now();
+    while !stop.load(Ordering::SeqCst) {
+        let now = Instant::now();
+        let mut wait = POLL_SLICE;
+        for d in [breaks.deadline(), relay.deadline()].into_iter().flatten() {
+            wait = wait.min(d.saturating_duration_since(now));
+        }
+        let ms = u16::try_from(wait.as_millis()).unwrap_or(u16::MAX);
+        {
+            let mut fds = Vec::with_capacity(3);
+            fds.push(PollFd::new(pty.master_fd(), PollFlags::POLLIN));
+            if let Some(d) = &dev {
+                fds.push(PollFd::new(d.fd(), PollFlags::POLLIN));
+            }
+            if let Some(w) = watch {
+                fds.push(PollFd::new(w.fd(), PollFlags::POLLIN));
+            }
+            match poll(&mut fds, PollTimeout::from(ms)) {
+                Ok(_) | Err(nix::errno::Errno::EINTR) => {}
+                Err(e) => return Err(anyhow::Error::from(e).context("poll")),
+            }
+        }
+
+        // Client opens and closes.
+        if let Some(w) = watch {
+            let (opened, closed) = w.read_events();
+            for _ in 0..opened {
+                openers += 1;
+                if openers == 1 {
+                    tracing::info!("client connected");
+                    relay.client_changed();
+                    if let Some(l) = log {
+                        l.try_event(wall_ns(), Event::ClientConnected);
+                    }
+                }
+            }
+            for _ in 0..closed {
+                openers = (openers - 1).max(0);
+                if openers == 0 {
+                    tracing::info!("client disconnected");
+                    if let Some(l) = log {
+                        l.try_event(wall_ns(), Event::ClientDisconnected);
+                    }
+                }
+            }
+        }
+
+        // Device gone: try to reopen it now and then.
+        if dev.is_none() && last_try.elapsed() >= REOPEN_INTERVAL {
+            last_try = Instant::now();
+            match DevicePort::open(&args.device, DEFAULT_BAUD) {
+                Ok(d) => {
+                    let gap = gone_since.elapsed();
+                    tracing::info!("device back after {:.1} s", gap.as_secs_f64());
+                    dev = Some(d);
+                    relay.device_reopened(DEFAULT_BAUD);
+                    if let Some(l) = log {
+                        l.try_event(
+                            wall_ns(),
+                            Event::DeviceReconnected {
+                                port: Port::Aurora,
+                                gap_ns: u64::try_from(gap.as_nanos()).unwrap_or(u64::MAX),
+                            },
+                        );
+                    }
+                }
+                Err(e) => {
+                    if device_timeout.is_some_and(|t| gone_since.elapsed() >= t) {
+                        return Err(e.context(format!(
+                            "the device was gone for more than --device-timeout {} s",
+                            args.device_timeout.unwrap_or(0.0)
+                        )));
+                    }
+                }
+            }
+        }
+
+        let mut failure: Option<std::io::Error> = None;
+        // Client bytes.
+        loop {
+            let packet = pty
+                .read_packet(&mut client_buf)
+                .context("read from the pty master")?;
+            match packet {
+                Packet::Empty => break,
+                Packet::Control(ctrl) => breaks.on_control(ctrl, Instant::now()),
+                Packet::Data(bytes) => {
+                    breaks.on_data();
+                    let Some(d) = dev.as_mut().filter(|_| failure.is_none()) else {
+                        // No device: the bytes go nowhere, as on an unplugged line.
+                        if let Some(l) = log {
+                            l.try_serial(SerialDirection::FromClient, wall_ns(), bytes);
+                        }
+                        continue;
+                    };
+                    let baud = pty.client_line().ok().and_then(|l| l.baud);
+                    let mut io = ProxyIo::new(d, pty, log, session);
+                    if let Err(e) = relay.on_client_bytes(bytes, baud, &mut io) {
+                        failure = Some(e);
+                    }
+                }
+            }
+        }
+
+        // Device bytes.
+        while failure.is_none() {
+            let Some(d) = dev.as_mut() else { break };
+            match d.read(&mut device_buf) {
+                Ok(DeviceRead::Data(n)) => {
+                    let read_at = Instant::now();
+                    let bytes = device_buf.get(..n).unwrap_or(&[]);
+                    let mut io = ProxyIo::new(d, pty, log, session);
+                    if let Err(e) = relay.on_device_bytes(bytes, read_at, &mut io) {
+                        failure = Some(e);
+                    }
+                }
+                Ok(DeviceRead::Empty) => break,
+                Ok(DeviceRead::Gone) => failure = Some(std::io::Error::other("the port went away")),
+                Err(e) => failure = Some(e),
+            }
+        }
+        if let Some(text) = session.version_seen.take() {
+            on_version(relay, log, session, text);
+        }
+
+        // Timers: an inferred client break, the steps of a device reset.
+        match dev.as_mut().filter(|_| failure.is_none()) {
+            Some(d) => {
+                let now = Instant::now();
+                let mut io = ProxyIo::new(d, pty, log, session);
+                let r = if breaks.poll(now, relay.device_busy()) {
+                    tracing::info!(
+                        "client break inferred: answering RESET locally, resetting the device gently"
+                    );
+                    relay.on_client_break(now, &mut io)
+                } else {
+                    relay.poll(now, &mut io)
+                };
+                if let Err(e) = r {
+                    failure = Some(e);
+                }
+            }
+            None => {
+                // Nothing to reset without a device.
+                let _ = breaks.poll(Instant::now(), true);
+            }
+        }
+        if let Some(e) = failure
+            && dev.is_some()
+        {
+            tracing::warn!("device lost: {e}; waiting for it to return");
+            if let Some(l) = log {
+                l.try_event(wall_ns(), Event::DeviceLost { port: Port::Aurora });
+            }
+            dev = None;
+            gone_since = Instant::now();
+            last_try = Instant::now();
+        }
+    }
+    Ok(())
+}
+
+/// A `VER 0` reply seen in the session: metadata, and the calibration's device check.
+fn on_version(
+    relay: &mut Relay,
+    log: Option<&BackgroundWriter>,
+    session: &mut Session,
+    text: String,
+) {
+    let serial = crate::data::serial_from_text(&text);
+    if session.info.device_version.as_deref() != Some(text.as_str()) {
+        session.info.device_serial = serial.clone();
+        session.info.device_version = Some(text);
+        if let Some(l) = log {
+            l.try_metadata(SESSION_METADATA, session.info.to_map());
+        }
+    }
+    if relay.corrects()
+        && let Err(e) = check_device(
+            session.calib_serial.as_deref(),
+            serial.as_deref(),
+            session.force_device,
+        )
+    {
+        tracing::error!("{e:#}; passing every frame raw from now on");
+        relay.disable_correction();
+    }
+}
+
+/// Refuses a calibration made for another device (unless forced).
+fn check_device(calib: Option<&str>, device: Option<&str>, force: bool) -> anyhow::Result<()> {
+    match (calib, device) {
+        (Some(c), Some(d)) if c != d => {
+            if force {
+                tracing::warn!(
+                    "the calibration was made for device {c}, this is {d}; used anyway (--force-device)"
+                );
+                Ok(())
+            } else {
+                bail!(
+                    "the calibration was made for device {c}, but this device is {d} \
+                     (use --force-device to apply it anyway)"
+                )
+            }
+        }
+        _ => Ok(()),
+    }
+}
+
+/// Asks the device for `VER 0` at 9600 (before any client); the reply text without CRC.
+fn query_version(device: &mut DevicePort) -> Option<String> {
+    let cmd = b"VER:065EE\r";
+    device.write_all(cmd).ok()?;
+    let deadline = Instant::now() + QUERY_TIMEOUT;
+    let mut got = Vec::new();
+    let mut buf = [0u8; 512];
+    while Instant::now() < deadline {
+        {
+            let mut fds = [PollFd::new(device.fd(), PollFlags::POLLIN)];
+            let _ = poll(&mut fds, PollTimeout::from(20u16));
+        }
+        match device.read(&mut buf) {
+            Ok(DeviceRead::Data(n)) => got.extend_from_slice(buf.get(..n).unwrap_or(&[])),
+            Ok(DeviceRead::Empty) => {}
+            _ => return None,
+        }
+        if let Some(end) = got.iter().position(|&b| b == b'\r') {
+            let line = got.get(..=end)?;
+            if !emcal_ndi::ascii_crc_ok(line) || line.starts_with(b"ERROR") {
+                return None;
+            }
+            let text = line.get(..line.len().checked_sub(5)?)?;
+            return Some(String::from_utf8_lossy(text).into_owned());
+        }
+    }
+    None
+}
+
+/// The relay's view of the ports and the log.
+struct ProxyIo<'a> {
+    device: &'a mut DevicePort,
+    client: &'a Pty,
+    log: Option<&'a BackgroundWriter>,
+    session: &'a mut Session,
+}
+
+impl<'a> ProxyIo<'a> {
+    fn new(
+        device: &'a mut DevicePort,
+        client: &'a Pty,
+        log: Option<&'a BackgroundWriter>,
+        session: &'a mut Session,
+    ) -> Self {
+        ProxyIo {
+            device,
+            client,
+            log,
+            session,
+        }
+    }
+}
+
+impl RelayIo for ProxyIo<'_> {
+    fn to_device(&mut self, bytes: &[u8]) -> std::io::Result<()> {
+        self.device.write_all(bytes)
+    }
+
+    fn to_client(&mut self, bytes: &[u8]) -> std::io::Result<()> {
+        let n = self.client.write_all(bytes, CLIENT_WRITE_TIMEOUT)?;
+        if n < bytes.len() {
+            self.session.client_drops += (bytes.len() - n) as u64;
+            tracing::warn!(
+                "the client did not read; {} reply bytes dropped",
+                bytes.len() - n
+            );
+        }
+        Ok(())
+    }
+
+    fn set_device_baud(&mut self, bps: u32) -> std::io::Result<()> {
+        tracing::debug!("device port to {bps} baud");
+        self.device.set_baud(bps)
+    }
+
+    fn device_break(&mut self) -> std::io::Result<()> {
+        self.device.send_break()
+    }
+
+    fn frame(&mut self, raw: &FrameRecord, corrected: Option<&FrameRecord>) {
+        if let Some(l) = self.log {
+            l.try_frame(FrameTopic::AuroraFrames, *raw);
+            if let Some(c) = corrected {
+                l.try_frame(FrameTopic::AuroraCorrected, *c);
+            }
+        }
+    }
+
+    fn serial(&mut self, direction: SerialDirection, log_time: u64, bytes: &[u8]) {
+        if let Some(l) = self.log {
+            l.try_serial(direction, log_time, bytes);
+        }
+    }
+
+    fn event(&mut self, log_time: u64, event: Event) {
+        if let Some(l) = self.log {
+            l.try_event(log_time, event);
+        }
+    }
+
+    fn device_version(&mut self, text: &str) {
+        // Rare (VER 0): the loop acts on it after this read.
+        self.session.version_seen = Some(text.to_owned());
+    }
+
+    fn wall_ns(&self) -> u64 {
+        wall_ns()
+    }
+}
+
+/// Wall-clock ns since the Unix epoch.
+fn wall_ns() -> u64 {
+    let d = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .unwrap_or_default();
+    u64::try_from(d.as_nanos()).unwrap_or(u64::MAX)
+}
+
+/// The summary printed at the end.
+fn print_summary(
+    relay: &Relay,
+    log: Option<emcal_log::WriterStats>,
+    client_drops: u64,
+) -> anyhow::Result<()> {
+    let s = relay.stats();
+    let c = &s.correction;
+    let lat = relay.latency();
+    let us = |d: Option<Duration>| d.map_or("-".to_owned(), |d| format!("{}", d.as_micros()));
+    let mut out = std::io::stdout().lock();
+    writeln!(
+        out,
+        "frames seen: {}; tool samples corrected: {}; passed raw: {} outside_box, {} \
+         bound_exceeded, {} not_ok, {} not_selected{}",
+        s.frames,
+        c.corrected,
+        c.outside_box,
+        c.bound_exceeded,
+        c.not_ok,
+        c.not_selected,
+        if relay.corrects() {
+            ""
+        } else {
+            " (no calibration in use)"
+        }
+    )?;
+    writeln!(
+        out,
+        "replies: {} ({} BX/TX with a bad CRC, passed on as they were); commands: {}; COMM \
+         refused: {}; client resets answered: {}; breaks sent to the device: {}; reply bytes the \
+         client did not read: {client_drops}",
+        s.replies, s.bad_crc_replies, s.commands, s.refused_comm, s.local_resets, s.device_breaks
+    )?;
+    match log {
+        Some(l) => writeln!(
+            out,
+            "log records: {} written, {} dropped",
+            l.written, l.dropped
+        )?,
+        None => writeln!(out, "log records: no log")?,
+    }
+    writeln!(
+        out,
+        "added latency per reply (µs): p50 {} p99 {} max {} over {} replies",
+        us(lat.quantile(0.5)),
+        us(lat.quantile(0.99)),
+        us((lat.count() > 0).then(|| lat.max())),
+        lat.count()
+    )?;
+    out.flush()?;
+    Ok(())
+}
+
+/// A group name or number from /etc/group.
+fn group_id(group: &str) -> anyhow::Result<u32> {
+    if let Ok(gid) = group.parse::<u32>() {
+        return Ok(gid);
+    }
+    let text = std::fs::read_to_string("/etc/group").context("reading /etc/group")?;
+    text.lines()
+        .filter_map(|l| {
+            let mut f = l.split(':');
+            let name = f.next()?;
+            let _ = f.next();
+            let gid = f.next()?.parse::<u32>().ok()?;
+            (name == group).then_some(gid)
+        })
+        .next()
+        .with_context(|| format!("no group named {group} (--link-group)"))
+}
+
+/// Mode 0600 on the pty slave, or 0660 with the group.
+fn set_slave_access(slave: &Path, group: Option<u32>) -> anyhow::Result<()> {
+    let mode = match group {
+        Some(gid) => {
+            std::os::unix::fs::chown(slave, None, Some(gid))
+                .with_context(|| format!("cannot give {} to group {gid}", slave.display()))?;
+            0o660
+        }
+        None => 0o600,
+    };
+    std::fs::set_permissions(slave, std::fs::Permissions::from_mode(mode))
+        .with_context(|| format!("cannot set the mode of {}", slave.display()))
+}
+
+/// An inotify watch of the pty slave: its opens and closes by clients.
+struct SlaveWatch {
+    fd: OwnedFd,
+}
+
+impl SlaveWatch {
+    fn new(slave: &Path) -> Option<SlaveWatch> {
+        use nix::libc;
+        // SAFETY: plain syscall; the result is checked before use.
+        let raw = unsafe { libc::inotify_init1(libc::IN_NONBLOCK | libc::IN_CLOEXEC) };
+        if raw < 0 {
+            return None;
+        }
+        // SAFETY: `raw` is a fresh fd we own from here on.
+        let fd = unsafe { OwnedFd::from_raw_fd(raw) };
+        let path = CString::new(slave.as_os_str().as_bytes()).ok()?;
+        let mask = libc::IN_OPEN | libc::IN_CLOSE_WRITE | libc::IN_CLOSE_NOWRITE;
+        // SAFETY: `fd` is an inotify fd and `path` a NUL-terminated string that outlives the call.
+        let wd = unsafe { libc::inotify_add_watch(fd.as_raw_fd(), path.as_ptr(), mask) };
+        (wd >= 0).then_some(SlaveWatch { fd })
+    }
+
+    fn fd(&self) -> BorrowedFd<'_> {
+        self.fd.as_fd()
+    }
+
+    /// Opens and closes since the last call.
+    fn read_events(&self) -> (u32, u32) {
+        use nix::libc;
+        let mut buf = [0u8; 1024];
+        let (mut opened, mut closed) = (0, 0);
+        loop {
+            let n = match nix::unistd::read(&self.fd, &mut buf) {
+                Ok(n) if n > 0 => n,
+                _ => break,
+            };
+            let mut at = 0;
+            let head = std::mem::size_of::<libc::inotify_event>();
+            while at + head <= n {
+                let mut ev = [0u8; 16];
+                ev.copy_from_slice(&buf[at..at + 16]);
+                let mask = u32::from_ne_bytes([ev[4], ev[5], ev[6], ev[7]]);
+                let len = u32::from_ne_bytes([ev[12], ev[13], ev[14], ev[15]]) as usize;
+                if mask & libc::IN_OPEN != 0 {
+                    opened += 1;
+                }
+                if mask & (libc::IN_CLOSE_WRITE | libc::IN_CLOSE_NOWRITE) != 0 {
+                    closed += 1;
+                }
+                at += head + len;
+            }
+        }
+        (opened, closed)
+    }
+}
+
+// inotify_event: wd i32, mask u32, cookie u32, len u32, then the name.
+const _: () = assert!(std::mem::size_of::<nix::libc::inotify_event>() == 16);

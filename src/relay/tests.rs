@@ -1,0 +1,3 @@
+//! Unit tests of the relay with mock ports.
+
+use super::*;
