@@ -14,6 +14,8 @@ mod cmd;
 mod data;
 mod report;
 mod pty;
+mod relay;
+mod serial;
 mod simsource;
 
 fn main() -> ExitCode {

@@ -177,7 +177,7 @@ pub fn run(args: SimArgs) -> anyhow::Result<ExitCode> {
 }
 
 /// Refuses a link path whose directory does not exist (before anything is started).
-fn check_link_arg(link: &Path) -> anyhow::Result<()> {
+pub(crate) fn check_link_arg(link: &Path) -> anyhow::Result<()> {
     let dir = match link.parent() {
         Some(d) if !d.as_os_str().is_empty() => d,
         _ => Path::new("."),
