@@ -707,39 +707,20 @@ fn apply(f_a: &Pose, f_b: &Pose, d: &Vec12) -> (Pose, Pose) {
 
 /// Step 5: joint robust Levenberg-Marquardt refinement of `F_A`, `F_B`.
 fn refine(pairs: &[PosePair], reg: &mut Registration, options: &RegistrationOptions) {
-    let n = pairs.len();
     let rounds = if options.robust == RobustLoss::None {
         1
     } else {
         options.robust_rounds.max(1)
     };
-    let mut weights = vec![1.0; n];
+    let mut weights = vec![1.0; pairs.len()];
     for _ in 0..rounds {
         reg.robust_rounds += 1;
-        // Robust scales: median residual norms (floored so that noise-free data stays finite).
-        let mut np = Vec::with_capacity(n);
-        let mut nr = Vec::with_capacity(n);
-        let f_a_inv = reg.f_a.inverse();
-        for pair in pairs {
-            let (ep, er) = residuals_inv(&f_a_inv, &reg.f_b, pair);
-            np.push(ep.norm());
-            nr.push(er.norm());
-        }
-        let mp = median(&mut np.clone()).max(1e-9);
-        let mr = median(&mut nr.clone()).max(1e-11);
+        let (new_weights, mp, mr) = robust_weights(pairs, reg, options.robust);
         let sp = mp;
         let sr = match options.orientation_weight_mm_per_rad {
             Some(wmm) => sp / wmm,
             None => sp / (mp / mr).clamp(1.0, 1e4),
         };
-        let new_weights: Vec<f64> = np
-            .iter()
-            .zip(&nr)
-            .map(|(&p, &r)| {
-                let z = (0.5 * ((p / mp).powi(2) + (r / mr).powi(2))).sqrt();
-                options.robust.weight(z)
-            })
-            .collect();
         let change = new_weights
             .iter()
             .zip(&weights)
@@ -751,26 +732,35 @@ fn refine(pairs: &[PosePair], reg: &mut Registration, options: &RegistrationOpti
         }
         reg.refine_iterations += levenberg_marquardt(pairs, reg, &weights, sp, sr, options);
     }
-    // A final weight-only update so that the reported weights match the final solution.
-    let mut np = Vec::with_capacity(n);
-    let mut nr = Vec::with_capacity(n);
+    // The reported weights belong to the final solution.
+    reg.weights = robust_weights(pairs, reg, options.robust).0;
+}
+
+/// Robust weights of every pair at the current solution, with the robust scales: the median
+/// position and orientation residual norms (floored so that noise-free data stays finite). A pair's
+/// normalised residual is `z = √(((|e_p|/m_p)² + (|e_r|/m_r)²)/2)`, so a typical good pair has
+/// `z ≈ 1`.
+fn robust_weights(
+    pairs: &[PosePair],
+    reg: &Registration,
+    loss: RobustLoss,
+) -> (Vec<f64>, f64, f64) {
     let f_a_inv = reg.f_a.inverse();
-    for pair in pairs {
-        let (ep, er) = residuals_inv(&f_a_inv, &reg.f_b, pair);
-        np.push(ep.norm());
-        nr.push(er.norm());
-    }
+    let (np, nr): (Vec<f64>, Vec<f64>) = pairs
+        .iter()
+        .map(|pair| {
+            let (ep, er) = residuals_inv(&f_a_inv, &reg.f_b, pair);
+            (ep.norm(), er.norm())
+        })
+        .unzip();
     let mp = median(&mut np.clone()).max(1e-9);
     let mr = median(&mut nr.clone()).max(1e-11);
-    reg.weights = np
+    let weights = np
         .iter()
         .zip(&nr)
-        .map(|(&p, &r)| {
-            options
-                .robust
-                .weight((0.5 * ((p / mp).powi(2) + (r / mr).powi(2))).sqrt())
-        })
+        .map(|(&p, &r)| loss.weight((0.5 * ((p / mp).powi(2) + (r / mr).powi(2))).sqrt()))
         .collect();
+    (weights, mp, mr)
 }
 
 /// Levenberg-Marquardt on the weighted cost; returns the iterations run.
