@@ -2,7 +2,7 @@
 //! absolute orientation using unit quaternions*, J. Opt. Soc. Am. A 4(4), 629-642 (1987).
 //!
 //! emcal uses it three times (`method.md`): for the initial rotation of `F_A` from rotation axes
-//! [12], for `F_B` from points [19], and for scoring against a simulator's truth.
+//! \[12\], for `F_B` from points \[19\], and for scoring against a simulator's truth.
 
 use nalgebra::{Matrix3, Matrix4, Point3, Quaternion, UnitQuaternion, Vector3};
 
@@ -75,7 +75,7 @@ fn spread_ratio(scatter: Matrix3<f64>) -> f64 {
 /// sense, by Horn's (1987) quaternion method: the eigenvector of the largest eigenvalue of the
 /// symmetric 4×4 matrix built from `Σ w a bᵀ` (Horn 1987, section 4).
 ///
-/// Used for `method.md` [12] (axis pairs). Needs at least two vectors with positive weight that are
+/// Used for `method.md` \[12\] (axis pairs). Needs at least two vectors with positive weight that are
 /// not all parallel. Errors: [`Error::LengthMismatch`], [`Error::NonFinite`], [`Error::BadWeight`]
 /// (negative or non-finite), [`Error::TooFewPoints`], [`Error::Degenerate`].
 pub fn horn_rotation(
@@ -152,7 +152,7 @@ fn rotation_from_sums(
 /// least-squares sense (Horn 1987): weighted centroids, the rotation of the centred points by
 /// [`horn_rotation`]'s eigenvector method, then the translation between the centroids.
 ///
-/// Used for `F_B` (`method.md` [16-19]) and for scoring against truth. Needs at least three points
+/// Used for `F_B` (`method.md` \[16-19\]) and for scoring against truth. Needs at least three points
 /// with positive weight that do not lie on one line. Points with weight zero are ignored.
 pub fn horn(src: &[Point3<f64>], dst: &[Point3<f64>], w: Option<&[f64]>) -> Result<Pose> {
     let (weights, _) = check_inputs(

@@ -33,7 +33,7 @@ pub struct LatencyOptions {
     /// Pairs (evenly subsampled) per refinement registration and for the final one. 3000.
     pub refine_pairs: usize,
     /// Registration options. The coarse scan uses the closed-form steps only (at most 2 anchors
-    /// and 8 iterations of [14]); the start of the refinement is the coarse solution refined with
+    /// and 8 iterations of \[14\]); the start of the refinement is the coarse solution refined with
     /// these options; each refinement evaluation warm-starts the joint LM step from that start
     /// (one robust reweighting from the start's residuals, at most 8 LM iterations).
     pub registration: RegistrationOptions,

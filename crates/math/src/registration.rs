@@ -1,18 +1,18 @@
 //! Registration of the EM tracker to the optical reference: the unknown `F_A` (field generator `G`
 //! into reference `W`) and `F_B` (sensor `S` into marker body `B`) of `F_A · F_m(k) = F_OT(k) · F_B`
-//! (`method.md` [1]).
+//! (`method.md` \[1\]).
 //!
 //! The steps follow `method.md` "Registration":
-//! 1. relative motions [2-4], taken against several *anchor* samples spread over the recording
+//! 1. relative motions \[2-4\], taken against several *anchor* samples spread over the recording
 //!    (not only sample 0): a single anchor that happens to be a glitch or sits at one end of the
 //!    motion spoils every motion, while eight anchors give every sample several partners and leave
 //!    the initial estimate dominated by good data;
-//! 2. the initial rotation `R_A` from the weighted rotation axes [6-12] with Horn's method, skipping
+//! 2. the initial rotation `R_A` from the weighted rotation axes \[6-12\] with Horn's method, skipping
 //!    motions whose angle is too small to carry an axis;
-//! 3. iterative linearised least squares for `R_A`, `p_A` [13-15] (scaled normal equations);
-//! 4. `F_B` by Horn from points [16-19];
+//! 3. iterative linearised least squares for `R_A`, `p_A` \[13-15\] (scaled normal equations);
+//! 4. `F_B` by Horn from points \[16-19\];
 //! 5. beyond the paper: a joint Levenberg-Marquardt refinement of `F_A` and `F_B` (12 parameters)
-//!    on the position residual [30] plus the orientation residual `log(R*ᵀ R_m)`, with a robust loss
+//!    on the position residual \[30\] plus the orientation residual `log(R*ᵀ R_m)`, with a robust loss
 //!    (Cauchy or Huber, scale from the median residual) applied by iteratively reweighted least
 //!    squares, so that glitches do not pull the result.
 //!
@@ -76,10 +76,10 @@ impl RobustLoss {
 /// Options of [`register`]. `Default` gives the values documented on each field.
 #[derive(Clone, Debug, PartialEq)]
 pub struct RegistrationOptions {
-    /// Stop the iteration [14-15] and the refinement when the rotation update falls below this
+    /// Stop the iteration \[14-15\] and the refinement when the rotation update falls below this
     /// (radians; translation updates are compared with `100 · eps` mm). 1e-10.
     pub eps: f64,
-    /// Most iterations of [14-15]. 100.
+    /// Most iterations of \[14-15\]. 100.
     pub max_iter: usize,
     /// Joint Levenberg-Marquardt refinement of `F_A`, `F_B` (step 5). true.
     pub refine: bool,
@@ -92,10 +92,10 @@ pub struct RegistrationOptions {
     /// Weight of the orientation residual in mm per radian; `None` (default) balances it against the
     /// position residual by their robust scales (clamped to 1..10⁴ mm/rad).
     pub orientation_weight_mm_per_rad: Option<f64>,
-    /// The constant `r` of the axis weights [10-11]. 1000.
+    /// The constant `r` of the axis weights \[10-11\]. 1000.
     pub r: f64,
     /// Relative motions with a smaller rotation angle carry no axis information and are skipped in
-    /// [12] (degrees). 2.
+    /// \[12\] (degrees). 2.
     pub min_angle_deg: f64,
     /// Refuse when no relative rotation reaches this angle (degrees). 5.
     pub min_total_rotation_deg: f64,
@@ -103,7 +103,7 @@ pub struct RegistrationOptions {
     pub min_axis_spread_deg: f64,
     /// Refuse fewer pose pairs than this (at least 3 are always needed). 6.
     pub min_poses: usize,
-    /// Number of anchor samples for the relative motions [2-4]. 8.
+    /// Number of anchor samples for the relative motions \[2-4\]. 8.
     pub anchors: usize,
 }
 
@@ -163,7 +163,7 @@ impl RegistrationOptions {
         self.orientation_weight_mm_per_rad = weight;
         self
     }
-    /// Sets the constant [`r`](Self::r) of [10-11].
+    /// Sets the constant [`r`](Self::r) of \[10-11\].
     pub fn with_r(mut self, r: f64) -> Self {
         self.r = r;
         self
@@ -237,10 +237,10 @@ impl RegistrationOptions {
     }
 }
 
-/// Position residual statistics in field-generator coordinates `G` (`method.md` [30-31]).
+/// Position residual statistics in field-generator coordinates `G` (`method.md` \[30-31\]).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ResidualStats {
-    /// Mean of `|E_R,x|`, `|E_R,y|`, `|E_R,z|` (mm) [31].
+    /// Mean of `|E_R,x|`, `|E_R,y|`, `|E_R,z|` (mm) \[31\].
     pub mean_abs_mm: [f64; 3],
     /// Root mean square of `|E_R|` (mm).
     pub rms_mm: f64,
@@ -257,11 +257,11 @@ pub struct Registration {
     pub f_a: Pose,
     /// `F_B`: EM sensor `S` into the reference marker body `B`.
     pub f_b: Pose,
-    /// Position residual [30-31] over all samples (unweighted).
+    /// Position residual \[30-31\] over all samples (unweighted).
     pub residual: ResidualStats,
     /// Mean orientation residual `|log(R*ᵀ R_m)|` over all samples (degrees).
     pub orientation_residual_deg: f64,
-    /// Iterations of the linearised least squares [14-15].
+    /// Iterations of the linearised least squares \[14-15\].
     pub initial_iterations: usize,
     /// Levenberg-Marquardt iterations of the joint refinement, over all robust rounds.
     pub refine_iterations: usize,
@@ -272,21 +272,21 @@ pub struct Registration {
     pub weights: Vec<f64>,
     /// Robust-weighted RMS of the position residual (mm); the objective of the latency search.
     pub weighted_rms_mm: f64,
-    /// Relative motions used for the initial rotation [12].
+    /// Relative motions used for the initial rotation \[12\].
     pub motions_used: usize,
 }
 
-/// The true sensor pose of a reference pose: `F* = F_A⁻¹ · F_OT · F_B`  [35].
+/// The true sensor pose of a reference pose: `F* = F_A⁻¹ · F_OT · F_B`  \[35\].
 pub fn truth_pose(f_a: &Pose, f_b: &Pose, reference: &Pose) -> Pose {
     f_a.inverse() * reference * f_b
 }
 
-/// The position residual `E_R(k) = p_m(k) − (F_A⁻¹ · F_OT(k) · F_B) · 0` in `G`  [30].
+/// The position residual `E_R(k) = p_m(k) − (F_A⁻¹ · F_OT(k) · F_B) · 0` in `G`  \[30\].
 pub fn position_residual(f_a: &Pose, f_b: &Pose, pair: &PosePair) -> Vector3<f64> {
     pair.em.translation.vector - truth_pose(f_a, f_b, &pair.reference).translation.vector
 }
 
-/// Residual statistics [30-31] of a registration on some pairs. Empty input gives `n = 0` and zeros.
+/// Residual statistics \[30-31\] of a registration on some pairs. Empty input gives `n = 0` and zeros.
 pub fn residual_stats(f_a: &Pose, f_b: &Pose, pairs: &[PosePair]) -> ResidualStats {
     let mut sum_abs = Vector3::zeros();
     let mut sum_sq = 0.0;
@@ -419,13 +419,13 @@ fn pose_is_finite(p: &Pose) -> bool {
         && p.rotation.coords.iter().all(|v| v.is_finite())
 }
 
-/// A relative motion pair (`F_C`, `F_D`) of [2-4].
+/// A relative motion pair (`F_C`, `F_D`) of \[2-4\].
 struct Motion {
     c: Pose,
     d: Pose,
 }
 
-/// Relative motions against `anchors` samples spread evenly over the recording [2-4]:
+/// Relative motions against `anchors` samples spread evenly over the recording \[2-4\]:
 /// `F_C = F_m(k) · F_m(a)⁻¹`, `F_D = F_OT(k) · F_OT(a)⁻¹` for every anchor `a` and sample `k ≠ a`.
 fn relative_motions(pairs: &[PosePair], anchors: usize) -> Vec<Motion> {
     let n = pairs.len();
@@ -448,7 +448,7 @@ fn relative_motions(pairs: &[PosePair], anchors: usize) -> Vec<Motion> {
     out
 }
 
-/// The initial rotation [6-12], with the motion checks that refuse undetermined input.
+/// The initial rotation \[6-12\], with the motion checks that refuse undetermined input.
 fn initial_rotation(
     motions: &[Motion],
     options: &RegistrationOptions,
@@ -507,9 +507,9 @@ fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
     Matrix3::new(0.0, -v.z, v.y, v.z, 0.0, -v.x, -v.y, v.x, 0.0)
 }
 
-/// Iterative linearised least squares for `R_A`, `p_A` [13-15].
+/// Iterative linearised least squares for `R_A`, `p_A` \[13-15\].
 ///
-/// Each iteration solves the stacked system [14] through its 6×6 normal equations with Jacobi
+/// Each iteration solves the stacked system \[14\] through its 6×6 normal equations with Jacobi
 /// column scaling (Cholesky, falling back to an SVD pseudo-inverse). The rows are accumulated as
 /// they are built, so the cost is one pass over the motions; a dense QR of the `3M × 6` system
 /// (tried with faer) gave the same answers but dominated unoptimised test builds, where generic
@@ -626,7 +626,7 @@ fn solve_normal_6(ata: &[[f64; 6]; 6], atb: &[f64; 6]) -> Option<[f64; 6]> {
     Some(x)
 }
 
-/// `F_B` by Horn from the points of [19]: `p̄_1(k) = F_B · p̄_2(k)` with `(R_1, p̄_1) = F_OT(k)⁻¹ F_A`
+/// `F_B` by Horn from the points of \[19\]: `p̄_1(k) = F_B · p̄_2(k)` with `(R_1, p̄_1) = F_OT(k)⁻¹ F_A`
 /// and `(R_2, p̄_2) = F_m(k)⁻¹`.
 fn solve_f_b(pairs: &[PosePair], f_a: &Pose, w: Option<&[f64]>) -> Result<Pose> {
     let mut src = Vec::with_capacity(pairs.len());

@@ -93,7 +93,7 @@ pub(crate) fn perturb(pose: &Pose, mm: f64, deg: f64, rng: &mut ChaCha8Rng) -> P
     )
 }
 
-/// The reference pose of a true sensor pose: `F_OT = F_A · F_m · F_B⁻¹` [1].
+/// The reference pose of a true sensor pose: `F_OT = F_A · F_m · F_B⁻¹` \[1\].
 pub(crate) fn reference_of(f_a: &Pose, f_b: &Pose, em: &Pose) -> Pose {
     f_a * em * f_b.inverse()
 }
