@@ -288,11 +288,12 @@ impl<'de> Deserialize<'de> for ModelSpec {
 /// Settings shared by the fits (the model itself is chosen by [`ModelSpec`]).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct FitOptions {
-    /// Bernstein smoothness penalty, relative: the second differences of the coefficient net along
-    /// each axis are penalised with weight `smoothing · trace(AᵀA) / trace(P)`, so the value does not
-    /// depend on the number of samples or the units. Default `1e-2`: on a ball of data in its box,
-    /// degree 8 then stays within twice the largest error seen at the empty corners, while the
-    /// fit inside is no worse than without it (tested); 0 turns it off.
+    /// Bernstein smoothness penalty, relative: the third differences of the coefficient net along
+    /// each axis are penalised with weight `smoothing · trace(AᵀA) / trace(DᵀD)`, so the value does
+    /// not depend on the number of samples or the units (see [`bernstein`]). Default `0.3`: with
+    /// data filling a ball inside its box, degree 8 then stays within 1.4 × the largest error seen
+    /// at the empty corners (1e-2 gave 5 ×) and the fit inside is more accurate than with a weaker
+    /// penalty (tested); 0 turns it off.
     pub smoothing: f64,
     /// Bernstein ridge `λ‖c‖²`, relative to the mean diagonal of `AᵀA`. Default `1e-10`: only keeps
     /// the system positive definite when an axis or a corner holds no data.
@@ -302,7 +303,7 @@ pub struct FitOptions {
 impl Default for FitOptions {
     fn default() -> Self {
         FitOptions {
-            smoothing: 1e-2,
+            smoothing: 0.3,
             ridge: 1e-10,
         }
     }
