@@ -159,15 +159,20 @@ fn ndicapi_reads_exactly_what_the_device_sent() {
                         d[i]
                     );
                 }
-                if handle <= 0x0B {
-                    // 6DOF: the orientation too (5DOF sensors report no roll).
-                    let expected_r = quat(tq) * UnitQuaternion::from_scaled_axis(r);
-                    let angle = expected_r.angle_to(&quat(q));
-                    assert!(
-                        angle <= 6.0 * 3f64.sqrt() * sigma_r + 4.0 * rounding_q,
-                        "{kind} {handle:02X} frame {frame}: orientation off by {angle} rad"
-                    );
-                }
+                let expected_r = quat(tq) * UnitQuaternion::from_scaled_axis(r);
+                let bound = 6.0 * 3f64.sqrt() * sigma_r + 4.0 * rounding_q;
+                let angle = if handle <= 0x0B {
+                    // 6DOF: the whole orientation.
+                    expected_r.angle_to(&quat(q))
+                } else {
+                    // 5DOF (the dual port): only the coil axis is measured; the roll is arbitrary.
+                    let z = Vector3::z();
+                    (expected_r * z).angle(&(quat(q) * z))
+                };
+                assert!(
+                    angle <= bound,
+                    "{kind} {handle:02X} frame {frame}: orientation off by {angle} rad"
+                );
                 checked += 1;
                 prev_frame = frame;
                 if handle == 0x0A {

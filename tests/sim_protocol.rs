@@ -419,5 +419,54 @@ fn rate_max_gives_a_new_frame_per_bx() {
         );
     }
     drop(c);
+    // SIGINT stops it as cleanly as SIGTERM.
+    let (status, stderr) = sim.signal(nix::sys::signal::Signal::SIGINT, Duration::from_secs(10));
+    assert!(status.success(), "exit {status} after SIGINT: {stderr}");
+    assert!(
+        std::fs::symlink_metadata(&link).is_err(),
+        "link removed on SIGINT"
+    );
+}
+
+#[test]
+fn scenario_episodes_reach_the_client() {
+    // A tool missing for the whole first phase, and one out of the volume.
+    let scenario = r#"
+[[tools]]
+kind = "6dof"
+episodes = [{ kind = "missing", start_s = 0.0, duration_s = 10000.0 }]
+[[tools]]
+kind = "6dof"
+episodes = [{ kind = "out_of_volume", start_s = 0.0, duration_s = 10000.0 }]
+"#;
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (sim, link) = start_sim(dir.path(), Some(scenario), &[]);
+    let mut c = Client::open(&link);
+    assert_eq!(start_tracking(&mut c, 0), vec![0x0A, 0x0B]);
+    std::thread::sleep(Duration::from_millis(60));
+    // BX 0801: 0A missing (status 02, port status + frame only), 0B reported with bit 0x40.
+    let reply = c.command(&colon("BX:0801"));
+    assert!(complete(&reply), "{reply:02X?}");
+    let body = &reply[6..reply.len() - 2];
+    assert_eq!(body[0], 2, "two handles");
+    assert_eq!((body[1], body[2]), (0x0A, 0x02), "0A missing");
+    let next = 3 + 8;
+    assert_eq!(
+        (body[next], body[next + 1]),
+        (0x0B, 0x01),
+        "0B valid with option 0800"
+    );
+    let at = next + 2 + 32;
+    let ps = u32::from_le_bytes([body[at], body[at + 1], body[at + 2], body[at + 3]]);
+    assert_eq!(ps & 0x40, 0x40, "out of volume bit in port status {ps:#x}");
+    // BX 0001: without 0800 the out-of-volume tool is reported missing.
+    let reply = c.command(&colon("BX:0001"));
+    let body = &reply[6..reply.len() - 2];
+    assert_eq!(
+        (body[next], body[next + 1]),
+        (0x0B, 0x02),
+        "0B missing without 0800"
+    );
+    drop(c);
     sim.stop_ok();
 }

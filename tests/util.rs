@@ -204,11 +204,20 @@ impl Running {
     }
 
     /// Sends SIGTERM and waits (at most `timeout`) for the exit; returns the status and stderr.
-    pub fn terminate(mut self, timeout: Duration) -> (ExitStatus, String) {
+    pub fn terminate(self, timeout: Duration) -> (ExitStatus, String) {
+        self.signal(nix::sys::signal::Signal::SIGTERM, timeout)
+    }
+
+    /// Sends `signal` and waits (at most `timeout`) for the exit; returns the status and stderr.
+    pub fn signal(
+        mut self,
+        signal: nix::sys::signal::Signal,
+        timeout: Duration,
+    ) -> (ExitStatus, String) {
         let pid = nix::unistd::Pid::from_raw(self.child.id() as i32);
-        let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM);
+        let _ = nix::sys::signal::kill(pid, signal);
         let status = wait_deadline(&mut self.child, timeout)
-            .unwrap_or_else(|| panic!("child did not exit within {timeout:?} of SIGTERM"));
+            .unwrap_or_else(|| panic!("child did not exit within {timeout:?} of {signal}"));
         (status, self.take_stderr())
     }
 
