@@ -6,3 +6,4 @@ mod sim_ndicapi;
 mod sim_protocol;
 mod sim_sksurgery;
 mod simulate_log;
+mod registration_opencv;
