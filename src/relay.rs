@@ -126,8 +126,11 @@ enum Pending {
 /// Steps of the gentle device reset.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum RestoreStep {
+    /// `COMM 00000` at the device's current rate (its OKAY comes at that rate).
+    CommDown,
+    /// `RESET 0` (its OKAY comes at 9600).
     SoftReset,
-    Comm,
+    /// A real break; `RESETBE6F` comes at 9600.
     Break,
 }
 
@@ -135,8 +138,6 @@ enum RestoreStep {
 struct Restore {
     step: RestoreStep,
     deadline: Instant,
-    /// The device port's rate before the reset began.
-    old_baud: u32,
 }
 
 /// Counters of a relay.
@@ -544,15 +545,42 @@ impl Relay {
         let t = io.wall_ns();
         io.serial(SerialDirection::ToClient, t, RESET_REPLY);
         io.event(t, Event::DeviceReset { port: Port::Client });
-        let old_baud = self.device_baud;
+        if self.device_baud == DEFAULT_BAUD {
+            self.restore_step(RestoreStep::SoftReset, now, io)
+        } else {
+            self.restore_step(RestoreStep::CommDown, now, io)
+        }
+    }
+
+    /// Starts one step of the gentle device reset.
+    fn restore_step<I: RelayIo>(
+        &mut self,
+        step: RestoreStep,
+        now: Instant,
+        io: &mut I,
+    ) -> io::Result<()> {
+        let timeout = match step {
+            RestoreStep::Break => BREAK_RESET_TIMEOUT,
+            _ => RESTORE_STEP_TIMEOUT,
+        };
         self.restore = Some(Restore {
-            step: RestoreStep::SoftReset,
-            deadline: now + RESTORE_STEP_TIMEOUT,
-            old_baud,
+            step,
+            deadline: now + timeout,
         });
-        self.send_restore_command(b"RESET:0", io)?;
-        // RESET 0 answers at 9600.
-        self.switch_baud(DEFAULT_BAUD, io)
+        match step {
+            RestoreStep::CommDown => self.send_restore_command(b"COMM:00000", io),
+            RestoreStep::SoftReset => {
+                self.send_restore_command(b"RESET:0", io)?;
+                // RESET 0 answers at 9600 (a no-op when the COMM step got there already).
+                self.switch_baud(DEFAULT_BAUD, io)
+            }
+            RestoreStep::Break => {
+                self.stats.device_breaks += 1;
+                self.framer.cancel();
+                io.device_break()?;
+                self.switch_baud(DEFAULT_BAUD, io)
+            }
+        }
     }
 
     fn send_restore_command<I: RelayIo>(&mut self, body: &[u8], io: &mut I) -> io::Result<()> {
@@ -579,16 +607,16 @@ impl Relay {
                 ReplyEvent::NeedMore => return Ok(()),
                 ReplyEvent::Complete { kind, .. } => {
                     let okay = self.framer.frame() == OKAY;
+                    let reset = kind == ReplyKind::Reset;
                     match restore.step {
-                        RestoreStep::SoftReset | RestoreStep::Comm if okay => {
-                            return self.restore_done(io);
+                        RestoreStep::CommDown if okay => {
+                            // At 9600 now; the soft reset gives the client the fresh device
+                            // it expects after its reset.
+                            self.switch_baud(DEFAULT_BAUD, io)?;
+                            self.restore_step(RestoreStep::SoftReset, now, io)?;
                         }
-                        RestoreStep::Break if kind == ReplyKind::Reset => {
-                            return self.restore_done(io);
-                        }
-                        RestoreStep::SoftReset | RestoreStep::Comm if kind == ReplyKind::Reset => {
-                            return self.restore_done(io);
-                        }
+                        RestoreStep::SoftReset if okay => return self.restore_done(io),
+                        _ if reset => return self.restore_done(io),
                         _ => self.next_restore_step(now, io)?,
                     }
                 }
@@ -610,34 +638,19 @@ impl Relay {
             return Ok(());
         };
         match r.step {
-            RestoreStep::SoftReset => {
-                tracing::info!("device did not answer RESET 0; trying COMM 00000");
-                self.restore = Some(Restore {
-                    step: RestoreStep::Comm,
-                    deadline: now + RESTORE_STEP_TIMEOUT,
-                    ..r
-                });
-                self.switch_baud(r.old_baud, io)?;
-                self.send_restore_command(b"COMM:00000", io)?;
+            RestoreStep::CommDown => {
+                tracing::info!("device did not answer COMM 00000; trying RESET 0");
+                self.restore_step(RestoreStep::SoftReset, now, io)
             }
-            RestoreStep::Comm => {
-                tracing::warn!("device did not answer RESET 0 nor COMM 00000: sending a break");
-                self.restore = Some(Restore {
-                    step: RestoreStep::Break,
-                    deadline: now + BREAK_RESET_TIMEOUT,
-                    ..r
-                });
-                self.stats.device_breaks += 1;
-                self.framer.cancel();
-                io.device_break()?;
-                self.switch_baud(DEFAULT_BAUD, io)?;
+            RestoreStep::SoftReset => {
+                tracing::warn!("device did not answer COMM 00000 nor RESET 0: sending a break");
+                self.restore_step(RestoreStep::Break, now, io)
             }
             RestoreStep::Break => {
                 tracing::warn!("device did not announce a reset after the break; going on");
-                self.restore_done(io)?;
+                self.restore_done(io)
             }
         }
-        Ok(())
     }
 
     fn restore_done<I: RelayIo>(&mut self, io: &mut I) -> io::Result<()> {

@@ -1,3 +1,414 @@
-//! Unit tests of the relay with mock ports.
+//! Unit tests of the relay with mock ports: canned device replies fed in 1-byte chunks, COMM
+//! mirroring and refusal, the local reset path, the client-baud check.
 
 use super::*;
+use emcal_log::{Reason, ToolStatus};
+use emcal_math::{ErrorSample, FitOptions, ModelSpec, SafetyBound, fit_model};
+use emcal_ndi::codec::Reply;
+use emcal_ndi::codec::bx::{BxHandle, BxReply, HandleData};
+use emcal_ndi::codec::tx::{TxData, TxHandle, TxReply};
+use nalgebra::{Point3, Vector3};
+
+/// Records everything the relay does.
+#[derive(Default)]
+struct Mock {
+    device: Vec<u8>,
+    client: Vec<u8>,
+    bauds: Vec<u32>,
+    breaks: usize,
+    frames: Vec<(FrameRecord, Option<FrameRecord>)>,
+    events: Vec<Event>,
+    versions: Vec<String>,
+    serial: Vec<(SerialDirection, Vec<u8>)>,
+}
+
+impl RelayIo for Mock {
+    fn to_device(&mut self, bytes: &[u8]) -> io::Result<()> {
+        self.device.extend_from_slice(bytes);
+        Ok(())
+    }
+    fn to_client(&mut self, bytes: &[u8]) -> io::Result<()> {
+        self.client.extend_from_slice(bytes);
+        Ok(())
+    }
+    fn set_device_baud(&mut self, bps: u32) -> io::Result<()> {
+        self.bauds.push(bps);
+        Ok(())
+    }
+    fn device_break(&mut self) -> io::Result<()> {
+        self.breaks += 1;
+        Ok(())
+    }
+    fn frame(&mut self, raw: &FrameRecord, corrected: Option<&FrameRecord>) {
+        self.frames.push((*raw, corrected.copied()));
+    }
+    fn serial(&mut self, direction: SerialDirection, _log_time: u64, bytes: &[u8]) {
+        self.serial.push((direction, bytes.to_vec()));
+    }
+    fn event(&mut self, _log_time: u64, event: Event) {
+        self.events.push(event);
+    }
+    fn device_version(&mut self, text: &str) {
+        self.versions.push(text.to_owned());
+    }
+    fn wall_ns(&self) -> u64 {
+        1_000
+    }
+}
+
+fn bx_reply() -> Vec<u8> {
+    BxReply {
+        handles: vec![
+            BxHandle {
+                handle: 0x0A,
+                data: HandleData::Valid {
+                    q: [0.5, 0.5, -0.5, 0.5],
+                    t: [10.0, -20.0, -200.0],
+                    rms: 0.1,
+                    port_status: 0x31,
+                    frame: 77,
+                },
+            },
+            BxHandle {
+                handle: 0x0B,
+                data: HandleData::Missing {
+                    port_status: 0x31,
+                    frame: 77,
+                },
+            },
+        ],
+        system_status: 0,
+    }
+    .to_bytes()
+    .expect("encode BX")
+}
+
+fn tx_reply() -> Vec<u8> {
+    TxReply {
+        handles: vec![TxHandle {
+            handle: 0x0A,
+            data: TxData::Valid {
+                q: [0.5, 0.5, -0.5, 0.5],
+                t: [10.0, -20.0, -200.0],
+                err: 0.1,
+                port_status: 0x31,
+                frame: 78,
+            },
+        }],
+        system_status: 0,
+    }
+    .to_bytes()
+    .expect("encode TX")
+}
+
+/// A corrector whose field is a constant offset of (0.5, -0.25, 1.0) mm and a small rotation
+/// over the box [-300, 300]² × [-500, 0].
+fn corrector() -> Corrector {
+    let mut samples = Vec::new();
+    for i in 0..6 {
+        for j in 0..6 {
+            for k in 0..6 {
+                samples.push(ErrorSample {
+                    p: Point3::new(
+                        -300.0 + 120.0 * f64::from(i),
+                        -300.0 + 120.0 * f64::from(j),
+                        -500.0 + 100.0 * f64::from(k),
+                    ),
+                    e: Vector3::new(0.5, -0.25, 1.0),
+                    r: Vector3::new(0.001, 0.0, -0.002),
+                });
+            }
+        }
+    }
+    let model = fit_model(
+        &ModelSpec::Bernstein { degree: 1 },
+        &samples,
+        &FitOptions::default(),
+    )
+    .expect("fit");
+    let bound = SafetyBound::from_samples(&samples);
+    Corrector::new(
+        model,
+        SafetyBound {
+            position_mm: bound.position_mm * 2.0,
+            orientation_deg: bound.orientation_deg * 2.0,
+        },
+    )
+}
+
+fn relay(corrector: Option<Corrector>) -> Relay {
+    Relay::new(RelayOptions::default(), corrector, DEFAULT_BAUD)
+}
+
+fn feed_bytewise(r: &mut Relay, bytes: &[u8], io: &mut Mock) {
+    for b in bytes {
+        r.on_device_bytes(std::slice::from_ref(b), Instant::now(), io)
+            .expect("device bytes");
+    }
+}
+
+#[test]
+fn transparent_bx_in_one_byte_chunks_is_forwarded_unchanged_and_logged() {
+    let mut r = relay(None);
+    let mut io = Mock::default();
+    r.on_client_bytes(b"BX:080100EC\r", Some(9600), &mut io)
+        .unwrap();
+    assert_eq!(io.device, b"BX:080100EC\r");
+    let reply = bx_reply();
+    feed_bytewise(&mut r, &reply, &mut io);
+    assert_eq!(io.client, reply);
+    assert_eq!(io.frames.len(), 1);
+    let (raw, corrected) = &io.frames[0];
+    assert!(corrected.is_none());
+    assert_eq!(raw.len(), 2);
+    let t = raw.tools()[0];
+    assert_eq!(
+        (t.handle, t.status, t.frame),
+        (0x0A, ToolStatus::Ok, Some(77))
+    );
+    assert_eq!(t.t, [10.0, -20.0, -200.0]);
+    assert_eq!(raw.tools()[1].status, ToolStatus::Missing);
+    assert_eq!(r.stats().frames, 1);
+    assert_eq!(r.latency().count(), 1);
+}
+
+#[test]
+fn corrected_bx_matches_correct_record_and_keeps_a_right_crc() {
+    let c = corrector();
+    let mut r = relay(Some(c.clone()));
+    let mut io = Mock::default();
+    r.on_client_bytes(b"BX 0801\r", None, &mut io).unwrap();
+    let reply = bx_reply();
+    feed_bytewise(&mut r, &reply, &mut io);
+    assert_eq!(io.client.len(), reply.len());
+    assert_ne!(io.client, reply, "the pose must have been rewritten");
+    let sent = BxReply::decode(&io.client).expect("client got a valid BX (right CRC)");
+    let (raw, corrected) = io.frames[0];
+    let corrected = corrected.expect("corrected frame");
+    let ct = corrected.tools()[0];
+    assert_eq!(ct.corrected, Some(true));
+    assert_eq!(corrected.tools()[1].reason, Some(Reason::NotOk));
+    // The raw position moved by about the field's offset.
+    let dt: Vec<f64> = (0..3).map(|i| raw.tools()[0].t[i] - ct.t[i]).collect();
+    for (d, want) in dt.iter().zip([0.5, -0.25, 1.0]) {
+        assert!((d - want).abs() < 1e-6, "offset {dt:?}");
+    }
+    // The wire carries the logged correction to float32 precision.
+    let HandleData::Valid { q, t, .. } = sent.handles[0].data else {
+        panic!("valid tool expected");
+    };
+    for (a, b) in t.iter().zip(ct.t) {
+        assert!((f64::from(*a) - b).abs() < 1e-4);
+    }
+    for (a, b) in q.iter().zip(ct.q) {
+        assert!((f64::from(*a) - b).abs() < 1e-6);
+    }
+    assert_eq!(r.stats().correction.corrected, 1);
+}
+
+#[test]
+fn corrected_tx_in_one_byte_chunks() {
+    let mut r = relay(Some(corrector()));
+    let mut io = Mock::default();
+    r.on_client_bytes(b"TX:0801C19B\r", None, &mut io).unwrap();
+    let reply = tx_reply();
+    feed_bytewise(&mut r, &reply, &mut io);
+    let sent = TxReply::decode(&io.client).expect("client got a valid TX");
+    let TxData::Valid { t, .. } = sent.handles[0].data else {
+        panic!("valid tool expected");
+    };
+    let ct = io.frames[0].1.expect("corrected").tools()[0];
+    for (a, b) in t.iter().zip(ct.t) {
+        assert!((a - b).abs() <= 0.005 + 1e-9, "{t:?} vs {:?}", ct.t);
+    }
+    assert!((t[0] - 9.5).abs() < 0.011);
+}
+
+#[test]
+fn bad_body_crc_reaches_the_client_exactly_as_wrong() {
+    let mut r = relay(Some(corrector()));
+    let mut io = Mock::default();
+    r.on_client_bytes(b"BX:080100EC\r", None, &mut io).unwrap();
+    let mut reply = bx_reply();
+    let n = reply.len();
+    reply[n - 1] ^= 0x5A;
+    feed_bytewise(&mut r, &reply, &mut io);
+    let got = &io.client;
+    let body_in = &reply[6..n - 2];
+    let body_out = &got[6..n - 2];
+    let crc_in = u16::from_le_bytes([reply[n - 2], reply[n - 1]]);
+    let crc_out = u16::from_le_bytes([got[n - 2], got[n - 1]]);
+    assert_ne!(body_in, body_out);
+    assert_eq!(crc_out ^ crc16(body_out), crc_in ^ crc16(body_in));
+    assert_ne!(crc_out, crc16(body_out), "still wrong");
+    assert!(
+        io.frames.is_empty(),
+        "a corrupt reply is not logged as a frame"
+    );
+    assert_eq!(r.stats().bad_crc_replies, 1);
+}
+
+#[test]
+fn comm_switches_the_device_port_after_okay() {
+    let mut r = relay(None);
+    let mut io = Mock::default();
+    r.on_client_bytes(b"COMM:500000048\r", Some(9600), &mut io)
+        .unwrap();
+    assert_eq!(io.device, b"COMM:500000048\r");
+    assert!(io.bauds.is_empty(), "not before the OKAY");
+    feed_bytewise(&mut r, b"OKAYA896\r", &mut io);
+    assert_eq!(io.client, b"OKAYA896\r");
+    assert_eq!(io.bauds, [115_200]);
+    assert!(io.events.contains(&Event::BaudChanged {
+        port: Port::Aurora,
+        baud: 115_200
+    }));
+    // An ERROR would have left the rate alone.
+    r.on_client_bytes(b"COMM 30000\r", Some(115_200), &mut io)
+        .unwrap();
+    feed_bytewise(&mut r, &error_reply(0x06), &mut io);
+    assert_eq!(io.bauds, [115_200]);
+}
+
+#[test]
+fn comm_to_an_unsupported_rate_is_refused_with_error06() {
+    let options = RelayOptions::default().with_device_bauds(vec![9600, 115_200]);
+    let mut r = Relay::new(options, None, DEFAULT_BAUD);
+    let mut io = Mock::default();
+    r.on_client_bytes(b"COMM 60000\r", Some(9600), &mut io)
+        .unwrap();
+    assert!(io.device.is_empty(), "never forwarded");
+    assert_eq!(io.client, error_reply(0x06));
+    assert!(emcal_ndi::ascii_crc_ok(&io.client));
+    assert_eq!(&io.client[..7], b"ERROR06");
+    assert_eq!(r.stats().refused_comm, 1);
+}
+
+#[test]
+fn error_reply_matches_the_device_form() {
+    // ndi-protocol.md §1.2 lists ERROR01 with CRC 6BC2.
+    assert_eq!(&error_reply(0x01), b"ERROR016BC2\r");
+}
+
+#[test]
+fn client_at_another_baud_is_not_heard() {
+    let mut r = relay(None);
+    let mut io = Mock::default();
+    r.on_client_bytes(b"INIT:E3A5\r", Some(115_200), &mut io)
+        .unwrap();
+    assert!(io.device.is_empty());
+    assert_eq!(r.stats().baud_mismatch_drops, 1);
+    r.on_client_bytes(b"INIT:E3A5\r", Some(9600), &mut io)
+        .unwrap();
+    assert_eq!(io.device, b"INIT:E3A5\r");
+}
+
+#[test]
+fn client_reset_at_115200_goes_comm_then_soft_reset_without_a_break() {
+    let mut r = relay(None);
+    let mut io = Mock::default();
+    r.on_client_bytes(b"COMM:500000048\r", Some(9600), &mut io)
+        .unwrap();
+    feed_bytewise(&mut r, b"OKAYA896\r", &mut io);
+    io.device.clear();
+    io.client.clear();
+    let t0 = Instant::now();
+    r.on_client_break(t0, &mut io).unwrap();
+    assert_eq!(io.client, RESET_REPLY, "answered locally");
+    assert_eq!(io.device, encoded("COMM:00000"));
+    // The client's INIT waits until the device is back.
+    r.on_client_bytes(b"INIT:E3A5\r", Some(9600), &mut io)
+        .unwrap();
+    assert_eq!(io.device, encoded("COMM:00000"));
+    feed_bytewise(&mut r, b"OKAYA896\r", &mut io);
+    assert_eq!(io.bauds, [115_200, 9600]);
+    let mut want = encoded("COMM:00000");
+    want.extend(encoded("RESET:0"));
+    assert_eq!(io.device, want);
+    feed_bytewise(&mut r, b"OKAYA896\r", &mut io);
+    want.extend_from_slice(b"INIT:E3A5\r");
+    assert_eq!(io.device, want, "held INIT forwarded after the reset");
+    assert_eq!(
+        io.client, RESET_REPLY,
+        "the proxy's own replies never reach the client"
+    );
+    assert_eq!(io.breaks, 0);
+    assert!(r.restore.is_none());
+    feed_bytewise(&mut r, b"OKAYA896\r", &mut io);
+    assert_eq!(io.client, [RESET_REPLY, b"OKAYA896\r"].concat());
+}
+
+#[test]
+fn silent_device_gets_a_break_only_after_the_gentle_steps() {
+    let mut r = Relay::new(RelayOptions::default(), None, 115_200);
+    let mut io = Mock::default();
+    let t0 = Instant::now();
+    r.on_client_break(t0, &mut io).unwrap();
+    r.poll(t0 + Duration::from_millis(100), &mut io).unwrap();
+    assert_eq!(io.breaks, 0, "not yet");
+    let t1 = t0 + RESTORE_STEP_TIMEOUT;
+    r.poll(t1, &mut io).unwrap();
+    assert_eq!(io.breaks, 0, "RESET 0 comes second");
+    let mut want = encoded("COMM:00000");
+    want.extend(encoded("RESET:0"));
+    assert_eq!(io.device, want);
+    r.poll(t1 + RESTORE_STEP_TIMEOUT, &mut io).unwrap();
+    assert_eq!(io.breaks, 1);
+    assert_eq!(r.device_baud, 9600);
+    feed_bytewise(&mut r, RESET_REPLY, &mut io);
+    assert!(r.restore.is_none());
+    assert_eq!(io.client, RESET_REPLY);
+}
+
+#[test]
+fn unsolicited_reset_puts_the_device_port_back_to_9600() {
+    let mut r = Relay::new(RelayOptions::default(), None, 115_200);
+    let mut io = Mock::default();
+    feed_bytewise(&mut r, RESET_REPLY, &mut io);
+    assert_eq!(io.client, RESET_REPLY);
+    assert_eq!(io.bauds, [9600]);
+    assert!(
+        io.events
+            .contains(&Event::DeviceReset { port: Port::Aurora })
+    );
+}
+
+#[test]
+fn ver0_text_is_reported() {
+    let mut r = relay(None);
+    let mut io = Mock::default();
+    r.on_client_bytes(b"VER:065EE\r", None, &mut io).unwrap();
+    let text = b"Aurora\nNDI S/N: D4-04652\n";
+    let mut reply = text.to_vec();
+    reply.extend(format!("{:04X}\r", crc16(text)).bytes());
+    feed_bytewise(&mut r, &reply, &mut io);
+    assert_eq!(io.versions, ["Aurora\nNDI S/N: D4-04652\n"]);
+}
+
+#[test]
+fn latency_quantiles() {
+    let mut h = LatencyHistogram::default();
+    for us in 1..=100u64 {
+        h.add(Duration::from_micros(us));
+    }
+    assert_eq!(h.quantile(0.5), Some(Duration::from_micros(51)));
+    assert_eq!(h.quantile(0.99), Some(Duration::from_micros(100)));
+    assert_eq!(h.max(), Duration::from_micros(100));
+    assert_eq!(LatencyHistogram::default().quantile(0.5), None);
+}
+
+#[test]
+fn parsers_reject_truncated_replies() {
+    let bx = bx_reply();
+    assert!(parse_bx(&bx, 0).is_some());
+    assert!(parse_bx(&bx[..bx.len() - 3], 0).is_none());
+    let tx = tx_reply();
+    assert!(parse_tx(&tx, 0).is_some());
+    assert!(parse_tx(&tx[..tx.len() - 8], 0).is_none());
+}
+
+fn encoded(body: &str) -> Vec<u8> {
+    let mut v = body.as_bytes().to_vec();
+    v.extend(format!("{:04X}\r", crc16(body.as_bytes())).bytes());
+    v
+}
