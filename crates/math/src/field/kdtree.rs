@@ -272,9 +272,8 @@ impl KdTreeModel {
                 got: samples.len(),
             });
         }
-        let bounds = Aabb::from_points(samples.iter().map(|s| &s.p)).ok_or(Error::NonFinite {
-            what: "error sample position",
-        })?;
+        // The same box as a Bernstein fit: the data's, narrow axes widened to 1 mm.
+        let bounds = super::bernstein::fit_box(samples)?;
         let points: Vec<[f64; 3]> = samples.iter().map(|s| [s.p.x, s.p.y, s.p.z]).collect();
         let neighbours = if options.fit_points > 2 * options.min_points {
             // Some leaves may fall short of fit_points: index the samples for borrowing.
@@ -613,6 +612,17 @@ mod tests {
                 assert!((c.e - Vector3::new(e[0], e[1], e[2])).norm() < 1.0);
             }
         }
+    }
+
+    #[test]
+    fn planar_data_get_a_usable_box() {
+        let mut s = samples(400, 17, 0.0, smooth);
+        for x in &mut s {
+            x.p.z = -200.0;
+        }
+        let m = KdTreeModel::fit(&KdTreeOptions::default(), &s).unwrap();
+        assert!(m.eval(&Point3::new(0.0, 0.0, -200.3)).is_some());
+        assert!(m.eval(&Point3::new(0.0, 0.0, -201.0)).is_none());
     }
 
     #[test]
