@@ -12,6 +12,7 @@ mod calibfile;
 mod cli;
 mod cmd;
 mod data;
+mod ndiclient;
 mod report;
 mod pty;
 mod relay;

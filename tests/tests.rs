@@ -7,3 +7,4 @@ mod sim_protocol;
 mod sim_sksurgery;
 mod simulate_log;
 mod registration_opencv;
+mod record_sim;
