@@ -249,8 +249,9 @@ fn publish_link(target: &Path, link: &Path) -> anyhow::Result<LinkGuard> {
     })
 }
 
-/// Refuses a link path that holds anything but a stale symlink (see [`Pty::publish`]).
-fn check_link_path(link: &Path) -> anyhow::Result<()> {
+/// Refuses a link path that holds anything but a stale symlink (see [`Pty::publish`]); lets a
+/// command refuse before it starts anything.
+pub fn check_link_path(link: &Path) -> anyhow::Result<()> {
     let meta = match fs::symlink_metadata(link) {
         Ok(m) => m,
         Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(()),

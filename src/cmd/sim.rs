@@ -72,7 +72,6 @@ pub fn run(args: SimArgs) -> anyhow::Result<ExitCode> {
     if let Some(seed) = args.seed {
         scenario.seed = seed;
     }
-    let unpaced = args.rate.as_deref() == Some("max");
     check_link_arg(&args.link)?;
     if let Some(r) = &args.reference_link {
         check_link_arg(r)?;
@@ -93,24 +92,83 @@ pub fn run(args: SimArgs) -> anyhow::Result<ExitCode> {
         None => None,
     };
 
+    let mut threads = Vec::new();
+    let mut guards = Vec::new();
+    let started = start_devices(
+        &args,
+        &world,
+        truth.as_ref(),
+        clock,
+        &stop,
+        &mut threads,
+        &mut guards,
+    );
+    if let Err(e) = started {
+        // Stop what did start, then report.
+        stop.store(true, Ordering::SeqCst);
+        for (_, handle) in threads {
+            let _ = handle.join();
+        }
+        return Err(e);
+    }
+
+    let mut failure = None;
+    for (name, handle) in threads {
+        match handle.join() {
+            Ok(Ok(stats)) => tracing::info!("{name}: {stats}"),
+            Ok(Err(e)) => {
+                stop.store(true, Ordering::SeqCst);
+                failure.get_or_insert(e.context(format!("{name} device")));
+            }
+            Err(_) => {
+                stop.store(true, Ordering::SeqCst);
+                failure.get_or_insert(anyhow::anyhow!("{name} device thread panicked"));
+            }
+        }
+    }
+    drop(guards);
+    if let Some(truth) = truth {
+        let stats = truth.finish()?;
+        tracing::info!(
+            "truth log: {} records written, {} dropped, {} rejected",
+            stats.written,
+            stats.dropped,
+            stats.rejected
+        );
+    }
+    match failure {
+        Some(e) => Err(e),
+        None => Ok(ExitCode::SUCCESS),
+    }
+}
+
+/// A started device thread.
+type DeviceThread = (&'static str, thread::JoinHandle<anyhow::Result<LoopStats>>);
+
+/// Starts one device thread per link, publishes each link once its loop runs, then prints the
+/// `ready` lines.
+fn start_devices(
+    args: &SimArgs,
+    world: &Arc<World>,
+    truth: Option<&TruthLog>,
+    clock: Clock,
+    stop: &Arc<AtomicBool>,
+    threads: &mut Vec<DeviceThread>,
+    guards: &mut Vec<crate::pty::LinkGuard>,
+) -> anyhow::Result<()> {
+    let unpaced = args.rate.as_deref() == Some("max");
     let mut roles = vec![(Role::Em, args.link.clone())];
     if let Some(r) = &args.reference_link {
         roles.push((Role::Reference, r.clone()));
     }
-    let mut threads = Vec::new();
-    let mut guards = Vec::new();
     let mut ready_links = Vec::new();
     for (role, link) in roles {
         let config = world.device_config(role, unpaced);
-        let source = SimSource::new(
-            Arc::clone(&world),
-            role,
-            truth.as_ref().and_then(TruthLog::sink),
-        );
+        let source = SimSource::new(Arc::clone(world), role, truth.and_then(TruthLog::sink));
         let pty = Arc::new(Pty::open()?);
         tracing::debug!("{}: pty slave {}", role.name(), pty.slave_path().display());
         let (ready_tx, ready_rx) = mpsc::channel();
-        let stop = Arc::clone(&stop);
+        let stop = Arc::clone(stop);
         let name = role.name();
         let thread_pty = Arc::clone(&pty);
         let handle = thread::Builder::new()
@@ -146,38 +204,13 @@ pub fn run(args: SimArgs) -> anyhow::Result<ExitCode> {
         out.flush()?;
     }
 
-    let mut failure = None;
-    for (name, handle) in threads {
-        match handle.join() {
-            Ok(Ok(stats)) => tracing::info!("{name}: {stats}"),
-            Ok(Err(e)) => {
-                stop.store(true, Ordering::SeqCst);
-                failure.get_or_insert(e.context(format!("{name} device")));
-            }
-            Err(_) => {
-                stop.store(true, Ordering::SeqCst);
-                failure.get_or_insert(anyhow::anyhow!("{name} device thread panicked"));
-            }
-        }
-    }
-    drop(guards);
-    if let Some(truth) = truth {
-        let stats = truth.finish()?;
-        tracing::info!(
-            "truth log: {} records written, {} dropped, {} rejected",
-            stats.written,
-            stats.dropped,
-            stats.rejected
-        );
-    }
-    match failure {
-        Some(e) => Err(e),
-        None => Ok(ExitCode::SUCCESS),
-    }
+    Ok(())
 }
 
-/// Refuses a link path whose directory does not exist (before anything is started).
+/// Refuses a link path whose directory does not exist, or that holds anything but a stale symlink
+/// (before anything is started).
 pub(crate) fn check_link_arg(link: &Path) -> anyhow::Result<()> {
+    crate::pty::check_link_path(link)?;
     let dir = match link.parent() {
         Some(d) if !d.as_os_str().is_empty() => d,
         _ => Path::new("."),
