@@ -240,7 +240,8 @@ impl PoseRewriter {
     }
 
     /// Emit every held byte unchanged (e.g. the reply was cut short) and pass everything through
-    /// from here on. Returns the bytes written; `out` needs [`held`](Self::held) bytes.
+    /// from here on. A TX reply is complete only at its CR: if it never comes, the CRC characters are
+    /// flushed as they arrived, so poses rewritten earlier in that reply leave it with a wrong CRC. Returns the bytes written; `out` needs [`held`](Self::held) bytes.
     pub fn flush(&mut self, out: &mut [u8]) -> Result<usize> {
         let need = self.held();
         if out.len() < need {
