@@ -565,6 +565,12 @@ mod tests {
         assert_eq!(c.param_hex_u8(0..2), Ok(0x0A));
         assert_eq!(c.param_str(2..3), Ok("D"));
         assert_eq!(c.check_crc(), Ok(()));
+        // The CRC covers the bytes as sent, so a lower-case name has its own CRC.
+        let wire = format!("pinit:0a{:04X}\r", crc16(b"pinit:0a"));
+        let c = parse_command(wire.as_bytes()).unwrap();
+        assert_eq!((c.name.as_str(), c.check_crc()), ("PINIT", Ok(())));
+        let c = parse_command(b"pinit:0a0DEA\r").unwrap();
+        assert!(matches!(c.form, CommandForm::Colon { crc_ok: false, .. }));
         let c = parse_command(b"pena 0bD\r").unwrap();
         assert_eq!(c.name, "PENA");
         assert_eq!(c.form, CommandForm::Space);

@@ -304,9 +304,8 @@ pub(crate) mod tests {
     }
 
     #[test]
-    fn guide_example_crc_is_wrong() {
-        // ndi-protocol.md §1.2: GUIDE4's TX example carries 0000BC7B, but its text computes to 46B2.
-        // We only check that a wrong CRC is rejected with both values.
+    fn wrong_crc_is_reported_with_both_values() {
+        // (GUIDE4's own TX example carries a wrong CRC, ndi-protocol.md §1.2, so it is not a vector.)
         let mut bad = OBSERVED.to_vec();
         let n = bad.len();
         bad[n - 2] = b'F';
