@@ -8,3 +8,6 @@ mod sim_sksurgery;
 mod simulate_log;
 mod registration_opencv;
 mod record_sim;
+
+mod proxy_clients;
+mod proxy_common;

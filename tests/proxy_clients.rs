@@ -1,0 +1,269 @@
+//! Real clients (`ndicapi`, `scikit-surgerynditracker`) through `emcal proxy` in front of
+//! `emcal sim`: what they read equals the proxy's own `/aurora/corrected` (to float32 / TX
+//! rounding), which equals `emcal correct` of the proxy's raw log; without a calibration every byte
+//! they get is a byte the proxy read from the device. Two sessions in a row go through the client's
+//! reset path (probe fallback), answered by the proxy without a break reaching the device.
+
+use std::path::Path;
+use std::process::Command;
+use std::time::Duration;
+
+use emcal_log::{Event, ToolStatus, TrackerFrame};
+use serde_json::Value;
+
+use crate::proxy_common::{ProxyLog, SIM_SERIAL, read_log, start_proxy, write_calibration};
+use crate::util::{emcal, python, python_script, run_with_timeout, start_sim};
+
+/// One 6DOF tool and one dual-5DOF port: three handles, a missing/ok mix over time.
+const SCENARIO: &str = r#"
+seed = 11
+[[tools]]
+kind = "6dof"
+[[tools]]
+kind = "dual-5dof"
+"#;
+
+fn run_python(script: &str, link: &Path, args: &[&str]) -> Value {
+    let mut cmd = Command::new(python());
+    cmd.arg(python_script(script)).arg(link).args(args);
+    let out = run_with_timeout(cmd, Duration::from_secs(120));
+    assert!(
+        out.status.success(),
+        "{script} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+        panic!(
+            "{script} printed no JSON ({e}): {}",
+            String::from_utf8_lossy(&out.stdout)
+        )
+    })
+}
+
+/// The pose of `handle` in a logged frame: `[q0 qx qy qz tx ty tz]`, `None` unless ok.
+fn logged_pose(frame: &TrackerFrame, handle: u8) -> Option<([f64; 4], [f64; 3], u32)> {
+    let tool = frame.tools.iter().find(|t| t.handle == handle)?;
+    if tool.status != ToolStatus::Ok {
+        return None;
+    }
+    Some((tool.q?, tool.t?, tool.frame?))
+}
+
+/// Every ndicapi reply (BX or TX, in order) against the k-th logged frame of `frames`.
+/// Returns how many ok tool samples were compared and how many differ from the raw log by
+/// more than 0.05 mm (i.e. were moved by the correction).
+fn compare_ndicapi(
+    report: &Value,
+    frames: &[(u64, TrackerFrame)],
+    raw: &[(u64, TrackerFrame)],
+) -> (usize, usize) {
+    let replies = report["replies"].as_array().expect("replies");
+    assert_eq!(
+        replies.len(),
+        frames.len(),
+        "one logged frame per BX/TX reply the client read"
+    );
+    let (mut compared, mut moved) = (0, 0);
+    for (k, reply) in replies.iter().enumerate() {
+        let tx = reply["cmd"] == "TX";
+        let (q_tol, t_tol) = if tx { (0.6e-4, 0.0051) } else { (1e-6, 1e-4) };
+        for tool in reply["tools"].as_array().expect("tools") {
+            let handle = u8::try_from(tool["handle"].as_u64().expect("handle")).expect("u8");
+            let Some(tr) = tool["transform"].as_array() else {
+                assert!(
+                    logged_pose(&frames[k].1, handle).is_none(),
+                    "reply {k}: client saw no pose"
+                );
+                continue;
+            };
+            let v: Vec<f64> = tr.iter().map(|x| x.as_f64().expect("number")).collect();
+            let (q, t, frame) = logged_pose(&frames[k].1, handle)
+                .unwrap_or_else(|| panic!("reply {k} handle {handle:02X}: not ok in the log"));
+            assert_eq!(tool["frame"].as_u64(), Some(u64::from(frame)), "reply {k}");
+            for i in 0..4 {
+                assert!(
+                    (v[i] - q[i]).abs() <= q_tol,
+                    "reply {k} ({}) handle {handle:02X} q{i}: client {} log {}",
+                    reply["cmd"],
+                    v[i],
+                    q[i]
+                );
+            }
+            for i in 0..3 {
+                assert!(
+                    (v[4 + i] - t[i]).abs() <= t_tol,
+                    "reply {k} ({}) handle {handle:02X} t{i}: client {} log {}",
+                    reply["cmd"],
+                    v[4 + i],
+                    t[i]
+                );
+            }
+            compared += 1;
+            if let Some((_, rt, _)) = logged_pose(&raw[k].1, handle)
+                && (0..3).any(|i| (rt[i] - t[i]).abs() > 0.05)
+            {
+                moved += 1;
+            }
+        }
+    }
+    (compared, moved)
+}
+
+/// `emcal correct` of the proxy's raw log gives exactly the proxy's `/aurora/corrected`.
+fn assert_offline_correction_agrees(dir: &Path, log_path: &Path, calib: &Path, log: &ProxyLog) {
+    let out_path = dir.join("offline.mcap");
+    let out = run_with_timeout(
+        {
+            let mut c = emcal(&["correct"]);
+            c.arg(log_path)
+                .arg("--calib")
+                .arg(calib)
+                .arg("--out")
+                .arg(&out_path);
+            c
+        },
+        Duration::from_secs(60),
+    );
+    assert!(
+        out.status.success(),
+        "emcal correct: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let offline = read_log(&out_path);
+    assert_eq!(offline.corrected.len(), log.corrected.len());
+    for ((ta, a), (tb, b)) in offline.corrected.iter().zip(&log.corrected) {
+        assert_eq!(ta, tb, "same log_time");
+        assert_eq!(a, b, "emcal correct and the proxy disagree at {ta}");
+    }
+}
+
+#[test]
+fn ndicapi_through_the_proxy_reads_the_logged_correction() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let calib = write_calibration(dir.path(), Some(SIM_SERIAL));
+    let (sim, device) = start_sim(dir.path(), Some(SCENARIO), &[]);
+    let calib_arg = calib.to_str().expect("utf-8");
+    let (proxy, link, log_path) = start_proxy(dir.path(), &device, &["--calib", calib_arg]);
+    let report = run_python("ndicapi_client.py", &link, &["60"]);
+    let (status, stderr) = proxy.terminate(Duration::from_secs(10));
+    assert!(status.success(), "proxy: {stderr}");
+    let sim_err = sim.stop_ok();
+    let log = read_log(&log_path);
+    assert_eq!(log.raw.len(), 120, "60 BX + 60 TX");
+    assert_eq!(log.corrected.len(), log.raw.len());
+    let (compared, moved) = compare_ndicapi(&report, &log.corrected, &log.raw);
+    eprintln!("ndicapi: {compared} tool samples compared, {moved} moved by the correction");
+    assert!(compared >= 120, "only {compared} ok samples");
+    assert!(
+        moved * 2 >= compared,
+        "the correction moved only {moved} of {compared}"
+    );
+    assert!(
+        log.events.contains(&Event::BaudChanged {
+            port: emcal_log::Port::Aurora,
+            baud: 115_200
+        }),
+        "COMM 115200 mid-session mirrored: {:?}",
+        log.events
+    );
+    assert_offline_correction_agrees(dir.path(), &log_path, &calib, &log);
+    assert!(sim_err.contains(" 0 breaks"), "sim saw a break: {sim_err}");
+}
+
+#[test]
+fn transparent_proxy_passes_every_device_byte_unchanged() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (sim, device) = start_sim(dir.path(), Some(SCENARIO), &[]);
+    let (proxy, link, log_path) = start_proxy(dir.path(), &device, &[]);
+    let report = run_python("ndicapi_client.py", &link, &["40"]);
+    let (status, stderr) = proxy.terminate(Duration::from_secs(10));
+    assert!(status.success(), "proxy: {stderr}");
+    sim.stop_ok();
+    let log = read_log(&log_path);
+    assert!(
+        log.corrected.is_empty(),
+        "no calibration, no correction topic"
+    );
+    assert!(
+        log.from_device.len() > 3000,
+        "{} bytes",
+        log.from_device.len()
+    );
+    assert_eq!(
+        log.to_client, log.from_device,
+        "every byte passes unchanged and in order"
+    );
+    let (compared, moved) = compare_ndicapi(&report, &log.raw, &log.raw);
+    assert!(compared >= 80);
+    assert_eq!(moved, 0);
+}
+
+#[test]
+fn sksurgery_two_sessions_reset_locally_and_read_the_correction() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let calib = write_calibration(dir.path(), Some(SIM_SERIAL));
+    let (sim, device) = start_sim(dir.path(), None, &[]);
+    let calib_arg = calib.to_str().expect("utf-8");
+    let (proxy, link, log_path) = start_proxy(dir.path(), &device, &["--calib", calib_arg]);
+    let report = run_python("sksurgery_client.py", &link, &["30"]);
+    let (status, stderr) = proxy.terminate(Duration::from_secs(10));
+    assert!(status.success(), "proxy: {stderr}");
+    let sim_err = sim.stop_ok();
+    assert!(
+        sim_err.contains(" 0 breaks"),
+        "a break reached the device: {sim_err}"
+    );
+    assert!(!sim_err.contains("client break inferred"), "{sim_err}");
+    let log = read_log(&log_path);
+    let sessions = report["sessions"].as_array().expect("sessions");
+    assert_eq!(sessions.len(), 2);
+    // Every frame the client got, in order, is the next logged corrected frame with that handle
+    // and frame number (frame numbers restart after the reset between the sessions).
+    let mut cursor = 0;
+    let mut compared = 0;
+    for s in sessions {
+        for frame in s["frames"].as_array().expect("frames") {
+            let handles = frame["port_handles"].as_array().expect("handles");
+            let numbers = frame["frame_numbers"].as_array().expect("frame numbers");
+            let rows = frame["tracking"].as_array().expect("tracking");
+            for ((h, n), row) in handles.iter().zip(numbers).zip(rows) {
+                let row: Vec<Option<f64>> = row
+                    .as_array()
+                    .expect("row")
+                    .iter()
+                    .map(Value::as_f64)
+                    .collect();
+                let Some(Some(x)) = row.get(4) else { continue };
+                let h = u8::try_from(h.as_u64().expect("handle")).expect("u8");
+                let n = u32::try_from(n.as_u64().expect("frame")).expect("u32");
+                let at = log.corrected[cursor..]
+                    .iter()
+                    .position(|(_, f)| logged_pose(f, h).is_some_and(|(_, _, fr)| fr == n))
+                    .unwrap_or_else(|| panic!("frame {n} of {h:02X} not logged after #{cursor}"));
+                cursor += at;
+                let (_, t, _) = logged_pose(&log.corrected[cursor].1, h).expect("ok");
+                // BX float32 or TX 0.01 mm, whichever the library chose.
+                assert!(
+                    (x - t[0]).abs() <= 0.0051,
+                    "frame {n}: client x {x}, log {}",
+                    t[0]
+                );
+                compared += 1;
+            }
+        }
+    }
+    assert!(compared >= 40, "{compared} samples compared");
+    let connects = log
+        .events
+        .iter()
+        .filter(|e| **e == Event::ClientConnected)
+        .count();
+    assert!(
+        connects >= 2,
+        "two client sessions logged: {:?}",
+        log.events
+    );
+    assert!(log.events.contains(&Event::DeviceReset {
+        port: emcal_log::Port::Client
+    }));
+}
