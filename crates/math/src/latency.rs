@@ -5,9 +5,11 @@
 //! The search is global then local: a coarse scan over `[min_ms, max_ms]` with a step well under the
 //! motion's period (default 5 ms), each point a fast registration on an even subsample of the
 //! pairs, so that periodic motion (whose residual curve has a local minimum every half period)
-//! cannot trap it; then golden-section refinement within one coarse step of the best scan point
-//! on (a larger subsample of) the full data, to well under 1 ms. The objective is the robust-weighted
-//! RMS position residual of the registration, so a few glitches do not move the minimum.
+//! cannot trap it; then golden-section refinement within two coarse steps of the best scan point
+//! on (a larger subsample of) the full data, to well under 1 ms, each evaluation warm-starting the
+//! joint robust refinement from one fixed start (the coarse solution refined at the coarse minimum).
+//! The objective is the robust-weighted RMS position residual of the registration, so a few glitches
+//! do not move the minimum.
 
 use crate::interp::{DEFAULT_MAX_GAP_NS, Session, pair_at_latency};
 use crate::registration::{
@@ -28,7 +30,7 @@ pub struct LatencyOptions {
     pub tolerance_ms: f64,
     /// Longest reference gap interpolated across, ns. 0.5 s.
     pub max_gap_ns: i64,
-    /// Pairs (evenly subsampled) per coarse registration. 60.
+    /// Pairs (evenly subsampled) per coarse registration. 100.
     pub coarse_pairs: usize,
     /// Pairs (evenly subsampled) per refinement registration and for the final one. 3000.
     pub refine_pairs: usize,
@@ -47,7 +49,7 @@ impl Default for LatencyOptions {
             step_ms: 5.0,
             tolerance_ms: 0.1,
             max_gap_ns: DEFAULT_MAX_GAP_NS,
-            coarse_pairs: 60,
+            coarse_pairs: 100,
             refine_pairs: 3000,
             registration: RegistrationOptions::default(),
         }
@@ -255,7 +257,8 @@ pub fn estimate_latency(sessions: &[Session], options: &LatencyOptions) -> Resul
     )
     .map_or(coarse_reg, |e| e.1);
 
-    // Golden-section search within one coarse step either side of the best scan point.
+    // Golden-section search within two coarse steps either side of the best scan point (the
+    // subsampled coarse objective may put its minimum a step off the full data's).
     let mut refinement = Vec::new();
     let f = |tau: f64, refinement: &mut Vec<(f64, f64)>| -> f64 {
         let r = evaluate(
@@ -271,8 +274,8 @@ pub fn estimate_latency(sessions: &[Session], options: &LatencyOptions) -> Resul
         r
     };
     let golden = 0.5 * (5f64.sqrt() - 1.0);
-    let mut lo = (coarse_best - options.step_ms).max(options.min_ms);
-    let mut hi = (coarse_best + options.step_ms).min(options.max_ms);
+    let mut lo = (coarse_best - 2.0 * options.step_ms).max(options.min_ms);
+    let mut hi = (coarse_best + 2.0 * options.step_ms).min(options.max_ms);
     let mut x1 = hi - golden * (hi - lo);
     let mut x2 = lo + golden * (hi - lo);
     let mut f1 = f(x1, &mut refinement);
