@@ -462,6 +462,36 @@ mod tests {
     }
 
     #[test]
+    fn glitches_do_not_move_the_latency() {
+        let true_ms = 62.4;
+        let mut s = session(6.0, true_ms, 5, 0);
+        // Every 20th EM frame (5 %) jumps 20 mm and turns 10°.
+        for (i, e) in s.em.iter_mut().enumerate().filter(|(i, _)| i % 20 == 7) {
+            let dir = Vector3::new(1.0, -2.0, 0.5).normalize() * 20.0;
+            let turn = UnitQuaternion::from_scaled_axis(
+                Vector3::new(0.3, 1.0, (i % 3) as f64).normalize() * 10f64.to_radians(),
+            );
+            e.pose = Pose::from_parts(
+                (e.pose.translation.vector + dir).into(),
+                e.pose.rotation * turn,
+            );
+        }
+        let est = estimate_latency(&[s], &LatencyOptions::default()).unwrap();
+        assert!(
+            (est.latency_ms - true_ms).abs() < 1.0,
+            "estimated {} ms, true {true_ms} ms",
+            est.latency_ms
+        );
+        let rejected = est
+            .registration
+            .weights
+            .iter()
+            .filter(|&&w| w < 0.05)
+            .count();
+        assert!(rejected >= 10, "only {rejected} frames rejected");
+    }
+
+    #[test]
     fn reference_gap_of_600_ms_is_not_interpolated_across() {
         let mut s = session(4.0, 0.0, 4, 0);
         let t0 = s.reference[0].t_ns + 2_000_000_000;
