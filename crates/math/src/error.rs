@@ -168,7 +168,9 @@ pub enum Error {
     #[error("calibration file has no \"sha256\" checksum field")]
     CalibrationMissingChecksum,
     /// The calibration file's checksum does not match its contents.
-    #[error("calibration file checksum mismatch: stored {stored}, computed {computed} (the file was altered or damaged)")]
+    #[error(
+        "calibration file checksum mismatch: stored {stored}, computed {computed} (the file was altered or damaged)"
+    )]
     CalibrationChecksum {
         /// The stored value.
         stored: String,
