@@ -179,6 +179,8 @@ pub fn read_log(path: &Path) -> ProxyLog {
 /// A raw client on a link: 8N1, raw, the baud it is told.
 pub struct RawClient {
     file: File,
+    /// Bytes read past the last reply.
+    pending: Vec<u8>,
 }
 
 impl RawClient {
@@ -189,7 +191,10 @@ impl RawClient {
             .write(true)
             .open(link)
             .unwrap_or_else(|e| panic!("open {}: {e}", link.display()));
-        let client = RawClient { file };
+        let client = RawClient {
+            file,
+            pending: Vec::new(),
+        };
         client.set_baud(BaudRate::B9600);
         client
     }
@@ -211,32 +216,43 @@ impl RawClient {
 
     /// Reads one ASCII reply (up to CR), at most `timeout`.
     pub fn read_line(&mut self, timeout: Duration) -> Vec<u8> {
-        let mut got = Vec::new();
-        let deadline = Instant::now() + timeout;
-        while !got.ends_with(b"\r") {
-            assert!(
-                Instant::now() < deadline,
-                "no reply within {timeout:?}; got {:?}",
-                String::from_utf8_lossy(&got)
-            );
-            got.extend(self.read_some(deadline));
-        }
+        let got = self.try_read_line(timeout);
+        assert!(
+            got.ends_with(b"\r"),
+            "no reply within {timeout:?}; got {:?}",
+            String::from_utf8_lossy(&got)
+        );
         got
+    }
+
+    /// Reads up to a CR for at most `timeout`; what came (maybe nothing).
+    pub fn try_read_line(&mut self, timeout: Duration) -> Vec<u8> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            if let Some(i) = self.pending.iter().position(|&b| b == b'\r') {
+                return self.pending.drain(..=i).collect();
+            }
+            if Instant::now() >= deadline {
+                return std::mem::take(&mut self.pending);
+            }
+            let more = self.read_some(deadline);
+            self.pending.extend(more);
+        }
     }
 
     /// Reads exactly `n` bytes, at most `timeout`.
     pub fn read_exact(&mut self, n: usize, timeout: Duration) -> Vec<u8> {
-        let mut got = Vec::new();
         let deadline = Instant::now() + timeout;
-        while got.len() < n {
+        while self.pending.len() < n {
             assert!(
                 Instant::now() < deadline,
                 "{} of {n} bytes within {timeout:?}",
-                got.len()
+                self.pending.len()
             );
-            got.extend(self.read_some(deadline));
+            let more = self.read_some(deadline);
+            self.pending.extend(more);
         }
-        got
+        self.pending.drain(..n).collect()
     }
 
     /// Reads one BX reply (header, length, body, CRC).

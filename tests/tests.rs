@@ -11,3 +11,4 @@ mod record_sim;
 
 mod proxy_clients;
 mod proxy_common;
+mod proxy_device;
