@@ -147,6 +147,9 @@ fn a_calibration_for_another_device_is_refused_unless_forced() {
     sim.stop_ok();
 }
 
+/// The replies a fake device sent.
+type Sent = Arc<std::sync::Mutex<Vec<Vec<u8>>>>;
+
 /// A fake device on a pty: OKAY to everything, and to `BX` a valid one-tool reply whose body CRC
 /// is corrupted on every second BX. Returns the slave path, the replies it sent, and a stop flag.
 fn fake_device() -> (
@@ -199,7 +202,7 @@ fn fake_device() -> (
                     }
                     .to_bytes()
                     .expect("encode");
-                    if bx % 2 == 0 {
+                    if bx.is_multiple_of(2) {
                         let k = r.len() - 1;
                         r[k] ^= 0x33;
                     }

@@ -273,14 +273,16 @@ fn io_loop(
         }
         let ms = u16::try_from(wait.as_millis()).unwrap_or(u16::MAX);
         {
-            let mut fds = Vec::with_capacity(3);
-            fds.push(PollFd::new(pty.master_fd(), PollFlags::POLLIN));
-            if let Some(d) = &dev {
-                fds.push(PollFd::new(d.fd(), PollFlags::POLLIN));
-            }
-            if let Some(w) = watch {
-                fds.push(PollFd::new(w.fd(), PollFlags::POLLIN));
-            }
+            // Fixed slots (no allocation per turn): an absent fd is stood in for by the master.
+            let master = pty.master_fd();
+            let mut fds = [
+                PollFd::new(master, PollFlags::POLLIN),
+                PollFd::new(
+                    dev.as_ref().map_or(master, DevicePort::fd),
+                    PollFlags::POLLIN,
+                ),
+                PollFd::new(watch.map_or(master, SlaveWatch::fd), PollFlags::POLLIN),
+            ];
             match poll(&mut fds, PollTimeout::from(ms)) {
                 Ok(_) | Err(nix::errno::Errno::EINTR) => {}
                 Err(e) => return Err(anyhow::Error::from(e).context("poll")),
