@@ -526,6 +526,20 @@ impl NdiClient {
         bail!("PHSR 02 kept listing new handles after 32 rounds")
     }
 
+    /// Frees (`PHF`) the handles `PHSR <option>` lists: option 1 the stale ones (their tool went
+    /// away), option 0 every handle (a clean slate before loading passive tools again: a previous
+    /// session's `PHRQ` handles stay allocated). Wired tools get theirs back from the next `PHSR`.
+    /// Returns the handles freed.
+    pub fn free_handles(&mut self, option: u8) -> anyhow::Result<Vec<u8>> {
+        let mut freed = Vec::new();
+        for e in self.phsr(option)?.0 {
+            self.okay("PHF", &format!("{:02X}", e.handle))
+                .with_context(|| format!("freeing port handle {:02X}", e.handle))?;
+            freed.push(e.handle);
+        }
+        Ok(freed)
+    }
+
     /// Loads a passive (wireless) tool: `PHRQ` for a new handle, its tool definition file with
     /// `PVWR` in 64-byte chunks (hex, the last one padded with zeros), then `PINIT`. Returns the
     /// handle the device assigned.

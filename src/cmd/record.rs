@@ -309,6 +309,12 @@ fn setup_device(setup: &DeviceSetup) -> anyhow::Result<(NdiClient, DeviceInfo)> 
         .with_context(|| format!("{name}: connecting to {}", path.display()))?;
     let ver = client.ver(0).with_context(|| format!("{name}: VER 0"))?;
     let serial = ver.serial_number().map(str::to_owned);
+    // Stale handles go; before passive tools are loaded, every handle (a previous session's PHRQ
+    // handles are still allocated, and PHRQ would run out).
+    let option = if setup.roms.is_empty() { 1 } else { 0 };
+    client
+        .free_handles(option)
+        .with_context(|| format!("{name}: freeing old port handles"))?;
     let mut roms = Vec::new();
     for rom in &setup.roms {
         let h = client.load_passive_tool(&rom.data).with_context(|| {
