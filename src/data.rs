@@ -336,6 +336,9 @@ pub fn session_tracks(
 /// Reads the tracker topics of one log. A truncated log, a malformed message or a log without
 /// `/aurora/frames` or `/reference/frames` is refused with a message that names the problem.
 pub fn load_log(path: &Path) -> anyhow::Result<LogData> {
+    if let Err(e) = std::fs::metadata(path) {
+        bail!("reading {}: {e}", path.display());
+    }
     reader::read(path).with_context(|| format!("reading {}", path.display()))
 }
 

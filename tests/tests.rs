@@ -6,9 +6,15 @@ mod sim_ndicapi;
 mod sim_protocol;
 mod sim_sksurgery;
 mod simulate_log;
+
+mod calib_files;
+mod end_to_end;
+mod fit_common;
+mod fit_errors;
 mod registration_opencv;
 mod record_sim;
 
 mod proxy_clients;
 mod proxy_common;
 mod proxy_device;
+mod demo;

@@ -16,10 +16,11 @@ use std::time::Duration;
 
 use anyhow::{Context as _, bail};
 use emcal_math::PoseJson;
+use emcal_math::Stamped;
 use emcal_math::calibration::{
     self, Calibration, DeviceInfo, FitSummary, RegistrationRecord, RegistrationResidual,
 };
-use emcal_math::correction::SafetyBound;
+use emcal_math::correction::{Corrector, Outcome, SafetyBound};
 use emcal_math::field::{
     self, Aabb, CvReport, ErrorField, ErrorSample, FitOptions, Model, ModelSpec, fit_model,
 };
@@ -36,6 +37,17 @@ use crate::report::{self, CvRow, LatencyCurve, ReportInput, Slice};
 pub const MAX_GAP_NS: i64 = 500_000_000;
 /// Folds of the model-selection cross-validation.
 pub const CV_FOLDS: usize = 5;
+/// Weight of the orientation residual in the registration (mm per radian): large, so that the
+/// orientations determine `R_A`. The linear part of a position distortion is indistinguishable
+/// from a rotation of `F_A` in the positions (the position field would absorb either), but not in
+/// the orientations: an `R_A` taken from positions leaves an orientation error `R*ᵀ·δ·R*` that
+/// depends on the sensor's orientation, which no field of position can represent. (On the default
+/// simulated lab: `R_A` error 0.52° with balanced weights, 0.05° with this weight.)
+pub const ORIENTATION_WEIGHT_MM_PER_RAD: f64 = 1000.0;
+/// Rounds of alternating registration / field refinement by default.
+pub const REFINE_ROUNDS: usize = 3;
+/// Half-width of the latency search in the refinement rounds (ms).
+pub const REFINE_LATENCY_SPAN_MS: f64 = 10.0;
 
 /// Flags of `emcal fit`.
 #[derive(Debug, clap::Args)]
@@ -63,6 +75,10 @@ pub struct FitArgs {
     /// Fix the latency in milliseconds (> 0: EM frames arrive later) instead of estimating it.
     #[arg(long, value_name = "X", allow_negative_numbers = true, value_parser = parse_latency)]
     pub latency_ms: Option<f64>,
+    /// Rounds of alternating refinement: fit the field, correct the frames, re-estimate latency
+    /// and registration on the corrected frames, refit (0: the paper's single pass).
+    #[arg(long, default_value_t = REFINE_ROUNDS, value_name = "N")]
+    pub refine_rounds: usize,
     /// Tool pairing.
     #[command(flatten)]
     pub pairing: PairingArgs,
@@ -110,6 +126,8 @@ pub struct FitConfig {
     pub pairing: PairingArgs,
     /// Whether to build the report's numbers (slices, held-out errors).
     pub report: bool,
+    /// Rounds of alternating registration / field refinement (0: the paper's one pass).
+    pub refine_rounds: usize,
 }
 
 /// Everything the fit produced.
@@ -132,6 +150,7 @@ pub fn run(args: FitArgs) -> anyhow::Result<ExitCode> {
         latency_ms: args.latency_ms,
         pairing: args.pairing,
         report: args.report.is_some(),
+        refine_rounds: args.refine_rounds,
     };
     let mut outcome = fit(&config)?;
     crate::calibfile::save(&args.out, &outcome.calibration)?;
@@ -228,6 +247,25 @@ pub fn sessions(logs: &[LogData], pairing: &Pairing) -> anyhow::Result<Vec<Sessi
         .collect()
 }
 
+/// The sessions with every EM frame corrected; frames the corrector leaves raw (outside the box,
+/// over the bound) are left out.
+pub fn corrected_sessions(sessions: &[Session], corrector: &Corrector) -> Vec<Session> {
+    sessions
+        .iter()
+        .map(|s| Session {
+            em: s
+                .em
+                .iter()
+                .filter_map(|f| match corrector.correct(&f.pose) {
+                    (pose, Outcome::Corrected) => Some(Stamped { t_ns: f.t_ns, pose }),
+                    _ => None,
+                })
+                .collect(),
+            reference: s.reference.clone(),
+        })
+        .collect()
+}
+
 /// The serial number found in the logs (the first one; a different one in another log is a warning).
 fn device_serial(logs: &[&LogData]) -> Option<String> {
     let mut found: Option<String> = None;
@@ -316,40 +354,76 @@ pub fn fit(config: &FitConfig) -> anyhow::Result<FitOutcome> {
         "pairing"
     );
     let cal_sessions = sessions(&cal_logs, &pairing)?;
+    let reg_names = if reg_logs.is_empty() {
+        &cal_logs
+    } else {
+        &reg_logs
+    }
+    .iter()
+    .map(|l| l.path.display().to_string())
+    .collect::<Vec<_>>()
+    .join(", ");
     let reg_sessions = if reg_logs.is_empty() {
         cal_sessions.clone()
     } else {
         sessions(&reg_logs, &pairing)?
     };
 
-    // Latency.
-    let (latency_ms, latency_est): (f64, Option<LatencyEstimate>) = match config.latency_ms {
-        Some(x) => (x, None),
+    // Latency, over every session (one latency for all logs).
+    let all_sessions: Vec<Session> = if reg_logs.is_empty() {
+        cal_sessions.clone()
+    } else {
+        reg_sessions
+            .iter()
+            .chain(cal_sessions.iter())
+            .cloned()
+            .collect()
+    };
+    let all_names = config
+        .registration
+        .iter()
+        .chain(config.logs.iter())
+        .map(|p| p.display().to_string())
+        .collect::<Vec<_>>()
+        .join(", ");
+    let mut latency_est: Option<LatencyEstimate> = None;
+    let mut latency_ms = match config.latency_ms {
+        Some(x) => x,
         None => {
             let pb = spinner("estimating the latency");
-            let est = estimate_latency(&reg_sessions, &LatencyOptions::default())
-                .context("estimating the latency")?;
+            let est = estimate_latency(&all_sessions, &LatencyOptions::default())
+                .with_context(|| format!("estimating the latency on {all_names}"))?;
             pb.finish_and_clear();
-            (est.latency_ms, Some(est))
+            let l = est.latency_ms;
+            latency_est = Some(est);
+            l
         }
     };
-    tracing::info!(latency_ms, "latency");
+    tracing::info!(latency_ms, "latency (raw frames)");
 
-    // Registration.
+    // Registration on the raw frames.
     let pb = spinner("registering");
-    let reg_pairs = pair_at_latency(&reg_sessions, latency_ms, MAX_GAP_NS);
-    let reg_input: Vec<PosePair> = reg_pairs.iter().map(|(_, _, p)| *p).collect();
-    let reg = registration::register(&reg_input, &RegistrationOptions::default())
-        .context("registration")?;
+    let options = FitOptions::default();
+    let reg_opts = RegistrationOptions::default()
+        .with_orientation_weight_mm_per_rad(Some(ORIENTATION_WEIGHT_MM_PER_RAD));
+    let mut reg_input: Vec<PosePair> = pair_at_latency(&reg_sessions, latency_ms, MAX_GAP_NS)
+        .into_iter()
+        .map(|p| p.2)
+        .collect();
+    let mut reg = registration::register(&reg_input, &reg_opts)
+        .with_context(|| format!("registration on {reg_names}"))?;
     pb.finish_and_clear();
 
-    // Error samples.
-    let cal_pairs = if reg_logs.is_empty() {
-        reg_pairs.clone()
-    } else {
-        pair_at_latency(&cal_sessions, latency_ms, MAX_GAP_NS)
+    // Alternating refinement (beyond the paper): the distortion biases a registration made on raw
+    // frames, and the bias (through F_B, a function of the sensor's orientation) is not a function
+    // of position that any field could absorb. So: fit the field, correct the frames, re-estimate
+    // the latency (narrow range) and the registration on the corrected frames, re-measure the
+    // errors of the raw frames through the new registration, refit; a few rounds converge.
+    let cal_samples = |reg: &Registration, latency_ms: f64| -> Vec<ErrorSample> {
+        let pairs = pair_at_latency(&cal_sessions, latency_ms, MAX_GAP_NS);
+        error_samples(reg, &pairs)
     };
-    let samples = error_samples(&reg, &cal_pairs);
+    let mut samples = cal_samples(&reg, latency_ms);
     if samples.len() < 4 * CV_FOLDS {
         bail!(
             "only {} calibration frames could be paired with the reference (need at least {}); \
@@ -358,16 +432,67 @@ pub fn fit(config: &FitConfig) -> anyhow::Result<FitOutcome> {
             4 * CV_FOLDS
         );
     }
-
-    // Model.
-    let options = FitOptions::default();
-    let pb = spinner("cross-validating the error models");
-    // A fixed model is cross-validated alone, so that its held-out figures are reported too.
     let candidates = match config.model {
         ModelChoice::Spec(spec) => vec![spec],
         ModelChoice::Auto => field::default_candidates(),
     };
-    let cv = field::cross_validate_with(&samples, &candidates, CV_FOLDS, &options)
+    let pb = spinner("cross-validating the error models");
+    let mut cv = field::cross_validate_with(&samples, &candidates, CV_FOLDS, &options)
+        .context("cross-validation")?;
+    for round in 1..=config.refine_rounds {
+        pb.set_message(format!("refining registration and field (round {round})"));
+        let model = fit_model(&cv.best, &samples, &options)
+            .with_context(|| format!("fitting {}", cv.best))?;
+        let corrector = Corrector::new(model, SafetyBound::from_samples(&samples));
+        if config.latency_ms.is_none() {
+            let corrected = corrected_sessions(&all_sessions, &corrector);
+            let opts = LatencyOptions::default()
+                .with_range_ms(
+                    latency_ms - REFINE_LATENCY_SPAN_MS,
+                    latency_ms + REFINE_LATENCY_SPAN_MS,
+                )
+                .with_step_ms(1.0);
+            match estimate_latency(&corrected, &opts) {
+                Ok(est) => {
+                    latency_ms = est.latency_ms;
+                    // Keep the wide scan of round 0 for the report; its minimum moves to here.
+                    if let Some(e) = latency_est.as_mut() {
+                        e.latency_ms = est.latency_ms;
+                        e.refinement
+                            .extend(est.curve.iter().chain(est.refinement.iter()));
+                    }
+                }
+                Err(e) => tracing::warn!("latency refinement round {round} failed: {e}"),
+            }
+        }
+        let corrected_reg = corrected_sessions(&reg_sessions, &corrector);
+        let pairs: Vec<PosePair> = pair_at_latency(&corrected_reg, latency_ms, MAX_GAP_NS)
+            .into_iter()
+            .map(|p| p.2)
+            .collect();
+        match registration::register(&pairs, &reg_opts) {
+            Ok(r) => {
+                let moved = (r.f_b.translation.vector - reg.f_b.translation.vector).norm();
+                tracing::info!(round, latency_ms, f_b_moved_mm = moved, "refined");
+                reg = r;
+                reg_input = pair_at_latency(&reg_sessions, latency_ms, MAX_GAP_NS)
+                    .into_iter()
+                    .map(|p| p.2)
+                    .collect();
+            }
+            Err(e) => {
+                tracing::warn!("registration on corrected frames (round {round}) failed: {e}");
+                break;
+            }
+        }
+        samples = cal_samples(&reg, latency_ms);
+        if round == config.refine_rounds || samples.len() < 4 * CV_FOLDS {
+            break;
+        }
+    }
+    // The final choice among all candidates, on the final samples.
+    pb.set_message("cross-validating the error models");
+    cv = field::cross_validate_with(&samples, &candidates, CV_FOLDS, &options)
         .context("cross-validation")?;
     let spec = cv.best;
     let best = cv
@@ -382,6 +507,8 @@ pub fn fit(config: &FitConfig) -> anyhow::Result<FitOutcome> {
         (Vec::new(), Vec::new())
     };
     pb.finish_and_clear();
+    // Table 1: the final registration's residual on the raw registration frames.
+    reg.residual = registration::residual_stats(&reg.f_a, &reg.f_b, &reg_input);
     let (before_pos, before_rot) = magnitudes(&samples);
 
     let bound = SafetyBound::from_samples(&samples);
@@ -409,6 +536,7 @@ pub fn fit(config: &FitConfig) -> anyhow::Result<FitOutcome> {
         "cv_orientation_error_deg": best.orientation_deg,
         "fit_error_before": {"position_mm": mean(&before_pos), "orientation_deg": mean(&before_rot)},
         "frames_used": {"registration": reg_input.len(), "fit": samples.len()},
+        "refine_rounds": config.refine_rounds,
         "pairing": {
             "em_tool": Handle(pairing.em_tool).to_string(),
             "ref_tool": Handle(pairing.ref_tool).to_string(),

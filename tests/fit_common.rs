@@ -1,0 +1,165 @@
+//! Helpers of the offline-pipeline tests (`fit`, `correct`, `eval`): running the built binary,
+//! simulating a scenario once per test run, and scoring corrected logs against the simulator's truth.
+
+#![allow(dead_code)] // each test file uses its own subset
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::{Arc, Mutex, OnceLock};
+
+use emcal_log::{AURORA_CORRECTED, AURORA_FRAMES, TRUTH_AURORA, ToolStatus};
+use emcal_math::{Pose, TruthScore, pose::pose_from_ndi, score_against_truth};
+
+/// The repository root.
+pub fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// A test data file.
+pub fn data(name: &str) -> PathBuf {
+    root().join("tests/data").join(name)
+}
+
+/// Runs the built `emcal` with `args` and returns its output.
+pub fn emcal(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_emcal"))
+        .args(args)
+        .output()
+        .expect("spawn emcal")
+}
+
+/// Runs `emcal` and asserts success; returns stdout.
+pub fn emcal_ok(args: &[&str]) -> String {
+    let out = emcal(args);
+    assert!(
+        out.status.success(),
+        "emcal {args:?} failed ({}):\nstdout: {}\nstderr: {}",
+        out.status,
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).expect("utf-8 stdout")
+}
+
+/// Runs `emcal`, asserts failure with exit code 1, a one-line error on stderr that contains every
+/// `needle`, and returns stderr.
+pub fn emcal_fails(args: &[&str], needles: &[&str]) -> String {
+    let out = emcal(args);
+    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+    assert_eq!(
+        out.status.code(),
+        Some(1),
+        "emcal {args:?} should fail with 1; stderr: {stderr}"
+    );
+    let line = stderr
+        .lines()
+        .find(|l| l.starts_with("emcal: error:"))
+        .unwrap_or_else(|| panic!("no error line in: {stderr}"));
+    for n in needles {
+        assert!(line.contains(n), "error line lacks {n:?}: {line}");
+    }
+    stderr
+}
+
+/// Runs `emcal ... --json` and parses stdout.
+pub fn emcal_json(args: &[&str]) -> serde_json::Value {
+    let stdout = emcal_ok(args);
+    serde_json::from_str(&stdout).unwrap_or_else(|e| panic!("bad JSON ({e}): {stdout}"))
+}
+
+/// A simulated scenario's output directory (kept for the whole test run).
+#[derive(Debug)]
+pub struct Simulated {
+    /// The temp dir (kept alive).
+    _dir: tempfile::TempDir,
+    /// `DIR` of `simulate-log --out DIR`.
+    pub path: PathBuf,
+}
+
+impl Simulated {
+    /// A file in the directory.
+    pub fn file(&self, name: &str) -> PathBuf {
+        self.path.join(name)
+    }
+
+    /// A file's path as a string.
+    pub fn arg(&self, name: &str) -> String {
+        self.file(name).display().to_string()
+    }
+}
+
+/// Simulates `tests/data/scenarios/<name>.toml` once per test run (later callers wait and share).
+pub fn simulated(name: &str) -> Arc<Simulated> {
+    static CACHE: OnceLock<Mutex<HashMap<String, Arc<OnceLock<Arc<Simulated>>>>>> = OnceLock::new();
+    let cell = {
+        let mut map = CACHE.get_or_init(Default::default).lock().expect("cache");
+        map.entry(name.to_string()).or_default().clone()
+    };
+    cell.get_or_init(|| {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let out = dir.path().join(name);
+        let scenario = data(&format!("scenarios/{name}.toml"));
+        emcal_ok(&[
+            "simulate-log",
+            "--out",
+            out.to_str().expect("utf-8 path"),
+            "--scenario",
+            scenario.to_str().expect("utf-8 path"),
+        ]);
+        Arc::new(Simulated {
+            _dir: dir,
+            path: out,
+        })
+    })
+    .clone()
+}
+
+/// The poses of `handle` on a frame topic, by `log_time` (first arrival), `ok` tools only.
+pub fn poses(path: &Path, topic: &str, handle: u8) -> Vec<(u64, Pose)> {
+    let frames = emcal_log::read_frames(path, topic).expect("read frames");
+    frames
+        .frames
+        .iter()
+        .filter_map(|(t, f)| {
+            let tool = f
+                .tools
+                .iter()
+                .find(|x| x.handle == handle && x.status == ToolStatus::Ok)?;
+            Some((*t, pose_from_ndi(tool.q?, tool.t?).ok()?))
+        })
+        .collect()
+}
+
+/// Scores the poses of `topic` in `log` against `/truth/aurora` (same `log_time`) as method.md says:
+/// positions after the best rigid alignment, orientations after the best constant rotation.
+pub fn score_topic(log: &Path, topic: &str, handle: u8) -> TruthScore {
+    let measured = poses(log, topic, handle);
+    let truth: HashMap<u64, Pose> = poses(log, TRUTH_AURORA, handle).into_iter().collect();
+    let (est, tru): (Vec<Pose>, Vec<Pose>) = measured
+        .iter()
+        .filter_map(|(t, p)| truth.get(t).map(|q| (*p, *q)))
+        .unzip();
+    assert!(
+        est.len() > 100,
+        "only {} frames matched the truth",
+        est.len()
+    );
+    score_against_truth(&est, &tru).expect("score")
+}
+
+/// Scores the raw frames of a log against its truth.
+pub fn score_raw(log: &Path, handle: u8) -> TruthScore {
+    score_topic(log, AURORA_FRAMES, handle)
+}
+
+/// Scores the corrected frames of a log against its truth.
+pub fn score_corrected(log: &Path, handle: u8) -> TruthScore {
+    score_topic(log, AURORA_CORRECTED, handle)
+}
+
+/// A number from a JSON value, with a clear panic.
+pub fn num(v: &serde_json::Value, what: &str) -> f64 {
+    v.as_f64()
+        .unwrap_or_else(|| panic!("{what} is not a number: {v}"))
+}
