@@ -2,18 +2,37 @@
 //! `t` pairs with the reference interpolated at `t − τ`; the registration residual is a function of
 //! `τ`, and the estimate is its minimiser.
 //!
-//! The search is global then local: a coarse scan over `[min_ms, max_ms]` with a step well under the
-//! motion's period (default 5 ms), each point a fast registration on an even subsample of the
-//! pairs, so that periodic motion (whose residual curve has a local minimum every half period)
-//! cannot trap it; then golden-section refinement within two coarse steps of the best scan point
-//! on (a larger subsample of) the full data, to well under 1 ms, each evaluation warm-starting the
-//! joint robust refinement from one fixed start (the coarse solution refined at the coarse minimum).
-//! The objective is the robust-weighted RMS position residual of the registration, so a few glitches
-//! do not move the minimum.
+//! The search is global then local. A coarse scan over `[min_ms, max_ms]` with a step well under
+//! the motion's period (default 5 ms) runs a fast closed-form registration at every candidate on an
+//! even subsample of the EM frames, so that periodic motion (whose residual curve has a local
+//! minimum every half period) cannot trap it. Then a refinement minimises the *latency objective*
+//! near the best scan point.
+//!
+//! The latency objective at `τ` is the fixed-scale Huber cost of the combined residual
+//! `d_k = √(|e_p|² + (w·|e_r|)²)` (position mm, orientation at `w` mm/rad), minimised over `F_A`,
+//! `F_B` at that `τ` (a profile: the transforms are re-estimated for every candidate, warm-started
+//! from one fixed start), averaged over a fixed set of EM frames:
+//! `J(τ) = min_{F_A,F_B} (1/N) Σ_k h_δ(d_k)`, `h_δ(d) = d²` for `d ≤ δ`, `2δd − δ²` beyond. Why:
+//! only frames taken while the tool moves carry timing information (on static hold-and-move data
+//! the holds fit equally well at every `τ`). A robust loss whose scale follows the median residual
+//! calls exactly those moving frames outliers at any but the exact latency and flattens the curve;
+//! a loss that rejects (Cauchy) does so even with a fixed scale. Huber with a fixed `δ` is convex,
+//! so every moving frame keeps pulling towards the true delay from any distance, while a glitch's
+//! pull is bounded. `w` and `δ` (`huber_k` × the median `d`) are taken once per refinement pass from
+//! the robust registration at the pass's starting latency, so within a pass the objective is one
+//! function of `τ`.
+//!
+//! Two passes of golden-section search: the first within two coarse steps of the scan's best, the
+//! second (scale and start re-taken at the first pass's answer) within half a step of it, each
+//! re-centred when its minimum lands on the bracket's edge. The second pass ends with a check of the
+//! curve on both sides of its answer (0.25, 1 and 3 tolerances away, and 1 and 3 ms away); a lower
+//! point restarts the search there. The reported latency is the lowest evaluated point of the reported
+//! refinement curve and the reported residual is the objective there.
 
-use crate::interp::{DEFAULT_MAX_GAP_NS, Session, pair_at_latency};
+use crate::interp::{DEFAULT_MAX_GAP_NS, Session, interpolate, pair_at_latency};
 use crate::registration::{
-    PosePair, Registration, RegistrationOptions, refine_registration, register,
+    PosePair, Registration, RegistrationOptions, combined_residuals, median_residuals,
+    refine_huber, refine_registration, register,
 };
 use crate::{Error, Result};
 
@@ -30,14 +49,18 @@ pub struct LatencyOptions {
     pub tolerance_ms: f64,
     /// Longest reference gap interpolated across, ns. 0.5 s.
     pub max_gap_ns: i64,
-    /// Pairs (evenly subsampled) per coarse registration. 100.
+    /// EM frames (evenly subsampled) per coarse registration. 150.
     pub coarse_pairs: usize,
-    /// Pairs (evenly subsampled) per refinement registration and for the final one. 3000.
+    /// EM frames (evenly subsampled) for the refinement and the final registration. 3000.
     pub refine_pairs: usize,
+    /// Huber threshold of the latency objective in units of the median combined residual at the
+    /// start of a refinement pass. 3.
+    pub huber_k: f64,
     /// Registration options. The coarse scan uses the closed-form steps only (at most 2 anchors
-    /// and 8 iterations of \[14\]); the start of the refinement is the coarse solution refined with
-    /// these options; each refinement evaluation warm-starts the joint LM step from that start
-    /// (one robust reweighting from the start's residuals, at most 8 LM iterations).
+    /// and 8 iterations of \[14\]); each refinement pass starts from the robust registration (these
+    /// options) at its starting latency; each evaluation of the objective minimises the Huber cost
+    /// from that start (at most 4 reweighting rounds of at most `lm_max_iter.min(10)` LM
+    /// iterations); the registration reported at the estimate uses these options again.
     pub registration: RegistrationOptions,
 }
 
@@ -49,8 +72,9 @@ impl Default for LatencyOptions {
             step_ms: 5.0,
             tolerance_ms: 0.1,
             max_gap_ns: DEFAULT_MAX_GAP_NS,
-            coarse_pairs: 100,
+            coarse_pairs: 150,
             refine_pairs: 3000,
+            huber_k: 3.0,
             registration: RegistrationOptions::default(),
         }
     }
@@ -88,6 +112,11 @@ impl LatencyOptions {
         self.refine_pairs = n;
         self
     }
+    /// Sets [`huber_k`](Self::huber_k).
+    pub fn with_huber_k(mut self, k: f64) -> Self {
+        self.huber_k = k;
+        self
+    }
     /// Sets [`registration`](Self::registration).
     pub fn with_registration(mut self, registration: RegistrationOptions) -> Self {
         self.registration = registration;
@@ -117,6 +146,9 @@ impl LatencyOptions {
                 self.coarse_pairs.min(self.refine_pairs) as f64,
             );
         }
+        if !self.huber_k.is_finite() || self.huber_k <= 0.0 {
+            return bad("huber_k", self.huber_k);
+        }
         Ok(())
     }
 }
@@ -124,52 +156,88 @@ impl LatencyOptions {
 /// The result of [`estimate_latency`].
 #[derive(Clone, Debug, PartialEq)]
 pub struct LatencyEstimate {
-    /// The estimated latency, ms (`> 0`: the EM tracker lags).
+    /// The estimated latency, ms (`> 0`: the EM tracker lags): the lowest point of
+    /// [`refinement`](Self::refinement).
     pub latency_ms: f64,
-    /// The objective (robust-weighted RMS position residual, mm) at the estimate.
+    /// The latency objective at the estimate, as a root mean Huber cost `√J` (mm; equal to the RMS
+    /// combined residual when every residual is within [`huber_delta_mm`](Self::huber_delta_mm)).
     pub residual_mm: f64,
-    /// The coarse scan: `(latency ms, residual mm)` for every candidate that could be registered.
+    /// The coarse scan: `(latency ms, RMS position residual mm of the closed-form registration on
+    /// the coarse subsample)` for every candidate that could be registered.
     pub curve: Vec<(f64, f64)>,
-    /// The refinement's evaluations, `(latency ms, residual mm)`, in evaluation order.
+    /// The final refinement pass's evaluations of the latency objective, `(latency ms, √J mm)`, in
+    /// evaluation order; its lowest point is the estimate.
     pub refinement: Vec<(f64, f64)>,
     /// The best point of the coarse scan, ms.
     pub coarse_best_ms: f64,
-    /// The registration at the estimate (on up to `refine_pairs` pairs).
+    /// The Huber threshold `δ` of the final pass's objective, mm.
+    pub huber_delta_mm: f64,
+    /// The orientation weight `w` of the final pass's objective, mm per radian.
+    pub orientation_weight_mm_per_rad: f64,
+    /// The robust registration (the options' [`RegistrationOptions`]) at the estimate, on up to
+    /// `refine_pairs` pairs.
     pub registration: Registration,
-    /// Number of pairs at the estimate (before subsampling).
+    /// Number of pairs at the estimate (all EM frames that pair, before subsampling).
     pub pairs: usize,
 }
 
-/// Every `len / n`-th element, at most `n` of them (all when `len <= n`).
-fn subsample(pairs: &[(usize, usize, PosePair)], n: usize) -> Vec<PosePair> {
-    if pairs.len() <= n {
-        return pairs.iter().map(|p| p.2).collect();
+/// EM frames `(session, index)` evenly subsampled over all sessions, at most `n` of them (all when
+/// there are no more). The choice does not depend on the latency, so every candidate sees the same
+/// frames (as far as they pair).
+fn frame_subsample(sessions: &[Session], n: usize) -> Vec<(usize, usize)> {
+    let all: Vec<(usize, usize)> = sessions
+        .iter()
+        .enumerate()
+        .flat_map(|(s, session)| (0..session.em.len()).map(move |i| (s, i)))
+        .collect();
+    if all.len() <= n {
+        return all;
     }
     (0..n)
-        .filter_map(|i| pairs.get(i * pairs.len() / n).map(|p| p.2))
+        .filter_map(|i| all.get(i * all.len() / n).copied())
         .collect()
 }
 
-/// Registers at one candidate latency, from scratch or (with `start`) by refinement of a nearby
-/// solution; `None` when there are too few pairs or the motion at that delay cannot be registered.
-fn evaluate(
+/// The pairs of some EM frames at one latency (frames whose reference time is not covered are
+/// left out).
+fn pairs_of(
     sessions: &[Session],
+    frames: &[(usize, usize)],
     latency_ms: f64,
     max_gap_ns: i64,
-    n: usize,
-    options: &RegistrationOptions,
-    start: Option<&Registration>,
-) -> Option<(f64, Registration, usize)> {
-    let all = pair_at_latency(sessions, latency_ms, max_gap_ns);
-    let pairs = subsample(&all, n);
-    let reg = match start {
-        Some(s) => refine_registration(&pairs, &s.f_a, &s.f_b, options),
-        None => register(&pairs, options),
-    }
-    .ok()?;
-    reg.weighted_rms_mm
-        .is_finite()
-        .then_some((reg.weighted_rms_mm, reg, all.len()))
+) -> Vec<PosePair> {
+    let tau_ns = (latency_ms * 1e6).round() as i64;
+    frames
+        .iter()
+        .filter_map(|&(s, i)| {
+            let session = sessions.get(s)?;
+            let em = session.em.get(i)?;
+            let reference =
+                interpolate(&session.reference, em.t_ns.checked_sub(tau_ns)?, max_gap_ns)?;
+            Some(PosePair {
+                em: em.pose,
+                reference,
+            })
+        })
+        .collect()
+}
+
+/// The frames of `frames` that pair at every one of `latencies`.
+fn frames_pairing_at(
+    sessions: &[Session],
+    frames: &[(usize, usize)],
+    latencies: &[f64],
+    max_gap_ns: i64,
+) -> Vec<(usize, usize)> {
+    frames
+        .iter()
+        .copied()
+        .filter(|&f| {
+            latencies
+                .iter()
+                .all(|&tau| !pairs_of(sessions, &[f], tau, max_gap_ns).is_empty())
+        })
+        .collect()
 }
 
 /// The registration residual at one fixed latency on all pairs (for comparisons such as "with
@@ -185,6 +253,132 @@ pub fn register_at_latency(
         .map(|p| p.2)
         .collect();
     register(&pairs, options)
+}
+
+/// One refinement pass: a fixed objective (frames, start, scale) and its evaluations.
+struct Pass<'a> {
+    sessions: &'a [Session],
+    frames: Vec<(usize, usize)>,
+    start: Registration,
+    mm_per_rad: f64,
+    delta_mm: f64,
+    max_gap_ns: i64,
+    options: RegistrationOptions,
+    evaluations: Vec<(f64, f64)>,
+    best: Option<(f64, f64, Registration)>,
+}
+
+impl<'a> Pass<'a> {
+    /// Sets up a pass at latency `tau0`: the robust registration there (from `start`) fixes the
+    /// start and the scale; the frames are those pairing across `tau0 ± reach_ms`.
+    fn new(
+        sessions: &'a [Session],
+        frames: &[(usize, usize)],
+        tau0: f64,
+        reach_ms: f64,
+        start: &Registration,
+        options: &LatencyOptions,
+    ) -> Option<Self> {
+        let max_gap_ns = options.max_gap_ns;
+        let frames = frames_pairing_at(
+            sessions,
+            frames,
+            &[tau0 - reach_ms, tau0, tau0 + reach_ms],
+            max_gap_ns,
+        );
+        let pairs = pairs_of(sessions, &frames, tau0, max_gap_ns);
+        let start = refine_registration(&pairs, &start.f_a, &start.f_b, &options.registration)
+            .ok()
+            .unwrap_or_else(|| start.clone());
+        let (mp, mr) = median_residuals(&start.f_a, &start.f_b, &pairs);
+        let mm_per_rad = match options.registration.orientation_weight_mm_per_rad {
+            Some(w) => w,
+            None => (mp.max(1e-9) / mr.max(1e-11)).clamp(1.0, 1e4),
+        };
+        let mut d = combined_residuals(&start.f_a, &start.f_b, &pairs, mm_per_rad);
+        d.sort_by(f64::total_cmp);
+        let median_d = d.get(d.len() / 2).copied()?;
+        let delta_mm = (options.huber_k * median_d).max(1e-9);
+        let lm = options.registration.lm_max_iter.clamp(1, 10);
+        Some(Pass {
+            sessions,
+            frames,
+            start,
+            mm_per_rad,
+            delta_mm,
+            max_gap_ns,
+            options: options.registration.clone().with_lm_max_iter(lm),
+            evaluations: Vec::new(),
+            best: None,
+        })
+    }
+
+    /// The objective `J(τ)` (returned as `√J`, infinite when `τ` cannot be registered).
+    fn eval(&mut self, tau: f64) -> f64 {
+        let pairs = pairs_of(self.sessions, &self.frames, tau, self.max_gap_ns);
+        let r = refine_huber(
+            &pairs,
+            &self.start.f_a,
+            &self.start.f_b,
+            self.mm_per_rad,
+            self.delta_mm,
+            4,
+            &self.options,
+        )
+        .ok()
+        .filter(|(_, j)| j.is_finite());
+        let value = r.as_ref().map_or(f64::INFINITY, |(_, j)| j.sqrt());
+        self.evaluations.push((tau, value));
+        if let Some((reg, _)) = r
+            && self.best.as_ref().is_none_or(|b| value < b.1)
+        {
+            self.best = Some((tau, value, reg));
+        }
+        value
+    }
+
+    /// Golden-section search on `[lo, hi]` down to `tolerance` wide.
+    fn golden(&mut self, mut lo: f64, mut hi: f64, tolerance: f64) {
+        let golden = 0.5 * (5f64.sqrt() - 1.0);
+        let mut x1 = hi - golden * (hi - lo);
+        let mut x2 = lo + golden * (hi - lo);
+        let mut f1 = self.eval(x1);
+        let mut f2 = self.eval(x2);
+        while hi - lo > tolerance {
+            if f1 <= f2 {
+                hi = x2;
+                x2 = x1;
+                f2 = f1;
+                x1 = hi - golden * (hi - lo);
+                f1 = self.eval(x1);
+            } else {
+                lo = x1;
+                x1 = x2;
+                f1 = f2;
+                x2 = lo + golden * (hi - lo);
+                f2 = self.eval(x2);
+            }
+        }
+    }
+
+    /// Golden-section search on `centre ± half` (clamped to `[min, max]`), re-centred (at most 4
+    /// times) while the best point lies on an edge that is not a range limit.
+    fn search(&mut self, centre: f64, half: f64, tolerance: f64, min: f64, max: f64) {
+        let mut centre = centre;
+        for _ in 0..5 {
+            let (lo, hi) = ((centre - half).max(min), (centre + half).min(max));
+            self.golden(lo, hi, tolerance);
+            let Some(best) = self.best.as_ref().map(|b| b.0) else {
+                return;
+            };
+            let at_lo = best - lo < 2.0 * tolerance && lo > min;
+            let at_hi = hi - best < 2.0 * tolerance && hi < max;
+            if !(at_lo || at_hi) {
+                return;
+            }
+            centre = best;
+        }
+    }
 }
 
 /// Estimates the latency of the EM frames against the reference over all sessions (one latency
@@ -204,32 +398,26 @@ pub fn estimate_latency(sessions: &[Session], options: &LatencyOptions) -> Resul
         .with_anchors(options.registration.anchors.min(2))
         .with_max_iter(options.registration.max_iter.min(8))
         .with_refine(false);
-    // The refinement's evaluations warm-start the joint LM step from one fixed start.
-    let local_opts = options
-        .registration
-        .clone()
-        .with_robust_rounds(1)
-        .with_lm_max_iter(options.registration.lm_max_iter.min(8));
+    let coarse_frames = frame_subsample(sessions, options.coarse_pairs);
     let steps = ((options.max_ms - options.min_ms) / options.step_ms).floor() as usize;
     let mut curve = Vec::with_capacity(steps + 1);
     let mut best: Option<(f64, f64, Registration)> = None;
     for i in 0..=steps {
         let tau = options.min_ms + i as f64 * options.step_ms;
-        if let Some((r, reg, _)) = evaluate(
-            sessions,
-            tau,
-            options.max_gap_ns,
-            options.coarse_pairs,
-            &coarse_opts,
-            None,
-        ) {
-            curve.push((tau, r));
-            if best.as_ref().is_none_or(|b| r < b.1) {
-                best = Some((tau, r, reg));
-            }
+        let pairs = pairs_of(sessions, &coarse_frames, tau, options.max_gap_ns);
+        let Ok(reg) = register(&pairs, &coarse_opts) else {
+            continue;
+        };
+        let r = reg.residual.rms_mm;
+        if !r.is_finite() {
+            continue;
+        }
+        curve.push((tau, r));
+        if best.as_ref().is_none_or(|b| r < b.1) {
+            best = Some((tau, r, reg));
         }
     }
-    let no_overlap = Error::NoOverlap {
+    let no_overlap = || Error::NoOverlap {
         min_ms: options.min_ms,
         max_ms: options.max_ms,
         max_gap_ms: options.max_gap_ns as f64 / 1e6,
@@ -243,89 +431,75 @@ pub fn estimate_latency(sessions: &[Session], options: &LatencyOptions) -> Resul
         if !pairs.is_empty() {
             register(&pairs, &options.registration)?;
         }
-        return Err(no_overlap);
+        return Err(no_overlap());
     };
-    // The start of every refinement evaluation: the coarse solution refined on the larger sample
-    // at the coarse minimum (one fixed start keeps the objective a function of τ alone).
-    let start = evaluate(
+    let frames = frame_subsample(sessions, options.refine_pairs);
+    let (min, max, step, tol) = (
+        options.min_ms,
+        options.max_ms,
+        options.step_ms,
+        options.tolerance_ms,
+    );
+    // Pass 1: within two coarse steps of the scan's best (the subsampled closed-form curve may put
+    // its minimum a step off), to a tenth of a step.
+    let mut first = Pass::new(
         sessions,
+        &frames,
         coarse_best,
-        options.max_gap_ns,
-        options.refine_pairs,
-        &options.registration,
-        Some(&coarse_reg),
+        3.0 * step,
+        &coarse_reg,
+        options,
     )
-    .map_or(coarse_reg, |e| e.1);
-
-    // Golden-section search within two coarse steps either side of the best scan point (the
-    // subsampled coarse objective may put its minimum a step off the full data's).
-    let mut refinement = Vec::new();
-    let f = |tau: f64, refinement: &mut Vec<(f64, f64)>| -> f64 {
-        let r = evaluate(
-            sessions,
-            tau,
-            options.max_gap_ns,
-            options.refine_pairs,
-            &local_opts,
-            Some(&start),
-        )
-        .map_or(f64::INFINITY, |e| e.0);
-        refinement.push((tau, r));
-        r
+    .ok_or_else(no_overlap)?;
+    first.search(coarse_best, 2.0 * step, tol.max(0.1 * step), min, max);
+    let (tau1, start1) = match first.best {
+        Some((t, _, reg)) => (t, reg),
+        None => (coarse_best, first.start),
     };
-    let golden = 0.5 * (5f64.sqrt() - 1.0);
-    let mut lo = (coarse_best - 2.0 * options.step_ms).max(options.min_ms);
-    let mut hi = (coarse_best + 2.0 * options.step_ms).min(options.max_ms);
-    let mut x1 = hi - golden * (hi - lo);
-    let mut x2 = lo + golden * (hi - lo);
-    let mut f1 = f(x1, &mut refinement);
-    let mut f2 = f(x2, &mut refinement);
-    while hi - lo > options.tolerance_ms {
-        if f1 <= f2 {
-            hi = x2;
-            x2 = x1;
-            f2 = f1;
-            x1 = hi - golden * (hi - lo);
-            f1 = f(x1, &mut refinement);
-        } else {
-            lo = x1;
-            x1 = x2;
-            f1 = f2;
-            x2 = lo + golden * (hi - lo);
-            f2 = f(x2, &mut refinement);
+    // Pass 2: the scale and the start re-taken at pass 1's answer, within half a step of it.
+    let mut pass =
+        Pass::new(sessions, &frames, tau1, 2.0 * step, &start1, options).ok_or_else(no_overlap)?;
+    pass.search(tau1, 0.5 * step, tol, min, max);
+    // Check the curve on both sides of the answer; restart from a lower point if there is one.
+    for _ in 0..3 {
+        let Some(t) = pass.best.as_ref().map(|b| b.0) else {
+            break;
+        };
+        let before = pass.best.as_ref().map_or(f64::INFINITY, |b| b.1);
+        for off in [0.25 * tol, tol, 3.0 * tol, 1.0, 3.0] {
+            for tau in [t - off, t + off] {
+                if (min..=max).contains(&tau) {
+                    pass.eval(tau);
+                }
+            }
         }
+        let Some((t_new, v_new)) = pass.best.as_ref().map(|b| (b.0, b.1)) else {
+            break;
+        };
+        if v_new >= before {
+            break;
+        }
+        pass.search(t_new, (t_new - t).abs().max(tol), tol, min, max);
     }
-    let mid = 0.5 * (lo + hi);
-    let (latency_ms, (residual_mm, registration, pairs)) = match evaluate(
-        sessions,
-        mid,
-        options.max_gap_ns,
-        options.refine_pairs,
-        &local_opts,
-        Some(&start),
-    ) {
-        Some(e) => (mid, e),
-        None => {
-            let e = evaluate(
-                sessions,
-                coarse_best,
-                options.max_gap_ns,
-                options.refine_pairs,
-                &local_opts,
-                Some(&start),
-            )
-            .ok_or(no_overlap)?;
-            (coarse_best, e)
-        }
-    };
+    let (latency_ms, residual_mm, huber_reg) = pass.best.ok_or_else(no_overlap)?;
+    let pairs = pairs_of(sessions, &pass.frames, latency_ms, options.max_gap_ns);
+    let registration = refine_registration(
+        &pairs,
+        &huber_reg.f_a,
+        &huber_reg.f_b,
+        &options.registration,
+    )?;
+    let paired = pair_at_latency(sessions, latency_ms, options.max_gap_ns).len();
     Ok(LatencyEstimate {
         latency_ms,
         residual_mm,
         curve,
-        refinement,
+        refinement: pass.evaluations,
         coarse_best_ms: coarse_best,
+        huber_delta_mm: pass.delta_mm,
+        orientation_weight_mm_per_rad: pass.mm_per_rad,
         registration,
-        pairs,
+        pairs: paired,
     })
 }
 
@@ -333,7 +507,9 @@ pub fn estimate_latency(sessions: &[Session], options: &LatencyOptions) -> Resul
 mod tests {
     use super::*;
     use crate::interp::interpolate;
-    use crate::registration::testgen::{perturb, random_f_a_f_b, random_rotation, reference_of};
+    use crate::registration::testgen::{
+        Noise, generate, perturb, random_f_a_f_b, random_rotation, reference_of,
+    };
     use crate::{Pose, Stamped};
     use nalgebra::{UnitQuaternion, Vector3};
     use rand::SeedableRng;
@@ -356,49 +532,224 @@ mod tests {
         Pose::from_parts(p.into(), base * UnitQuaternion::from_scaled_axis(r))
     }
 
-    /// A dynamic session: EM at 40 Hz and reference at 60 Hz on different clocks (rates and
-    /// offsets), Gaussian logging jitter, EM lagging by `latency_ms`.
-    fn session(seconds: f64, latency_ms: f64, seed: u64, host_offset_ns: i64) -> Session {
+    /// Clock and noise of a simulated recording.
+    #[derive(Clone, Copy)]
+    struct Rig {
+        em_hz: f64,
+        ref_hz: f64,
+        /// EM position (mm) and orientation (deg) noise, per axis.
+        em_noise: (f64, f64),
+        /// Reference position (mm) and orientation (deg) noise, per axis.
+        ref_noise: (f64, f64),
+        /// Host receive-time jitter, s (Gaussian sd).
+        jitter_s: f64,
+    }
+
+    impl Rig {
+        fn noisy(em_hz: f64) -> Self {
+            Rig {
+                em_hz,
+                ref_hz: 60.0,
+                em_noise: (0.06, 0.02),
+                ref_noise: (0.03, 0.01),
+                jitter_s: 0.5e-3,
+            }
+        }
+        fn noise_free(em_hz: f64) -> Self {
+            Rig {
+                em_noise: (0.0, 0.0),
+                ref_noise: (0.0, 0.0),
+                jitter_s: 0.0,
+                ..Rig::noisy(em_hz)
+            }
+        }
+    }
+
+    /// A session of `seconds` following the true sensor path `motion` (in `G`): EM and reference
+    /// on different clocks (rates 3e-4 fast and 2e-4 slow, offset phases), EM lagging by
+    /// `latency_ms`.
+    fn record(
+        motion: &dyn Fn(f64) -> Pose,
+        (f_a, f_b): (Pose, Pose),
+        seconds: f64,
+        latency_ms: f64,
+        rig: Rig,
+        seed: u64,
+        host_offset_ns: i64,
+    ) -> Session {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let (f_a, f_b) = random_f_a_f_b(&mut ChaCha8Rng::seed_from_u64(42));
-        let base = random_rotation(&mut ChaCha8Rng::seed_from_u64(43));
-        let jitter = Normal::new(0.0, 0.5e-3).unwrap();
-        let mut em = Vec::new();
-        let mut reference = Vec::new();
-        let em_rate = 40.0 * (1.0 + 3e-4);
-        let ref_rate = 60.0 * (1.0 - 2e-4);
+        let jitter = Normal::new(0.0, rig.jitter_s).unwrap();
+        let em_rate = rig.em_hz * (1.0 + 3e-4);
+        let ref_rate = rig.ref_hz * (1.0 - 2e-4);
         let (em_phase, ref_phase) = (0.0123, 0.0041);
         let host = |s: f64| host_offset_ns + (s * 1e9).round() as i64;
-        let mut i = 0;
-        loop {
+        let mut em = Vec::new();
+        let mut reference = Vec::new();
+        for i in 0.. {
             let s = em_phase + i as f64 / em_rate;
             if s > seconds {
                 break;
             }
-            let pose = perturb(&motion(s, &base), 0.06, 0.02, &mut rng);
+            let pose = perturb(&motion(s), rig.em_noise.0, rig.em_noise.1, &mut rng);
             let t = s + latency_ms * 1e-3 + jitter.sample(&mut rng);
             em.push(Stamped {
                 t_ns: host(t),
                 pose,
             });
-            i += 1;
         }
-        let mut j = 0;
-        loop {
+        for j in 0.. {
             let s = ref_phase + j as f64 / ref_rate;
             if s > seconds {
                 break;
             }
-            let truth = reference_of(&f_a, &f_b, &motion(s, &base));
-            let pose = perturb(&truth, 0.03, 0.01, &mut rng);
+            let truth = reference_of(&f_a, &f_b, &motion(s));
+            let pose = perturb(&truth, rig.ref_noise.0, rig.ref_noise.1, &mut rng);
             let t = s + jitter.sample(&mut rng);
             reference.push(Stamped {
                 t_ns: host(t),
                 pose,
             });
-            j += 1;
         }
         Session::new(em, reference)
+    }
+
+    /// A dynamic session (the 2.5 Hz sweep of [`motion`]), EM at 40 Hz and reference at 60 Hz with
+    /// default noise and 0.5 ms jitter.
+    fn session(seconds: f64, latency_ms: f64, seed: u64, host_offset_ns: i64) -> Session {
+        let transforms = random_f_a_f_b(&mut ChaCha8Rng::seed_from_u64(42));
+        let base = random_rotation(&mut ChaCha8Rng::seed_from_u64(43));
+        record(
+            &|s| motion(s, &base),
+            transforms,
+            seconds,
+            latency_ms,
+            Rig::noisy(40.0),
+            seed,
+            host_offset_ns,
+        )
+    }
+
+    /// Static registration poses (random in a 200 mm cube, ±40° about each axis): each held for
+    /// `hold_s`, then left for the next one over `move_s` with a minimum-jerk profile (linear in
+    /// position, SLERP in rotation); the session starts and ends with a hold.
+    fn static_session(
+        poses: usize,
+        (hold_s, move_s): (f64, f64),
+        latency_ms: f64,
+        rig: Rig,
+        seed: u64,
+    ) -> Session {
+        let g = generate(poses, seed, Noise::none());
+        let keys = g.truth_em.clone();
+        let cycle = hold_s + move_s;
+        let path = move |s: f64| -> Pose {
+            let k = (s / cycle).floor().max(0.0) as usize;
+            let within = s - k as f64 * cycle;
+            let last = keys.len() - 1;
+            let from = keys[k.min(last)];
+            if within < hold_s || k >= last {
+                return from;
+            }
+            let to = keys[k + 1];
+            let x = (within - hold_s) / move_s;
+            let m = x * x * x * (10.0 - 15.0 * x + 6.0 * x * x);
+            let p = from.translation.vector.lerp(&to.translation.vector, m);
+            Pose::from_parts(p.into(), from.rotation.slerp(&to.rotation, m))
+        };
+        record(
+            &path,
+            (g.f_a, g.f_b),
+            poses as f64 * cycle - move_s,
+            latency_ms,
+            rig,
+            seed + 1000,
+            1_700_000_000_000_000_000,
+        )
+    }
+
+    /// The estimate is the lowest point of the reported refinement curve, the reported residual is
+    /// the objective there, and the curve rises on both sides of it.
+    fn assert_consistent(est: &LatencyEstimate) {
+        let at = est
+            .refinement
+            .iter()
+            .find(|p| p.0 == est.latency_ms)
+            .expect("the estimate is an evaluated point");
+        assert_eq!(at.1, est.residual_mm);
+        assert!(est.refinement.iter().all(|p| p.1 >= est.residual_mm));
+        for side in [-1.0, 1.0] {
+            let far = est
+                .refinement
+                .iter()
+                .filter(|p| side * (p.0 - est.latency_ms) >= 0.9)
+                .map(|p| p.1)
+                .fold(f64::INFINITY, f64::min);
+            assert!(
+                far.is_finite() && far > est.residual_mm,
+                "no higher point ≥ 0.9 ms on side {side}: {far} vs {}",
+                est.residual_mm
+            );
+        }
+    }
+
+    /// Estimates on `sessions` with the default options and checks the answer against `true_ms`
+    /// within `tol_ms`, and the reported curve with [`assert_consistent`].
+    fn check(sessions: &[Session], true_ms: f64, tol_ms: f64, what: &str) -> LatencyEstimate {
+        let est = estimate_latency(sessions, &LatencyOptions::default()).unwrap();
+        eprintln!(
+            "{what}: {} ms (true {true_ms}, coarse {}), residual {} mm, δ {} mm, {} evaluations",
+            est.latency_ms,
+            est.coarse_best_ms,
+            est.residual_mm,
+            est.huber_delta_mm,
+            est.refinement.len()
+        );
+        assert!(
+            (est.latency_ms - true_ms).abs() < tol_ms,
+            "{what}: estimated {} ms, true {true_ms} ms",
+            est.latency_ms
+        );
+        assert_consistent(&est);
+        est
+    }
+
+    #[test]
+    fn static_noise_free_within_0_2_ms() {
+        // The reported bug: on noise-free hold-and-move data the median-scaled robust objective
+        // was flat (moving frames weighted ~0) and the estimate landed ~3 ms off.
+        let s = static_session(60, (1.0, 0.7), 83.7, Rig::noise_free(40.0), 11);
+        check(&[s], 83.7, 0.2, "static noise-free");
+    }
+
+    #[test]
+    fn static_default_noise_within_1_ms() {
+        let mut rig = Rig::noisy(40.0);
+        rig.jitter_s = 1e-3;
+        let s = static_session(60, (1.0, 0.7), 83.7, rig, 12);
+        check(&[s], 83.7, 1.0, "static noisy");
+    }
+
+    #[test]
+    fn spread_of_latencies_and_rates() {
+        // (true latency ms, EM rate Hz, noise-free)
+        let cases = [
+            (-40.0, 40.0, false),
+            (0.0, 40.0, true),
+            (17.3, 66.0, false),
+            (150.0, 40.0, false),
+            (260.0, 66.0, true),
+            (-212.9, 25.0, false),
+        ];
+        for (k, (true_ms, hz, clean)) in cases.into_iter().enumerate() {
+            let rig = if clean {
+                Rig::noise_free(hz)
+            } else {
+                Rig::noisy(hz)
+            };
+            let s = static_session(25, (1.5, 0.6), true_ms, rig, 20 + k as u64);
+            let tol = if clean { 0.2 } else { 1.0 };
+            check(&[s], true_ms, tol, &format!("static at {hz} Hz"));
+        }
     }
 
     #[test]

@@ -361,6 +361,18 @@ pub fn refine_registration(
     f_b: &Pose,
     options: &RegistrationOptions,
 ) -> Result<Registration> {
+    let mut reg = checked_start(pairs, f_a, f_b, options)?;
+    refine(pairs, &mut reg, options);
+    Ok(finish(pairs, reg))
+}
+
+/// The checks of a refinement from a known start, and the start as a registration.
+fn checked_start(
+    pairs: &[PosePair],
+    f_a: &Pose,
+    f_b: &Pose,
+    options: &RegistrationOptions,
+) -> Result<Registration> {
     options.validate()?;
     if pairs.len() < 3 {
         return Err(Error::TooFewPoses {
@@ -376,7 +388,7 @@ pub fn refine_registration(
     {
         return Err(Error::NonFinite { what: "pose pairs" });
     }
-    let mut reg = Registration {
+    Ok(Registration {
         f_a: *f_a,
         f_b: *f_b,
         residual: residual_stats(f_a, f_b, pairs),
@@ -387,9 +399,99 @@ pub fn refine_registration(
         weights: vec![1.0; pairs.len()],
         weighted_rms_mm: 0.0,
         motions_used: 0,
+    })
+}
+
+/// The combined residual `d_k = √(|e_p(k)|² + (w·|e_r(k)|)²)` (mm) of every pair: position residual
+/// \[30\] and orientation residual `log(R*ᵀ R_m)` weighted by `w = mm_per_rad`.
+pub(crate) fn combined_residuals(
+    f_a: &Pose,
+    f_b: &Pose,
+    pairs: &[PosePair],
+    mm_per_rad: f64,
+) -> Vec<f64> {
+    let f_a_inv = f_a.inverse();
+    pairs
+        .iter()
+        .map(|pair| {
+            let (ep, er) = residuals_inv(&f_a_inv, f_b, pair);
+            (ep.norm_squared() + mm_per_rad * mm_per_rad * er.norm_squared()).sqrt()
+        })
+        .collect()
+}
+
+/// Medians of the position residual norm (mm) and of the orientation residual norm (rad) of a
+/// registration on some pairs (0 for empty input).
+pub(crate) fn median_residuals(f_a: &Pose, f_b: &Pose, pairs: &[PosePair]) -> (f64, f64) {
+    let f_a_inv = f_a.inverse();
+    let (mut np, mut nr): (Vec<f64>, Vec<f64>) = pairs
+        .iter()
+        .map(|pair| {
+            let (ep, er) = residuals_inv(&f_a_inv, f_b, pair);
+            (ep.norm(), er.norm())
+        })
+        .unzip();
+    (median(&mut np), median(&mut nr))
+}
+
+/// The Huber cost of one combined residual `d` with threshold `delta`: `d²` up to `delta`, then
+/// `2·delta·d − delta²` (convex, continuous slope).
+pub(crate) fn huber_cost(d: f64, delta: f64) -> f64 {
+    if d <= delta {
+        d * d
+    } else {
+        2.0 * delta * d - delta * delta
+    }
+}
+
+/// Minimises the fixed-scale Huber cost `(1/N) Σ huber_cost(d_k, delta_mm)` of the combined residuals
+/// ([`combined_residuals`] with `mm_per_rad`) over `F_A`, `F_B`, from a start near the solution, by
+/// iteratively reweighted Levenberg-Marquardt (weights `min(1, delta/d_k)`, at most `rounds` rounds
+/// of at most `options.lm_max_iter` iterations). Unlike the refinement of [`register`], the scale is
+/// fixed, so the cost is one function of the data for every call: the latency search compares it
+/// across candidates. Returns the registration (with the Huber weights) and the cost at it.
+pub(crate) fn refine_huber(
+    pairs: &[PosePair],
+    f_a: &Pose,
+    f_b: &Pose,
+    mm_per_rad: f64,
+    delta_mm: f64,
+    rounds: usize,
+    options: &RegistrationOptions,
+) -> Result<(Registration, f64)> {
+    let mut reg = checked_start(pairs, f_a, f_b, options)?;
+    if !(mm_per_rad.is_finite() && mm_per_rad > 0.0 && delta_mm.is_finite() && delta_mm > 0.0) {
+        return Err(Error::BadOption {
+            what: "Huber scale (mm_per_rad, delta_mm)",
+            value: mm_per_rad.min(delta_mm),
+        });
+    }
+    let weights_of = |reg: &Registration| -> Vec<f64> {
+        combined_residuals(&reg.f_a, &reg.f_b, pairs, mm_per_rad)
+            .into_iter()
+            .map(|d| if d <= delta_mm { 1.0 } else { delta_mm / d })
+            .collect()
     };
-    refine(pairs, &mut reg, options);
-    Ok(finish(pairs, reg))
+    let mut weights = weights_of(&reg);
+    for round in 0..rounds.max(1) {
+        reg.robust_rounds += 1;
+        reg.refine_iterations +=
+            levenberg_marquardt(pairs, &mut reg, &weights, 1.0, 1.0 / mm_per_rad, options);
+        let new_weights = weights_of(&reg);
+        let change = max_change(&new_weights, &weights);
+        weights = new_weights;
+        if round > 0 && change < 1e-4 {
+            break;
+        }
+    }
+    let n = pairs.len().max(1) as f64;
+    let cost = combined_residuals(&reg.f_a, &reg.f_b, pairs, mm_per_rad)
+        .into_iter()
+        .map(|d| huber_cost(d, delta_mm))
+        .sum::<f64>()
+        / n;
+    reg.weights = weights;
+    Ok((finish(pairs, reg), cost))
 }
 
 /// Fills the residual figures of a registration.
@@ -660,6 +762,14 @@ fn right_jacobian_inv(phi: &Vector3<f64>) -> Matrix3<f64> {
     Matrix3::identity() + 0.5 * s + coef * s * s
 }
 
+/// The largest absolute difference between two weight vectors.
+fn max_change(a: &[f64], b: &[f64]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f64::max)
+}
+
 fn median(values: &mut [f64]) -> f64 {
     if values.is_empty() {
         return 0.0;
@@ -721,11 +831,7 @@ fn refine(pairs: &[PosePair], reg: &mut Registration, options: &RegistrationOpti
             Some(wmm) => sp / wmm,
             None => sp / (mp / mr).clamp(1.0, 1e4),
         };
-        let change = new_weights
-            .iter()
-            .zip(&weights)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0, f64::max);
+        let change = max_change(&new_weights, &weights);
         weights = new_weights;
         if reg.robust_rounds > 1 && change < 1e-3 {
             break;
