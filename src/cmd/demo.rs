@@ -43,7 +43,7 @@ use serde_json::json;
 use crate::cmd::correct::{self, Selection};
 use crate::cmd::eval;
 use crate::cmd::fit::{self, FitConfig, ModelChoice};
-use crate::cmd::record::{self, DeviceSetup, RecordEvent, Recording, Role, RomSpec};
+use crate::cmd::record::{self, DeviceSetup, Recording, Role, RomSpec};
 use crate::data::{self, PairingArgs};
 use crate::ndiclient::now_ns;
 
@@ -63,9 +63,49 @@ pub struct DemoArgs {
     /// Seed of the simulation (overrides the scenario's).
     #[arg(long, value_name = "N")]
     pub seed: Option<u64>,
+    /// The error model to fit: `bernstein:N`, `kdtree`, or `auto` (chosen by cross-validation).
+    #[arg(long, value_name = "M", default_value = "auto", value_parser = parse_model)]
+    pub model: ModelChoice,
     /// Run the offline pipeline on `emcal simulate-log` logs instead (no ptys, no proxy).
     #[arg(long)]
     pub offline: bool,
+}
+
+/// `--model` (the syntax of `emcal fit --model`).
+fn parse_model(s: &str) -> Result<ModelChoice, String> {
+    if s == "auto" {
+        return Ok(ModelChoice::Auto);
+    }
+    s.parse::<emcal_math::field::ModelSpec>()
+        .map(ModelChoice::Spec)
+        .map_err(|e| format!("{e} (or auto)"))
+}
+
+/// `fit::fit` on one calibration log and one registration log; writes the calibration file and
+/// the HTML report.
+fn fit_and_save(
+    calibration_log: &Path,
+    registration_log: &Path,
+    model: ModelChoice,
+    pairing: PairingArgs,
+    calib_path: &Path,
+    report_path: &Path,
+) -> anyhow::Result<fit::FitOutcome> {
+    let outcome = fit::fit(&FitConfig {
+        logs: vec![calibration_log.to_path_buf()],
+        registration: vec![registration_log.to_path_buf()],
+        model,
+        latency_ms: None,
+        pairing,
+        report: true,
+        refine_rounds: fit::REFINE_ROUNDS,
+    })?;
+    crate::calibfile::save(calib_path, &outcome.calibration)?;
+    if let Some(r) = &outcome.report {
+        std::fs::write(report_path, crate::report::render(r))
+            .with_context(|| format!("writing {}", report_path.display()))?;
+    }
+    Ok(outcome)
 }
 
 /// The built-in demo lab: the default field, rig, noise and clocks, with sessions short enough to
@@ -322,22 +362,16 @@ fn run_offline(args: &DemoArgs) -> anyhow::Result<ExitCode> {
     let calibration_log = sim_dir.join("calibration.mcap");
     let validation = sim_dir.join("validation.mcap");
 
-    let outcome = fit::fit(&FitConfig {
-        logs: vec![calibration_log],
-        registration: vec![registration],
-        model: ModelChoice::Auto,
-        latency_ms: None,
-        pairing: PairingArgs::default(),
-        report: true,
-        refine_rounds: fit::REFINE_ROUNDS,
-    })?;
     let calib_path = out.join("calibration.json");
-    crate::calibfile::save(&calib_path, &outcome.calibration)?;
     let report_path = out.join("report.html");
-    if let Some(r) = &outcome.report {
-        std::fs::write(&report_path, crate::report::render(r))
-            .with_context(|| format!("writing {}", report_path.display()))?;
-    }
+    let outcome = fit_and_save(
+        &calibration_log,
+        &registration,
+        args.model,
+        PairingArgs::default(),
+        &calib_path,
+        &report_path,
+    )?;
 
     let corrector = crate::calibfile::corrector(&outcome.calibration, false)?;
     let corrected = out.join("validation-corrected.mcap");
@@ -608,60 +642,20 @@ fn wait_until(
     }
 }
 
-/// Where one recorded frame goes.
-type Route<'a> = dyn FnMut(Role, &FrameRecord) -> anyhow::Result<()> + 'a;
-
-/// Drives a recording until host time `until` (or a device failure / `stop`), handing every frame to
-/// `route`; finishes it (devices back to 9600) and hands on the frames still queued.
+/// [`record::drive`] until host time `until`; `stop` makes it an error.
 fn drive(
     recording: Recording,
     until: u64,
     stop: &AtomicBool,
     pb: &indicatif::ProgressBar,
     label: &str,
-    route: &mut Route<'_>,
+    route: &mut record::Route<'_>,
 ) -> anyhow::Result<record::Counts> {
-    let mut counts = record::Counts::default();
-    let mut failure = None;
-    let mut last = Instant::now();
-    while now_ns() < until {
-        if stop.load(Ordering::SeqCst) {
-            failure = Some(anyhow::anyhow!("interrupted"));
-            break;
-        }
-        match recording.next(Duration::from_millis(50)) {
-            Some(RecordEvent::Frame(role, rec)) => {
-                counts.add(role, &rec);
-                if let Err(e) = route(role, &rec) {
-                    failure = Some(e);
-                    break;
-                }
-            }
-            Some(RecordEvent::Failed(msg)) => {
-                failure = Some(anyhow::anyhow!("{msg}"));
-                break;
-            }
-            None => {}
-        }
-        if last.elapsed() >= Duration::from_millis(200) {
-            let left = until.saturating_sub(now_ns()) as f64 / 1e9;
-            pb.set_message(format!("{label}: {} ({left:.1} s left)", counts.line()));
-            last = Instant::now();
-        }
+    let driven = record::drive(recording, Some(until), stop, pb, label, route)?;
+    if stop.load(Ordering::SeqCst) {
+        bail!("interrupted");
     }
-    let finished = recording.finish();
-    if let Some(e) = failure {
-        return Err(e);
-    }
-    for event in finished?.rest {
-        if let RecordEvent::Frame(role, rec) = event
-            && rec.log_time < until
-        {
-            counts.add(role, &rec);
-            route(role, &rec)?;
-        }
-    }
-    Ok(counts)
+    Ok(driven.counts)
 }
 
 /// A log writer for one recorded session.
@@ -918,21 +912,15 @@ fn live(args: &DemoArgs, stop: &Arc<AtomicBool>, start: Instant) -> anyhow::Resu
             .flatten(),
         ref_base: assigned_ref.get(1).copied(),
     };
-    let outcome = fit::fit(&FitConfig {
-        logs: vec![calibration_log.clone()],
-        registration: vec![registration_log.clone()],
-        model: ModelChoice::Auto,
-        latency_ms: None,
-        pairing: pairing_args,
-        report: true,
-        refine_rounds: fit::REFINE_ROUNDS,
-    })
+    let outcome = fit_and_save(
+        &calibration_log,
+        &registration_log,
+        args.model,
+        pairing_args,
+        &calib_path,
+        &report_path,
+    )
     .context("fitting the recorded sessions")?;
-    crate::calibfile::save(&calib_path, &outcome.calibration)?;
-    if let Some(r) = &outcome.report {
-        std::fs::write(&report_path, crate::report::render(r))
-            .with_context(|| format!("writing {}", report_path.display()))?;
-    }
     if stop.load(Ordering::SeqCst) {
         bail!("interrupted");
     }

@@ -604,6 +604,76 @@ pub fn progress(prefix: &str) -> ProgressBar {
     pb
 }
 
+/// Where [`drive`] hands each recorded frame.
+pub type Route<'a> = dyn FnMut(Role, &FrameRecord) -> anyhow::Result<()> + 'a;
+
+/// What [`drive`] did.
+#[derive(Debug, Default)]
+pub struct Driven {
+    /// Frames and tools seen.
+    pub counts: Counts,
+    /// Per device, its polling counts.
+    pub stats: Vec<(Role, DeviceStats)>,
+}
+
+/// Drives a recording until host time `until` (ns since the Unix epoch; `None`: no limit) or
+/// `stop`, handing every frame to `route` and showing the counts on `pb`; then finishes the
+/// recording (devices stopped and back at 9600) and hands on the frames still queued (those before
+/// `until`). A device failure or an error of `route` ends it with that error (after finishing).
+pub fn drive(
+    recording: Recording,
+    until: Option<u64>,
+    stop: &AtomicBool,
+    pb: &ProgressBar,
+    label: &str,
+    route: &mut Route<'_>,
+) -> anyhow::Result<Driven> {
+    let mut counts = Counts::default();
+    let mut failure = None;
+    let mut last = Instant::now();
+    let before_end = |t: u64| until.is_none_or(|u| t < u);
+    while before_end(crate::ndiclient::now_ns()) && !stop.load(Ordering::SeqCst) {
+        match recording.next(Duration::from_millis(50)) {
+            Some(RecordEvent::Frame(role, rec)) => {
+                counts.add(role, &rec);
+                if let Err(e) = route(role, &rec) {
+                    failure = Some(e);
+                    break;
+                }
+            }
+            Some(RecordEvent::Failed(msg)) => {
+                failure = Some(anyhow::anyhow!("{msg}"));
+                break;
+            }
+            None => {}
+        }
+        if last.elapsed() >= Duration::from_millis(200) {
+            let left = until
+                .map(|u| {
+                    let s = u.saturating_sub(crate::ndiclient::now_ns()) as f64 / 1e9;
+                    format!(" ({s:.1} s left)")
+                })
+                .unwrap_or_default();
+            pb.set_message(format!("{label}: {}{left}", counts.line()));
+            last = Instant::now();
+        }
+    }
+    let finished = recording.finish();
+    if let Some(e) = failure {
+        return Err(e);
+    }
+    let Finished { stats, rest } = finished?;
+    for event in rest {
+        if let RecordEvent::Frame(role, rec) = event
+            && before_end(rec.log_time)
+        {
+            counts.add(role, &rec);
+            route(role, &rec)?;
+        }
+    }
+    Ok(Driven { counts, stats })
+}
+
 /// Runs `emcal record`.
 pub fn run(args: RecordArgs) -> anyhow::Result<ExitCode> {
     if let Some(d) = args.duration
@@ -663,72 +733,35 @@ pub fn run(args: RecordArgs) -> anyhow::Result<ExitCode> {
     }
     let pb = progress("recording");
     let started = Instant::now();
-    let deadline = args.duration.map(|d| started + Duration::from_secs_f64(d));
-    let mut counts = Counts::default();
-    let mut failure: Option<anyhow::Error> = None;
+    let until = args
+        .duration
+        .map(|d| crate::ndiclient::now_ns().saturating_add((d * 1e9) as u64));
     let mut bad_records = 0u64;
-    let mut write =
-        |writer: &mut LogWriter<_>, role: Role, record: &FrameRecord, counts: &mut Counts| {
+    let driven = {
+        let mut route = |role: Role, record: &FrameRecord| -> anyhow::Result<()> {
             match writer.frame(topic(role), record) {
-                Ok(()) => counts.add(role, record),
+                Ok(()) => {}
                 Err(emcal_log::Error::InvalidRecord { .. }) => bad_records += 1,
                 Err(e) => return Err(anyhow::Error::from(e).context("writing the log")),
             }
+            writer
+                .maybe_flush(Instant::now())
+                .context("writing the log")?;
             Ok(())
         };
-    let mut last_draw = Instant::now();
-    loop {
-        if stop.load(Ordering::SeqCst) || deadline.is_some_and(|d| Instant::now() >= d) {
-            break;
-        }
-        match recording.next(Duration::from_millis(50)) {
-            Some(RecordEvent::Frame(role, record)) => {
-                if let Err(e) = write(&mut writer, role, &record, &mut counts) {
-                    failure = Some(e);
-                    break;
-                }
-            }
-            Some(RecordEvent::Failed(msg)) => {
-                failure = Some(anyhow::anyhow!("{msg}"));
-                break;
-            }
-            None => {}
-        }
-        if last_draw.elapsed() >= Duration::from_millis(200) {
-            pb.set_message(counts.line());
-            last_draw = Instant::now();
-        }
-        writer
-            .maybe_flush(Instant::now())
-            .context("writing the log")?;
-    }
+        drive(recording, until, &stop, &pb, "recording", &mut route)
+    };
     let interrupted = stop.load(Ordering::SeqCst);
     pb.finish_and_clear();
-    let finished = recording.finish();
-    let Finished { stats, rest } = match finished {
-        Ok(x) => x,
-        Err(e) => {
-            failure.get_or_insert(e);
-            Finished::default()
-        }
-    };
-    for event in rest {
-        if let RecordEvent::Frame(role, record) = event
-            && failure.is_none()
-            && let Err(e) = write(&mut writer, role, &record, &mut counts)
-        {
-            failure = Some(e);
-        }
-    }
     writer
         .finish()
         .with_context(|| format!("finishing {}", args.out.display()))?;
-    if let Some(e) = failure {
-        return Err(e.context(format!(
+    let Driven { counts, stats } = driven.map_err(|e| {
+        e.context(format!(
             "recording stopped; {} holds what was recorded",
             args.out.display()
-        )));
-    }
+        ))
+    })?;
     let seconds = started.elapsed().as_secs_f64();
     let repeats: u64 = stats.iter().map(|(_, s)| s.repeats).sum();
     println!(
