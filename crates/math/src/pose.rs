@@ -112,7 +112,7 @@ mod tests {
     #[test]
     fn ndi_round_trip() {
         let q = [0.7303, 0.0, -0.6831, 0.0];
-        let n = (q[0] * q[0] + q[2] * q[2]) as f64;
+        let n: f64 = q[0] * q[0] + q[2] * q[2];
         let q = [q[0] / n.sqrt(), 0.0, q[2] / n.sqrt(), 0.0];
         let pose = pose_from_ndi(q, [1.0, -2.0, -250.0]).unwrap();
         let (q2, t2) = pose_to_ndi(&pose);
