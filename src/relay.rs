@@ -45,6 +45,8 @@ pub const BREAK_RESET_TIMEOUT: Duration = Duration::from_secs(12);
 const HELD_CLIENT_MAX: usize = 4096;
 /// The default 9600 baud after any reset.
 pub const DEFAULT_BAUD: u32 = 9600;
+/// A reply outstanding without a byte for this long no longer holds back a client's break.
+pub const STALLED_REPLY: Duration = Duration::from_secs(1);
 /// `OKAY` with its CRC.
 const OKAY: &[u8] = b"OKAYA896\r";
 
@@ -241,6 +243,8 @@ pub struct Relay {
     held_client: Vec<u8>,
     stats: RelayStats,
     latency: LatencyHistogram,
+    /// When a command last went to the device or device bytes last came.
+    last_activity: Option<Instant>,
 }
 
 impl std::fmt::Debug for Relay {
@@ -272,6 +276,7 @@ impl Relay {
             held_client: Vec::with_capacity(HELD_CLIENT_MAX),
             stats: RelayStats::default(),
             latency: LatencyHistogram::default(),
+            last_activity: None,
         }
     }
 
@@ -296,8 +301,13 @@ impl Relay {
     }
 
     /// Whether the device is in the middle of a reply or a reset (a break decision should wait).
+    /// A reply that has not moved for [`STALLED_REPLY`] does not count: the device may never
+    /// answer a command it got garbled, and the client's break must still be heard.
     pub fn device_busy(&self) -> bool {
-        self.framer.is_waiting() || self.restore.is_some()
+        let moving = self
+            .last_activity
+            .is_some_and(|t| t.elapsed() < STALLED_REPLY);
+        self.restore.is_some() || (self.framer.is_waiting() && moving)
     }
 
     /// When [`Relay::poll`] must run next, if a timer is armed.
@@ -398,6 +408,7 @@ impl Relay {
         }
         io.to_device(cmd)?;
         io.serial(SerialDirection::ToDevice, io.wall_ns(), cmd);
+        self.last_activity = Some(Instant::now());
         self.stats.commands += 1;
         self.pending = pending;
         self.framer.expect(expectation);
@@ -433,6 +444,7 @@ impl Relay {
     ) -> io::Result<()> {
         let t = io.wall_ns();
         io.serial(SerialDirection::FromDevice, t, bytes);
+        self.last_activity = Some(read_at);
         if self.restore.is_some() {
             self.framer.push(bytes);
             return self.restore_events(read_at, io);

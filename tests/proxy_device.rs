@@ -152,11 +152,7 @@ type Sent = Arc<std::sync::Mutex<Vec<Vec<u8>>>>;
 
 /// A fake device on a pty: OKAY to everything, and to `BX` a valid one-tool reply whose body CRC
 /// is corrupted on every second BX. Returns the slave path, the replies it sent, and a stop flag.
-fn fake_device() -> (
-    PathBuf,
-    Arc<std::sync::Mutex<Vec<Vec<u8>>>>,
-    Arc<AtomicBool>,
-) {
+fn fake_device() -> (PathBuf, Sent, Arc<AtomicBool>) {
     let pair = nix::pty::openpty(None, None).expect("openpty");
     let slave_path = nix::unistd::ttyname(&pair.slave).expect("ttyname");
     let mut tio = tcgetattr(&pair.slave).expect("tcgetattr");
@@ -331,4 +327,35 @@ fn wall_ns() -> u64 {
         .duration_since(UNIX_EPOCH)
         .unwrap_or_default();
     u64::try_from(d.as_nanos()).unwrap_or(u64::MAX)
+}
+
+#[test]
+fn a_device_left_at_115200_is_found_and_brought_back_to_9600() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (sim, device) = start_sim(dir.path(), None, &[]);
+    {
+        // A previous session left the device at 115200 (as SKS and ndicapi do).
+        let mut direct = RawClient::open(&device);
+        assert_eq!(direct.ask("INIT:"), "OKAYA896\r");
+        assert_eq!(direct.ask("COMM:50000"), "OKAYA896\r");
+    }
+    let (proxy, link, log_path) = start_proxy(dir.path(), &device, &[]);
+    let mut c = RawClient::open(&link);
+    assert_eq!(
+        c.ask("INIT:"),
+        "OKAYA896\r",
+        "a 9600 client is heard at once"
+    );
+    assert!(c.ask("VER:0").contains(SIM_SERIAL));
+    drop(c);
+    let (status, stderr) = proxy.terminate(T);
+    assert!(status.success(), "{stderr}");
+    let sim_err = sim.stop_ok();
+    assert!(sim_err.contains(" 0 breaks"), "{sim_err}");
+    let log = read_log(&log_path);
+    assert!(
+        !log.events
+            .iter()
+            .any(|e| matches!(e, Event::DeviceReset { port: Port::Client }))
+    );
 }

@@ -136,28 +136,28 @@ pub fn run(args: ProxyArgs) -> anyhow::Result<ExitCode> {
         calibration_sha256: calibration.as_ref().map(|(c, _)| c.sha256.clone()),
         ..SessionInfo::default()
     };
-    if calibration.is_some() {
-        match query_version(&mut device) {
-            Some(text) => {
-                info.device_serial = crate::data::serial_from_text(&text);
-                info.device_version = Some(text);
+    let device_bauds = if args.device_bauds.is_empty() {
+        device.supported_bauds()
+    } else {
+        args.device_bauds.clone()
+    };
+    match find_device(&mut device, &device_bauds) {
+        Some(text) => {
+            info.device_serial = crate::data::serial_from_text(&text);
+            info.device_version = Some(text);
+            if calibration.is_some() {
                 check_device(
                     calib_serial.as_deref(),
                     info.device_serial.as_deref(),
                     args.force_device,
                 )?;
             }
-            None => tracing::warn!(
-                "the device did not answer VER 0 at 9600 baud; its serial number is checked \
-                 against the calibration when a client asks for VER 0"
-            ),
         }
+        None => tracing::warn!(
+            "the device did not answer VER 0 at any rate; its serial number is checked against \
+             the calibration when a client asks for VER 0"
+        ),
     }
-    let device_bauds = if args.device_bauds.is_empty() {
-        device.supported_bauds()
-    } else {
-        args.device_bauds.clone()
-    };
     tracing::info!("device bauds: {device_bauds:?}");
 
     let log = match &args.log {
@@ -291,26 +291,27 @@ fn io_loop(
 
         // Client opens and closes.
         if let Some(w) = watch {
-            let (opened, closed) = w.read_events();
-            for _ in 0..opened {
-                openers += 1;
-                if openers == 1 {
-                    tracing::info!("client connected");
-                    relay.client_changed();
-                    if let Some(l) = log {
-                        l.try_event(wall_ns(), Event::ClientConnected);
+            // In order: a close and the next open may come in one batch.
+            w.read_events(|opened| {
+                if opened {
+                    openers += 1;
+                    if openers == 1 {
+                        tracing::info!("client connected");
+                        relay.client_changed();
+                        if let Some(l) = log {
+                            l.try_event(wall_ns(), Event::ClientConnected);
+                        }
+                    }
+                } else {
+                    openers = (openers - 1).max(0);
+                    if openers == 0 {
+                        tracing::info!("client disconnected");
+                        if let Some(l) = log {
+                            l.try_event(wall_ns(), Event::ClientDisconnected);
+                        }
                     }
                 }
-            }
-            for _ in 0..closed {
-                openers = (openers - 1).max(0);
-                if openers == 0 {
-                    tracing::info!("client disconnected");
-                    if let Some(l) = log {
-                        l.try_event(wall_ns(), Event::ClientDisconnected);
-                    }
-                }
-            }
+            });
         }
 
         // Device gone: try to reopen it now and then.
@@ -475,11 +476,57 @@ fn check_device(calib: Option<&str>, device: Option<&str>, force: bool) -> anyho
     }
 }
 
-/// Asks the device for `VER 0` at 9600 (before any client); the reply text without CRC.
-fn query_version(device: &mut DevicePort) -> Option<String> {
-    let cmd = b"VER:065EE\r";
+/// Before any client: finds the rate the device talks at (9600, else each rate of `bauds`),
+/// asking `VER 0`, and brings it back to 9600 with `COMM 00000` if it was left elsewhere (a client
+/// starts at 9600). Returns the `VER 0` text (without CRC); the port is at 9600 afterwards.
+fn find_device(device: &mut DevicePort, bauds: &[u32]) -> Option<String> {
+    let mut rates = vec![DEFAULT_BAUD, 115_200];
+    for &b in bauds {
+        if !rates.contains(&b) {
+            rates.push(b);
+        }
+    }
+    let mut found = None;
+    for (i, &rate) in rates.iter().enumerate() {
+        if rate != DEFAULT_BAUD && !bauds.contains(&rate) {
+            continue;
+        }
+        if device.set_baud(rate).is_err() {
+            continue;
+        }
+        let timeout = if i == 0 {
+            QUERY_TIMEOUT
+        } else {
+            QUERY_TIMEOUT / 3
+        };
+        if let Some(line) = ask_line(device, b"VER:065EE\r", timeout)
+            && emcal_ndi::ascii_crc_ok(&line)
+            && !line.starts_with(b"ERROR")
+        {
+            let text = line.get(..line.len().saturating_sub(5)).unwrap_or(&[]);
+            found = Some((rate, String::from_utf8_lossy(text).into_owned()));
+            break;
+        }
+    }
+    let (rate, text) = found?;
+    if rate != DEFAULT_BAUD {
+        tracing::info!("the device was left at {rate} baud; bringing it back to 9600 (COMM 00000)");
+        let ok = ask_line(device, b"COMM:000000084\r", QUERY_TIMEOUT)
+            .is_some_and(|l| l == b"OKAYA896\r");
+        if !ok {
+            tracing::warn!("the device did not accept COMM 00000; a client reset will be needed");
+        }
+    }
+    if device.set_baud(DEFAULT_BAUD).is_err() {
+        tracing::warn!("cannot set the device port back to 9600");
+    }
+    Some(text)
+}
+
+/// Writes `cmd` and reads one CR-terminated line for at most `timeout`.
+fn ask_line(device: &mut DevicePort, cmd: &[u8], timeout: Duration) -> Option<Vec<u8>> {
     device.write_all(cmd).ok()?;
-    let deadline = Instant::now() + QUERY_TIMEOUT;
+    let deadline = Instant::now() + timeout;
     let mut got = Vec::new();
     let mut buf = [0u8; 512];
     while Instant::now() < deadline {
@@ -493,12 +540,7 @@ fn query_version(device: &mut DevicePort) -> Option<String> {
             _ => return None,
         }
         if let Some(end) = got.iter().position(|&b| b == b'\r') {
-            let line = got.get(..=end)?;
-            if !emcal_ndi::ascii_crc_ok(line) || line.starts_with(b"ERROR") {
-                return None;
-            }
-            let text = line.get(..line.len().checked_sub(5)?)?;
-            return Some(String::from_utf8_lossy(text).into_owned());
+            return got.get(..=end).map(<[u8]>::to_vec);
         }
     }
     None
@@ -705,11 +747,10 @@ impl SlaveWatch {
         self.fd.as_fd()
     }
 
-    /// Opens and closes since the last call.
-    fn read_events(&self) -> (u32, u32) {
+    /// Calls `f(true)` per open and `f(false)` per close since the last call, in order.
+    fn read_events(&self, mut f: impl FnMut(bool)) {
         use nix::libc;
         let mut buf = [0u8; 1024];
-        let (mut opened, mut closed) = (0, 0);
         loop {
             let n = match nix::unistd::read(&self.fd, &mut buf) {
                 Ok(n) if n > 0 => n,
@@ -723,15 +764,14 @@ impl SlaveWatch {
                 let mask = u32::from_ne_bytes([ev[4], ev[5], ev[6], ev[7]]);
                 let len = u32::from_ne_bytes([ev[12], ev[13], ev[14], ev[15]]) as usize;
                 if mask & libc::IN_OPEN != 0 {
-                    opened += 1;
+                    f(true);
                 }
                 if mask & (libc::IN_CLOSE_WRITE | libc::IN_CLOSE_NOWRITE) != 0 {
-                    closed += 1;
+                    f(false);
                 }
                 at += head + len;
             }
         }
-        (opened, closed)
     }
 }
 

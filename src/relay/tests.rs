@@ -412,3 +412,13 @@ fn encoded(body: &str) -> Vec<u8> {
     v.extend(format!("{:04X}\r", crc16(body.as_bytes())).bytes());
     v
 }
+
+#[test]
+fn a_stalled_reply_does_not_hold_back_a_break() {
+    let mut r = relay(None);
+    let mut io = Mock::default();
+    r.on_client_bytes(b"INIT:E3A5\r", None, &mut io).unwrap();
+    assert!(r.device_busy(), "a reply is outstanding");
+    r.last_activity = Some(Instant::now() - STALLED_REPLY);
+    assert!(!r.device_busy(), "nothing moved for a second");
+}
