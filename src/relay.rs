@@ -210,7 +210,8 @@ impl LatencyHistogram {
         Duration::from_nanos(self.max_ns)
     }
 
-    /// The `p`-quantile (0..=1) to the bin's upper edge (1 µs), `None` without samples.
+    /// The `p`-quantile (0..=1) to the bin's upper edge (1 µs, at most the maximum), `None`
+    /// without samples.
     pub fn quantile(&self, p: f64) -> Option<Duration> {
         if self.count == 0 {
             return None;
@@ -220,7 +221,7 @@ impl LatencyHistogram {
         for (i, &b) in self.bins.iter().enumerate() {
             seen += u64::from(b);
             if seen >= rank {
-                return Some(Duration::from_micros(i as u64 + 1));
+                return Some(Duration::from_micros(i as u64 + 1).min(self.max()));
             }
         }
         Some(self.max())
