@@ -204,7 +204,7 @@ impl Pty {
             Parity::Even
         };
         Ok(LineSettings {
-            baud: baud_bps(termios::cfgetospeed(&tio)),
+            baud: output_baud(&tio),
             data_bits,
             parity,
             stop_bits: if cflag.contains(ControlFlags::CSTOPB) {
@@ -307,6 +307,18 @@ impl Drop for LinkGuard {
             let _ = fs::remove_file(&self.link);
         }
     }
+}
+
+/// The output speed of a termios in bit/s, or `None` for a speed with no standard code.
+///
+/// nix's `cfgetospeed` panics when the speed code is not one it knows (`BOTHER`, which the
+/// `serialport` crate sets on Linux for custom rates), so the code is read through libc and
+/// converted fallibly: a client's odd setting must never bring the device down.
+fn output_baud(tio: &termios::Termios) -> Option<u32> {
+    let raw: nix::libc::termios = tio.clone().into();
+    // SAFETY: `raw` is a valid, initialised termios structure owned by this frame.
+    let code = unsafe { nix::libc::cfgetospeed(&raw) };
+    BaudRate::try_from(code).ok().and_then(baud_bps)
 }
 
 /// Baud rate in bit/s of a termios speed code.
@@ -449,6 +461,22 @@ mod tests {
             }
         }
         panic!("no packet within 1 s");
+    }
+
+    /// Regression (found through the proxy): a client that sets a custom rate the way the
+    /// `serialport` crate does on Linux (termios2 with `BOTHER`) made `client_line` panic inside
+    /// nix. The rate is now reported as unknown.
+    #[test]
+    fn custom_client_rate_is_unknown_not_a_panic() {
+        let pty = Pty::open().expect("pty");
+        let path = pty.slave_path().to_string_lossy().into_owned();
+        let port = serialport::new(path, 250_000)
+            .timeout(Duration::from_millis(10))
+            .open()
+            .expect("open slave with a custom rate");
+        let line = pty.client_line().expect("line");
+        assert_eq!(line.baud, None);
+        drop(port);
     }
 
     #[test]
