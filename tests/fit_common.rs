@@ -89,9 +89,12 @@ impl Simulated {
     }
 }
 
+/// One scenario's simulation, made by the first caller.
+type Cell = Arc<OnceLock<Arc<Simulated>>>;
+
 /// Simulates `tests/data/scenarios/<name>.toml` once per test run (later callers wait and share).
 pub fn simulated(name: &str) -> Arc<Simulated> {
-    static CACHE: OnceLock<Mutex<HashMap<String, Arc<OnceLock<Arc<Simulated>>>>>> = OnceLock::new();
+    static CACHE: OnceLock<Mutex<HashMap<String, Cell>>> = OnceLock::new();
     let cell = {
         let mut map = CACHE.get_or_init(Default::default).lock().expect("cache");
         map.entry(name.to_string()).or_default().clone()
