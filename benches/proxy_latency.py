@@ -4,8 +4,8 @@ through the proxy (transparent, and with a calibration), on pseudo-terminals.
 
 Usage (from the repository root):
 
-    $(bash .ci/python-env) benches/proxy_latency.py [--frames-max 3000] [--frames-40hz 400]
-        [--rounds 2] [--rates max,40] [--emcal target/release/emcal] [--json results.json]
+    $(bash .ci/python-env) benches/proxy_latency.py [--frames-max 5000] [--frames-40hz 600]
+        [--rounds 3] [--rates max,40] [--emcal target/release/emcal] [--json results.json]
 
 For each rate (`max`: `emcal sim --rate max` and the client polls back to back; `40`: the
 simulator paced at 40 Hz and the client sends one BX every 25 ms) and each configuration
@@ -305,14 +305,15 @@ def us(ns):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--frames-max", type=int, default=3000, help="timed BX per run at --rate max")
-    ap.add_argument("--frames-40hz", type=int, default=400, help="timed BX per run at 40 Hz")
-    ap.add_argument("--rounds", type=int, default=2, help="rounds over the three configurations")
+    ap.add_argument("--frames-max", type=int, default=5000, help="timed BX per run at --rate max")
+    ap.add_argument("--frames-40hz", type=int, default=600, help="timed BX per run at a paced rate (40 Hz)")
+    ap.add_argument("--rounds", type=int, default=3, help="rounds over the three configurations")
     ap.add_argument("--rates", default="max,40", help="comma-separated: max and/or 40")
     ap.add_argument("--emcal", help="emcal binary (default: build and use target/release/emcal)")
     ap.add_argument("--no-build", action="store_true", help="do not run cargo build first")
     ap.add_argument("--scenario", help="scenario for emcal sim (default: the built-in one)")
     ap.add_argument("--json", help="also write the results to this file")
+    ap.add_argument("--commit", help="the commit to report (default: the repository's HEAD)")
     args = ap.parse_args()
 
     emcal = emcal_binary(args.emcal, build=not args.no_build)
@@ -320,7 +321,9 @@ def main():
     for r in rates:
         if r != "max" and not (r.replace(".", "", 1).isdigit() and float(r) > 0):
             raise SystemExit(f"bad rate {r!r}: max or a positive number of Hz")
-    results = {"emcal": emcal, "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True,
+                            text=True).stdout.strip() or "?"
+    results = {"emcal": emcal, "commit": args.commit or commit, "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                "loadavg_start": os.getloadavg(), "cpus": os.cpu_count(), "rates": {}}
     failed = False
     with tempfile.TemporaryDirectory(prefix="emcal-latency-") as workdir:
@@ -368,7 +371,8 @@ def main():
     def f(x):
         return "-" if x is None else f"{x:.0f}"
 
-    print(f"emcal proxy latency, client-side ndicapi BX:0801 round trip (µs); "
+    print(f"emcal proxy latency at commit {results['commit'][:12]}, {results['started']}: "
+          f"client-side ndicapi BX:0801 round trip (µs); "
           f"{results['cpus']} CPUs, load {results['loadavg_start'][0]:.1f} at start, "
           f"{results['loadavg_end'][0]:.1f} at end")
     for rate, table in results["rates"].items():

@@ -4,22 +4,28 @@
 # ndicapi client polling through the proxy back to back (BX:0801, every 10th a TX:0801) for
 # SOAK_SECONDS (default 600). Then it checks:
 #   - every ndicapi command came back without an error (ndicapi verifies every reply's CRC, the
-#     header and body CRC of a BX, so a wrong CRC is an error NDI_BAD_CRC);
-#   - the proxy logged exactly one /aurora/frames and one /aurora/corrected message per BX/TX
-#     reply the client read, and every pose the client read equals the proxy's /aurora/corrected
-#     for that frame (same handles, status and frame number; float32 rounding for BX, the TX text's
-#     rounding for TX);
-#   - the proxy reported no bad-CRC replies and no log records dropped (it prints how many);
+#     header and body CRC of a BX, so a wrong CRC is an error NDI_BAD_CRC), and the proxy saw no
+#     reply with a bad CRC;
+#   - every pose the client read equals the proxy's /aurora/corrected for that frame (same
+#     handles, status and frame number; float32 rounding for BX, the TX text's rounding for TX),
+#     the proxy saw one frame per reply the client read, and no logged frame is one the client
+#     did not read;
+#   - log records dropped by the proxy's bounded log queue: reported (count and share), not
+#     failed. The queue is designed to drop rather than block forwarding, and at --rate max the
+#     client polls ~50 times faster than a real Aurora's 40 Hz. Replies whose frame was dropped
+#     from the log are counted and skipped (an ordered merge by frame number); every other reply
+#     is compared. A reply missing from the log while nothing was dropped fails;
 #   - the proxy's resident memory stays flat: sampled every SOAK_RSS_PERIOD s (default 5), its
 #     largest value after the warm-up (the first 10 % of the run) exceeds the value at the end of
-#     the warm-up by at most SOAK_RSS_SLACK_KB (default 4096 kB);
+#     the warm-up by at most SOAK_RSS_SLACK_KB (default 4096 kB); the slope is printed;
 # and prints a summary (also written to $SOAK_DIR/summary.json). Exit status 0 only if every check
 # passed.
 #
 # Usage (from anywhere):  SOAK_SECONDS=600 bash benches/soak.sh
-# Environment: SOAK_SECONDS, SOAK_DIR (keep everything there; default: a temporary directory that
-# is removed at the end), EMCAL (binary; default: cargo build --release and target/release/emcal),
-# SOAK_SCENARIO (default calib/scenarios/dynamic.toml), SOAK_RSS_PERIOD, SOAK_RSS_SLACK_KB,
+# Environment: SOAK_SECONDS; SOAK_COMMIT (the commit reported; default: HEAD at the start);
+# SOAK_DIR (keep everything there; default: a temporary directory removed at the end; the proxy's
+# log grows by ~3 MB/s); EMCAL (binary; default: cargo build --release, target/release/emcal);
+# SOAK_SCENARIO (default calib/scenarios/dynamic.toml); SOAK_RSS_PERIOD; SOAK_RSS_SLACK_KB;
 # SOAK_TX_EVERY (default 10; 0 = BX only).
 # Everything runs on pseudo-terminals of this host; nothing touches a real serial port.
 set -euo pipefail
@@ -50,7 +56,9 @@ fi
 cp "$emcal" "$dir/emcal"
 emcal="$dir/emcal"
 
-echo "soak: ${seconds} s in $dir (emcal $("$emcal" --version), commit $(git -C "$root" rev-parse --short HEAD 2>/dev/null || echo '?'))" >&2
+# The commit this run is reported against: SOAK_COMMIT, or the repository's HEAD at the start.
+commit="${SOAK_COMMIT:-$(git -C "$root" rev-parse HEAD 2>/dev/null || echo '?')}"
+echo "soak: ${seconds} s in $dir (emcal $("$emcal" --version), commit $commit)" >&2
 
 sim_pid=""
 proxy_pid=""
@@ -154,22 +162,26 @@ json.dump({"seconds": elapsed, "replies": replies, "bx": counts["BX"], "tx": cou
           open(f"{out}/client.json", "w"))
 EOF
 
-kill -INT "$proxy_pid"
-wait "$proxy_pid" || echo "soak: the proxy exited with status $?" >&2
+kill -INT "$proxy_pid" 2>/dev/null || echo "soak: the proxy had exited before the end" >&2
+proxy_status=0
+wait "$proxy_pid" || proxy_status=$?
 proxy_pid=""
-kill -INT "$sim_pid"
+kill -INT "$sim_pid" 2>/dev/null || echo "soak: the simulator had exited before the end" >&2
 wait "$sim_pid" || true
 sim_pid=""
 
 # The checks.
 check_status=0
-PYTHONPATH="$root/benches" "$py" - "$dir" "$rss_slack" "$client_status" "$(git -C "$root" rev-parse HEAD 2>/dev/null || echo '?')" <<'EOF' || check_status=$?
+PYTHONPATH="$root/benches" "$py" - "$dir" "$rss_slack" "$client_status" "$proxy_status" "$commit" <<'EOF' || check_status=$?
 import json, math, os, struct, sys, time
 from mcap.reader import make_reader
 from proxy_latency import parse_proxy_summary
 
-out, rss_slack, client_status, commit = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
+out, rss_slack, client_status, proxy_status, commit = (
+    sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), sys.argv[5])
 failures = []
+if proxy_status != 0:
+    failures.append(f"the proxy exited with status {proxy_status}; see {out}/proxy.err")
 if client_status != 0:
     failures.append(f"the client failed (exit {client_status}); see above")
 client = json.load(open(f"{out}/client.json")) if os.path.exists(f"{out}/client.json") else {}
@@ -277,6 +289,12 @@ if pending is not None:
     unmatched_log += 1
 raw_count = raw_seen[0]
 check_s = time.monotonic() - started
+chunks = None
+try:
+    with open(f"{out}/proxy.mcap", "rb") as f:
+        chunks = len(make_reader(f).get_summary().chunk_indexes)
+except Exception as e:  # a log without its summary section: reported, not fatal here
+    print(f"soak: no MCAP summary in the log ({e})", file=sys.stderr)
 
 errors = client.get("errors", {})
 if errors:
@@ -331,7 +349,8 @@ summary = {
     "replies_compared": compared_replies, "replies_not_logged": not_logged,
     "tool_samples_compared": compared, "corrected": corrected, "passed_raw": reasons,
     "mismatches": mismatches, "proxy": proxy, "rss": rss_report,
-    "log_bytes": os.path.getsize(f"{out}/proxy.mcap"), "check_seconds": round(check_s, 1),
+    "log_bytes": os.path.getsize(f"{out}/proxy.mcap"), "log_chunks": chunks,
+    "check_seconds": round(check_s, 1),
     "failures": failures,
 }
 json.dump(summary, open(f"{out}/summary.json", "w"), indent=1)
@@ -345,9 +364,11 @@ print(f"  logged: {raw_count} /aurora/frames, {logged_count} /aurora/corrected; 
       f"with their logged frame: {compared_replies}, not in the log (records dropped): {not_logged}")
 print(f"  ok tool samples compared with /aurora/corrected: {compared}, mismatches: {mismatches}; "
       f"corrected {corrected}, passed raw {reasons}")
-print(f"  log records: {proxy.get('log_written')} written, {dropped} dropped"
+written = proxy.get("log_written") or 0
+share = f" = {100 * dropped / (written + dropped):.1f} %" if dropped and written + dropped else ""
+print(f"  log records: {written} written, {dropped} dropped{share}"
       f"{' (the logger could not keep up; counted, forwarding never waited)' if dropped else ''}; "
-      f"log {summary['log_bytes'] / 1e6:.0f} MB")
+      f"log {summary['log_bytes'] / 1e6:.0f} MB in {chunks} chunks")
 print(f"  proxy added latency per reply (µs): p50 {a.get('p50')} p99 {a.get('p99')} max {a.get('max')}")
 if rss_report:
     print(f"  proxy RSS (kB): start {rss_report['start_kb']}, after warm-up {rss_report['after_warmup_kb']}, "
