@@ -15,8 +15,12 @@ use svg::{HeatMap, Marker, Series, Style, esc};
 pub struct LatencyCurve {
     /// `(delay ms, residual mm)`, sorted by delay.
     pub points: Vec<(f64, f64)>,
+    /// The minimum of `points` (ms).
+    pub raw_minimum_ms: f64,
     /// The chosen latency (ms).
     pub chosen_ms: f64,
+    /// A finer scan near the chosen latency on corrected frames (empty when there is none).
+    pub near: Vec<(f64, f64)>,
 }
 
 /// One horizontal slice of the volume for the error-magnitude heat maps.
@@ -171,6 +175,12 @@ pub fn render(r: &ReportInput) -> String {
     match &r.latency {
         Some(curve) => {
             let label = format!("{:.2} ms", curve.chosen_ms);
+            let _ = write!(
+                h,
+                "<p class=\"note\">Minimum of the scan of the raw frames: {:.2} ms; after the \
+                 refinement rounds on corrected frames: {:.2} ms (used).</p>",
+                curve.raw_minimum_ms, curve.chosen_ms
+            );
             let marker = Marker {
                 x: curve.chosen_ms,
                 label: &label,
@@ -187,16 +197,22 @@ pub fn render(r: &ReportInput) -> String {
                 }],
                 Some(&marker),
             ));
-            // The neighbourhood of the minimum, where the refinement evaluated densely.
-            let near: Vec<(f64, f64)> = curve
-                .points
-                .iter()
-                .copied()
-                .filter(|p| (p.0 - curve.chosen_ms).abs() <= 12.5)
-                .collect();
+            // The neighbourhood of the minimum: the refinement rounds' scan of the corrected
+            // frames when there is one, else the raw scan's points near the minimum.
+            let (near, title) = if curve.near.len() >= 4 {
+                (curve.near.clone(), "Near the minimum, corrected frames")
+            } else {
+                let near = curve
+                    .points
+                    .iter()
+                    .copied()
+                    .filter(|p| (p.0 - curve.chosen_ms).abs() <= 12.5)
+                    .collect();
+                (near, "Near the minimum (±12.5 ms)")
+            };
             if near.len() >= 4 {
                 h.push_str(&svg::line_chart(
-                    "Near the minimum (±12.5 ms)",
+                    title,
                     "delay (ms)",
                     "RMS residual (mm)",
                     &[Series {
@@ -312,6 +328,8 @@ mod tests {
             residual_mean_abs_mm: [0.43, 0.65, 0.84],
             residual_rms_max_mm: (1.0, 2.5),
             latency: Some(LatencyCurve {
+                raw_minimum_ms: 80.0,
+                near: Vec::new(),
                 points: (-30..=30)
                     .map(|i| (i as f64 * 10.0, 1.0 + ((i - 8) as f64).powi(2) * 0.01))
                     .collect(),

@@ -55,6 +55,8 @@ pub struct Evaluation {
     pub frames_outside: usize,
     /// Frames left raw because the correction exceeded the safety bound.
     pub frames_bound_exceeded: usize,
+    /// Per frame: whether the correction was applied.
+    pub corrected: Vec<bool>,
 }
 
 fn angle_deg(a: &Pose, b: &Pose) -> f64 {
@@ -91,6 +93,7 @@ pub fn evaluate(
         ev.position_after
             .push((after.translation.vector - truth.translation.vector).norm());
         ev.orientation_after.push(angle_deg(&after, &truth));
+        ev.corrected.push(outcome == Outcome::Corrected);
     }
     if ev.position_before.is_empty() {
         bail!(
@@ -144,7 +147,21 @@ impl Evaluation {
             "frames": self.position_before.len(),
             "frames_outside": self.frames_outside,
             "frames_bound_exceeded": self.frames_bound_exceeded,
+            // The same figures on the frames the correction was applied to (inside the box).
+            "corrected_frames": {
+                "frames": self.corrected.iter().filter(|c| **c).count(),
+                "position_error_mm": figure(&self.only_corrected(&self.position_before), &self.only_corrected(&self.position_after)),
+                "orientation_error_deg": figure(&self.only_corrected(&self.orientation_before), &self.only_corrected(&self.orientation_after)),
+            },
         })
+    }
+
+    fn only_corrected(&self, v: &[f64]) -> Vec<f64> {
+        v.iter()
+            .zip(&self.corrected)
+            .filter(|(_, c)| **c)
+            .map(|(x, _)| *x)
+            .collect()
     }
 }
 

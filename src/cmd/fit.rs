@@ -387,6 +387,7 @@ pub fn fit(config: &FitConfig) -> anyhow::Result<FitOutcome> {
         .collect::<Vec<_>>()
         .join(", ");
     let mut latency_est: Option<LatencyEstimate> = None;
+    let mut latency_near: Vec<(f64, f64)> = Vec::new();
     let mut latency_ms = match config.latency_ms {
         Some(x) => x,
         None => {
@@ -455,12 +456,17 @@ pub fn fit(config: &FitConfig) -> anyhow::Result<FitOutcome> {
             match estimate_latency(&corrected, &opts) {
                 Ok(est) => {
                     latency_ms = est.latency_ms;
-                    // Keep the wide scan of round 0 for the report; its minimum moves to here.
-                    if let Some(e) = latency_est.as_mut() {
-                        e.latency_ms = est.latency_ms;
-                        e.refinement
-                            .extend(est.curve.iter().chain(est.refinement.iter()));
-                    }
+                    // The report keeps round 0's wide scan of the raw frames and shows the
+                    // last round's narrow scan of the corrected frames beside it.
+                    let mut near: Vec<(f64, f64)> = est
+                        .curve
+                        .iter()
+                        .chain(est.refinement.iter())
+                        .copied()
+                        .collect();
+                    near.sort_by(|a, b| a.0.total_cmp(&b.0));
+                    near.dedup_by(|a, b| (a.0 - b.0).abs() < 1e-9);
+                    latency_near = near;
                 }
                 Err(e) => tracing::warn!("latency refinement round {round} failed: {e}"),
             }
@@ -628,7 +634,9 @@ pub fn fit(config: &FitConfig) -> anyhow::Result<FitOutcome> {
                 points.dedup_by(|a, b| (a.0 - b.0).abs() < 1e-9);
                 LatencyCurve {
                     points,
-                    chosen_ms: e.latency_ms,
+                    raw_minimum_ms: e.latency_ms,
+                    chosen_ms: latency_ms,
+                    near: latency_near.clone(),
                 }
             }),
             registration_residuals: residuals,
