@@ -36,6 +36,7 @@ use emcal_log::{
     TRUTH_AURORA, ToolStatus,
 };
 use emcal_math::pose::pose_from_ndi;
+use emcal_math::score::score_with_alignment;
 use emcal_math::{Pose, Session, TruthScore, score_against_truth};
 use emcal_sim::{Phase, Scenario, Scene};
 use serde_json::json;
@@ -44,7 +45,7 @@ use crate::cmd::correct::{self, Selection};
 use crate::cmd::eval;
 use crate::cmd::fit::{self, FitConfig, ModelChoice};
 use crate::cmd::record::{self, DeviceSetup, Recording, Role, RomSpec};
-use crate::data::{self, PairingArgs};
+use crate::data::{self, Handle, PairingArgs};
 use crate::ndiclient::now_ns;
 
 /// Flags of `emcal demo`.
@@ -136,16 +137,18 @@ const DEMO_ROM_TEXT: &[u8] =
 /// Keep this far (s) from a phase boundary when splitting sessions by time.
 const MARGIN_S: f64 = 0.4;
 
-/// Scores the frames of `topic` for `handle` in `log` against `/truth/aurora` of `truth_log`,
-/// frame by frame: a tool is matched with the truth of the same (handle, frame number) logged
-/// within a second of it (the same log, or the simulator's truth log of the same run).
+/// Scores the raw (`/aurora/frames`) and corrected (`/aurora/corrected`) frames of `handle` in
+/// `log` against `/truth/aurora` of `truth_log`, frame by frame: a tool is matched with the truth
+/// of the same (handle, frame number) logged within a second of it (the same log, or the
+/// simulator's truth log of the same run). The corrected poses get their best rigid alignment
+/// (`method.md`, "Scoring against a simulator's truth"); the raw poses of the same frames are
+/// scored under that same alignment, so that both sit in the same coordinates.
 pub fn score_log(
     log: &Path,
-    topic: &str,
     truth_log: &Path,
     handle: u8,
-) -> anyhow::Result<TruthScore> {
-    let read = |path: &Path, topic: &str| -> anyhow::Result<Vec<(u64, u32, Pose)>> {
+) -> anyhow::Result<(TruthScore, TruthScore)> {
+    let read = |path: &Path, topic: &str| -> anyhow::Result<HashMap<u32, (u64, Pose)>> {
         let frames = emcal_log::read_frames(path, topic)
             .with_context(|| format!("reading {topic} of {}", path.display()))?;
         Ok(frames
@@ -156,28 +159,40 @@ pub fn score_log(
                     .tools
                     .iter()
                     .find(|x| x.handle == handle && x.status == ToolStatus::Ok)?;
-                Some((*t, tool.frame?, pose_from_ndi(tool.q?, tool.t?).ok()?))
+                Some((tool.frame?, (*t, pose_from_ndi(tool.q?, tool.t?).ok()?)))
             })
             .collect())
     };
-    let truth: HashMap<u32, (u64, Pose)> = read(truth_log, TRUTH_AURORA)?
-        .into_iter()
-        .map(|(t, f, p)| (f, (t, p)))
-        .collect();
-    let (est, tru): (Vec<Pose>, Vec<Pose>) = read(log, topic)?
-        .into_iter()
-        .filter_map(|(t, f, p)| {
-            let (tt, q) = truth.get(&f)?;
-            (t.abs_diff(*tt) < 1_000_000_000).then_some((p, *q))
+    let truth = read(truth_log, TRUTH_AURORA)?;
+    let raw = read(log, AURORA_FRAMES)?;
+    let corrected = read(log, AURORA_CORRECTED)?;
+    let mut keys: Vec<u32> = corrected
+        .iter()
+        .filter(|(f, (t, _))| {
+            raw.contains_key(f)
+                && truth
+                    .get(f)
+                    .is_some_and(|(tt, _)| t.abs_diff(*tt) < 1_000_000_000)
         })
-        .unzip();
-    score_against_truth(&est, &tru).with_context(|| {
+        .map(|(f, _)| *f)
+        .collect();
+    keys.sort_unstable();
+    let pick = |m: &HashMap<u32, (u64, Pose)>| -> Vec<Pose> {
+        keys.iter().filter_map(|k| m.get(k).map(|v| v.1)).collect()
+    };
+    let (tru, est_raw, est_cor) = (pick(&truth), pick(&raw), pick(&corrected));
+    let what = || {
         format!(
-            "scoring {topic} of {} against {TRUTH_AURORA} of {}",
+            "scoring {} of {} against {TRUTH_AURORA} of {}",
+            Handle(handle),
             log.display(),
             truth_log.display()
         )
-    })
+    };
+    let cor = score_against_truth(&est_cor, &tru).with_context(what)?;
+    let raw = score_with_alignment(&est_raw, &tru, &cor.alignment, &cor.rotation_alignment)
+        .with_context(what)?;
+    Ok((raw, cor))
 }
 
 fn score_json(s: &TruthScore) -> serde_json::Value {
@@ -323,7 +338,7 @@ fn print_tables(result: &serde_json::Value, title: &str) {
         &e["orientation_error_deg"],
     );
     println!(
-        "  (truth scores after the best rigid alignment; eval through the calibration's own \
+        "  (truth: raw and corrected under the corrected frames' best rigid alignment; eval through the calibration's own \
          registration and latency; {} frames outside the calibrated box left raw)\n",
         e["frames_outside"]
     );
@@ -384,8 +399,7 @@ fn run_offline(args: &DemoArgs) -> anyhow::Result<ExitCode> {
         &corrector,
         &[Session { em, reference }],
     )?;
-    let raw = score_log(&corrected, AURORA_FRAMES, &corrected, pairing.em_tool)?;
-    let cor = score_log(&corrected, AURORA_CORRECTED, &corrected, pairing.em_tool)?;
+    let (raw, cor) = score_log(&corrected, &corrected, pairing.em_tool)?;
     let truth_json: serde_json::Value = std::fs::read_to_string(sim_dir.join("truth.json"))
         .ok()
         .and_then(|s| serde_json::from_str(&s).ok())
@@ -768,7 +782,8 @@ fn run_live(args: &DemoArgs) -> anyhow::Result<ExitCode> {
     match live(args, &stop, start) {
         Ok(code) => Ok(code),
         Err(e) if stop.load(Ordering::SeqCst) => {
-            eprintln!("emcal demo: interrupted ({e:#}); children stopped");
+            tracing::debug!("stopped by a signal: {e:#}");
+            eprintln!("emcal demo: interrupted; children stopped");
             Ok(ExitCode::from(130))
         }
         Err(e) => Err(e),
@@ -993,13 +1008,7 @@ fn live(args: &DemoArgs, stop: &Arc<AtomicBool>, start: Instant) -> anyhow::Resu
     let log = data::load_log(&validation_log)?;
     let (em, reference) = data::session_tracks(&log, &pairing)?;
     let ev = eval::evaluate(calibration, &corrector, &[Session { em, reference }])?;
-    let raw = score_log(&validation_log, AURORA_FRAMES, &truth_log, pairing.em_tool)?;
-    let cor = score_log(
-        &validation_log,
-        AURORA_CORRECTED,
-        &truth_log,
-        pairing.em_tool,
-    )?;
+    let (raw, cor) = score_log(&validation_log, &truth_log, pairing.em_tool)?;
     let (client_n, client_equal, client_max) = client_check(&client_frames, &proxy_log)?;
     pb.finish_and_clear();
 
