@@ -458,12 +458,13 @@ pub fn fit(config: &FitConfig) -> anyhow::Result<FitOutcome> {
                     latency_ms = est.latency_ms;
                     // The report keeps round 0's wide scan of the raw frames and shows the
                     // last round's narrow scan of the corrected frames beside it.
-                    let mut near: Vec<(f64, f64)> = est
-                        .curve
-                        .iter()
-                        .chain(est.refinement.iter())
-                        .copied()
-                        .collect();
+                    // (The refinement's evaluations alone when there are enough: the coarse
+                    // scan registers fewer pairs, so its residuals sit on another level.)
+                    let mut near: Vec<(f64, f64)> = if est.refinement.len() >= 4 {
+                        est.refinement.clone()
+                    } else {
+                        est.curve.clone()
+                    };
                     near.sort_by(|a, b| a.0.total_cmp(&b.0));
                     near.dedup_by(|a, b| (a.0 - b.0).abs() < 1e-9);
                     latency_near = near;
