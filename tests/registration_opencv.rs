@@ -242,8 +242,8 @@ fn compare_at(n: usize, trials: u64) {
                         theirs.len() - 1
                     }
                 };
-                for i in 0..4 {
-                    theirs[slot].1[i] += e[i] / trials as f64;
+                for (acc, v) in theirs[slot].1.iter_mut().zip(e.iter()) {
+                    *acc += v / trials as f64;
                 }
             }
         }
