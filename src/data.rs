@@ -333,8 +333,9 @@ pub fn session_tracks(
     Ok((em, reference))
 }
 
-/// Reads the tracker topics of one log. A truncated log, a malformed message or a log without
-/// `/aurora/frames` or `/reference/frames` is refused with a message that names the problem.
+/// Reads the tracker topics of one log. A malformed message or a log without `/aurora/frames` or
+/// `/reference/frames` is refused with a message that names the problem; a log cut short keeps the
+/// frames of its complete chunks, with a warning on stderr.
 pub fn load_log(path: &Path) -> anyhow::Result<LogData> {
     if let Err(e) = std::fs::metadata(path) {
         bail!("reading {}: {e}", path.display());
@@ -383,11 +384,17 @@ mod reader {
             .collect()
     }
 
-    fn truncated(t: &Option<emcal_log::Truncation>) -> anyhow::Result<()> {
-        match t {
-            Some(t) => bail!("{t}; refusing to calibrate from a damaged log"),
-            None => Ok(()),
+    /// A log cut short (a crash, `kill -9`, a full disk) still holds every complete chunk: the
+    /// writer closes a chunk at least every second precisely so that such a log stays usable.
+    /// Its frames are used, and the loss is said on stderr, never silently.
+    fn truncated(path: &Path, t: &Option<emcal_log::Truncation>) -> anyhow::Result<()> {
+        if let Some(t) = t {
+            eprintln!(
+                "emcal: warning: {} is truncated ({t}); using the frames of its complete chunks",
+                path.display()
+            );
         }
+        Ok(())
     }
 
     pub(super) fn read(path: &Path) -> anyhow::Result<LogData> {
@@ -397,7 +404,7 @@ mod reader {
             ..Default::default()
         };
         for (name, frames) in topics {
-            truncated(&frames.truncated)?;
+            truncated(path, &frames.truncated)?;
             let converted: Vec<FrameObs> = frames
                 .frames
                 .iter()
@@ -468,7 +475,7 @@ mod reader {
                 w.frame(FrameTopic::AuroraCorrected, &corrected)
             },
         )?;
-        truncated(&copy.truncated)?;
+        truncated(input, &copy.truncated)?;
         writer.finish()?;
         if stats.frames == 0 {
             bail!("the log has no messages on {AURORA_FRAMES}");

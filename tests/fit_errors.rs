@@ -114,13 +114,38 @@ fn malformed_log_not_mcap() {
     fit_fails(&log, &["notes.mcap"]);
 }
 
+/// A log cut short (a recorder or proxy killed mid-write) keeps its complete chunks: `fit` uses
+/// them and says on stderr that the log was truncated, instead of throwing the session away.
 #[test]
-fn malformed_log_truncated() {
+fn truncated_log_is_used_with_a_warning() {
     let dir = tempfile::tempdir().unwrap();
     let bytes = std::fs::read(data("contract-sample.mcap")).unwrap();
     let log = dir.path().join("cut.mcap");
     std::fs::write(&log, &bytes[..bytes.len() / 2]).unwrap();
-    fit_fails(&log, &["cut.mcap", "truncated"]);
+    let out = dir.path().join("calib.json");
+    let run = emcal(&[
+        "fit",
+        &path_str(&log),
+        "--out",
+        &path_str(&out),
+        "--model",
+        "bernstein:2",
+        "--json",
+    ]);
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(
+        run.status.success(),
+        "fit on a truncated log failed: {stderr}"
+    );
+    assert!(
+        stderr.contains("warning") && stderr.contains("cut.mcap") && stderr.contains("truncated"),
+        "no truncation warning: {stderr}"
+    );
+    let j: serde_json::Value = serde_json::from_slice(&run.stdout).expect("json");
+    let used = j["frames_used"]["fit"].as_u64().unwrap();
+    // About half of the sample's 3200 EM frames survive the cut, and none are invented.
+    assert!((400..3200).contains(&used), "{j}");
+    assert!(out.exists());
 }
 
 #[test]
