@@ -173,7 +173,7 @@ sim_pid=""
 # The checks.
 check_status=0
 PYTHONPATH="$root/benches" "$py" - "$dir" "$rss_slack" "$client_status" "$proxy_status" "$commit" <<'EOF' || check_status=$?
-import json, math, os, struct, sys, time
+import json, os, struct, sys, time
 from mcap.reader import make_reader
 from proxy_latency import parse_proxy_summary
 
