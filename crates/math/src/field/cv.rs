@@ -1,10 +1,21 @@
 //! Model selection by cross-validation with contiguous time blocks as folds.
 //!
-//! Samples arrive in time order; fold `f` of `k` is the contiguous block
-//! `[f·n/k, (f+1)·n/k)` ([`fold_ranges`]), so that neighbouring (correlated) frames never sit on
-//! both sides of a fold. Each candidate is fitted on the other folds and scored on the held-out
-//! block by the mean magnitude of the residual error after correction ([`super::residual_after`]):
-//! position in mm and orientation in degrees.
+//! Samples arrive in time order. They are cut into contiguous time blocks of about
+//! [`BLOCK_SAMPLES`] samples (one second at the Aurora's 40 Hz), and block `b` belongs to fold
+//! `b mod k` ([`fold_blocks`]): neighbouring (correlated) frames stay together on one side of a
+//! fold, except at the block boundaries, while every fold's held-out blocks are spread over the
+//! whole session. Each candidate is fitted on the other folds and scored on the held-out blocks by
+//! the mean magnitude of the residual error after correction ([`super::residual_after`]): position
+//! in mm and orientation in degrees.
+//!
+//! Why not `k` long blocks ([`fold_ranges`])? A calibration sweep visits one region of the volume
+//! at a time, so holding out a fifth of the session leaves a hole the size of a fifth of the
+//! volume in the training data, and the score measures extrapolation into that hole, which
+//! punishes every flexible model. The validation frames of a later session fall where the whole
+//! calibration session was, so the score that predicts them is the one with short held-out
+//! blocks. (On simulated sweeps, five long blocks chose a KD-tree with 0.77 mm on the validation
+//! session of a ripple field where Bernstein degree 3 reaches 0.64 mm; one-second blocks choose
+//! degree 3; on the bump field they choose degree 6 instead of 5.)
 //!
 //! Bernstein candidates share work: the normal equations of each fold are accumulated once per
 //! degree, and the training system of fold `f` is `total − fold f`, so `k` folds cost one pass over
@@ -86,9 +97,31 @@ pub fn default_candidates() -> Vec<ModelSpec> {
     v
 }
 
-/// The `k` contiguous folds of `n` samples: `[f·n/k, (f+1)·n/k)`.
+/// Target length of one contiguous held-out block, in samples (module docs).
+pub const BLOCK_SAMPLES: usize = 40;
+
+/// The `k` single contiguous folds of `n` samples: `[f·n/k, (f+1)·n/k)` (not used for model
+/// selection any more, see the module docs; [`fold_blocks`] is).
 pub fn fold_ranges(n: usize, k: usize) -> Vec<Range<usize>> {
     (0..k).map(|f| f * n / k..(f + 1) * n / k).collect()
+}
+
+/// The `k` folds of `n` samples as the cross-validation uses them: `B = k·m` contiguous blocks
+/// `[b·n/B, (b+1)·n/B)` with `m = max(1, n / (k·BLOCK_SAMPLES))`, block `b` in fold `b mod k`.
+/// Every sample is in exactly one fold; each fold's blocks are in time order.
+pub fn fold_blocks(n: usize, k: usize) -> Vec<Vec<Range<usize>>> {
+    let k = k.max(1);
+    let blocks = k * (n / (k * BLOCK_SAMPLES)).max(1);
+    let mut folds: Vec<Vec<Range<usize>>> = vec![Vec::new(); k];
+    for b in 0..blocks {
+        let r = b * n / blocks..(b + 1) * n / blocks;
+        if let Some(f) = folds.get_mut(b % k)
+            && !r.is_empty()
+        {
+            f.push(r);
+        }
+    }
+    folds
 }
 
 /// [`cross_validate_with`] with default [`FitOptions`].
@@ -129,7 +162,7 @@ pub fn cross_validate_with(
     for s in specs {
         s.validate()?;
     }
-    let ranges = fold_ranges(samples.len(), folds);
+    let ranges = fold_blocks(samples.len(), folds);
     let n = samples.len() as f64;
     let uncorrected = samples.iter().fold((0.0, 0.0), |acc, s| {
         let (p, o) = residual_after(s, &[0.0; 6]);
@@ -173,34 +206,47 @@ pub fn cross_validate_with(
     })
 }
 
+/// The samples of one fold's blocks.
+fn held_out<'a>(
+    samples: &'a [ErrorSample],
+    fold: &'a [Range<usize>],
+) -> impl Iterator<Item = &'a ErrorSample> {
+    fold.iter()
+        .flat_map(|r| samples.get(r.clone()).unwrap_or(&[]).iter())
+}
+
 /// Sums of held-out residuals (position mm, orientation deg) and the parameter count.
 fn score_bernstein(
     degree: u32,
     samples: &[ErrorSample],
-    ranges: &[Range<usize>],
+    folds: &[Vec<Range<usize>>],
     bbox: &super::Aabb,
     options: &FitOptions,
 ) -> Result<(f64, f64, usize)> {
-    let mut blocks = Vec::with_capacity(ranges.len());
-    for r in ranges {
-        blocks.push(NormalEquations::accumulate(
-            degree,
-            bbox,
-            samples.get(r.clone()).unwrap_or(&[]),
-        )?);
+    let mut fold_systems = Vec::with_capacity(folds.len());
+    for fold in folds {
+        let mut sys = NormalEquations::accumulate(degree, bbox, &[])?;
+        for r in fold {
+            sys = sys.plus(&NormalEquations::accumulate(
+                degree,
+                bbox,
+                samples.get(r.clone()).unwrap_or(&[]),
+            )?);
+        }
+        fold_systems.push(sys);
     }
-    let mut total = blocks.first().cloned().ok_or(Error::TooFewSamples {
+    let mut total = fold_systems.first().cloned().ok_or(Error::TooFewSamples {
         what: "cross-validation",
         need: 2,
         got: 0,
     })?;
-    for b in blocks.iter().skip(1) {
+    for b in fold_systems.iter().skip(1) {
         total = total.plus(b);
     }
     let (mut sp, mut so) = (0.0, 0.0);
-    for (r, b) in ranges.iter().zip(&blocks) {
+    for (fold, b) in folds.iter().zip(&fold_systems) {
         let model = total.minus(b).solve(bbox, options)?;
-        for s in samples.get(r.clone()).unwrap_or(&[]) {
+        for s in held_out(samples, fold) {
             let (p, o) = residual_after(s, &model.eval_unbounded(&s.p));
             sp += p;
             so += o;
@@ -212,26 +258,33 @@ fn score_bernstein(
 fn score_kdtree(
     options: &KdTreeOptions,
     samples: &[ErrorSample],
-    ranges: &[Range<usize>],
+    folds: &[Vec<Range<usize>>],
 ) -> Result<(f64, f64, usize)> {
     let (mut sp, mut so, mut params) = (0.0, 0.0, 0usize);
-    for r in ranges {
+    let mut in_fold = vec![usize::MAX; samples.len()];
+    for (f, fold) in folds.iter().enumerate() {
+        for r in fold {
+            for slot in in_fold.get_mut(r.clone()).unwrap_or(&mut []) {
+                *slot = f;
+            }
+        }
+    }
+    for (f, fold) in folds.iter().enumerate() {
         let train: Vec<ErrorSample> = samples
-            .get(..r.start)
-            .unwrap_or(&[])
             .iter()
-            .chain(samples.get(r.end..).unwrap_or(&[]))
-            .copied()
+            .zip(&in_fold)
+            .filter(|&(_, &g)| g != f)
+            .map(|(s, _)| *s)
             .collect();
         let model = KdTreeModel::fit(options, &train)?;
         params += 4 * model.leaf_count();
-        for s in samples.get(r.clone()).unwrap_or(&[]) {
+        for s in held_out(samples, fold) {
             let (p, o) = residual_after(s, &model.eval_unbounded(&s.p));
             sp += p;
             so += o;
         }
     }
-    Ok((sp, so, params / ranges.len().max(1)))
+    Ok((sp, so, params / folds.len().max(1)))
 }
 
 /// The selection rule of the module docs.
@@ -280,6 +333,37 @@ mod tests {
                 "{sizes:?}"
             );
         }
+    }
+
+    #[test]
+    fn fold_blocks_partition_the_samples_in_short_interleaved_blocks() {
+        for (n, k) in [(10, 5), (11, 5), (1003, 5), (2000, 5), (20_001, 5), (7, 3)] {
+            let folds = fold_blocks(n, k);
+            assert_eq!(folds.len(), k);
+            let mut seen = vec![0u32; n];
+            let mut blocks = 0;
+            for fold in &folds {
+                for r in fold {
+                    assert!(!r.is_empty() && r.end <= n);
+                    assert!(
+                        r.len() <= 2 * BLOCK_SAMPLES || n < k * BLOCK_SAMPLES,
+                        "{r:?}"
+                    );
+                    for i in r.clone() {
+                        seen[i] += 1;
+                    }
+                    blocks += 1;
+                }
+                assert!(fold.windows(2).all(|w| w[0].end < w[1].start), "{fold:?}");
+            }
+            assert!(seen.iter().all(|&c| c == 1), "n {n} k {k}");
+            assert_eq!(blocks, k * (n / (k * BLOCK_SAMPLES)).max(1).min(n), "n {n}");
+        }
+        // 2000 samples: 50 blocks of 40, fold 0 holds blocks 0, 5, 10, ...
+        let f = fold_blocks(2000, 5);
+        assert_eq!(f[0][0], 0..40);
+        assert_eq!(f[0][1], 200..240);
+        assert_eq!(f[4].last(), Some(&(1960..2000)));
     }
 
     #[test]

@@ -26,7 +26,8 @@ use serde::{Deserialize, Serialize};
 
 pub use bernstein::BernsteinModel;
 pub use cv::{
-    CvReport, CvScore, cross_validate, cross_validate_with, default_candidates, fold_ranges,
+    CvReport, CvScore, cross_validate, cross_validate_with, default_candidates, fold_blocks,
+    fold_ranges,
 };
 pub use kdtree::{KdTreeModel, KdTreeOptions};
 
