@@ -1,0 +1,47 @@
+#!/usr/bin/env bash
+# Accuracy of the offline pipeline on simulated labs: for each scenario and seed,
+#   emcal simulate-log → emcal fit (auto model, estimated latency) → emcal eval (validation log),
+# and one markdown table row with the true and estimated latency, the registration residual
+# (Table 1), the chosen model and the validation error before/after (Table 2, through eval, i.e.
+# against the reference tracker with the calibration's own registration and latency).
+#
+# Usage: bash benches/accuracy.sh [SCENARIO.toml ...]   (default: calib/scenarios/*.toml)
+#        SEEDS="1 2 3" bash benches/accuracy.sh
+# The README's accuracy table is this script's output.
+set -euo pipefail
+root="$(cd "$(dirname "$0")/.." && pwd)"
+cd "$root"
+cargo build --release --quiet
+emcal="$root/target/release/emcal"
+seeds="${SEEDS:-1 2}"
+scenarios=("$@")
+if [[ ${#scenarios[@]} -eq 0 ]]; then
+    scenarios=(calib/scenarios/*.toml)
+fi
+work="$(mktemp -d)"
+trap 'rm -rf "$work"' EXIT
+echo "| scenario | seed | latency true / est. (ms) | registration residual x/y/z (mm) | model | position (mm) before → after | orientation (°) before → after | frames (outside box) |"
+echo "|---|---|---|---|---|---|---|---|"
+for scn in "${scenarios[@]}"; do
+    name="$(basename "$scn" .toml)"
+    for seed in $seeds; do
+        d="$work/$name-$seed"
+        "$emcal" simulate-log --out "$d" --scenario "$scn" --seed "$seed" >/dev/null
+        "$emcal" fit "$d/calibration.mcap" --registration "$d/registration.mcap" \
+            --out "$d/calib.json" --json >"$d/fit.json"
+        "$emcal" eval "$d/validation.mcap" --calib "$d/calib.json" --json >"$d/eval.json"
+        python3 - "$name" "$seed" "$d" <<'PY'
+import json, sys
+name, seed, d = sys.argv[1], sys.argv[2], sys.argv[3]
+truth = json.load(open(f"{d}/truth.json"))
+fit = json.load(open(f"{d}/fit.json"))
+ev = json.load(open(f"{d}/eval.json"))
+p, o = ev["position_error_mm"], ev["orientation_error_deg"]
+res = "/".join(f"{v:.3f}" for v in fit["registration_residual_mm"])
+print(f"| {name} | {seed} | {truth['latency_ms']:.2f} / {fit['latency_ms']:.2f} | {res} | {fit['model']} "
+      f"| {p['original']:.3f} → {p['corrected']:.3f} ({p['improvement_pct']:.0f} %) "
+      f"| {o['original']:.3f} → {o['corrected']:.3f} ({o['improvement_pct']:.0f} %) "
+      f"| {ev['frames']} ({ev['frames_outside']}) |")
+PY
+    done
+done
