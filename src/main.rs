@@ -13,9 +13,9 @@ mod cli;
 mod cmd;
 mod data;
 mod ndiclient;
-mod report;
 mod pty;
 mod relay;
+mod report;
 mod serial;
 mod simsource;
 

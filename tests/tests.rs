@@ -11,10 +11,10 @@ mod calib_files;
 mod end_to_end;
 mod fit_common;
 mod fit_errors;
-mod registration_opencv;
 mod record_sim;
+mod registration_opencv;
 
+mod demo;
 mod proxy_clients;
 mod proxy_common;
 mod proxy_device;
-mod demo;
