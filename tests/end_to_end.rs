@@ -4,39 +4,29 @@
 //!
 //! Acceptance (issue 2): corrected error ≤ the noise floor + 0.05 mm and + 0.02° for the smooth and
 //! bump families; ≥ 60 % improvement on the ripple family; `eval` within 10 % of the truth figure.
-//! The noise floor is the mean error the noise alone leaves: the raw frames of a distortion-free
-//! scenario (`none.toml`, same noise) scored against their truth.
-
-use std::sync::OnceLock;
+//! The noise floor is the mean error the noise alone leaves: the raw frames of each scenario's
+//! distortion-free twin (`none.toml` for `smooth.toml`, `none-bump.toml`, `none-ripple.toml`: same
+//! seed, rig, noise and trajectories) scored against their truth. Raw frames of a distorted log are
+//! scored under the corrected frames' alignment (their own would absorb the field's rigid part).
+//! Every scenario has a fixed seed: the tests are deterministic.
 
 use emcal_log::{AURORA_CORRECTED, AURORA_FRAMES, FOXGLOVE_CORRECTED, Reason, ToolStatus};
 
 use crate::fit_common::{
-    Simulated, emcal_json, emcal_ok, num, score_corrected, score_raw, simulated,
+    Simulated, emcal_json, emcal_ok, num, score_before_after, score_raw, simulated,
 };
 
 /// The EM sensor's handle in every scenario (the simulator's default first handle).
 const EM: u8 = 0x0A;
 
-/// `(position mm, orientation deg)` the noise alone leaves.
-fn noise_floor() -> (f64, f64) {
-    static FLOOR: OnceLock<(f64, f64)> = OnceLock::new();
-    *FLOOR.get_or_init(|| {
-        let sim = simulated("none");
-        let s = score_raw(&sim.file("validation.mcap"), EM);
-        eprintln!(
-            "noise floor: {:.4} mm, {:.4} deg ({} frames)",
-            s.mean_position_error_mm, s.mean_orientation_error_deg, s.n
-        );
-        (s.mean_position_error_mm, s.mean_orientation_error_deg)
-    })
-}
-
 struct Run {
     fit: serde_json::Value,
     eval: serde_json::Value,
+    /// The raw frames scored under the corrected frames' alignment.
     raw: emcal_math::TruthScore,
     corrected: emcal_math::TruthScore,
+    /// The raw frames scored under their own alignment (the noise floor of a distortion-free twin).
+    raw_own: emcal_math::TruthScore,
 }
 
 fn pipeline(sim: &Simulated, extra_fit: &[&str]) -> Run {
@@ -54,57 +44,104 @@ fn pipeline(sim: &Simulated, extra_fit: &[&str]) -> Run {
     let mut eval_args = vec!["eval", val.as_str(), "--calib", calib.as_str(), "--json"];
     eval_args.extend_from_slice(extra_fit);
     let eval = emcal_json(&eval_args);
-    let raw = score_raw(&sim.file("corrected.mcap"), EM);
-    let corrected = score_corrected(&sim.file("corrected.mcap"), EM);
+    let (raw, corrected) = score_before_after(&sim.file("corrected.mcap"), EM);
+    let raw_own = score_raw(&sim.file("corrected.mcap"), EM);
     eprintln!(
-        "{}: fit {}\n  truth: raw {:.4} mm {:.4} deg -> corrected {:.4} mm {:.4} deg (n {}); eval {}",
+        "{}: model {}, latency {} ms\n  truth: raw {:.4} mm {:.4} deg (own alignment {:.4} mm \
+         {:.4} deg) -> corrected {:.4} mm {:.4} deg (n {})\n  eval: raw {:.4} mm {:.4} deg -> \
+         corrected {:.4} mm {:.4} deg (outside {})",
         sim.path.display(),
-        fit,
+        fit["model"],
+        fit["latency_ms"],
         raw.mean_position_error_mm,
         raw.mean_orientation_error_deg,
+        raw_own.mean_position_error_mm,
+        raw_own.mean_orientation_error_deg,
         corrected.mean_position_error_mm,
         corrected.mean_orientation_error_deg,
         corrected.n,
-        eval
+        eval["position_error_mm"]["original"],
+        eval["orientation_error_deg"]["original"],
+        eval["position_error_mm"]["corrected"],
+        eval["orientation_error_deg"]["corrected"],
+        eval["frames_outside"],
     );
     assert!(std::fs::metadata(sim.file("report.html")).is_ok_and(|m| m.len() > 10_000));
+    assert_eq!(
+        eval["frames_outside"], 0,
+        "validation inside the calibrated box"
+    );
     Run {
         fit,
         eval,
         raw,
         corrected,
+        raw_own,
     }
 }
 
+/// `eval`'s `(original, corrected, improvement %)` position figures.
+fn eval_position(run: &Run) -> (f64, f64, f64) {
+    let p = &run.eval["position_error_mm"];
+    (
+        num(&p["original"], "original"),
+        num(&p["corrected"], "corrected"),
+        num(&p["improvement_pct"], "improvement"),
+    )
+}
+
 /// `eval` (against the reference, through the calibration's registration) agrees with the truth
-/// figure on the corrected frames within 10 % (method.md). (The raw figures differ by design: the
-/// truth score removes the best rigid alignment of the raw positions, `eval` goes through the
-/// registration.)
-fn assert_eval_agrees(run: &Run) {
-    let eval_cor = num(&run.eval["position_error_mm"]["corrected"], "corrected");
-    let truth_cor = run.corrected.mean_position_error_mm;
+/// figures within 10 % (issue 2), in the form that holds at any distortion size:
+/// - the raw figures, far above any noise: `eval`'s original within 10 % of the truth's raw figure
+///   (raw frames under the corrected frames' alignment, the coordinates `eval` measures in);
+/// - the improvement percentages within 10 % of each other (relative);
+/// - the corrected figures after subtracting each method's own noise floor, the same pipeline on
+///   the scenario's distortion-free twin (same seed, rig, noise and trajectories) scored the same
+///   way: `eval_corrected − eval_floor` within 10 % of the truth's corrected figure of
+///   `truth_corrected − truth_floor`. Near the floor `eval` cannot agree with the truth directly:
+///   it measures against the reference tracker, whose own noise (0.03 mm and 0.01° per axis and
+///   body, the rotation noise levered over the sensor offset and, with a base body, over the base's
+///   distance) and timing jitter add to its figure, 15-45 % of the floor in these scenarios. So
+///   the test asks that `eval` reads the truth's corrected figure plus what the reference adds
+///   (measured on the twin), within 10 % of the truth's figure. (10 % of the excess alone would
+///   test the floors' sampling noise: the excesses are a few hundredths of a millimetre.)
+fn assert_eval_agrees(run: &Run, twin: &Run) {
+    let (e_raw, e_cor, e_pct) = eval_position(run);
+    let (t_raw, t_cor) = (
+        run.raw.mean_position_error_mm,
+        run.corrected.mean_position_error_mm,
+    );
+    let t_pct = 100.0 * (1.0 - t_cor / t_raw);
+    let (_, e_floor, _) = eval_position(twin);
+    let t_floor = twin.corrected.mean_position_error_mm;
+    let (e_ex, t_ex) = (e_cor - e_floor, t_cor - t_floor);
+    eprintln!(
+        "eval vs truth: raw {e_raw:.4} vs {t_raw:.4} mm; improvement {e_pct:.2} vs {t_pct:.2} %; \
+         corrected {e_cor:.4} vs {t_cor:.4} mm, floors {e_floor:.4} vs {t_floor:.4} mm, excess \
+         {e_ex:.4} vs {t_ex:.4} mm"
+    );
     assert!(
-        (eval_cor - truth_cor).abs() <= 0.10 * truth_cor,
-        "eval corrected {eval_cor:.4} mm vs truth {truth_cor:.4} mm"
+        (e_raw - t_raw).abs() <= 0.10 * t_raw,
+        "eval raw {e_raw:.4} mm vs truth {t_raw:.4} mm"
+    );
+    assert!(
+        (e_pct - t_pct).abs() <= 0.10 * t_pct,
+        "eval improvement {e_pct:.2} % vs truth {t_pct:.2} %"
+    );
+    assert!(
+        (e_ex - t_ex).abs() <= 0.10 * t_cor,
+        "eval excess over its floor {e_ex:.4} mm vs truth's {t_ex:.4} mm (corrected {e_cor:.4} vs \
+         {t_cor:.4} mm, floors {e_floor:.4} vs {t_floor:.4} mm)"
     );
 }
 
-/// At the noise floor `eval` cannot agree within 10 %: it measures against the reference tracker,
-/// whose own noise (0.03 mm and 0.01° per axis per body; two bodies with a base body, the base's
-/// rotation noise levered over some 300 mm) and timing jitter add to the figure in quadrature,
-/// about as much as the corrected error itself. So: `eval` never flatters (≥ 90 % of the truth
-/// figure) and exceeds it by at most `allowance_mm`.
-fn assert_eval_consistent(run: &Run, allowance_mm: f64) {
-    let eval_cor = num(&run.eval["position_error_mm"]["corrected"], "corrected");
-    let truth_cor = run.corrected.mean_position_error_mm;
-    assert!(
-        eval_cor >= 0.9 * truth_cor && eval_cor <= truth_cor + allowance_mm,
-        "eval corrected {eval_cor:.4} mm vs truth {truth_cor:.4} mm (allowance {allowance_mm} mm)"
-    );
-}
-
-fn assert_at_noise_floor(run: &Run) {
-    let (floor_p, floor_r) = noise_floor();
+/// Corrected error ≤ the noise floor + 0.05 mm and + 0.02° (issue 2). The noise floor is the mean
+/// error the noise alone leaves: the raw frames of the distortion-free twin scored against their
+/// truth under their own alignment.
+fn assert_at_noise_floor(run: &Run, twin: &Run) {
+    let floor_p = twin.raw_own.mean_position_error_mm;
+    let floor_r = twin.raw_own.mean_orientation_error_deg;
+    eprintln!("noise floor {floor_p:.4} mm {floor_r:.4} deg");
     assert!(
         run.raw.mean_position_error_mm > 0.4,
         "the field should distort: raw {:.3} mm",
@@ -125,8 +162,9 @@ fn assert_at_noise_floor(run: &Run) {
 #[test]
 fn end_to_end_smooth_field_reaches_noise_floor() {
     let run = pipeline(&simulated("smooth"), &[]);
-    assert_at_noise_floor(&run);
-    assert_eval_consistent(&run, 0.05);
+    let twin = pipeline(&simulated("none"), &[]);
+    assert_at_noise_floor(&run, &twin);
+    assert_eval_agrees(&run, &twin);
     let lat = num(&run.fit["latency_ms"], "latency");
     assert!((lat - 83.7).abs() < 2.0, "latency {lat} vs 83.7 ms");
 }
@@ -134,12 +172,11 @@ fn end_to_end_smooth_field_reaches_noise_floor() {
 #[test]
 fn end_to_end_bump_field_with_base_body_reaches_noise_floor() {
     // Two reference bodies: automatic pairing must refuse, so the pairing is explicit.
-    let run = pipeline(
-        &simulated("bump"),
-        &["--ref-tool", "01", "--ref-base", "02"],
-    );
-    assert_at_noise_floor(&run);
-    assert_eval_consistent(&run, 0.15);
+    let pairing = ["--ref-tool", "01", "--ref-base", "02"];
+    let run = pipeline(&simulated("bump"), &pairing);
+    let twin = pipeline(&simulated("none-bump"), &pairing);
+    assert_at_noise_floor(&run, &twin);
+    assert_eval_agrees(&run, &twin);
     let lat = num(&run.fit["latency_ms"], "latency");
     assert!((lat - 41.3).abs() < 2.0, "latency {lat} vs 41.3 ms");
     assert_eq!(run.fit["pairing"]["ref_base"], "02");
@@ -147,19 +184,17 @@ fn end_to_end_bump_field_with_base_body_reaches_noise_floor() {
 
 #[test]
 fn end_to_end_ripple_field_improves_by_60_percent() {
-    // Improvement as the paper's Table 2: raw and corrected through the same registration.
+    // Improvement as the paper's Table 2: raw and corrected in the same coordinates, by the truth
+    // (raw frames under the corrected frames' alignment) and by `eval` (both through the
+    // calibration's registration).
     let run = pipeline(&simulated("ripple"), &[]);
-    let eval_pct = num(
-        &run.eval["position_error_mm"]["improvement_pct"],
-        "improvement",
-    );
-    assert!(eval_pct >= 60.0, "eval improvement {eval_pct:.1} %");
-    // The corrected figure agrees with the truth's; against the rigidly aligned raw frames (the
-    // rigid part removed for free) the improvement is smaller but still large.
-    assert_eval_agrees(&run);
+    let twin = pipeline(&simulated("none-ripple"), &[]);
     let truth_pct =
         100.0 * (1.0 - run.corrected.mean_position_error_mm / run.raw.mean_position_error_mm);
-    assert!(truth_pct >= 45.0, "truth improvement {truth_pct:.1} %");
+    assert!(truth_pct >= 60.0, "truth improvement {truth_pct:.1} %");
+    let (_, _, eval_pct) = eval_position(&run);
+    assert!(eval_pct >= 60.0, "eval improvement {eval_pct:.1} %");
+    assert_eval_agrees(&run, &twin);
 }
 
 #[test]

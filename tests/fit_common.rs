@@ -9,6 +9,7 @@ use std::process::{Command, Output};
 use std::sync::{Arc, Mutex, OnceLock};
 
 use emcal_log::{AURORA_CORRECTED, AURORA_FRAMES, TRUTH_AURORA, ToolStatus};
+use emcal_math::score::score_with_alignment;
 use emcal_math::{Pose, TruthScore, pose::pose_from_ndi, score_against_truth};
 
 /// The repository root.
@@ -134,9 +135,8 @@ pub fn poses(path: &Path, topic: &str, handle: u8) -> Vec<(u64, Pose)> {
         .collect()
 }
 
-/// Scores the poses of `topic` in `log` against `/truth/aurora` (same `log_time`) as method.md says:
-/// positions after the best rigid alignment, orientations after the best constant rotation.
-pub fn score_topic(log: &Path, topic: &str, handle: u8) -> TruthScore {
+/// The poses of `topic` in `log` and their truth (`/truth/aurora`, same `log_time`).
+fn with_truth(log: &Path, topic: &str, handle: u8) -> (Vec<Pose>, Vec<Pose>) {
     let measured = poses(log, topic, handle);
     let truth: HashMap<u64, Pose> = poses(log, TRUTH_AURORA, handle).into_iter().collect();
     let (est, tru): (Vec<Pose>, Vec<Pose>) = measured
@@ -148,10 +148,19 @@ pub fn score_topic(log: &Path, topic: &str, handle: u8) -> TruthScore {
         "only {} frames matched the truth",
         est.len()
     );
+    (est, tru)
+}
+
+/// Scores the poses of `topic` in `log` against `/truth/aurora` (same `log_time`) as method.md says:
+/// positions after the best rigid alignment, orientations after it and the best constant
+/// sensor-side rotation (`emcal_math::score_against_truth`).
+pub fn score_topic(log: &Path, topic: &str, handle: u8) -> TruthScore {
+    let (est, tru) = with_truth(log, topic, handle);
     score_against_truth(&est, &tru).expect("score")
 }
 
-/// Scores the raw frames of a log against its truth.
+/// Scores the raw frames of a log against its truth under their own alignment (the noise floor of
+/// a distortion-free log; for a distorted log this alignment absorbs the field's rigid part).
 pub fn score_raw(log: &Path, handle: u8) -> TruthScore {
     score_topic(log, AURORA_FRAMES, handle)
 }
@@ -159,6 +168,23 @@ pub fn score_raw(log: &Path, handle: u8) -> TruthScore {
 /// Scores the corrected frames of a log against its truth.
 pub fn score_corrected(log: &Path, handle: u8) -> TruthScore {
     score_topic(log, AURORA_CORRECTED, handle)
+}
+
+/// `(raw, corrected)` of a corrected log: the corrected frames scored against the truth, and the
+/// raw frames of the same log scored under the corrected frames' alignment
+/// (`score_with_alignment`), so that before and after are measured in the same coordinates (those
+/// of the calibration's registration, where `emcal eval` measures too).
+pub fn score_before_after(log: &Path, handle: u8) -> (TruthScore, TruthScore) {
+    let corrected = score_corrected(log, handle);
+    let (est, tru) = with_truth(log, AURORA_FRAMES, handle);
+    let raw = score_with_alignment(
+        &est,
+        &tru,
+        &corrected.alignment,
+        &corrected.rotation_alignment,
+    )
+    .expect("score raw");
+    (raw, corrected)
 }
 
 /// A number from a JSON value, with a clear panic.
