@@ -105,6 +105,15 @@ fn check(demo: &serde_json::Value, seed: u64) {
         table["frames_outside"], eval["frames_outside"],
         "seed {seed}"
     );
+    let outside = &demo["outside_box"];
+    assert_eq!(outside["frames"], eval["frames_outside"], "seed {seed}");
+    assert_eq!(outside["of"], eval["frames"], "seed {seed}");
+    let fraction = num(&outside["fraction"]);
+    let expected = num(&eval["frames_outside"]) / num(&eval["frames"]);
+    assert!(
+        (fraction - expected).abs() < 1e-12,
+        "seed {seed}: outside fraction {fraction} vs {expected}"
+    );
 
     // Sane figures: enough validation frames, the correction helps against the reference, the
     // latency is found, Table 1 is a residual per axis.

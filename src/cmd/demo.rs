@@ -4,8 +4,8 @@
 //! The live demo (the default):
 //! 1. starts `emcal sim` (a child of this executable) with a virtual Aurora and a virtual
 //!    Polaris-like reference on ptys and a truth log; its scenario plays a registration session
-//!    (static poses with rotation), a calibration session (a sweep) and a validation session (another
-//!    sweep) in real time, then repeats;
+//!    (static poses with rotation), a calibration session (by default a robot grid over the cube)
+//!    and a validation session (a sweep over the same cube) in real time, then repeats;
 //! 2. records the registration and calibration sessions with the same client as `emcal record`
 //!    (both devices, passive reference tool loaded with PHRQ/PVWR), split by the scenario's schedule;
 //! 3. fits (latency, registration, model by cross-validation: `fit::fit`) and writes the
@@ -110,23 +110,29 @@ fn fit_and_save(
 }
 
 /// The built-in demo lab: the default field, rig, noise and clocks, with sessions short enough to
-/// play in real time in under a minute (the paper's sessions are minutes long).
+/// play in real time in under a minute (the paper's sessions are minutes long): ten static poses
+/// with rotation for the registration, a robot grid of 4³ points over the whole cube for the
+/// calibration (a 20-30 s hand-held sweep covers the cube too unevenly: its slowest axis may not
+/// reach both faces, so validation frames fall outside the calibrated box or in extrapolated
+/// corners), and a sweep over the same cube for the validation.
 pub const DEMO_SCENARIO: &str = r#"# emcal demo: sessions played in real time by `emcal sim`.
 seed = 1
 
 [registration]
 kind = "static"
-poses = 14
-hold_s = 0.5
-move_s = 0.5
+poses = 10
+hold_s = 0.4
+move_s = 0.4
 
 [calibration]
-kind = "sweep"
-duration_s = 20.0
+kind = "grid"
+grid_points = 4
+hold_s = 0.25
+move_s = 0.25
 
 [validation]
 kind = "sweep"
-duration_s = 14.0
+duration_s = 12.0
 "#;
 
 /// The contents of the tool definition file the demo hands to the virtual reference (which
@@ -227,6 +233,17 @@ fn truth_table(raw: &TruthScore, cor: &TruthScore) -> serde_json::Value {
         },
         "raw_score": score_json(raw),
         "corrected_score": score_json(cor),
+    })
+}
+
+/// The validation frames outside the calibrated box (left raw, counted at their raw error): count
+/// and fraction of all validation frames.
+fn outside_box(ev: &eval::Evaluation) -> serde_json::Value {
+    let frames = ev.position_before.len();
+    json!({
+        "frames": ev.frames_outside,
+        "of": frames,
+        "fraction": if frames > 0 { ev.frames_outside as f64 / frames as f64 } else { 0.0 },
     })
 }
 
@@ -337,10 +354,18 @@ fn print_tables(result: &serde_json::Value, title: &str) {
         "orientation vs reference, eval (deg)",
         &e["orientation_error_deg"],
     );
+    let (outside, frames) = (num(&e["frames_outside"]), num(&e["frames"]));
+    println!(
+        "  outside the calibrated box: {outside} of {frames} validation frames ({:.1} %), left raw and counted at their raw error",
+        if frames > 0.0 {
+            100.0 * outside / frames
+        } else {
+            0.0
+        }
+    );
     println!(
         "  (truth: raw and corrected under the corrected frames' best rigid alignment; eval through the calibration's own \
-         registration and latency; {} frames outside the calibrated box left raw)\n",
-        e["frames_outside"]
+         registration and latency)\n"
     );
     if let Some(c) = result.get("client") {
         println!(
@@ -411,6 +436,7 @@ fn run_offline(args: &DemoArgs) -> anyhow::Result<ExitCode> {
         "table1_registration_residual_mm": s["registration_residual_mm"],
         "table2_truth": truth_table(&raw, &cor),
         "table2_eval": ev.to_json(),
+        "outside_box": outside_box(&ev),
         "latency": {"estimated_ms": s["latency_ms"], "true_ms": truth_json["latency_ms"]},
         "fit": s,
         "correct": stats,
@@ -883,7 +909,7 @@ fn live(args: &DemoArgs, stop: &Arc<AtomicBool>, start: Instant) -> anyhow::Resu
     let (reg_window, cal_window) = (schedule.registration(), schedule.calibration());
     let mut frames_by_phase = [0u64; 2];
     let split_until = cal_window.1;
-    let label = "registration (static poses) and calibration (sweep) sessions";
+    let label = "registration and calibration sessions";
     let counts = {
         let mut route = |role: Role, rec: &FrameRecord| -> anyhow::Result<()> {
             let t = rec.log_time;
@@ -1019,6 +1045,7 @@ fn live(args: &DemoArgs, stop: &Arc<AtomicBool>, start: Instant) -> anyhow::Resu
         "table1_registration_residual_mm": s["registration_residual_mm"],
         "table2_truth": truth_table(&raw, &cor),
         "table2_eval": ev.to_json(),
+        "outside_box": outside_box(&ev),
         "latency": {
             "estimated_ms": s["latency_ms"],
             "true_ms": scenario.latency_ms,
