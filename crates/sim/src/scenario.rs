@@ -343,8 +343,9 @@ pub struct TrajectoryConfig {
     pub frequency_hz: Option<f64>,
     /// Amplitude of the periodic sweep (mm; default 40).
     pub amplitude_mm: Option<f64>,
-    /// Edge of the cube the trajectory covers (mm; default the volume's `size_mm`). Larger than
-    /// `size_mm` puts frames outside the calibrated box.
+    /// Edge of the cube the trajectory covers (mm; default the volume's `size_mm`, and
+    /// [`VALIDATION_EXTENT_FRACTION`] of it for the validation). Larger than `size_mm` puts frames
+    /// outside the calibrated box.
     pub extent_mm: Option<f64>,
     /// Centre of that cube (mm; default the volume's `centre_mm`).
     pub centre_mm: Option<[f64; 3]>,
@@ -459,6 +460,13 @@ pub struct EpisodeConfig {
     pub phase: Option<Phase>,
 }
 
+/// The default validation trajectory's cube edge as a fraction of the volume's `size_mm`: a sweep
+/// over the full cube does not reach the cube's faces everywhere, so the calibration data's box (the
+/// calibrated box) is smaller than the cube, and a validation sweep over the full cube left about
+/// 9 % of its frames outside it, uncorrected. At 0.8 the default validation lies inside the
+/// calibrated box (no frame outside on seeds 1-5).
+pub const VALIDATION_EXTENT_FRACTION: f64 = 0.8;
+
 /// A trajectory with every default resolved for its phase.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ResolvedTrajectory {
@@ -532,7 +540,10 @@ impl Scenario {
             }),
             frequency_hz: c.frequency_hz.unwrap_or(2.5),
             amplitude_mm: c.amplitude_mm.unwrap_or(40.0),
-            extent_mm: c.extent_mm.unwrap_or(self.volume.size_mm),
+            extent_mm: c.extent_mm.unwrap_or(match phase {
+                Phase::Validation => VALIDATION_EXTENT_FRACTION * self.volume.size_mm,
+                _ => self.volume.size_mm,
+            }),
             centre_mm: c.centre_mm.unwrap_or(self.volume.centre_mm),
         }
     }
@@ -862,6 +873,46 @@ pub fn parse_handle(key: &str, text: &str) -> Result<u8> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn default_validation_sweep_lies_inside_the_calibration_sweeps_box() {
+        use crate::Trajectory;
+        use nalgebra::UnitQuaternion;
+        let s = Scenario::default();
+        let val = s.trajectory(Phase::Validation);
+        assert_eq!(val.extent_mm, VALIDATION_EXTENT_FRACTION * s.volume.size_mm);
+        assert_eq!(s.trajectory(Phase::Calibration).extent_mm, s.volume.size_mm);
+        // Frames at 40 Hz; the smallest margin of the validation positions inside the box of the
+        // calibration positions, over several seeds (any seed pair: the path generator is one).
+        let positions = |phase: Phase, seed: u64| {
+            let traj = Trajectory::new(&s.trajectory(phase), UnitQuaternion::identity(), seed);
+            let n = (traj.duration_s() * 40.0) as usize;
+            (0..n)
+                .map(|k| traj.pose_at(k as f64 / 40.0).translation.vector)
+                .collect::<Vec<_>>()
+        };
+        let mut worst = f64::INFINITY;
+        for seed in 0..8 {
+            let cal = positions(Phase::Calibration, 100 + seed);
+            let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+            for p in &cal {
+                for a in 0..3 {
+                    lo[a] = lo[a].min(p[a]);
+                    hi[a] = hi[a].max(p[a]);
+                }
+            }
+            for p in positions(Phase::Validation, 200 + seed) {
+                for a in 0..3 {
+                    worst = worst.min(p[a] - lo[a]).min(hi[a] - p[a]);
+                }
+            }
+        }
+        // A margin of several millimetres: more than the distortion moves a measured position.
+        assert!(
+            worst > 5.0,
+            "validation {worst:.2} mm inside the calibration box"
+        );
+    }
 
     #[test]
     fn empty_file_is_the_default() {
