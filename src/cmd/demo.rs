@@ -1107,6 +1107,51 @@ mod tests {
         assert!(total > 30.0 && total < 52.0, "{total} s of sessions");
     }
 
+    /// The positions of a session's trajectory every 50 ms.
+    fn positions(scene: &Scene, phase: Phase) -> Vec<[f64; 3]> {
+        let tr = scene.trajectory(phase);
+        let n = (tr.duration_s() / 0.05) as usize;
+        (0..=n)
+            .map(|i| {
+                let p = tr.pose_at(i as f64 * 0.05).translation.vector;
+                [p.x, p.y, p.z]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_demo_calibration_covers_the_cube_and_validation_stays_inside_it() {
+        let s = Scenario::from_toml_str(DEMO_SCENARIO).expect("scenario");
+        let (centre, half) = (s.volume.centre_mm, 0.5 * s.volume.size_mm);
+        for seed in 1..=4 {
+            let scene = Scene::new(&s, seed).expect("scene");
+            let cal = positions(&scene, Phase::Calibration);
+            let val = positions(&scene, Phase::Validation);
+            assert!(cal.len() > 500 && val.len() > 200);
+            for axis in 0..3 {
+                let lo = cal.iter().map(|p| p[axis]).fold(f64::INFINITY, f64::min);
+                let hi = cal
+                    .iter()
+                    .map(|p| p[axis])
+                    .fold(f64::NEG_INFINITY, f64::max);
+                // The calibration reaches both faces of the cube on every axis.
+                assert!(
+                    (lo - (centre[axis] - half)).abs() < 1.0
+                        && (hi - (centre[axis] + half)).abs() < 1.0,
+                    "seed {seed} axis {axis}: calibration spans {lo}..{hi}"
+                );
+                // Every validation position lies inside the calibrated box.
+                for p in &val {
+                    assert!(
+                        p[axis] > lo && p[axis] < hi,
+                        "seed {seed} axis {axis}: validation at {} outside {lo}..{hi}",
+                        p[axis]
+                    );
+                }
+            }
+        }
+    }
+
     #[test]
     fn schedule_windows_keep_clear_of_the_phase_boundaries() {
         let s = Schedule {
