@@ -27,9 +27,17 @@ for scn in "${scenarios[@]}"; do
     for seed in $seeds; do
         d="$work/$name-$seed"
         "$emcal" simulate-log --out "$d" --scenario "$scn" --seed "$seed" >/dev/null
-        "$emcal" fit "$d/calibration.mcap" --registration "$d/registration.mcap" \
-            --out "$d/calib.json" --json >"$d/fit.json"
-        "$emcal" eval "$d/validation.mcap" --calib "$d/calib.json" --json >"$d/eval.json"
+        # Scenarios with several EM sensors (dynamic.toml) cannot be paired automatically: the
+        # calibration is then made for the first sensor, 0A, as a user would choose it.
+        pairing=()
+        if ! "$emcal" fit "$d/calibration.mcap" --registration "$d/registration.mcap" \
+            --out "$d/calib.json" --json >"$d/fit.json" 2>"$d/fit.err"; then
+            grep -q -- "--em-tool" "$d/fit.err" || { cat "$d/fit.err" >&2; exit 1; }
+            pairing=(--em-tool 0A)
+            "$emcal" fit "$d/calibration.mcap" --registration "$d/registration.mcap" \
+                "${pairing[@]}" --out "$d/calib.json" --json >"$d/fit.json"
+        fi
+        "$emcal" eval "$d/validation.mcap" --calib "$d/calib.json" "${pairing[@]}" --json >"$d/eval.json"
         python3 - "$name" "$seed" "$d" <<'PY'
 import json, sys
 name, seed, d = sys.argv[1], sys.argv[2], sys.argv[3]
