@@ -159,22 +159,6 @@ pub fn now_ns() -> u64 {
         .unwrap_or(0)
 }
 
-/// The classic termios code of a rate, where there is one (a virtual device reads the line with
-/// `cfgetospeed`, which knows only these).
-fn classic_rate(bps: u32) -> Option<nix::sys::termios::BaudRate> {
-    use nix::sys::termios::BaudRate as B;
-    Some(match bps {
-        9600 => B::B9600,
-        19_200 => B::B19200,
-        38_400 => B::B38400,
-        57_600 => B::B57600,
-        115_200 => B::B115200,
-        230_400 => B::B230400,
-        921_600 => B::B921600,
-        _ => return None,
-    })
-}
-
 /// A connection to one NDI device. Dropping it stops tracking and returns the device to 9600
 /// (best effort), as [`NdiClient::close`] does.
 pub struct NdiClient {
@@ -232,7 +216,7 @@ impl NdiClient {
     }
 
     fn set_port_baud(&mut self, bps: u32) -> anyhow::Result<()> {
-        match classic_rate(bps) {
+        match crate::serial::classic_rate(bps) {
             Some(rate) => {
                 use nix::sys::termios::{SetArg, cfsetspeed, tcgetattr, tcsetattr};
                 // SAFETY: the fd belongs to `self.port`, which outlives this borrow.
@@ -679,10 +663,10 @@ mod tests {
     #[test]
     fn classic_rates_cover_the_usual_comm_rates() {
         for bps in [9600, 19_200, 38_400, 57_600, 115_200, 230_400, 921_600] {
-            assert!(classic_rate(bps).is_some(), "{bps}");
+            assert!(crate::serial::classic_rate(bps).is_some(), "{bps}");
             assert!(Baud::from_bits_per_second(bps).is_some(), "{bps}");
         }
-        assert!(classic_rate(14_400).is_none());
+        assert!(crate::serial::classic_rate(14_400).is_none());
     }
 
     #[test]

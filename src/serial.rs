@@ -176,8 +176,9 @@ impl DevicePort {
     }
 }
 
-/// The classic termios code of a rate, if it has one.
-fn classic_rate(bps: u32) -> Option<nix::sys::termios::BaudRate> {
+/// The classic termios code of a rate, if it has one (on a pty, where a client such as the virtual
+/// device reads the line with `cfgetospeed`, only these rates are visible).
+pub(crate) fn classic_rate(bps: u32) -> Option<nix::sys::termios::BaudRate> {
     use nix::sys::termios::BaudRate as B;
     Some(match bps {
         9600 => B::B9600,
