@@ -350,26 +350,6 @@ mod tests {
         }
     }
 
-    /// Per-frame cost; run in release:
-    /// `cargo test --release -p emcal-math --lib correction_timing -- --ignored --nocapture`.
-    #[test]
-    #[ignore]
-    fn correction_timing() {
-        for spec in ["bernstein:3", "bernstein:8", "kdtree"] {
-            let (c, s) = corrector(spec);
-            let n = 200_000;
-            let t0 = std::time::Instant::now();
-            let mut sum = 0.0;
-            for i in 0..n {
-                let p = s[i % s.len()].p;
-                let (q, t, _) = c.correct_ndi([1.0, 0.0, 0.0, 0.0], [p.x, p.y, p.z]);
-                sum += q[0] + t[0];
-            }
-            let ns = t0.elapsed().as_nanos() as f64 / n as f64;
-            eprintln!("{spec}: {ns:.0} ns per correct_ndi ({sum:.1})");
-        }
-    }
-
     #[test]
     fn bound_from_samples() {
         let (_, s) = corrector("bernstein:1");
