@@ -189,3 +189,22 @@ fn calib_file_missing() {
         &["/nonexistent/calib.json"],
     );
 }
+
+/// The example file shipped in `calib/` (made by `emcal fit`, see `calib/README.md`) loads under the
+/// strict loader, and a one-character edit of it is refused by its checksum.
+#[test]
+fn shipped_example_calibration_is_valid() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("calib/example-default-seed1.json");
+    let text = std::fs::read_to_string(&path).expect("calib/example-default-seed1.json");
+    let calib = emcal_math::Calibration::from_json(&text).expect("the shipped example loads");
+    assert!(
+        (calib.latency_ms - 83.7).abs() < 0.5,
+        "{}",
+        calib.latency_ms
+    );
+    let _ = calib.corrector();
+    let edited = text.replacen("\"latency_ms\": 8", "\"latency_ms\": 9", 1);
+    assert_ne!(edited, text, "the edit must change the file");
+    let err = emcal_math::Calibration::from_json(&edited).expect_err("an edited file is refused");
+    assert!(err.to_string().contains("checksum"), "{err}");
+}
