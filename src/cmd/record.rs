@@ -618,8 +618,10 @@ pub struct Driven {
 
 /// Drives a recording until host time `until` (ns since the Unix epoch; `None`: no limit) or
 /// `stop`, handing every frame to `route` and showing the counts on `pb`; then finishes the
-/// recording (devices stopped and back at 9600) and hands on the frames still queued (those before
-/// `until`). A device failure or an error of `route` ends it with that error (after finishing).
+/// recording (devices stopped and back at 9600) and hands on every frame still queued: a frame
+/// that was polled is recorded, even when its reply arrived just after `until` (a caller that
+/// needs a hard window filters in `route`). A device failure or an error of `route` ends it with
+/// that error (after finishing).
 pub fn drive(
     recording: Recording,
     until: Option<u64>,
@@ -664,9 +666,7 @@ pub fn drive(
     }
     let Finished { stats, rest } = finished?;
     for event in rest {
-        if let RecordEvent::Frame(role, rec) = event
-            && before_end(rec.log_time)
-        {
+        if let RecordEvent::Frame(role, rec) = event {
             counts.add(role, &rec);
             route(role, &rec)?;
         }
