@@ -100,6 +100,7 @@ fn fit_and_save(
         pairing,
         report: true,
         refine_rounds: fit::REFINE_ROUNDS,
+        refine_on: fit::RefineOn::All,
     })?;
     crate::calibfile::save(calib_path, &outcome.calibration)?;
     if let Some(r) = &outcome.report {

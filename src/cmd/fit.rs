@@ -5,6 +5,9 @@
 //! 1. every log is one session (`data`); the tools are paired once over all logs;
 //! 2. one latency over the registration logs (estimated, or fixed by `--latency-ms`);
 //! 3. the registration `F_A`, `F_B` on the registration logs with that latency;
+//! 3a. (beyond the paper) rounds of alternating refinement: fit the field, correct the frames,
+//!    re-estimate latency and registration on the corrected frames of every log (or of the
+//!    registration logs only, `--refine-on registration`), re-measure the errors;
 //! 4. the error samples of every calibration frame against its truth `F_A⁻¹·F_OT·F_B` at
 //!    `t − latency` (`method.md` [35], [23-24]);
 //! 5. the model: the one asked for, or the best of 5-fold contiguous-block cross-validation;
@@ -79,9 +82,24 @@ pub struct FitArgs {
     /// and registration on the corrected frames, refit (0: the paper's single pass).
     #[arg(long, default_value_t = REFINE_ROUNDS, value_name = "N")]
     pub refine_rounds: usize,
+    /// Which corrected frames the refinement rounds register on: `all` (registration and
+    /// calibration logs: the calibration frames' orientations pin `F_B` where a few static
+    /// registration poses cannot) or `registration` (the registration logs only). The first,
+    /// uncorrected registration always uses the registration logs only.
+    #[arg(long, value_enum, default_value_t = RefineOn::All, value_name = "LOGS")]
+    pub refine_on: RefineOn,
     /// Tool pairing.
     #[command(flatten)]
     pub pairing: PairingArgs,
+}
+
+/// `--refine-on`: the logs whose corrected frames the refinement rounds register on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum RefineOn {
+    /// The registration and the calibration logs.
+    All,
+    /// The registration logs only (the calibration logs when no `--registration` is given).
+    Registration,
 }
 
 /// `--model`: a model, or `auto`.
@@ -128,6 +146,8 @@ pub struct FitConfig {
     pub report: bool,
     /// Rounds of alternating registration / field refinement (0: the paper's one pass).
     pub refine_rounds: usize,
+    /// The logs the refinement rounds register on.
+    pub refine_on: RefineOn,
 }
 
 /// Everything the fit produced.
@@ -151,6 +171,7 @@ pub fn run(args: FitArgs) -> anyhow::Result<ExitCode> {
         pairing: args.pairing,
         report: args.report.is_some(),
         refine_rounds: args.refine_rounds,
+        refine_on: args.refine_on,
     };
     let mut outcome = fit(&config)?;
     crate::calibfile::save(&args.out, &outcome.calibration)?;
@@ -486,7 +507,15 @@ pub fn fit(config: &FitConfig) -> anyhow::Result<FitOutcome> {
                 Err(e) => tracing::warn!("latency refinement round {round} failed: {e}"),
             }
         }
-        let corrected_reg = corrected_sessions(&reg_sessions, &corrector);
+        // The registration of a round uses every corrected frame by default: with a separate
+        // registration log of a few static poses, its re-registration alone settles where the
+        // field has absorbed part of the registration's error, while the calibration frames'
+        // many orientations at each position tell the two apart (alternating least squares on
+        // the joint problem). The first registration above stays on the registration logs.
+        let corrected_reg = match config.refine_on {
+            RefineOn::All => corrected_sessions(&all_sessions, &corrector),
+            RefineOn::Registration => corrected_sessions(&reg_sessions, &corrector),
+        };
         let pairs: Vec<PosePair> = pair_at_latency(&corrected_reg, latency_ms, MAX_GAP_NS)
             .into_iter()
             .map(|p| p.2)
@@ -558,6 +587,10 @@ pub fn fit(config: &FitConfig) -> anyhow::Result<FitOutcome> {
         "fit_error_before": {"position_mm": mean(&before_pos), "orientation_deg": mean(&before_rot)},
         "frames_used": {"registration": reg_input.len(), "fit": samples.len()},
         "refine_rounds": config.refine_rounds,
+        "refine_on": match config.refine_on {
+            RefineOn::All => "all",
+            RefineOn::Registration => "registration",
+        },
         "pairing": {
             "em_tool": Handle(pairing.em_tool).to_string(),
             "ref_tool": Handle(pairing.ref_tool).to_string(),

@@ -1,0 +1,141 @@
+//! The fit judged on another simulator's logs: `tests/python/other_lab.py`, a lab written apart
+//! from emcal-sim (its own rig, box, distortion, trajectories, rates, transport delays, handles and
+//! MCAP writer), so that what emcal does well is not only what its own simulator makes easy.
+//!
+//! For each lab: `other_lab.py simulate` → `emcal fit` (auto model, estimated latency, a separate
+//! registration log of 30 static poses) → `emcal correct` → `other_lab.py score` (corrected vs
+//! true poses after rigid alignment, `method.md` "Scoring against a simulator's truth"). Asserts the
+//! latency within 0.5 ms of the lab's effective latency, the corrected error within the lab's
+//! noise floor + 0.05 mm and + 0.02°, and `emcal eval` (against the lab's reference) agreeing.
+
+use std::path::Path;
+use std::process::Command;
+
+use crate::fit_common::{emcal_json, emcal_ok, num};
+use crate::util::{python, python_script};
+
+fn lab_json(args: &[&str]) -> serde_json::Value {
+    let out = Command::new(python())
+        .arg(python_script("other_lab.py"))
+        .args(args)
+        .output()
+        .expect("run other_lab.py");
+    assert!(
+        out.status.success(),
+        "other_lab.py {args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    serde_json::from_str(stdout.trim())
+        .unwrap_or_else(|e| panic!("other_lab.py {args:?}: {e}: {stdout}"))
+}
+
+fn run_lab(dir: &Path, lab: &[&str]) {
+    let d = dir.to_str().expect("utf-8 path");
+    let mut args = vec!["simulate", d];
+    args.extend_from_slice(lab);
+    let truth = lab_json(&args);
+    let f = |name: &str| dir.join(name).to_str().expect("utf-8").to_owned();
+    let fit = emcal_json(&[
+        "fit",
+        &f("calibration.mcap"),
+        "--registration",
+        &f("registration.mcap"),
+        "--out",
+        &f("calib.json"),
+        "--json",
+    ]);
+    emcal_ok(&[
+        "correct",
+        &f("validation.mcap"),
+        "--calib",
+        &f("calib.json"),
+        "--out",
+        &f("corrected.mcap"),
+    ]);
+    let score = lab_json(&["score", &f("corrected.mcap")]);
+    let eval = emcal_json(&[
+        "eval",
+        &f("validation.mcap"),
+        "--calib",
+        &f("calib.json"),
+        "--json",
+    ]);
+    eprintln!(
+        "other lab {lab:?}: model {}, latency {} (true {}) ms\n  truth: {}\n  eval: {} / {}",
+        fit["model"],
+        fit["latency_ms"],
+        truth["latency_ms"],
+        score,
+        eval["position_error_mm"]["corrected"],
+        eval["orientation_error_deg"]["corrected"]
+    );
+
+    let latency = num(&fit["latency_ms"], "latency_ms");
+    let true_latency = num(&truth["latency_ms"], "truth latency_ms");
+    assert!(
+        (latency - true_latency).abs() < 0.5,
+        "latency {latency} ms, the lab's is {true_latency} ms"
+    );
+    let floor_mm = num(&truth["noise_floor_mm"], "noise_floor_mm");
+    let floor_deg = num(&truth["noise_floor_deg"], "noise_floor_deg");
+    let c = &score["corrected"];
+    let (pos, ori) = (
+        num(&c["position_mm"], "position_mm"),
+        num(&c["orientation_deg"], "orientation_deg"),
+    );
+    assert!(
+        pos <= floor_mm + 0.05,
+        "corrected position error {pos:.4} mm, noise floor {floor_mm:.4} mm"
+    );
+    assert!(
+        ori <= floor_deg + 0.02,
+        "corrected orientation error {ori:.4} deg, noise floor {floor_deg:.4} deg"
+    );
+    let frames = num(&eval["frames"], "frames");
+    let outside = num(&eval["frames_outside"], "frames_outside");
+    assert!(
+        outside <= 0.03 * frames,
+        "{outside} of {frames} validation frames outside the box"
+    );
+    assert!(
+        num(&score["original"]["position_mm"], "original") > 4.0 * pos,
+        "the lab's distortion should be several times the corrected error: {score}"
+    );
+    // eval measures against the lab's noisy reference (and counts frames outside the box at
+    // their raw error), so it reads above the truth-based figure, never far below it.
+    let eval_pos = num(&eval["position_error_mm"]["corrected"], "eval corrected");
+    assert!(
+        eval_pos > 0.9 * pos && eval_pos < pos + 0.1,
+        "eval {eval_pos:.4} mm vs truth {pos:.4} mm"
+    );
+    assert!(
+        num(&eval["position_error_mm"]["improvement_pct"], "improvement") > 80.0,
+        "eval: {}",
+        eval["position_error_mm"]
+    );
+}
+
+#[test]
+fn other_lab_default_rig() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    run_lab(dir.path(), &["--seed", "7"]);
+}
+
+#[test]
+fn other_lab_late_aurora_slow_reference_strong_field() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    run_lab(
+        dir.path(),
+        &[
+            "--seed",
+            "3",
+            "--latency-ms",
+            "150",
+            "--ref-hz",
+            "20",
+            "--scale",
+            "6",
+        ],
+    );
+}

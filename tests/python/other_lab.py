@@ -1,0 +1,225 @@
+#!/usr/bin/env python3
+"""A second, independent simulated lab, written apart from emcal-sim, so that the fit is also
+judged on logs it was not designed around.
+
+It shares nothing with emcal's simulator but the public contract (interfaces.md): its own rig
+(random F_A, F_B), its own EM volume (a 280 x 240 x 200 mm box around z = -280 mm), its own
+distortion (a gradient, a quadratic term and Gaussian bumps in position and rotation), its own
+trajectories (static poses joined by smooth 0.5 s moves for registration; Lissajous sweeps with
+rotation for calibration and validation), its own rates, transport delays and timestamp jitter,
+other handles (EM 0B, reference 03), repeated frames from a fast poller, and the Python `mcap`
+writer.
+
+  other_lab.py simulate OUT_DIR [--seed N] [--latency-ms X] [--ref-hz F] [--scale S]
+  other_lab.py score LOG.mcap     # corrected vs true poses after rigid alignment, as JSON
+
+`simulate` writes registration.mcap, calibration.mcap, validation.mcap (each with /truth/aurora)
+and truth.json (`latency_ms`: the effective latency the contract defines, transport delays
+included; `noise_floor_mm`, `noise_floor_deg`: the mean error that the EM noise alone leaves).
+"""
+import argparse
+import json
+import math
+
+import numpy as np
+from mcap.reader import make_reader
+from mcap.writer import Writer
+
+EM_NOISE_MM, EM_NOISE_DEG = 0.08, 0.03
+REF_NOISE_MM, REF_NOISE_DEG = 0.03, 0.01
+EM_DELAY_S, EM_DELAY_JITTER_S = 0.004, 0.001      # + |N(0,1)| * jitter
+REF_DELAY_S, REF_DELAY_JITTER_S = 0.002, 0.0005
+HALF_NORMAL_MEAN = math.sqrt(2 / math.pi)
+CENTER = np.array([10.0, -20.0, -280.0])
+HALF = np.array([140.0, 120.0, 100.0])
+
+
+def exp_so3(r):
+    th = np.linalg.norm(r)
+    if th < 1e-15:
+        return np.eye(3)
+    k = r / th
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(th) * K + (1 - math.cos(th)) * K @ K
+
+
+def log_so3(R):
+    a = math.acos(max(-1.0, min(1.0, (np.trace(R) - 1) / 2)))
+    if a < 1e-12:
+        return np.zeros(3)
+    return a / (2 * math.sin(a)) * np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+
+
+def to_quat(R):
+    w = math.sqrt(max(0.0, 1 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
+    x = math.copysign(math.sqrt(max(0.0, 1 + R[0, 0] - R[1, 1] - R[2, 2])) / 2, R[2, 1] - R[1, 2])
+    y = math.copysign(math.sqrt(max(0.0, 1 - R[0, 0] + R[1, 1] - R[2, 2])) / 2, R[0, 2] - R[2, 0])
+    z = math.copysign(math.sqrt(max(0.0, 1 - R[0, 0] - R[1, 1] + R[2, 2])) / 2, R[1, 0] - R[0, 1])
+    q = np.array([w, x, y, z])
+    return q / np.linalg.norm(q)
+
+
+def from_quat(q):
+    w, x, y, z = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def random_rotation(rng, max_deg):
+    v = rng.normal(size=3)
+    v /= np.linalg.norm(v)
+    return exp_so3(v * math.radians(max_deg) * rng.uniform(0.3, 1.0))
+
+
+class Lab:
+    def __init__(self, seed, scale):
+        rng = np.random.default_rng(seed)
+        self.RA, self.tA = random_rotation(rng, 170), np.array([400.0, -150.0, 1800.0])
+        self.RB, self.tB = random_rotation(rng, 120), np.array([30.0, -12.0, 55.0])
+        self.G = rng.normal(size=(3, 3)) * 0.006
+        self.bumps = [(CENTER + HALF * rng.uniform(-0.6, 0.6, 3), rng.normal(size=3), 60.0) for _ in range(3)]
+        self.rbumps = [(CENTER + HALF * rng.uniform(-0.6, 0.6, 3), rng.normal(size=3) * 0.006, 70.0)
+                       for _ in range(2)]
+        self.k = scale / 3.0
+
+    def distortion(self, p):
+        d = p - CENTER
+        e = self.G @ d + 1e-5 * np.array([d[0] * d[1], d[1] * d[2], d[0] ** 2])
+        for c, a, s in self.bumps:
+            e = e + a * math.exp(-np.sum((p - c) ** 2) / (2 * s * s))
+        r = 0.0005 * (d / 100.0) ** 2
+        for c, a, s in self.rbumps:
+            r = r + a * math.exp(-np.sum((p - c) ** 2) / (2 * s * s))
+        return self.k * e, self.k * r
+
+
+def static_pose(k):
+    r = np.random.default_rng(1000 + k)
+    return random_rotation(r, 40), CENTER + HALF * r.uniform(-0.8, 0.8, 3)
+
+
+def pose_at(t, phase, static):
+    if static:  # a pose held for 1.5 s, then a smooth 0.5 s move to the next
+        k = int(t // 2.0)
+        R0, p0 = static_pose(k)
+        u = (t - 2.0 * k - 1.5) / 0.5
+        if u <= 0:
+            return R0, p0
+        R1, p1 = static_pose(k + 1)
+        u = u * u * (3 - 2 * u)
+        return R0 @ exp_so3(u * log_so3(R0.T @ R1)), p0 + u * (p1 - p0)
+    f = np.array([0.071, 0.053, 0.089]) * (1 + 0.1 * phase)
+    p = CENTER + 0.92 * HALF * np.sin(2 * math.pi * f * t + np.array([0.3, 1.1, 2.0]) * (phase + 1))
+    rv = np.radians(40) * np.sin(2 * math.pi * np.array([0.11, 0.07, 0.13]) * t + phase)
+    return exp_so3(rv), p
+
+
+def message(handle, R, p, frame):
+    tool = {"handle": handle, "status": "ok", "q": [float(v) for v in to_quat(R)],
+            "t": [float(v) for v in p], "rms": 0.1, "port_status": 49, "frame": frame,
+            "out_of_volume": False, "partially_out_of_volume": False}
+    return json.dumps({"tools": [tool]}).encode()
+
+
+def simulate(args):
+    lab = Lab(args.seed, args.scale)
+    rng = np.random.default_rng(args.seed + 1)
+    latency_s = args.latency_ms / 1000.0
+    t0 = 1.7e9
+    schema = json.dumps({"type": "object", "title": "emcal.TrackerFrame"}).encode()
+    for name, duration, phase, static in [("registration", 60, 0, True), ("calibration", 150, 1, False),
+                                          ("validation", 60, 2, False)]:
+        messages = []
+        for i in range(int(duration * args.em_hz)):
+            t = i / args.em_hz + rng.normal() * 0.0005
+            R, p = pose_at(t, phase, static)
+            e, r = lab.distortion(p)
+            Rm = R @ exp_so3(r + math.radians(EM_NOISE_DEG) * rng.normal(size=3))
+            pm = p + e + EM_NOISE_MM * rng.normal(size=3)
+            lt = int((t0 + t + latency_s + EM_DELAY_S + abs(rng.normal()) * EM_DELAY_JITTER_S) * 1e9)
+            messages.append((lt, "/aurora/frames", message("0B", Rm, pm, 5000 + i)))
+            messages.append((lt, "/truth/aurora", message("0B", R, p, 5000 + i)))
+            if rng.uniform() < 0.05:  # a fast poller reads the same frame again
+                messages.append((lt + 2_000_000, "/aurora/frames", message("0B", Rm, pm, 5000 + i)))
+        for j in range(int(duration * args.ref_hz)):
+            t = j / args.ref_hz + 0.0031
+            R, p = pose_at(t, phase, static)
+            Rot = lab.RA @ R @ lab.RB.T
+            pot = lab.RA @ p + lab.tA - Rot @ lab.tB
+            Rot = Rot @ exp_so3(math.radians(REF_NOISE_DEG) * rng.normal(size=3))
+            pot = pot + REF_NOISE_MM * rng.normal(size=3)
+            lt = int((t0 + t + REF_DELAY_S + abs(rng.normal()) * REF_DELAY_JITTER_S) * 1e9)
+            messages.append((lt, "/reference/frames", message("03", Rot, pot, 90 + j)))
+        messages.sort(key=lambda m: m[0])
+        with open(f"{args.out}/{name}.mcap", "wb") as f:
+            w = Writer(f)
+            w.start()
+            sid = w.register_schema(name="emcal.TrackerFrame", encoding="jsonschema", data=schema)
+            channels = {t: w.register_channel(topic=t, message_encoding="json", schema_id=sid)
+                        for t in ["/aurora/frames", "/reference/frames", "/truth/aurora"]}
+            for k, (lt, topic, data) in enumerate(messages):
+                w.add_message(channel_id=channels[topic], log_time=lt, publish_time=lt, data=data, sequence=k)
+            w.finish()
+    effective = args.latency_ms + 1000 * (EM_DELAY_S + EM_DELAY_JITTER_S * HALF_NORMAL_MEAN
+                                          - REF_DELAY_S - REF_DELAY_JITTER_S * HALF_NORMAL_MEAN)
+    chi3_mean = math.sqrt(8 / math.pi)  # mean norm of a 3-vector of unit normals
+    truth = {"latency_ms": effective, "em_hz": args.em_hz, "ref_hz": args.ref_hz, "scale": args.scale,
+             "seed": args.seed, "noise_floor_mm": EM_NOISE_MM * chi3_mean,
+             "noise_floor_deg": EM_NOISE_DEG * chi3_mean}
+    with open(f"{args.out}/truth.json", "w") as f:
+        json.dump(truth, f, indent=1)
+    print(json.dumps(truth))
+
+
+def kabsch(P, Q):
+    pc, qc = P.mean(0), Q.mean(0)
+    U, _, Vt = np.linalg.svd((P - pc).T @ (Q - qc))
+    D = np.diag([1, 1, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return R, qc - R @ pc
+
+
+def score(args):
+    topics = ["/aurora/frames", "/aurora/corrected", "/truth/aurora"]
+    data = {t: {} for t in topics}
+    with open(args.log, "rb") as f:
+        for _, channel, m in make_reader(f).iter_messages(topics=topics):
+            for tool in json.loads(m.data)["tools"]:
+                if tool["status"] == "ok":
+                    data[channel.topic].setdefault((tool["handle"], tool["frame"]), tool)
+    out = {}
+    for topic, name in [("/aurora/frames", "original"), ("/aurora/corrected", "corrected")]:
+        keys = [k for k in data["/truth/aurora"] if k in data[topic] and data[topic][k].get("corrected", True)]
+        P = np.array([data[topic][k]["t"] for k in keys])
+        Q = np.array([data["/truth/aurora"][k]["t"] for k in keys])
+        R, t = kabsch(P, Q)
+        pos = np.linalg.norm(P @ R.T + t - Q, axis=1)
+        E = [from_quat(data["/truth/aurora"][k]["q"]).T @ R @ from_quat(data[topic][k]["q"]) for k in keys]
+        C = exp_so3(np.mean([log_so3(e) for e in E], axis=0))
+        ori = [math.degrees(np.linalg.norm(log_so3(e @ C.T))) for e in E]
+        out[name] = {"frames": len(keys), "position_mm": float(pos.mean()), "orientation_deg": float(np.mean(ori)),
+                     "alignment_deg": math.degrees(np.linalg.norm(log_so3(R))), "alignment_mm": float(np.linalg.norm(t))}
+    print(json.dumps(out))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    s = sub.add_parser("simulate")
+    s.add_argument("out")
+    s.add_argument("--seed", type=int, default=7)
+    s.add_argument("--latency-ms", type=float, default=-37.0)
+    s.add_argument("--em-hz", type=float, default=40.0)
+    s.add_argument("--ref-hz", type=float, default=50.0)
+    s.add_argument("--scale", type=float, default=3.0)
+    c = sub.add_parser("score")
+    c.add_argument("log")
+    args = ap.parse_args()
+    simulate(args) if args.cmd == "simulate" else score(args)
+
+
+if __name__ == "__main__":
+    main()
