@@ -1,0 +1,56 @@
+#!/usr/bin/env bash
+# Accuracy on a second, independent simulated lab (tests/python/other_lab.py: its own rig, box,
+# distortion, trajectories, rates, delays, handles and MCAP writer), for the README:
+#   other_lab.py simulate → emcal fit (auto model, estimated latency) → emcal correct → other_lab.py
+#   score (corrected vs true poses after rigid alignment) and emcal eval (against the reference),
+# with the default refinement (--refine-on all) and with --refine-on registration beside it.
+#
+# Usage: bash benches/other_lab.sh          (needs the test venv: bash .ci/python-env makes it)
+#        EMCAL=target/debug/emcal bash benches/other_lab.sh     (another binary)
+set -euo pipefail
+root="$(cd "$(dirname "$0")/.." && pwd)"
+cd "$root"
+py="$(bash .ci/python-env)"
+if [[ -z "${EMCAL:-}" ]]; then
+    cargo build --release --quiet
+    EMCAL="$root/target/release/emcal"
+fi
+work="$(mktemp -d)"
+trap 'rm -rf "$work"' EXIT
+labs=(
+    "--seed 7"
+    "--seed 3 --latency-ms 150 --ref-hz 20 --scale 6"
+    "--seed 11 --latency-ms -60 --ref-hz 60 --scale 4"
+)
+echo "| lab | refine on | latency true / est. (ms) | model | vs truth: position (mm) before → after | orientation (°) before → after | eval: position (mm) | eval: orientation (°) | noise floor (mm / °) |"
+echo "|---|---|---|---|---|---|---|---|---|"
+i=0
+for lab in "${labs[@]}"; do
+    i=$((i + 1))
+    d="$work/lab$i"
+    mkdir -p "$d"
+    # shellcheck disable=SC2086
+    "$py" tests/python/other_lab.py simulate "$d" $lab >/dev/null
+    for on in all registration; do
+        "$EMCAL" fit "$d/calibration.mcap" --registration "$d/registration.mcap" --refine-on "$on" \
+            --out "$d/calib-$on.json" --json >"$d/fit-$on.json" 2>/dev/null
+        "$EMCAL" correct "$d/validation.mcap" --calib "$d/calib-$on.json" --out "$d/corr-$on.mcap" >/dev/null 2>&1
+        "$py" tests/python/other_lab.py score "$d/corr-$on.mcap" >"$d/score-$on.json"
+        "$EMCAL" eval "$d/validation.mcap" --calib "$d/calib-$on.json" --json >"$d/eval-$on.json"
+        "$py" - "$lab" "$on" "$d" <<'PY'
+import json, sys
+lab, on, d = sys.argv[1], sys.argv[2], sys.argv[3]
+truth = json.load(open(f"{d}/truth.json"))
+fit = json.load(open(f"{d}/fit-{on}.json"))
+sc = json.load(open(f"{d}/score-{on}.json"))
+ev = json.load(open(f"{d}/eval-{on}.json"))
+o, c = sc["original"], sc["corrected"]
+p, r = ev["position_error_mm"], ev["orientation_error_deg"]
+print(f"| `{lab}` | {on} | {truth['latency_ms']:.2f} / {fit['latency_ms']:.2f} | {fit['model']} "
+      f"| {o['position_mm']:.3f} → {c['position_mm']:.3f} | {o['orientation_deg']:.3f} → {c['orientation_deg']:.4f} "
+      f"| {p['original']:.3f} → {p['corrected']:.3f} ({p['improvement_pct']:.0f} %) "
+      f"| {r['original']:.3f} → {r['corrected']:.3f} ({r['improvement_pct']:.0f} %) "
+      f"| {truth['noise_floor_mm']:.3f} / {truth['noise_floor_deg']:.3f} |")
+PY
+    done
+done
