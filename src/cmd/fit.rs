@@ -3,15 +3,15 @@
 //!
 //! The pipeline lives in [`fit`] (no printing, no file writing) so that `demo` reuses it:
 //! 1. every log is one session (`data`); the tools are paired once over all logs;
-//! 2. one latency over the registration logs (estimated, or fixed by `--latency-ms`);
+//! 2. one latency over every log (estimated, or fixed by `--latency-ms`);
 //! 3. the registration `F_A`, `F_B` on the registration logs with that latency;
-//! 3a. (beyond the paper) rounds of alternating refinement: fit the field, correct the frames,
-//!    re-estimate latency and registration on the corrected frames of every log (or of the
-//!    registration logs only, `--refine-on registration`), re-measure the errors;
 //! 4. the error samples of every calibration frame against its truth `F_A⁻¹·F_OT·F_B` at
 //!    `t − latency` (`method.md` [35], [23-24]);
-//! 5. the model: the one asked for, or the best of 5-fold contiguous-block cross-validation;
-//! 6. the safety bound and the calibration file.
+//! 5. (beyond the paper) rounds of alternating refinement: fit the field, correct the frames,
+//!    re-estimate latency and registration on the corrected frames of every log (or of the
+//!    registration logs only, `--refine-on registration`), re-measure the errors;
+//! 6. the model: the one asked for, or the best of 5-fold contiguous-block cross-validation;
+//! 7. the safety bound and the calibration file.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
