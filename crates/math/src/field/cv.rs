@@ -408,33 +408,6 @@ mod tests {
         assert_eq!(report.best, ModelSpec::Bernstein { degree: 2 });
     }
 
-    /// Timing of the full default candidate set; run in release:
-    /// `cargo test --release -p emcal-math --lib cv_timing -- --ignored --nocapture`.
-    #[test]
-    #[ignore]
-    fn cv_timing() {
-        for n in [3000, 20000] {
-            let s = samples(n, 24, 0.05, quadratic);
-            let t = std::time::Instant::now();
-            let report = cross_validate(&s, &default_candidates(), 5).unwrap();
-            eprintln!(
-                "{n} samples, {} candidates: {:.2} s, best {}",
-                report.scores.len(),
-                t.elapsed().as_secs_f64(),
-                report.best
-            );
-            for sc in &report.scores {
-                eprintln!(
-                    "  {:<12} {:.4} mm {:.5} deg {} params",
-                    sc.spec.to_string(),
-                    sc.position_mm,
-                    sc.orientation_deg,
-                    sc.parameters
-                );
-            }
-        }
-    }
-
     #[test]
     fn refuses_too_few_samples() {
         let s = samples(10, 23, 0.0, quadratic);
