@@ -12,11 +12,9 @@ mod calibfile;
 mod cli;
 mod cmd;
 mod data;
+mod io;
 mod ndiclient;
-mod pty;
-mod relay;
 mod report;
-mod serial;
 mod simsource;
 
 fn main() -> ExitCode {

@@ -216,7 +216,7 @@ impl NdiClient {
     }
 
     fn set_port_baud(&mut self, bps: u32) -> anyhow::Result<()> {
-        match crate::serial::classic_rate(bps) {
+        match crate::io::serial::classic_rate(bps) {
             Some(rate) => {
                 use nix::sys::termios::{SetArg, cfsetspeed, tcgetattr, tcsetattr};
                 // SAFETY: the fd belongs to `self.port`, which outlives this borrow.
@@ -663,10 +663,10 @@ mod tests {
     #[test]
     fn classic_rates_cover_the_usual_comm_rates() {
         for bps in [9600, 19_200, 38_400, 57_600, 115_200, 230_400, 921_600] {
-            assert!(crate::serial::classic_rate(bps).is_some(), "{bps}");
+            assert!(crate::io::serial::classic_rate(bps).is_some(), "{bps}");
             assert!(Baud::from_bits_per_second(bps).is_some(), "{bps}");
         }
-        assert!(crate::serial::classic_rate(14_400).is_none());
+        assert!(crate::io::serial::classic_rate(14_400).is_none());
     }
 
     #[test]

@@ -13,9 +13,8 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::Context as _;
-use emcal_log::{FrameRecord, Reason, ToolStatus};
-use emcal_math::correction::{Corrector, Outcome};
-use emcal_math::pose::{pose_from_ndi, pose_to_ndi, same_hemisphere};
+use emcal_math::correction::Corrector;
+pub use emcal_proxy::policy::{CorrectStats, Selection, correct_record};
 
 use crate::data::{Handle, parse_handle};
 
@@ -42,92 +41,6 @@ pub struct CorrectArgs {
     /// Print the counts as one JSON object on stdout.
     #[arg(long)]
     pub json: bool,
-}
-
-/// Counts of what the correction did, per tool sample.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
-pub struct CorrectStats {
-    /// Raw messages read (= corrected messages written).
-    pub frames: u64,
-    /// Tool samples corrected.
-    pub corrected: u64,
-    /// Passed raw: outside the calibrated box.
-    pub outside_box: u64,
-    /// Passed raw: the correction exceeded the safety bound.
-    pub bound_exceeded: u64,
-    /// Passed raw: the tool was not ok.
-    pub not_ok: u64,
-    /// Passed raw: not selected by `--tools`.
-    pub not_selected: u64,
-}
-
-/// Which tools to correct.
-#[derive(Clone, Debug, Default)]
-pub struct Selection(Vec<u8>);
-
-impl Selection {
-    /// Every tool (empty list) or only these.
-    pub fn new(tools: Vec<u8>) -> Self {
-        Selection(tools)
-    }
-
-    fn selects(&self, handle: u8) -> bool {
-        self.0.is_empty() || self.0.contains(&handle)
-    }
-}
-
-/// Corrects one raw frame: the same tools in the same order, each with its outcome. Allocation-free
-/// (the proxy can call it per frame).
-pub fn correct_record(
-    raw: &FrameRecord,
-    corrector: &Corrector,
-    selection: &Selection,
-    stats: &mut CorrectStats,
-) -> FrameRecord {
-    let mut out = *raw;
-    stats.frames += 1;
-    for tool in out.tools_mut() {
-        if tool.status != ToolStatus::Ok {
-            stats.not_ok += 1;
-            *tool = tool.with_correction(false, Some(Reason::NotOk));
-            continue;
-        }
-        if !selection.selects(tool.handle) {
-            stats.not_selected += 1;
-            *tool = tool.with_correction(false, Some(Reason::NotSelected));
-            continue;
-        }
-        let Ok(pose) = pose_from_ndi(tool.q, tool.t) else {
-            // A pose the device marked ok but that is not a rigid transform: pass it raw.
-            stats.not_ok += 1;
-            *tool = tool.with_correction(false, Some(Reason::NotOk));
-            continue;
-        };
-        let (corrected, outcome) = corrector.correct(&pose);
-        match outcome {
-            Outcome::Corrected => {
-                let (q, t) = pose_to_ndi(&corrected);
-                tool.q = same_hemisphere(q, tool.q);
-                tool.t = t;
-                stats.corrected += 1;
-                *tool = tool.with_correction(true, None);
-            }
-            Outcome::OutsideBox => {
-                stats.outside_box += 1;
-                *tool = tool.with_correction(false, Some(Reason::OutsideBox));
-            }
-            Outcome::BoundExceeded => {
-                stats.bound_exceeded += 1;
-                *tool = tool.with_correction(false, Some(Reason::BoundExceeded));
-            }
-            _ => {
-                // Outcome::Invalid: not a usable pose.
-                stats.not_ok += 1;
-                *tool = tool.with_correction(false, Some(Reason::NotOk));
-            }
-        }
-    }
-    out
 }
 
 /// Corrects the log `input` into `output` with `corrector` (the file pipeline of `emcal correct`,

@@ -805,7 +805,7 @@ fn client_check(client: &[FrameRecord], proxy_log: &Path) -> anyhow::Result<(usi
 /// The live demo.
 fn run_live(args: &DemoArgs) -> anyhow::Result<ExitCode> {
     let start = Instant::now();
-    let stop = crate::pty::stop_on_signals()?;
+    let stop = crate::io::pty::stop_on_signals()?;
     match live(args, &stop, start) {
         Ok(code) => Ok(code),
         Err(e) if stop.load(Ordering::SeqCst) => {

@@ -29,9 +29,9 @@ use emcal_log::{
 use nix::poll::{PollFd, PollFlags, PollTimeout, poll};
 
 use crate::data::parse_handle;
-use crate::pty::{BreakDetector, Packet, Pty};
-use crate::relay::{DEFAULT_BAUD, Relay, RelayIo, RelayOptions};
-use crate::serial::{DevicePort, DeviceRead};
+use crate::io::pty::{BreakDetector, Packet, Pty};
+use crate::io::serial::{DevicePort, DeviceRead};
+use emcal_proxy::relay::{DEFAULT_BAUD, Relay, RelayIo, RelayOptions};
 
 /// Flags of `emcal proxy`.
 #[derive(Debug, clap::Args)]
@@ -112,7 +112,7 @@ pub fn run(args: ProxyArgs) -> anyhow::Result<ExitCode> {
         .as_ref()
         .and_then(|(c, _)| c.device.serial.clone());
 
-    let stop = crate::pty::stop_on_signals()?;
+    let stop = crate::io::pty::stop_on_signals()?;
 
     // The device, before any client: wait for it, check who it is.
     let started = Instant::now();

@@ -698,7 +698,7 @@ pub fn run(args: RecordArgs) -> anyhow::Result<ExitCode> {
         .iter()
         .map(|(h, p)| RomSpec::load(*h, p))
         .collect::<anyhow::Result<Vec<_>>>()?;
-    let stop = crate::pty::stop_on_signals()?;
+    let stop = crate::io::pty::stop_on_signals()?;
     let client = ClientOptions::default().with_baud(args.baud);
     let poll_interval = Duration::from_secs_f64(args.poll_ms / 1000.0);
     let mut setups = vec![DeviceSetup {

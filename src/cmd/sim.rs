@@ -1,10 +1,10 @@
 //! `emcal sim`: a virtual Aurora (and optionally a virtual optical reference) on pseudo-terminals.
 //!
-//! Each device is an [`emcal_ndi::device::VirtualDevice`] fed from a pty master ([`crate::pty`]) by
+//! Each device is an [`emcal_ndi::device::VirtualDevice`] fed from a pty master ([`crate::io::pty`]) by
 //! its own thread: `poll` on the master with a short timeout, every chunk the client writes goes to
 //! the device with the current time and the client's baud (read from the slave's termios), and the
 //! reply is written back at once. The client's break is inferred from a full flush followed by
-//! silence ([`crate::pty::BreakDetector`]). Poses come from an emcal-sim scene
+//! silence ([`crate::io::pty::BreakDetector`]). Poses come from an emcal-sim scene
 //! ([`crate::simsource`]); with `--truth-log` every frame the device sent (the values as encoded)
 //! and the true pose go to an MCAP log through a background writer, so device timing never waits on
 //! the disk. Links are published (symlinks) only once their device loop runs; then `ready <link>`
@@ -24,7 +24,7 @@ use emcal_ndi::device::{DeviceConfig, Effect, Output, VirtualDevice};
 use emcal_ndi::{Baud, CommSettings, StopBits};
 use nix::poll::{PollFd, PollFlags, PollTimeout, poll};
 
-use crate::pty::{BreakDetector, LineSettings, Packet, Pty};
+use crate::io::pty::{BreakDetector, LineSettings, Packet, Pty};
 use crate::simsource::{Role, SimSource, TruthLog, World};
 
 /// Flags of `emcal sim`.
@@ -83,7 +83,7 @@ pub fn run(args: SimArgs) -> anyhow::Result<ExitCode> {
         }
     }
 
-    let stop = crate::pty::stop_on_signals()?;
+    let stop = crate::io::pty::stop_on_signals()?;
 
     let clock = Clock::now();
     let world = World::new(&scenario)?;
@@ -154,7 +154,7 @@ fn start_devices(
     clock: Clock,
     stop: &Arc<AtomicBool>,
     threads: &mut Vec<DeviceThread>,
-    guards: &mut Vec<crate::pty::LinkGuard>,
+    guards: &mut Vec<crate::io::pty::LinkGuard>,
 ) -> anyhow::Result<()> {
     let unpaced = args.rate.as_deref() == Some("max");
     let mut roles = vec![(Role::Em, args.link.clone())];
@@ -210,7 +210,7 @@ fn start_devices(
 /// Refuses a link path whose directory does not exist, or that holds anything but a stale symlink
 /// (before anything is started).
 pub(crate) fn check_link_arg(link: &Path) -> anyhow::Result<()> {
-    crate::pty::check_link_path(link)?;
+    crate::io::pty::check_link_path(link)?;
     let dir = match link.parent() {
         Some(d) if !d.as_os_str().is_empty() => d,
         _ => Path::new("."),
@@ -408,7 +408,7 @@ fn send(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::pty::Parity;
+    use crate::io::pty::Parity;
 
     #[test]
     fn client_line_to_comm_settings() {

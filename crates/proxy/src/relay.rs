@@ -22,8 +22,7 @@ use std::io;
 use std::time::{Duration, Instant};
 
 use emcal_log::{Event, FrameRecord, Port, SerialDirection, ToolSample};
-use emcal_math::correction::{Corrector, Outcome};
-use emcal_math::pose::{pose_from_ndi, pose_to_ndi, same_hemisphere};
+use emcal_math::correction::Corrector;
 use emcal_ndi::codec::tx::{POSE_TEXT_LEN, Q_SCALE, Q_WIDTH, T_WIDTH, parse_pose_text};
 use emcal_ndi::rewrite::MAX_HELD;
 use emcal_ndi::{
@@ -31,7 +30,7 @@ use emcal_ndi::{
     crc16,
 };
 
-use crate::cmd::correct::{CorrectStats, Selection, correct_record};
+use crate::policy::{CorrectStats, Selection, correct_pose, correct_record};
 
 /// Longest command the relay frames (CR included); longer runs are forwarded unframed.
 pub const MAX_COMMAND: usize = 1024;
@@ -679,34 +678,6 @@ impl Relay {
         self.held_client.clear();
         result
     }
-}
-
-/// The correction of one tool's pose as the wire carries it; the same computation as
-/// [`correct_record`], so the log and the bytes agree. Returns whether the pose changed.
-fn correct_pose(
-    corrector: Option<&Corrector>,
-    tools: &[u8],
-    handle: u8,
-    q: &mut [f64; 4],
-    t: &mut [f64; 3],
-) -> bool {
-    let Some(corrector) = corrector else {
-        return false;
-    };
-    if !(tools.is_empty() || tools.contains(&handle)) {
-        return false;
-    }
-    let Ok(pose) = pose_from_ndi(*q, *t) else {
-        return false;
-    };
-    let (corrected, outcome) = corrector.correct(&pose);
-    if outcome != Outcome::Corrected {
-        return false;
-    }
-    let (nq, nt) = pose_to_ndi(&corrected);
-    *q = same_hemisphere(nq, *q);
-    *t = nt;
-    true
 }
 
 /// What a command is, by its name (the leading `[A-Za-z0-9]` run, any case).

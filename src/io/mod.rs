@@ -1,0 +1,5 @@
+//! The binary's I/O: pseudo-terminals for clients and virtual devices, and the serial port of a
+//! real device.
+
+pub mod pty;
+pub mod serial;
