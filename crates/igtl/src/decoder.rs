@@ -202,7 +202,9 @@ impl Decoder {
     /// The whole size of the next message as far as known (58 until its header is in).
     fn wanted(&self) -> u64 {
         match self.peek_header() {
-            Some(Ok(h)) => HEADER_SIZE as u64 + h.body_size.min(self.options.max_body),
+            Some(Ok(h)) => {
+                (HEADER_SIZE as u64).saturating_add(h.body_size.min(self.options.max_body))
+            }
             _ => HEADER_SIZE as u64,
         }
     }
@@ -224,13 +226,15 @@ impl Decoder {
                 max: self.options.max_body,
             });
         }
-        // Within the limit, which a caller sets far below usize::MAX.
-        let body_len = usize::try_from(header.body_size).map_err(|_| Error::BodyTooLarge {
+        let too_large = Error::BodyTooLarge {
             size: header.body_size,
             max: self.options.max_body,
-        })?;
+        };
         let body_start = self.start + HEADER_SIZE;
-        let Some(body) = self.buf.get(body_start..body_start + body_len) else {
+        // Only a limit set near u64::MAX lets these fail.
+        let body_len = usize::try_from(header.body_size).map_err(|_| too_large.clone())?;
+        let body_end = body_start.checked_add(body_len).ok_or(too_large)?;
+        let Some(body) = self.buf.get(body_start..body_end) else {
             return Ok(None);
         };
         let computed = crc64(body);
@@ -249,7 +253,7 @@ impl Decoder {
             metadata_index: at(parts.metadata_index),
             metadata_data: at(parts.metadata_data),
         };
-        self.start = body_start + body_len;
+        self.start = body_end;
         Ok(Some(framed))
     }
 }

@@ -3,8 +3,9 @@
 //! The upper 32 bits are whole seconds, the lower 32 the fraction of a second in units of 2⁻³²
 //! s (about 0.23 ns); 0 means "unused". Conversion from nanoseconds rounds to the nearest unit,
 //! and back to the nearest nanosecond, so `from_unix_nanos(n).unix_nanos() == n` for every `n`
-//! the field can hold. (The reference library converts with a bitwise approximation that can
-//! differ from the exact value by a few nanoseconds; the interoperability test measures it.)
+//! the field can hold. (The reference library, and pyigtl after it, convert with a bitwise
+//! approximation that is off the exact value by up to 36 units one way and 10 ns the other;
+//! irrelevant at tracking rates, and bounded in the pyigtl interoperability test.)
 
 use crate::error::{Error, Result};
 
