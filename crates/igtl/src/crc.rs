@@ -5,9 +5,11 @@
 //! (check value `0x6C40DF5F0B497347` over `"123456789"`), the checksum the reference library
 //! computes with an initial value of 0.
 
-use crc::{CRC_64_ECMA_182, Crc};
+use crc::{CRC_64_ECMA_182, Crc, Table};
 
-static ECMA: Crc<u64> = Crc::<u64>::new(&CRC_64_ECMA_182);
+// Slice-by-16 tables (32 KiB): a 48-byte TRANSFORM body in ~23 ns instead of ~140 ns with one
+// table (benches/igtl.rs, `igtl/crc64-48B`).
+static ECMA: Crc<u64, Table<16>> = Crc::<u64, Table<16>>::new(&CRC_64_ECMA_182);
 
 /// CRC-64/ECMA-182 of `data`.
 ///
