@@ -11,10 +11,10 @@ use clap::Parser;
 mod calibfile;
 mod cli;
 mod cmd;
+mod console;
 mod data;
 mod io;
 mod ndiclient;
-mod report;
 mod simsource;
 
 fn main() -> ExitCode {

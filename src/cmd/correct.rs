@@ -1,22 +1,18 @@
-//! `emcal correct`: offline correction of a recorded log (`interfaces.md`, "emcal correct").
-//!
-//! OUT holds every record of LOG (topics, metadata, attachments) except `/aurora/corrected` and
-//! `/foxglove/corrected`, which are replaced by the new correction: exactly one corrected message per
-//! raw `/aurora/frames` message, same `log_time`, the same tools in the same order, each with
-//! `corrected` and, when false, `reason`.
+//! `emcal correct`: offline correction of a recorded log (`interfaces.md`, "emcal correct"). The
+//! correction is [`emcal_calib::correct`] (the proxy's own policy, frame by frame); this module
+//! loads the calibration, runs it with a spinner and prints.
 //!
 //! The model was fitted for one EM sensor (the calibration's `em_tool`); by the contract every `ok`
 //! tool is corrected unless `--tools` restricts them, since sensors in the same field see nearly the
 //! same distortion. Restrict with `--tools` when other sensors should pass raw.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::ExitCode;
 
-use anyhow::Context as _;
-use emcal_math::correction::Corrector;
-pub use emcal_proxy::policy::{CorrectStats, Selection, correct_record};
+use emcal_calib::{Handle, Selection, parse_handle};
 
-use crate::data::{Handle, parse_handle};
+use crate::cli::JsonArgs;
+use crate::console;
 
 /// Flags of `emcal correct`.
 #[derive(Debug, clap::Args)]
@@ -38,48 +34,19 @@ pub struct CorrectArgs {
     /// of passing the frame raw.
     #[arg(long)]
     pub clamp: bool,
-    /// Print the counts as one JSON object on stdout.
-    #[arg(long)]
-    pub json: bool,
-}
-
-/// Corrects the log `input` into `output` with `corrector` (the file pipeline of `emcal correct`,
-/// reused by `demo`). A failed run removes the partial output.
-pub fn correct_file(
-    input: &Path,
-    output: &Path,
-    corrector: &Corrector,
-    selection: &Selection,
-) -> anyhow::Result<CorrectStats> {
-    let same = match (input.canonicalize(), output.canonicalize()) {
-        (Ok(a), Ok(b)) => a == b,
-        _ => false,
-    };
-    if same {
-        anyhow::bail!(
-            "--out {} is the input log; write elsewhere",
-            output.display()
-        );
-    }
-    let pb = crate::cmd::fit::spinner(&format!("correcting {}", input.display()));
-    let result = crate::data::correct_log(input, output, |raw, stats| {
-        correct_record(raw, corrector, selection, stats)
-    })
-    .with_context(|| format!("correcting {} into {}", input.display(), output.display()));
-    pb.finish_and_clear();
-    if result.is_err() {
-        let _ = std::fs::remove_file(output);
-    }
-    result
+    /// JSON output (the counts).
+    #[command(flatten)]
+    pub json: JsonArgs,
 }
 
 /// Runs `emcal correct`.
 pub fn run(args: CorrectArgs) -> anyhow::Result<ExitCode> {
-    let calibration = crate::calibfile::load(&args.calib)?;
-    let corrector = crate::calibfile::corrector(&calibration, args.clamp)?;
+    let calibration = emcal_calib::calibfile::load(&args.calib)?;
+    let corrector = emcal_calib::calibfile::corrector(&calibration, args.clamp);
     let selection = Selection::new(args.tools.clone());
-    let stats = correct_file(&args.log, &args.out, &corrector, &selection)?;
-    if args.json {
+    let stats = console::correct_file(&args.log, &args.out, &corrector, &selection)?;
+    if args.json.json {
+        // The counts in their declaration order (as `emcal correct --json` has printed them).
         println!("{}", serde_json::to_string_pretty(&stats)?);
     } else {
         println!(

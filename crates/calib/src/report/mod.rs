@@ -2,7 +2,8 @@
 //! CSS and inline SVG; no scripts, no external resources).
 //!
 //! The renderer is pure: [`render`] turns a [`ReportInput`] of plain numbers into a string, so it is
-//! tested without any fit; `cmd::fit` gathers the numbers.
+//! tested without any fit; [`from_fit`] gathers them from a fit's typed [`FitReport`] and
+//! [`FitPlots`], and [`render_fit`] does both.
 
 mod svg;
 
@@ -10,39 +11,8 @@ use std::fmt::Write as _;
 
 use svg::{HeatMap, Marker, Series, Style, esc};
 
-/// The residual-vs-delay curve of the latency search.
-#[derive(Clone, Debug, Default)]
-pub struct LatencyCurve {
-    /// `(delay ms, residual mm)`, sorted by delay.
-    pub points: Vec<(f64, f64)>,
-    /// The minimum of `points` (ms).
-    pub raw_minimum_ms: f64,
-    /// The chosen latency (ms).
-    pub chosen_ms: f64,
-    /// A finer scan near the chosen latency on corrected frames (empty when there is none).
-    pub near: Vec<(f64, f64)>,
-}
-
-/// One horizontal slice of the volume for the error-magnitude heat maps.
-#[derive(Clone, Debug, Default)]
-pub struct Slice {
-    /// Heading, e.g. `"z = -250.0 mm"`.
-    pub title: String,
-    /// Horizontal axis label with unit.
-    pub x_label: String,
-    /// Vertical axis label with unit.
-    pub y_label: String,
-    /// Horizontal data range (mm).
-    pub x_range: (f64, f64),
-    /// Vertical data range (mm).
-    pub y_range: (f64, f64),
-    /// Row-major values `values[iy * nx + ix]` (mm); `None` where the model has no value.
-    pub values: Vec<Option<f64>>,
-    /// Cells per row.
-    pub nx: usize,
-    /// Sample points near the slice, projected onto it.
-    pub points: Vec<(f64, f64)>,
-}
+pub use crate::fit::{LatencyCurve, Slice};
+use crate::fit::{FitPlots, FitReport};
 
 /// One cross-validation candidate.
 #[derive(Clone, Debug, Default)]
@@ -109,15 +79,121 @@ pub fn render(r: &ReportInput) -> String {
         esc(&r.title),
         env!("CARGO_PKG_VERSION")
     );
+    summary(&mut h, r);
+    table1(&mut h, r);
+    latency(&mut h, r);
+    errors(&mut h, r);
+    slices(&mut h, r);
+    cross_validation(&mut h, r);
+    notes(&mut h, r);
+    h.push_str("</body></html>\n");
+    h
+}
 
-    // Summary.
+/// The report of a fit: the summary rows from the typed [`FitReport`], the plots from
+/// [`FitPlots`].
+pub fn from_fit(report: &FitReport, plots: &FitPlots) -> ReportInput {
+    let p = &report.pairing;
+    let b = &report.safety_bound;
+    let before = &report.fit_error_before;
+    let summary = vec![
+        (
+            "latency".to_string(),
+            format!(
+                "{:.2} ms ({})",
+                report.latency_ms,
+                if report.latency_estimated {
+                    "estimated"
+                } else {
+                    "fixed"
+                }
+            ),
+        ),
+        ("model".into(), report.model.clone()),
+        (
+            "cross-validated error (held out)".into(),
+            format!(
+                "{:.3} mm, {:.3}°",
+                report.cv_position_error_mm, report.cv_orientation_error_deg
+            ),
+        ),
+        (
+            "error before correction".into(),
+            format!("{:.3} mm, {:.3}°", before.position_mm, before.orientation_deg),
+        ),
+        (
+            "frames used".into(),
+            format!(
+                "registration {}, fit {}",
+                report.frames_used.registration, report.frames_used.fit
+            ),
+        ),
+        (
+            "pairing".into(),
+            format!(
+                "EM {} · reference {}{}",
+                p.em_tool,
+                p.ref_tool,
+                p.ref_base
+                    .as_ref()
+                    .map(|h| format!(" relative to base {h}"))
+                    .unwrap_or_default()
+            ),
+        ),
+        (
+            "safety bound".into(),
+            format!("{:.2} mm, {:.2}°", b.position_mm, b.orientation_deg),
+        ),
+        ("calibration sha256".into(), report.sha256.clone()),
+        ("logs".into(), plots.logs.join(", ")),
+    ];
+    ReportInput {
+        title: "emcal calibration report".into(),
+        summary,
+        residual_mean_abs_mm: report.registration_residual_mm,
+        residual_rms_max_mm: (report.registration_rms_mm, report.registration_max_mm),
+        latency: plots.latency.clone(),
+        registration_residuals: plots.registration_residuals.clone(),
+        position_before_mm: plots.position_before_mm.clone(),
+        position_after_mm: plots.position_after_mm.clone(),
+        orientation_before_deg: plots.orientation_before_deg.clone(),
+        orientation_after_deg: plots.orientation_after_deg.clone(),
+        slices: plots.slices.clone(),
+        cv: report
+            .cross_validation
+            .iter()
+            .map(|s| CvRow {
+                model: s.model.clone(),
+                position_mm: s.position_mm,
+                orientation_deg: s.orientation_deg,
+                chosen: s.chosen,
+            })
+            .collect(),
+        notes: vec![
+            "Residuals and errors are in field-generator coordinates (mm).".into(),
+            "The model is fitted for the paired EM sensor; other sensors share the field only \
+             approximately."
+                .into(),
+        ],
+    }
+}
+
+/// Renders the report of a fit as one HTML document.
+pub fn render_fit(report: &FitReport, plots: &FitPlots) -> String {
+    render(&from_fit(report, plots))
+}
+
+/// The summary table.
+fn summary(h: &mut String, r: &ReportInput) {
     h.push_str("<h2>Summary</h2><table>");
     for (k, v) in &r.summary {
         let _ = write!(h, "<tr><th>{}</th><td>{}</td></tr>", esc(k), esc(v));
     }
     h.push_str("</table>");
+}
 
-    // Table 1.
+/// Table 1 and the registration residual plots.
+fn table1(h: &mut String, r: &ReportInput) {
     let [x, y, z] = r.residual_mean_abs_mm;
     let _ = write!(
         h,
@@ -169,8 +245,10 @@ pub fn render(r: &ReportInput) -> String {
         30,
     ));
     h.push_str("</div>");
+}
 
-    // Latency.
+/// The latency search.
+fn latency(h: &mut String, r: &ReportInput) {
     h.push_str("<h2>Latency</h2>");
     match &r.latency {
         Some(curve) => {
@@ -229,8 +307,10 @@ pub fn render(r: &ReportInput) -> String {
             "<p class=\"note\">The latency was fixed on the command line; no search was run.</p>",
         ),
     }
+}
 
-    // Errors before / after.
+/// The error distributions before and after correction.
+fn errors(h: &mut String, r: &ReportInput) {
     h.push_str(
         "<h2>Error before and after correction</h2><p class=\"note\">Before: every fit frame against the \
          reference through the registration. After: held-out frames of the chosen model's cross-validation \
@@ -255,8 +335,10 @@ pub fn render(r: &ReportInput) -> String {
         40,
     ));
     h.push_str("</div>");
+}
 
-    // Slices.
+/// Heat maps of the fitted field.
+fn slices(h: &mut String, r: &ReportInput) {
     if !r.slices.is_empty() {
         h.push_str(
             "<h2>Fitted position error magnitude on slices through the centre</h2><p class=\"note\">\
@@ -285,8 +367,10 @@ pub fn render(r: &ReportInput) -> String {
         }
         h.push_str("</div>");
     }
+}
 
-    // Cross-validation.
+/// The cross-validation table.
+fn cross_validation(h: &mut String, r: &ReportInput) {
     if !r.cv.is_empty() {
         h.push_str(
             "<h2>Cross-validation (5 contiguous time blocks)</h2><table><tr><th>model</th>\
@@ -305,7 +389,10 @@ pub fn render(r: &ReportInput) -> String {
         }
         h.push_str("</table>");
     }
+}
 
+/// The notes.
+fn notes(h: &mut String, r: &ReportInput) {
     if !r.notes.is_empty() {
         h.push_str("<h2>Notes</h2><ul>");
         for n in &r.notes {
@@ -313,8 +400,6 @@ pub fn render(r: &ReportInput) -> String {
         }
         h.push_str("</ul>");
     }
-    h.push_str("</body></html>\n");
-    h
 }
 
 #[cfg(test)]

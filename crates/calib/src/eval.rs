@@ -1,0 +1,283 @@
+//! Evaluation of a calibration on a validation log: the paper's Table 2 (`interfaces.md`,
+//! "emcal eval").
+//!
+//! Every usable EM frame is paired with the reference interpolated at `t − latency` (the
+//! calibration's latency), its truth is `F_A⁻¹ · F_OT · F_B` through the calibration's own
+//! registration (`method.md` [34-35]), and its error is measured before and after the correction the
+//! proxy would apply. Frames the correction leaves raw (outside the box, over the safety bound)
+//! count at their raw error and are counted in `frames_outside` / `frames_bound_exceeded`.
+
+use emcal_math::calibration::Calibration;
+use emcal_math::correction::{Corrector, Outcome};
+use emcal_math::field::error_of;
+use emcal_math::registration::truth_pose;
+use emcal_math::{Pose, Session, pair_at_latency};
+use serde::Serialize;
+
+use crate::logs::LogData;
+use crate::pairing::Pairing;
+use crate::{Error, MAX_GAP_NS, Result};
+
+/// Error magnitudes of the evaluated frames, frame by frame.
+#[derive(Clone, Debug, Default)]
+pub struct Evaluation {
+    /// Position error before correction, per frame (mm).
+    pub position_before: Vec<f64>,
+    /// Position error after correction (raw for uncorrected frames), per frame (mm).
+    pub position_after: Vec<f64>,
+    /// Orientation error before, per frame (degrees).
+    pub orientation_before: Vec<f64>,
+    /// Orientation error after, per frame (degrees).
+    pub orientation_after: Vec<f64>,
+    /// Frames left raw because they lie outside the calibrated box.
+    pub frames_outside: usize,
+    /// Frames left raw because the correction exceeded the safety bound.
+    pub frames_bound_exceeded: usize,
+    /// Per frame: whether the correction was applied.
+    pub corrected: Vec<bool>,
+}
+
+/// Percentiles of one error distribution.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct Percentiles {
+    /// Median.
+    pub p50: f64,
+    /// 90th percentile.
+    pub p90: f64,
+    /// 95th percentile.
+    pub p95: f64,
+    /// 99th percentile.
+    pub p99: f64,
+    /// Largest value.
+    pub max: f64,
+}
+
+impl Percentiles {
+    fn of(v: &[f64]) -> Percentiles {
+        Percentiles {
+            p50: quantile(v, 0.5),
+            p90: quantile(v, 0.9),
+            p95: quantile(v, 0.95),
+            p99: quantile(v, 0.99),
+            max: quantile(v, 1.0),
+        }
+    }
+}
+
+/// Percentiles before and after correction.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct BeforeAfter {
+    /// Before correction.
+    pub original: Percentiles,
+    /// After correction.
+    pub corrected: Percentiles,
+}
+
+/// One row of Table 2: mean error before and after correction.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct Figure {
+    /// Mean before correction.
+    pub original: f64,
+    /// Mean after correction.
+    pub corrected: f64,
+    /// `100 · (1 − corrected / original)` (0 when there is no error before).
+    pub improvement_pct: f64,
+    /// The distributions' percentiles.
+    pub percentiles: BeforeAfter,
+}
+
+impl Figure {
+    /// The figure of errors before and after correction.
+    pub fn new(before: &[f64], after: &[f64]) -> Figure {
+        let (o, c) = (mean(before), mean(after));
+        Figure {
+            original: o,
+            corrected: c,
+            improvement_pct: if o > 0.0 { 100.0 * (1.0 - c / o) } else { 0.0 },
+            percentiles: BeforeAfter {
+                original: Percentiles::of(before),
+                corrected: Percentiles::of(after),
+            },
+        }
+    }
+}
+
+/// The figures on the frames the correction was applied to (inside the box).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct CorrectedFrames {
+    /// Frames corrected.
+    pub frames: usize,
+    /// Position error (mm).
+    pub position_error_mm: Figure,
+    /// Orientation error (degrees).
+    pub orientation_error_deg: Figure,
+}
+
+/// The result of `emcal eval` (its `--json` object, `interfaces.md`).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct EvalReport {
+    /// Position error (mm), every frame.
+    pub position_error_mm: Figure,
+    /// Orientation error (degrees), every frame.
+    pub orientation_error_deg: Figure,
+    /// Frames evaluated.
+    pub frames: usize,
+    /// Frames left raw outside the calibrated box.
+    pub frames_outside: usize,
+    /// Frames left raw over the safety bound.
+    pub frames_bound_exceeded: usize,
+    /// The same figures on the corrected frames only.
+    pub corrected_frames: CorrectedFrames,
+}
+
+impl EvalReport {
+    /// The fraction of the frames outside the calibrated box (0 without frames).
+    pub fn outside_fraction(&self) -> f64 {
+        if self.frames > 0 {
+            self.frames_outside as f64 / self.frames as f64
+        } else {
+            0.0
+        }
+    }
+}
+
+fn angle_deg(a: &Pose, b: &Pose) -> f64 {
+    a.rotation.angle_to(&b.rotation).to_degrees()
+}
+
+/// Evaluates a calibration on sessions, frame by frame: errors against the reference before and
+/// after correction.
+pub fn evaluate_frames(
+    calibration: &Calibration,
+    corrector: &Corrector,
+    sessions: &[Session],
+) -> Result<Evaluation> {
+    let (f_a, f_b) = crate::calibfile::registration(calibration)?;
+    let pairs = pair_at_latency(sessions, calibration.latency_ms, MAX_GAP_NS);
+    let mut ev = Evaluation::default();
+    for (_, _, pair) in &pairs {
+        let truth = truth_pose(&f_a, &f_b, &pair.reference);
+        let before = error_of(&pair.em, &truth);
+        let (corrected, outcome) = corrector.correct(&pair.em);
+        let after = match outcome {
+            Outcome::Corrected => corrected,
+            Outcome::OutsideBox => {
+                ev.frames_outside += 1;
+                pair.em
+            }
+            Outcome::BoundExceeded => {
+                ev.frames_bound_exceeded += 1;
+                pair.em
+            }
+            _ => pair.em,
+        };
+        ev.position_before.push(before.e.norm());
+        ev.orientation_before.push(angle_deg(&pair.em, &truth));
+        ev.position_after
+            .push((after.translation.vector - truth.translation.vector).norm());
+        ev.orientation_after.push(angle_deg(&after, &truth));
+        ev.corrected.push(outcome == Outcome::Corrected);
+    }
+    if ev.position_before.is_empty() {
+        return Err(Error::NothingToEvaluate {
+            latency_ms: calibration.latency_ms,
+        });
+    }
+    Ok(ev)
+}
+
+/// Evaluates a calibration on sessions: Table 2.
+pub fn evaluate(
+    calibration: &Calibration,
+    corrector: &Corrector,
+    sessions: &[Session],
+) -> Result<EvalReport> {
+    Ok(evaluate_frames(calibration, corrector, sessions)?.report())
+}
+
+/// Evaluates a calibration on one validation log under a pairing.
+pub fn evaluate_log(
+    calibration: &Calibration,
+    corrector: &Corrector,
+    log: &LogData,
+    pairing: &Pairing,
+) -> Result<EvalReport> {
+    let session = crate::tracks::session(log, pairing)?;
+    evaluate(calibration, corrector, &[session])
+}
+
+fn mean(v: &[f64]) -> f64 {
+    v.iter().sum::<f64>() / v.len().max(1) as f64
+}
+
+/// The `q`-quantile (0..=1) of a sample by linear interpolation (NaN without finite values).
+pub fn quantile(v: &[f64], q: f64) -> f64 {
+    let mut s: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
+    if s.is_empty() {
+        return f64::NAN;
+    }
+    s.sort_by(f64::total_cmp);
+    let pos = q.clamp(0.0, 1.0) * (s.len() - 1) as f64;
+    let lo = pos.floor() as usize;
+    let hi = pos.ceil() as usize;
+    let u = pos - lo as f64;
+    match (s.get(lo), s.get(hi)) {
+        (Some(a), Some(b)) => a * (1.0 - u) + b * u,
+        _ => f64::NAN,
+    }
+}
+
+impl Evaluation {
+    /// Table 2 of these frames (the `--json` object).
+    pub fn report(&self) -> EvalReport {
+        let only = |v: &[f64]| self.only_corrected(v);
+        EvalReport {
+            position_error_mm: Figure::new(&self.position_before, &self.position_after),
+            orientation_error_deg: Figure::new(&self.orientation_before, &self.orientation_after),
+            frames: self.position_before.len(),
+            frames_outside: self.frames_outside,
+            frames_bound_exceeded: self.frames_bound_exceeded,
+            corrected_frames: CorrectedFrames {
+                frames: self.corrected.iter().filter(|c| **c).count(),
+                position_error_mm: Figure::new(
+                    &only(&self.position_before),
+                    &only(&self.position_after),
+                ),
+                orientation_error_deg: Figure::new(
+                    &only(&self.orientation_before),
+                    &only(&self.orientation_after),
+                ),
+            },
+        }
+    }
+
+    fn only_corrected(&self, v: &[f64]) -> Vec<f64> {
+        v.iter()
+            .zip(&self.corrected)
+            .filter(|(_, c)| **c)
+            .map(|(x, _)| *x)
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quantiles_interpolate() {
+        let v = [4.0, 1.0, 3.0, 2.0, f64::NAN];
+        assert_eq!(quantile(&v, 0.0), 1.0);
+        assert_eq!(quantile(&v, 1.0), 4.0);
+        assert!((quantile(&v, 0.5) - 2.5).abs() < 1e-12);
+        assert!(quantile(&[], 0.5).is_nan());
+    }
+
+    #[test]
+    fn figures_and_improvement() {
+        let f = Figure::new(&[2.0, 2.0], &[0.5, 0.5]);
+        assert!((f.improvement_pct - 75.0).abs() < 1e-12);
+        assert_eq!(f.original, 2.0);
+        assert_eq!(f.percentiles.corrected.max, 0.5);
+    }
+}

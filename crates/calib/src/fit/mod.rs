@@ -1,0 +1,299 @@
+//! The fit: latency, registration and error field from recorded logs, and the calibration file's
+//! content (`interfaces.md`, "emcal fit" and "Calibration file"). No printing, no file writing.
+//!
+//! 1. every log is one session ([`crate::tracks`]); the tools are paired once over all logs;
+//! 2. one latency over every log (estimated, or fixed by [`FitOptions::latency_ms`]);
+//! 3. the registration `F_A`, `F_B` on the registration logs with that latency;
+//! 4. the error samples of every calibration frame against its truth `F_A⁻¹·F_OT·F_B` at
+//!    `t − latency` (`method.md` [35], [23-24]);
+//! 5. (beyond the paper) rounds of alternating refinement: fit the field, correct the frames,
+//!    re-estimate latency and registration on the corrected frames of every log (or of the
+//!    registration logs only, [`RefineOn::Registration`]), re-measure the errors;
+//! 6. the model: the one asked for, or the best of 5-fold contiguous-block cross-validation;
+//! 7. the safety bound and the calibration file.
+//!
+//! The steps are in [`steps`]; the report's extra numbers (slices, held-out errors) in [`plots`];
+//! the calibration file's assembly in `seal`.
+
+pub mod plots;
+mod seal;
+pub mod steps;
+
+use std::str::FromStr;
+
+use emcal_math::calibration::{self, Calibration};
+use emcal_math::correction::SafetyBound;
+use emcal_math::field::{self, Aabb, ErrorField as _, ModelSpec};
+use serde::Serialize;
+
+use crate::logs::LogData;
+use crate::pairing::PairingChoice;
+use crate::{Error, Result};
+pub use plots::{FitPlots, LatencyCurve, Slice};
+use steps::{Inputs, ModelChoice as Chosen, State};
+
+/// Rounds of alternating registration / field refinement by default.
+pub const REFINE_ROUNDS: usize = 3;
+/// Half-width of the latency search in the refinement rounds (ms).
+pub const REFINE_LATENCY_SPAN_MS: f64 = 10.0;
+/// Weight of the orientation residual in the registration (mm per radian): large, so that the
+/// orientations determine `R_A`. The linear part of a position distortion is indistinguishable
+/// from a rotation of `F_A` in the positions (the position field would absorb either), but not in
+/// the orientations: an `R_A` taken from positions leaves an orientation error `R*ᵀ·δ·R*` that
+/// depends on the sensor's orientation, which no field of position can represent. (On the default
+/// simulated lab: `R_A` error 0.52° with balanced weights, 0.05° with this weight.)
+pub const ORIENTATION_WEIGHT_MM_PER_RAD: f64 = 1000.0;
+
+/// Which logs' corrected frames the refinement rounds register on.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RefineOn {
+    /// The registration and the calibration logs.
+    #[default]
+    All,
+    /// The registration logs only (the calibration logs when there is no registration log).
+    Registration,
+}
+
+/// The error model to fit: one, or the best of the cross-validation.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub enum ModelChoice {
+    /// Cross-validation over the default candidates.
+    #[default]
+    Auto,
+    /// This model.
+    Spec(ModelSpec),
+}
+
+impl FromStr for ModelChoice {
+    type Err = String;
+
+    /// `auto` or a model in `--model` syntax (`bernstein:N`, `kdtree`, `kdtree:key=value,...`).
+    fn from_str(s: &str) -> Result<ModelChoice, String> {
+        if s == "auto" {
+            return Ok(ModelChoice::Auto);
+        }
+        s.parse::<ModelSpec>()
+            .map(ModelChoice::Spec)
+            .map_err(|e| format!("{e} (or auto)"))
+    }
+}
+
+/// What the fit is asked to do.
+#[derive(Clone, Debug)]
+pub struct FitOptions {
+    /// The model.
+    pub model: ModelChoice,
+    /// Fixed latency (ms), or estimate it.
+    pub latency_ms: Option<f64>,
+    /// Explicit tool handles (the others are auto-paired).
+    pub pairing: PairingChoice,
+    /// Whether to compute the report's numbers ([`FitPlots`]: slices, held-out errors).
+    pub plots: bool,
+    /// Rounds of alternating registration / field refinement (0: the paper's one pass).
+    pub refine_rounds: usize,
+    /// The logs the refinement rounds register on.
+    pub refine_on: RefineOn,
+}
+
+impl Default for FitOptions {
+    fn default() -> Self {
+        FitOptions {
+            model: ModelChoice::Auto,
+            latency_ms: None,
+            pairing: PairingChoice::default(),
+            plots: false,
+            refine_rounds: REFINE_ROUNDS,
+            refine_on: RefineOn::All,
+        }
+    }
+}
+
+/// Mean error magnitudes before correction.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct ErrorBefore {
+    /// Position (mm).
+    pub position_mm: f64,
+    /// Orientation (degrees).
+    pub orientation_deg: f64,
+}
+
+/// Frames that went into the fit.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub struct FramesUsed {
+    /// Registration pose pairs.
+    pub registration: usize,
+    /// Calibration error samples.
+    pub fit: usize,
+}
+
+/// One cross-validation candidate.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct CvEntry {
+    /// The model in `--model` syntax.
+    pub model: String,
+    /// Mean held-out position error (mm).
+    pub position_mm: f64,
+    /// Mean held-out orientation error (degrees).
+    pub orientation_deg: f64,
+    /// Fitted parameters per output.
+    pub parameters: usize,
+    /// Whether this is the model written to the calibration file (not in the JSON).
+    #[serde(skip)]
+    pub chosen: bool,
+}
+
+/// The result of the fit (the `--json` object of `emcal fit` without `out` and `report`,
+/// `interfaces.md`).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct FitReport {
+    /// The latency used (ms; > 0: EM frames arrive later).
+    pub latency_ms: f64,
+    /// Whether it was estimated (else fixed by the caller).
+    pub latency_estimated: bool,
+    /// Mean |registration residual| per axis (mm, Table 1).
+    pub registration_residual_mm: [f64; 3],
+    /// Registration residual RMS (mm).
+    pub registration_rms_mm: f64,
+    /// Largest registration residual (mm).
+    pub registration_max_mm: f64,
+    /// The chosen model (`--model` syntax).
+    pub model: String,
+    /// Its mean held-out position error (mm).
+    pub cv_position_error_mm: f64,
+    /// Its mean held-out orientation error (degrees).
+    pub cv_orientation_error_deg: f64,
+    /// Mean errors of the fit frames before correction.
+    pub fit_error_before: ErrorBefore,
+    /// Frames used.
+    pub frames_used: FramesUsed,
+    /// Refinement rounds asked for.
+    pub refine_rounds: usize,
+    /// The logs the refinement rounds registered on.
+    pub refine_on: RefineOn,
+    /// The tool pairing.
+    pub pairing: calibration::Pairing,
+    /// The safety bound of the correction.
+    pub safety_bound: SafetyBound,
+    /// The calibrated box.
+    #[serde(rename = "box")]
+    pub bounds: Aabb,
+    /// Every cross-validation candidate.
+    pub cross_validation: Vec<CvEntry>,
+    /// The calibration's checksum.
+    pub sha256: String,
+}
+
+/// Everything the fit produced.
+#[derive(Debug)]
+pub struct FitOutcome {
+    /// The calibration file's content (sealed: its checksum is filled in).
+    pub calibration: Calibration,
+    /// The summary.
+    pub report: FitReport,
+    /// The report's numbers, when [`FitOptions::plots`] asked for them.
+    pub plots: Option<FitPlots>,
+}
+
+/// Runs the whole fit on loaded logs (`registration` empty: the calibration logs serve for the
+/// registration too).
+pub fn fit(
+    calibration: &[LogData],
+    registration: &[LogData],
+    options: &FitOptions,
+) -> Result<FitOutcome> {
+    fit_with_progress(calibration, registration, options, &mut |_| {})
+}
+
+/// [`fit`], telling `progress` what it is doing before each step that may take a while.
+pub fn fit_with_progress(
+    calibration: &[LogData],
+    registration: &[LogData],
+    options: &FitOptions,
+    progress: &mut dyn FnMut(&str),
+) -> Result<FitOutcome> {
+    let inputs = Inputs::new(calibration, registration, &options.pairing)?;
+    let latency = steps::initial_latency(&inputs, options.latency_ms, progress)?;
+    progress("registering");
+    let mut state = State::first(&inputs, latency.latency_ms)?;
+    let candidates = match options.model {
+        ModelChoice::Spec(spec) => vec![spec],
+        ModelChoice::Auto => field::default_candidates(),
+    };
+    progress("cross-validating the error models");
+    let first = steps::cross_validate(&state.samples, &candidates)?;
+    steps::refine(&inputs, options, &mut state, &first.best, progress)?;
+    let chosen = steps::choose_model(&state.samples, &candidates, options.plots, progress)?;
+    state.final_residual();
+    let bound = SafetyBound::from_samples(&state.samples);
+    let calibration = seal::calibration(&inputs, &state, &chosen, bound)?;
+    let estimated = latency.estimate.is_some();
+    let report = summary(&inputs, options, &state, &chosen, &calibration, bound, estimated);
+    let plots = options
+        .plots
+        .then(|| plots::plots(&inputs, &state, &chosen, latency.estimate.as_ref()));
+    Ok(FitOutcome {
+        calibration,
+        report,
+        plots,
+    })
+}
+
+fn summary(
+    inputs: &Inputs<'_>,
+    options: &FitOptions,
+    state: &State,
+    chosen: &Chosen,
+    calibration: &Calibration,
+    bound: SafetyBound,
+    latency_estimated: bool,
+) -> FitReport {
+    let r = &state.reg.residual;
+    let (before_pos, before_rot) = steps::magnitudes(&state.samples);
+    FitReport {
+        latency_ms: state.latency_ms,
+        latency_estimated,
+        registration_residual_mm: r.mean_abs_mm,
+        registration_rms_mm: r.rms_mm,
+        registration_max_mm: r.max_mm,
+        model: chosen.spec.to_string(),
+        cv_position_error_mm: chosen.best.position_mm,
+        cv_orientation_error_deg: chosen.best.orientation_deg,
+        fit_error_before: ErrorBefore {
+            position_mm: steps::mean(&before_pos),
+            orientation_deg: steps::mean(&before_rot),
+        },
+        frames_used: FramesUsed {
+            registration: state.reg_input.len(),
+            fit: state.samples.len(),
+        },
+        refine_rounds: options.refine_rounds,
+        refine_on: options.refine_on,
+        pairing: inputs.pairing.to_record(),
+        safety_bound: bound,
+        bounds: *chosen.model.bounds(),
+        cross_validation: chosen
+            .cv
+            .scores
+            .iter()
+            .map(|s| CvEntry {
+                model: s.spec.to_string(),
+                position_mm: s.position_mm,
+                orientation_deg: s.orientation_deg,
+                parameters: s.parameters,
+                chosen: s.spec == chosen.spec,
+            })
+            .collect(),
+        sha256: calibration.sha256.clone(),
+    }
+}
+
+impl Error {
+    fn model_fit(spec: &ModelSpec, purpose: &'static str, source: emcal_math::Error) -> Error {
+        Error::ModelFit {
+            spec: spec.to_string(),
+            purpose,
+            source,
+        }
+    }
+}

@@ -1,0 +1,68 @@
+//! Step 7: the calibration file's content, sealed (checksum filled in, read back through the
+//! strict loader so that what is written is what loads).
+
+use emcal_math::PoseJson;
+use emcal_math::calibration::{
+    self, Calibration, DeviceInfo, FitSummary, RegistrationRecord, RegistrationResidual,
+};
+use emcal_math::correction::SafetyBound;
+
+use super::steps::{Inputs, ModelChoice, State};
+use crate::logs::LogData;
+use crate::{Error, Result};
+
+/// The serial number found in the logs (the first one; a different one in another log is a warning).
+fn device_serial<'a>(logs: impl Iterator<Item = &'a LogData>) -> Option<String> {
+    let mut found: Option<String> = None;
+    for log in logs {
+        if let Some(s) = &log.serial {
+            match &found {
+                None => found = Some(s.clone()),
+                Some(f) if f != s => tracing::warn!(
+                    "{} was recorded on device {s}, another log on {f}",
+                    log.path.display()
+                ),
+                Some(_) => {}
+            }
+        }
+    }
+    found
+}
+
+/// Assembles the calibration file's content and seals it.
+pub(super) fn calibration(
+    inputs: &Inputs<'_>,
+    state: &State,
+    chosen: &ModelChoice,
+    bound: SafetyBound,
+) -> Result<Calibration> {
+    let r = &state.reg.residual;
+    let draft = Calibration {
+        format: calibration::FORMAT.to_string(),
+        version: calibration::VERSION,
+        model: chosen.model.clone(),
+        registration: RegistrationRecord {
+            f_a: PoseJson::from(&state.reg.f_a),
+            f_b: PoseJson::from(&state.reg.f_b),
+            residual: RegistrationResidual {
+                mean_abs_mm: r.mean_abs_mm,
+                rms_mm: r.rms_mm,
+                max_mm: r.max_mm,
+                n: r.n,
+            },
+        },
+        latency_ms: state.latency_ms,
+        pairing: inputs.pairing.to_record(),
+        device: DeviceInfo {
+            serial: device_serial(inputs.calibration.iter().chain(inputs.registration)),
+        },
+        safety_bound: bound,
+        fit_summary: FitSummary::from_samples(&state.samples, &chosen.model),
+        cross_validation: chosen.cv.clone(),
+        validation: None,
+        emcal_version: env!("CARGO_PKG_VERSION").to_string(),
+        sha256: String::new(),
+    };
+    let text = crate::calibfile::to_text(&draft)?;
+    Calibration::from_json(&text).map_err(Error::CalibrationReload)
+}

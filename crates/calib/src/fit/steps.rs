@@ -1,0 +1,384 @@
+//! The steps of [`super::fit`]: the inputs (pairing, sessions), the first latency and
+//! registration, the refinement rounds, the model choice.
+
+use emcal_math::correction::{Corrector, SafetyBound};
+use emcal_math::field::{self, CvReport, CvScore, ErrorSample, Model, ModelSpec, fit_model};
+use emcal_math::registration::{self, PosePair, Registration, RegistrationOptions};
+use emcal_math::{LatencyEstimate, LatencyOptions, Session, estimate_latency, pair_at_latency};
+
+use super::{FitOptions, ORIENTATION_WEIGHT_MM_PER_RAD, REFINE_LATENCY_SPAN_MS, RefineOn};
+use crate::handle::Handle;
+use crate::logs::LogData;
+use crate::pairing::{Pairing, PairingChoice, resolve_pairing};
+use crate::tracks::{corrected_sessions, sessions};
+use crate::{CV_FOLDS, Error, MAX_GAP_NS, MIN_FIT_SAMPLES, Result};
+
+/// The logs of a fit as sessions under one pairing.
+#[derive(Debug)]
+pub struct Inputs<'a> {
+    /// The calibration logs.
+    pub calibration: &'a [LogData],
+    /// The registration logs (empty: the calibration logs serve).
+    pub registration: &'a [LogData],
+    /// The pairing, over all logs.
+    pub pairing: Pairing,
+    /// The calibration logs' sessions.
+    pub cal_sessions: Vec<Session>,
+    /// The registration logs' sessions (the calibration logs' without registration logs).
+    pub reg_sessions: Vec<Session>,
+    /// Every session: registration then calibration.
+    pub all_sessions: Vec<Session>,
+}
+
+fn names(logs: &[LogData]) -> String {
+    logs.iter()
+        .map(|l| l.path.display().to_string())
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+impl<'a> Inputs<'a> {
+    /// Pairs the tools over every log and builds the sessions.
+    pub fn new(
+        calibration: &'a [LogData],
+        registration: &'a [LogData],
+        choice: &PairingChoice,
+    ) -> Result<Inputs<'a>> {
+        let all: Vec<&LogData> = calibration.iter().chain(registration.iter()).collect();
+        let pairing = resolve_pairing(&all, choice)?;
+        tracing::info!(
+            em_tool = %Handle(pairing.em_tool),
+            ref_tool = %Handle(pairing.ref_tool),
+            ref_base = ?pairing.ref_base.map(|h| Handle(h).to_string()),
+            "pairing"
+        );
+        let cal_sessions = sessions(calibration, &pairing)?;
+        let reg_sessions = if registration.is_empty() {
+            cal_sessions.clone()
+        } else {
+            sessions(registration, &pairing)?
+        };
+        let all_sessions = if registration.is_empty() {
+            cal_sessions.clone()
+        } else {
+            reg_sessions.iter().chain(&cal_sessions).cloned().collect()
+        };
+        Ok(Inputs {
+            calibration,
+            registration,
+            pairing,
+            cal_sessions,
+            reg_sessions,
+            all_sessions,
+        })
+    }
+
+    /// The registration logs' names (the calibration logs' without registration logs).
+    fn registration_names(&self) -> String {
+        if self.registration.is_empty() {
+            names(self.calibration)
+        } else {
+            names(self.registration)
+        }
+    }
+
+    /// Every log's name: registration then calibration.
+    fn all_names(&self) -> String {
+        let (r, c) = (names(self.registration), names(self.calibration));
+        if r.is_empty() { c } else { format!("{r}, {c}") }
+    }
+
+    /// Every log's path: calibration then registration.
+    pub fn paths(&self) -> Vec<String> {
+        self.calibration
+            .iter()
+            .chain(self.registration)
+            .map(|l| l.path.display().to_string())
+            .collect()
+    }
+
+    /// The error samples of the calibration frames through `reg` at `latency_ms`.
+    fn cal_samples(&self, reg: &Registration, latency_ms: f64) -> Vec<ErrorSample> {
+        let pairs = pair_at_latency(&self.cal_sessions, latency_ms, MAX_GAP_NS);
+        error_samples(reg, &pairs)
+    }
+
+    /// The registration frames' pose pairs at `latency_ms`.
+    fn reg_pairs(&self, latency_ms: f64) -> Vec<PosePair> {
+        pose_pairs(&self.reg_sessions, latency_ms)
+    }
+}
+
+fn pose_pairs(sessions: &[Session], latency_ms: f64) -> Vec<PosePair> {
+    pair_at_latency(sessions, latency_ms, MAX_GAP_NS)
+        .into_iter()
+        .map(|p| p.2)
+        .collect()
+}
+
+/// Error samples of paired frames against their truth through a registration ([35], [23-24]).
+pub fn error_samples(reg: &Registration, pairs: &[(usize, usize, PosePair)]) -> Vec<ErrorSample> {
+    pairs
+        .iter()
+        .map(|(_, _, pair)| {
+            let truth = registration::truth_pose(&reg.f_a, &reg.f_b, &pair.reference);
+            field::error_of(&pair.em, &truth)
+        })
+        .filter(|s| s.is_finite())
+        .collect()
+}
+
+/// Position (mm) and orientation (degrees) error magnitudes of samples before correction.
+pub fn magnitudes(samples: &[ErrorSample]) -> (Vec<f64>, Vec<f64>) {
+    samples
+        .iter()
+        .map(|s| (s.e.norm(), s.r.norm().to_degrees()))
+        .unzip()
+}
+
+/// The mean (NaN when empty).
+pub fn mean(v: &[f64]) -> f64 {
+    if v.is_empty() {
+        f64::NAN
+    } else {
+        v.iter().sum::<f64>() / v.len() as f64
+    }
+}
+
+/// The first latency: fixed, or estimated over every session.
+#[derive(Clone, Debug)]
+pub struct Latency {
+    /// The latency (ms).
+    pub latency_ms: f64,
+    /// The estimate, when it was estimated.
+    pub estimate: Option<LatencyEstimate>,
+}
+
+/// Step 2: one latency over every session (or the fixed one).
+pub fn initial_latency(
+    inputs: &Inputs<'_>,
+    fixed_ms: Option<f64>,
+    progress: &mut dyn FnMut(&str),
+) -> Result<Latency> {
+    let latency = match fixed_ms {
+        Some(latency_ms) => Latency {
+            latency_ms,
+            estimate: None,
+        },
+        None => {
+            progress("estimating the latency");
+            let est = estimate_latency(&inputs.all_sessions, &LatencyOptions::default()).map_err(
+                |source| Error::Latency {
+                    logs: inputs.all_names(),
+                    source,
+                },
+            )?;
+            Latency {
+                latency_ms: est.latency_ms,
+                estimate: Some(est),
+            }
+        }
+    };
+    tracing::info!(latency_ms = latency.latency_ms, "latency (raw frames)");
+    Ok(latency)
+}
+
+fn registration_options() -> RegistrationOptions {
+    RegistrationOptions::default()
+        .with_orientation_weight_mm_per_rad(Some(ORIENTATION_WEIGHT_MM_PER_RAD))
+}
+
+/// What the refinement rounds update: latency, registration and the samples through them.
+#[derive(Clone, Debug)]
+pub struct State {
+    /// The latency (ms).
+    pub latency_ms: f64,
+    /// The last refinement round's narrow latency scan of the corrected frames (sorted).
+    pub latency_near: Vec<(f64, f64)>,
+    /// The registration.
+    pub reg: Registration,
+    /// The raw registration frames at the latency.
+    pub reg_input: Vec<PosePair>,
+    /// The calibration frames' error samples through the registration.
+    pub samples: Vec<ErrorSample>,
+}
+
+impl State {
+    /// Steps 3 and 4: the registration on the raw registration frames, and the error samples.
+    pub fn first(inputs: &Inputs<'_>, latency_ms: f64) -> Result<State> {
+        let reg_input = inputs.reg_pairs(latency_ms);
+        let reg = registration::register(&reg_input, &registration_options()).map_err(
+            |source| Error::Registration {
+                logs: inputs.registration_names(),
+                source,
+            },
+        )?;
+        let samples = inputs.cal_samples(&reg, latency_ms);
+        if samples.len() < MIN_FIT_SAMPLES {
+            return Err(Error::TooFewFrames {
+                found: samples.len(),
+                need: MIN_FIT_SAMPLES,
+            });
+        }
+        Ok(State {
+            latency_ms,
+            latency_near: Vec::new(),
+            reg,
+            reg_input,
+            samples,
+        })
+    }
+
+    /// Table 1: the final registration's residual on the raw registration frames.
+    pub fn final_residual(&mut self) {
+        self.reg.residual =
+            registration::residual_stats(&self.reg.f_a, &self.reg.f_b, &self.reg_input);
+    }
+}
+
+/// The cross-validation of candidates on samples.
+pub fn cross_validate(samples: &[ErrorSample], candidates: &[ModelSpec]) -> Result<CvReport> {
+    field::cross_validate_with(samples, candidates, CV_FOLDS, &field::FitOptions::default())
+        .map_err(Error::CrossValidation)
+}
+
+/// Step 5 (beyond the paper): the distortion biases a registration made on raw frames, and the
+/// bias (through `F_B`, a function of the sensor's orientation) is not a function of position that
+/// any field could absorb. So: fit the field (`spec`), correct the frames, re-estimate the latency
+/// (narrow range) and the registration on the corrected frames, re-measure the errors of the raw
+/// frames through the new registration, refit; a few rounds converge.
+pub fn refine(
+    inputs: &Inputs<'_>,
+    options: &FitOptions,
+    state: &mut State,
+    spec: &ModelSpec,
+    progress: &mut dyn FnMut(&str),
+) -> Result<()> {
+    for round in 1..=options.refine_rounds {
+        progress(&format!("refining registration and field (round {round})"));
+        if !refine_round(inputs, options, state, spec, round)? {
+            break;
+        }
+        if round == options.refine_rounds || state.samples.len() < MIN_FIT_SAMPLES {
+            break;
+        }
+    }
+    Ok(())
+}
+
+/// One round; `false` when its registration failed (the state keeps the previous one).
+fn refine_round(
+    inputs: &Inputs<'_>,
+    options: &FitOptions,
+    state: &mut State,
+    spec: &ModelSpec,
+    round: usize,
+) -> Result<bool> {
+    let model = fit_model(spec, &state.samples, &field::FitOptions::default())
+        .map_err(|e| Error::model_fit(spec, "", e))?;
+    let corrector = Corrector::new(model, SafetyBound::from_samples(&state.samples));
+    if options.latency_ms.is_none() {
+        refine_latency(&inputs.all_sessions, &corrector, state, round);
+    }
+    // The registration of a round uses every corrected frame by default: with a separate
+    // registration log of a few static poses, its re-registration alone settles where the
+    // field has absorbed part of the registration's error, while the calibration frames'
+    // many orientations at each position tell the two apart (alternating least squares on
+    // the joint problem). The first registration stays on the registration logs.
+    let corrected_reg = match options.refine_on {
+        RefineOn::All => corrected_sessions(&inputs.all_sessions, &corrector),
+        RefineOn::Registration => corrected_sessions(&inputs.reg_sessions, &corrector),
+    };
+    let pairs = pose_pairs(&corrected_reg, state.latency_ms);
+    match registration::register(&pairs, &registration_options()) {
+        Ok(r) => {
+            let moved = (r.f_b.translation.vector - state.reg.f_b.translation.vector).norm();
+            tracing::info!(round, latency_ms = state.latency_ms, f_b_moved_mm = moved, "refined");
+            state.reg = r;
+            state.reg_input = inputs.reg_pairs(state.latency_ms);
+        }
+        Err(e) => {
+            tracing::warn!("registration on corrected frames (round {round}) failed: {e}");
+            return Ok(false);
+        }
+    }
+    state.samples = inputs.cal_samples(&state.reg, state.latency_ms);
+    Ok(true)
+}
+
+/// The latency re-estimated on the corrected frames, in a narrow range around the current one.
+fn refine_latency(sessions: &[Session], corrector: &Corrector, state: &mut State, round: usize) {
+    let corrected = corrected_sessions(sessions, corrector);
+    let opts = LatencyOptions::default()
+        .with_range_ms(
+            state.latency_ms - REFINE_LATENCY_SPAN_MS,
+            state.latency_ms + REFINE_LATENCY_SPAN_MS,
+        )
+        .with_step_ms(1.0);
+    match estimate_latency(&corrected, &opts) {
+        Ok(est) => {
+            state.latency_ms = est.latency_ms;
+            // The report keeps round 0's wide scan of the raw frames and shows the last round's
+            // narrow scan of the corrected frames beside it. (The refinement's evaluations alone
+            // when there are enough: the coarse scan registers fewer pairs, so its residuals sit
+            // on another level.)
+            let mut near: Vec<(f64, f64)> = if est.refinement.len() >= 4 {
+                est.refinement
+            } else {
+                est.curve
+            };
+            near.sort_by(|a, b| a.0.total_cmp(&b.0));
+            near.dedup_by(|a, b| (a.0 - b.0).abs() < 1e-9);
+            state.latency_near = near;
+        }
+        Err(e) => tracing::warn!("latency refinement round {round} failed: {e}"),
+    }
+}
+
+/// The chosen model and what was measured of it.
+#[derive(Clone, Debug)]
+pub struct ModelChoice {
+    /// The final cross-validation of every candidate.
+    pub cv: CvReport,
+    /// The chosen candidate.
+    pub spec: ModelSpec,
+    /// Its score.
+    pub best: CvScore,
+    /// It, fitted on every sample.
+    pub model: Model,
+    /// Held-out residual magnitudes (position mm, orientation degrees), when asked for.
+    pub held_out: (Vec<f64>, Vec<f64>),
+}
+
+/// Step 6: the final choice among all candidates, on the final samples.
+pub fn choose_model(
+    samples: &[ErrorSample],
+    candidates: &[ModelSpec],
+    held_out: bool,
+    progress: &mut dyn FnMut(&str),
+) -> Result<ModelChoice> {
+    progress("cross-validating the error models");
+    let cv = cross_validate(samples, candidates)?;
+    let spec = cv.best;
+    let best = cv
+        .best_score()
+        .copied()
+        .ok_or_else(|| Error::NoScore {
+            spec: spec.to_string(),
+        })?;
+    progress(&format!("fitting {spec}"));
+    let options = field::FitOptions::default();
+    let model = fit_model(&spec, samples, &options).map_err(|e| Error::model_fit(&spec, "", e))?;
+    let held_out = if held_out {
+        super::plots::held_out_residuals(&spec, samples, CV_FOLDS, &options)?
+    } else {
+        (Vec::new(), Vec::new())
+    };
+    Ok(ModelChoice {
+        cv,
+        spec,
+        best,
+        model,
+        held_out,
+    })
+}
