@@ -79,8 +79,11 @@ pub fn save_fit(
     if let Some(path) = report
         && let Some(plots) = &outcome.plots
     {
-        std::fs::write(path, emcal_calib::report::render_fit(&outcome.report, plots))
-            .with_context(|| format!("writing the report {}", path.display()))?;
+        std::fs::write(
+            path,
+            emcal_calib::report::render_fit(&outcome.report, plots),
+        )
+        .with_context(|| format!("writing the report {}", path.display()))?;
     }
     Ok(())
 }

@@ -43,13 +43,12 @@ pub fn correct_file(
             path: output.to_path_buf(),
         });
     }
-    let result = copy_corrected(input, output, corrector, selection).map_err(|source| {
-        Error::Correct {
+    let result =
+        copy_corrected(input, output, corrector, selection).map_err(|source| Error::Correct {
             input: input.to_path_buf(),
             output: output.to_path_buf(),
             source: Box::new(source),
-        }
-    });
+        });
     if result.is_err() {
         let _ = std::fs::remove_file(output);
     }

@@ -280,4 +280,38 @@ mod tests {
         assert_eq!(f.original, 2.0);
         assert_eq!(f.percentiles.corrected.max, 0.5);
     }
+
+    #[test]
+    fn the_report_serializes_to_the_contract_keys() {
+        let ev = Evaluation {
+            position_before: vec![2.0, 1.0],
+            position_after: vec![0.5, 1.0],
+            orientation_before: vec![0.5, 0.4],
+            orientation_after: vec![0.1, 0.4],
+            frames_outside: 1,
+            frames_bound_exceeded: 0,
+            corrected: vec![true, false],
+        };
+        let v = serde_json::to_value(ev.report()).unwrap();
+        let keys: Vec<&str> = v.as_object().unwrap().keys().map(String::as_str).collect();
+        assert_eq!(
+            keys,
+            [
+                "corrected_frames",
+                "frames",
+                "frames_bound_exceeded",
+                "frames_outside",
+                "orientation_error_deg",
+                "position_error_mm",
+            ]
+        );
+        assert_eq!(v["frames"], 2);
+        assert_eq!(v["corrected_frames"]["frames"], 1);
+        assert_eq!(v["position_error_mm"]["original"], 1.5);
+        assert_eq!(
+            v["position_error_mm"]["percentiles"]["corrected"]["max"],
+            1.0
+        );
+        assert_eq!(v["corrected_frames"]["position_error_mm"]["corrected"], 0.5);
+    }
 }

@@ -26,7 +26,10 @@ pub(super) struct ChildProc {
 }
 
 impl ChildProc {
-    pub(super) fn spawn(name: &'static str, args: &[&std::ffi::OsStr]) -> anyhow::Result<ChildProc> {
+    pub(super) fn spawn(
+        name: &'static str,
+        args: &[&std::ffi::OsStr],
+    ) -> anyhow::Result<ChildProc> {
         let mut child = Command::new(emcal_exe()?)
             .args(args)
             .stdin(Stdio::null())
@@ -160,4 +163,3 @@ impl Drop for ChildProc {
         let _ = self.stop(Duration::from_secs(3));
     }
 }
-

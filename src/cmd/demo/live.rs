@@ -517,4 +517,3 @@ fn merge_validation(
         .with_context(|| format!("finishing {}", out.display()))?;
     Ok(())
 }
-

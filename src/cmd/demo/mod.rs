@@ -261,4 +261,3 @@ mod tests {
         assert_eq!(child_error("", "sim"), "sim failed");
     }
 }
-

@@ -70,7 +70,6 @@ pub(super) fn wait_until(
     }
 }
 
-
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -74,7 +74,10 @@ pub fn score_log(
 
 /// Compares what the client read through the proxy with the proxy's `/aurora/corrected`: frames
 /// compared, frames equal (to float32), largest position difference (mm).
-pub(super) fn client_check(client: &[FrameRecord], proxy_log: &Path) -> anyhow::Result<(usize, usize, f64)> {
+pub(super) fn client_check(
+    client: &[FrameRecord],
+    proxy_log: &Path,
+) -> anyhow::Result<(usize, usize, f64)> {
     let corrected = emcal_log::read_frames(proxy_log, AURORA_CORRECTED)
         .with_context(|| format!("reading {AURORA_CORRECTED} of {}", proxy_log.display()))?;
     let mut by_frame = HashMap::new();
@@ -113,7 +116,6 @@ pub(super) fn client_check(client: &[FrameRecord], proxy_log: &Path) -> anyhow::
     }
     Ok((n, equal, max))
 }
-
 
 /// Alignment of a score, as the device writes poses.
 #[derive(Clone, Copy, Debug, Serialize)]

@@ -12,12 +12,12 @@
 //! 6. the model: the one asked for, or the best of 5-fold contiguous-block cross-validation;
 //! 7. the safety bound and the calibration file.
 //!
-//! The steps are in [`steps`]; the report's extra numbers (slices, held-out errors) in [`plots`];
+//! The steps are in `steps`; the report's extra numbers (slices, held-out errors) in [`plots`];
 //! the calibration file's assembly in `seal`.
 
 pub mod plots;
 mod seal;
-pub mod steps;
+mod steps;
 
 use std::str::FromStr;
 
@@ -30,7 +30,7 @@ use crate::logs::LogData;
 use crate::pairing::PairingChoice;
 use crate::{Error, Result};
 pub use plots::{FitPlots, LatencyCurve, Slice};
-use steps::{Inputs, ModelChoice as Chosen, State};
+use steps::{ChosenModel, Inputs, State};
 
 /// Rounds of alternating registration / field refinement by default.
 pub const REFINE_ROUNDS: usize = 3;
@@ -228,7 +228,15 @@ pub fn fit_with_progress(
     let bound = SafetyBound::from_samples(&state.samples);
     let calibration = seal::calibration(&inputs, &state, &chosen, bound)?;
     let estimated = latency.estimate.is_some();
-    let report = summary(&inputs, options, &state, &chosen, &calibration, bound, estimated);
+    let report = summary(
+        &inputs,
+        options,
+        &state,
+        &chosen,
+        &calibration,
+        bound,
+        estimated,
+    );
     let plots = options
         .plots
         .then(|| plots::plots(&inputs, &state, &chosen, latency.estimate.as_ref()));
@@ -243,7 +251,7 @@ fn summary(
     inputs: &Inputs<'_>,
     options: &FitOptions,
     state: &State,
-    chosen: &Chosen,
+    chosen: &ChosenModel,
     calibration: &Calibration,
     bound: SafetyBound,
     latency_estimated: bool,
@@ -295,5 +303,95 @@ impl Error {
             purpose,
             source,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The keys of `emcal fit --json` (`interfaces.md`), less `out` and `report` (added by the CLI).
+    #[test]
+    fn the_report_serializes_to_the_contract_keys() {
+        let report = FitReport {
+            latency_ms: 80.0,
+            latency_estimated: true,
+            registration_residual_mm: [0.1, 0.2, 0.3],
+            registration_rms_mm: 0.4,
+            registration_max_mm: 1.0,
+            model: "bernstein:3".into(),
+            cv_position_error_mm: 0.2,
+            cv_orientation_error_deg: 0.05,
+            fit_error_before: ErrorBefore {
+                position_mm: f64::NAN,
+                orientation_deg: 0.5,
+            },
+            frames_used: FramesUsed {
+                registration: 10,
+                fit: 100,
+            },
+            refine_rounds: 3,
+            refine_on: RefineOn::Registration,
+            pairing: calibration::Pairing {
+                em_tool: "0A".into(),
+                ref_tool: "01".into(),
+                ref_base: None,
+            },
+            safety_bound: SafetyBound {
+                position_mm: 3.0,
+                orientation_deg: 1.0,
+            },
+            bounds: Aabb {
+                min: [-1.0; 3],
+                max: [1.0; 3],
+            },
+            cross_validation: vec![CvEntry {
+                model: "bernstein:3".into(),
+                position_mm: 0.2,
+                orientation_deg: 0.05,
+                parameters: 20,
+                chosen: true,
+            }],
+            sha256: "ab".into(),
+        };
+        let v = serde_json::to_value(&report).unwrap();
+        let keys: Vec<&str> = v.as_object().unwrap().keys().map(String::as_str).collect();
+        assert_eq!(
+            keys,
+            [
+                "box",
+                "cross_validation",
+                "cv_orientation_error_deg",
+                "cv_position_error_mm",
+                "fit_error_before",
+                "frames_used",
+                "latency_estimated",
+                "latency_ms",
+                "model",
+                "pairing",
+                "refine_on",
+                "refine_rounds",
+                "registration_max_mm",
+                "registration_residual_mm",
+                "registration_rms_mm",
+                "safety_bound",
+                "sha256",
+            ]
+        );
+        assert_eq!(v["refine_on"], "registration");
+        assert!(
+            v["fit_error_before"]["position_mm"].is_null(),
+            "NaN is null"
+        );
+        assert_eq!(v["pairing"]["ref_base"], serde_json::Value::Null);
+        assert_eq!(
+            v["cross_validation"][0],
+            serde_json::json!({"model": "bernstein:3", "position_mm": 0.2,
+                "orientation_deg": 0.05, "parameters": 20})
+        );
+        assert_eq!(
+            v["box"],
+            serde_json::json!({"min": [-1.0, -1.0, -1.0], "max": [1.0, 1.0, 1.0]})
+        );
     }
 }

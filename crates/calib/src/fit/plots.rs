@@ -3,11 +3,13 @@
 //! slices of the fitted field.
 
 use emcal_math::LatencyEstimate;
-use emcal_math::field::{self, Aabb, ErrorField as _, ErrorSample, FitOptions, Model, ModelSpec, fit_model};
+use emcal_math::field::{
+    self, Aabb, ErrorField as _, ErrorSample, FitOptions, Model, ModelSpec, fit_model,
+};
 use emcal_math::registration;
 use nalgebra::Point3;
 
-use super::steps::{Inputs, ModelChoice, State, magnitudes};
+use super::steps::{ChosenModel, Inputs, State, magnitudes};
 use crate::{Error, Result};
 
 /// The residual-vs-delay curve of the latency search.
@@ -68,7 +70,7 @@ pub struct FitPlots {
 pub(super) fn plots(
     inputs: &Inputs<'_>,
     state: &State,
-    chosen: &ModelChoice,
+    chosen: &ChosenModel,
     estimate: Option<&LatencyEstimate>,
 ) -> FitPlots {
     let reg = &state.reg;

@@ -7,7 +7,7 @@ use emcal_math::calibration::{
 };
 use emcal_math::correction::SafetyBound;
 
-use super::steps::{Inputs, ModelChoice, State};
+use super::steps::{ChosenModel, Inputs, State};
 use crate::logs::LogData;
 use crate::{Error, Result};
 
@@ -33,7 +33,7 @@ fn device_serial<'a>(logs: impl Iterator<Item = &'a LogData>) -> Option<String> 
 pub(super) fn calibration(
     inputs: &Inputs<'_>,
     state: &State,
-    chosen: &ModelChoice,
+    chosen: &ChosenModel,
     bound: SafetyBound,
 ) -> Result<Calibration> {
     let r = &state.reg.residual;

@@ -207,12 +207,13 @@ impl State {
     /// Steps 3 and 4: the registration on the raw registration frames, and the error samples.
     pub fn first(inputs: &Inputs<'_>, latency_ms: f64) -> Result<State> {
         let reg_input = inputs.reg_pairs(latency_ms);
-        let reg = registration::register(&reg_input, &registration_options()).map_err(
-            |source| Error::Registration {
-                logs: inputs.registration_names(),
-                source,
-            },
-        )?;
+        let reg =
+            registration::register(&reg_input, &registration_options()).map_err(|source| {
+                Error::Registration {
+                    logs: inputs.registration_names(),
+                    source,
+                }
+            })?;
         let samples = inputs.cal_samples(&reg, latency_ms);
         if samples.len() < MIN_FIT_SAMPLES {
             return Err(Error::TooFewFrames {
@@ -293,7 +294,12 @@ fn refine_round(
     match registration::register(&pairs, &registration_options()) {
         Ok(r) => {
             let moved = (r.f_b.translation.vector - state.reg.f_b.translation.vector).norm();
-            tracing::info!(round, latency_ms = state.latency_ms, f_b_moved_mm = moved, "refined");
+            tracing::info!(
+                round,
+                latency_ms = state.latency_ms,
+                f_b_moved_mm = moved,
+                "refined"
+            );
             state.reg = r;
             state.reg_input = inputs.reg_pairs(state.latency_ms);
         }
@@ -337,7 +343,7 @@ fn refine_latency(sessions: &[Session], corrector: &Corrector, state: &mut State
 
 /// The chosen model and what was measured of it.
 #[derive(Clone, Debug)]
-pub struct ModelChoice {
+pub struct ChosenModel {
     /// The final cross-validation of every candidate.
     pub cv: CvReport,
     /// The chosen candidate.
@@ -356,16 +362,13 @@ pub fn choose_model(
     candidates: &[ModelSpec],
     held_out: bool,
     progress: &mut dyn FnMut(&str),
-) -> Result<ModelChoice> {
+) -> Result<ChosenModel> {
     progress("cross-validating the error models");
     let cv = cross_validate(samples, candidates)?;
     let spec = cv.best;
-    let best = cv
-        .best_score()
-        .copied()
-        .ok_or_else(|| Error::NoScore {
-            spec: spec.to_string(),
-        })?;
+    let best = cv.best_score().copied().ok_or_else(|| Error::NoScore {
+        spec: spec.to_string(),
+    })?;
     progress(&format!("fitting {spec}"));
     let options = field::FitOptions::default();
     let model = fit_model(&spec, samples, &options).map_err(|e| Error::model_fit(&spec, "", e))?;
@@ -374,7 +377,7 @@ pub fn choose_model(
     } else {
         (Vec::new(), Vec::new())
     };
-    Ok(ModelChoice {
+    Ok(ChosenModel {
         cv,
         spec,
         best,

@@ -11,8 +11,8 @@ use std::fmt::Write as _;
 
 use svg::{HeatMap, Marker, Series, Style, esc};
 
-pub use crate::fit::{LatencyCurve, Slice};
 use crate::fit::{FitPlots, FitReport};
+pub use crate::fit::{LatencyCurve, Slice};
 
 /// One cross-validation candidate.
 #[derive(Clone, Debug, Default)]
@@ -119,7 +119,10 @@ pub fn from_fit(report: &FitReport, plots: &FitPlots) -> ReportInput {
         ),
         (
             "error before correction".into(),
-            format!("{:.3} mm, {:.3}°", before.position_mm, before.orientation_deg),
+            format!(
+                "{:.3} mm, {:.3}°",
+                before.position_mm, before.orientation_deg
+            ),
         ),
         (
             "frames used".into(),
