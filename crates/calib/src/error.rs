@@ -218,6 +218,12 @@ pub enum Error {
         /// The path.
         path: PathBuf,
     },
+    /// A simulated frame is stamped before the Unix epoch (a log time must be unsigned).
+    #[error("log time {log_time_ns} ns is before the Unix epoch")]
+    BeforeEpoch {
+        /// The frame's log time (ns).
+        log_time_ns: i64,
+    },
     /// An offline correction failed.
     #[error("correcting {} into {}", input.display(), output.display())]
     Correct {

@@ -10,6 +10,7 @@
 //!   ([`emcal_proxy::policy::correct_record`]);
 //! - [`calibfile`]: calibration files on disk (strict load, atomic save);
 //! - [`report`]: the self-contained HTML report of a fit;
+//! - [`simulate`]: synthetic session logs with their ground truth (`emcal simulate-log`);
 //! - [`handle`], [`serial`]: port handles and device serial numbers as the device prints them.
 //!
 //! One error type, [`Error`].
@@ -24,6 +25,7 @@ pub mod logs;
 pub mod pairing;
 pub mod report;
 pub mod serial;
+pub mod simulate;
 pub mod tracks;
 
 pub use correct::{Corrected, correct_file};
