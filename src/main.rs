@@ -8,6 +8,7 @@ use std::process::ExitCode;
 
 use clap::Parser;
 
+mod args;
 mod calibfile;
 mod cli;
 mod cmd;

@@ -11,7 +11,7 @@ use std::process::ExitCode;
 
 use emcal_calib::{Handle, Selection, parse_handle};
 
-use crate::cli::JsonArgs;
+use crate::args::JsonArgs;
 use crate::console;
 
 /// Flags of `emcal correct`.

@@ -6,7 +6,7 @@ use std::process::ExitCode;
 
 use emcal_calib::EvalReport;
 
-use crate::cli::{JsonArgs, PairingArgs};
+use crate::args::{JsonArgs, PairingArgs};
 
 /// Flags of `emcal eval`.
 #[derive(Debug, clap::Args)]

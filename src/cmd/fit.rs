@@ -10,7 +10,7 @@ use emcal_calib::fit::REFINE_ROUNDS;
 use emcal_calib::{FitOptions, FitReport, RefineOn};
 use serde::Serialize;
 
-use crate::cli::{JsonArgs, ModelArgs, PairingArgs};
+use crate::args::{JsonArgs, ModelArgs, PairingArgs};
 use crate::console;
 
 /// Flags of `emcal fit`.

@@ -9,7 +9,6 @@ use emcal_math::Pose;
 use emcal_math::calibration::Calibration;
 use emcal_math::correction::Corrector;
 
-use crate::handle::parse_handle;
 use crate::pairing::Pairing;
 use crate::{Error, Result};
 
@@ -82,17 +81,5 @@ pub fn registration(calibration: &Calibration) -> Result<(Pose, Pose)> {
 
 /// The stored tool pairing.
 pub fn pairing(calibration: &Calibration) -> Result<Pairing> {
-    let p = &calibration.pairing;
-    let handle = |field: &'static str, s: &str| -> Result<u8> {
-        parse_handle(s).map_err(|message| Error::BadStoredHandle { field, message })
-    };
-    Ok(Pairing {
-        em_tool: handle("em_tool", &p.em_tool)?,
-        ref_tool: handle("ref_tool", &p.ref_tool)?,
-        ref_base: p
-            .ref_base
-            .as_deref()
-            .map(|s| handle("ref_base", s))
-            .transpose()?,
-    })
+    Pairing::from_record(&calibration.pairing)
 }

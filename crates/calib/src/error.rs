@@ -6,8 +6,6 @@
 
 use std::path::PathBuf;
 
-use crate::tracks::TrackStats;
-
 /// Everything that can go wrong in the calibration pipeline.
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
@@ -86,8 +84,8 @@ pub enum Error {
     },
     /// A log has no usable frame of a paired tool.
     #[error(
-        "{}: no usable frames of {what} {handle:02X} ({} ok, {} out of volume, {} invalid)",
-        path.display(), stats.ok, stats.flagged, stats.invalid
+        "{}: no usable frames of {what} {handle:02X} ({ok} ok, {flagged} out of volume, {invalid} invalid)",
+        path.display()
     )]
     NoUsableFrames {
         /// The log.
@@ -96,8 +94,12 @@ pub enum Error {
         what: &'static str,
         /// The tool.
         handle: u8,
-        /// What was found of it.
-        stats: TrackStats,
+        /// Frames with the tool present and ok.
+        ok: usize,
+        /// Of those, out of volume.
+        flagged: usize,
+        /// Of those, invalid poses.
+        invalid: usize,
     },
     /// The latency estimation failed.
     #[error("estimating the latency on {logs}")]
@@ -235,6 +237,21 @@ pub enum Error {
         #[source]
         source: Box<Error>,
     },
+}
+
+impl Error {
+    /// A failed model fit (`purpose`: what it was for, empty for the final model).
+    pub(crate) fn model_fit(
+        spec: &emcal_math::field::ModelSpec,
+        purpose: &'static str,
+        source: emcal_math::Error,
+    ) -> Error {
+        Error::ModelFit {
+            spec: spec.to_string(),
+            purpose,
+            source,
+        }
+    }
 }
 
 /// The crate's result type.

@@ -5,7 +5,7 @@ use std::collections::BTreeMap;
 
 use emcal_math::calibration::Calibration;
 
-use crate::handle::Handle;
+use crate::handle::{Handle, parse_handle};
 use crate::logs::{FrameObs, LogData};
 use crate::{Error, Result};
 
@@ -21,6 +21,22 @@ pub struct Pairing {
 }
 
 impl Pairing {
+    /// The pairing a calibration file stores (handles as two hex digits).
+    pub fn from_record(p: &emcal_math::calibration::Pairing) -> Result<Pairing> {
+        let handle = |field: &'static str, s: &str| -> Result<u8> {
+            parse_handle(s).map_err(|message| Error::BadStoredHandle { field, message })
+        };
+        Ok(Pairing {
+            em_tool: handle("em_tool", &p.em_tool)?,
+            ref_tool: handle("ref_tool", &p.ref_tool)?,
+            ref_base: p
+                .ref_base
+                .as_deref()
+                .map(|s| handle("ref_base", s))
+                .transpose()?,
+        })
+    }
+
     /// The pairing as a calibration file stores it (handles as two hex digits).
     pub fn to_record(&self) -> emcal_math::calibration::Pairing {
         emcal_math::calibration::Pairing {
@@ -148,7 +164,7 @@ pub fn resolve_pairing(logs: &[&LogData], choice: &PairingChoice) -> Result<Pair
 /// The pairing for evaluating a calibration: the explicit handles override the calibration's (an
 /// explicit reference tool drops the stored base body unless a base is given too).
 pub fn pairing_for(calibration: &Calibration, choice: &PairingChoice) -> Result<Pairing> {
-    let stored = crate::calibfile::pairing(calibration)?;
+    let stored = Pairing::from_record(&calibration.pairing)?;
     Ok(Pairing {
         em_tool: choice.em_tool.unwrap_or(stored.em_tool),
         ref_tool: choice.ref_tool.unwrap_or(stored.ref_tool),

@@ -112,7 +112,9 @@ pub fn session(log: &LogData, pairing: &Pairing) -> Result<Session> {
                 path: log.path.clone(),
                 what,
                 handle,
-                stats,
+                ok: stats.ok,
+                flagged: stats.flagged,
+                invalid: stats.invalid,
             });
         }
     }

@@ -26,7 +26,7 @@ use super::tables::{
     ClientCheck, DemoResult, LatencyRow, LiveFrames, OutsideBox, SessionsS, print_tables,
 };
 use super::{DemoArgs, fit_and_save, load_scenario};
-use crate::cli::JsonArgs;
+use crate::args::JsonArgs;
 use crate::cmd::record::{self, DeviceSetup, Recording, Role, RomSpec};
 use crate::ndiclient::now_ns;
 

@@ -39,7 +39,7 @@ use anyhow::{Context as _, bail};
 use emcal_calib::{FitOptions, FitOutcome, ModelChoice, PairingChoice, RefineOn};
 use emcal_sim::Scenario;
 
-use crate::cli::{JsonArgs, ModelArgs};
+use crate::args::{JsonArgs, ModelArgs};
 
 /// Flags of `emcal demo`.
 #[derive(Debug, clap::Args)]

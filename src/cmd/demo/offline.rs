@@ -10,7 +10,7 @@ use emcal_calib::{PairingChoice, Selection};
 use super::score::{TruthTable, score_log};
 use super::tables::{DemoResult, LatencyRow, OutsideBox, print_tables};
 use super::{DemoArgs, fit_and_save, simulate};
-use crate::cli::JsonArgs;
+use crate::args::JsonArgs;
 use crate::console;
 
 /// The offline pipeline on `emcal simulate-log` logs.

@@ -1,0 +1,59 @@
+//! Argument groups that several commands share, flattened into their `Args` with
+//! `#[command(flatten)]`.
+
+use emcal_calib::{ModelChoice, PairingChoice, parse_handle};
+
+/// The tool-pairing flags (`fit`, `eval`).
+#[derive(Clone, Copy, Debug, Default, clap::Args)]
+pub struct PairingArgs {
+    /// EM sensor port handle on /aurora/frames (two hex digits, e.g. 0A). Default: auto-paired.
+    #[arg(long, value_name = "HANDLE", value_parser = parse_handle)]
+    pub em_tool: Option<u8>,
+    /// Reference body on the calibration object, on /reference/frames (hex). Default: auto-paired.
+    #[arg(long, value_name = "HANDLE", value_parser = parse_handle)]
+    pub ref_tool: Option<u8>,
+    /// Reference body fixed to the field generator (hex): F_OT = T_base⁻¹ · T_tool.
+    #[arg(long, value_name = "HANDLE", value_parser = parse_handle)]
+    pub ref_base: Option<u8>,
+}
+
+impl From<PairingArgs> for PairingChoice {
+    fn from(a: PairingArgs) -> PairingChoice {
+        PairingChoice {
+            em_tool: a.em_tool,
+            ref_tool: a.ref_tool,
+            ref_base: a.ref_base,
+        }
+    }
+}
+
+/// The error-model flag (`fit`, `demo`).
+#[derive(Clone, Copy, Debug, clap::Args)]
+pub struct ModelArgs {
+    /// The error model: bernstein:N (N = 1..8), kdtree, kdtree:key=value,..., or auto (chosen by
+    /// 5-fold cross-validation with contiguous time blocks).
+    #[arg(long, default_value = "auto", value_name = "M", value_parser = parse_model)]
+    pub model: ModelChoice,
+}
+
+fn parse_model(s: &str) -> Result<ModelChoice, String> {
+    s.parse()
+}
+
+/// The `--json` flag (`fit`, `eval`, `correct`, `demo`).
+#[derive(Clone, Copy, Debug, clap::Args)]
+pub struct JsonArgs {
+    /// Print the results as one JSON object on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+impl JsonArgs {
+    /// Prints `value` as pretty JSON on stdout, keys in the order of a JSON object
+    /// (`serde_json::Value`: sorted), as every `--json` of emcal has printed them.
+    pub fn print<T: serde::Serialize>(value: &T) -> anyhow::Result<()> {
+        let v = serde_json::to_value(value)?;
+        println!("{}", serde_json::to_string_pretty(&v)?);
+        Ok(())
+    }
+}
