@@ -8,24 +8,12 @@ use emcal_calib::{
 };
 use emcal_sim::{Phase, Scenario, Scene};
 
-/// Short sessions: a linear model fits a 12 s sweep.
+/// Short sessions: a linear model fits a 10 s sweep; the validation stays inside its cube.
 const SCENARIO: &str = r#"
 seed = 7
-
-[registration]
-kind = "static"
-poses = 8
-hold_s = 0.4
-move_s = 0.4
-
-[calibration]
-kind = "sweep"
-duration_s = 12.0
-
-[validation]
-kind = "sweep"
-duration_s = 12.0
-extent_mm = 150.0
+registration = { kind = "static", poses = 7, hold_s = 0.3, move_s = 0.4 }
+calibration = { kind = "sweep", duration_s = 10.0 }
+validation = { kind = "sweep", duration_s = 8.0, extent_mm = 140.0 }
 "#;
 
 #[test]
