@@ -1,5 +1,6 @@
 //! Command-line definition (clap derive). One variant per subcommand; each subcommand's flags live
-//! in its own `Args` struct here, and its behaviour in `cmd/<name>.rs`.
+//! in its own `Args` struct in `cmd/<name>.rs`, the argument groups several commands share in
+//! `args.rs`.
 
 use clap::{Parser, Subcommand};
 

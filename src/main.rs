@@ -8,13 +8,14 @@ use std::process::ExitCode;
 
 use clap::Parser;
 
+mod args;
 mod calibfile;
 mod cli;
 mod cmd;
+mod console;
 mod data;
 mod io;
 mod ndiclient;
-mod report;
 mod simsource;
 
 fn main() -> ExitCode {
