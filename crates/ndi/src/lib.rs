@@ -20,6 +20,7 @@
 //! ```
 #![deny(missing_docs)]
 
+pub mod client;
 pub mod codec;
 pub mod command;
 pub mod crc;

@@ -11,6 +11,38 @@ pub struct Okay;
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ErrorReply(pub u8);
 
+impl ErrorReply {
+    /// What the code means (ndi-protocol.md §5, GUIDE4 table 4-1).
+    pub fn text(&self) -> &'static str {
+        match self.0 {
+            0x01 => "invalid command",
+            0x02 => "command too long",
+            0x03 => "command too short",
+            0x04 => "invalid CRC",
+            0x05 => "command timed out",
+            0x06 => "bad COMM settings",
+            0x07 => "wrong number of parameters",
+            0x08 => "invalid port handle",
+            0x09 => "invalid mode or priority",
+            0x0C => "invalid in the current mode",
+            0x0D => "no tool on that handle",
+            0x0E => "handle not initialised",
+            0x0F => "handle not enabled",
+            0x10 => "system not initialised",
+            0x11 => "unable to stop tracking",
+            0x12 => "unable to start tracking",
+            0x13 => "unable to initialise the handle (tool definition missing?)",
+            0x14 => "invalid field generator characterisation",
+            0x15 => "unable to initialise the system",
+            0x23 => "parameter out of range",
+            0x2B => "handle not allocated",
+            0x2C => "handle became unoccupied",
+            0x2D => "all handles allocated",
+            _ => "see the NDI API guide",
+        }
+    }
+}
+
 /// `WARNING<2 hex>`: the command was carried out with a warning.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Warning(pub u8);
