@@ -13,7 +13,7 @@ mod cli;
 mod cmd;
 mod data;
 mod io;
-mod ndiclient;
+mod record;
 mod report;
 mod simsource;
 

@@ -44,9 +44,9 @@ use serde_json::json;
 use crate::cmd::correct::{self, Selection};
 use crate::cmd::eval;
 use crate::cmd::fit::{self, FitConfig, ModelChoice};
-use crate::cmd::record::{self, DeviceSetup, Recording, Role, RomSpec};
 use crate::data::{self, Handle, PairingArgs};
-use crate::ndiclient::now_ns;
+use crate::record::{self, DeviceSetup, Recording, Role, RomSpec};
+use emcal_ndi::client::wall_ns as now_ns;
 
 /// Flags of `emcal demo`.
 #[derive(Debug, clap::Args)]

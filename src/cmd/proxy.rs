@@ -31,6 +31,9 @@ use nix::poll::{PollFd, PollFlags, PollTimeout, poll};
 use crate::data::parse_handle;
 use crate::io::pty::{BreakDetector, Packet, Pty};
 use crate::io::serial::{DevicePort, DeviceRead};
+use emcal_ndi::CommSettings;
+use emcal_ndi::client::requests::{Ack, Comm, Ver};
+use emcal_ndi::client::{Client, ClientOptions, Request};
 use emcal_proxy::relay::{DEFAULT_BAUD, Relay, RelayIo, RelayOptions};
 
 /// Flags of `emcal proxy`.
@@ -486,12 +489,14 @@ fn find_device(device: &mut DevicePort, bauds: &[u32]) -> Option<String> {
             rates.push(b);
         }
     }
+    let options = ClientOptions::default().with_close_on_drop(false);
+    let mut client = Client::new(device, options);
     let mut found = None;
     for (i, &rate) in rates.iter().enumerate() {
         if rate != DEFAULT_BAUD && !bauds.contains(&rate) {
             continue;
         }
-        if device.set_baud(rate).is_err() {
+        if client.set_port_baud(rate).is_err() {
             continue;
         }
         let timeout = if i == 0 {
@@ -499,51 +504,43 @@ fn find_device(device: &mut DevicePort, bauds: &[u32]) -> Option<String> {
         } else {
             QUERY_TIMEOUT / 3
         };
-        if let Some(line) = ask_line(device, b"VER:065EE\r", timeout)
-            && emcal_ndi::ascii_crc_ok(&line)
-            && !line.starts_with(b"ERROR")
-        {
-            let text = line.get(..line.len().saturating_sub(5)).unwrap_or(&[]);
-            found = Some((rate, String::from_utf8_lossy(text).into_owned()));
-            break;
+        match ask_line(&mut client, &Ver(0), timeout) {
+            Some(ver) => {
+                found = Some((rate, ver.0));
+                break;
+            }
+            None => continue,
         }
     }
     let (rate, text) = found?;
     if rate != DEFAULT_BAUD {
         tracing::info!("the device was left at {rate} baud; bringing it back to 9600 (COMM 00000)");
-        let ok = ask_line(device, b"COMM:000000084\r", QUERY_TIMEOUT)
-            .is_some_and(|l| l == b"OKAYA896\r");
+        let ok = ask_line(&mut client, &Comm(CommSettings::default()), QUERY_TIMEOUT)
+            .is_some_and(|a| a == Ack::Okay);
         if !ok {
             tracing::warn!("the device did not accept COMM 00000; a client reset will be needed");
         }
     }
-    if device.set_baud(DEFAULT_BAUD).is_err() {
+    if client.set_port_baud(DEFAULT_BAUD).is_err() {
         tracing::warn!("cannot set the device port back to 9600");
     }
     Some(text)
 }
 
-/// Writes `cmd` and reads one CR-terminated line for at most `timeout`.
-fn ask_line(device: &mut DevicePort, cmd: &[u8], timeout: Duration) -> Option<Vec<u8>> {
-    device.write_all(cmd).ok()?;
-    let deadline = Instant::now() + timeout;
-    let mut got = Vec::new();
-    let mut buf = [0u8; 512];
-    while Instant::now() < deadline {
-        {
-            let mut fds = [PollFd::new(device.fd(), PollFlags::POLLIN)];
-            let _ = poll(&mut fds, PollTimeout::from(20u16));
-        }
-        match device.read(&mut buf) {
-            Ok(DeviceRead::Data(n)) => got.extend_from_slice(buf.get(..n).unwrap_or(&[])),
-            Ok(DeviceRead::Empty) => {}
-            _ => return None,
-        }
-        if let Some(end) = got.iter().position(|&b| b == b'\r') {
-            return got.get(..=end).map(<[u8]>::to_vec);
+/// Sends `request` and waits at most `timeout` for its reply; `None` (the reason at debug
+/// level) when there is none, or an error.
+fn ask_line<R: Request>(
+    client: &mut Client<&mut DevicePort>,
+    request: &R,
+    timeout: Duration,
+) -> Option<R::Reply> {
+    match client.send_timed(request, timeout) {
+        Ok(t) => Some(t.reply),
+        Err(e) => {
+            tracing::debug!("{e}");
+            None
         }
     }
-    None
 }
 
 /// The relay's view of the ports and the log.
