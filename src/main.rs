@@ -15,7 +15,6 @@ mod data;
 mod io;
 mod record;
 mod report;
-mod simsource;
 
 fn main() -> ExitCode {
     let args = cli::Args::parse();

@@ -5,7 +5,7 @@
 //! the device with the current time and the client's baud (read from the slave's termios), and the
 //! reply is written back at once. The client's break is inferred from a full flush followed by
 //! silence ([`crate::io::pty::BreakDetector`]). Poses come from an emcal-sim scene
-//! ([`crate::simsource`]); with `--truth-log` every frame the device sent (the values as encoded)
+//! ([`emcal_sim::live`]); with `--truth-log` every frame the device sent (the values as encoded)
 //! and the true pose go to an MCAP log through a background writer, so device timing never waits on
 //! the disk. Links are published (symlinks) only once their device loop runs; then `ready <link>`
 //! is printed per device. SIGINT/SIGTERM stop the loops, remove the links and finalise the log.
@@ -25,7 +25,7 @@ use emcal_ndi::{Baud, CommSettings, StopBits};
 use nix::poll::{PollFd, PollFlags, PollTimeout, poll};
 
 use crate::io::pty::{BreakDetector, LineSettings, Packet, Pty};
-use crate::simsource::{Role, SimSource, TruthLog, World};
+use emcal_sim::{Role, SimSource, TruthLog, World};
 
 /// Flags of `emcal sim`.
 #[derive(Debug, clap::Args)]
@@ -86,7 +86,7 @@ pub fn run(args: SimArgs) -> anyhow::Result<ExitCode> {
     let stop = crate::io::pty::stop_on_signals()?;
 
     let clock = Clock::now();
-    let world = World::new(&scenario)?;
+    let world = World::new(&scenario).context("invalid scenario")?;
     let truth = match &args.truth_log {
         Some(path) => Some(TruthLog::create(path, &world)?),
         None => None,

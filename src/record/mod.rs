@@ -28,7 +28,7 @@ use emcal_ndi::client::ClientOptions;
 use emcal_ndi::client::wall_ns as now_ns;
 use indicatif::{ProgressBar, ProgressStyle};
 
-pub use crate::simsource::Role;
+pub use emcal_sim::Role;
 pub use frames::{Counts, FrameDedup, frame_record, session_info};
 
 /// The log topic of a device's frames.

@@ -39,6 +39,31 @@ pub enum Error {
         /// What was wrong with it.
         source: emcal_math::Error,
     },
+    /// A scenario tool beyond the Aurora's four ports.
+    #[error("an Aurora has 4 ports; tool {tool} has none")]
+    NoPort {
+        /// The tool's number (from 1).
+        tool: usize,
+    },
+    /// The truth log could not be created or started.
+    #[error("{what} the truth log {}: {source}", .path.display())]
+    TruthLog {
+        /// What failed.
+        what: &'static str,
+        /// The log's path.
+        path: std::path::PathBuf,
+        /// emcal-log's error.
+        source: emcal_log::Error,
+    },
+    /// The truth log could not be finished.
+    #[error("finishing the truth log: {source}")]
+    TruthLogFinish {
+        /// emcal-log's error.
+        source: emcal_log::Error,
+    },
+    /// The truth log was finished while a device still held it.
+    #[error("the truth log is still in use by a device")]
+    TruthLogInUse,
 }
 
 /// `Result` with [`Error`].

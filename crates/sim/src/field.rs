@@ -19,49 +19,9 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
-use crate::scenario::FieldConfig;
-use crate::{Error, Result};
-
-/// The parts a family name asks for.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub struct Family {
-    /// A smooth polynomial part.
-    pub smooth: bool,
-    /// Gaussian bumps.
-    pub bump: bool,
-    /// Fine ripples.
-    pub ripple: bool,
-}
-
-/// Parses a family name: `none`, or `smooth`, `bump`, `ripple` joined by `+` (`bump` and `ripple`
-/// always come with the smooth part they sit on).
-pub fn parse_family(text: &str) -> Result<Family> {
-    let mut f = Family::default();
-    let bad = || Error::Invalid {
-        key: "field.family".into(),
-        value: format!("{text:?}"),
-        reason: "must be none, or smooth / bump / ripple joined by '+'",
-    };
-    let trimmed = text.trim();
-    if trimmed == "none" {
-        return Ok(f);
-    }
-    for part in trimmed.split('+') {
-        match part.trim() {
-            "smooth" => f.smooth = true,
-            "bump" => {
-                f.smooth = true;
-                f.bump = true;
-            }
-            "ripple" => {
-                f.smooth = true;
-                f.ripple = true;
-            }
-            _ => return Err(bad()),
-        }
-    }
-    Ok(f)
-}
+use crate::Result;
+use crate::field_config::FieldConfig;
+pub use crate::field_config::{Family, parse_family};
 
 /// A polynomial term: `coefficient · u_x^i u_y^j u_z^k`.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]

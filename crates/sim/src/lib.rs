@@ -8,7 +8,8 @@
 //! - offline, [`Scene::simulate_session`] gives every frame of a session with its host log time
 //!   and truth, and [`Scene::truth`] the ground truth for `truth.json`;
 //! - live (the virtual device), [`Scene::sample_em`] / [`Scene::sample_reference`] sample at any
-//!   physical time, the device applying its own clock and latency.
+//!   physical time, the device applying its own clock and latency; [`live`] wires a scene to
+//!   emcal-ndi's virtual devices ([`SimSource`]) and records what they sent ([`TruthLog`]).
 //!
 //! The truth relations (tested): an EM sensor at true pose `(R*, p*)` in `G` is measured as
 //! `(R* · exp(r(p*)) · exp(n_r), p* + e(p*) + n_p)` with the field's `e`, `r` and Gaussian noise;
@@ -31,6 +32,8 @@
 
 mod error;
 pub mod field;
+pub mod field_config;
+pub mod live;
 pub mod scenario;
 pub mod scene;
 pub mod trajectory;
@@ -38,6 +41,7 @@ pub mod trajectory;
 pub use emcal_math::Pose;
 pub use error::{Error, Result};
 pub use field::DistortionField;
+pub use live::{Role, SimSource, TruthLog, TruthSink, World};
 pub use scenario::{Phase, Scenario, TrajectoryKind};
 pub use scene::{
     EmFrame, Flags, RefFrame, Sample, Scene, SensorInfo, SensorKind, SimSession, Truth,

@@ -114,100 +114,7 @@ impl Default for RigConfig {
     }
 }
 
-/// The distortion field: families and their magnitudes.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct FieldConfig {
-    /// `smooth`, `bump` (smooth + bumps), `ripple` (smooth + ripple), `none`, or a sum such as
-    /// `bump+ripple`.
-    pub family: String,
-    /// Mean position error magnitude over the calibration cube (mm).
-    pub position_mm: f64,
-    /// Mean orientation error magnitude over the calibration cube (degrees).
-    pub orientation_deg: f64,
-    /// The smooth part.
-    pub smooth: SmoothConfig,
-    /// The bumps.
-    pub bump: BumpConfig,
-    /// The ripple.
-    pub ripple: RippleConfig,
-}
-
-impl Default for FieldConfig {
-    fn default() -> Self {
-        FieldConfig {
-            family: "smooth".to_owned(),
-            position_mm: 2.0,
-            orientation_deg: 0.6,
-            smooth: SmoothConfig::default(),
-            bump: BumpConfig::default(),
-            ripple: RippleConfig::default(),
-        }
-    }
-}
-
-/// A polynomial of low total degree in the normalised position (no constant term).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct SmoothConfig {
-    /// Highest total degree (1..=6).
-    pub degree: u32,
-    /// Relative weight of this part before the whole field is scaled.
-    pub weight: f64,
-}
-
-impl Default for SmoothConfig {
-    fn default() -> Self {
-        SmoothConfig {
-            degree: 3,
-            weight: 1.0,
-        }
-    }
-}
-
-/// Gaussian bumps, as a piece of metal near the volume makes.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct BumpConfig {
-    /// How many bumps.
-    pub count: u32,
-    /// Width (standard deviation) of each bump (mm).
-    pub sigma_mm: f64,
-    /// Relative weight of the bumps (the smooth part has its own).
-    pub weight: f64,
-}
-
-impl Default for BumpConfig {
-    fn default() -> Self {
-        BumpConfig {
-            count: 2,
-            sigma_mm: 50.0,
-            weight: 1.0,
-        }
-    }
-}
-
-/// Plane-wave ripples finer than the error models can follow.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct RippleConfig {
-    /// How many plane waves.
-    pub count: u32,
-    /// Their wavelength (mm).
-    pub wavelength_mm: f64,
-    /// Relative weight of the ripple.
-    pub weight: f64,
-}
-
-impl Default for RippleConfig {
-    fn default() -> Self {
-        RippleConfig {
-            count: 2,
-            wavelength_mm: 30.0,
-            weight: 0.3,
-        }
-    }
-}
+pub use crate::field_config::{BumpConfig, FieldConfig, RippleConfig, SmoothConfig};
 
 /// Gaussian measurement noise, standard deviation per axis.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -605,7 +512,7 @@ impl Scenario {
             })?;
         }
         let f = &self.field;
-        crate::field::parse_family(&f.family)?;
+        crate::field_config::parse_family(&f.family)?;
         check(
             "field.position_mm",
             f.position_mm,

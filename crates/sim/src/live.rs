@@ -1,4 +1,5 @@
-//! Glue between an emcal-sim scenario and the virtual devices of `emcal sim`: the live
+//! Glue between a scenario and the virtual devices of `emcal sim` (emcal-ndi's
+//! [`VirtualDevice`](emcal_ndi::device::VirtualDevice)): the live
 //! [`World`] (true sensor and marker poses at any instant, what the trackers measure), the
 //! [`SimSource`] that answers the device's [`ToolSource`] questions from it, and the
 //! [`TruthLog`] that records what the devices sent next to the truth.
@@ -18,7 +19,7 @@ use std::path::Path;
 use std::sync::Arc;
 use std::time::Duration;
 
-use anyhow::Context;
+use crate::{Error, Result, Scenario, Scene, SensorKind};
 use emcal_log::{
     BackgroundOptions, BackgroundWriter, FrameRecord, FrameTopic, LogOptions, LogWriter,
     ToolSample, WriterStats,
@@ -29,7 +30,6 @@ use emcal_ndi::device::{
     DeviceConfig, Pacing, PortConfig, Reading, SensorId, SentFrame, SentStatus, Tool, ToolIdentity,
     ToolSource,
 };
-use emcal_sim::{Scenario, Scene, SensorKind};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -74,15 +74,15 @@ impl World {
     /// Builds the scene of `scenario` (with its seed). The EM tools of the scenario go to the
     /// Aurora's ports 1, 2, ... in order (a dual-5DOF tool's two sensors on channels 0 and 1 of its
     /// port); the reference bodies (marker body, then the base body) to the reference's ports.
-    pub fn new(scenario: &Scenario) -> anyhow::Result<Arc<World>> {
-        let scene = Scene::new(scenario, scenario.seed).context("invalid scenario")?;
+    pub fn new(scenario: &Scenario) -> Result<Arc<World>> {
+        let scene = Scene::new(scenario, scenario.seed)?;
         let mut em_slots: Vec<SensorSlot> = Vec::new();
         for (index, sensor) in scene.sensors().iter().enumerate() {
             let port = u8::try_from(sensor.tool + 1)
                 .ok()
                 .filter(|p| *p <= 4)
-                .with_context(|| {
-                    format!("an Aurora has 4 ports; tool {} has none", sensor.tool + 1)
+                .ok_or(Error::NoPort {
+                    tool: sensor.tool + 1,
                 })?;
             let channel = em_slots.iter().filter(|s| s.id.port == port).count();
             let channel = u8::try_from(channel).unwrap_or(u8::MAX);
@@ -375,9 +375,16 @@ pub struct TruthLog {
 impl TruthLog {
     /// Creates the log file and starts its writer thread. The scenario is stored as metadata
     /// (`emcal.sim`: scenario TOML, seed, emcal version).
-    pub fn create(path: &Path, world: &World) -> anyhow::Result<TruthLog> {
-        let mut writer = LogWriter::create(path, LogOptions::default())
-            .with_context(|| format!("cannot create the truth log {}", path.display()))?;
+    pub fn create(path: &Path, world: &World) -> Result<TruthLog> {
+        let log_error = |what: &'static str| {
+            move |source| Error::TruthLog {
+                what,
+                path: path.to_path_buf(),
+                source,
+            }
+        };
+        let mut writer =
+            LogWriter::create(path, LogOptions::default()).map_err(log_error("cannot create"))?;
         let mut meta = std::collections::BTreeMap::new();
         meta.insert("scenario".to_string(), world.scenario().to_toml_string());
         meta.insert("seed".to_string(), world.scenario().seed.to_string());
@@ -387,9 +394,9 @@ impl TruthLog {
         );
         writer
             .metadata("emcal.sim", &meta)
-            .context("truth log metadata")?;
+            .map_err(log_error("cannot write the metadata of"))?;
         let writer = BackgroundWriter::spawn(writer, BackgroundOptions::default())
-            .context("cannot start the truth log writer")?;
+            .map_err(log_error("cannot start the writer of"))?;
         Ok(TruthLog {
             writer: Arc::new(writer),
         })
@@ -403,10 +410,12 @@ impl TruthLog {
     }
 
     /// Writes everything queued and the summary. Every [`TruthSink`] must have been dropped.
-    pub fn finish(self) -> anyhow::Result<WriterStats> {
+    pub fn finish(self) -> Result<WriterStats> {
         match Arc::try_unwrap(self.writer) {
-            Ok(w) => w.finish().context("finishing the truth log"),
-            Err(_) => anyhow::bail!("the truth log is still in use by a device"),
+            Ok(w) => w
+                .finish()
+                .map_err(|source| Error::TruthLogFinish { source }),
+            Err(_) => Err(Error::TruthLogInUse),
         }
     }
 }
