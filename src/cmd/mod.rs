@@ -4,6 +4,7 @@ use std::process::ExitCode;
 
 use crate::cli::Command;
 
+pub mod args;
 pub mod correct;
 pub mod demo;
 pub mod eval;

@@ -24,6 +24,7 @@ use emcal_ndi::device::{DeviceConfig, Effect, Output, VirtualDevice};
 use emcal_ndi::{Baud, CommSettings, StopBits};
 use nix::poll::{PollFd, PollFlags, PollTimeout, poll};
 
+use crate::cmd::args::ScenarioArgs;
 use crate::io::pty::{BreakDetector, LineSettings, Packet, Pty};
 use emcal_sim::{Role, SimSource, TruthLog, World};
 
@@ -37,10 +38,9 @@ pub struct SimArgs {
     /// Also run a virtual optical reference (Polaris-like, same protocol) behind this symlink.
     #[arg(long, value_name = "PATH")]
     pub reference_link: Option<PathBuf>,
-    /// Scenario file (TOML, docs/scenario.md): field, trajectory, tools, noise, rates, latency.
-    /// Without it the default scenario is used.
-    #[arg(long, value_name = "FILE")]
-    pub scenario: Option<PathBuf>,
+    /// The scenario and its seed.
+    #[command(flatten)]
+    pub lab: ScenarioArgs,
     /// Record, per frame, what each device sent and the true pose to this MCAP file.
     #[arg(long, value_name = "FILE.mcap")]
     pub truth_log: Option<PathBuf>,
@@ -48,9 +48,6 @@ pub struct SimArgs {
     /// reference) of wall-clock time (for soak runs).
     #[arg(long, value_name = "RATE", value_parser = ["max"])]
     pub rate: Option<String>,
-    /// Overrides the scenario's seed.
-    #[arg(long, value_name = "N")]
-    pub seed: Option<u64>,
 }
 
 /// How long one `poll` waits at most: bounds the reaction time to a stop request.
@@ -60,18 +57,7 @@ const WRITE_TIMEOUT: Duration = Duration::from_secs(2);
 
 /// Runs `emcal sim` until SIGINT/SIGTERM.
 pub fn run(args: SimArgs) -> anyhow::Result<ExitCode> {
-    let mut scenario = match &args.scenario {
-        Some(path) => {
-            let text = std::fs::read_to_string(path)
-                .with_context(|| format!("cannot read the scenario {}", path.display()))?;
-            emcal_sim::Scenario::from_toml_str(&text)
-                .with_context(|| format!("scenario {}", path.display()))?
-        }
-        None => emcal_sim::Scenario::default(),
-    };
-    if let Some(seed) = args.seed {
-        scenario.seed = seed;
-    }
+    let scenario = args.lab.load_or(emcal_sim::Scenario::default)?;
     check_link_arg(&args.link)?;
     if let Some(r) = &args.reference_link {
         check_link_arg(r)?;
@@ -226,10 +212,10 @@ pub(crate) fn check_link_arg(link: &Path) -> anyhow::Result<()> {
 
 /// The process's clock: device time is `Instant` since start; log times are wall-clock ns.
 #[derive(Debug, Clone, Copy)]
-pub struct Clock {
+struct Clock {
     start: Instant,
     /// Wall-clock ns (Unix epoch) at `start`.
-    pub wall_ns_at_start: i64,
+    wall_ns_at_start: i64,
 }
 
 impl Clock {
@@ -249,7 +235,7 @@ impl Clock {
     }
 
     /// Wall-clock ns of device time `d`.
-    pub fn wall_ns(&self, d: Duration) -> i64 {
+    fn wall_ns(&self, d: Duration) -> i64 {
         self.wall_ns_at_start
             .saturating_add(i64::try_from(d.as_nanos()).unwrap_or(i64::MAX))
     }
@@ -349,7 +335,7 @@ fn device_loop(
 /// whatever the client asks, so those two are taken from the device (assumed to match); the baud,
 /// stop bits and handshake are the client's. A baud with no COMM code (e.g. 4800) cannot match the
 /// device: it is reported as a code different from the device's.
-pub fn client_comm(line: &LineSettings, device: CommSettings) -> CommSettings {
+fn client_comm(line: &LineSettings, device: CommSettings) -> CommSettings {
     let baud = match line.baud {
         Some(bps) => Baud::from_bits_per_second(bps).unwrap_or(if device.baud == Baud::B9600 {
             Baud::B14400
