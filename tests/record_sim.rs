@@ -1,6 +1,7 @@
 //! `emcal record` against `emcal sim` (virtual Aurora and virtual Polaris-like reference on ptys):
 //! both topics, first arrivals only at the devices' frame rates, every frame equal to what the sim
-//! says it sent (its truth log), dual-5DOF ports, and clear refusals.
+//! says it sent (its truth log), dual-5DOF ports, and clear refusals; and emcal-ndi's typed client
+//! against the virtual device over its pty (rate probing, device errors, the break path).
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
@@ -9,7 +10,10 @@ use std::time::Duration;
 
 use emcal_log::{AURORA_FRAMES, LogReader, LogRecord, REFERENCE_FRAMES, ToolStatus, TrackerFrame};
 
-use crate::util::{Running, emcal, emcal_bin, run_with_timeout};
+use emcal_ndi::client::requests::{Comm, Pinit, Ver};
+use emcal_ndi::client::{Client, ClientOptions};
+
+use crate::util::{PtyTransport, Running, emcal, emcal_bin, run_with_timeout};
 
 /// (handle, frame) -> (log_time, tool) of the ok tools of a topic (first arrivals).
 type Tools = BTreeMap<(u8, u32), (u64, emcal_log::ToolRecord)>;
@@ -277,4 +281,51 @@ fn record_refuses_unknown_tools_and_a_reference_without_tool_definitions() {
         String::from_utf8_lossy(&good.stderr)
     );
     assert!(raw_messages(&out, AURORA_FRAMES).len() > 10);
+}
+
+#[test]
+fn typed_client_probes_rates_reports_errors_and_resets_with_a_break() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (sim, link) = crate::util::start_sim(dir.path(), None, &[]);
+    let mut port = PtyTransport::open(&link);
+    {
+        // A session that switches to 115200 and leaves the device tracking there.
+        let options = ClientOptions::default()
+            .with_baud(115_200)
+            .with_close_on_drop(false);
+        let mut c = Client::new(&mut port, options);
+        c.connect().expect("connect");
+        assert_eq!(c.baud(), 115_200);
+        let ver = c.send(&Ver(0)).expect("VER 0");
+        assert!(ver.serial_number().is_some(), "{ver:?}");
+        let e = c.send(&Pinit(0xFF)).expect_err("a handle never assigned");
+        assert_eq!(e.device_code(), Some(0x08), "{e}");
+        assert!(e.to_string().contains("PINIT FF"), "{e}");
+        c.init_wired_tools().expect("PINIT");
+        let handles = c.enable_tools(|_| true).expect("PENA");
+        assert!(!handles.is_empty());
+        c.start_tracking().expect("TSTART");
+        let bx = c.bx().expect("BX");
+        assert_eq!(bx.reply.handles.len(), handles.len());
+    }
+    {
+        // The next session finds it at 115200, tracking: TSTOP, INIT, back to 9600.
+        let mut c = Client::new(&mut port, ClientOptions::default().with_baud(9600));
+        c.connect()
+            .expect("connect to a device left tracking at 115200");
+        assert_eq!(c.baud(), 9600);
+        // A rate no pty client can follow: only a break brings the device back.
+        let odd = emcal_ndi::CommSettings {
+            baud: emcal_ndi::Baud::B14400,
+            ..emcal_ndi::CommSettings::default()
+        };
+        c.send(&Comm(odd)).expect("COMM 14400");
+        c.connect().expect("connect through a break");
+        assert_eq!(c.baud(), 9600);
+        c.send(&Ver(0)).expect("VER 0 after the reset");
+        c.close().expect("close");
+    }
+    drop(port);
+    let stderr = sim.stop_ok();
+    assert!(stderr.contains("break inferred"), "{stderr}");
 }

@@ -1,9 +1,10 @@
 //! Helpers shared by the process-boundary tests: the built binary, children with a deadline,
-//! waiting for `ready` lines, and the Python interpreter of the real-client tests.
+//! waiting for `ready` lines, the Python interpreter of the real-client tests, and a pty link as
+//! the transport of emcal-ndi's typed client.
 
 #![allow(dead_code)] // each test file uses its own subset
 
-use std::io::{BufRead, BufReader, Read};
+use std::io::{BufRead, BufReader, Read, Write};
 use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStdout, Command, ExitStatus, Output, Stdio};
 use std::sync::mpsc;
@@ -305,4 +306,86 @@ pub fn run_client(
         )
     });
     (report, stderr)
+}
+
+/// A client's end of a pty link (raw, non-blocking) as the [`Transport`] of emcal-ndi's typed
+/// client. A break shows on a pty as a full flush followed by silence.
+///
+/// [`Transport`]: emcal_ndi::client::Transport
+#[derive(Debug)]
+pub struct PtyTransport {
+    port: std::fs::File,
+}
+
+impl PtyTransport {
+    /// Opens `link` raw at 9600.
+    pub fn open(link: &Path) -> PtyTransport {
+        use nix::sys::termios::{self, SetArg};
+        use std::os::unix::fs::OpenOptionsExt;
+        let port = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .custom_flags(nix::libc::O_NOCTTY | nix::libc::O_NONBLOCK)
+            .open(link)
+            .unwrap_or_else(|e| panic!("open {}: {e}", link.display()));
+        let mut tio = termios::tcgetattr(&port).expect("tcgetattr");
+        termios::cfmakeraw(&mut tio);
+        termios::tcsetattr(&port, SetArg::TCSANOW, &tio).expect("tcsetattr");
+        let mut t = PtyTransport { port };
+        emcal_ndi::client::Transport::set_baud(&mut t, 9600).expect("9600 baud");
+        t
+    }
+}
+
+impl emcal_ndi::client::Transport for PtyTransport {
+    fn write_all(&mut self, bytes: &[u8]) -> std::io::Result<()> {
+        self.port.write_all(bytes)
+    }
+
+    fn read(&mut self, buf: &mut [u8], timeout: Duration) -> std::io::Result<usize> {
+        use nix::poll::{PollFd, PollFlags, PollTimeout, poll};
+        use std::os::fd::AsFd;
+        let ms = u16::try_from(timeout.as_millis()).unwrap_or(u16::MAX);
+        let mut fds = [PollFd::new(self.port.as_fd(), PollFlags::POLLIN)];
+        let _ = poll(&mut fds, PollTimeout::from(ms));
+        match self.port.read(buf) {
+            Ok(n) => Ok(n),
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => Ok(0),
+            Err(e) => Err(e),
+        }
+    }
+
+    fn set_baud(&mut self, bps: u32) -> std::io::Result<()> {
+        use nix::sys::termios::{self, BaudRate, SetArg};
+        let rate = match bps {
+            9600 => BaudRate::B9600,
+            19_200 => BaudRate::B19200,
+            38_400 => BaudRate::B38400,
+            57_600 => BaudRate::B57600,
+            115_200 => BaudRate::B115200,
+            230_400 => BaudRate::B230400,
+            921_600 => BaudRate::B921600,
+            _ => {
+                return Err(std::io::Error::new(
+                    std::io::ErrorKind::Unsupported,
+                    format!("{bps} baud on a pty"),
+                ));
+            }
+        };
+        let mut tio = termios::tcgetattr(&self.port)?;
+        termios::cfsetspeed(&mut tio, rate)?;
+        termios::tcsetattr(&self.port, SetArg::TCSADRAIN, &tio)?;
+        Ok(())
+    }
+
+    fn send_break(&mut self, length: Duration) -> std::io::Result<()> {
+        nix::sys::termios::tcflush(&self.port, nix::sys::termios::FlushArg::TCIOFLUSH)?;
+        thread::sleep(length);
+        Ok(())
+    }
+
+    fn clear_input(&mut self) -> std::io::Result<()> {
+        nix::sys::termios::tcflush(&self.port, nix::sys::termios::FlushArg::TCIFLUSH)?;
+        Ok(())
+    }
 }
