@@ -5,8 +5,9 @@
 //! - [`ReplyFramer`]: replies from a device, binary by length, ASCII up to CR, unsolicited resets.
 //! - [`codec`]: typed replies (OKAY, ERROR, WARNING, VER, APIREV, PHSR, PHINF, BEEP, BX, TX).
 //! - [`PoseRewriter`]: cut-through rewriting of BX/TX poses for the correcting proxy.
+//! - [`client`]: a typed client, one request type per command, generic over its transport.
 //!
-//! Nothing here touches a port, a thread or a clock.
+//! Nothing here touches a port or a thread; only the client reads a clock (its deadlines).
 //!
 //! ```
 //! use emcal_ndi::codec::{Reply, bx::{BxReply, BxHandle, HandleData}};

@@ -13,7 +13,7 @@
 //!
 //! The truth relations (tested): an EM sensor at true pose `(R*, p*)` in `G` is measured as
 //! `(R* · exp(r(p*)) · exp(n_r), p* + e(p*) + n_p)` with the field's `e`, `r` and Gaussian noise;
-//! the optical tracker reports `F_OT = F_A · T_G_B · ...` so that `F_A · F_m* = F_OT* · F_B` [1],
+//! the optical tracker reports `F_OT = F_A · T_G_B · ...` so that `F_A · F_m* = F_OT* · F_B` \[1\],
 //! or `T_W_base · F_OT` and `T_W_base` with a base body; an EM frame logged at host time `t`
 //! was measured at physical time `t − reference.latency − latency − jitter`.
 //!
