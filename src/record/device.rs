@@ -64,6 +64,9 @@ fn setup_device(setup: &DeviceSetup) -> anyhow::Result<(Client<DevicePort>, Devi
     client
         .start_tracking()
         .with_context(|| format!("{name}: TSTART"))?;
+    for (command, code) in client.take_warnings() {
+        tracing::warn!("{name}: `{command}` answered WARNING{code:02X}");
+    }
     let info = DeviceInfo {
         role: setup.role,
         path: path.clone(),

@@ -314,6 +314,7 @@ pub struct Client<T: Transport> {
     baud: u32,
     tracking: bool,
     closed: bool,
+    warnings: Vec<(String, u8)>,
 }
 
 impl<T: Transport> std::fmt::Debug for Client<T> {
@@ -337,7 +338,14 @@ impl<T: Transport> Client<T> {
             baud: DEFAULT_BAUD,
             tracking: false,
             closed: false,
+            warnings: Vec::new(),
         }
+    }
+
+    /// The `WARNING<xx>` replies since the last call: (command, code). A warning is an accepted
+    /// reply; the caller decides whether to show it.
+    pub fn take_warnings(&mut self) -> Vec<(String, u8)> {
+        std::mem::take(&mut self.warnings)
     }
 
     /// The options.
@@ -506,6 +514,12 @@ impl<T: Transport> Client<T> {
                                 source,
                             },
                         });
+                    }
+                    if kind == ReplyKind::Ascii
+                        && frame.starts_with(b"WARNING")
+                        && let Ok(w) = crate::codec::okay::Warning::decode(&frame)
+                    {
+                        self.warnings.push((text(), w.0));
                     }
                     return Ok(Some((frame, t)));
                 }

@@ -185,6 +185,8 @@ fn warnings_are_accepted() {
     mock.answer_any(&[&Warning(0x02).to_bytes().unwrap()]);
     let mut client = Client::new(&mut mock, quick());
     assert_eq!(client.send(&Tstart(None)).unwrap(), Ack::Warning(0x02));
+    assert_eq!(client.take_warnings(), [("TSTART".to_owned(), 0x02)]);
+    assert!(client.take_warnings().is_empty());
 }
 
 #[test]
