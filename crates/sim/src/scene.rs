@@ -1,19 +1,26 @@
-//! The simulated lab: rig, sensors, field, trajectories, clocks; sampled live or as whole sessions.
+//! The simulated lab: rig, sensors, field, trajectories, clocks; sampled live or as whole sessions
+//! (the `session` submodule); the values it hands out are in the `types` submodule.
 
 use nalgebra::{Point3, Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
-use serde::{Deserialize, Serialize};
 
 use emcal_math::PoseJson;
 
 use crate::field::DistortionField;
-use crate::scenario::{
-    ClockConfig, EpisodeKind, NoiseConfig, Phase, Scenario, ToolKind, VolumeConfig, parse_handle,
-};
+use crate::scenario::{ClockConfig, EpisodeKind, Phase, Scenario, ToolKind, parse_handle};
 use crate::trajectory::Trajectory;
 use crate::{Error, Pose, Result};
+
+mod session;
+mod types;
+
+pub use session::simulate_session;
+pub use types::{
+    BodyInfo, BodyRole, EmFrame, Flags, RefFrame, ReferenceTruth, Sample, SensorInfo, SensorKind,
+    SensorTruth, SessionTruth, SimSession, Truth,
+};
 
 /// Derives an independent seed for one purpose from the scene's seed (SplitMix64).
 pub fn sub_seed(seed: u64, tag: u64) -> u64 {
@@ -30,210 +37,6 @@ const TAG_TRAJECTORY: u64 = 10;
 const TAG_EPISODES: u64 = 20;
 const TAG_SESSION: u64 = 30;
 const TAG_EPOCH: u64 = 40;
-
-/// What an EM sensor measures.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-pub enum SensorKind {
-    /// Full pose.
-    #[serde(rename = "6dof")]
-    SixDof,
-    /// Position and axis direction; the reported roll is the minimal rotation from `+z`.
-    #[serde(rename = "5dof")]
-    FiveDof,
-}
-
-/// One EM sensor of the scene.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct SensorInfo {
-    /// Its port handle.
-    pub handle: u8,
-    /// 6DOF or 5DOF.
-    pub kind: SensorKind,
-    /// Index of the scenario tool it belongs to (a dual-5DOF tool has two sensors).
-    pub tool: usize,
-    /// `F_B` of this sensor: sensor coordinates → marker body coordinates.
-    pub f_b: Pose,
-}
-
-/// The role of a body the optical reference tracks.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum BodyRole {
-    /// The marker body on the calibration object.
-    Tool,
-    /// The base body fixed to the field generator.
-    Base,
-}
-
-/// One body the optical reference tracks.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct BodyInfo {
-    /// Its port handle.
-    pub handle: u8,
-    /// Tool or base.
-    pub role: BodyRole,
-}
-
-/// Status flags of one sample, as the device would report them.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-pub struct Flags {
-    /// The tool is not seen (status missing; the pose is then not reported).
-    pub missing: bool,
-    /// Out of the measurement volume (port status 0x40).
-    pub out_of_volume: bool,
-    /// Partially out of the volume (port status 0x80).
-    pub partially_out_of_volume: bool,
-}
-
-/// One sample of a sensor or body.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Sample {
-    /// What the device reports (distortion and noise applied; in the device's own coordinates).
-    pub measured: Pose,
-    /// The true pose in the same coordinates (for an EM sensor: in `G`, without distortion).
-    pub truth: Pose,
-    /// Status flags.
-    pub flags: Flags,
-}
-
-/// One EM frame of one sensor in a simulated session.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct EmFrame {
-    /// Host receive time (ns since the Unix epoch): MCAP `log_time`.
-    pub log_time_ns: i64,
-    /// The device's frame number.
-    pub frame: u32,
-    /// The sensor's port handle.
-    pub handle: u8,
-    /// Index of the sensor in [`Scene::sensors`].
-    pub sensor: usize,
-    /// Physical instant of the measurement, seconds since the session's start.
-    pub t_phys_s: f64,
-    /// What the EM tracker reports.
-    pub measured: Pose,
-    /// The true sensor pose in `G`.
-    pub truth: Pose,
-    /// Status flags.
-    pub flags: Flags,
-}
-
-/// One optical reference frame of one body in a simulated session.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct RefFrame {
-    /// Host receive time (ns since the Unix epoch).
-    pub log_time_ns: i64,
-    /// The device's frame number.
-    pub frame: u32,
-    /// The body's port handle.
-    pub handle: u8,
-    /// Index of the body in [`Scene::bodies`].
-    pub body: usize,
-    /// Physical instant of the measurement, seconds since the session's start.
-    pub t_phys_s: f64,
-    /// What the optical tracker reports (camera coordinates; `F_OT` itself without a base body).
-    pub measured: Pose,
-    /// The true pose in the same coordinates.
-    pub truth: Pose,
-    /// Status flags.
-    pub flags: Flags,
-}
-
-/// A whole simulated session: every frame of both trackers, each sorted by `log_time_ns`.
-#[derive(Clone, Debug, PartialEq)]
-pub struct SimSession {
-    /// Which session.
-    pub phase: Phase,
-    /// Host time of the session's physical start (ns since the Unix epoch).
-    pub start_ns: i64,
-    /// Length of the trajectory (s).
-    pub duration_s: f64,
-    /// EM frames: one per sensor per device frame (all sensors of a frame share `log_time_ns`).
-    pub em: Vec<EmFrame>,
-    /// Reference frames: one per body per device frame.
-    pub reference: Vec<RefFrame>,
-}
-
-/// A sensor as `truth.json` lists it.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct SensorTruth {
-    /// Handle, two hex digits.
-    pub handle: String,
-    /// `6dof` or `5dof`.
-    pub kind: SensorKind,
-    /// Index of its tool in the scenario.
-    pub tool: usize,
-    /// Its `F_B`.
-    pub f_b: PoseJson,
-}
-
-/// The reference tracker as `truth.json` lists it.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ReferenceTruth {
-    /// Handle of the marker body on the calibration object.
-    pub handle: String,
-    /// Handle of the base body, when there is one.
-    pub base_handle: Option<String>,
-    /// Pose of the base body in camera coordinates, when there is one.
-    pub camera_base: Option<PoseJson>,
-    /// Its own delay from physical instant to host (ms).
-    pub latency_ms: f64,
-    /// Its clock.
-    pub clock: ClockConfig,
-}
-
-/// One session as `truth.json` lists it.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct SessionTruth {
-    /// Which session.
-    pub phase: Phase,
-    /// Trajectory kind.
-    pub trajectory: String,
-    /// Host time of its physical start (ns).
-    pub start_ns: i64,
-    /// Its length (s).
-    pub duration_s: f64,
-    /// EM device frames (replies).
-    pub em_frames: usize,
-    /// Reference device frames (replies).
-    pub reference_frames: usize,
-}
-
-/// The ground truth of a scene (`truth.json`).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Truth {
-    /// Always `"emcal-sim-truth"`.
-    pub format: String,
-    /// Format version (1).
-    pub version: u32,
-    /// The seed the scene was drawn from.
-    pub seed: u64,
-    /// `F_A`: field generator → reference coordinates (the base body's when there is one).
-    pub f_a: PoseJson,
-    /// `F_B` of the first sensor (the default pairing).
-    pub f_b: PoseJson,
-    /// True latency (ms; > 0: EM frames arrive later than reference frames of the same instant).
-    pub latency_ms: f64,
-    /// The noise standard deviations.
-    pub noise: NoiseConfig,
-    /// The distortion field, completely.
-    pub field: DistortionField,
-    /// Every EM sensor.
-    pub sensors: Vec<SensorTruth>,
-    /// The reference tracker.
-    pub reference: ReferenceTruth,
-    /// The EM tracker's clock.
-    pub em_clock: ClockConfig,
-    /// The volumes.
-    pub volume: VolumeConfig,
-    /// The sessions written (filled by the caller that writes them).
-    pub sessions: Vec<SessionTruth>,
-    /// The scenario the scene was built from.
-    pub scenario: Scenario,
-}
 
 #[derive(Clone, Copy, Debug, PartialEq)]
 struct Episode {
@@ -710,154 +513,12 @@ impl Scene {
         let (phase, t) = self.phase_at(t_phys_s);
         self.sample_reference_in(phase, body, t, rng)
     }
-
-    /// Simulates a whole session: both devices' clocks (phase, rate error), the EM tracker's
-    /// latency, host receive jitter, and every sensor and body on every frame.
-    pub fn simulate_session(&self, phase: Phase) -> SimSession {
-        let mut rng = ChaCha8Rng::seed_from_u64(sub_seed(self.seed, TAG_SESSION + phase.index()));
-        let start_ns = self.session_start_ns(phase);
-        let duration = self.trajectory(phase).duration_s();
-        let sc = &self.scenario;
-        let ref_delay = sc.reference.latency_ms * 1e-3;
-        let em_delay = ref_delay + sc.latency_ms * 1e-3;
-        let em_times = device_frames(&mut rng, &sc.em, duration, em_delay, start_ns);
-        let ref_times = device_frames(
-            &mut rng,
-            &sc.reference.clock(),
-            duration,
-            ref_delay,
-            start_ns,
-        );
-        let mut em = Vec::with_capacity(em_times.len() * self.sensors.len());
-        for (t_phys, log, frame) in &em_times {
-            for (i, s) in self.sensors.iter().enumerate() {
-                // Indices come from our own sensor list, so sampling cannot fail.
-                if let Ok(sample) = self.sample_em_in(phase, i, *t_phys, &mut rng) {
-                    em.push(EmFrame {
-                        log_time_ns: *log,
-                        frame: *frame,
-                        handle: s.handle,
-                        sensor: i,
-                        t_phys_s: *t_phys,
-                        measured: sample.measured,
-                        truth: sample.truth,
-                        flags: sample.flags,
-                    });
-                }
-            }
-        }
-        let mut reference = Vec::with_capacity(ref_times.len() * self.bodies.len());
-        for (t_phys, log, frame) in &ref_times {
-            for (i, b) in self.bodies.iter().enumerate() {
-                if let Ok(sample) = self.sample_reference_in(phase, i, *t_phys, &mut rng) {
-                    reference.push(RefFrame {
-                        log_time_ns: *log,
-                        frame: *frame,
-                        handle: b.handle,
-                        body: i,
-                        t_phys_s: *t_phys,
-                        measured: sample.measured,
-                        truth: sample.truth,
-                        flags: sample.flags,
-                    });
-                }
-            }
-        }
-        SimSession {
-            phase,
-            start_ns,
-            duration_s: duration,
-            em,
-            reference,
-        }
-    }
-
-    /// The ground truth, without sessions (the caller adds those it writes).
-    pub fn truth(&self) -> Truth {
-        let hex = |h: u8| format!("{h:02X}");
-        let sc = &self.scenario;
-        Truth {
-            format: "emcal-sim-truth".to_owned(),
-            version: 1,
-            seed: self.seed,
-            f_a: PoseJson::from(&self.f_a),
-            f_b: self
-                .sensors
-                .first()
-                .map(|s| PoseJson::from(&s.f_b))
-                .unwrap_or(PoseJson::from(&Pose::identity())),
-            latency_ms: sc.latency_ms,
-            noise: sc.noise,
-            field: self.field.clone(),
-            sensors: self
-                .sensors
-                .iter()
-                .map(|s| SensorTruth {
-                    handle: hex(s.handle),
-                    kind: s.kind,
-                    tool: s.tool,
-                    f_b: PoseJson::from(&s.f_b),
-                })
-                .collect(),
-            reference: ReferenceTruth {
-                handle: hex(self.bodies.first().map_or(1, |b| b.handle)),
-                base_handle: self
-                    .bodies
-                    .iter()
-                    .find(|b| b.role == BodyRole::Base)
-                    .map(|b| hex(b.handle)),
-                camera_base: self.camera_base.as_ref().map(PoseJson::from),
-                latency_ms: sc.reference.latency_ms,
-                clock: sc.reference.clock(),
-            },
-            em_clock: sc.em,
-            volume: sc.volume.clone(),
-            sessions: Vec::new(),
-            scenario: sc.clone(),
-        }
-    }
-}
-
-/// One device's frames over a session: `(physical time s, host log time ns, frame number)`.
-/// The device clock starts at a random phase and runs `drift_ppm` fast; the host receives each
-/// frame `delay_s` plus Gaussian jitter (clipped at 3σ) after its physical instant, never
-/// out of order.
-fn device_frames(
-    rng: &mut ChaCha8Rng,
-    clock: &ClockConfig,
-    duration_s: f64,
-    delay_s: f64,
-    start_ns: i64,
-) -> Vec<(f64, i64, u32)> {
-    let period = 1.0 / (clock.rate_hz * (1.0 + clock.drift_ppm * 1e-6));
-    let phase = rng.random::<f64>() * period;
-    let first_frame: u32 = rng.random_range(1_000..200_000);
-    let sigma = clock.jitter_ms * 1e-3;
-    let n = ((duration_s - phase) / period).floor().max(-1.0) as i64 + 1;
-    let mut out = Vec::with_capacity(n.max(0) as usize);
-    let mut last = i64::MIN;
-    for k in 0..n.max(0) {
-        let t = phase + k as f64 * period;
-        let j: f64 = rng.sample::<f64, _>(StandardNormal).clamp(-3.0, 3.0) * sigma;
-        let mut log = start_ns + ((t + delay_s + j) * 1e9).round() as i64;
-        if log <= last {
-            log = last + 1;
-        }
-        last = log;
-        out.push((t, log, first_frame.wrapping_add(k as u32)));
-    }
-    out
-}
-
-/// Simulates one session of a scenario (builds the scene first; prefer [`Scene::simulate_session`]
-/// for several sessions of one scene).
-pub fn simulate_session(scenario: &Scenario, phase: Phase, seed: u64) -> Result<SimSession> {
-    Ok(Scene::new(scenario, seed)?.simulate_session(phase))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::scenario::NoiseConfig;
     use crate::scenario::{EpisodeConfig, ToolConfig, TrajectoryConfig};
 
     fn quiet(mut s: Scenario) -> Scenario {
