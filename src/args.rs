@@ -1,7 +1,10 @@
 //! Argument groups that several commands share, flattened into their `Args` with
 //! `#[command(flatten)]`.
 
+use anyhow::Context;
 use emcal_calib::{ModelChoice, PairingChoice, parse_handle};
+use emcal_sim::Scenario;
+use std::path::PathBuf;
 
 /// The tool-pairing flags (`fit`, `eval`).
 #[derive(Clone, Copy, Debug, Default, clap::Args)]
@@ -55,5 +58,57 @@ impl JsonArgs {
         let v = serde_json::to_value(value)?;
         println!("{}", serde_json::to_string_pretty(&v)?);
         Ok(())
+    }
+}
+
+/// `--scenario FILE` and `--seed N`: the simulated lab (`emcal sim`; `demo` and `simulate-log`
+/// take the same two flags).
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct ScenarioArgs {
+    /// Scenario file (TOML, docs/scenario.md): field, trajectory, tools, noise, rates, latency.
+    /// Without it the default scenario is used.
+    #[arg(long, value_name = "FILE")]
+    pub scenario: Option<PathBuf>,
+    /// Overrides the scenario's seed.
+    #[arg(long, value_name = "N")]
+    pub seed: Option<u64>,
+}
+
+impl ScenarioArgs {
+    /// The scenario file if one was given, else `default()`, with `--seed` applied.
+    pub fn load_or(&self, default: impl FnOnce() -> Scenario) -> anyhow::Result<Scenario> {
+        let mut scenario = match &self.scenario {
+            Some(path) => {
+                let text = std::fs::read_to_string(path)
+                    .with_context(|| format!("cannot read the scenario {}", path.display()))?;
+                Scenario::from_toml_str(&text)
+                    .with_context(|| format!("scenario {}", path.display()))?
+            }
+            None => default(),
+        };
+        if let Some(seed) = self.seed {
+            scenario.seed = seed;
+        }
+        Ok(scenario)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_seed_overrides_the_default_scenario() {
+        let args = ScenarioArgs {
+            scenario: None,
+            seed: Some(99),
+        };
+        assert_eq!(args.load_or(Scenario::default).unwrap().seed, 99);
+        let missing = ScenarioArgs {
+            scenario: Some(PathBuf::from("/nonexistent/scenario.toml")),
+            seed: None,
+        };
+        let e = format!("{:#}", missing.load_or(Scenario::default).unwrap_err());
+        assert!(e.contains("cannot read the scenario"), "{e}");
     }
 }

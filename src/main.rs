@@ -15,8 +15,7 @@ mod cmd;
 mod console;
 mod data;
 mod io;
-mod ndiclient;
-mod simsource;
+mod record;
 
 fn main() -> ExitCode {
     let args = cli::Args::parse();

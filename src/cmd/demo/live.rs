@@ -27,8 +27,8 @@ use super::tables::{
 };
 use super::{DemoArgs, fit_and_save, load_scenario};
 use crate::args::JsonArgs;
-use crate::cmd::record::{self, DeviceSetup, Recording, Role, RomSpec};
-use crate::ndiclient::now_ns;
+use crate::record::{self, DeviceSetup, Recording, Role, RomSpec};
+use emcal_ndi::client::wall_ns as now_ns;
 
 /// The contents of the tool definition file the demo hands to the virtual reference (which
 /// accepts any; a real Polaris needs the marker geometry file of the tool).

@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use anyhow::bail;
 
-use crate::ndiclient::now_ns;
+use emcal_ndi::client::wall_ns as now_ns;
 
 /// Keep this far (s) from a phase boundary when splitting sessions by time.
 const MARGIN_S: f64 = 0.4;
