@@ -23,8 +23,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
 use crossbeam_channel::{Receiver, RecvTimeoutError, Sender};
-use emcal_log::{FrameRecord, FrameTopic, LogOptions, LogWriter, SessionInfo, ToolSample};
-use emcal_ndi::codec::bx::{BxReply, HandleData};
+use emcal_log::{FrameRecord, FrameTopic, LogOptions, LogWriter, SessionInfo};
+use emcal_ndi::codec::bx::BxReply;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::data::parse_handle;
@@ -438,36 +438,13 @@ fn device_thread(
 /// The log record of one BX reply (at most [`emcal_log::MAX_TOOLS`] tools; more are dropped with
 /// a warning).
 pub fn frame_record(log_time: u64, reply: &BxReply) -> FrameRecord {
-    let mut record = FrameRecord::new(log_time);
-    for h in &reply.handles {
-        let sample = match h.data {
-            HandleData::Valid {
-                q,
-                t,
-                rms,
-                port_status,
-                frame,
-            } => ToolSample::ok(
-                h.handle,
-                q.map(f64::from),
-                t.map(f64::from),
-                f64::from(rms),
-                port_status,
-                frame,
-            ),
-            HandleData::Missing { port_status, frame } => {
-                ToolSample::missing(h.handle, port_status, frame)
-            }
-            HandleData::Disabled => ToolSample::disabled(h.handle),
-        };
-        if record.push(sample).is_err() {
-            tracing::warn!(
-                "a reply with {} tools: only the first {} are logged",
-                reply.handles.len(),
-                emcal_log::MAX_TOOLS
-            );
-            break;
-        }
+    let (record, dropped) = emcal_proxy::records::bx_record(log_time, &reply.handles);
+    if dropped > 0 {
+        tracing::warn!(
+            "a reply with {} tools: only the first {} are logged",
+            reply.handles.len(),
+            emcal_log::MAX_TOOLS
+        );
     }
     record
 }
@@ -783,7 +760,7 @@ pub fn run(args: RecordArgs) -> anyhow::Result<ExitCode> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use emcal_ndi::codec::bx::BxHandle;
+    use emcal_ndi::codec::bx::{BxHandle, HandleData};
 
     #[test]
     fn rom_arguments() {

@@ -102,19 +102,12 @@ impl Command {
     /// How the reply to this command is framed: binary-or-ASCII for `BX`, `BX2`, `GETLOG` and `VGET`
     /// (as ndicapi decides), ASCII otherwise.
     pub fn reply_expectation(&self) -> ReplyExpectation {
-        match self.name.as_str() {
-            "BX" | "BX2" | "GETLOG" | "VGET" => ReplyExpectation::Binary,
-            _ => ReplyExpectation::Ascii,
-        }
+        expectation_of(self.name.as_bytes())
     }
 
     /// Which pose rewriting the reply needs: `BX` and `TX` replies carry poses, nothing else does.
     pub fn rewrite_format(&self) -> RewriteFormat {
-        match self.name.as_str() {
-            "BX" => RewriteFormat::Bx,
-            "TX" => RewriteFormat::Tx,
-            _ => RewriteFormat::Passthrough,
-        }
+        format_of(self.name.as_bytes())
     }
 
     /// The reply option of `BX`/`TX` (4 hex digits; 0x0001 when none is given).
@@ -138,6 +131,91 @@ impl Command {
     }
 }
 
+/// Commands whose reply may be binary (as ndicapi decides).
+const BINARY_REPLY: [&[u8]; 4] = [b"BX", b"BX2", b"GETLOG", b"VGET"];
+
+fn expectation_of(name: &[u8]) -> ReplyExpectation {
+    if BINARY_REPLY.iter().any(|n| name.eq_ignore_ascii_case(n)) {
+        ReplyExpectation::Binary
+    } else {
+        ReplyExpectation::Ascii
+    }
+}
+
+fn format_of(name: &[u8]) -> RewriteFormat {
+    if name.eq_ignore_ascii_case(b"BX") {
+        RewriteFormat::Bx
+    } else if name.eq_ignore_ascii_case(b"TX") {
+        RewriteFormat::Tx
+    } else {
+        RewriteFormat::Passthrough
+    }
+}
+
+/// The length of a command's name: the leading run of `[A-Za-z0-9]`.
+fn name_len(bytes: &[u8]) -> usize {
+    bytes
+        .iter()
+        .take_while(|b| b.is_ascii_alphanumeric())
+        .count()
+}
+
+/// `COMM:00000` with its CRC: back to 9600 8N1 at the device's current rate.
+pub const COMM_DEFAULT: [u8; 15] = crate::crc::with_crc(b"COMM:00000");
+/// `RESET:0` with its CRC: a soft reset (its `OKAY` comes at 9600).
+pub const SOFT_RESET: [u8; 12] = crate::crc::with_crc(b"RESET:0");
+
+/// A command's name and what follows it, borrowed and unchecked, for per-command paths that must not
+/// allocate (the proxy classifies every command it forwards). The name follows the rule of
+/// [`parse_command`] (the leading `[A-Za-z0-9]` run, any case); `params` is everything after the one
+/// separator character (`:` or space), CRC and CR included.
+///
+/// ```
+/// use emcal_ndi::{Baud, CommandHead, ReplyExpectation};
+/// let c = CommandHead::of(b"comm 50000\r");
+/// assert!(c.is("COMM"));
+/// assert_eq!(c.comm_baud(), Some(Baud::B115200));
+/// assert_eq!(CommandHead::of(b"BX:080100EC\r").reply_expectation(), ReplyExpectation::Binary);
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct CommandHead<'a> {
+    /// The name as sent (any case).
+    pub name: &'a [u8],
+    /// The bytes after the separator (empty for a bare command).
+    pub params: &'a [u8],
+}
+
+impl<'a> CommandHead<'a> {
+    /// Split a command (with or without its CR).
+    pub fn of(bytes: &'a [u8]) -> Self {
+        let n = name_len(bytes);
+        CommandHead {
+            name: bytes.get(..n).unwrap_or_default(),
+            params: bytes.get(n + 1..).unwrap_or_default(),
+        }
+    }
+
+    /// Whether the name is `name`, ignoring case.
+    pub fn is(&self, name: &str) -> bool {
+        self.name.eq_ignore_ascii_case(name.as_bytes())
+    }
+
+    /// As [`Command::reply_expectation`].
+    pub fn reply_expectation(&self) -> ReplyExpectation {
+        expectation_of(self.name)
+    }
+
+    /// As [`Command::rewrite_format`].
+    pub fn rewrite_format(&self) -> RewriteFormat {
+        format_of(self.name)
+    }
+
+    /// The first parameter character read as a `COMM` baud code (either case), whatever the name.
+    pub fn comm_baud(&self) -> Option<Baud> {
+        self.params.first().and_then(|&c| Baud::from_code(c))
+    }
+}
+
 /// Parse one command. `bytes` may end with the CR or not.
 ///
 /// A bad CRC is not an error here (the device answers it with `ERROR04`, so a caller needs the
@@ -153,10 +231,7 @@ impl Command {
 /// ```
 pub fn parse_command(bytes: &[u8]) -> Result<Command> {
     let bytes = bytes.strip_suffix(b"\r").unwrap_or(bytes);
-    let name_len = bytes
-        .iter()
-        .take_while(|b| b.is_ascii_alphanumeric())
-        .count();
+    let name_len = name_len(bytes);
     if name_len == 0 {
         return Err(Error::EmptyCommand);
     }

@@ -12,8 +12,43 @@ static ARC: Crc<u16> = Crc::<u16>::new(&CRC_16_ARC);
 /// ```
 /// assert_eq!(emcal_ndi::crc16(b"INIT:"), 0xE3A5);
 /// ```
-pub fn crc16(data: &[u8]) -> u16 {
+pub const fn crc16(data: &[u8]) -> u16 {
     ARC.checksum(data)
+}
+
+/// `text`, its CRC as 4 upper-case hex digits, and CR, as a fixed array of `N = text.len() + 5`
+/// bytes, computable at compile time (the fixed commands and replies: [`crate::codec::okay::OKAY_BYTES`],
+/// [`crate::command::SOFT_RESET`], ...). With a smaller `N` the text is cut to `N - 5` bytes (the
+/// CRC covers what is kept); with a larger one the array ends in zeros.
+///
+/// ```
+/// const OKAY: [u8; 9] = emcal_ndi::crc::with_crc(b"OKAY");
+/// assert_eq!(&OKAY, b"OKAYA896\r");
+/// ```
+pub const fn with_crc<const N: usize>(text: &[u8]) -> [u8; N] {
+    const HEX: &[u8; 16] = b"0123456789ABCDEF";
+    let mut out = [0u8; N];
+    let keep = if text.len() + 5 <= N {
+        text.len()
+    } else {
+        N.saturating_sub(5)
+    };
+    let mut i = 0;
+    while i < keep {
+        out[i] = text[i];
+        i += 1;
+    }
+    let (kept, _) = text.split_at(keep);
+    let crc = crc16(kept);
+    let mut d = 0;
+    while d < 4 && keep + d < N {
+        out[keep + d] = HEX[((crc >> (12 - 4 * d)) & 0xF) as usize];
+        d += 1;
+    }
+    if keep + 4 < N {
+        out[keep + 4] = b'\r';
+    }
+    out
 }
 
 /// A running CRC-16/ARC: feed data in pieces, read the value at any time. `Copy`, no allocation.

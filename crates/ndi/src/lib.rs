@@ -31,8 +31,8 @@ pub mod rewrite;
 
 pub use codec::Reply;
 pub use command::{
-    Baud, CommSettings, Command, CommandForm, CommandFramer, DataBits, MAX_COMMAND_LEN, Parity,
-    StopBits, encode_command, parse_command,
+    Baud, COMM_DEFAULT, CommSettings, Command, CommandForm, CommandFramer, CommandHead, DataBits,
+    MAX_COMMAND_LEN, Parity, SOFT_RESET, StopBits, encode_command, parse_command,
 };
 pub use crc::{Crc16, crc16};
 pub use error::{Error, Result};

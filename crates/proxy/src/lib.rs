@@ -1,15 +1,21 @@
 //! emcal-proxy: the correcting proxy's per-frame path, without I/O.
 //!
 //! - [`relay`]: the state machine between a navigation client and an NDI device (bytes in, bytes
-//!   out, log records to the side).
-//! - [`policy`]: which tools are corrected and how each outcome is counted; the one place a pose is
-//!   corrected.
+//!   out, log records to the side); its `restore` submodule is the client-reset / device-restore
+//!   machine.
+//! - [`policy`]: which tools are corrected and how each outcome is counted; [`correct_tool`] is the
+//!   one place a pose is corrected.
+//! - [`records`]: the one BX/TX → log-record conversion and the 16-tool policy.
+//! - [`latency`]: the added-latency histogram.
 //!
 //! The `emcal proxy` command owns the ports, the pseudo-terminal and the loop; everything it decides
 //! per byte is here, so it can be benchmarked and fuzzed from outside.
 
+pub mod latency;
 pub mod policy;
+pub mod records;
 pub mod relay;
 
-pub use policy::{CorrectStats, Selection, correct_pose, correct_record};
-pub use relay::{LatencyHistogram, Relay, RelayIo, RelayOptions, RelayStats};
+pub use latency::LatencyHistogram;
+pub use policy::{CorrectStats, Selection, ToolOutcome, correct_record, correct_tool};
+pub use relay::{Relay, RelayIo, RelayOptions, RelayStats};

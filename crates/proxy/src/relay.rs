@@ -11,26 +11,36 @@
 //!   then follows).
 //! - Device → client: every byte goes out as it arrives, through the [`PoseRewriter`], which holds
 //!   only the pose fields of each valid tool until complete (and the body CRC until the body ends).
-//!   A [`ReplyFramer`] fed the same bytes marks the end of each reply: BX/TX frames are decoded
-//!   (allocation-free) for the log, `COMM`'s `OKAY` switches the device port, a `RESETBE6F` (or the
-//!   reply to `RESET`) puts it back to 9600.
+//!   The rewriter's callback is the only place a pose is corrected ([`correct_tool`]); it leaves
+//!   each ok tool's outcome and corrected pose in a fixed per-reply buffer ([`Fixes`]). A
+//!   [`ReplyFramer`] fed the same bytes marks the end of each reply: a BX/TX frame with a right CRC
+//!   is decoded once (emcal_ndi's allocation-free `visit` decoders) into the raw record, and the
+//!   corrected record is the raw one with the callback's results ([`crate::records`]).
+//!   `COMM`'s `OKAY` switches the device port, a `RESETBE6F` (or the reply to `RESET`) puts it
+//!   back to 9600.
 //! - A client break (inferred by the loop) is answered locally with `RESETBE6F`; the device is brought
 //!   back to 9600 gently: `RESET 0`, else `COMM 00000` at its current rate, and a real break only if
-//!   neither is answered. Client bytes that arrive meanwhile wait and are forwarded afterwards.
+//!   neither is answered. Client bytes that arrive meanwhile wait and are forwarded afterwards
+//!   (the `restore` submodule).
 
 use std::io;
 use std::time::{Duration, Instant};
 
-use emcal_log::{Event, FrameRecord, Port, SerialDirection, ToolSample};
+use emcal_log::{Event, FrameRecord, Port, SerialDirection};
 use emcal_math::correction::Corrector;
-use emcal_ndi::codec::tx::{POSE_TEXT_LEN, Q_SCALE, Q_WIDTH, T_WIDTH, parse_pose_text};
+use emcal_ndi::codec::okay::{ErrorReply, OKAY_BYTES};
+use emcal_ndi::codec::{bx, tx};
 use emcal_ndi::rewrite::MAX_HELD;
 use emcal_ndi::{
-    PoseRewriter, RESET_REPLY, ReplyEvent, ReplyExpectation, ReplyFramer, ReplyKind, RewriteFormat,
-    crc16,
+    CommandHead, PoseRewriter, ReplyEvent, ReplyExpectation, ReplyFramer, ReplyKind, RewriteFormat,
 };
 
-use crate::policy::{CorrectStats, Selection, correct_pose, correct_record};
+pub use crate::latency::LatencyHistogram;
+use crate::policy::{CorrectStats, Selection, ToolOutcome, correct_tool};
+use crate::records::{Fixes, RecordBuilder, bx_tool, tx_tool};
+use restore::Restore;
+
+mod restore;
 
 /// Longest command the relay frames (CR included); longer runs are forwarded unframed.
 pub const MAX_COMMAND: usize = 1024;
@@ -46,8 +56,6 @@ const HELD_CLIENT_MAX: usize = 4096;
 pub const DEFAULT_BAUD: u32 = 9600;
 /// A reply outstanding without a byte for this long no longer holds back a client's break.
 pub const STALLED_REPLY: Duration = Duration::from_secs(1);
-/// `OKAY` with its CRC.
-const OKAY: &[u8] = b"OKAYA896\r";
 
 /// Everything the relay does to the outside world.
 pub trait RelayIo {
@@ -124,23 +132,6 @@ enum Pending {
     Other,
 }
 
-/// Steps of the gentle device reset.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum RestoreStep {
-    /// `COMM 00000` at the device's current rate (its OKAY comes at that rate).
-    CommDown,
-    /// `RESET 0` (its OKAY comes at 9600).
-    SoftReset,
-    /// A real break; `RESETBE6F` comes at 9600.
-    Break,
-}
-
-#[derive(Debug, Clone, Copy)]
-struct Restore {
-    step: RestoreStep,
-    deadline: Instant,
-}
-
 /// Counters of a relay.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct RelayStats {
@@ -162,69 +153,9 @@ pub struct RelayStats {
     pub local_resets: u64,
     /// Real breaks sent to the device.
     pub device_breaks: u64,
-}
-
-/// Added latency per reply: a histogram with 1 µs bins up to 100 ms (preallocated) plus the maximum.
-#[derive(Debug, Clone)]
-pub struct LatencyHistogram {
-    bins: Vec<u32>,
-    overflow: u64,
-    count: u64,
-    max_ns: u64,
-}
-
-impl Default for LatencyHistogram {
-    fn default() -> Self {
-        LatencyHistogram {
-            bins: vec![0; 100_000],
-            overflow: 0,
-            count: 0,
-            max_ns: 0,
-        }
-    }
-}
-
-impl LatencyHistogram {
-    /// Adds one sample.
-    pub fn add(&mut self, d: Duration) {
-        let ns = u64::try_from(d.as_nanos()).unwrap_or(u64::MAX);
-        self.count += 1;
-        self.max_ns = self.max_ns.max(ns);
-        match self
-            .bins
-            .get_mut(usize::try_from(ns / 1000).unwrap_or(usize::MAX))
-        {
-            Some(b) => *b = b.saturating_add(1),
-            None => self.overflow += 1,
-        }
-    }
-
-    /// Samples so far.
-    pub fn count(&self) -> u64 {
-        self.count
-    }
-
-    /// The largest sample.
-    pub fn max(&self) -> Duration {
-        Duration::from_nanos(self.max_ns)
-    }
-
-    /// The `p`-quantile (0..=1) to the bin's upper edge (1 µs, at most the maximum), `None`
-    /// without samples.
-    pub fn quantile(&self, p: f64) -> Option<Duration> {
-        if self.count == 0 {
-            return None;
-        }
-        let rank = ((p.clamp(0.0, 1.0) * self.count as f64).ceil() as u64).max(1);
-        let mut seen = 0u64;
-        for (i, &b) in self.bins.iter().enumerate() {
-            seen += u64::from(b);
-            if seen >= rank {
-                return Some(Duration::from_micros(i as u64 + 1).min(self.max()));
-            }
-        }
-        Some(self.max())
-    }
+    /// Tools of logged replies beyond the record's capacity (the first 16 of a reply are logged;
+    /// the wire carries all of them).
+    pub dropped_tools: u64,
 }
 
 /// The relay state machine. See the module docs.
@@ -237,6 +168,8 @@ pub struct Relay {
     pending: Pending,
     framer: ReplyFramer,
     rewriter: PoseRewriter,
+    /// The correction callback's results for the reply in flight.
+    fixes: Fixes,
     out: Vec<u8>,
     device_baud: u32,
     restore: Option<Restore>,
@@ -270,6 +203,7 @@ impl Relay {
             pending: Pending::None,
             framer: ReplyFramer::new(),
             rewriter: PoseRewriter::new(),
+            fixes: Fixes::default(),
             out: vec![0; CHUNK + MAX_HELD],
             device_baud,
             restore: None,
@@ -336,6 +270,7 @@ impl Relay {
         self.framer.cancel();
         while !matches!(self.framer.next_event(), ReplyEvent::NeedMore) {}
         self.rewriter = PoseRewriter::new();
+        self.fixes.clear();
     }
 
     /// Bytes the client wrote. `client_baud`: the baud the client set on its pty, if known.
@@ -401,7 +336,7 @@ impl Relay {
         {
             self.stats.refused_comm += 1;
             tracing::warn!("COMM to {bps} baud refused: the device port cannot do it");
-            let reply = error_reply(0x06);
+            let reply = ErrorReply(0x06).to_array();
             io.to_client(&reply)?;
             io.serial(SerialDirection::ToClient, io.wall_ns(), &reply);
             return Ok(());
@@ -413,6 +348,7 @@ impl Relay {
         self.pending = pending;
         self.framer.expect(expectation);
         self.rewriter.start(format);
+        self.fixes.clear();
         if pending == Pending::Reset {
             // The reply to RESET comes at 9600, whatever the rate was.
             self.switch_baud(DEFAULT_BAUD, io)?;
@@ -455,11 +391,18 @@ impl Relay {
                     rewriter,
                     out,
                     corrector,
-                    options,
+                    selection,
+                    fixes,
                     ..
                 } = self;
+                // The one place a pose is corrected: for the wire, and (via `fixes`) the log.
                 let mut fix = |handle: u8, q: &mut [f64; 4], t: &mut [f64; 3]| -> bool {
-                    correct_pose(corrector.as_ref(), &options.tools, handle, q, t)
+                    let Some(c) = corrector.as_ref() else {
+                        return false;
+                    };
+                    let outcome = correct_tool(c, selection, handle, q, t);
+                    fixes.push(handle, outcome, *q, *t);
+                    outcome == ToolOutcome::Corrected
                 };
                 rewriter
                     .push(chunk, out, &mut fix)
@@ -503,39 +446,15 @@ impl Relay {
             io.event(log_time, Event::DeviceReset { port: Port::Aurora });
             return self.switch_baud(DEFAULT_BAUD, io);
         }
-        let frame = self.framer.frame();
         match pending {
-            Pending::Bx | Pending::Tx => {
-                if !crc_ok {
-                    self.stats.bad_crc_replies += 1;
-                    return Ok(());
-                }
-                let raw = match (pending, kind) {
-                    (Pending::Bx, ReplyKind::Binary) => parse_bx(frame, log_time),
-                    (Pending::Tx, ReplyKind::Ascii) => parse_tx(frame, log_time),
-                    _ => None,
-                };
-                if let Some(raw) = raw {
-                    self.stats.frames += 1;
-                    match &self.corrector {
-                        Some(c) => {
-                            let corrected = correct_record(
-                                &raw,
-                                c,
-                                &self.selection,
-                                &mut self.stats.correction,
-                            );
-                            io.frame(&raw, Some(&corrected));
-                        }
-                        None => io.frame(&raw, None),
-                    }
-                }
-            }
-            Pending::Comm(bps) if frame == OKAY => {
+            Pending::Bx | Pending::Tx if !crc_ok => self.stats.bad_crc_replies += 1,
+            Pending::Bx | Pending::Tx => self.log_frame(pending, kind, log_time, io),
+            Pending::Comm(bps) if self.framer.frame() == OKAY_BYTES => {
                 // The device switches right after its OKAY: so do we.
                 self.switch_baud(bps, io)?;
             }
             Pending::Ver0 if crc_ok => {
+                let frame = self.framer.frame();
                 let text = frame.get(..frame.len().saturating_sub(5)).unwrap_or(&[]);
                 if let Ok(text) = std::str::from_utf8(text) {
                     io.device_version(text);
@@ -547,314 +466,56 @@ impl Relay {
         Ok(())
     }
 
-    /// The loop inferred a client break: answer `RESETBE6F` locally and reset the device gently.
-    pub fn on_client_break<I: RelayIo>(&mut self, now: Instant, io: &mut I) -> io::Result<()> {
-        self.stats.local_resets += 1;
-        self.cmd_len = 0;
-        self.held_client.clear();
-        self.reset_framing();
-        io.to_client(RESET_REPLY)?;
-        let t = io.wall_ns();
-        io.serial(SerialDirection::ToClient, t, RESET_REPLY);
-        io.event(t, Event::DeviceReset { port: Port::Client });
-        if self.device_baud == DEFAULT_BAUD {
-            self.restore_step(RestoreStep::SoftReset, now, io)
-        } else {
-            self.restore_step(RestoreStep::CommDown, now, io)
-        }
-    }
-
-    /// Starts one step of the gentle device reset.
-    fn restore_step<I: RelayIo>(
+    /// A BX/TX reply with a right CRC: decoded once into the raw record; the corrected one takes
+    /// the rewriter callback's results. A reply that does not decode is not logged as a frame.
+    fn log_frame<I: RelayIo>(
         &mut self,
-        step: RestoreStep,
-        now: Instant,
+        pending: Pending,
+        kind: ReplyKind,
+        log_time: u64,
         io: &mut I,
-    ) -> io::Result<()> {
-        let timeout = match step {
-            RestoreStep::Break => BREAK_RESET_TIMEOUT,
-            _ => RESTORE_STEP_TIMEOUT,
+    ) {
+        let frame = self.framer.frame();
+        let mut raw = RecordBuilder::new(log_time);
+        let decoded = match (pending, kind) {
+            (Pending::Bx, ReplyKind::Binary) => bx::visit(frame, |h| raw.push(bx_tool(&h))).is_ok(),
+            (Pending::Tx, ReplyKind::Ascii) => tx::visit(frame, |h| raw.push(tx_tool(&h))).is_ok(),
+            _ => false,
         };
-        self.restore = Some(Restore {
-            step,
-            deadline: now + timeout,
-        });
-        match step {
-            RestoreStep::CommDown => self.send_restore_command(b"COMM:00000", io),
-            RestoreStep::SoftReset => {
-                self.send_restore_command(b"RESET:0", io)?;
-                // RESET 0 answers at 9600 (a no-op when the COMM step got there already).
-                self.switch_baud(DEFAULT_BAUD, io)
-            }
-            RestoreStep::Break => {
-                self.stats.device_breaks += 1;
-                self.framer.cancel();
-                io.device_break()?;
-                self.switch_baud(DEFAULT_BAUD, io)
-            }
+        if !decoded {
+            return;
         }
-    }
-
-    fn send_restore_command<I: RelayIo>(&mut self, body: &[u8], io: &mut I) -> io::Result<()> {
-        let mut cmd = [0u8; 16];
-        let n = body.len().min(10);
-        cmd[..n].copy_from_slice(&body[..n]);
-        let crc = crc16(&cmd[..n]);
-        let hex = format_hex4(crc);
-        cmd[n..n + 4].copy_from_slice(&hex);
-        cmd[n + 4] = b'\r';
-        let cmd = &cmd[..n + 5];
-        self.framer.expect(ReplyExpectation::Ascii);
-        io.to_device(cmd)?;
-        io.serial(SerialDirection::ToDevice, io.wall_ns(), cmd);
-        Ok(())
-    }
-
-    fn restore_events<I: RelayIo>(&mut self, now: Instant, io: &mut I) -> io::Result<()> {
-        loop {
-            let Some(restore) = self.restore else {
-                return Ok(());
-            };
-            match self.framer.next_event() {
-                ReplyEvent::NeedMore => return Ok(()),
-                ReplyEvent::Complete { kind, .. } => {
-                    let okay = self.framer.frame() == OKAY;
-                    let reset = kind == ReplyKind::Reset;
-                    match restore.step {
-                        RestoreStep::CommDown if okay => {
-                            // At 9600 now; the soft reset gives the client the fresh device
-                            // it expects after its reset.
-                            self.switch_baud(DEFAULT_BAUD, io)?;
-                            self.restore_step(RestoreStep::SoftReset, now, io)?;
-                        }
-                        RestoreStep::SoftReset if okay => return self.restore_done(io),
-                        _ if reset => return self.restore_done(io),
-                        _ => self.next_restore_step(now, io)?,
-                    }
-                }
-                ReplyEvent::Unframed(_) | ReplyEvent::Invalid(_) => {}
-            }
+        let (raw, dropped) = raw.finish();
+        self.stats.frames += 1;
+        self.stats.dropped_tools += dropped as u64;
+        if self.corrector.is_some() {
+            let corrected = self.fixes.corrected(&raw, &mut self.stats.correction);
+            io.frame(&raw, Some(&corrected));
+        } else {
+            io.frame(&raw, None);
         }
-    }
-
-    /// Timers: the steps of the gentle device reset.
-    pub fn poll<I: RelayIo>(&mut self, now: Instant, io: &mut I) -> io::Result<()> {
-        match self.restore {
-            Some(r) if now >= r.deadline => self.next_restore_step(now, io),
-            _ => Ok(()),
-        }
-    }
-
-    fn next_restore_step<I: RelayIo>(&mut self, now: Instant, io: &mut I) -> io::Result<()> {
-        let Some(r) = self.restore else {
-            return Ok(());
-        };
-        match r.step {
-            RestoreStep::CommDown => {
-                tracing::info!("device did not answer COMM 00000; trying RESET 0");
-                self.restore_step(RestoreStep::SoftReset, now, io)
-            }
-            RestoreStep::SoftReset => {
-                tracing::warn!("device did not answer COMM 00000 nor RESET 0: sending a break");
-                self.restore_step(RestoreStep::Break, now, io)
-            }
-            RestoreStep::Break => {
-                tracing::warn!("device did not announce a reset after the break; going on");
-                self.restore_done(io)
-            }
-        }
-    }
-
-    fn restore_done<I: RelayIo>(&mut self, io: &mut I) -> io::Result<()> {
-        self.restore = None;
-        // The device is at 9600 now (RESET 0, COMM 00000 and a break all end there).
-        self.switch_baud(DEFAULT_BAUD, io)?;
-        self.reset_framing();
-        io.event(io.wall_ns(), Event::DeviceReset { port: Port::Aurora });
-        let held = std::mem::take(&mut self.held_client);
-        // The client's line after its reset is 9600 too; what it sent meanwhile goes on.
-        let result = self.client_commands(&held, None, io);
-        self.held_client = held;
-        self.held_client.clear();
-        result
     }
 }
 
 /// What a command is, by its name (the leading `[A-Za-z0-9]` run, any case).
 fn classify(cmd: &[u8]) -> (Pending, ReplyExpectation, RewriteFormat) {
-    let name_len = cmd.iter().take_while(|b| b.is_ascii_alphanumeric()).count();
-    let name = cmd.get(..name_len).unwrap_or(&[]);
-    let params = cmd.get(name_len + 1..).unwrap_or(&[]);
-    let is = |n: &[u8]| name.eq_ignore_ascii_case(n);
-    if is(b"BX") {
-        (Pending::Bx, ReplyExpectation::Binary, RewriteFormat::Bx)
-    } else if is(b"BX2") || is(b"GETLOG") || is(b"VGET") {
-        (
-            Pending::Other,
-            ReplyExpectation::Binary,
-            RewriteFormat::Passthrough,
-        )
-    } else if is(b"TX") {
-        (Pending::Tx, ReplyExpectation::Ascii, RewriteFormat::Tx)
-    } else if is(b"COMM") {
+    let head = CommandHead::of(cmd);
+    let pending = if head.is("BX") {
+        Pending::Bx
+    } else if head.is("TX") {
+        Pending::Tx
+    } else if head.is("COMM") {
         // The first parameter character is the baud code (COMM:50000 or COMM 50000).
-        let pending = params
-            .first()
-            .and_then(|&c| emcal_ndi::Baud::from_code(c.to_ascii_uppercase()))
-            .map_or(Pending::Other, |b| Pending::Comm(b.bits_per_second()));
-        (pending, ReplyExpectation::Ascii, RewriteFormat::Passthrough)
-    } else if is(b"VER") && params.first() == Some(&b'0') {
-        (
-            Pending::Ver0,
-            ReplyExpectation::Ascii,
-            RewriteFormat::Passthrough,
-        )
-    } else if is(b"RESET") {
-        (
-            Pending::Reset,
-            ReplyExpectation::Ascii,
-            RewriteFormat::Passthrough,
-        )
+        head.comm_baud()
+            .map_or(Pending::Other, |b| Pending::Comm(b.bits_per_second()))
+    } else if head.is("VER") && head.params.first() == Some(&b'0') {
+        Pending::Ver0
+    } else if head.is("RESET") {
+        Pending::Reset
     } else {
-        (
-            Pending::Other,
-            ReplyExpectation::Ascii,
-            RewriteFormat::Passthrough,
-        )
-    }
-}
-
-fn format_hex4(v: u16) -> [u8; 4] {
-    const HEX: &[u8; 16] = b"0123456789ABCDEF";
-    let mut out = [0u8; 4];
-    for (i, o) in out.iter_mut().enumerate() {
-        *o = HEX[usize::from((v >> (12 - 4 * i)) & 0xF)];
-    }
-    out
-}
-
-/// `ERRORxx` + CRC + CR, as the device writes it.
-pub fn error_reply(code: u8) -> [u8; 12] {
-    let mut out = *b"ERROR000000\r";
-    let code = format_hex4(u16::from(code));
-    out[5] = code[2];
-    out[6] = code[3];
-    let crc = format_hex4(crc16(&out[..7]));
-    out[7..11].copy_from_slice(&crc);
-    out
-}
-
-/// Decodes a complete BX reply (header, body, CRC) into a frame record, without allocating.
-pub fn parse_bx(reply: &[u8], log_time: u64) -> Option<FrameRecord> {
-    let body = reply.get(6..reply.len().checked_sub(2)?)?;
-    let mut r = Reader { b: body, pos: 0 };
-    let n = r.u8()?;
-    let mut rec = FrameRecord::new(log_time);
-    for _ in 0..n {
-        let handle = r.u8()?;
-        let tool = match r.u8()? {
-            0x01 => {
-                let mut f = [0f64; 8];
-                for v in &mut f {
-                    *v = f64::from(f32::from_le_bytes(r.array()?));
-                }
-                let port_status = u32::from_le_bytes(r.array()?);
-                let frame = u32::from_le_bytes(r.array()?);
-                ToolSample::ok(
-                    handle,
-                    [f[0], f[1], f[2], f[3]],
-                    [f[4], f[5], f[6]],
-                    f[7],
-                    port_status,
-                    frame,
-                )
-            }
-            0x02 => {
-                let port_status = u32::from_le_bytes(r.array()?);
-                let frame = u32::from_le_bytes(r.array()?);
-                ToolSample::missing(handle, port_status, frame)
-            }
-            0x04 => ToolSample::disabled(handle),
-            _ => return None,
-        };
-        rec.push(tool).ok()?;
-    }
-    let _system_status: [u8; 2] = r.array()?;
-    (r.pos == body.len()).then_some(rec)
-}
-
-/// Decodes a complete TX reply (text, CRC, CR) into a frame record, without allocating.
-pub fn parse_tx(reply: &[u8], log_time: u64) -> Option<FrameRecord> {
-    // Text without the 4 CRC digits and the CR.
-    let text = reply.get(..reply.len().checked_sub(5)?)?;
-    let mut r = Reader { b: text, pos: 0 };
-    let n = r.hex(2)?;
-    let mut rec = FrameRecord::new(log_time);
-    for _ in 0..n {
-        let handle = u8::try_from(r.hex(2)?).ok()?;
-        let tool = if r.eat(b"MISSING") {
-            let port_status = r.hex(8)?;
-            let frame = r.hex(8)?;
-            ToolSample::missing(handle, port_status, frame)
-        } else if r.eat(b"DISABLED") {
-            ToolSample::disabled(handle)
-        } else if r.eat(b"UNOCCUPIED") {
-            ToolSample::unoccupied(handle)
-        } else {
-            let pose: [u8; POSE_TEXT_LEN] = r.array()?;
-            let (q, t) = parse_pose_text(&pose)?;
-            let err: [u8; Q_WIDTH] = r.array()?;
-            let rms = emcal_ndi::codec::tx::parse_fixed(&err, Q_SCALE)?;
-            let port_status = r.hex(8)?;
-            let frame = r.hex(8)?;
-            ToolSample::ok(handle, q, t, rms, port_status, frame)
-        };
-        if !r.eat(b"\n") {
-            return None;
-        }
-        rec.push(tool).ok()?;
-    }
-    let _system_status = r.hex(4)?;
-    (r.pos == text.len()).then_some(rec)
-}
-
-// The TX pose text layout this parser relies on.
-const _: () = assert!(POSE_TEXT_LEN == 4 * Q_WIDTH + 3 * T_WIDTH);
-
-struct Reader<'a> {
-    b: &'a [u8],
-    pos: usize,
-}
-
-impl Reader<'_> {
-    fn array<const N: usize>(&mut self) -> Option<[u8; N]> {
-        let s = self.b.get(self.pos..self.pos.checked_add(N)?)?;
-        self.pos += N;
-        let mut a = [0u8; N];
-        a.copy_from_slice(s);
-        Some(a)
-    }
-    fn u8(&mut self) -> Option<u8> {
-        Some(self.array::<1>()?[0])
-    }
-    fn hex(&mut self, n: usize) -> Option<u32> {
-        let s = self.b.get(self.pos..self.pos.checked_add(n)?)?;
-        let mut v = 0u32;
-        for &c in s {
-            v = v.checked_mul(16)? + char::from(c).to_digit(16)?;
-        }
-        self.pos += n;
-        Some(v)
-    }
-    fn eat(&mut self, s: &[u8]) -> bool {
-        let end = self.pos + s.len();
-        if self.b.get(self.pos..end) == Some(s) {
-            self.pos = end;
-            true
-        } else {
-            false
-        }
-    }
+        Pending::Other
+    };
+    (pending, head.reply_expectation(), head.rewrite_format())
 }
 
 #[cfg(test)]

@@ -136,48 +136,100 @@ impl BxReply {
 
     /// Decode a body (no header, no CRC) that must be exactly consumed.
     pub fn decode_body(body: &[u8]) -> Result<Self> {
-        let mut r = Le { b: body, pos: 0 };
-        let n = r.u8()?;
-        let mut handles = Vec::with_capacity(usize::from(n));
-        for _ in 0..n {
-            let handle = r.u8()?;
-            let data = match r.u8()? {
-                STATUS_VALID => {
-                    let mut f = [0f32; 8];
-                    for v in &mut f {
-                        *v = f32::from_le_bytes(r.array()?);
-                    }
-                    let port_status = r.u32()?;
-                    let frame = r.u32()?;
-                    HandleData::Valid {
-                        q: [f[0], f[1], f[2], f[3]],
-                        t: [f[4], f[5], f[6]],
-                        rms: f[7],
-                        port_status,
-                        frame,
-                    }
-                }
-                STATUS_MISSING => HandleData::Missing {
-                    port_status: r.u32()?,
-                    frame: r.u32()?,
-                },
-                STATUS_DISABLED => HandleData::Disabled,
-                other => return Err(Error::UnknownStatus(other)),
-            };
-            handles.push(BxHandle { handle, data });
-        }
-        let system_status = u16::from_le_bytes(r.array()?);
-        if r.pos != body.len() {
-            return Err(Error::BadLength {
-                declared: body.len(),
-                actual: r.pos,
-            });
-        }
+        let mut handles = Vec::new();
+        let system_status = visit_body(body, |h| handles.push(h))?;
         Ok(BxReply {
             handles,
             system_status,
         })
     }
+}
+
+/// The one BX body decoder, without allocating: calls `each` with every handle in reply order and
+/// returns the system status. The body (no header, no CRC) must be exactly consumed; on an error
+/// `each` may already have seen the handles before it. [`BxReply::decode_body`] and
+/// [`visit`] are built on it.
+pub fn visit_body<F: FnMut(BxHandle)>(body: &[u8], mut each: F) -> Result<u16> {
+    let mut r = Le { b: body, pos: 0 };
+    let n = r.u8()?;
+    for _ in 0..n {
+        let handle = r.u8()?;
+        let data = match r.u8()? {
+            STATUS_VALID => {
+                let mut f = [0f32; 8];
+                for v in &mut f {
+                    *v = f32::from_le_bytes(r.array()?);
+                }
+                let port_status = r.u32()?;
+                let frame = r.u32()?;
+                HandleData::Valid {
+                    q: [f[0], f[1], f[2], f[3]],
+                    t: [f[4], f[5], f[6]],
+                    rms: f[7],
+                    port_status,
+                    frame,
+                }
+            }
+            STATUS_MISSING => HandleData::Missing {
+                port_status: r.u32()?,
+                frame: r.u32()?,
+            },
+            STATUS_DISABLED => HandleData::Disabled,
+            other => return Err(Error::UnknownStatus(other)),
+        };
+        each(BxHandle { handle, data });
+    }
+    let system_status = u16::from_le_bytes(r.array()?);
+    if r.pos != body.len() {
+        return Err(Error::BadLength {
+            declared: body.len(),
+            actual: r.pos,
+        });
+    }
+    Ok(system_status)
+}
+
+/// A complete BX reply (header, body, CRC) checked and decoded without allocating: `each` sees every
+/// handle in order (see [`visit_body`]); returns the system status. [`BxReply::decode`] is built on it.
+pub fn visit<F: FnMut(BxHandle)>(bytes: &[u8], each: F) -> Result<u16> {
+    visit_body(checked_body(bytes)?, each)
+}
+
+/// The body of a complete BX reply after checking its start, header CRC, length and body CRC.
+fn checked_body(bytes: &[u8]) -> Result<&[u8]> {
+    let h = bytes.get(..HEADER_LEN).ok_or(Error::Truncated {
+        need: HEADER_LEN,
+        have: bytes.len(),
+    })?;
+    if h[..2] != START {
+        return Err(Error::BadStart(u16::from_le_bytes([h[0], h[1]])));
+    }
+    let expected = u16::from_le_bytes([h[4], h[5]]);
+    let computed = crc16(&h[..4]);
+    if expected != computed {
+        return Err(Error::BadHeaderCrc { expected, computed });
+    }
+    let n = usize::from(u16::from_le_bytes([h[2], h[3]]));
+    let total = n + HEADER_LEN + 2;
+    if bytes.len() < total {
+        return Err(Error::Truncated {
+            need: total,
+            have: bytes.len(),
+        });
+    }
+    if bytes.len() > total {
+        return Err(Error::BadLength {
+            declared: total,
+            actual: bytes.len(),
+        });
+    }
+    let body = &bytes[HEADER_LEN..HEADER_LEN + n];
+    let expected = u16::from_le_bytes([bytes[total - 2], bytes[total - 1]]);
+    let computed = crc16(body);
+    if expected != computed {
+        return Err(Error::BadCrc { expected, computed });
+    }
+    Ok(body)
 }
 
 struct Le<'a> {
@@ -231,39 +283,7 @@ impl Reply for BxReply {
     }
 
     fn decode(bytes: &[u8]) -> Result<Self> {
-        let h = bytes.get(..HEADER_LEN).ok_or(Error::Truncated {
-            need: HEADER_LEN,
-            have: bytes.len(),
-        })?;
-        if h[..2] != START {
-            return Err(Error::BadStart(u16::from_le_bytes([h[0], h[1]])));
-        }
-        let expected = u16::from_le_bytes([h[4], h[5]]);
-        let computed = crc16(&h[..4]);
-        if expected != computed {
-            return Err(Error::BadHeaderCrc { expected, computed });
-        }
-        let n = usize::from(u16::from_le_bytes([h[2], h[3]]));
-        let total = n + HEADER_LEN + 2;
-        if bytes.len() < total {
-            return Err(Error::Truncated {
-                need: total,
-                have: bytes.len(),
-            });
-        }
-        if bytes.len() > total {
-            return Err(Error::BadLength {
-                declared: total,
-                actual: bytes.len(),
-            });
-        }
-        let body = &bytes[HEADER_LEN..HEADER_LEN + n];
-        let expected = u16::from_le_bytes([bytes[total - 2], bytes[total - 1]]);
-        let computed = crc16(body);
-        if expected != computed {
-            return Err(Error::BadCrc { expected, computed });
-        }
-        BxReply::decode_body(body)
+        BxReply::decode_body(checked_body(bytes)?)
     }
 }
 

@@ -7,6 +7,9 @@ use crate::error::{Error, Result};
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct Okay;
 
+/// The bytes of [`Okay`] on the wire (CRC and CR), computed at compile time.
+pub const OKAY_BYTES: [u8; 9] = crate::crc::with_crc(b"OKAY");
+
 /// `ERROR<2 hex>`: the device's error code (e.g. 0x04 bad command CRC, 0x0C invalid in current mode).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ErrorReply(pub u8);
@@ -56,6 +59,23 @@ fn decode_code(bytes: &[u8], prefix: &[u8]) -> Result<u8> {
     Ok(code as u8)
 }
 
+impl ErrorReply {
+    /// The reply on the wire (`ERROR`, two hex digits, CRC, CR) without allocating.
+    pub const fn to_array(self) -> [u8; 12] {
+        const HEX: &[u8; 16] = b"0123456789ABCDEF";
+        let text = [
+            b'E',
+            b'R',
+            b'R',
+            b'O',
+            b'R',
+            HEX[(self.0 >> 4) as usize],
+            HEX[(self.0 & 0xF) as usize],
+        ];
+        crate::crc::with_crc(&text)
+    }
+}
+
 impl Reply for ErrorReply {
     fn encode(&self, out: &mut Vec<u8>) -> Result<()> {
         encode_code(out, b"ERROR", self.0);
@@ -86,6 +106,8 @@ mod tests {
     #[test]
     fn worked_examples() {
         assert_eq!(Okay.to_bytes().unwrap(), b"OKAYA896\r");
+        assert_eq!(Okay.to_bytes().unwrap(), OKAY_BYTES);
+        assert_eq!(&ErrorReply(0x01).to_array(), b"ERROR016BC2\r");
         assert_eq!(Okay::decode(b"OKAYA896\r"), Ok(Okay));
         assert_eq!(Okay::decode(b"OKAYA896"), Ok(Okay));
         assert_eq!(ErrorReply(0x01).to_bytes().unwrap(), b"ERROR016BC2\r");
@@ -121,6 +143,7 @@ mod tests {
                 prop_assert!(e.as_ref() == Ok(&bytes) || w.as_ref() == Ok(&bytes));
             }
             prop_assert_eq!(ErrorReply::decode(&ErrorReply(code).to_bytes().unwrap()), Ok(ErrorReply(code)));
+            prop_assert_eq!(ErrorReply(code).to_array().to_vec(), ErrorReply(code).to_bytes().unwrap());
             prop_assert_eq!(Warning::decode(&Warning(code).to_bytes().unwrap()), Ok(Warning(code)));
         }
     }

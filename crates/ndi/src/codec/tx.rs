@@ -214,52 +214,60 @@ impl Reply for TxReply {
     }
 
     fn decode(bytes: &[u8]) -> Result<Self> {
-        let mut c = Cursor::new(ascii_text(bytes)?);
-        let n = c.hex(2)?;
-        let mut handles = Vec::with_capacity(n as usize);
-        for _ in 0..n {
-            // Two hex digits fit a u8.
-            let handle = c.hex(2)? as u8;
-            let data = if c.eat(b"MISSING") {
-                TxData::Missing {
-                    port_status: c.hex(8)?,
-                    frame: c.hex(8)?,
-                }
-            } else if c.eat(b"DISABLED") {
-                TxData::Disabled
-            } else if c.eat(b"UNOCCUPIED") {
-                TxData::Unoccupied
-            } else {
-                let mut q = [0.0; 4];
-                let mut t = [0.0; 3];
-                for v in &mut q {
-                    *v = fixed(&mut c, Q_WIDTH, Q_SCALE)?;
-                }
-                for v in &mut t {
-                    *v = fixed(&mut c, T_WIDTH, T_SCALE)?;
-                }
-                let err = fixed(&mut c, ERR_WIDTH, Q_SCALE)?;
-                TxData::Valid {
-                    q,
-                    t,
-                    err,
-                    port_status: c.hex(8)?,
-                    frame: c.hex(8)?,
-                }
-            };
-            if !c.eat(b"\n") {
-                return Err(Error::BadText { offset: c.pos() });
-            }
-            handles.push(TxHandle { handle, data });
-        }
-        // Four hex digits fit a u16.
-        let system_status = c.hex(4)? as u16;
-        c.end()?;
+        let mut handles = Vec::new();
+        let system_status = visit(bytes, |h| handles.push(h))?;
         Ok(TxReply {
             handles,
             system_status,
         })
     }
+}
+
+/// A complete TX reply (text, CRC, optional CR) checked and decoded without allocating: `each` sees
+/// every handle in order; returns the system status. The one TX decoder: [`TxReply::decode`] is
+/// built on it. On an error `each` may already have seen the handles before it.
+pub fn visit<F: FnMut(TxHandle)>(bytes: &[u8], mut each: F) -> Result<u16> {
+    let mut c = Cursor::new(ascii_text(bytes)?);
+    let n = c.hex(2)?;
+    for _ in 0..n {
+        // Two hex digits fit a u8.
+        let handle = c.hex(2)? as u8;
+        let data = if c.eat(b"MISSING") {
+            TxData::Missing {
+                port_status: c.hex(8)?,
+                frame: c.hex(8)?,
+            }
+        } else if c.eat(b"DISABLED") {
+            TxData::Disabled
+        } else if c.eat(b"UNOCCUPIED") {
+            TxData::Unoccupied
+        } else {
+            let mut q = [0.0; 4];
+            let mut t = [0.0; 3];
+            for v in &mut q {
+                *v = fixed(&mut c, Q_WIDTH, Q_SCALE)?;
+            }
+            for v in &mut t {
+                *v = fixed(&mut c, T_WIDTH, T_SCALE)?;
+            }
+            let err = fixed(&mut c, ERR_WIDTH, Q_SCALE)?;
+            TxData::Valid {
+                q,
+                t,
+                err,
+                port_status: c.hex(8)?,
+                frame: c.hex(8)?,
+            }
+        };
+        if !c.eat(b"\n") {
+            return Err(Error::BadText { offset: c.pos() });
+        }
+        each(TxHandle { handle, data });
+    }
+    // Four hex digits fit a u16.
+    let system_status = c.hex(4)? as u16;
+    c.end()?;
+    Ok(system_status)
 }
 
 fn fixed(c: &mut Cursor<'_>, width: usize, scale: f64) -> Result<f64> {

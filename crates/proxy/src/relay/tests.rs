@@ -2,11 +2,13 @@
 //! mirroring and refusal, the local reset path, the client-baud check.
 
 use super::*;
-use emcal_log::{Reason, ToolStatus};
+use crate::policy::correct_record;
+use emcal_log::{Reason, ToolSample, ToolStatus};
 use emcal_math::{ErrorSample, FitOptions, ModelSpec, SafetyBound, fit_model};
 use emcal_ndi::codec::Reply;
 use emcal_ndi::codec::bx::{BxHandle, BxReply, HandleData};
 use emcal_ndi::codec::tx::{TxData, TxHandle, TxReply};
+use emcal_ndi::{RESET_REPLY, crc16};
 use nalgebra::{Point3, Vector3};
 
 /// Records everything the relay does.
@@ -266,7 +268,7 @@ fn comm_switches_the_device_port_after_okay() {
     // An ERROR would have left the rate alone.
     r.on_client_bytes(b"COMM 30000\r", Some(115_200), &mut io)
         .unwrap();
-    feed_bytewise(&mut r, &error_reply(0x06), &mut io);
+    feed_bytewise(&mut r, &ErrorReply(0x06).to_array(), &mut io);
     assert_eq!(io.bauds, [115_200]);
 }
 
@@ -278,7 +280,7 @@ fn comm_to_an_unsupported_rate_is_refused_with_error06() {
     r.on_client_bytes(b"COMM 60000\r", Some(9600), &mut io)
         .unwrap();
     assert!(io.device.is_empty(), "never forwarded");
-    assert_eq!(io.client, error_reply(0x06));
+    assert_eq!(io.client, ErrorReply(0x06).to_array());
     assert!(emcal_ndi::ascii_crc_ok(&io.client));
     assert_eq!(&io.client[..7], b"ERROR06");
     assert_eq!(r.stats().refused_comm, 1);
@@ -287,7 +289,7 @@ fn comm_to_an_unsupported_rate_is_refused_with_error06() {
 #[test]
 fn error_reply_matches_the_device_form() {
     // ndi-protocol.md §1.2 lists ERROR01 with CRC 6BC2.
-    assert_eq!(&error_reply(0x01), b"ERROR016BC2\r");
+    assert_eq!(&ErrorReply(0x01).to_array(), b"ERROR016BC2\r");
 }
 
 #[test]
@@ -398,13 +400,18 @@ fn latency_quantiles() {
 }
 
 #[test]
-fn parsers_reject_truncated_replies() {
-    let bx = bx_reply();
-    assert!(parse_bx(&bx, 0).is_some());
-    assert!(parse_bx(&bx[..bx.len() - 3], 0).is_none());
-    let tx = tx_reply();
-    assert!(parse_tx(&tx, 0).is_some());
-    assert!(parse_tx(&tx[..tx.len() - 8], 0).is_none());
+fn truncated_replies_are_not_logged() {
+    for (cmd, reply) in [
+        (&b"BX:080100EC\r"[..], bx_reply()),
+        (&b"TX:0801C19B\r"[..], tx_reply()),
+    ] {
+        let mut r = relay(None);
+        let mut io = Mock::default();
+        r.on_client_bytes(cmd, None, &mut io).unwrap();
+        // A reply whose declared length or CR comes late: nothing complete, nothing logged.
+        feed_bytewise(&mut r, &reply[..reply.len() - 3], &mut io);
+        assert!(io.frames.is_empty());
+    }
 }
 
 fn encoded(body: &str) -> Vec<u8> {
@@ -421,4 +428,67 @@ fn a_stalled_reply_does_not_hold_back_a_break() {
     assert!(r.device_busy(), "a reply is outstanding");
     r.last_activity = Some(Instant::now() - STALLED_REPLY);
     assert!(!r.device_busy(), "nothing moved for a second");
+}
+
+/// The corrected record the relay logs is exactly what offline correction of its raw record gives.
+fn assert_log_matches_offline(r: &Relay, io: &Mock, c: &Corrector, tools: Vec<u8>) {
+    let selection = Selection::new(tools);
+    let mut stats = CorrectStats::default();
+    for (raw, corrected) in &io.frames {
+        let offline = correct_record(raw, c, &selection, &mut stats);
+        assert_eq!(corrected.as_ref(), Some(&offline));
+    }
+    assert_eq!(r.stats().correction, stats);
+}
+
+#[test]
+fn logged_corrections_equal_offline_correction_bit_for_bit() {
+    let c = corrector();
+    for tools in [vec![], vec![0x0B], vec![0x0A]] {
+        let options = RelayOptions::default().with_tools(tools.clone());
+        let mut r = Relay::new(options, Some(c.clone()), DEFAULT_BAUD);
+        let mut io = Mock::default();
+        r.on_client_bytes(b"BX:080100EC\r", None, &mut io).unwrap();
+        feed_bytewise(&mut r, &bx_reply(), &mut io);
+        r.on_client_bytes(b"TX:0801C19B\r", None, &mut io).unwrap();
+        r.on_device_bytes(&tx_reply(), Instant::now(), &mut io)
+            .unwrap();
+        assert_eq!(io.frames.len(), 2);
+        assert_log_matches_offline(&r, &io, &c, tools);
+    }
+}
+
+#[test]
+fn more_than_16_tools_log_the_first_16_and_count_the_rest() {
+    let valid = |handle: u8| BxHandle {
+        handle,
+        data: HandleData::Valid {
+            q: [0.5, 0.5, -0.5, 0.5],
+            t: [10.0, -20.0, -200.0 - f32::from(handle)],
+            rms: 0.1,
+            port_status: 0x31,
+            frame: 5,
+        },
+    };
+    let reply = BxReply {
+        handles: (1..=18).map(valid).collect(),
+        system_status: 0,
+    }
+    .to_bytes()
+    .unwrap();
+    let c = corrector();
+    let mut r = relay(Some(c.clone()));
+    let mut io = Mock::default();
+    r.on_client_bytes(b"BX:080100EC\r", None, &mut io).unwrap();
+    r.on_device_bytes(&reply, Instant::now(), &mut io).unwrap();
+    assert_eq!(io.frames.len(), 1);
+    assert_eq!(io.frames[0].0.len(), emcal_log::MAX_TOOLS);
+    assert_eq!(r.stats().dropped_tools, 2);
+    assert_log_matches_offline(&r, &io, &c, vec![]);
+    // The wire carries all 18, each corrected.
+    let sent = BxReply::decode(&io.client).unwrap();
+    assert_eq!(sent.handles.len(), 18);
+    let raw = BxReply::decode(&reply).unwrap();
+    assert!(sent.handles.iter().zip(&raw.handles).all(|(a, b)| a != b));
+    let _: ToolSample = io.frames[0].0.tools()[15];
 }
