@@ -1,12 +1,19 @@
 //! Criterion benchmarks of emcal's hot paths, with seeded inputs and setup outside the timed loop.
 //!
-//! - `frame/*`: what the proxy does per tracking reply (it must stay far below the 25 ms frame
-//!   period and below the serial line's own byte time: one BX byte at 115200 baud is ~87 µs).
+//! - `frame/*`: the pieces of what the proxy does per tracking reply (`frame/rewrite` with the
+//!   proxy's own correction callback, `emcal_proxy::correct_tool`); it must stay far below the
+//!   25 ms frame period and below the serial line's own byte time (one BX byte at 115200 baud is
+//!   ~87 µs).
+//! - `relay/*`: one reply through `emcal_proxy::Relay` exactly as the proxy feeds it: the command
+//!   from the client, then the reply from the device in one read; the wire rewrite with the shipped
+//!   calibration, the decode and both log records, into a `RelayIo` that discards (`bx-8`: four
+//!   dual-5DOF ports, 8 handles).
 //! - `fit/*`: the offline calibration steps.
 //!
 //! Run: `cargo bench --bench frame` (full), `cargo test --benches` (smoke: each once).
 
 use std::hint::black_box;
+use std::time::Instant;
 
 use criterion::{BatchSize, Criterion, Throughput, criterion_group, criterion_main};
 use emcal_math::field::{ErrorSample, FitOptions, ModelSpec, fit_model};
@@ -17,6 +24,8 @@ use emcal_math::{
 use emcal_ndi::codec::bx::{BxHandle, BxReply, HandleData};
 use emcal_ndi::codec::tx::{TxData, TxHandle, TxReply};
 use emcal_ndi::{PoseRewriter, Reply, RewriteFormat};
+use emcal_proxy::relay::DEFAULT_BAUD;
+use emcal_proxy::{NullIo, Relay, RelayOptions, Selection, ToolOutcome, correct_tool};
 use nalgebra::{Point3, Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -155,6 +164,7 @@ fn bench_correct(c: &mut Criterion) {
 fn bench_rewrite(c: &mut Criterion) {
     let mut g = c.benchmark_group("frame/rewrite");
     let corr = corrector("bernstein:4", 3000);
+    let all = Selection::default();
     for (name, format, bytes) in [
         ("bx-1tool", RewriteFormat::Bx, bx_reply(1)),
         ("bx-4tools", RewriteFormat::Bx, bx_reply(4)),
@@ -167,11 +177,8 @@ fn bench_rewrite(c: &mut Criterion) {
         g.bench_function(name, |b| {
             b.iter(|| {
                 rw.start(format);
-                let mut fix = |_h: u8, q: &mut [f64; 4], t: &mut [f64; 3]| {
-                    let (q2, t2, _) = corr.correct_ndi(*q, *t);
-                    *q = q2;
-                    *t = t2;
-                    true
+                let mut fix = |h: u8, q: &mut [f64; 4], t: &mut [f64; 3]| {
+                    correct_tool(&corr, &all, h, q, t) == ToolOutcome::Corrected
                 };
                 let n = rw
                     .push(black_box(&bytes), &mut out, &mut fix)
@@ -185,11 +192,8 @@ fn bench_rewrite(c: &mut Criterion) {
         g.bench_function(format!("{name}-bytewise"), |b| {
             b.iter(|| {
                 rw.start(format);
-                let mut fix = |_h: u8, q: &mut [f64; 4], t: &mut [f64; 3]| {
-                    let (q2, t2, _) = corr.correct_ndi(*q, *t);
-                    *q = q2;
-                    *t = t2;
-                    true
+                let mut fix = |h: u8, q: &mut [f64; 4], t: &mut [f64; 3]| {
+                    correct_tool(&corr, &all, h, q, t) == ToolOutcome::Corrected
                 };
                 let mut n = 0;
                 for byte in bytes.chunks(1) {
@@ -214,6 +218,40 @@ fn bench_decode(c: &mut Criterion) {
     g.bench_function("tx-4tools", |b| {
         b.iter(|| black_box(TxReply::decode(black_box(&tx))))
     });
+    g.finish();
+}
+
+fn bench_relay(c: &mut Criterion) {
+    let mut g = c.benchmark_group("relay");
+    let text = include_str!("../calib/example-default-seed1.json");
+    let corrector = emcal_math::Calibration::from_json(text)
+        .expect("the shipped calibration loads")
+        .corrector();
+    for (name, cmd, reply) in [
+        ("bx-1", &b"BX:080100EC\r"[..], bx_reply(1)),
+        ("bx-8", &b"BX:080100EC\r"[..], bx_reply(8)),
+        ("tx-4", &b"TX:0801C19B\r"[..], tx_reply(4)),
+    ] {
+        let mut relay = Relay::new(
+            RelayOptions::default(),
+            Some(corrector.clone()),
+            DEFAULT_BAUD,
+        );
+        let mut io = NullIo::default();
+        g.throughput(Throughput::Bytes(reply.len() as u64));
+        g.bench_function(name, |b| {
+            b.iter(|| {
+                relay
+                    .on_client_bytes(black_box(cmd), None, &mut io)
+                    .expect("command");
+                relay
+                    .on_device_bytes(black_box(&reply), Instant::now(), &mut io)
+                    .expect("reply");
+            })
+        });
+        assert_eq!(io.corrected_frames, io.frames, "{name}: every reply logged");
+        assert!(relay.stats().correction.corrected > 0, "{name}: corrected");
+    }
     g.finish();
 }
 
@@ -281,6 +319,7 @@ criterion_group!(
     bench_correct,
     bench_rewrite,
     bench_decode,
+    bench_relay,
     bench_fit
 );
 criterion_main!(benches);

@@ -9,10 +9,8 @@
 //! its path returns (`--device-timeout` ends the wait). SIGINT/SIGTERM finalise the log and print a
 //! summary on stdout.
 
-use std::ffi::CString;
 use std::io::Write as _;
-use std::os::fd::{AsFd, AsRawFd, BorrowedFd, FromRawFd, OwnedFd};
-use std::os::unix::ffi::OsStrExt;
+use std::os::fd::{AsFd, BorrowedFd};
 use std::os::unix::fs::PermissionsExt;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -27,6 +25,7 @@ use emcal_log::{
     SessionInfo,
 };
 use nix::poll::{PollFd, PollFlags, PollTimeout, poll};
+use nix::sys::inotify::{AddWatchFlags, InitFlags, Inotify};
 
 use crate::data::parse_handle;
 use crate::io::pty::{BreakDetector, Packet, Pty};
@@ -89,7 +88,7 @@ pub fn run(args: ProxyArgs) -> anyhow::Result<ExitCode> {
         bail!("--device-timeout must be a number of seconds ≥ 0, not {s}");
     }
     let device_timeout = args.device_timeout.map(Duration::from_secs_f64);
-    crate::cmd::sim::check_link_arg(&args.link)?;
+    crate::io::pty::check_link_arg(&args.link)?;
     let group = match &args.link_group {
         Some(g) => Some(group_id(g)?),
         None => None,
@@ -211,7 +210,7 @@ pub fn run(args: ProxyArgs) -> anyhow::Result<ExitCode> {
         version_seen: None,
         client_drops: 0,
     };
-    let outcome = io_loop(
+    let outcome = IoLoop::new(
         &args,
         &pty,
         device,
@@ -219,9 +218,8 @@ pub fn run(args: ProxyArgs) -> anyhow::Result<ExitCode> {
         log.as_ref(),
         watch.as_ref(),
         &mut state,
-        &stop,
-        device_timeout,
-    );
+    )
+    .run(&stop, device_timeout);
     drop(guard);
 
     if let Some(bg) = &log {
@@ -245,188 +243,248 @@ struct Session {
     client_drops: u64,
 }
 
-#[allow(clippy::too_many_arguments)]
-fn io_loop(
-    args: &ProxyArgs,
-    pty: &Pty,
-    device: DevicePort,
-    relay: &mut Relay,
-    log: Option<&BackgroundWriter>,
-    watch: Option<&SlaveWatch>,
-    session: &mut Session,
-    stop: &AtomicBool,
-    device_timeout: Option<Duration>,
-) -> anyhow::Result<()> {
-    let mut breaks = BreakDetector::new();
-    let mut client_buf = vec![0u8; 4096];
-    let mut device_buf = vec![0u8; 4096];
-    let mut openers: i64 = 0;
-    // The device port, or since when it is gone.
-    let mut dev: Option<DevicePort> = Some(device);
-    let mut gone_since = Instant::now();
-    let mut last_try = Instant::now();
-    while !stop.load(Ordering::SeqCst) {
+/// The I/O loop: `poll` on the pty master, the device port and the slave watch, then one method
+/// per step of a turn. Buffers are allocated once.
+struct IoLoop<'a> {
+    args: &'a ProxyArgs,
+    pty: &'a Pty,
+    relay: &'a mut Relay,
+    log: Option<&'a BackgroundWriter>,
+    watch: Option<&'a SlaveWatch>,
+    session: &'a mut Session,
+    breaks: BreakDetector,
+    client_buf: Vec<u8>,
+    device_buf: Vec<u8>,
+    /// Clients that have the pty slave open.
+    openers: i64,
+    /// The device port, or `None` since `gone_since`.
+    dev: Option<DevicePort>,
+    gone_since: Instant,
+    last_try: Instant,
+    /// The device port failed during this turn.
+    failure: Option<std::io::Error>,
+}
+
+impl<'a> IoLoop<'a> {
+    fn new(
+        args: &'a ProxyArgs,
+        pty: &'a Pty,
+        device: DevicePort,
+        relay: &'a mut Relay,
+        log: Option<&'a BackgroundWriter>,
+        watch: Option<&'a SlaveWatch>,
+        session: &'a mut Session,
+    ) -> Self {
+        IoLoop {
+            args,
+            pty,
+            relay,
+            log,
+            watch,
+            session,
+            breaks: BreakDetector::new(),
+            client_buf: vec![0u8; 4096],
+            device_buf: vec![0u8; 4096],
+            openers: 0,
+            dev: Some(device),
+            gone_since: Instant::now(),
+            last_try: Instant::now(),
+            failure: None,
+        }
+    }
+
+    /// Turns until `stop`; an error ends the session (the device gone beyond `device_timeout`,
+    /// the pty or `poll` failing).
+    fn run(&mut self, stop: &AtomicBool, device_timeout: Option<Duration>) -> anyhow::Result<()> {
+        while !stop.load(Ordering::SeqCst) {
+            self.wait()?;
+            self.client_events();
+            self.reopen_device(device_timeout)?;
+            self.failure = None;
+            self.client_bytes()?;
+            self.device_bytes();
+            if let Some(text) = self.session.version_seen.take() {
+                on_version(self.relay, self.log, self.session, text);
+            }
+            self.timers();
+            self.device_failure();
+        }
+        Ok(())
+    }
+
+    /// Waits for any of the three fds, at most until the next timer.
+    fn wait(&mut self) -> anyhow::Result<()> {
         let now = Instant::now();
         let mut wait = POLL_SLICE;
-        for d in [breaks.deadline(), relay.deadline()].into_iter().flatten() {
+        for d in [self.breaks.deadline(), self.relay.deadline()]
+            .into_iter()
+            .flatten()
+        {
             wait = wait.min(d.saturating_duration_since(now));
         }
         let ms = u16::try_from(wait.as_millis()).unwrap_or(u16::MAX);
-        {
-            // Fixed slots (no allocation per turn): an absent fd is stood in for by the master.
-            let master = pty.master_fd();
-            let mut fds = [
-                PollFd::new(master, PollFlags::POLLIN),
-                PollFd::new(
-                    dev.as_ref().map_or(master, DevicePort::fd),
-                    PollFlags::POLLIN,
-                ),
-                PollFd::new(watch.map_or(master, SlaveWatch::fd), PollFlags::POLLIN),
-            ];
-            match poll(&mut fds, PollTimeout::from(ms)) {
-                Ok(_) | Err(nix::errno::Errno::EINTR) => {}
-                Err(e) => return Err(anyhow::Error::from(e).context("poll")),
-            }
+        // Fixed slots (no allocation per turn): an absent fd is stood in for by the master.
+        let master = self.pty.master_fd();
+        let mut fds = [
+            PollFd::new(master, PollFlags::POLLIN),
+            PollFd::new(
+                self.dev.as_ref().map_or(master, DevicePort::fd),
+                PollFlags::POLLIN,
+            ),
+            PollFd::new(self.watch.map_or(master, SlaveWatch::fd), PollFlags::POLLIN),
+        ];
+        match poll(&mut fds, PollTimeout::from(ms)) {
+            Ok(_) | Err(nix::errno::Errno::EINTR) => Ok(()),
+            Err(e) => Err(anyhow::Error::from(e).context("poll")),
         }
+    }
 
-        // Client opens and closes.
-        if let Some(w) = watch {
-            // In order: a close and the next open may come in one batch.
-            w.read_events(|opened| {
-                if opened {
-                    openers += 1;
-                    if openers == 1 {
-                        tracing::info!("client connected");
-                        relay.client_changed();
-                        if let Some(l) = log {
-                            l.try_event(wall_ns(), Event::ClientConnected);
-                        }
-                    }
-                } else {
-                    openers = (openers - 1).max(0);
-                    if openers == 0 {
-                        tracing::info!("client disconnected");
-                        if let Some(l) = log {
-                            l.try_event(wall_ns(), Event::ClientDisconnected);
-                        }
-                    }
-                }
-            });
-        }
-
-        // Device gone: try to reopen it now and then.
-        if dev.is_none() && last_try.elapsed() >= REOPEN_INTERVAL {
-            last_try = Instant::now();
-            match DevicePort::open(&args.device, DEFAULT_BAUD) {
-                Ok(d) => {
-                    let gap = gone_since.elapsed();
-                    tracing::info!("device back after {:.1} s", gap.as_secs_f64());
-                    dev = Some(d);
-                    relay.device_reopened(DEFAULT_BAUD);
+    /// Client opens and closes of the pty slave, in order (a close and the next open may come in
+    /// one batch).
+    fn client_events(&mut self) {
+        let Some(w) = self.watch else { return };
+        let (relay, log, openers) = (&mut *self.relay, self.log, &mut self.openers);
+        w.read_events(|opened| {
+            if opened {
+                *openers += 1;
+                if *openers == 1 {
+                    tracing::info!("client connected");
+                    relay.client_changed();
                     if let Some(l) = log {
-                        l.try_event(
-                            wall_ns(),
-                            Event::DeviceReconnected {
-                                port: Port::Aurora,
-                                gap_ns: u64::try_from(gap.as_nanos()).unwrap_or(u64::MAX),
-                            },
-                        );
+                        l.try_event(wall_ns(), Event::ClientConnected);
                     }
                 }
-                Err(e) => {
-                    if device_timeout.is_some_and(|t| gone_since.elapsed() >= t) {
-                        return Err(e.context(format!(
-                            "the device was gone for more than --device-timeout {} s",
-                            args.device_timeout.unwrap_or(0.0)
-                        )));
+            } else {
+                *openers = (*openers - 1).max(0);
+                if *openers == 0 {
+                    tracing::info!("client disconnected");
+                    if let Some(l) = log {
+                        l.try_event(wall_ns(), Event::ClientDisconnected);
                     }
                 }
             }
-        }
+        });
+    }
 
-        let mut failure: Option<std::io::Error> = None;
-        // Client bytes.
+    /// Device gone: tries to reopen it now and then; gone beyond `device_timeout` is an error.
+    fn reopen_device(&mut self, device_timeout: Option<Duration>) -> anyhow::Result<()> {
+        if self.dev.is_some() || self.last_try.elapsed() < REOPEN_INTERVAL {
+            return Ok(());
+        }
+        self.last_try = Instant::now();
+        match DevicePort::open(&self.args.device, DEFAULT_BAUD) {
+            Ok(d) => {
+                let gap = self.gone_since.elapsed();
+                tracing::info!("device back after {:.1} s", gap.as_secs_f64());
+                self.dev = Some(d);
+                self.relay.device_reopened(DEFAULT_BAUD);
+                if let Some(l) = self.log {
+                    l.try_event(
+                        wall_ns(),
+                        Event::DeviceReconnected {
+                            port: Port::Aurora,
+                            gap_ns: u64::try_from(gap.as_nanos()).unwrap_or(u64::MAX),
+                        },
+                    );
+                }
+                Ok(())
+            }
+            Err(e) if device_timeout.is_some_and(|t| self.gone_since.elapsed() >= t) => Err(e
+                .context(format!(
+                    "the device was gone for more than --device-timeout {} s",
+                    self.args.device_timeout.unwrap_or(0.0)
+                ))),
+            Err(_) => Ok(()),
+        }
+    }
+
+    /// Client bytes and line-control packets (breaks) from the pty master.
+    fn client_bytes(&mut self) -> anyhow::Result<()> {
         loop {
-            let packet = pty
-                .read_packet(&mut client_buf)
+            let packet = self
+                .pty
+                .read_packet(&mut self.client_buf)
                 .context("read from the pty master")?;
             match packet {
-                Packet::Empty => break,
-                Packet::Control(ctrl) => breaks.on_control(ctrl, Instant::now()),
+                Packet::Empty => return Ok(()),
+                Packet::Control(ctrl) => self.breaks.on_control(ctrl, Instant::now()),
                 Packet::Data(bytes) => {
-                    breaks.on_data();
-                    let Some(d) = dev.as_mut().filter(|_| failure.is_none()) else {
+                    self.breaks.on_data();
+                    let Some(d) = self.dev.as_mut().filter(|_| self.failure.is_none()) else {
                         // No device: the bytes go nowhere, as on an unplugged line.
-                        if let Some(l) = log {
+                        if let Some(l) = self.log {
                             l.try_serial(SerialDirection::FromClient, wall_ns(), bytes);
                         }
                         continue;
                     };
-                    let baud = pty.client_line().ok().and_then(|l| l.baud);
-                    let mut io = ProxyIo::new(d, pty, log, session);
-                    if let Err(e) = relay.on_client_bytes(bytes, baud, &mut io) {
-                        failure = Some(e);
+                    let baud = self.pty.client_line().ok().and_then(|l| l.baud);
+                    let mut io = ProxyIo::new(d, self.pty, self.log, self.session);
+                    if let Err(e) = self.relay.on_client_bytes(bytes, baud, &mut io) {
+                        self.failure = Some(e);
                     }
                 }
             }
-        }
-
-        // Device bytes.
-        while failure.is_none() {
-            let Some(d) = dev.as_mut() else { break };
-            match d.read(&mut device_buf) {
-                Ok(DeviceRead::Data(n)) => {
-                    let read_at = Instant::now();
-                    let bytes = device_buf.get(..n).unwrap_or(&[]);
-                    let mut io = ProxyIo::new(d, pty, log, session);
-                    if let Err(e) = relay.on_device_bytes(bytes, read_at, &mut io) {
-                        failure = Some(e);
-                    }
-                }
-                Ok(DeviceRead::Empty) => break,
-                Ok(DeviceRead::Gone) => failure = Some(std::io::Error::other("the port went away")),
-                Err(e) => failure = Some(e),
-            }
-        }
-        if let Some(text) = session.version_seen.take() {
-            on_version(relay, log, session, text);
-        }
-
-        // Timers: an inferred client break, the steps of a device reset.
-        match dev.as_mut().filter(|_| failure.is_none()) {
-            Some(d) => {
-                let now = Instant::now();
-                let mut io = ProxyIo::new(d, pty, log, session);
-                let r = if breaks.poll(now, relay.device_busy()) {
-                    tracing::info!(
-                        "client break inferred: answering RESET locally, resetting the device gently"
-                    );
-                    relay.on_client_break(now, &mut io)
-                } else {
-                    relay.poll(now, &mut io)
-                };
-                if let Err(e) = r {
-                    failure = Some(e);
-                }
-            }
-            None => {
-                // Nothing to reset without a device.
-                let _ = breaks.poll(Instant::now(), true);
-            }
-        }
-        if let Some(e) = failure
-            && dev.is_some()
-        {
-            tracing::warn!("device lost: {e}; waiting for it to return");
-            if let Some(l) = log {
-                l.try_event(wall_ns(), Event::DeviceLost { port: Port::Aurora });
-            }
-            dev = None;
-            gone_since = Instant::now();
-            last_try = Instant::now();
         }
     }
-    Ok(())
+
+    /// Device bytes, until the port has nothing more or fails.
+    fn device_bytes(&mut self) {
+        while self.failure.is_none() {
+            let Some(d) = self.dev.as_mut() else { return };
+            match d.read(&mut self.device_buf) {
+                Ok(DeviceRead::Data(n)) => {
+                    let read_at = Instant::now();
+                    let bytes = self.device_buf.get(..n).unwrap_or(&[]);
+                    let mut io = ProxyIo::new(d, self.pty, self.log, self.session);
+                    if let Err(e) = self.relay.on_device_bytes(bytes, read_at, &mut io) {
+                        self.failure = Some(e);
+                    }
+                }
+                Ok(DeviceRead::Empty) => return,
+                Ok(DeviceRead::Gone) => {
+                    self.failure = Some(std::io::Error::other("the port went away"));
+                }
+                Err(e) => self.failure = Some(e),
+            }
+        }
+    }
+
+    /// Timers: an inferred client break, the steps of a device reset.
+    fn timers(&mut self) {
+        let Some(d) = self.dev.as_mut().filter(|_| self.failure.is_none()) else {
+            // Nothing to reset without a device.
+            let _ = self.breaks.poll(Instant::now(), true);
+            return;
+        };
+        let now = Instant::now();
+        let mut io = ProxyIo::new(d, self.pty, self.log, self.session);
+        let r = if self.breaks.poll(now, self.relay.device_busy()) {
+            tracing::info!(
+                "client break inferred: answering RESET locally, resetting the device gently"
+            );
+            self.relay.on_client_break(now, &mut io)
+        } else {
+            self.relay.poll(now, &mut io)
+        };
+        if let Err(e) = r {
+            self.failure = Some(e);
+        }
+    }
+
+    /// A port failure this turn: the device is gone until its path returns.
+    fn device_failure(&mut self) {
+        let Some(e) = self.failure.take() else { return };
+        if self.dev.is_none() {
+            return;
+        }
+        tracing::warn!("device lost: {e}; waiting for it to return");
+        if let Some(l) = self.log {
+            l.try_event(wall_ns(), Event::DeviceLost { port: Port::Aurora });
+        }
+        self.dev = None;
+        self.gone_since = Instant::now();
+        self.last_try = Instant::now();
+    }
 }
 
 /// A `VER 0` reply seen in the session: metadata, and the calibration's device check.
@@ -689,21 +747,15 @@ fn print_summary(
     Ok(())
 }
 
-/// A group name or number from /etc/group.
+/// A group name or number (`--link-group`).
 fn group_id(group: &str) -> anyhow::Result<u32> {
     if let Ok(gid) = group.parse::<u32>() {
         return Ok(gid);
     }
-    let text = std::fs::read_to_string("/etc/group").context("reading /etc/group")?;
-    text.lines()
-        .filter_map(|l| {
-            let mut f = l.split(':');
-            let name = f.next()?;
-            let _ = f.next();
-            let gid = f.next()?.parse::<u32>().ok()?;
-            (name == group).then_some(gid)
-        })
-        .next()
+    let found = nix::unistd::Group::from_name(group)
+        .with_context(|| format!("looking up the group {group}"))?;
+    found
+        .map(|g| g.gid.as_raw())
         .with_context(|| format!("no group named {group} (--link-group)"))
 }
 
@@ -723,57 +775,39 @@ fn set_slave_access(slave: &Path, group: Option<u32>) -> anyhow::Result<()> {
 
 /// An inotify watch of the pty slave: its opens and closes by clients.
 struct SlaveWatch {
-    fd: OwnedFd,
+    inotify: Inotify,
 }
 
 impl SlaveWatch {
     fn new(slave: &Path) -> Option<SlaveWatch> {
-        use nix::libc;
-        // SAFETY: plain syscall; the result is checked before use.
-        let raw = unsafe { libc::inotify_init1(libc::IN_NONBLOCK | libc::IN_CLOEXEC) };
-        if raw < 0 {
-            return None;
-        }
-        // SAFETY: `raw` is a fresh fd we own from here on.
-        let fd = unsafe { OwnedFd::from_raw_fd(raw) };
-        let path = CString::new(slave.as_os_str().as_bytes()).ok()?;
-        let mask = libc::IN_OPEN | libc::IN_CLOSE_WRITE | libc::IN_CLOSE_NOWRITE;
-        // SAFETY: `fd` is an inotify fd and `path` a NUL-terminated string that outlives the call.
-        let wd = unsafe { libc::inotify_add_watch(fd.as_raw_fd(), path.as_ptr(), mask) };
-        (wd >= 0).then_some(SlaveWatch { fd })
+        let inotify = Inotify::init(InitFlags::IN_NONBLOCK | InitFlags::IN_CLOEXEC).ok()?;
+        let mask = AddWatchFlags::IN_OPEN
+            | AddWatchFlags::IN_CLOSE_WRITE
+            | AddWatchFlags::IN_CLOSE_NOWRITE;
+        inotify.add_watch(slave, mask).ok()?;
+        Some(SlaveWatch { inotify })
     }
 
     fn fd(&self) -> BorrowedFd<'_> {
-        self.fd.as_fd()
+        self.inotify.as_fd()
     }
 
     /// Calls `f(true)` per open and `f(false)` per close since the last call, in order.
     fn read_events(&self, mut f: impl FnMut(bool)) {
-        use nix::libc;
-        let mut buf = [0u8; 1024];
-        loop {
-            let n = match nix::unistd::read(&self.fd, &mut buf) {
-                Ok(n) if n > 0 => n,
-                _ => break,
-            };
-            let mut at = 0;
-            let head = std::mem::size_of::<libc::inotify_event>();
-            while at + head <= n {
-                let mut ev = [0u8; 16];
-                ev.copy_from_slice(&buf[at..at + 16]);
-                let mask = u32::from_ne_bytes([ev[4], ev[5], ev[6], ev[7]]);
-                let len = u32::from_ne_bytes([ev[12], ev[13], ev[14], ev[15]]) as usize;
-                if mask & libc::IN_OPEN != 0 {
+        let closed = AddWatchFlags::IN_CLOSE_WRITE | AddWatchFlags::IN_CLOSE_NOWRITE;
+        // Non-blocking: an error (EAGAIN) means nothing more to read.
+        while let Ok(events) = self.inotify.read_events() {
+            if events.is_empty() {
+                break;
+            }
+            for e in events {
+                if e.mask.contains(AddWatchFlags::IN_OPEN) {
                     f(true);
                 }
-                if mask & (libc::IN_CLOSE_WRITE | libc::IN_CLOSE_NOWRITE) != 0 {
+                if e.mask.intersects(closed) {
                     f(false);
                 }
-                at += head + len;
             }
         }
     }
 }
-
-// inotify_event: wd i32, mask u32, cookie u32, len u32, then the name.
-const _: () = assert!(std::mem::size_of::<nix::libc::inotify_event>() == 16);

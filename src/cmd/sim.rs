@@ -11,7 +11,7 @@
 //! is printed per device. SIGINT/SIGTERM stop the loops, remove the links and finalise the log.
 
 use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -72,9 +72,9 @@ pub fn run(args: SimArgs) -> anyhow::Result<ExitCode> {
     if let Some(seed) = args.seed {
         scenario.seed = seed;
     }
-    check_link_arg(&args.link)?;
+    crate::io::pty::check_link_arg(&args.link)?;
     if let Some(r) = &args.reference_link {
-        check_link_arg(r)?;
+        crate::io::pty::check_link_arg(r)?;
         if r == &args.link {
             bail!(
                 "--link and --reference-link are the same path {}",
@@ -204,23 +204,6 @@ fn start_devices(
         out.flush()?;
     }
 
-    Ok(())
-}
-
-/// Refuses a link path whose directory does not exist, or that holds anything but a stale symlink
-/// (before anything is started).
-pub(crate) fn check_link_arg(link: &Path) -> anyhow::Result<()> {
-    crate::io::pty::check_link_path(link)?;
-    let dir = match link.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d,
-        _ => Path::new("."),
-    };
-    if !dir.is_dir() {
-        bail!(
-            "the directory of the link {} does not exist",
-            link.display()
-        );
-    }
     Ok(())
 }
 

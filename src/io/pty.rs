@@ -249,6 +249,23 @@ fn publish_link(target: &Path, link: &Path) -> anyhow::Result<LinkGuard> {
     })
 }
 
+/// Refuses a link path whose directory does not exist, or that holds anything but a stale symlink
+/// (before anything is started; `emcal proxy` and `emcal sim`).
+pub fn check_link_arg(link: &Path) -> anyhow::Result<()> {
+    check_link_path(link)?;
+    let dir = match link.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    if !dir.is_dir() {
+        bail!(
+            "the directory of the link {} does not exist",
+            link.display()
+        );
+    }
+    Ok(())
+}
+
 /// Refuses a link path that holds anything but a stale symlink (see [`Pty::publish`]); lets a
 /// command refuse before it starts anything.
 pub fn check_link_path(link: &Path) -> anyhow::Result<()> {

@@ -18,4 +18,4 @@ pub mod relay;
 
 pub use latency::LatencyHistogram;
 pub use policy::{CorrectStats, Selection, ToolOutcome, correct_record, correct_tool};
-pub use relay::{Relay, RelayIo, RelayOptions, RelayStats};
+pub use relay::{NullIo, Relay, RelayIo, RelayOptions, RelayStats};

@@ -79,6 +79,47 @@ pub trait RelayIo {
     fn wall_ns(&self) -> u64;
 }
 
+/// A [`RelayIo`] that discards everything but counts it (benchmarks, allocation tests); its wall
+/// clock stands at 0.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct NullIo {
+    /// Bytes written to the client.
+    pub client_bytes: u64,
+    /// Bytes written to the device.
+    pub device_bytes: u64,
+    /// Frames logged (raw).
+    pub frames: u64,
+    /// Frames logged with a correction.
+    pub corrected_frames: u64,
+}
+
+impl RelayIo for NullIo {
+    fn to_device(&mut self, bytes: &[u8]) -> io::Result<()> {
+        self.device_bytes += bytes.len() as u64;
+        Ok(())
+    }
+    fn to_client(&mut self, bytes: &[u8]) -> io::Result<()> {
+        self.client_bytes += bytes.len() as u64;
+        Ok(())
+    }
+    fn set_device_baud(&mut self, _bps: u32) -> io::Result<()> {
+        Ok(())
+    }
+    fn device_break(&mut self) -> io::Result<()> {
+        Ok(())
+    }
+    fn frame(&mut self, _raw: &FrameRecord, corrected: Option<&FrameRecord>) {
+        self.frames += 1;
+        self.corrected_frames += u64::from(corrected.is_some());
+    }
+    fn serial(&mut self, _direction: SerialDirection, _log_time: u64, _bytes: &[u8]) {}
+    fn event(&mut self, _log_time: u64, _event: Event) {}
+    fn device_version(&mut self, _text: &str) {}
+    fn wall_ns(&self) -> u64 {
+        0
+    }
+}
+
 /// Options of the relay.
 #[derive(Debug, Clone)]
 pub struct RelayOptions {
