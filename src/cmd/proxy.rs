@@ -1,8 +1,9 @@
 //! `emcal proxy`: the transparent correcting proxy between an NDI Aurora and navigation software
 //! (`interfaces.md`, "emcal proxy"; ndi-protocol.md §8).
 //!
-//! One thread runs the I/O loop: `poll` on the client's pty master, the device port and an
-//! inotify watch of the pty slave (client opens and closes), with a short timeout for the timers.
+//! One thread runs the I/O loop (`io_loop`): `poll` on the client's pty master, the device port
+//! and an inotify watch of the pty slave (`crate::io::slave`: client opens and closes), with a
+//! short timeout for the timers.
 //! What the ports give goes to the sans-IO [`Relay`], which forwards, corrects and frames; logging
 //! goes through a [`BackgroundWriter`] (bounded queue, never blocks, drops counted). The device may
 //! vanish (unplugged, virtual device restarted): that is a gap, logged, and the port is reopened when
@@ -10,27 +11,27 @@
 //! summary on stdout.
 
 use std::io::Write as _;
-use std::os::fd::{AsFd, BorrowedFd};
-use std::os::unix::fs::PermissionsExt;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::ExitCode;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::Ordering;
 
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{Context, bail};
 use emcal_log::{
     BackgroundOptions, BackgroundWriter, CALIBRATION_ATTACHMENT, CALIBRATION_MEDIA_TYPE, Event,
-    FrameRecord, FrameTopic, LogOptions, LogWriter, Port, SESSION_METADATA, SerialDirection,
-    SessionInfo,
+    LogOptions, LogWriter, SESSION_METADATA, SessionInfo,
 };
 use nix::poll::{PollFd, PollFlags, PollTimeout, poll};
-use nix::sys::inotify::{AddWatchFlags, InitFlags, Inotify};
 
 use crate::data::parse_handle;
-use crate::io::pty::{BreakDetector, Packet, Pty};
+use crate::io::pty::Pty;
 use crate::io::serial::{DevicePort, DeviceRead};
-use emcal_proxy::relay::{DEFAULT_BAUD, Relay, RelayIo, RelayOptions};
+use crate::io::slave::{SlaveWatch, group_id, set_slave_access};
+use emcal_proxy::relay::{DEFAULT_BAUD, Relay, RelayOptions};
+use io_loop::IoLoop;
+
+mod io_loop;
 
 /// Flags of `emcal proxy`.
 #[derive(Debug, clap::Args)]
@@ -71,10 +72,6 @@ pub struct ProxyArgs {
     pub ignore_client_baud: bool,
 }
 
-/// One `poll` waits at most this long (bounds the reaction to a stop request).
-const POLL_SLICE: Duration = Duration::from_millis(20);
-/// A write to the client gives up (drops the rest, as a line would) after this.
-const CLIENT_WRITE_TIMEOUT: Duration = Duration::from_secs(2);
 /// How often a vanished device's path is tried.
 const REOPEN_INTERVAL: Duration = Duration::from_millis(200);
 /// How long the start-up `VER 0` query waits for the device.
@@ -243,250 +240,6 @@ struct Session {
     client_drops: u64,
 }
 
-/// The I/O loop: `poll` on the pty master, the device port and the slave watch, then one method
-/// per step of a turn. Buffers are allocated once.
-struct IoLoop<'a> {
-    args: &'a ProxyArgs,
-    pty: &'a Pty,
-    relay: &'a mut Relay,
-    log: Option<&'a BackgroundWriter>,
-    watch: Option<&'a SlaveWatch>,
-    session: &'a mut Session,
-    breaks: BreakDetector,
-    client_buf: Vec<u8>,
-    device_buf: Vec<u8>,
-    /// Clients that have the pty slave open.
-    openers: i64,
-    /// The device port, or `None` since `gone_since`.
-    dev: Option<DevicePort>,
-    gone_since: Instant,
-    last_try: Instant,
-    /// The device port failed during this turn.
-    failure: Option<std::io::Error>,
-}
-
-impl<'a> IoLoop<'a> {
-    fn new(
-        args: &'a ProxyArgs,
-        pty: &'a Pty,
-        device: DevicePort,
-        relay: &'a mut Relay,
-        log: Option<&'a BackgroundWriter>,
-        watch: Option<&'a SlaveWatch>,
-        session: &'a mut Session,
-    ) -> Self {
-        IoLoop {
-            args,
-            pty,
-            relay,
-            log,
-            watch,
-            session,
-            breaks: BreakDetector::new(),
-            client_buf: vec![0u8; 4096],
-            device_buf: vec![0u8; 4096],
-            openers: 0,
-            dev: Some(device),
-            gone_since: Instant::now(),
-            last_try: Instant::now(),
-            failure: None,
-        }
-    }
-
-    /// Turns until `stop`; an error ends the session (the device gone beyond `device_timeout`,
-    /// the pty or `poll` failing).
-    fn run(&mut self, stop: &AtomicBool, device_timeout: Option<Duration>) -> anyhow::Result<()> {
-        while !stop.load(Ordering::SeqCst) {
-            self.wait()?;
-            self.client_events();
-            self.reopen_device(device_timeout)?;
-            self.failure = None;
-            self.client_bytes()?;
-            self.device_bytes();
-            if let Some(text) = self.session.version_seen.take() {
-                on_version(self.relay, self.log, self.session, text);
-            }
-            self.timers();
-            self.device_failure();
-        }
-        Ok(())
-    }
-
-    /// Waits for any of the three fds, at most until the next timer.
-    fn wait(&mut self) -> anyhow::Result<()> {
-        let now = Instant::now();
-        let mut wait = POLL_SLICE;
-        for d in [self.breaks.deadline(), self.relay.deadline()]
-            .into_iter()
-            .flatten()
-        {
-            wait = wait.min(d.saturating_duration_since(now));
-        }
-        let ms = u16::try_from(wait.as_millis()).unwrap_or(u16::MAX);
-        // Fixed slots (no allocation per turn): an absent fd is stood in for by the master.
-        let master = self.pty.master_fd();
-        let mut fds = [
-            PollFd::new(master, PollFlags::POLLIN),
-            PollFd::new(
-                self.dev.as_ref().map_or(master, DevicePort::fd),
-                PollFlags::POLLIN,
-            ),
-            PollFd::new(self.watch.map_or(master, SlaveWatch::fd), PollFlags::POLLIN),
-        ];
-        match poll(&mut fds, PollTimeout::from(ms)) {
-            Ok(_) | Err(nix::errno::Errno::EINTR) => Ok(()),
-            Err(e) => Err(anyhow::Error::from(e).context("poll")),
-        }
-    }
-
-    /// Client opens and closes of the pty slave, in order (a close and the next open may come in
-    /// one batch).
-    fn client_events(&mut self) {
-        let Some(w) = self.watch else { return };
-        let (relay, log, openers) = (&mut *self.relay, self.log, &mut self.openers);
-        w.read_events(|opened| {
-            if opened {
-                *openers += 1;
-                if *openers == 1 {
-                    tracing::info!("client connected");
-                    relay.client_changed();
-                    if let Some(l) = log {
-                        l.try_event(wall_ns(), Event::ClientConnected);
-                    }
-                }
-            } else {
-                *openers = (*openers - 1).max(0);
-                if *openers == 0 {
-                    tracing::info!("client disconnected");
-                    if let Some(l) = log {
-                        l.try_event(wall_ns(), Event::ClientDisconnected);
-                    }
-                }
-            }
-        });
-    }
-
-    /// Device gone: tries to reopen it now and then; gone beyond `device_timeout` is an error.
-    fn reopen_device(&mut self, device_timeout: Option<Duration>) -> anyhow::Result<()> {
-        if self.dev.is_some() || self.last_try.elapsed() < REOPEN_INTERVAL {
-            return Ok(());
-        }
-        self.last_try = Instant::now();
-        match DevicePort::open(&self.args.device, DEFAULT_BAUD) {
-            Ok(d) => {
-                let gap = self.gone_since.elapsed();
-                tracing::info!("device back after {:.1} s", gap.as_secs_f64());
-                self.dev = Some(d);
-                self.relay.device_reopened(DEFAULT_BAUD);
-                if let Some(l) = self.log {
-                    l.try_event(
-                        wall_ns(),
-                        Event::DeviceReconnected {
-                            port: Port::Aurora,
-                            gap_ns: u64::try_from(gap.as_nanos()).unwrap_or(u64::MAX),
-                        },
-                    );
-                }
-                Ok(())
-            }
-            Err(e) if device_timeout.is_some_and(|t| self.gone_since.elapsed() >= t) => Err(e
-                .context(format!(
-                    "the device was gone for more than --device-timeout {} s",
-                    self.args.device_timeout.unwrap_or(0.0)
-                ))),
-            Err(_) => Ok(()),
-        }
-    }
-
-    /// Client bytes and line-control packets (breaks) from the pty master.
-    fn client_bytes(&mut self) -> anyhow::Result<()> {
-        loop {
-            let packet = self
-                .pty
-                .read_packet(&mut self.client_buf)
-                .context("read from the pty master")?;
-            match packet {
-                Packet::Empty => return Ok(()),
-                Packet::Control(ctrl) => self.breaks.on_control(ctrl, Instant::now()),
-                Packet::Data(bytes) => {
-                    self.breaks.on_data();
-                    let Some(d) = self.dev.as_mut().filter(|_| self.failure.is_none()) else {
-                        // No device: the bytes go nowhere, as on an unplugged line.
-                        if let Some(l) = self.log {
-                            l.try_serial(SerialDirection::FromClient, wall_ns(), bytes);
-                        }
-                        continue;
-                    };
-                    let baud = self.pty.client_line().ok().and_then(|l| l.baud);
-                    let mut io = ProxyIo::new(d, self.pty, self.log, self.session);
-                    if let Err(e) = self.relay.on_client_bytes(bytes, baud, &mut io) {
-                        self.failure = Some(e);
-                    }
-                }
-            }
-        }
-    }
-
-    /// Device bytes, until the port has nothing more or fails.
-    fn device_bytes(&mut self) {
-        while self.failure.is_none() {
-            let Some(d) = self.dev.as_mut() else { return };
-            match d.read(&mut self.device_buf) {
-                Ok(DeviceRead::Data(n)) => {
-                    let read_at = Instant::now();
-                    let bytes = self.device_buf.get(..n).unwrap_or(&[]);
-                    let mut io = ProxyIo::new(d, self.pty, self.log, self.session);
-                    if let Err(e) = self.relay.on_device_bytes(bytes, read_at, &mut io) {
-                        self.failure = Some(e);
-                    }
-                }
-                Ok(DeviceRead::Empty) => return,
-                Ok(DeviceRead::Gone) => {
-                    self.failure = Some(std::io::Error::other("the port went away"));
-                }
-                Err(e) => self.failure = Some(e),
-            }
-        }
-    }
-
-    /// Timers: an inferred client break, the steps of a device reset.
-    fn timers(&mut self) {
-        let Some(d) = self.dev.as_mut().filter(|_| self.failure.is_none()) else {
-            // Nothing to reset without a device.
-            let _ = self.breaks.poll(Instant::now(), true);
-            return;
-        };
-        let now = Instant::now();
-        let mut io = ProxyIo::new(d, self.pty, self.log, self.session);
-        let r = if self.breaks.poll(now, self.relay.device_busy()) {
-            tracing::info!(
-                "client break inferred: answering RESET locally, resetting the device gently"
-            );
-            self.relay.on_client_break(now, &mut io)
-        } else {
-            self.relay.poll(now, &mut io)
-        };
-        if let Err(e) = r {
-            self.failure = Some(e);
-        }
-    }
-
-    /// A port failure this turn: the device is gone until its path returns.
-    fn device_failure(&mut self) {
-        let Some(e) = self.failure.take() else { return };
-        if self.dev.is_none() {
-            return;
-        }
-        tracing::warn!("device lost: {e}; waiting for it to return");
-        if let Some(l) = self.log {
-            l.try_event(wall_ns(), Event::DeviceLost { port: Port::Aurora });
-        }
-        self.dev = None;
-        self.gone_since = Instant::now();
-        self.last_try = Instant::now();
-    }
-}
-
 /// A `VER 0` reply seen in the session: metadata, and the calibration's device check.
 fn on_version(
     relay: &mut Relay,
@@ -604,87 +357,6 @@ fn ask_line(device: &mut DevicePort, cmd: &[u8], timeout: Duration) -> Option<Ve
     None
 }
 
-/// The relay's view of the ports and the log.
-struct ProxyIo<'a> {
-    device: &'a mut DevicePort,
-    client: &'a Pty,
-    log: Option<&'a BackgroundWriter>,
-    session: &'a mut Session,
-}
-
-impl<'a> ProxyIo<'a> {
-    fn new(
-        device: &'a mut DevicePort,
-        client: &'a Pty,
-        log: Option<&'a BackgroundWriter>,
-        session: &'a mut Session,
-    ) -> Self {
-        ProxyIo {
-            device,
-            client,
-            log,
-            session,
-        }
-    }
-}
-
-impl RelayIo for ProxyIo<'_> {
-    fn to_device(&mut self, bytes: &[u8]) -> std::io::Result<()> {
-        self.device.write_all(bytes)
-    }
-
-    fn to_client(&mut self, bytes: &[u8]) -> std::io::Result<()> {
-        let n = self.client.write_all(bytes, CLIENT_WRITE_TIMEOUT)?;
-        if n < bytes.len() {
-            self.session.client_drops += (bytes.len() - n) as u64;
-            tracing::warn!(
-                "the client did not read; {} reply bytes dropped",
-                bytes.len() - n
-            );
-        }
-        Ok(())
-    }
-
-    fn set_device_baud(&mut self, bps: u32) -> std::io::Result<()> {
-        tracing::debug!("device port to {bps} baud");
-        self.device.set_baud(bps)
-    }
-
-    fn device_break(&mut self) -> std::io::Result<()> {
-        self.device.send_break()
-    }
-
-    fn frame(&mut self, raw: &FrameRecord, corrected: Option<&FrameRecord>) {
-        if let Some(l) = self.log {
-            l.try_frame(FrameTopic::AuroraFrames, *raw);
-            if let Some(c) = corrected {
-                l.try_frame(FrameTopic::AuroraCorrected, *c);
-            }
-        }
-    }
-
-    fn serial(&mut self, direction: SerialDirection, log_time: u64, bytes: &[u8]) {
-        if let Some(l) = self.log {
-            l.try_serial(direction, log_time, bytes);
-        }
-    }
-
-    fn event(&mut self, log_time: u64, event: Event) {
-        if let Some(l) = self.log {
-            l.try_event(log_time, event);
-        }
-    }
-
-    fn device_version(&mut self, text: &str) {
-        // Rare (VER 0): the loop acts on it after this read.
-        self.session.version_seen = Some(text.to_owned());
-    }
-
-    fn wall_ns(&self) -> u64 {
-        wall_ns()
-    }
-}
-
 /// Wall-clock ns since the Unix epoch.
 fn wall_ns() -> u64 {
     let d = SystemTime::now()
@@ -745,69 +417,4 @@ fn print_summary(
     )?;
     out.flush()?;
     Ok(())
-}
-
-/// A group name or number (`--link-group`).
-fn group_id(group: &str) -> anyhow::Result<u32> {
-    if let Ok(gid) = group.parse::<u32>() {
-        return Ok(gid);
-    }
-    let found = nix::unistd::Group::from_name(group)
-        .with_context(|| format!("looking up the group {group}"))?;
-    found
-        .map(|g| g.gid.as_raw())
-        .with_context(|| format!("no group named {group} (--link-group)"))
-}
-
-/// Mode 0600 on the pty slave, or 0660 with the group.
-fn set_slave_access(slave: &Path, group: Option<u32>) -> anyhow::Result<()> {
-    let mode = match group {
-        Some(gid) => {
-            std::os::unix::fs::chown(slave, None, Some(gid))
-                .with_context(|| format!("cannot give {} to group {gid}", slave.display()))?;
-            0o660
-        }
-        None => 0o600,
-    };
-    std::fs::set_permissions(slave, std::fs::Permissions::from_mode(mode))
-        .with_context(|| format!("cannot set the mode of {}", slave.display()))
-}
-
-/// An inotify watch of the pty slave: its opens and closes by clients.
-struct SlaveWatch {
-    inotify: Inotify,
-}
-
-impl SlaveWatch {
-    fn new(slave: &Path) -> Option<SlaveWatch> {
-        let inotify = Inotify::init(InitFlags::IN_NONBLOCK | InitFlags::IN_CLOEXEC).ok()?;
-        let mask = AddWatchFlags::IN_OPEN
-            | AddWatchFlags::IN_CLOSE_WRITE
-            | AddWatchFlags::IN_CLOSE_NOWRITE;
-        inotify.add_watch(slave, mask).ok()?;
-        Some(SlaveWatch { inotify })
-    }
-
-    fn fd(&self) -> BorrowedFd<'_> {
-        self.inotify.as_fd()
-    }
-
-    /// Calls `f(true)` per open and `f(false)` per close since the last call, in order.
-    fn read_events(&self, mut f: impl FnMut(bool)) {
-        let closed = AddWatchFlags::IN_CLOSE_WRITE | AddWatchFlags::IN_CLOSE_NOWRITE;
-        // Non-blocking: an error (EAGAIN) means nothing more to read.
-        while let Ok(events) = self.inotify.read_events() {
-            if events.is_empty() {
-                break;
-            }
-            for e in events {
-                if e.mask.contains(AddWatchFlags::IN_OPEN) {
-                    f(true);
-                }
-                if e.mask.intersects(closed) {
-                    f(false);
-                }
-            }
-        }
-    }
 }

@@ -1,5 +1,6 @@
-//! The binary's I/O: pseudo-terminals for clients and virtual devices, and the serial port of a
-//! real device.
+//! The binary's I/O: pseudo-terminals for clients and virtual devices, the watch of a client
+//! pty's slave, and the serial port of a real device.
 
 pub mod pty;
 pub mod serial;
+pub mod slave;
