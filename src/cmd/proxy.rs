@@ -396,8 +396,14 @@ fn print_summary(
         out,
         "replies: {} ({} BX/TX with a bad CRC, passed on as they were); commands: {}; COMM \
          refused: {}; client resets answered: {}; breaks sent to the device: {}; reply bytes the \
-         client did not read: {client_drops}",
-        s.replies, s.bad_crc_replies, s.commands, s.refused_comm, s.local_resets, s.device_breaks
+         client did not read: {client_drops}; tools beyond the 16 a log record holds: {}",
+        s.replies,
+        s.bad_crc_replies,
+        s.commands,
+        s.refused_comm,
+        s.local_resets,
+        s.device_breaks,
+        s.dropped_tools
     )?;
     match log {
         Some(l) => writeln!(
