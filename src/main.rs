@@ -9,11 +9,9 @@ use std::process::ExitCode;
 use clap::Parser;
 
 mod args;
-mod calibfile;
 mod cli;
 mod cmd;
 mod console;
-mod data;
 mod io;
 mod record;
 

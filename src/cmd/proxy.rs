@@ -1,40 +1,39 @@
 //! `emcal proxy`: the transparent correcting proxy between an NDI Aurora and navigation software
 //! (`interfaces.md`, "emcal proxy"; ndi-protocol.md §8).
 //!
-//! One thread runs the I/O loop: `poll` on the client's pty master, the device port and an
-//! inotify watch of the pty slave (client opens and closes), with a short timeout for the timers.
+//! One thread runs the I/O loop (`io_loop`): `poll` on the client's pty master, the device port
+//! and an inotify watch of the pty slave (`crate::io::slave`: client opens and closes), with a
+//! short timeout for the timers.
 //! What the ports give goes to the sans-IO [`Relay`], which forwards, corrects and frames; logging
 //! goes through a [`BackgroundWriter`] (bounded queue, never blocks, drops counted). The device may
 //! vanish (unplugged, virtual device restarted): that is a gap, logged, and the port is reopened when
 //! its path returns (`--device-timeout` ends the wait). SIGINT/SIGTERM finalise the log and print a
 //! summary on stdout.
 
-use std::ffi::CString;
 use std::io::Write as _;
-use std::os::fd::{AsFd, AsRawFd, BorrowedFd, FromRawFd, OwnedFd};
-use std::os::unix::ffi::OsStrExt;
-use std::os::unix::fs::PermissionsExt;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::ExitCode;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::Ordering;
 
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use anyhow::{Context, bail};
 use emcal_log::{
     BackgroundOptions, BackgroundWriter, CALIBRATION_ATTACHMENT, CALIBRATION_MEDIA_TYPE, Event,
-    FrameRecord, FrameTopic, LogOptions, LogWriter, Port, SESSION_METADATA, SerialDirection,
-    SessionInfo,
+    LogOptions, LogWriter, SESSION_METADATA, SessionInfo,
 };
-use nix::poll::{PollFd, PollFlags, PollTimeout, poll};
 
-use crate::data::parse_handle;
-use crate::io::pty::{BreakDetector, Packet, Pty};
-use crate::io::serial::{DevicePort, DeviceRead};
+use crate::io::pty::Pty;
+use crate::io::serial::DevicePort;
+use crate::io::slave::{SlaveWatch, group_id, set_slave_access};
+use emcal_calib::parse_handle;
 use emcal_ndi::CommSettings;
 use emcal_ndi::client::requests::{Ack, Comm, Ver};
 use emcal_ndi::client::{Client, ClientOptions, Request};
-use emcal_proxy::relay::{DEFAULT_BAUD, Relay, RelayIo, RelayOptions};
+use emcal_proxy::relay::{DEFAULT_BAUD, Relay, RelayOptions};
+use io_loop::IoLoop;
+
+mod io_loop;
 
 /// Flags of `emcal proxy`.
 #[derive(Debug, clap::Args)]
@@ -75,10 +74,6 @@ pub struct ProxyArgs {
     pub ignore_client_baud: bool,
 }
 
-/// One `poll` waits at most this long (bounds the reaction to a stop request).
-const POLL_SLICE: Duration = Duration::from_millis(20);
-/// A write to the client gives up (drops the rest, as a line would) after this.
-const CLIENT_WRITE_TIMEOUT: Duration = Duration::from_secs(2);
 /// How often a vanished device's path is tried.
 const REOPEN_INTERVAL: Duration = Duration::from_millis(200);
 /// How long the start-up `VER 0` query waits for the device.
@@ -92,7 +87,7 @@ pub fn run(args: ProxyArgs) -> anyhow::Result<ExitCode> {
         bail!("--device-timeout must be a number of seconds ≥ 0, not {s}");
     }
     let device_timeout = args.device_timeout.map(Duration::from_secs_f64);
-    crate::cmd::sim::check_link_arg(&args.link)?;
+    crate::io::pty::check_link_arg(&args.link)?;
     let group = match &args.link_group {
         Some(g) => Some(group_id(g)?),
         None => None,
@@ -100,17 +95,16 @@ pub fn run(args: ProxyArgs) -> anyhow::Result<ExitCode> {
 
     let calibration = match &args.calib {
         Some(path) => {
-            let c = crate::calibfile::load(path)?;
+            let c = emcal_calib::calibfile::load(path)?;
             let text = std::fs::read(path)
                 .with_context(|| format!("reading the calibration file {}", path.display()))?;
             Some((c, text))
         }
         None => None,
     };
-    let corrector = match &calibration {
-        Some((c, _)) => Some(crate::calibfile::corrector(c, false)?),
-        None => None,
-    };
+    let corrector = calibration
+        .as_ref()
+        .map(|(c, _)| emcal_calib::calibfile::corrector(c, false));
     let calib_serial = calibration
         .as_ref()
         .and_then(|(c, _)| c.device.serial.clone());
@@ -146,7 +140,7 @@ pub fn run(args: ProxyArgs) -> anyhow::Result<ExitCode> {
     };
     match find_device(&mut device, &device_bauds) {
         Some(text) => {
-            info.device_serial = crate::data::serial_from_text(&text);
+            info.device_serial = emcal_calib::serial::serial_from_text(&text);
             info.device_version = Some(text);
             if calibration.is_some() {
                 check_device(
@@ -214,7 +208,7 @@ pub fn run(args: ProxyArgs) -> anyhow::Result<ExitCode> {
         version_seen: None,
         client_drops: 0,
     };
-    let outcome = io_loop(
+    let outcome = IoLoop::new(
         &args,
         &pty,
         device,
@@ -222,9 +216,8 @@ pub fn run(args: ProxyArgs) -> anyhow::Result<ExitCode> {
         log.as_ref(),
         watch.as_ref(),
         &mut state,
-        &stop,
-        device_timeout,
-    );
+    )
+    .run(&stop, device_timeout);
     drop(guard);
 
     if let Some(bg) = &log {
@@ -248,190 +241,6 @@ struct Session {
     client_drops: u64,
 }
 
-#[allow(clippy::too_many_arguments)]
-fn io_loop(
-    args: &ProxyArgs,
-    pty: &Pty,
-    device: DevicePort,
-    relay: &mut Relay,
-    log: Option<&BackgroundWriter>,
-    watch: Option<&SlaveWatch>,
-    session: &mut Session,
-    stop: &AtomicBool,
-    device_timeout: Option<Duration>,
-) -> anyhow::Result<()> {
-    let mut breaks = BreakDetector::new();
-    let mut client_buf = vec![0u8; 4096];
-    let mut device_buf = vec![0u8; 4096];
-    let mut openers: i64 = 0;
-    // The device port, or since when it is gone.
-    let mut dev: Option<DevicePort> = Some(device);
-    let mut gone_since = Instant::now();
-    let mut last_try = Instant::now();
-    while !stop.load(Ordering::SeqCst) {
-        let now = Instant::now();
-        let mut wait = POLL_SLICE;
-        for d in [breaks.deadline(), relay.deadline()].into_iter().flatten() {
-            wait = wait.min(d.saturating_duration_since(now));
-        }
-        let ms = u16::try_from(wait.as_millis()).unwrap_or(u16::MAX);
-        {
-            // Fixed slots (no allocation per turn): an absent fd is stood in for by the master.
-            let master = pty.master_fd();
-            let mut fds = [
-                PollFd::new(master, PollFlags::POLLIN),
-                PollFd::new(
-                    dev.as_ref().map_or(master, DevicePort::fd),
-                    PollFlags::POLLIN,
-                ),
-                PollFd::new(watch.map_or(master, SlaveWatch::fd), PollFlags::POLLIN),
-            ];
-            match poll(&mut fds, PollTimeout::from(ms)) {
-                Ok(_) | Err(nix::errno::Errno::EINTR) => {}
-                Err(e) => return Err(anyhow::Error::from(e).context("poll")),
-            }
-        }
-
-        // Client opens and closes.
-        if let Some(w) = watch {
-            // In order: a close and the next open may come in one batch.
-            w.read_events(|opened| {
-                if opened {
-                    openers += 1;
-                    if openers == 1 {
-                        tracing::info!("client connected");
-                        relay.client_changed();
-                        if let Some(l) = log {
-                            l.try_event(wall_ns(), Event::ClientConnected);
-                        }
-                    }
-                } else {
-                    openers = (openers - 1).max(0);
-                    if openers == 0 {
-                        tracing::info!("client disconnected");
-                        if let Some(l) = log {
-                            l.try_event(wall_ns(), Event::ClientDisconnected);
-                        }
-                    }
-                }
-            });
-        }
-
-        // Device gone: try to reopen it now and then.
-        if dev.is_none() && last_try.elapsed() >= REOPEN_INTERVAL {
-            last_try = Instant::now();
-            match DevicePort::open(&args.device, DEFAULT_BAUD) {
-                Ok(d) => {
-                    let gap = gone_since.elapsed();
-                    tracing::info!("device back after {:.1} s", gap.as_secs_f64());
-                    dev = Some(d);
-                    relay.device_reopened(DEFAULT_BAUD);
-                    if let Some(l) = log {
-                        l.try_event(
-                            wall_ns(),
-                            Event::DeviceReconnected {
-                                port: Port::Aurora,
-                                gap_ns: u64::try_from(gap.as_nanos()).unwrap_or(u64::MAX),
-                            },
-                        );
-                    }
-                }
-                Err(e) => {
-                    if device_timeout.is_some_and(|t| gone_since.elapsed() >= t) {
-                        return Err(e.context(format!(
-                            "the device was gone for more than --device-timeout {} s",
-                            args.device_timeout.unwrap_or(0.0)
-                        )));
-                    }
-                }
-            }
-        }
-
-        let mut failure: Option<std::io::Error> = None;
-        // Client bytes.
-        loop {
-            let packet = pty
-                .read_packet(&mut client_buf)
-                .context("read from the pty master")?;
-            match packet {
-                Packet::Empty => break,
-                Packet::Control(ctrl) => breaks.on_control(ctrl, Instant::now()),
-                Packet::Data(bytes) => {
-                    breaks.on_data();
-                    let Some(d) = dev.as_mut().filter(|_| failure.is_none()) else {
-                        // No device: the bytes go nowhere, as on an unplugged line.
-                        if let Some(l) = log {
-                            l.try_serial(SerialDirection::FromClient, wall_ns(), bytes);
-                        }
-                        continue;
-                    };
-                    let baud = pty.client_line().ok().and_then(|l| l.baud);
-                    let mut io = ProxyIo::new(d, pty, log, session);
-                    if let Err(e) = relay.on_client_bytes(bytes, baud, &mut io) {
-                        failure = Some(e);
-                    }
-                }
-            }
-        }
-
-        // Device bytes.
-        while failure.is_none() {
-            let Some(d) = dev.as_mut() else { break };
-            match d.read(&mut device_buf) {
-                Ok(DeviceRead::Data(n)) => {
-                    let read_at = Instant::now();
-                    let bytes = device_buf.get(..n).unwrap_or(&[]);
-                    let mut io = ProxyIo::new(d, pty, log, session);
-                    if let Err(e) = relay.on_device_bytes(bytes, read_at, &mut io) {
-                        failure = Some(e);
-                    }
-                }
-                Ok(DeviceRead::Empty) => break,
-                Ok(DeviceRead::Gone) => failure = Some(std::io::Error::other("the port went away")),
-                Err(e) => failure = Some(e),
-            }
-        }
-        if let Some(text) = session.version_seen.take() {
-            on_version(relay, log, session, text);
-        }
-
-        // Timers: an inferred client break, the steps of a device reset.
-        match dev.as_mut().filter(|_| failure.is_none()) {
-            Some(d) => {
-                let now = Instant::now();
-                let mut io = ProxyIo::new(d, pty, log, session);
-                let r = if breaks.poll(now, relay.device_busy()) {
-                    tracing::info!(
-                        "client break inferred: answering RESET locally, resetting the device gently"
-                    );
-                    relay.on_client_break(now, &mut io)
-                } else {
-                    relay.poll(now, &mut io)
-                };
-                if let Err(e) = r {
-                    failure = Some(e);
-                }
-            }
-            None => {
-                // Nothing to reset without a device.
-                let _ = breaks.poll(Instant::now(), true);
-            }
-        }
-        if let Some(e) = failure
-            && dev.is_some()
-        {
-            tracing::warn!("device lost: {e}; waiting for it to return");
-            if let Some(l) = log {
-                l.try_event(wall_ns(), Event::DeviceLost { port: Port::Aurora });
-            }
-            dev = None;
-            gone_since = Instant::now();
-            last_try = Instant::now();
-        }
-    }
-    Ok(())
-}
-
 /// A `VER 0` reply seen in the session: metadata, and the calibration's device check.
 fn on_version(
     relay: &mut Relay,
@@ -439,7 +248,7 @@ fn on_version(
     session: &mut Session,
     text: String,
 ) {
-    let serial = crate::data::serial_from_text(&text);
+    let serial = emcal_calib::serial::serial_from_text(&text);
     if session.info.device_version.as_deref() != Some(text.as_str()) {
         session.info.device_serial = serial.clone();
         session.info.device_version = Some(text);
@@ -543,87 +352,6 @@ fn ask_line<R: Request>(
     }
 }
 
-/// The relay's view of the ports and the log.
-struct ProxyIo<'a> {
-    device: &'a mut DevicePort,
-    client: &'a Pty,
-    log: Option<&'a BackgroundWriter>,
-    session: &'a mut Session,
-}
-
-impl<'a> ProxyIo<'a> {
-    fn new(
-        device: &'a mut DevicePort,
-        client: &'a Pty,
-        log: Option<&'a BackgroundWriter>,
-        session: &'a mut Session,
-    ) -> Self {
-        ProxyIo {
-            device,
-            client,
-            log,
-            session,
-        }
-    }
-}
-
-impl RelayIo for ProxyIo<'_> {
-    fn to_device(&mut self, bytes: &[u8]) -> std::io::Result<()> {
-        self.device.write_all(bytes)
-    }
-
-    fn to_client(&mut self, bytes: &[u8]) -> std::io::Result<()> {
-        let n = self.client.write_all(bytes, CLIENT_WRITE_TIMEOUT)?;
-        if n < bytes.len() {
-            self.session.client_drops += (bytes.len() - n) as u64;
-            tracing::warn!(
-                "the client did not read; {} reply bytes dropped",
-                bytes.len() - n
-            );
-        }
-        Ok(())
-    }
-
-    fn set_device_baud(&mut self, bps: u32) -> std::io::Result<()> {
-        tracing::debug!("device port to {bps} baud");
-        self.device.set_baud(bps)
-    }
-
-    fn device_break(&mut self) -> std::io::Result<()> {
-        self.device.send_break()
-    }
-
-    fn frame(&mut self, raw: &FrameRecord, corrected: Option<&FrameRecord>) {
-        if let Some(l) = self.log {
-            l.try_frame(FrameTopic::AuroraFrames, *raw);
-            if let Some(c) = corrected {
-                l.try_frame(FrameTopic::AuroraCorrected, *c);
-            }
-        }
-    }
-
-    fn serial(&mut self, direction: SerialDirection, log_time: u64, bytes: &[u8]) {
-        if let Some(l) = self.log {
-            l.try_serial(direction, log_time, bytes);
-        }
-    }
-
-    fn event(&mut self, log_time: u64, event: Event) {
-        if let Some(l) = self.log {
-            l.try_event(log_time, event);
-        }
-    }
-
-    fn device_version(&mut self, text: &str) {
-        // Rare (VER 0): the loop acts on it after this read.
-        self.session.version_seen = Some(text.to_owned());
-    }
-
-    fn wall_ns(&self) -> u64 {
-        wall_ns()
-    }
-}
-
 /// Wall-clock ns since the Unix epoch.
 fn wall_ns() -> u64 {
     let d = SystemTime::now()
@@ -663,8 +391,14 @@ fn print_summary(
         out,
         "replies: {} ({} BX/TX with a bad CRC, passed on as they were); commands: {}; COMM \
          refused: {}; client resets answered: {}; breaks sent to the device: {}; reply bytes the \
-         client did not read: {client_drops}",
-        s.replies, s.bad_crc_replies, s.commands, s.refused_comm, s.local_resets, s.device_breaks
+         client did not read: {client_drops}; tools beyond the 16 a log record holds: {}",
+        s.replies,
+        s.bad_crc_replies,
+        s.commands,
+        s.refused_comm,
+        s.local_resets,
+        s.device_breaks,
+        s.dropped_tools
     )?;
     match log {
         Some(l) => writeln!(
@@ -685,92 +419,3 @@ fn print_summary(
     out.flush()?;
     Ok(())
 }
-
-/// A group name or number from /etc/group.
-fn group_id(group: &str) -> anyhow::Result<u32> {
-    if let Ok(gid) = group.parse::<u32>() {
-        return Ok(gid);
-    }
-    let text = std::fs::read_to_string("/etc/group").context("reading /etc/group")?;
-    text.lines()
-        .filter_map(|l| {
-            let mut f = l.split(':');
-            let name = f.next()?;
-            let _ = f.next();
-            let gid = f.next()?.parse::<u32>().ok()?;
-            (name == group).then_some(gid)
-        })
-        .next()
-        .with_context(|| format!("no group named {group} (--link-group)"))
-}
-
-/// Mode 0600 on the pty slave, or 0660 with the group.
-fn set_slave_access(slave: &Path, group: Option<u32>) -> anyhow::Result<()> {
-    let mode = match group {
-        Some(gid) => {
-            std::os::unix::fs::chown(slave, None, Some(gid))
-                .with_context(|| format!("cannot give {} to group {gid}", slave.display()))?;
-            0o660
-        }
-        None => 0o600,
-    };
-    std::fs::set_permissions(slave, std::fs::Permissions::from_mode(mode))
-        .with_context(|| format!("cannot set the mode of {}", slave.display()))
-}
-
-/// An inotify watch of the pty slave: its opens and closes by clients.
-struct SlaveWatch {
-    fd: OwnedFd,
-}
-
-impl SlaveWatch {
-    fn new(slave: &Path) -> Option<SlaveWatch> {
-        use nix::libc;
-        // SAFETY: plain syscall; the result is checked before use.
-        let raw = unsafe { libc::inotify_init1(libc::IN_NONBLOCK | libc::IN_CLOEXEC) };
-        if raw < 0 {
-            return None;
-        }
-        // SAFETY: `raw` is a fresh fd we own from here on.
-        let fd = unsafe { OwnedFd::from_raw_fd(raw) };
-        let path = CString::new(slave.as_os_str().as_bytes()).ok()?;
-        let mask = libc::IN_OPEN | libc::IN_CLOSE_WRITE | libc::IN_CLOSE_NOWRITE;
-        // SAFETY: `fd` is an inotify fd and `path` a NUL-terminated string that outlives the call.
-        let wd = unsafe { libc::inotify_add_watch(fd.as_raw_fd(), path.as_ptr(), mask) };
-        (wd >= 0).then_some(SlaveWatch { fd })
-    }
-
-    fn fd(&self) -> BorrowedFd<'_> {
-        self.fd.as_fd()
-    }
-
-    /// Calls `f(true)` per open and `f(false)` per close since the last call, in order.
-    fn read_events(&self, mut f: impl FnMut(bool)) {
-        use nix::libc;
-        let mut buf = [0u8; 1024];
-        loop {
-            let n = match nix::unistd::read(&self.fd, &mut buf) {
-                Ok(n) if n > 0 => n,
-                _ => break,
-            };
-            let mut at = 0;
-            let head = std::mem::size_of::<libc::inotify_event>();
-            while at + head <= n {
-                let mut ev = [0u8; 16];
-                ev.copy_from_slice(&buf[at..at + 16]);
-                let mask = u32::from_ne_bytes([ev[4], ev[5], ev[6], ev[7]]);
-                let len = u32::from_ne_bytes([ev[12], ev[13], ev[14], ev[15]]) as usize;
-                if mask & libc::IN_OPEN != 0 {
-                    f(true);
-                }
-                if mask & (libc::IN_CLOSE_WRITE | libc::IN_CLOSE_NOWRITE) != 0 {
-                    f(false);
-                }
-                at += head + len;
-            }
-        }
-    }
-}
-
-// inotify_event: wd i32, mask u32, cookie u32, len u32, then the name.
-const _: () = assert!(std::mem::size_of::<nix::libc::inotify_event>() == 16);

@@ -3,44 +3,21 @@
 
 use std::collections::BTreeMap;
 
-use emcal_log::{FrameRecord, SessionInfo, ToolSample};
-use emcal_ndi::codec::bx::{BxReply, HandleData};
+use emcal_log::{FrameRecord, SessionInfo};
+use emcal_ndi::codec::bx::BxReply;
 
 use super::{DeviceInfo, Role};
 
 /// The log record of one BX reply (at most [`emcal_log::MAX_TOOLS`] tools; more are dropped with
 /// a warning).
 pub fn frame_record(log_time: u64, reply: &BxReply) -> FrameRecord {
-    let mut record = FrameRecord::new(log_time);
-    for h in &reply.handles {
-        let sample = match h.data {
-            HandleData::Valid {
-                q,
-                t,
-                rms,
-                port_status,
-                frame,
-            } => ToolSample::ok(
-                h.handle,
-                q.map(f64::from),
-                t.map(f64::from),
-                f64::from(rms),
-                port_status,
-                frame,
-            ),
-            HandleData::Missing { port_status, frame } => {
-                ToolSample::missing(h.handle, port_status, frame)
-            }
-            HandleData::Disabled => ToolSample::disabled(h.handle),
-        };
-        if record.push(sample).is_err() {
-            tracing::warn!(
-                "a reply with {} tools: only the first {} are logged",
-                reply.handles.len(),
-                emcal_log::MAX_TOOLS
-            );
-            break;
-        }
+    let (record, dropped) = emcal_proxy::records::bx_record(log_time, &reply.handles);
+    if dropped > 0 {
+        tracing::warn!(
+            "a reply with {} tools: only the first {} are logged",
+            reply.handles.len(),
+            emcal_log::MAX_TOOLS
+        );
     }
     record
 }
@@ -168,7 +145,7 @@ impl Counts {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use emcal_ndi::codec::bx::BxHandle;
+    use emcal_ndi::codec::bx::{BxHandle, HandleData};
 
     fn reply(frame: u32, status_b: u8) -> BxReply {
         let valid = HandleData::Valid {
