@@ -37,17 +37,20 @@
 
 mod background;
 mod error;
+mod frames;
 mod reader;
 pub mod schema;
 mod writer;
 
 pub use background::{BackgroundOptions, BackgroundWriter, SERIAL_CHUNK, WriterStats};
 pub use error::{Error, Result};
+pub use frames::{
+    CopyStats, FrameMessage, FrameStream, Frames, TopicCounts, copy_through, is_frame_topic,
+    read_frame_topics, read_frames, topic_counts,
+};
 pub use mcap::write::NoSeek;
 pub use reader::{
-    ChannelInfo, CopyStats, FrameMessage, FrameStream, Frames, LogReader, LogRecord, Message,
-    ReaderOptions, ReaderStats, SchemaInfo, TopicCounts, Truncation, copy_through, is_frame_topic,
-    read_frame_topics, read_frames, topic_counts,
+    ChannelInfo, LogReader, LogRecord, Message, ReaderOptions, ReaderStats, SchemaInfo, Truncation,
 };
 pub use schema::{
     AURORA_CORRECTED, AURORA_FRAMES, EVENTS, Event, FOXGLOVE_CORRECTED, FOXGLOVE_RAW,
