@@ -1,5 +1,6 @@
 //! The binary's I/O: pseudo-terminals for clients and virtual devices, and the serial port of a
-//! real device.
+//! real device, and the OpenIGTLink server.
 
+pub mod igtl;
 pub mod pty;
 pub mod serial;

@@ -242,7 +242,10 @@ pub fn transform_name(handle: u8, raw: bool) -> NameBuf {
     const HEX: &[u8; 16] = b"0123456789ABCDEF";
     let mut name = NameBuf::default();
     name.put(b"Sensor");
-    name.put(&[HEX[usize::from(handle >> 4)], HEX[usize::from(handle & 0xF)]]);
+    name.put(&[
+        HEX[usize::from(handle >> 4)],
+        HEX[usize::from(handle & 0xF)],
+    ]);
     if raw {
         name.put(b"Raw");
     }
@@ -333,7 +336,9 @@ mod tests {
         assert_eq!(got.len(), 2);
         assert_eq!(got[0].0, "Sensor0AToTracker");
         assert_eq!(got[1].0, "Sensor0ARawToTracker");
-        let ts = Timestamp::from_unix_nanos(raw.log_time).unwrap().unix_nanos();
+        let ts = Timestamp::from_unix_nanos(raw.log_time)
+            .unwrap()
+            .unix_nanos();
         assert_eq!(got[0].1, ts);
         assert!((raw.log_time as i64 - ts as i64).abs() < 2);
         assert_eq!(got[0].2.matrix4()[0][3], 1.5);
