@@ -19,3 +19,5 @@ mod demo;
 mod proxy_clients;
 mod proxy_common;
 mod proxy_device;
+
+mod igtl_proxy;

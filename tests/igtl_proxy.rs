@@ -1,0 +1,437 @@
+//! `emcal proxy --igtl-port`: OpenIGTLink clients (framing by pyigtl, `tests/python/igtl_client.py`)
+//! against the proxy in front of the virtual Aurora.
+//!
+//! - every TRANSFORM received equals the pose of the proxy's log (`/aurora/corrected` for
+//!   `Sensor<handle>ToTracker`, `/aurora/frames` for `Sensor<handle>RawToTracker`; the 4 × 4
+//!   built here with nalgebra from the logged quaternion and translation, to float precision),
+//!   stamped with the frame's `log_time`, and ≥ 99 % of the device's frames arrive;
+//! - a second client that never reads costs the reading one and the serial client nothing
+//!   (nothing lost, p99 delay within 1 ms of the run without it) and loses its own oldest messages;
+//! - hostile clients (bad size, huge body size, bad CRC) are closed with a log line while another
+//!   client goes on, with the proxy polling the device itself (`--igtl-poll`).
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::Path;
+use std::process::Command;
+use std::time::Duration;
+
+use emcal_igtl::Timestamp;
+use emcal_log::{ToolStatus, TrackerFrame};
+use nalgebra::{Quaternion, UnitQuaternion};
+use serde_json::Value;
+
+use crate::proxy_common::{SIM_SERIAL, read_log, write_calibration};
+use crate::util::{Running, emcal_bin, python, python_script, run_with_timeout, start_sim};
+
+const SCENARIO: &str = r#"
+seed = 5
+[[tools]]
+kind = "6dof"
+[[tools]]
+kind = "dual-5dof"
+"#;
+
+/// A free TCP port on 127.0.0.1 (bound, read, released).
+fn free_port() -> u16 {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind a free port");
+    l.local_addr().expect("local addr").port()
+}
+
+/// `igtl_client.py MODE 127.0.0.1 PORT ARG`, started and connected.
+fn igtl_client(mode: &str, port: u16, arg: &str) -> Running {
+    let mut cmd = Command::new(python());
+    cmd.arg(python_script("igtl_client.py"))
+        .args([mode, "127.0.0.1", &port.to_string(), arg]);
+    let mut c = Running::spawn(cmd);
+    c.wait_line("connected", Duration::from_secs(20));
+    c
+}
+
+/// Waits for the client's `done` and returns its JSON line (if it printed one).
+fn client_report(mut c: Running, timeout: Duration) -> Value {
+    c.wait_line("done", timeout);
+    c.seen
+        .iter()
+        .find_map(|l| serde_json::from_str::<Value>(l).ok())
+        .unwrap_or(Value::Null)
+}
+
+/// The ndicapi client on the proxy's link: `n` BX and `n` TX at 80 Hz.
+fn run_ndicapi(link: &Path, n: usize) {
+    let mut cmd = Command::new(python());
+    cmd.arg(python_script("ndicapi_client.py"))
+        .arg(link)
+        .arg(n.to_string());
+    let out = run_with_timeout(cmd, Duration::from_secs(90));
+    assert!(
+        out.status.success(),
+        "ndicapi_client.py: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// The first arrival of each (handle, frame) of `frames`: (handle, timestamp ns) → (q, t).
+type Poses = BTreeMap<(u8, u64), ([f64; 4], [f64; 3])>;
+
+fn first_arrivals(frames: &[(u64, TrackerFrame)]) -> (Poses, BTreeSet<(u8, u32)>) {
+    let mut poses = Poses::new();
+    let mut seen = BTreeSet::new();
+    for (log_time, frame) in frames {
+        let stamp = Timestamp::from_unix_nanos(*log_time)
+            .expect("log_time")
+            .unix_nanos();
+        for tool in &frame.tools {
+            if tool.status != ToolStatus::Ok {
+                continue;
+            }
+            let (Some(q), Some(t), Some(n)) = (tool.q, tool.t, tool.frame) else {
+                continue;
+            };
+            if seen.insert((tool.handle, n)) {
+                poses.insert((tool.handle, stamp), (q, t));
+            }
+        }
+    }
+    (poses, seen)
+}
+
+/// The 4 × 4 of a pose, by nalgebra.
+fn matrix(q: [f64; 4], t: [f64; 3]) -> [[f64; 4]; 4] {
+    let r = UnitQuaternion::from_quaternion(Quaternion::new(q[0], q[1], q[2], q[3]))
+        .to_rotation_matrix();
+    let mut m = [[0.0; 4]; 4];
+    for (i, row) in m.iter_mut().enumerate().take(3) {
+        for (j, v) in row.iter_mut().enumerate().take(3) {
+            *v = r[(i, j)];
+        }
+        row[3] = t[i];
+    }
+    m[3][3] = 1.0;
+    m
+}
+
+/// Received transforms named `Sensor<hh>{suffix}`: checks each against `poses`; returns the
+/// number matched and the delays (receive − log_time, ns).
+fn check_transforms(messages: &[Value], suffix: &str, poses: &Poses) -> (usize, Vec<i64>) {
+    let mut matched = 0;
+    let mut delays = Vec::new();
+    for m in messages.iter().filter(|m| m["type"] == "TRANSFORM") {
+        let name = m["device"].as_str().expect("device name");
+        let Some(hex) = name
+            .strip_prefix("Sensor")
+            .and_then(|r| r.strip_suffix(suffix))
+            .filter(|h| h.len() == 2)
+        else {
+            continue;
+        };
+        let handle = u8::from_str_radix(hex, 16).expect("hex handle");
+        assert_eq!(m["crc_ok"], true, "{name}: CRC");
+        assert_eq!(m["header_version"], 1, "{name}: header version 1");
+        let secs = u32::try_from(m["seconds"].as_u64().expect("seconds")).expect("u32");
+        let frac = u32::try_from(m["fraction"].as_u64().expect("fraction")).expect("u32");
+        let stamp = Timestamp::from_parts(secs, frac).unix_nanos();
+        let (q, t) = poses.get(&(handle, stamp)).unwrap_or_else(|| {
+            panic!("{name} at {stamp}: no first-arrival frame of the log at that log_time")
+        });
+        let want = matrix(*q, *t);
+        let got = m["matrix"].as_array().expect("matrix");
+        for i in 0..4 {
+            for j in 0..4 {
+                let g = got[i][j].as_f64().expect("number");
+                let tol = if j == 3 { 1e-4 } else { 2e-6 };
+                assert!(
+                    (g - want[i][j]).abs() <= tol,
+                    "{name} at {stamp}: [{i}][{j}] {g} vs {} from the log",
+                    want[i][j]
+                );
+            }
+        }
+        matched += 1;
+        delays.push(m["received_ns"].as_i64().expect("received_ns") - stamp as i64);
+    }
+    (matched, delays)
+}
+
+fn p99(v: &mut [i64]) -> i64 {
+    v.sort_unstable();
+    v.get((v.len() * 99).div_ceil(100).saturating_sub(1))
+        .copied()
+        .unwrap_or(0)
+}
+
+/// The proxy summary's p99 added latency per reply, µs.
+fn serial_p99_us(summary: &str) -> i64 {
+    let line = summary
+        .lines()
+        .find(|l| l.starts_with("added latency per reply"))
+        .unwrap_or_else(|| panic!("no latency line in {summary}"));
+    let words: Vec<&str> = line.split_whitespace().collect();
+    let at = words.iter().position(|w| *w == "p99").expect("p99") + 1;
+    words[at].parse().expect("p99 number")
+}
+
+/// A proxy whose stdout and stderr go to files (the summary is read after the exit).
+struct Proxy {
+    child: std::process::Child,
+    out: std::path::PathBuf,
+    err: std::path::PathBuf,
+}
+
+impl Proxy {
+    /// `emcal -v proxy --device DEVICE --log DIR/proxy.mcap ARGS...`; waits for `want` on stdout.
+    fn start(dir: &Path, device: &Path, args: &[&str], want: &str) -> Proxy {
+        let out = dir.join("proxy.out");
+        let err = dir.join("proxy.err");
+        let child = Command::new(emcal_bin())
+            .args(["-v", "proxy", "--device"])
+            .arg(device)
+            .arg("--log")
+            .arg(dir.join("proxy.mcap"))
+            .args(args)
+            .stdin(std::process::Stdio::null())
+            .stdout(std::fs::File::create(&out).expect("proxy.out"))
+            .stderr(std::fs::File::create(&err).expect("proxy.err"))
+            .spawn()
+            .expect("spawn the proxy");
+        let mut p = Proxy { child, out, err };
+        let deadline = std::time::Instant::now() + Duration::from_secs(30);
+        while !p.stdout().lines().any(|l| l == want) {
+            if std::time::Instant::now() > deadline || matches!(p.child.try_wait(), Ok(Some(_))) {
+                let _ = p.child.kill();
+                panic!("no {want:?} from the proxy: {}\n{}", p.stdout(), p.stderr());
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        p
+    }
+
+    fn stdout(&self) -> String {
+        std::fs::read_to_string(&self.out).unwrap_or_default()
+    }
+
+    fn stderr(&self) -> String {
+        std::fs::read_to_string(&self.err).unwrap_or_default()
+    }
+
+    /// SIGTERM; asserts a clean exit; returns stdout and stderr.
+    fn stop(mut self) -> (String, String) {
+        let pid = nix::unistd::Pid::from_raw(self.child.id() as i32);
+        let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM);
+        let status = crate::util::wait_deadline(&mut self.child, Duration::from_secs(15));
+        let (out, err) = (self.stdout(), self.stderr());
+        assert!(
+            status.is_some_and(|s| s.success()),
+            "proxy exit {status:?}:\n{out}\n{err}"
+        );
+        (out, err)
+    }
+}
+
+/// One session: sim, calibrated proxy (`extra` flags) with a reading client, the ndicapi client
+/// for `n` BX + `n` TX, optionally a second client that never reads.
+struct Session {
+    messages: Vec<Value>,
+    log: crate::proxy_common::ProxyLog,
+    stdout: String,
+}
+
+fn session(extra: &[&str], n: usize, stall: bool) -> Session {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let calib = write_calibration(dir.path(), Some(SIM_SERIAL));
+    let (sim, device) = start_sim(dir.path(), Some(SCENARIO), &[]);
+    let port = free_port();
+    let port_s = port.to_string();
+    let link = dir.path().join("link");
+    let mut args = vec![
+        "--link",
+        link.to_str().expect("utf-8"),
+        "--calib",
+        calib.to_str().expect("utf-8"),
+        "--igtl-port",
+        &port_s,
+    ];
+    args.extend_from_slice(extra);
+    let want = format!("ready {}", link.display());
+    let proxy = Proxy::start(dir.path(), &device, &args, &want);
+    assert!(
+        proxy
+            .stdout()
+            .contains(&format!("igtl listening 127.0.0.1:{port}")),
+        "{}",
+        proxy.stdout()
+    );
+    let reader = igtl_client("receive", port, "120");
+    let staller = stall.then(|| igtl_client("stall", port, "120"));
+    run_ndicapi(&link, n);
+    let (stdout, _) = proxy.stop();
+    let report = client_report(reader, Duration::from_secs(10));
+    drop(staller);
+    let _ = sim.stop_ok();
+    Session {
+        messages: report["messages"].as_array().cloned().unwrap_or_default(),
+        log: read_log(&dir.path().join("proxy.mcap")),
+        stdout,
+    }
+}
+
+#[test]
+fn igtl_transforms_equal_the_logged_poses() {
+    let s = session(&["--igtl-raw"], 60, false);
+    let (corrected, frames) = first_arrivals(&s.log.corrected);
+    let (raw, _) = first_arrivals(&s.log.raw);
+    let (n_corr, _) = check_transforms(&s.messages, "ToTracker", &corrected);
+    let (n_raw, _) = check_transforms(&s.messages, "RawToTracker", &raw);
+    eprintln!(
+        "igtl: {n_corr} corrected and {n_raw} raw transforms matched the log; {} device frames",
+        frames.len()
+    );
+    assert!(frames.len() >= 100, "only {} frames", frames.len());
+    assert!(
+        n_corr * 100 >= frames.len() * 99,
+        "{n_corr} of {} frames arrived",
+        frames.len()
+    );
+    assert_eq!(n_raw, n_corr, "one raw per corrected transform");
+    let types: Vec<&str> = s
+        .messages
+        .iter()
+        .filter_map(|m| m["type"].as_str())
+        .collect();
+    assert!(types.contains(&"CAPABILITY") && types.contains(&"STATUS"));
+    assert!(s.stdout.contains("OpenIGTLink: 1 clients served"), "{}", s.stdout);
+}
+
+/// The largest `M dropped` of the per-client summary lines.
+fn max_client_drops(stdout: &str) -> u64 {
+    stdout
+        .lines()
+        .filter(|l| l.starts_with("OpenIGTLink client "))
+        .filter_map(|l| {
+            let words: Vec<&str> = l.split_whitespace().collect();
+            let at = words.iter().position(|w| *w == "dropped")?;
+            words.get(at.checked_sub(1)?)?.parse::<u64>().ok()
+        })
+        .max()
+        .unwrap_or(0)
+}
+
+#[test]
+fn igtl_stalled_client_costs_the_others_nothing() {
+    let base = session(&["--igtl-raw"], 240, false);
+    let with = session(&["--igtl-raw"], 240, true);
+    let mut figures = Vec::new();
+    for s in [&base, &with] {
+        let (poses, frames) = first_arrivals(&s.log.corrected);
+        let (n, mut delays) = check_transforms(&s.messages, "ToTracker", &poses);
+        assert_eq!(n, frames.len(), "the reading client lost frames");
+        figures.push((serial_p99_us(&s.stdout), p99(&mut delays), n));
+    }
+    let drops = max_client_drops(&with.stdout);
+    eprintln!(
+        "igtl stall: serial p99 {} µs without, {} µs with; reader p99 delay {} µs without, {} µs \
+         with; {} / {} transforms; the stalled client lost {drops} messages",
+        figures[0].0,
+        figures[1].0,
+        figures[0].1 / 1000,
+        figures[1].1 / 1000,
+        figures[0].2,
+        figures[1].2
+    );
+    assert!(
+        figures[1].0 <= figures[0].0 + 1000,
+        "serial p99 {} µs with the stalled client, {} µs without",
+        figures[1].0,
+        figures[0].0
+    );
+    assert!(
+        figures[1].1 <= figures[0].1 + 1_000_000,
+        "reader p99 delay {} ns with the stalled client, {} ns without",
+        figures[1].1,
+        figures[0].1
+    );
+    assert!(drops > 0, "the stalled client's queue never overflowed:\n{}", with.stdout);
+}
+
+#[test]
+fn igtl_poll_mode_alone_closes_hostile_clients() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let calib = write_calibration(dir.path(), Some(SIM_SERIAL));
+    let (sim, device) = start_sim(dir.path(), Some(SCENARIO), &[]);
+    let port = free_port();
+    let port_s = port.to_string();
+    let args = [
+        "--igtl-poll",
+        "--igtl-port",
+        &port_s,
+        "--calib",
+        calib.to_str().expect("utf-8"),
+    ];
+    let proxy = Proxy::start(
+        dir.path(),
+        &device,
+        &args,
+        &format!("ready igtl 127.0.0.1:{port}"),
+    );
+    let reader = igtl_client("receive", port, "120");
+    std::thread::sleep(Duration::from_secs(2));
+    for kind in ["bad_size", "huge_size", "bad_crc"] {
+        let report = client_report(igtl_client("hostile", port, kind), Duration::from_secs(15));
+        assert_eq!(report["closed"], true, "{kind}: {report}");
+    }
+    std::thread::sleep(Duration::from_secs(2));
+    let (stdout, stderr) = proxy.stop();
+    let report = client_report(reader, Duration::from_secs(10));
+    let _ = sim.stop_ok();
+    let malformed = stderr.lines().filter(|l| l.contains("malformed")).count();
+    assert_eq!(malformed, 3, "one log line per hostile client:\n{stderr}");
+    assert!(stdout.contains("OpenIGTLink: 4 clients served"), "{stdout}");
+
+    let log = read_log(&dir.path().join("proxy.mcap"));
+    let messages = report["messages"].as_array().cloned().unwrap_or_default();
+    let (poses, _) = first_arrivals(&log.corrected);
+    let (n, _) = check_transforms(&messages, "ToTracker", &poses);
+    // The frames of the log while the reader was connected (from its first message to its last).
+    let stamps: Vec<u64> = messages
+        .iter()
+        .filter(|m| m["type"] == "TRANSFORM")
+        .filter_map(|m| {
+            Some(
+                Timestamp::from_parts(
+                    u32::try_from(m["seconds"].as_u64()?).ok()?,
+                    u32::try_from(m["fraction"].as_u64()?).ok()?,
+                )
+                .unix_nanos(),
+            )
+        })
+        .collect();
+    let (first, last) = (
+        *stamps.iter().min().expect("transforms"),
+        *stamps.iter().max().expect("transforms"),
+    );
+    let window: Vec<(u64, TrackerFrame)> = log
+        .corrected
+        .iter()
+        .filter(|(t, _)| {
+            let s = Timestamp::from_unix_nanos(*t).expect("t").unix_nanos();
+            s >= first && s <= last
+        })
+        .cloned()
+        .collect();
+    let (_, frames) = first_arrivals(&window);
+    let handles: BTreeSet<u8> = frames.iter().map(|f| f.0).collect();
+    let seconds = (last - first) as f64 * 1e-9;
+    let rate = frames.len() as f64 / handles.len().max(1) as f64 / seconds;
+    eprintln!(
+        "igtl poll: {n} transforms for {} frames of {} handles over {seconds:.1} s ({rate:.1} Hz \
+         per handle); {} BX replies logged",
+        frames.len(),
+        handles.len(),
+        log.raw.len()
+    );
+    assert!(
+        n * 100 >= frames.len() * 99,
+        "{n} of {} frames",
+        frames.len()
+    );
+    assert!((36.0..44.0).contains(&rate), "{rate} Hz");
+}
