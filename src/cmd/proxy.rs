@@ -33,6 +33,8 @@ use crate::io::pty::{BreakDetector, Packet, Pty};
 use crate::io::serial::{DevicePort, DeviceRead};
 use emcal_proxy::relay::{DEFAULT_BAUD, Relay, RelayIo, RelayOptions};
 
+mod igtl;
+
 /// Flags of `emcal proxy`.
 #[derive(Debug, clap::Args)]
 pub struct ProxyArgs {
@@ -70,6 +72,9 @@ pub struct ProxyArgs {
     /// real line would garble them; by default they are not forwarded).
     #[arg(long)]
     pub ignore_client_baud: bool,
+    /// OpenIGTLink (`--igtl-*`).
+    #[command(flatten)]
+    pub igtl: igtl::IgtlArgs,
 }
 
 /// One `poll` waits at most this long (bounds the reaction to a stop request).
@@ -113,6 +118,7 @@ pub fn run(args: ProxyArgs) -> anyhow::Result<ExitCode> {
         .and_then(|(c, _)| c.device.serial.clone());
 
     let stop = crate::io::pty::stop_on_signals()?;
+    let igtl_server = args.igtl.start()?;
 
     // The device, before any client: wait for it, check who it is.
     let started = Instant::now();
@@ -210,6 +216,7 @@ pub fn run(args: ProxyArgs) -> anyhow::Result<ExitCode> {
         info,
         version_seen: None,
         client_drops: 0,
+        igtl: igtl_server,
     };
     let outcome = io_loop(
         &args,
@@ -232,6 +239,7 @@ pub fn run(args: ProxyArgs) -> anyhow::Result<ExitCode> {
         None => None,
     };
     print_summary(&relay, log_stats, state.client_drops)?;
+    igtl::finish(state.igtl.take())?;
     outcome?;
     Ok(ExitCode::SUCCESS)
 }
@@ -243,6 +251,8 @@ struct Session {
     info: SessionInfo,
     version_seen: Option<String>,
     client_drops: u64,
+    /// The OpenIGTLink server (`--igtl-port`), fed every frame the log gets.
+    igtl: Option<crate::io::igtl::IgtlServer>,
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -602,6 +612,9 @@ impl RelayIo for ProxyIo<'_> {
             if let Some(c) = corrected {
                 l.try_frame(FrameTopic::AuroraCorrected, *c);
             }
+        }
+        if let Some(server) = &self.session.igtl {
+            server.frame(raw, corrected);
         }
     }
 
