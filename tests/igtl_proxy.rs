@@ -298,7 +298,33 @@ fn igtl_transforms_equal_the_logged_poses() {
         .filter_map(|m| m["type"].as_str())
         .collect();
     assert!(types.contains(&"CAPABILITY") && types.contains(&"STATUS"));
-    assert!(s.stdout.contains("OpenIGTLink: 1 clients served"), "{}", s.stdout);
+    assert!(
+        s.stdout.contains("OpenIGTLink: 1 clients served"),
+        "{}",
+        s.stdout
+    );
+}
+
+/// The server-side p99 delay (µs) of the client that was sent the most messages.
+fn reader_p99_us(stdout: &str) -> i64 {
+    let field = |words: &[&str], key: &str, back: bool| -> Option<i64> {
+        let at = words.iter().position(|w| *w == key)?;
+        let i = if back { at.checked_sub(1)? } else { at + 1 };
+        words.get(i)?.trim_end_matches(',').parse().ok()
+    };
+    stdout
+        .lines()
+        .filter(|l| l.starts_with("OpenIGTLink client "))
+        .filter_map(|l| {
+            let words: Vec<&str> = l.split_whitespace().collect();
+            Some((
+                field(&words, "messages", true)?,
+                field(&words, "p99", false)?,
+            ))
+        })
+        .max()
+        .map(|(_, p99)| p99)
+        .unwrap_or_else(|| panic!("no client line with a p99 delay in {stdout}"))
 }
 
 /// The largest `M dropped` of the per-client summary lines.
@@ -308,7 +334,9 @@ fn max_client_drops(stdout: &str) -> u64 {
         .filter(|l| l.starts_with("OpenIGTLink client "))
         .filter_map(|l| {
             let words: Vec<&str> = l.split_whitespace().collect();
-            let at = words.iter().position(|w| *w == "dropped")?;
+            let at = words
+                .iter()
+                .position(|w| w.trim_end_matches(',') == "dropped")?;
             words.get(at.checked_sub(1)?)?.parse::<u64>().ok()
         })
         .max()
@@ -324,18 +352,26 @@ fn igtl_stalled_client_costs_the_others_nothing() {
         let (poses, frames) = first_arrivals(&s.log.corrected);
         let (n, mut delays) = check_transforms(&s.messages, "ToTracker", &poses);
         assert_eq!(n, frames.len(), "the reading client lost frames");
-        figures.push((serial_p99_us(&s.stdout), p99(&mut delays), n));
+        figures.push((
+            serial_p99_us(&s.stdout),
+            reader_p99_us(&s.stdout),
+            p99(&mut delays) / 1000,
+            n,
+        ));
     }
     let drops = max_client_drops(&with.stdout);
     eprintln!(
-        "igtl stall: serial p99 {} µs without, {} µs with; reader p99 delay {} µs without, {} µs \
-         with; {} / {} transforms; the stalled client lost {drops} messages",
+        "igtl stall: serial p99 {} µs without, {} µs with; reader p99 delay (server side) {} µs \
+         without, {} µs with (at the Python client: {} / {} µs); {} / {} transforms; the stalled \
+         client lost {drops} messages",
         figures[0].0,
         figures[1].0,
-        figures[0].1 / 1000,
-        figures[1].1 / 1000,
+        figures[0].1,
+        figures[1].1,
         figures[0].2,
-        figures[1].2
+        figures[1].2,
+        figures[0].3,
+        figures[1].3
     );
     assert!(
         figures[1].0 <= figures[0].0 + 1000,
@@ -344,12 +380,16 @@ fn igtl_stalled_client_costs_the_others_nothing() {
         figures[0].0
     );
     assert!(
-        figures[1].1 <= figures[0].1 + 1_000_000,
-        "reader p99 delay {} ns with the stalled client, {} ns without",
+        figures[1].1 <= figures[0].1 + 1000,
+        "reader p99 delay {} µs with the stalled client, {} µs without",
         figures[1].1,
         figures[0].1
     );
-    assert!(drops > 0, "the stalled client's queue never overflowed:\n{}", with.stdout);
+    assert!(
+        drops > 0,
+        "the stalled client's queue never overflowed:\n{}",
+        with.stdout
+    );
 }
 
 #[test]

@@ -25,6 +25,7 @@ use std::os::unix::net::UnixStream;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::thread::JoinHandle;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use anyhow::Context as _;
 use crossbeam_channel::{Receiver, Sender, TrySendError};
@@ -32,6 +33,7 @@ use emcal_igtl::{
     Body, Capability, Decoder, DecoderOptions, HeaderVersion, Status, StatusCode, TypeName,
 };
 use emcal_log::FrameRecord;
+use emcal_proxy::LatencyHistogram;
 use emcal_proxy::igtl::{FrameMessages, IgtlConfig, IgtlEncoder, Slot};
 use nix::poll::{PollFd, PollFlags, PollTimeout, poll};
 
@@ -66,6 +68,10 @@ pub struct ClientSummary {
     pub sent: u64,
     /// Messages dropped from its full queue.
     pub dropped: u64,
+    /// Median time from a frame's `log_time` to its transform written to the socket.
+    pub delay_p50: Option<Duration>,
+    /// The 99th percentile of the same.
+    pub delay_p99: Option<Duration>,
     /// Why it ended (`None`: still connected at the end).
     pub closed: Option<String>,
 }
@@ -214,6 +220,8 @@ struct OutQueue {
     front_sent: usize,
     sent: u64,
     dropped: u64,
+    /// From a frame's `log_time` to its transform written whole.
+    delay: LatencyHistogram,
 }
 
 impl OutQueue {
@@ -224,6 +232,7 @@ impl OutQueue {
             front_sent: 0,
             sent: 0,
             dropped: 0,
+            delay: LatencyHistogram::default(),
         }
     }
 
@@ -239,12 +248,17 @@ impl OutQueue {
     }
 
     /// Writes what `w` takes without blocking; `Err` ends the client.
-    fn flush(&mut self, w: &mut impl std::io::Write) -> std::io::Result<()> {
+    fn flush(&mut self, w: &mut impl std::io::Write, now_ns: u64) -> std::io::Result<()> {
         while let Some(front) = self.slots.front() {
             let rest = front.bytes().get(self.front_sent..).unwrap_or(&[]);
             match w.write(rest) {
                 Ok(0) => return Err(ErrorKind::WriteZero.into()),
                 Ok(n) if n == rest.len() => {
+                    if front.log_time() > 0 {
+                        self.delay.add(Duration::from_nanos(
+                            now_ns.saturating_sub(front.log_time()),
+                        ));
+                    }
                     self.slots.pop_front();
                     self.front_sent = 0;
                     self.sent += 1;
@@ -265,6 +279,8 @@ impl Client {
             peer: self.peer,
             sent: self.out.sent,
             dropped: self.out.dropped,
+            delay_p50: self.out.delay.quantile(0.5),
+            delay_p99: self.out.delay.quantile(0.99),
             closed,
         }
     }
@@ -477,12 +493,13 @@ impl ServerThread {
     }
 
     fn flush_clients(&mut self) {
+        let now_ns = wall_ns();
         let mut i = 0;
         while i < self.clients.len() {
             let r = self
                 .clients
                 .get_mut(i)
-                .map_or(Ok(()), |c| c.out.flush(&mut c.stream));
+                .map_or(Ok(()), |c| c.out.flush(&mut c.stream, now_ns));
             match r {
                 Ok(()) => i += 1,
                 Err(e) => self.close(i, format!("write failed: {e}")),
@@ -503,6 +520,13 @@ impl ServerThread {
         self.summary.sent += c.out.sent;
         self.summary.per_client.push(c.summary(Some(why)));
     }
+}
+
+/// Wall-clock ns since the Unix epoch (the clock of `log_time`).
+fn wall_ns() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX))
 }
 
 /// The types the server sends.
@@ -530,11 +554,14 @@ pub fn summary_lines(s: &IgtlSummary) -> Vec<String> {
         s.clients, s.sent, s.frames, s.feed_dropped
     )];
     for c in &s.per_client {
+        let us = |d: Option<Duration>| d.map_or("-".to_owned(), |d| d.as_micros().to_string());
         lines.push(format!(
-            "OpenIGTLink client {}: {} messages sent, {} dropped ({})",
+            "OpenIGTLink client {}: {} messages sent, {} dropped, delay (µs) p50 {} p99 {} ({})",
             c.peer,
             c.sent,
             c.dropped,
+            us(c.delay_p50),
+            us(c.delay_p99),
             c.closed.as_deref().unwrap_or("connected at the end")
         ));
     }
@@ -581,7 +608,7 @@ mod tests {
             q.push(slot(tag));
         }
         // One and a half messages go out; the second is partly written.
-        q.flush(&mut w).unwrap();
+        q.flush(&mut w, 0).unwrap();
         assert_eq!((q.sent, q.front_sent), (1, 50));
         for tag in 4..=6 {
             q.push(slot(tag));
@@ -589,7 +616,7 @@ mod tests {
         // 2 (partly written) stays; 3 and 4 were dropped for 5 and 6... in order.
         assert_eq!(q.dropped, 2);
         w.room = 10_000;
-        q.flush(&mut w).unwrap();
+        q.flush(&mut w, 0).unwrap();
         assert_eq!(q.sent, 4);
         let tags: Vec<u8> = w.got.chunks(100).map(|c| c[0]).collect();
         assert_eq!(tags, [1, 2, 5, 6]);

@@ -49,6 +49,8 @@ impl Default for IgtlConfig {
 #[derive(Debug, Clone, Copy)]
 pub struct Slot {
     len: u8,
+    /// The frame's `log_time` for a transform, 0 for anything else.
+    log_time: u64,
     bytes: [u8; SLOT],
 }
 
@@ -56,6 +58,7 @@ impl Default for Slot {
     fn default() -> Self {
         Slot {
             len: 0,
+            log_time: 0,
             bytes: [0; SLOT],
         }
     }
@@ -65,6 +68,11 @@ impl Slot {
     /// The message bytes.
     pub fn bytes(&self) -> &[u8] {
         self.bytes.get(..usize::from(self.len)).unwrap_or(&[])
+    }
+
+    /// The `log_time` of the frame a transform came from (0: not a transform).
+    pub fn log_time(&self) -> u64 {
+        self.log_time
     }
 
     /// A slot holding `bytes`; `None` when they do not fit.
@@ -207,9 +215,9 @@ impl IgtlEncoder {
                 .and_then(|c| c.tools().get(i))
                 .filter(|c| c.handle == tool.handle && c.status == ToolStatus::Ok)
                 .unwrap_or(tool);
-            self.push_tool(shown, false, timestamp, out);
+            self.push_tool(shown, false, (raw.log_time, timestamp), out);
             if self.config.raw {
-                self.push_tool(tool, true, timestamp, out);
+                self.push_tool(tool, true, (raw.log_time, timestamp), out);
             }
         }
     }
@@ -218,7 +226,7 @@ impl IgtlEncoder {
         &mut self,
         tool: &ToolSample,
         raw: bool,
-        timestamp: Timestamp,
+        (log_time, timestamp): (u64, Timestamp),
         out: &mut FrameMessages,
     ) {
         let name = transform_name(tool.handle, raw);
@@ -230,7 +238,8 @@ impl IgtlEncoder {
             return;
         };
         let envelope = self.envelope(name, timestamp);
-        if let Ok(slot) = Slot::encode(&envelope, &pose) {
+        if let Ok(mut slot) = Slot::encode(&envelope, &pose) {
+            slot.log_time = log_time;
             out.push(slot);
             self.stats.transforms += 1;
         }
