@@ -392,8 +392,61 @@ fn igtl_stalled_client_costs_the_others_nothing() {
     );
 }
 
+/// Three hostile clients one after the other: each is closed.
+fn hostile_round(port: u16) {
+    for kind in ["bad_size", "huge_size", "bad_crc"] {
+        let report = client_report(igtl_client("hostile", port, kind), Duration::from_secs(15));
+        assert_eq!(report["closed"], true, "{kind}: {report}");
+    }
+}
+
 #[test]
-fn igtl_poll_mode_alone_closes_hostile_clients() {
+fn igtl_hostile_clients_are_closed_and_the_others_go_on() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (sim, device) = start_sim(dir.path(), Some(SCENARIO), &[]);
+    let port = free_port();
+    let port_s = port.to_string();
+    let link = dir.path().join("link");
+    let args = [
+        "--link",
+        link.to_str().expect("utf-8"),
+        "--igtl-port",
+        &port_s,
+    ];
+    let proxy = Proxy::start(
+        dir.path(),
+        &device,
+        &args,
+        &format!("ready {}", link.display()),
+    );
+    let reader = igtl_client("receive", port, "120");
+    let serial = {
+        let link = link.clone();
+        std::thread::spawn(move || run_ndicapi(&link, 200))
+    };
+    std::thread::sleep(Duration::from_millis(500));
+    hostile_round(port);
+    serial.join().expect("the serial client");
+    let (stdout, stderr) = proxy.stop();
+    let report = client_report(reader, Duration::from_secs(10));
+    let _ = sim.stop_ok();
+    let malformed = stderr.lines().filter(|l| l.contains("malformed")).count();
+    assert_eq!(malformed, 3, "one log line per hostile client:\n{stderr}");
+    assert!(stdout.contains("OpenIGTLink: 4 clients served"), "{stdout}");
+    let log = read_log(&dir.path().join("proxy.mcap"));
+    // Without a calibration, Sensor<handle>ToTracker carries the raw pose.
+    let (poses, frames) = first_arrivals(&log.raw);
+    let messages = report["messages"].as_array().cloned().unwrap_or_default();
+    let (n, _) = check_transforms(&messages, "ToTracker", &poses);
+    eprintln!(
+        "igtl hostile: 3 closed; the reader got {n} of {} frames",
+        frames.len()
+    );
+    assert_eq!(n, frames.len(), "the reader lost frames");
+}
+
+#[test]
+fn igtl_poll_mode_serves_alone_at_the_device_rate() {
     let dir = tempfile::tempdir().expect("tempdir");
     let calib = write_calibration(dir.path(), Some(SIM_SERIAL));
     let (sim, device) = start_sim(dir.path(), Some(SCENARIO), &[]);
@@ -414,11 +467,8 @@ fn igtl_poll_mode_alone_closes_hostile_clients() {
     );
     let reader = igtl_client("receive", port, "120");
     std::thread::sleep(Duration::from_secs(2));
-    for kind in ["bad_size", "huge_size", "bad_crc"] {
-        let report = client_report(igtl_client("hostile", port, kind), Duration::from_secs(15));
-        assert_eq!(report["closed"], true, "{kind}: {report}");
-    }
-    std::thread::sleep(Duration::from_secs(2));
+    hostile_round(port);
+    std::thread::sleep(Duration::from_secs(1));
     let (stdout, stderr) = proxy.stop();
     let report = client_report(reader, Duration::from_secs(10));
     let _ = sim.stop_ok();
