@@ -11,6 +11,7 @@
 //! period; after a repeat it is asked again [`RETRY`] later, so each frame is seen about
 //! [`RETRY`] after the device made it and with about 1.5 `BX` per frame.
 
+use std::io::Write as _;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
@@ -18,7 +19,8 @@ use anyhow::{Context as _, bail};
 use emcal_log::BackgroundWriter;
 use emcal_ndi::client::requests::Bx;
 use emcal_ndi::client::{Client, ClientOptions, DEFAULT_BAUD, Request as _};
-use emcal_proxy::relay::Relay;
+use emcal_math::correction::Corrector;
+use emcal_proxy::relay::{Relay, RelayOptions};
 use nix::poll::{PollFd, PollFlags, PollTimeout, poll};
 
 use super::Session;
@@ -35,6 +37,34 @@ const FIRST_PERIOD: Duration = Duration::from_millis(25);
 const FAST_BAUDS: [u32; 3] = [921_600, 230_400, 115_200];
 /// The BX reply option: transforms, also out of volume (what the log's records expect).
 const BX_OPTION: u16 = 0x0801;
+
+/// The session of `--igtl-poll` on `device` (found, at 9600): set up, poll until `stop`, close.
+/// Returns the relay (for the summary) and how the session ended.
+pub(super) fn run(
+    device: DevicePort,
+    options: RelayOptions,
+    corrector: Option<Corrector>,
+    log: Option<&BackgroundWriter>,
+    session: &mut Session,
+    stop: &AtomicBool,
+) -> (Relay, anyhow::Result<()>) {
+    let client = match start(device, fast_baud(&options.device_bauds)) {
+        Ok(c) => c,
+        Err(e) => return (Relay::new(options, corrector, DEFAULT_BAUD), Err(e)),
+    };
+    let mut relay = Relay::new(
+        options.with_check_client_baud(false),
+        corrector,
+        client.baud(),
+    );
+    if let Some(server) = &session.igtl {
+        let mut out = std::io::stdout().lock();
+        let _ = writeln!(out, "ready igtl {}", server.local_addr());
+        let _ = out.flush();
+    }
+    let outcome = Poller::new(client, &mut relay, log, session).run(stop);
+    (relay, outcome)
+}
 
 /// The rate `--igtl-poll` switches the device to.
 pub(super) fn fast_baud(bauds: &[u32]) -> u32 {
