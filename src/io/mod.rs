@@ -4,3 +4,4 @@
 pub mod igtl;
 pub mod pty;
 pub mod serial;
+pub mod transport;

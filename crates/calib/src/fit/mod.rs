@@ -1,0 +1,312 @@
+//! The fit: latency, registration and error field from recorded logs, and the calibration file's
+//! content (`interfaces.md`, "emcal fit" and "Calibration file"). No printing, no file writing.
+//!
+//! 1. every log is one session ([`crate::tracks`]); the tools are paired once over all logs;
+//! 2. one latency over every log (estimated, or fixed by [`FitOptions::latency_ms`]);
+//! 3. the registration `F_A`, `F_B` on the registration logs with that latency;
+//! 4. the error samples of every calibration frame against its truth `F_A⁻¹·F_OT·F_B` at
+//!    `t − latency` (`method.md` [35], [23-24]);
+//! 5. (beyond the paper) rounds of alternating refinement: fit the field, correct the frames,
+//!    re-estimate latency and registration on the corrected frames of every log (or of the
+//!    registration logs only, [`RefineOn::Registration`]), re-measure the errors;
+//! 6. the model: the one asked for, or the best of 5-fold contiguous-block cross-validation;
+//! 7. the safety bound and the calibration file.
+//!
+//! The options are in `options`, the steps in `steps`, the report's extra numbers (slices,
+//! held-out errors) in [`plots`], the calibration file's assembly in `seal`.
+
+mod options;
+pub mod plots;
+mod seal;
+mod steps;
+
+use emcal_math::calibration::{self, Calibration};
+use emcal_math::correction::SafetyBound;
+use emcal_math::field::{self, Aabb, ErrorField as _};
+use serde::Serialize;
+
+use crate::Result;
+use crate::logs::LogData;
+pub use options::{
+    FitOptions, ModelChoice, ORIENTATION_WEIGHT_MM_PER_RAD, REFINE_LATENCY_SPAN_MS, REFINE_ROUNDS,
+    RefineOn,
+};
+pub use plots::{FitPlots, LatencyCurve, Slice};
+use steps::{ChosenModel, Inputs, State};
+
+/// Mean error magnitudes before correction.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct ErrorBefore {
+    /// Position (mm).
+    pub position_mm: f64,
+    /// Orientation (degrees).
+    pub orientation_deg: f64,
+}
+
+/// Frames that went into the fit.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub struct FramesUsed {
+    /// Registration pose pairs.
+    pub registration: usize,
+    /// Calibration error samples.
+    pub fit: usize,
+}
+
+/// One cross-validation candidate.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct CvEntry {
+    /// The model in `--model` syntax.
+    pub model: String,
+    /// Mean held-out position error (mm).
+    pub position_mm: f64,
+    /// Mean held-out orientation error (degrees).
+    pub orientation_deg: f64,
+    /// Fitted parameters per output.
+    pub parameters: usize,
+    /// Whether this is the model written to the calibration file (not in the JSON).
+    #[serde(skip)]
+    pub chosen: bool,
+}
+
+/// The result of the fit (the `--json` object of `emcal fit` without `out` and `report`,
+/// `interfaces.md`).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct FitReport {
+    /// The latency used (ms; > 0: EM frames arrive later).
+    pub latency_ms: f64,
+    /// Whether it was estimated (else fixed by the caller).
+    pub latency_estimated: bool,
+    /// Mean |registration residual| per axis (mm, Table 1).
+    pub registration_residual_mm: [f64; 3],
+    /// Registration residual RMS (mm).
+    pub registration_rms_mm: f64,
+    /// Largest registration residual (mm).
+    pub registration_max_mm: f64,
+    /// The chosen model (`--model` syntax).
+    pub model: String,
+    /// Its mean held-out position error (mm).
+    pub cv_position_error_mm: f64,
+    /// Its mean held-out orientation error (degrees).
+    pub cv_orientation_error_deg: f64,
+    /// Mean errors of the fit frames before correction.
+    pub fit_error_before: ErrorBefore,
+    /// Frames used.
+    pub frames_used: FramesUsed,
+    /// Refinement rounds asked for.
+    pub refine_rounds: usize,
+    /// The logs the refinement rounds registered on.
+    pub refine_on: RefineOn,
+    /// The tool pairing.
+    pub pairing: calibration::Pairing,
+    /// The safety bound of the correction.
+    pub safety_bound: SafetyBound,
+    /// The calibrated box.
+    #[serde(rename = "box")]
+    pub bounds: Aabb,
+    /// Every cross-validation candidate.
+    pub cross_validation: Vec<CvEntry>,
+    /// The calibration's checksum.
+    pub sha256: String,
+}
+
+/// Everything the fit produced.
+#[derive(Debug)]
+pub struct FitOutcome {
+    /// The calibration file's content (sealed: its checksum is filled in).
+    pub calibration: Calibration,
+    /// The summary.
+    pub report: FitReport,
+    /// The report's numbers, when [`FitOptions::plots`] asked for them.
+    pub plots: Option<FitPlots>,
+}
+
+/// Runs the whole fit on loaded logs (`registration` empty: the calibration logs serve for the
+/// registration too).
+pub fn fit(
+    calibration: &[LogData],
+    registration: &[LogData],
+    options: &FitOptions,
+) -> Result<FitOutcome> {
+    fit_with_progress(calibration, registration, options, &mut |_| {})
+}
+
+/// [`fit`], telling `progress` what it is doing before each step that may take a while.
+pub fn fit_with_progress(
+    calibration: &[LogData],
+    registration: &[LogData],
+    options: &FitOptions,
+    progress: &mut dyn FnMut(&str),
+) -> Result<FitOutcome> {
+    let inputs = Inputs::new(calibration, registration, &options.pairing)?;
+    let latency = steps::initial_latency(&inputs, options.latency_ms, progress)?;
+    progress("registering");
+    let mut state = State::first(&inputs, latency.latency_ms)?;
+    let candidates = match options.model {
+        ModelChoice::Spec(spec) => vec![spec],
+        ModelChoice::Auto => field::default_candidates(),
+    };
+    progress("cross-validating the error models");
+    let first = steps::cross_validate(&state.samples, &candidates)?;
+    steps::refine(&inputs, options, &mut state, &first.best, progress)?;
+    let chosen = steps::choose_model(&state.samples, &candidates, options.plots, progress)?;
+    state.final_residual();
+    let bound = SafetyBound::from_samples(&state.samples);
+    let calibration = seal::calibration(&inputs, &state, &chosen, bound)?;
+    let estimated = latency.estimate.is_some();
+    let report = summary(
+        &inputs,
+        options,
+        &state,
+        &chosen,
+        &calibration,
+        bound,
+        estimated,
+    );
+    let plots = options
+        .plots
+        .then(|| plots::plots(&inputs, &state, &chosen, latency.estimate.as_ref()));
+    Ok(FitOutcome {
+        calibration,
+        report,
+        plots,
+    })
+}
+
+fn summary(
+    inputs: &Inputs<'_>,
+    options: &FitOptions,
+    state: &State,
+    chosen: &ChosenModel,
+    calibration: &Calibration,
+    bound: SafetyBound,
+    latency_estimated: bool,
+) -> FitReport {
+    let r = &state.reg.residual;
+    let (before_pos, before_rot) = steps::magnitudes(&state.samples);
+    FitReport {
+        latency_ms: state.latency_ms,
+        latency_estimated,
+        registration_residual_mm: r.mean_abs_mm,
+        registration_rms_mm: r.rms_mm,
+        registration_max_mm: r.max_mm,
+        model: chosen.spec.to_string(),
+        cv_position_error_mm: chosen.best.position_mm,
+        cv_orientation_error_deg: chosen.best.orientation_deg,
+        fit_error_before: ErrorBefore {
+            position_mm: steps::mean(&before_pos),
+            orientation_deg: steps::mean(&before_rot),
+        },
+        frames_used: FramesUsed {
+            registration: state.reg_input.len(),
+            fit: state.samples.len(),
+        },
+        refine_rounds: options.refine_rounds,
+        refine_on: options.refine_on,
+        pairing: inputs.pairing.to_record(),
+        safety_bound: bound,
+        bounds: *chosen.model.bounds(),
+        cross_validation: chosen
+            .cv
+            .scores
+            .iter()
+            .map(|s| CvEntry {
+                model: s.spec.to_string(),
+                position_mm: s.position_mm,
+                orientation_deg: s.orientation_deg,
+                parameters: s.parameters,
+                chosen: s.spec == chosen.spec,
+            })
+            .collect(),
+        sha256: calibration.sha256.clone(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The keys of `emcal fit --json` (`interfaces.md`), less `out` and `report` (added by the CLI).
+    #[test]
+    fn the_report_serializes_to_the_contract_keys() {
+        let report = FitReport {
+            latency_ms: 80.0,
+            latency_estimated: true,
+            registration_residual_mm: [0.1, 0.2, 0.3],
+            registration_rms_mm: 0.4,
+            registration_max_mm: 1.0,
+            model: "bernstein:3".into(),
+            cv_position_error_mm: 0.2,
+            cv_orientation_error_deg: 0.05,
+            fit_error_before: ErrorBefore {
+                position_mm: f64::NAN,
+                orientation_deg: 0.5,
+            },
+            frames_used: FramesUsed {
+                registration: 10,
+                fit: 100,
+            },
+            refine_rounds: 3,
+            refine_on: RefineOn::Registration,
+            pairing: calibration::Pairing {
+                em_tool: "0A".into(),
+                ref_tool: "01".into(),
+                ref_base: None,
+            },
+            safety_bound: SafetyBound {
+                position_mm: 3.0,
+                orientation_deg: 1.0,
+            },
+            bounds: Aabb {
+                min: [-1.0; 3],
+                max: [1.0; 3],
+            },
+            cross_validation: vec![CvEntry {
+                model: "bernstein:3".into(),
+                position_mm: 0.2,
+                orientation_deg: 0.05,
+                parameters: 20,
+                chosen: true,
+            }],
+            sha256: "ab".into(),
+        };
+        let v = serde_json::to_value(&report).unwrap();
+        let keys: Vec<&str> = v.as_object().unwrap().keys().map(String::as_str).collect();
+        assert_eq!(
+            keys,
+            [
+                "box",
+                "cross_validation",
+                "cv_orientation_error_deg",
+                "cv_position_error_mm",
+                "fit_error_before",
+                "frames_used",
+                "latency_estimated",
+                "latency_ms",
+                "model",
+                "pairing",
+                "refine_on",
+                "refine_rounds",
+                "registration_max_mm",
+                "registration_residual_mm",
+                "registration_rms_mm",
+                "safety_bound",
+                "sha256",
+            ]
+        );
+        assert_eq!(v["refine_on"], "registration");
+        assert!(
+            v["fit_error_before"]["position_mm"].is_null(),
+            "NaN is null"
+        );
+        assert_eq!(v["pairing"]["ref_base"], serde_json::Value::Null);
+        assert_eq!(
+            v["cross_validation"][0],
+            serde_json::json!({"model": "bernstein:3", "position_mm": 0.2,
+                "orientation_deg": 0.05, "parameters": 20})
+        );
+        assert_eq!(
+            v["box"],
+            serde_json::json!({"min": [-1.0, -1.0, -1.0], "max": [1.0, 1.0, 1.0]})
+        );
+    }
+}
