@@ -230,21 +230,23 @@ fn live(args: &DemoArgs, stop: &Arc<AtomicBool>, start: Instant) -> anyhow::Resu
 
     // The proxy with the new calibration in front of the virtual Aurora.
     lab.pb.set_message("starting the proxy");
-    let mut proxy = lab.start_child(
-        "proxy",
-        &[
-            "proxy".as_ref(),
-            "--device".as_ref(),
-            p.aurora_link.as_os_str(),
-            "--link".as_ref(),
-            p.proxy_link.as_os_str(),
-            "--calib".as_ref(),
-            p.calibration.as_os_str(),
-            "--log".as_ref(),
-            p.proxy_log.as_os_str(),
-        ],
-        &[&p.proxy_link],
-    )?;
+    let igtl_port = args.igtl_port.map(|n| n.to_string());
+    let mut proxy_args: Vec<&std::ffi::OsStr> = vec![
+        "proxy".as_ref(),
+        "--device".as_ref(),
+        p.aurora_link.as_os_str(),
+        "--link".as_ref(),
+        p.proxy_link.as_os_str(),
+        "--calib".as_ref(),
+        p.calibration.as_os_str(),
+        "--log".as_ref(),
+        p.proxy_log.as_os_str(),
+    ];
+    if let Some(port) = &igtl_port {
+        proxy_args.push("--igtl-port".as_ref());
+        proxy_args.push(port.as_ref());
+    }
+    let mut proxy = lab.start_child("proxy", &proxy_args, &[&p.proxy_link])?;
     let validation = record_validation(&lab, &schedule)?;
     lab.pb.set_message("stopping the proxy and the sim");
     proxy.stop_ok().context("stopping the proxy")?;

@@ -63,6 +63,10 @@ pub struct DemoArgs {
     /// Run the offline pipeline on `emcal simulate-log` logs instead (no ptys, no proxy).
     #[arg(long)]
     pub offline: bool,
+    /// Let the demo's proxy serve its corrected poses over OpenIGTLink on this port (e.g. 18944,
+    /// for 3D Slicer; docs/slicer.md).
+    #[arg(long, value_name = "N", conflicts_with = "offline")]
+    pub igtl_port: Option<u16>,
 }
 
 /// The fit on one calibration log and one registration log; writes the calibration file and the
