@@ -37,6 +37,7 @@ use emcal_ndi::client::{Client, ClientOptions, Request};
 use emcal_proxy::relay::{DEFAULT_BAUD, Relay, RelayIo, RelayOptions};
 
 mod igtl;
+mod poll;
 
 /// Flags of `emcal proxy`.
 #[derive(Debug, clap::Args)]
@@ -45,9 +46,9 @@ pub struct ProxyArgs {
     #[arg(long, value_name = "PATH")]
     pub device: PathBuf,
     /// Where to put the symlink to the pty that clients open instead of the device (a stale
-    /// symlink there is replaced; any other existing file is refused).
-    #[arg(long, value_name = "PATH")]
-    pub link: PathBuf,
+    /// symlink there is replaced; any other existing file is refused). Not with --igtl-poll.
+    #[arg(long, value_name = "PATH", required_unless_present = "igtl_poll")]
+    pub link: Option<PathBuf>,
     /// Calibration file made by `emcal fit`; without it the proxy is a transparent logger.
     #[arg(long, value_name = "FILE")]
     pub calib: Option<PathBuf>,
@@ -97,7 +98,9 @@ pub fn run(args: ProxyArgs) -> anyhow::Result<ExitCode> {
         bail!("--device-timeout must be a number of seconds ≥ 0, not {s}");
     }
     let device_timeout = args.device_timeout.map(Duration::from_secs_f64);
-    crate::cmd::sim::check_link_arg(&args.link)?;
+    if let Some(link) = &args.link {
+        crate::cmd::sim::check_link_arg(link)?;
+    }
     let group = match &args.link_group {
         Some(g) => Some(group_id(g)?),
         None => None,
@@ -190,29 +193,10 @@ pub fn run(args: ProxyArgs) -> anyhow::Result<ExitCode> {
         None => None,
     };
 
-    let pty = Pty::open()?;
-    set_slave_access(pty.slave_path(), group)?;
-    let watch = SlaveWatch::new(pty.slave_path());
-    if watch.is_none() {
-        tracing::warn!("cannot watch the pty for client opens/closes; they will not be logged");
-    }
-    let guard = pty.publish(&args.link)?;
-    tracing::info!(
-        "link {} -> {}",
-        guard.path().display(),
-        guard.target().display()
-    );
-    {
-        let mut out = std::io::stdout().lock();
-        writeln!(out, "ready {}", args.link.display())?;
-        out.flush()?;
-    }
-
     let options = RelayOptions::default()
         .with_device_bauds(device_bauds)
         .with_check_client_baud(!args.ignore_client_baud)
         .with_tools(args.tools.clone());
-    let mut relay = Relay::new(options, corrector, DEFAULT_BAUD);
     let mut state = Session {
         calib_serial,
         force_device: args.force_device,
@@ -220,19 +204,47 @@ pub fn run(args: ProxyArgs) -> anyhow::Result<ExitCode> {
         version_seen: None,
         client_drops: 0,
         igtl: igtl_server,
+        last_frame_number: None,
     };
-    let outcome = io_loop(
-        &args,
-        &pty,
-        device,
-        &mut relay,
-        log.as_ref(),
-        watch.as_ref(),
-        &mut state,
-        &stop,
-        device_timeout,
-    );
-    drop(guard);
+    let (relay, outcome) = match &args.link {
+        // --igtl-poll: the proxy is the device's client; no pty.
+        None => poll::run(device, options, corrector, log.as_ref(), &mut state, &stop),
+        Some(link) => {
+            let pty = Pty::open()?;
+            set_slave_access(pty.slave_path(), group)?;
+            let watch = SlaveWatch::new(pty.slave_path());
+            if watch.is_none() {
+                tracing::warn!(
+                    "cannot watch the pty for client opens/closes; they will not be logged"
+                );
+            }
+            let guard = pty.publish(link)?;
+            tracing::info!(
+                "link {} -> {}",
+                guard.path().display(),
+                guard.target().display()
+            );
+            {
+                let mut out = std::io::stdout().lock();
+                writeln!(out, "ready {}", link.display())?;
+                out.flush()?;
+            }
+            let mut relay = Relay::new(options, corrector, DEFAULT_BAUD);
+            let outcome = io_loop(
+                &args,
+                &pty,
+                device,
+                &mut relay,
+                log.as_ref(),
+                watch.as_ref(),
+                &mut state,
+                &stop,
+                device_timeout,
+            );
+            drop(guard);
+            (relay, outcome)
+        }
+    };
 
     if let Some(bg) = &log {
         bg.try_event(wall_ns(), Event::SessionStopped);
@@ -256,6 +268,8 @@ struct Session {
     client_drops: u64,
     /// The OpenIGTLink server (`--igtl-port`), fed every frame the log gets.
     igtl: Option<crate::io::igtl::IgtlServer>,
+    /// The device frame number of the last BX/TX reply (its first tool's), for `--igtl-poll`.
+    last_frame_number: Option<u32>,
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -376,7 +390,7 @@ fn io_loop(
                         continue;
                     };
                     let baud = pty.client_line().ok().and_then(|l| l.baud);
-                    let mut io = ProxyIo::new(d, pty, log, session);
+                    let mut io = ProxyIo::new(d, Some(pty), log, session);
                     if let Err(e) = relay.on_client_bytes(bytes, baud, &mut io) {
                         failure = Some(e);
                     }
@@ -391,7 +405,7 @@ fn io_loop(
                 Ok(DeviceRead::Data(n)) => {
                     let read_at = Instant::now();
                     let bytes = device_buf.get(..n).unwrap_or(&[]);
-                    let mut io = ProxyIo::new(d, pty, log, session);
+                    let mut io = ProxyIo::new(d, Some(pty), log, session);
                     if let Err(e) = relay.on_device_bytes(bytes, read_at, &mut io) {
                         failure = Some(e);
                     }
@@ -409,7 +423,7 @@ fn io_loop(
         match dev.as_mut().filter(|_| failure.is_none()) {
             Some(d) => {
                 let now = Instant::now();
-                let mut io = ProxyIo::new(d, pty, log, session);
+                let mut io = ProxyIo::new(d, Some(pty), log, session);
                 let r = if breaks.poll(now, relay.device_busy()) {
                     tracing::info!(
                         "client break inferred: answering RESET locally, resetting the device gently"
@@ -556,7 +570,8 @@ fn ask_line<R: Request>(
 /// The relay's view of the ports and the log.
 struct ProxyIo<'a> {
     device: &'a mut DevicePort,
-    client: &'a Pty,
+    /// `None` with `--igtl-poll`: replies go nowhere.
+    client: Option<&'a Pty>,
     log: Option<&'a BackgroundWriter>,
     session: &'a mut Session,
 }
@@ -564,7 +579,7 @@ struct ProxyIo<'a> {
 impl<'a> ProxyIo<'a> {
     fn new(
         device: &'a mut DevicePort,
-        client: &'a Pty,
+        client: Option<&'a Pty>,
         log: Option<&'a BackgroundWriter>,
         session: &'a mut Session,
     ) -> Self {
@@ -583,7 +598,10 @@ impl RelayIo for ProxyIo<'_> {
     }
 
     fn to_client(&mut self, bytes: &[u8]) -> std::io::Result<()> {
-        let n = self.client.write_all(bytes, CLIENT_WRITE_TIMEOUT)?;
+        let Some(client) = self.client else {
+            return Ok(());
+        };
+        let n = client.write_all(bytes, CLIENT_WRITE_TIMEOUT)?;
         if n < bytes.len() {
             self.session.client_drops += (bytes.len() - n) as u64;
             tracing::warn!(
@@ -610,6 +628,7 @@ impl RelayIo for ProxyIo<'_> {
                 l.try_frame(FrameTopic::AuroraCorrected, *c);
             }
         }
+        self.session.last_frame_number = raw.tools().iter().find_map(|t| t.frame);
         if let Some(server) = &self.session.igtl {
             server.frame(raw, corrected);
         }

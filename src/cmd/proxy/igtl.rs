@@ -30,7 +30,7 @@ pub struct IgtlArgs {
     pub igtl_version: Option<HeaderVersion>,
     /// No serial client: the proxy polls the device itself (INIT, COMM, tools, TSTART, BX) and
     /// offers no pty link.
-    #[arg(long, requires = "igtl_port")]
+    #[arg(long, requires = "igtl_port", conflicts_with = "link")]
     pub igtl_poll: bool,
 }
 

@@ -24,7 +24,7 @@ use emcal_proxy::relay::{Relay, RelayOptions};
 use nix::poll::{PollFd, PollFlags, PollTimeout, poll};
 
 use super::Session;
-use super::io_loop::ProxyIo;
+use super::ProxyIo;
 use crate::io::serial::{DevicePort, DeviceRead};
 
 /// How long a `BX` reply may take before the session ends.
