@@ -17,14 +17,14 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context as _, bail};
 use emcal_log::BackgroundWriter;
+use emcal_math::correction::Corrector;
 use emcal_ndi::client::requests::Bx;
 use emcal_ndi::client::{Client, ClientOptions, DEFAULT_BAUD, Request as _};
-use emcal_math::correction::Corrector;
 use emcal_proxy::relay::{Relay, RelayOptions};
 use nix::poll::{PollFd, PollFlags, PollTimeout, poll};
 
-use super::Session;
 use super::ProxyIo;
+use super::Session;
 use crate::io::serial::{DevicePort, DeviceRead};
 
 /// How long a `BX` reply may take before the session ends.
@@ -89,9 +89,7 @@ pub(super) fn start(device: DevicePort, baud: u32) -> anyhow::Result<Client<Devi
     if handles.is_empty() {
         bail!("--igtl-poll: the device has no tool to track");
     }
-    client
-        .start_tracking()
-        .context("--igtl-poll: TSTART")?;
+    client.start_tracking().context("--igtl-poll: TSTART")?;
     let list: Vec<String> = handles.iter().map(|h| format!("{h:02X}")).collect();
     tracing::info!(
         "--igtl-poll: tracking {} at {} baud",
