@@ -17,10 +17,10 @@ use anyhow::{Context, bail};
 use emcal_log::{FrameRecord, LogOptions, LogWriter};
 use emcal_ndi::client::{ClientOptions, wall_ns};
 
-use crate::data::parse_handle;
 use crate::record::{
     DeviceSetup, Driven, Role, RomSpec, drive, progress, session_info, start, topic,
 };
+use emcal_calib::parse_handle;
 
 /// Flags of `emcal record`.
 #[derive(Debug, clap::Args)]

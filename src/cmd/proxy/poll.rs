@@ -23,8 +23,8 @@ use emcal_ndi::client::{Client, ClientOptions, DEFAULT_BAUD, Request as _};
 use emcal_proxy::relay::{Relay, RelayOptions};
 use nix::poll::{PollFd, PollFlags, PollTimeout, poll};
 
-use super::ProxyIo;
 use super::Session;
+use super::io_loop::ProxyIo;
 use crate::io::serial::{DevicePort, DeviceRead};
 
 /// How long a `BX` reply may take before the session ends.
