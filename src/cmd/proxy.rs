@@ -33,7 +33,9 @@ use emcal_ndi::client::{Client, ClientOptions, Request};
 use emcal_proxy::relay::{DEFAULT_BAUD, Relay, RelayOptions};
 use io_loop::IoLoop;
 
+mod igtl;
 mod io_loop;
+mod poll;
 
 /// Flags of `emcal proxy`.
 #[derive(Debug, clap::Args)]
@@ -42,9 +44,9 @@ pub struct ProxyArgs {
     #[arg(long, value_name = "PATH")]
     pub device: PathBuf,
     /// Where to put the symlink to the pty that clients open instead of the device (a stale
-    /// symlink there is replaced; any other existing file is refused).
-    #[arg(long, value_name = "PATH")]
-    pub link: PathBuf,
+    /// symlink there is replaced; any other existing file is refused). Not with --igtl-poll.
+    #[arg(long, value_name = "PATH", required_unless_present = "igtl_poll")]
+    pub link: Option<PathBuf>,
     /// Calibration file made by `emcal fit`; without it the proxy is a transparent logger.
     #[arg(long, value_name = "FILE")]
     pub calib: Option<PathBuf>,
@@ -72,6 +74,9 @@ pub struct ProxyArgs {
     /// real line would garble them; by default they are not forwarded).
     #[arg(long)]
     pub ignore_client_baud: bool,
+    /// OpenIGTLink (`--igtl-*`).
+    #[command(flatten)]
+    pub igtl: igtl::IgtlArgs,
 }
 
 /// How often a vanished device's path is tried.
@@ -87,7 +92,9 @@ pub fn run(args: ProxyArgs) -> anyhow::Result<ExitCode> {
         bail!("--device-timeout must be a number of seconds ≥ 0, not {s}");
     }
     let device_timeout = args.device_timeout.map(Duration::from_secs_f64);
-    crate::io::pty::check_link_arg(&args.link)?;
+    if let Some(link) = &args.link {
+        crate::io::pty::check_link_arg(link)?;
+    }
     let group = match &args.link_group {
         Some(g) => Some(group_id(g)?),
         None => None,
@@ -110,6 +117,7 @@ pub fn run(args: ProxyArgs) -> anyhow::Result<ExitCode> {
         .and_then(|(c, _)| c.device.serial.clone());
 
     let stop = crate::io::pty::stop_on_signals()?;
+    let igtl_server = args.igtl.start()?;
 
     // The device, before any client: wait for it, check who it is.
     let started = Instant::now();
@@ -178,47 +186,57 @@ pub fn run(args: ProxyArgs) -> anyhow::Result<ExitCode> {
         None => None,
     };
 
-    let pty = Pty::open()?;
-    set_slave_access(pty.slave_path(), group)?;
-    let watch = SlaveWatch::new(pty.slave_path());
-    if watch.is_none() {
-        tracing::warn!("cannot watch the pty for client opens/closes; they will not be logged");
-    }
-    let guard = pty.publish(&args.link)?;
-    tracing::info!(
-        "link {} -> {}",
-        guard.path().display(),
-        guard.target().display()
-    );
-    {
-        let mut out = std::io::stdout().lock();
-        writeln!(out, "ready {}", args.link.display())?;
-        out.flush()?;
-    }
-
     let options = RelayOptions::default()
         .with_device_bauds(device_bauds)
         .with_check_client_baud(!args.ignore_client_baud)
         .with_tools(args.tools.clone());
-    let mut relay = Relay::new(options, corrector, DEFAULT_BAUD);
     let mut state = Session {
         calib_serial,
         force_device: args.force_device,
         info,
         version_seen: None,
         client_drops: 0,
+        igtl: igtl_server,
+        last_frame_number: None,
     };
-    let outcome = IoLoop::new(
-        &args,
-        &pty,
-        device,
-        &mut relay,
-        log.as_ref(),
-        watch.as_ref(),
-        &mut state,
-    )
-    .run(&stop, device_timeout);
-    drop(guard);
+    let (relay, outcome) = match &args.link {
+        // --igtl-poll: the proxy is the device's client; no pty.
+        None => poll::run(device, options, corrector, log.as_ref(), &mut state, &stop),
+        Some(link) => {
+            let pty = Pty::open()?;
+            set_slave_access(pty.slave_path(), group)?;
+            let watch = SlaveWatch::new(pty.slave_path());
+            if watch.is_none() {
+                tracing::warn!(
+                    "cannot watch the pty for client opens/closes; they will not be logged"
+                );
+            }
+            let guard = pty.publish(link)?;
+            tracing::info!(
+                "link {} -> {}",
+                guard.path().display(),
+                guard.target().display()
+            );
+            {
+                let mut out = std::io::stdout().lock();
+                writeln!(out, "ready {}", link.display())?;
+                out.flush()?;
+            }
+            let mut relay = Relay::new(options, corrector, DEFAULT_BAUD);
+            let outcome = IoLoop::new(
+                &args,
+                &pty,
+                device,
+                &mut relay,
+                log.as_ref(),
+                watch.as_ref(),
+                &mut state,
+            )
+            .run(&stop, device_timeout);
+            drop(guard);
+            (relay, outcome)
+        }
+    };
 
     if let Some(bg) = &log {
         bg.try_event(wall_ns(), Event::SessionStopped);
@@ -228,6 +246,7 @@ pub fn run(args: ProxyArgs) -> anyhow::Result<ExitCode> {
         None => None,
     };
     print_summary(&relay, log_stats, state.client_drops)?;
+    igtl::finish(state.igtl.take())?;
     outcome?;
     Ok(ExitCode::SUCCESS)
 }
@@ -239,6 +258,10 @@ struct Session {
     info: SessionInfo,
     version_seen: Option<String>,
     client_drops: u64,
+    /// The OpenIGTLink server (`--igtl-port`), fed every frame the log gets.
+    igtl: Option<crate::io::igtl::IgtlServer>,
+    /// The device frame number of the last BX/TX reply (its first tool's), for `--igtl-poll`.
+    last_frame_number: Option<u32>,
 }
 
 /// A `VER 0` reply seen in the session: metadata, and the calibration's device check.

@@ -7,10 +7,12 @@
 //!   one place a pose is corrected.
 //! - [`records`]: the one BX/TX → log-record conversion and the 16-tool policy.
 //! - [`latency`]: the added-latency histogram.
+//! - [`igtl`]: frame records to OpenIGTLink `TRANSFORM` messages (for the proxy's server).
 //!
 //! The `emcal proxy` command owns the ports, the pseudo-terminal and the loop; everything it decides
 //! per byte is here, so it can be benchmarked and fuzzed from outside.
 
+pub mod igtl;
 pub mod latency;
 pub mod policy;
 pub mod records;

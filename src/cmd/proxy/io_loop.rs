@@ -199,7 +199,7 @@ impl<'a> IoLoop<'a> {
                         continue;
                     };
                     let baud = self.pty.client_line().ok().and_then(|l| l.baud);
-                    let mut io = ProxyIo::new(d, self.pty, self.log, self.session);
+                    let mut io = ProxyIo::new(d, Some(self.pty), self.log, self.session);
                     if let Err(e) = self.relay.on_client_bytes(bytes, baud, &mut io) {
                         self.failure = Some(e);
                     }
@@ -216,7 +216,7 @@ impl<'a> IoLoop<'a> {
                 Ok(DeviceRead::Data(n)) => {
                     let read_at = Instant::now();
                     let bytes = self.device_buf.get(..n).unwrap_or(&[]);
-                    let mut io = ProxyIo::new(d, self.pty, self.log, self.session);
+                    let mut io = ProxyIo::new(d, Some(self.pty), self.log, self.session);
                     if let Err(e) = self.relay.on_device_bytes(bytes, read_at, &mut io) {
                         self.failure = Some(e);
                     }
@@ -238,7 +238,7 @@ impl<'a> IoLoop<'a> {
             return;
         };
         let now = Instant::now();
-        let mut io = ProxyIo::new(d, self.pty, self.log, self.session);
+        let mut io = ProxyIo::new(d, Some(self.pty), self.log, self.session);
         let r = if self.breaks.poll(now, self.relay.device_busy()) {
             tracing::info!(
                 "client break inferred: answering RESET locally, resetting the device gently"
@@ -269,17 +269,18 @@ impl<'a> IoLoop<'a> {
 }
 
 /// The relay's view of the ports and the log.
-struct ProxyIo<'a> {
+pub(super) struct ProxyIo<'a> {
     device: &'a mut DevicePort,
-    client: &'a Pty,
+    /// `None` with `--igtl-poll`: replies go nowhere.
+    client: Option<&'a Pty>,
     log: Option<&'a BackgroundWriter>,
     session: &'a mut Session,
 }
 
 impl<'a> ProxyIo<'a> {
-    fn new(
+    pub(super) fn new(
         device: &'a mut DevicePort,
-        client: &'a Pty,
+        client: Option<&'a Pty>,
         log: Option<&'a BackgroundWriter>,
         session: &'a mut Session,
     ) -> Self {
@@ -298,7 +299,10 @@ impl RelayIo for ProxyIo<'_> {
     }
 
     fn to_client(&mut self, bytes: &[u8]) -> std::io::Result<()> {
-        let n = self.client.write_all(bytes, CLIENT_WRITE_TIMEOUT)?;
+        let Some(client) = self.client else {
+            return Ok(());
+        };
+        let n = client.write_all(bytes, CLIENT_WRITE_TIMEOUT)?;
         if n < bytes.len() {
             self.session.client_drops += (bytes.len() - n) as u64;
             tracing::warn!(
@@ -324,6 +328,10 @@ impl RelayIo for ProxyIo<'_> {
             if let Some(c) = corrected {
                 l.try_frame(FrameTopic::AuroraCorrected, *c);
             }
+        }
+        self.session.last_frame_number = raw.tools().iter().find_map(|t| t.frame);
+        if let Some(server) = &self.session.igtl {
+            server.frame(raw, corrected);
         }
     }
 
