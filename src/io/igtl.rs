@@ -42,7 +42,7 @@ pub const MAX_CLIENT_BODY: u64 = 1 << 20;
 /// Frames waiting for the server thread (more are dropped and counted).
 const FEED_CAPACITY: usize = 256;
 /// The kernel send buffer asked for per client (Linux doubles it).
-const CLIENT_SNDBUF: i32 = 16 << 10;
+const CLIENT_SNDBUF: usize = 16 << 10;
 /// How long the server thread sleeps at most (bounds the reaction to a stop).
 const POLL_MS: u16 = 100;
 
@@ -289,21 +289,9 @@ impl Client {
 /// Keeps the kernel's send buffer of a client small, so that a stalled client's backlog is
 /// bounded by its queue (oldest dropped) rather than by megabytes of socket buffer.
 fn limit_send_buffer(stream: &TcpStream) {
-    use nix::libc;
-    use std::os::fd::AsRawFd;
-    let size: libc::c_int = CLIENT_SNDBUF;
-    // SAFETY: a valid socket fd, a pointer to a c_int that outlives the call, and its size.
-    let r = unsafe {
-        libc::setsockopt(
-            stream.as_raw_fd(),
-            libc::SOL_SOCKET,
-            libc::SO_SNDBUF,
-            std::ptr::from_ref(&size).cast(),
-            std::mem::size_of::<libc::c_int>() as libc::socklen_t,
-        )
-    };
-    if r != 0 {
-        tracing::debug!("SO_SNDBUF: {}", std::io::Error::last_os_error());
+    let size = CLIENT_SNDBUF;
+    if let Err(e) = nix::sys::socket::setsockopt(stream, nix::sys::socket::sockopt::SndBuf, &size) {
+        tracing::debug!("SO_SNDBUF: {e}");
     }
 }
 
