@@ -41,6 +41,7 @@
 #![deny(missing_docs)]
 
 pub mod calibration;
+pub mod clock;
 pub mod correction;
 mod error;
 pub mod field;
