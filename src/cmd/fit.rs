@@ -6,6 +6,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+use emcal_calib::clock::Timing;
 use emcal_calib::fit::REFINE_ROUNDS;
 use emcal_calib::{FitOptions, FitReport, RefineOn};
 use serde::Serialize;
@@ -51,6 +52,11 @@ pub struct FitArgs {
     /// Tool pairing.
     #[command(flatten)]
     pub pairing: PairingArgs,
+    /// Frame times: `device` (each tracker's frame counter mapped to host time by the lower
+    /// envelope of its arrivals; a log without frame numbers falls back to host times with a
+    /// warning) or `host` (the arrival times as logged).
+    #[arg(long, default_value = "device", value_name = "device|host")]
+    pub timing: Timing,
 }
 
 /// `--refine-on`: the logs whose corrected frames the refinement rounds register on.
@@ -99,6 +105,7 @@ pub fn run(args: FitArgs) -> anyhow::Result<ExitCode> {
         plots: args.report.is_some(),
         refine_rounds: args.refine_rounds,
         refine_on: args.refine_on.into(),
+        timing: args.timing,
     };
     let outcome = console::fit_logs(&args.logs, &args.registration, &options)?;
     console::save_fit(&outcome, &args.out, args.report.as_deref())?;
@@ -145,4 +152,14 @@ fn print_summary(s: &FitReport) {
         "frames used: registration {}, fit {}",
         s.frames_used.registration, s.frames_used.fit
     );
+    let clocks = s.clock.unwrap_or_default();
+    for (name, c) in [("EM", clocks.em), ("reference", clocks.reference)] {
+        match c {
+            Some(c) => println!(
+                "{name} clock: {:.4} Hz ({:+.1} ppm), arrival jitter {:.2} ms, {} late frames, {} segment(s)",
+                c.rate_hz, c.drift_ppm, c.jitter_ms, c.late_frames, c.segments
+            ),
+            None => println!("{name} frames timed by host arrival"),
+        }
+    }
 }

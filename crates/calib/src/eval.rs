@@ -14,6 +14,7 @@ use emcal_math::registration::truth_pose;
 use emcal_math::{Pose, Session, pair_at_latency};
 use serde::Serialize;
 
+use crate::clock::Timing;
 use crate::logs::LogData;
 use crate::pairing::Pairing;
 use crate::{Error, MAX_GAP_NS, Result};
@@ -195,13 +196,27 @@ pub fn evaluate(
     Ok(evaluate_frames(calibration, corrector, sessions)?.report())
 }
 
-/// Evaluates a calibration on one validation log under a pairing.
+/// Evaluates a calibration on one validation log under a pairing, its frames timed by the
+/// devices' clocks as `emcal fit` times them by default ([`Timing::Device`]).
 pub fn evaluate_log(
     calibration: &Calibration,
     corrector: &Corrector,
     log: &LogData,
     pairing: &Pairing,
 ) -> Result<EvalReport> {
+    evaluate_log_timed(calibration, corrector, log, pairing, Timing::Device)
+}
+
+/// [`evaluate_log`] with the frames timed as `timing` says.
+pub fn evaluate_log_timed(
+    calibration: &Calibration,
+    corrector: &Corrector,
+    log: &LogData,
+    pairing: &Pairing,
+    timing: Timing,
+) -> Result<EvalReport> {
+    let timed = crate::clock::retime(std::slice::from_ref(log), timing);
+    let log = timed.logs.first().unwrap_or(log);
     let session = crate::tracks::session(log, pairing)?;
     evaluate(calibration, corrector, &[session])
 }

@@ -1,6 +1,7 @@
 //! emcal-calib: the calibration pipeline of emcal as a library (no printing, no command line).
 //!
 //! - [`logs`]: the tracker topics of one log ([`load_log`]);
+//! - [`clock`]: frame times from the devices' own clocks (`--timing device`);
 //! - [`pairing`]: which tools are paired (explicit, or the contract's auto-pairing rule);
 //! - [`tracks`]: frames to time-stamped poses, the sessions of the pipeline;
 //! - [`fit`]: latency, registration, error field, model choice, safety bound and the calibration
@@ -16,6 +17,7 @@
 //! One error type, [`Error`].
 
 pub mod calibfile;
+pub mod clock;
 pub mod correct;
 mod error;
 pub mod eval;

@@ -54,6 +54,11 @@ pub struct LogData {
     pub serial: Option<String>,
     /// Where the file was cut short (one entry per topic read): its frames up to there are used.
     pub truncations: Vec<Truncation>,
+    /// The device's frame number of each of [`LogData::em`] (the first tool that has one), for
+    /// device-clock timing ([`crate::clock`]); empty when not read.
+    pub em_frame_numbers: Vec<Option<u32>>,
+    /// The same for [`LogData::reference`].
+    pub reference_frame_numbers: Vec<Option<u32>>,
 }
 
 fn obs(frame: &TrackerFrame) -> Vec<ToolObs> {
@@ -106,10 +111,17 @@ fn read(path: &Path) -> Result<LogData> {
         if frames.duplicates_dropped > 0 {
             tracing::info!(topic = %name, dropped = frames.duplicates_dropped, "repeated frames ignored");
         }
+        let numbers = frames
+            .frames
+            .iter()
+            .map(|(_, f)| f.tools.iter().find_map(|t| t.frame))
+            .collect();
         if name == AURORA_FRAMES {
             log.em = converted;
+            log.em_frame_numbers = numbers;
         } else {
             log.reference = converted;
+            log.reference_frame_numbers = numbers;
         }
     }
     for (topic, frames) in [(AURORA_FRAMES, &log.em), (REFERENCE_FRAMES, &log.reference)] {

@@ -26,7 +26,9 @@ use emcal_math::field::{self, Aabb, ErrorField as _};
 use serde::Serialize;
 
 use crate::Result;
+use crate::clock::{DeviceClocks, Retimed};
 use crate::logs::LogData;
+use emcal_math::clock::ClockSummary;
 pub use options::{
     FitOptions, ModelChoice, ORIENTATION_WEIGHT_MM_PER_RAD, REFINE_LATENCY_SPAN_MS, REFINE_ROUNDS,
     RefineOn,
@@ -107,6 +109,8 @@ pub struct FitReport {
     pub cross_validation: Vec<CvEntry>,
     /// The calibration's checksum.
     pub sha256: String,
+    /// Each device's clock (`null` under `--timing host`).
+    pub clock: Option<DeviceClocks>,
 }
 
 /// Everything the fit produced.
@@ -137,7 +141,9 @@ pub fn fit_with_progress(
     options: &FitOptions,
     progress: &mut dyn FnMut(&str),
 ) -> Result<FitOutcome> {
-    let inputs = Inputs::new(calibration, registration, &options.pairing)?;
+    let cal_timed = crate::clock::retime(calibration, options.timing);
+    let reg_timed = crate::clock::retime(registration, options.timing);
+    let inputs = Inputs::new(&cal_timed.logs, &reg_timed.logs, &options.pairing)?;
     let latency = steps::initial_latency(&inputs, options.latency_ms, progress)?;
     progress("registering");
     let mut state = State::first(&inputs, latency.latency_ms)?;
@@ -153,7 +159,7 @@ pub fn fit_with_progress(
     let bound = SafetyBound::from_samples(&state.samples);
     let calibration = seal::calibration(&inputs, &state, &chosen, bound)?;
     let estimated = latency.estimate.is_some();
-    let report = summary(
+    let mut report = summary(
         &inputs,
         options,
         &state,
@@ -162,9 +168,17 @@ pub fn fit_with_progress(
         bound,
         estimated,
     );
-    let plots = options
-        .plots
-        .then(|| plots::plots(&inputs, &state, &chosen, latency.estimate.as_ref()));
+    report.clock = clocks(&reg_timed, &cal_timed);
+    let plots = options.plots.then(|| {
+        let mut p = plots::plots(&inputs, &state, &chosen, latency.estimate.as_ref());
+        p.arrival_delays = reg_timed
+            .delays
+            .iter()
+            .chain(&cal_timed.delays)
+            .cloned()
+            .collect();
+        p
+    });
     Ok(FitOutcome {
         calibration,
         report,
@@ -218,7 +232,26 @@ fn summary(
             })
             .collect(),
         sha256: calibration.sha256.clone(),
+        clock: None,
     }
+}
+
+/// Each device's clock over the registration and calibration logs.
+fn clocks(registration: &Retimed, calibration: &Retimed) -> Option<DeviceClocks> {
+    let all: Vec<DeviceClocks> = [registration, calibration]
+        .iter()
+        .filter_map(|r| r.clocks)
+        .collect();
+    if all.is_empty() {
+        return None;
+    }
+    let merge = |f: fn(&DeviceClocks) -> Option<ClockSummary>| {
+        ClockSummary::merge(&all.iter().filter_map(f).collect::<Vec<_>>())
+    };
+    Some(DeviceClocks {
+        em: merge(|c| c.em),
+        reference: merge(|c| c.reference),
+    })
 }
 
 #[cfg(test)]
@@ -268,6 +301,7 @@ mod tests {
                 chosen: true,
             }],
             sha256: "ab".into(),
+            clock: None,
         };
         let v = serde_json::to_value(&report).unwrap();
         let keys: Vec<&str> = v.as_object().unwrap().keys().map(String::as_str).collect();
@@ -275,6 +309,7 @@ mod tests {
             keys,
             [
                 "box",
+                "clock",
                 "cross_validation",
                 "cv_orientation_error_deg",
                 "cv_position_error_mm",

@@ -5,6 +5,7 @@ use std::str::FromStr;
 use emcal_math::field::ModelSpec;
 use serde::Serialize;
 
+use crate::clock::Timing;
 use crate::pairing::PairingChoice;
 
 /// Rounds of alternating registration / field refinement by default.
@@ -69,6 +70,8 @@ pub struct FitOptions {
     pub refine_rounds: usize,
     /// The logs the refinement rounds register on.
     pub refine_on: RefineOn,
+    /// Frame times from the devices' clocks or the host's arrivals.
+    pub timing: Timing,
 }
 
 impl Default for FitOptions {
@@ -80,6 +83,7 @@ impl Default for FitOptions {
             plots: false,
             refine_rounds: REFINE_ROUNDS,
             refine_on: RefineOn::All,
+            timing: Timing::Device,
         }
     }
 }

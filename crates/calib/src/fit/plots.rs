@@ -62,6 +62,8 @@ pub struct FitPlots {
     pub orientation_after_deg: Vec<f64>,
     /// Heat maps of the fitted error magnitude.
     pub slices: Vec<Slice>,
+    /// Each log's arrival delays above its devices' clocks (empty under `--timing host`).
+    pub arrival_delays: Vec<crate::clock::LogDelays>,
 }
 
 pub(super) fn plots(
@@ -102,6 +104,7 @@ pub(super) fn plots(
         orientation_before_deg,
         orientation_after_deg: chosen.held_out.1.clone(),
         slices: slices(&chosen.model, &state.samples),
+        arrival_delays: Vec::new(),
     }
 }
 
