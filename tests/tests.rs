@@ -14,6 +14,7 @@ mod fit_errors;
 mod other_lab;
 mod record_sim;
 mod registration_opencv;
+mod timing;
 
 mod demo;
 mod proxy_clients;

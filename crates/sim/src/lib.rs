@@ -30,6 +30,7 @@
 //! ```
 #![deny(missing_docs)]
 
+pub mod clock;
 mod error;
 pub mod field;
 pub mod field_config;

@@ -41,6 +41,8 @@ pub struct Scenario {
     pub validation: TrajectoryConfig,
     /// The EM tools (default: one 6DOF sensor).
     pub tools: Vec<ToolConfig>,
+    /// Host arrival delays of both devices (default none).
+    pub arrival: crate::clock::ArrivalConfig,
 }
 
 impl Default for Scenario {
@@ -58,6 +60,7 @@ impl Default for Scenario {
             calibration: TrajectoryConfig::default(),
             validation: TrajectoryConfig::default(),
             tools: vec![ToolConfig::default()],
+            arrival: crate::clock::ArrivalConfig::default(),
         }
     }
 }

@@ -26,6 +26,7 @@ impl Scenario {
         self.validate_field()?;
         self.validate_noise()?;
         self.validate_clocks()?;
+        self.arrival.validate()?;
         self.validate_reference()?;
         self.validate_phases()?;
         self.validate_tools()?;

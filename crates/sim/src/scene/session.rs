@@ -19,14 +19,17 @@ impl Scene {
         let sc = &self.scenario;
         let ref_delay = sc.reference.latency_ms * 1e-3;
         let em_delay = ref_delay + sc.latency_ms * 1e-3;
-        let em_times = device_frames(&mut rng, &sc.em, duration, em_delay, start_ns);
-        let ref_times = device_frames(
+        let mut em_times = device_frames(&mut rng, &sc.em, duration, em_delay, start_ns);
+        let mut ref_times = device_frames(
             &mut rng,
             &sc.reference.clock(),
             duration,
             ref_delay,
             start_ns,
         );
+        let arrival_seed = sub_seed(self.seed, crate::clock::TAG_ARRIVAL + phase.index());
+        sc.arrival.em.apply(arrival_seed, &mut em_times);
+        sc.arrival.reference.apply(arrival_seed ^ 1, &mut ref_times);
         let mut em = Vec::with_capacity(em_times.len() * self.sensors.len());
         for (t_phys, log, frame) in &em_times {
             for (i, s) in self.sensors.iter().enumerate() {
