@@ -12,6 +12,7 @@
 use std::path::Path;
 
 use crate::fit_common::{emcal_json, emcal_ok, num, root, score_before_after, score_raw};
+use crate::util::{python, python_script};
 
 const EM: u8 = 0x0A;
 
@@ -157,6 +158,111 @@ fn timing_fast_moves_stay_at_the_noise_floor() {
         eprintln!(
             "seed {seed}: fast moves corrected {got:.4} mm (model {}), noise floor {floor:.4} mm",
             run_fast.fit["model"]
+        );
+        assert!(
+            got <= floor + 0.02,
+            "seed {seed}: {got:.4} mm, floor {floor:.4} mm"
+        );
+    }
+}
+
+/// The independent lab (`tests/python/other_lab.py`) with `flags`: simulate, fit, correct, score.
+/// Returns `(fit --json, the lab's score of the corrected validation log, its truth.json)`.
+fn other_lab(dir: &Path, flags: &[&str]) -> [serde_json::Value; 3] {
+    std::fs::create_dir_all(dir).expect("mkdir");
+    let f = |name: &str| dir.join(name).display().to_string();
+    let lab = |args: &[String]| -> serde_json::Value {
+        let out = std::process::Command::new(python())
+            .arg(python_script("other_lab.py"))
+            .args(args)
+            .output()
+            .expect("run other_lab.py");
+        assert!(
+            out.status.success(),
+            "other_lab.py {args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        serde_json::from_slice(&out.stdout).expect("other_lab.py JSON")
+    };
+    let mut args = vec!["simulate".to_owned(), f("")];
+    args.extend(flags.iter().map(|s| s.to_string()));
+    let truth = lab(&args);
+    let fit = emcal_json(&[
+        "fit",
+        &f("calibration.mcap"),
+        "--registration",
+        &f("registration.mcap"),
+        "--out",
+        &f("calib.json"),
+        "--json",
+    ]);
+    emcal_ok(&[
+        "correct",
+        &f("validation.mcap"),
+        "--calib",
+        &f("calib.json"),
+        "--out",
+        &f("corrected.mcap"),
+    ]);
+    let score = lab(&["score".to_owned(), f("corrected.mcap")]);
+    [fit, score, truth]
+}
+
+#[test]
+fn timing_other_lab_device_clocks_hide_host_arrival_jitter() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    for seed in ["7", "12"] {
+        let [late_fit, late, _] = other_lab(
+            &dir.path().join(format!("late-{seed}")),
+            &["--seed", seed, "--drift", "--arrival"],
+        );
+        let [clean_fit, clean, _] = other_lab(
+            &dir.path().join(format!("clean-{seed}")),
+            &["--seed", seed, "--drift"],
+        );
+        let get = |v: &serde_json::Value, k: &str| num(&v["corrected"][k], k);
+        let lat = |v: &serde_json::Value| num(&v["latency_ms"], "latency_ms");
+        eprintln!(
+            "other lab seed {seed}: late {late} latency {}; clean {clean} latency {}; clock {}",
+            lat(&late_fit),
+            lat(&clean_fit),
+            late_fit["clock"]
+        );
+        assert!(num(&late_fit["clock"]["em"]["late_frames"], "late") > 300.0);
+        for (k, tol) in [("position_mm", 0.01), ("orientation_deg", 0.005)] {
+            assert!(
+                (get(&late, k) - get(&clean, k)).abs() < tol,
+                "seed {seed} {k}: {} vs {}",
+                get(&late, k),
+                get(&clean, k)
+            );
+        }
+        assert!(
+            (lat(&late_fit) - lat(&clean_fit)).abs() < 0.3,
+            "seed {seed}: latency {} vs {} ms",
+            lat(&late_fit),
+            lat(&clean_fit)
+        );
+    }
+}
+
+/// Not met yet (issue 8, part 2: a higher-order reference interpolation and per-frame truth
+/// weights are still to come): on the lab's fast moves the corrected error is 0.156 mm against a
+/// floor of 0.128 mm (seed 7). Run with `--ignored` to see where it stands.
+#[test]
+#[ignore = "fails until the reference interpolation of issue 8 part 2 lands (0.156 vs 0.128 + 0.02 mm)"]
+fn timing_other_lab_fast_moves_stay_at_the_noise_floor() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    for seed in ["7", "12"] {
+        let [fit, score, truth] = other_lab(
+            &dir.path().join(format!("fast-{seed}")),
+            &["--seed", seed, "--fast"],
+        );
+        let floor = num(&truth["noise_floor_mm"], "noise_floor_mm");
+        let got = num(&score["corrected"]["position_mm"], "position_mm");
+        eprintln!(
+            "other lab seed {seed}: fast moves corrected {got:.4} mm (model {}), floor {floor:.4} mm",
+            fit["model"]
         );
         assert!(
             got <= floor + 0.02,

@@ -11,6 +11,7 @@ other handles (EM 0B, reference 03), repeated frames from a fast poller, and the
 writer.
 
   other_lab.py simulate OUT_DIR [--seed N] [--latency-ms X] [--ref-hz F] [--scale S]
+                       [--drift] [--arrival] [--fast]
   other_lab.py score LOG.mcap     # corrected vs true poses after rigid alignment, as JSON
 
 `simulate` writes registration.mcap, calibration.mcap, validation.mcap (each with /truth/aurora)
@@ -117,6 +118,51 @@ def pose_at(t, phase, static):
     return exp_so3(rv), p
 
 
+# --- Device clocks, a loaded host and fast robot moves (issue 8), this lab's own models ---------
+# --drift: the EM clock runs 45 ppm fast, the reference's 15 ppm slow (frame instants follow them).
+# --arrival: host arrival delays from their own random stream (the same poses with or without it):
+#   a two-state burst chain per device (enter 4 %, stay 75 %: ~14 % of frames in bursts, each
+#   1 ms + Gamma(2, 2 ms) late), host stalls starting on 0.1 % of frames for 20 + 40·Beta(2, 2) ms
+#   holding everything that arrives until they end, and a 0.15 ms queue so order is kept.
+# --fast: calibration and validation become point-to-point moves, 0.25 s half-cosine blends
+#   (peak acceleration π²/2 · d / T²) between random points held 0.35 s.
+DRIFT_PPM = {"em": 45.0, "ref": -15.0}
+FAST_HOLD_S, FAST_MOVE_S = 0.35, 0.25
+
+
+def arrival_delays(lts, rng):
+    out, burst, stall_end, last = [], False, -1, -1
+    for lt in lts:
+        burst = rng.uniform() < (0.75 if burst else 0.04)
+        a = lt + (int((1e-3 + rng.gamma(2.0, 2e-3)) * 1e9) if burst else 0)
+        if rng.uniform() < 0.001:
+            stall_end = a + int((0.020 + 0.040 * rng.beta(2, 2)) * 1e9)
+        if a < stall_end:
+            a = stall_end
+        if last >= 0:
+            a = max(a, last + 150_000)
+        out.append(a)
+        last = a
+    return out
+
+
+def fast_point(k, phase):
+    r = np.random.default_rng(77_000 + 1000 * phase + k)
+    return random_rotation(r, 25), CENTER + HALF * r.uniform(-0.85, 0.85, 3)
+
+
+def fast_pose_at(t, phase):
+    cycle = FAST_HOLD_S + FAST_MOVE_S
+    k = int(t // cycle)
+    R0, p0 = fast_point(k, phase)
+    u = (t - cycle * k - FAST_HOLD_S) / FAST_MOVE_S
+    if u <= 0:
+        return R0, p0
+    R1, p1 = fast_point(k + 1, phase)
+    u = 0.5 - 0.5 * math.cos(math.pi * u)
+    return R0 @ exp_so3(u * log_so3(R0.T @ R1)), p0 + u * (p1 - p0)
+
+
 def message(handle, R, p, frame):
     tool = {"handle": handle, "status": "ok", "q": [float(v) for v in to_quat(R)],
             "t": [float(v) for v in p], "rms": 0.1, "port_status": 49, "frame": frame,
@@ -132,27 +178,37 @@ def simulate(args):
     schema = json.dumps({"type": "object", "title": "emcal.TrackerFrame"}).encode()
     for name, duration, phase, static in [("registration", 60, 0, True), ("calibration", 150, 1, False),
                                           ("validation", 60, 2, False)]:
-        messages = []
+        messages, em_rows, ref_rows = [], [], []
+        em_fast = 1 + 1e-6 * DRIFT_PPM["em"] * args.drift  # exactly 1 without --drift
+        ref_fast = 1 + 1e-6 * DRIFT_PPM["ref"] * args.drift
+        fast = args.fast and not static
         for i in range(int(duration * args.em_hz)):
-            t = i / args.em_hz + rng.normal() * 0.0005
-            R, p = pose_at(t, phase, static)
+            t = i / args.em_hz / em_fast + rng.normal() * 0.0005
+            R, p = fast_pose_at(t, phase) if fast else pose_at(t, phase, static)
             e, r = lab.distortion(p)
             Rm = R @ exp_so3(r + math.radians(EM_NOISE_DEG) * rng.normal(size=3))
             pm = p + e + EM_NOISE_MM * rng.normal(size=3)
             lt = int((t0 + t + latency_s + EM_DELAY_S + abs(rng.normal()) * EM_DELAY_JITTER_S) * 1e9)
-            messages.append((lt, "/aurora/frames", message("0B", Rm, pm, 5000 + i)))
-            messages.append((lt, "/truth/aurora", message("0B", R, p, 5000 + i)))
+            row = [(0, "/aurora/frames", message("0B", Rm, pm, 5000 + i)),
+                   (0, "/truth/aurora", message("0B", R, p, 5000 + i))]
             if rng.uniform() < 0.05:  # a fast poller reads the same frame again
-                messages.append((lt + 2_000_000, "/aurora/frames", message("0B", Rm, pm, 5000 + i)))
+                row.append((2_000_000, "/aurora/frames", message("0B", Rm, pm, 5000 + i)))
+            em_rows.append((lt, row))
         for j in range(int(duration * args.ref_hz)):
-            t = j / args.ref_hz + 0.0031
-            R, p = pose_at(t, phase, static)
+            t = j / args.ref_hz / ref_fast + 0.0031
+            R, p = fast_pose_at(t, phase) if fast else pose_at(t, phase, static)
             Rot = lab.RA @ R @ lab.RB.T
             pot = lab.RA @ p + lab.tA - Rot @ lab.tB
             Rot = Rot @ exp_so3(math.radians(REF_NOISE_DEG) * rng.normal(size=3))
             pot = pot + REF_NOISE_MM * rng.normal(size=3)
             lt = int((t0 + t + REF_DELAY_S + abs(rng.normal()) * REF_DELAY_JITTER_S) * 1e9)
-            messages.append((lt, "/reference/frames", message("03", Rot, pot, 90 + j)))
+            ref_rows.append((lt, [(0, "/reference/frames", message("03", Rot, pot, 90 + j))]))
+        late = np.random.default_rng(args.seed + 4242 + phase)
+        for rows in (em_rows, ref_rows):
+            lts = [lt for lt, _ in rows]
+            if args.arrival:
+                lts = arrival_delays(lts, late)
+            messages.extend((lt + dt, topic, data) for lt, (_, row) in zip(lts, rows) for dt, topic, data in row)
         messages.sort(key=lambda m: m[0])
         with open(f"{args.out}/{name}.mcap", "wb") as f:
             w = Writer(f)
@@ -215,6 +271,9 @@ def main():
     s.add_argument("--em-hz", type=float, default=40.0)
     s.add_argument("--ref-hz", type=float, default=50.0)
     s.add_argument("--scale", type=float, default=3.0)
+    s.add_argument("--drift", action="store_true", help="device clocks off their nominal rates")
+    s.add_argument("--arrival", action="store_true", help="a loaded host: bursts, stalls, queueing")
+    s.add_argument("--fast", action="store_true", help="fast point-to-point moves for calibration and validation")
     c = sub.add_parser("score")
     c.add_argument("log")
     args = ap.parse_args()

@@ -56,6 +56,19 @@ pub struct ReportInput {
     pub cv: Vec<CvRow>,
     /// Notes printed at the end (what was used, warnings).
     pub notes: Vec<String>,
+    /// Arrival delay over time above each device's clock, per log (empty under `--timing host`).
+    pub arrival_delays: Vec<ArrivalPlot>,
+}
+
+/// One log's arrival delays, points `(s, ms)`.
+#[derive(Clone, Debug, Default)]
+pub struct ArrivalPlot {
+    /// The log.
+    pub log: String,
+    /// The EM tracker's.
+    pub em: Vec<(f64, f64)>,
+    /// The reference tracker's.
+    pub reference: Vec<(f64, f64)>,
 }
 
 const CSS: &str = "body{font-family:Helvetica,Arial,sans-serif;font-size:15px;color:#1a1a1a;margin:24px auto;max-width:1320px;padding:0 16px}\
@@ -82,6 +95,7 @@ pub fn render(r: &ReportInput) -> String {
     summary(&mut h, r);
     table1(&mut h, r);
     latency(&mut h, r);
+    arrival(&mut h, r);
     errors(&mut h, r);
     slices(&mut h, r);
     cross_validation(&mut h, r);
@@ -147,6 +161,7 @@ pub fn from_fit(report: &FitReport, plots: &FitPlots) -> ReportInput {
             "safety bound".into(),
             format!("{:.2} mm, {:.2}°", b.position_mm, b.orientation_deg),
         ),
+        ("frame timing".into(), timing_row(report)),
         ("calibration sha256".into(), report.sha256.clone()),
         ("logs".into(), plots.logs.join(", ")),
     ];
@@ -172,6 +187,15 @@ pub fn from_fit(report: &FitReport, plots: &FitPlots) -> ReportInput {
                 chosen: s.chosen,
             })
             .collect(),
+        arrival_delays: plots
+            .arrival_delays
+            .iter()
+            .map(|d| ArrivalPlot {
+                log: d.path.clone(),
+                em: thinned(&d.em),
+                reference: thinned(&d.reference),
+            })
+            .collect(),
         notes: vec![
             "Residuals and errors are in field-generator coordinates (mm).".into(),
             "The model is fitted for the paired EM sensor; other sensors share the field only \
@@ -184,6 +208,77 @@ pub fn from_fit(report: &FitReport, plots: &FitPlots) -> ReportInput {
 /// Renders the report of a fit as one HTML document.
 pub fn render_fit(report: &FitReport, plots: &FitPlots) -> String {
     render(&from_fit(report, plots))
+}
+
+/// At most about [`ARRIVAL_POINTS`] points of a delay series: the largest delay of each run of
+/// frames (so that stalls and bursts stay visible), at the run's first time.
+fn thinned(d: &crate::clock::DelaySeries) -> Vec<(f64, f64)> {
+    let n = d.t_s.len().min(d.delay_ms.len());
+    let step = n.div_ceil(ARRIVAL_POINTS).max(1);
+    (0..n)
+        .step_by(step)
+        .map(|i| {
+            let end = (i + step).min(n);
+            let worst = d.delay_ms[i..end].iter().copied().fold(f64::MIN, f64::max);
+            (d.t_s[i], worst)
+        })
+        .collect()
+}
+
+/// The clocks in one line.
+fn timing_row(report: &FitReport) -> String {
+    let Some(c) = report.clock else {
+        return "host arrival times".into();
+    };
+    let one = |name: &str, c: Option<emcal_math::clock::ClockSummary>| match c {
+        Some(c) => format!(
+            "{name} {:.4} Hz ({:+.1} ppm), jitter {:.2} ms, {} late, {} segment(s)",
+            c.rate_hz, c.drift_ppm, c.jitter_ms, c.late_frames, c.segments
+        ),
+        None => format!("{name} host arrival"),
+    };
+    format!(
+        "device clocks: {} · {}",
+        one("EM", c.em),
+        one("reference", c.reference)
+    )
+}
+
+/// Points per arrival-delay series in the report.
+const ARRIVAL_POINTS: usize = 1500;
+
+/// Arrival delay over time, per log, when frames were timed by the devices' clocks.
+fn arrival(h: &mut String, r: &ReportInput) {
+    if r.arrival_delays.is_empty() {
+        return;
+    }
+    h.push_str(
+        "<h2>Arrival delay</h2><p class=\"note\">How late each frame reached the host after its \
+         device clock's lower envelope (the largest of each run of frames is drawn). Frames are \
+         timed by the device clocks, so these delays do not enter the fit.</p><div class=\"row\">",
+    );
+    for a in &r.arrival_delays {
+        let series = [
+            Series {
+                name: "EM",
+                points: &a.em,
+                style: Style::Dots,
+            },
+            Series {
+                name: "reference",
+                points: &a.reference,
+                style: Style::Dots,
+            },
+        ];
+        h.push_str(&svg::line_chart(
+            &a.log,
+            "time in log (s)",
+            "arrival delay (ms)",
+            &series,
+            None,
+        ));
+    }
+    h.push_str("</div>");
 }
 
 /// The summary table.
@@ -453,6 +548,11 @@ mod tests {
                 },
             ],
             notes: vec!["a & b".into()],
+            arrival_delays: vec![ArrivalPlot {
+                log: "cal.mcap".into(),
+                em: vec![(0.0, 0.1), (1.0, 42.0)],
+                reference: vec![(0.0, 0.0), (1.0, 0.2)],
+            }],
         }
     }
 
@@ -469,8 +569,9 @@ mod tests {
         );
         assert!(!html.contains("https://"));
         assert!(!html.contains("<link") && !html.contains("<img"));
-        // 2 registration plots, latency, 2 histograms, 1 heat map.
-        assert_eq!(html.matches("<svg").count(), 6);
+        // 2 registration plots, latency, arrival delay, 2 histograms, 1 heat map.
+        assert_eq!(html.matches("<svg").count(), 7);
+        assert!(html.contains("Arrival delay") && html.contains("cal.mcap"));
         assert!(html.contains("Calibration &lt;test&gt;"));
         assert!(html.contains("0.430") && html.contains("0.650") && html.contains("0.840"));
         assert!(html.contains("80.00 ms"));
@@ -493,8 +594,10 @@ mod tests {
         r.latency = None;
         r.slices.clear();
         r.cv.clear();
+        r.arrival_delays.clear();
         let html = render(&r);
         assert!(html.contains("fixed on the command line"));
+        assert!(!html.contains("Arrival delay"));
         assert_eq!(html.matches("<svg").count(), 4);
     }
 }
