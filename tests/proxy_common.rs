@@ -121,6 +121,34 @@ pub fn start_proxy(dir: &Path, device: &Path, extra: &[&str]) -> (Running, PathB
     (proxy, link, log)
 }
 
+/// Starts `emcal sim` and a proxy with the calibration of `serial`: the proxy must refuse it
+/// with a message holding every one of `needles`, and accept it with `--force-device`.
+pub fn assert_calibration_refused_unless_forced(serial: Option<&str>, needles: &[&str]) {
+    let t = Duration::from_secs(20);
+    let dir = tempfile::tempdir().expect("tempdir");
+    let calib = write_calibration(dir.path(), serial);
+    let (sim, device) = crate::util::start_sim(dir.path(), None, &[]);
+    let mut cmd = crate::util::emcal(&["proxy", "--device"]);
+    cmd.arg(&device)
+        .arg("--link")
+        .arg(dir.path().join("link"))
+        .arg("--calib")
+        .arg(&calib);
+    let out = crate::util::run_with_timeout(cmd, t);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(needles.iter().all(|n| err.contains(n)), "{err}");
+    let calib_arg = calib.to_str().expect("utf-8");
+    let (proxy, _, _) = start_proxy(
+        dir.path(),
+        &device,
+        &["--calib", calib_arg, "--force-device"],
+    );
+    let (status, stderr) = proxy.terminate(t);
+    assert!(status.success(), "{stderr}");
+    sim.stop_ok();
+}
+
 /// Everything the proxy logged, in file order.
 #[derive(Debug, Default)]
 pub struct ProxyLog {

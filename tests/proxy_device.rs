@@ -19,7 +19,10 @@ use emcal_ndi::codec::bx::{BxHandle, BxReply, HandleData};
 use emcal_ndi::crc16;
 use nix::sys::termios::{BaudRate, SetArg, cfmakeraw, tcgetattr, tcsetattr};
 
-use crate::proxy_common::{RawClient, SIM_SERIAL, read_log, start_proxy, write_calibration};
+use crate::proxy_common::{
+    RawClient, SIM_SERIAL, assert_calibration_refused_unless_forced, read_log, start_proxy,
+    write_calibration,
+};
 use crate::util::{emcal, python, python_script, run_with_timeout, start_sim, wait_deadline};
 
 const T: Duration = Duration::from_secs(5);
@@ -120,31 +123,10 @@ fn no_device_within_the_timeout_is_an_error() {
 
 #[test]
 fn a_calibration_for_another_device_is_refused_unless_forced() {
-    let dir = tempfile::tempdir().expect("tempdir");
-    let calib = write_calibration(dir.path(), Some("P6-99999"));
-    let (sim, device) = start_sim(dir.path(), None, &[]);
-    let mut cmd = emcal(&["proxy", "--device"]);
-    cmd.arg(&device)
-        .arg("--link")
-        .arg(dir.path().join("link"))
-        .arg("--calib")
-        .arg(&calib);
-    let out = run_with_timeout(cmd, Duration::from_secs(20));
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        err.contains("P6-99999") && err.contains(SIM_SERIAL) && err.contains("--force-device"),
-        "{err}"
+    assert_calibration_refused_unless_forced(
+        Some("P6-99999"),
+        &["P6-99999", SIM_SERIAL, "--force-device"],
     );
-    let calib_arg = calib.to_str().expect("utf-8");
-    let (proxy, _, _) = start_proxy(
-        dir.path(),
-        &device,
-        &["--calib", calib_arg, "--force-device"],
-    );
-    let (status, stderr) = proxy.terminate(T);
-    assert!(status.success(), "{stderr}");
-    sim.stop_ok();
 }
 
 /// The replies a fake device sent.
@@ -221,7 +203,12 @@ fn a_bad_crc_reaches_the_client_exactly_as_bad() {
     let calib = write_calibration(dir.path(), None);
     let (device, sent, stop) = fake_device();
     let calib_arg = calib.to_str().expect("utf-8");
-    let (proxy, link, log_path) = start_proxy(dir.path(), &device, &["--calib", calib_arg]);
+    // The fake device answers no VER 0 and the file names no serial: forced (reliability 10).
+    let (proxy, link, log_path) = start_proxy(
+        dir.path(),
+        &device,
+        &["--calib", calib_arg, "--force-device"],
+    );
     let mut c = RawClient::open(&link);
     let mut got = Vec::new();
     for _ in 0..4 {

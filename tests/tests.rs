@@ -16,6 +16,8 @@ mod record_sim;
 mod registration_opencv;
 
 mod demo;
+mod fault_calib;
+mod fault_flags;
 mod proxy_clients;
 mod proxy_common;
 mod proxy_device;

@@ -56,8 +56,8 @@ pub struct ProxyArgs {
     #[arg(long, value_name = "LIST", value_delimiter = ',')]
     pub device_bauds: Vec<u32>,
     /// Exit after this many seconds without the device (at start or after it vanished).
-    /// Default: wait for ever.
-    #[arg(long, value_name = "S")]
+    /// Default: wait for ever. At most a year ([`MAX_DEVICE_TIMEOUT_S`]).
+    #[arg(long, value_name = "S", value_parser = parse_device_timeout)]
     pub device_timeout: Option<f64>,
     /// Give this group read/write access to the client pty (mode 0660); default: mode 0600.
     #[arg(long, value_name = "GROUP")]
@@ -74,6 +74,34 @@ pub struct ProxyArgs {
     pub ignore_client_baud: bool,
 }
 
+/// The longest `--device-timeout` (s): a year. Longer is "for ever" (leave the flag out), and
+/// anything near `u64::MAX` seconds would overflow a [`Duration`].
+pub const MAX_DEVICE_TIMEOUT_S: f64 = 365.0 * 24.0 * 3600.0;
+
+/// Parses `--device-timeout`: a finite number of seconds in `[0, MAX_DEVICE_TIMEOUT_S]`, refused by
+/// clap with a message otherwise (never a panic in `Duration::from_secs_f64`).
+fn parse_device_timeout(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && (0.0..=MAX_DEVICE_TIMEOUT_S).contains(&v) => Ok(v),
+        _ => Err(format!(
+            "`{s}` is not a number of seconds in [0, {MAX_DEVICE_TIMEOUT_S}] (leave the flag out to \
+             wait for ever)"
+        )),
+    }
+}
+
+/// Refuses a `--log` path that is a symlink: creating the log truncates what the path names, and
+/// a link planted there would make the proxy truncate its target.
+fn check_log_arg(path: &std::path::Path) -> anyhow::Result<()> {
+    match std::fs::symlink_metadata(path) {
+        Ok(m) if m.file_type().is_symlink() => bail!(
+            "--log {} is a symbolic link; give the log file's own path",
+            path.display()
+        ),
+        _ => Ok(()),
+    }
+}
+
 /// How often a vanished device's path is tried.
 const REOPEN_INTERVAL: Duration = Duration::from_millis(200);
 /// How long the start-up `VER 0` query waits for the device.
@@ -81,24 +109,26 @@ const QUERY_TIMEOUT: Duration = Duration::from_millis(1000);
 
 /// Runs `emcal proxy` until SIGINT/SIGTERM.
 pub fn run(args: ProxyArgs) -> anyhow::Result<ExitCode> {
-    if let Some(s) = args.device_timeout
-        && !(s.is_finite() && s >= 0.0)
-    {
-        bail!("--device-timeout must be a number of seconds ≥ 0, not {s}");
-    }
-    let device_timeout = args.device_timeout.map(Duration::from_secs_f64);
+    // In range by `parse_device_timeout`; `try_` keeps a struct built by hand from panicking.
+    let device_timeout = match args.device_timeout.map(Duration::try_from_secs_f64) {
+        Some(Ok(t)) => Some(t),
+        Some(Err(_)) => bail!("--device-timeout must be a number of seconds ≥ 0"),
+        None => None,
+    };
     crate::io::pty::check_link_arg(&args.link)?;
+    if let Some(path) = &args.log {
+        check_log_arg(path)?;
+    }
     let group = match &args.link_group {
         Some(g) => Some(group_id(g)?),
         None => None,
     };
 
     let calibration = match &args.calib {
+        // One read: the text logged is the text in use.
         Some(path) => {
-            let c = emcal_calib::calibfile::load(path)?;
-            let text = std::fs::read(path)
-                .with_context(|| format!("reading the calibration file {}", path.display()))?;
-            Some((c, text))
+            let (c, text) = emcal_calib::calibfile::load_with_text(path)?;
+            Some((c, text.into_bytes()))
         }
         None => None,
     };
@@ -150,10 +180,14 @@ pub fn run(args: ProxyArgs) -> anyhow::Result<ExitCode> {
                 )?;
             }
         }
-        None => tracing::warn!(
-            "the device did not answer VER 0 at any rate; its serial number is checked against \
-             the calibration when a client asks for VER 0"
-        ),
+        None if calibration.is_some() => {
+            check_device(calib_serial.as_deref(), None, args.force_device)?;
+            tracing::warn!(
+                "the device did not answer VER 0 at any rate; its serial number is checked \
+                 against the calibration when a client asks for VER 0"
+            );
+        }
+        None => tracing::warn!("the device did not answer VER 0 at any rate"),
     }
     tracing::info!("device bauds: {device_bauds:?}");
 
@@ -268,9 +302,65 @@ fn on_version(
     }
 }
 
-/// Refuses a calibration made for another device (unless forced).
+/// After a reopen: the device may be another one (a different Aurora plugged into the same
+/// port). `version` is its `VER 0` text from [`probe_reopened`] (`None`: it did not answer). A
+/// calibration is kept only for the same serial number (or with `--force-device`).
+fn recheck_device(relay: &mut Relay, session: &mut Session, version: Option<String>) {
+    match version {
+        Some(text) => session.version_seen = Some(text),
+        None if relay.corrects() => {
+            if let Err(e) =
+                check_device(session.calib_serial.as_deref(), None, session.force_device)
+            {
+                tracing::error!("{e:#} after the device came back; passing every frame raw");
+                relay.disable_correction();
+            }
+        }
+        None => {}
+    }
+}
+
+/// A reopened device: asks `VER 0` at the last rate, then at 9600 (a device that was power
+/// cycled). Returns the rate that answered (the port is left there) and the `VER 0` text; `(last,
+/// None)` when neither answered.
+fn probe_reopened(device: &mut DevicePort, last: u32) -> (u32, Option<String>) {
+    let options = ClientOptions::default().with_close_on_drop(false);
+    let mut client = Client::new(device, options);
+    let mut rates = vec![last];
+    if last != DEFAULT_BAUD {
+        rates.push(DEFAULT_BAUD);
+    }
+    for rate in rates {
+        if client.set_port_baud(rate).is_err() {
+            continue;
+        }
+        if let Some(ver) = ask_line(&mut client, &Ver(0), QUERY_TIMEOUT) {
+            return (rate, Some(ver.0));
+        }
+    }
+    if client.set_port_baud(last).is_err() {
+        tracing::warn!("cannot set the device port back to {last} baud");
+    }
+    (last, None)
+}
+
+/// Refuses a calibration made for another device, or one whose device cannot be checked (the
+/// file names no serial number, or the device gave none), unless forced.
 fn check_device(calib: Option<&str>, device: Option<&str>, force: bool) -> anyhow::Result<()> {
     match (calib, device) {
+        (None, _) | (_, None) => {
+            let what = if calib.is_none() {
+                "the calibration names no device serial number"
+            } else {
+                "the device gave no serial number in VER 0"
+            };
+            if force {
+                tracing::warn!("{what}; used anyway (--force-device)");
+                Ok(())
+            } else {
+                bail!("{what}, so it cannot be checked (use --force-device to apply it anyway)")
+            }
+        }
         (Some(c), Some(d)) if c != d => {
             if force {
                 tracing::warn!(

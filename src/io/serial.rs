@@ -54,8 +54,10 @@ pub enum DeviceRead {
 }
 
 impl DevicePort {
-    /// Opens `path` at `baud`, 8N1, no handshake. Not exclusive: a pty slave is shared with the
-    /// virtual device that serves it, and the lock would keep a restarted one out.
+    /// Opens `path` at `baud`, 8N1, no handshake, exclusive (`TIOCEXCL`): a second process that
+    /// opened the port would read reply bytes meant for the proxy's clients. The lock ends when
+    /// the proxy closes the port; a virtual device keeps its own fd, so a restart is not kept out.
+    /// (A process with `CAP_SYS_ADMIN` can still open an exclusive tty: the kernel's rule.)
     pub fn open(path: &Path, baud: u32) -> anyhow::Result<DevicePort> {
         let name = path.to_string_lossy().into_owned();
         let mut port = serialport::new(name, baud)
@@ -66,8 +68,8 @@ impl DevicePort {
             .timeout(WRITE_TIMEOUT)
             .open_native()
             .with_context(|| format!("cannot open the device {}", path.display()))?;
-        port.set_exclusive(false)
-            .with_context(|| format!("cannot share the device {}", path.display()))?;
+        port.set_exclusive(true)
+            .with_context(|| format!("cannot lock the device {}", path.display()))?;
         let is_pty = std::fs::canonicalize(path).is_ok_and(|p| p.starts_with("/dev/pts"));
         let mut port = DevicePort {
             port,
@@ -191,4 +193,22 @@ pub(crate) fn classic_rate(bps: u32) -> Option<nix::sys::termios::BaudRate> {
         921_600 => B::B921600,
         _ => return None,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::io::pty::Pty;
+
+    /// Finding 8 of the reliability issue: a second opener of the device gets nothing (the flock
+    /// holds even for root, whom `TIOCEXCL` lets through), and the lock ends with the port.
+    #[test]
+    fn the_device_port_is_exclusive() {
+        let pty = Pty::open().expect("pty");
+        let first = DevicePort::open(pty.slave_path(), 9600).expect("first open");
+        let second = DevicePort::open(pty.slave_path(), 9600);
+        assert!(second.is_err(), "a second process could share the device");
+        drop(first);
+        DevicePort::open(pty.slave_path(), 9600).expect("open after the first closed");
+    }
 }

@@ -7,7 +7,7 @@ use std::path::Path;
 
 use emcal_math::Pose;
 use emcal_math::calibration::Calibration;
-use emcal_math::correction::Corrector;
+use emcal_math::correction::{Corrector, SafetyBound};
 
 use crate::pairing::Pairing;
 use crate::{Error, Result};
@@ -15,17 +15,47 @@ use crate::{Error, Result};
 /// Reads and checks a calibration file: the format, and that its handles and transforms are usable
 /// (so that nothing fails later per frame).
 pub fn load(path: &Path) -> Result<Calibration> {
+    load_with_text(path).map(|(c, _)| c)
+}
+
+/// The largest `safety_bound` a file may carry. An Aurora's distortion near metal reaches some
+/// 10 mm and a few degrees; a fit's bound is 1.5× the largest error seen plus a margin. A bound
+/// past 50 mm or 30° would let the proxy move a pose by more than any honest calibration measures:
+/// it means a corrupted or hand-edited file, refused at load.
+pub const MAX_SAFETY_BOUND: SafetyBound = SafetyBound {
+    position_mm: 50.0,
+    orientation_deg: 30.0,
+};
+
+/// [`load`], returning the exact text it checked too: the file is read once, so what a caller
+/// logs is what it uses.
+pub fn load_with_text(path: &Path) -> Result<(Calibration, String)> {
     let text = std::fs::read_to_string(path).map_err(|source| Error::ReadCalibration {
         path: path.to_path_buf(),
         source,
     })?;
+    let calibration = check(path, &text)?;
+    Ok((calibration, text))
+}
+
+/// The checks of [`load`] on a file's text.
+fn check(path: &Path, text: &str) -> Result<Calibration> {
     let in_file = |source: Error| Error::CalibrationFile {
         path: path.to_path_buf(),
         source: Box::new(source),
     };
-    let calibration = Calibration::from_json(&text).map_err(|e| in_file(e.into()))?;
+    let calibration = Calibration::from_json(text).map_err(|e| in_file(e.into()))?;
     pairing(&calibration).map_err(in_file)?;
     registration(&calibration).map_err(in_file)?;
+    let b = calibration.safety_bound;
+    if b.position_mm > MAX_SAFETY_BOUND.position_mm
+        || b.orientation_deg > MAX_SAFETY_BOUND.orientation_deg
+    {
+        return Err(in_file(Error::SafetyBoundTooLarge {
+            position_mm: b.position_mm,
+            orientation_deg: b.orientation_deg,
+        }));
+    }
     Ok(calibration)
 }
 
@@ -82,4 +112,54 @@ pub fn registration(calibration: &Calibration) -> Result<(Pose, Pose)> {
 /// The stored tool pairing.
 pub fn pairing(calibration: &Calibration) -> Result<Pairing> {
     Pairing::from_record(&calibration.pairing)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn example() -> Calibration {
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../calib/example-default-seed1.json"
+        );
+        load(Path::new(path)).expect("the example calibration loads")
+    }
+
+    /// Finding 10 of the reliability issue: a bound past the ceiling is refused at load.
+    #[test]
+    fn a_safety_bound_past_the_ceiling_is_refused() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        for (mm, deg) in [(1e6, 1.0), (1.0, 90.0)] {
+            let mut c = example();
+            c.safety_bound = SafetyBound {
+                position_mm: mm,
+                orientation_deg: deg,
+            };
+            let path = dir.path().join("big.json");
+            save(&path, &c).expect("the format itself allows it");
+            let err = load(&path).expect_err("refused");
+            let Error::CalibrationFile { source, .. } = err else {
+                panic!("{err:?}");
+            };
+            assert!(
+                matches!(*source, Error::SafetyBoundTooLarge { .. }),
+                "{source:?}"
+            );
+        }
+    }
+
+    /// Finding 10: the text returned is the text checked (one read), byte for byte.
+    #[test]
+    fn load_with_text_returns_the_file_read() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("c.json");
+        save(&path, &example()).expect("save");
+        let (c, text) = load_with_text(&path).expect("load");
+        assert_eq!(text.as_bytes(), std::fs::read(&path).expect("read"));
+        assert_eq!(
+            c.sha256,
+            Calibration::from_json(&text).expect("parse").sha256
+        );
+    }
 }

@@ -165,6 +165,18 @@ pub enum Error {
         #[source]
         source: std::io::Error,
     },
+    /// A calibration's `safety_bound` is beyond
+    /// [`MAX_SAFETY_BOUND`](crate::calibfile::MAX_SAFETY_BOUND).
+    #[error(
+        "safety_bound {position_mm} mm / {orientation_deg}° is beyond the ceiling of 50 mm / 30° \
+         (a corrupted or hand-edited file)"
+    )]
+    SafetyBoundTooLarge {
+        /// The file's position bound, mm.
+        position_mm: f64,
+        /// The file's orientation bound, degrees.
+        orientation_deg: f64,
+    },
     /// A calibration file is invalid.
     #[error("calibration file {}", path.display())]
     CalibrationFile {

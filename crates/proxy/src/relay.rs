@@ -290,6 +290,11 @@ impl Relay {
         self.restore.map(|r| r.deadline)
     }
 
+    /// The rate the device port is at now (the last COMM the device accepted, or 9600).
+    pub fn device_baud(&self) -> u32 {
+        self.device_baud
+    }
+
     /// The device port was (re)opened at `baud` (after a gap): nothing is outstanding any more.
     pub fn device_reopened(&mut self, baud: u32) {
         self.device_baud = baud;

@@ -10,10 +10,11 @@ use emcal_log::{BackgroundWriter, Event, FrameRecord, FrameTopic, Port, SerialDi
 use nix::poll::{PollFd, PollFlags, PollTimeout, poll};
 
 use super::{ProxyArgs, REOPEN_INTERVAL, Session, on_version, wall_ns};
+use super::{probe_reopened, recheck_device};
 use crate::io::pty::{BreakDetector, Packet, Pty};
 use crate::io::serial::{DevicePort, DeviceRead};
 use crate::io::slave::SlaveWatch;
-use emcal_proxy::relay::{DEFAULT_BAUD, Relay, RelayIo};
+use emcal_proxy::relay::{Relay, RelayIo};
 
 /// One `poll` waits at most this long (bounds the reaction to a stop request).
 const POLL_SLICE: Duration = Duration::from_millis(20);
@@ -153,12 +154,20 @@ impl<'a> IoLoop<'a> {
             return Ok(());
         }
         self.last_try = Instant::now();
-        match DevicePort::open(&self.args.device, DEFAULT_BAUD) {
-            Ok(d) => {
+        // A USB re-enumeration leaves the device (and the client) at the last rate; a power cycle
+        // at 9600: the port opens at the last rate and `probe_reopened` asks which.
+        let last = self.relay.device_baud();
+        match DevicePort::open(&self.args.device, last) {
+            Ok(mut d) => {
                 let gap = self.gone_since.elapsed();
-                tracing::info!("device back after {:.1} s", gap.as_secs_f64());
+                let (rate, version) = probe_reopened(&mut d, last);
+                tracing::info!(
+                    "device back after {:.1} s, at {rate} baud",
+                    gap.as_secs_f64()
+                );
                 self.dev = Some(d);
-                self.relay.device_reopened(DEFAULT_BAUD);
+                self.relay.device_reopened(rate);
+                recheck_device(self.relay, self.session, version);
                 if let Some(l) = self.log {
                     l.try_event(
                         wall_ns(),
