@@ -1,5 +1,5 @@
-//! Findings 10 (calibration trust) and 8 (exclusive device) of the reliability issue, through the
-//! binary: what the proxy refuses before it serves any client.
+//! Findings 10 (calibration trust), 9 (link hijack) and 8 (exclusive device) of the reliability
+//! issue, through the binary: what the proxy refuses before it serves any client.
 
 use std::time::Duration;
 
@@ -50,6 +50,24 @@ fn a_second_proxy_cannot_open_the_device_of_a_running_one() {
         !out.status.success(),
         "the second proxy shared the device: {err}"
     );
+    let (status, stderr) = proxy.terminate(T);
+    assert!(status.success(), "{stderr}");
+    sim.stop_ok();
+}
+
+#[test]
+fn a_second_proxy_on_a_live_link_is_refused_and_the_link_kept() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (sim, device) = start_sim(dir.path(), None, &[]);
+    let (proxy, link, _) = start_proxy(dir.path(), &device, &[]);
+    let before = std::fs::read_link(&link).expect("link");
+    let mut cmd = emcal(&["proxy", "--device-timeout", "1", "--device"]);
+    cmd.arg(&device).arg("--link").arg(&link);
+    let out = run_with_timeout(cmd, T);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(err.contains("live pty"), "{err}");
+    assert_eq!(std::fs::read_link(&link).expect("link kept"), before);
     let (status, stderr) = proxy.terminate(T);
     assert!(status.success(), "{stderr}");
     sim.stop_ok();

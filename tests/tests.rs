@@ -18,6 +18,7 @@ mod registration_opencv;
 mod demo;
 mod fault_calib;
 mod fault_flags;
+mod fault_signals;
 mod proxy_clients;
 mod proxy_common;
 mod proxy_device;

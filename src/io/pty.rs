@@ -19,7 +19,7 @@
 use std::fs;
 use std::io;
 use std::os::fd::{AsFd, AsRawFd, BorrowedFd, OwnedFd};
-use std::os::unix::fs::FileTypeExt;
+use std::os::unix::fs::{FileTypeExt, PermissionsExt};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -257,9 +257,18 @@ pub fn check_link_arg(link: &Path) -> anyhow::Result<()> {
         Some(d) if !d.as_os_str().is_empty() => d,
         _ => Path::new("."),
     };
-    if !dir.is_dir() {
-        bail!(
+    let mode = match fs::metadata(dir) {
+        Ok(m) if m.is_dir() => m.permissions().mode(),
+        _ => bail!(
             "the directory of the link {} does not exist",
+            link.display()
+        ),
+    };
+    // Anyone could swap the link between our check and our rename: no sticky bit, no link.
+    if mode & 0o002 != 0 && mode & 0o1000 == 0 {
+        bail!(
+            "the directory of the link {} is writable by every user and has no sticky bit; \
+             use $XDG_RUNTIME_DIR or /run/emcal",
             link.display()
         );
     }
@@ -290,7 +299,13 @@ pub fn check_link_path(link: &Path) -> anyhow::Result<()> {
     match fs::metadata(&target) {
         Err(e) if e.kind() == io::ErrorKind::NotFound => Ok(()),
         Err(e) => Err(e).with_context(|| format!("cannot inspect {}", target.display())),
-        Ok(m) if m.file_type().is_char_device() && target.starts_with("/dev/pts") => Ok(()),
+        // A /dev/pts node exists only while its master is open: another process serves it.
+        Ok(m) if m.file_type().is_char_device() && target.starts_with("/dev/pts") => bail!(
+            "{} is the link of a live pty ({}) that another process (a proxy or a sim) serves; \
+             refusing to take it over (stop that process, or remove the link if it is stale)",
+            link.display(),
+            target.display()
+        ),
         Ok(_) => bail!(
             "{} is a symlink to {}, which is not a stale pty link; refusing to replace it",
             link.display(),
@@ -374,17 +389,20 @@ pub fn baud_bps(rate: BaudRate) -> Option<u32> {
     Some(bps)
 }
 
-/// Blocks SIGINT and SIGTERM in the calling thread (and so in every thread it spawns afterwards)
-/// and starts a thread that waits for either and then sets the returned flag. A pty server (`emcal
-/// sim`, `emcal proxy`) calls it first, polls the flag in its loops, and cleans up (links, logs)
-/// when it is set.
+/// Blocks SIGINT, SIGTERM and SIGHUP in the calling thread (and so in every thread it spawns
+/// afterwards) and starts a thread that waits for any of them and then sets the returned flag. A
+/// pty server (`emcal sim`, `emcal proxy`) calls it first, polls the flag in its loops, and cleans
+/// up (links, logs) when it is set.
 pub fn stop_on_signals() -> anyhow::Result<Arc<AtomicBool>> {
     let mut signals = SigSet::empty();
     signals.add(Signal::SIGINT);
     signals.add(Signal::SIGTERM);
+    // A closed terminal (or a service manager's reload) must finalise the log like SIGTERM,
+    // not kill the process with the log unfinished (reliability finding 7).
+    signals.add(Signal::SIGHUP);
     signals
         .thread_block()
-        .context("cannot block SIGINT/SIGTERM")?;
+        .context("cannot block SIGINT/SIGTERM/SIGHUP")?;
     let stop = Arc::new(AtomicBool::new(false));
     let flag = Arc::clone(&stop);
     std::thread::Builder::new()
@@ -568,6 +586,28 @@ mod tests {
         fcntl(&c, FcntlArg::F_SETLK(&lock)).expect("exclusive lock on the slave");
     }
 
+    /// Points `link` at a fresh pty that is then closed (its `/dev/pts` node gone), as an
+    /// earlier run that died would leave it; `guard` (the live one) is dropped first.
+    fn pty_for_stale_link(link: &Path, guard: LinkGuard) -> PathBuf {
+        drop(guard);
+        let dead = Pty::open().expect("pty");
+        let target = dead.slave_path().to_path_buf();
+        std::os::unix::fs::symlink(&target, link).expect("symlink");
+        drop(dead);
+        target
+    }
+
+    #[test]
+    fn a_link_in_a_world_writable_directory_without_sticky_bit_is_refused() {
+        use std::os::unix::fs::PermissionsExt as _;
+        let dir = tempfile::tempdir().expect("tempdir");
+        fs::set_permissions(dir.path(), fs::Permissions::from_mode(0o777)).expect("chmod");
+        let err = check_link_arg(&dir.path().join("aurora")).expect_err("refused");
+        assert!(format!("{err:#}").contains("sticky"), "{err:#}");
+        fs::set_permissions(dir.path(), fs::Permissions::from_mode(0o1777)).expect("chmod");
+        check_link_arg(&dir.path().join("aurora")).expect("sticky: as /tmp");
+    }
+
     #[test]
     fn publish_replaces_stale_links_and_refuses_files() {
         let dir = tempfile::tempdir().expect("tempdir");
@@ -577,14 +617,18 @@ mod tests {
         std::os::unix::fs::symlink("/dev/pts/does-not-exist-9999", &link).expect("symlink");
         let guard = pty.publish(&link).expect("publish over dangling link");
         assert_eq!(fs::read_link(&link).expect("link"), pty.slave_path());
-        // A link to a live pty (left by an earlier run): replaced.
+        // A link to a live pty (another proxy's): refused, untouched (reliability finding 9).
         let other = Pty::open().expect("pty 2");
-        let guard2 = other.publish(&link).expect("publish over pty link");
+        let err = other.publish(&link).expect_err("must refuse a live link");
+        assert!(format!("{err:#}").contains("live pty"), "{err:#}");
+        assert_eq!(fs::read_link(&link).expect("link"), pty.slave_path());
+        // A link to a pty whose master closed: stale, replaced.
+        drop(pty_for_stale_link(&link, guard));
+        let guard2 = other.publish(&link).expect("publish over a stale pty link");
         assert_eq!(fs::read_link(&link).expect("link"), other.slave_path());
-        drop(guard); // points elsewhere now: must not remove the other's link
-        assert!(fs::symlink_metadata(&link).is_ok());
         drop(guard2);
         assert!(fs::symlink_metadata(&link).is_err(), "link removed on drop");
+        let pty = Pty::open().expect("pty 3");
         // A regular file: refused, untouched.
         fs::write(&link, b"keep").expect("file");
         let err = pty.publish(&link).expect_err("must refuse a file");
