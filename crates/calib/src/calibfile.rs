@@ -34,12 +34,12 @@ pub fn load_with_text(path: &Path) -> Result<(Calibration, String)> {
         path: path.to_path_buf(),
         source,
     })?;
-    let calibration = check(path, &text)?;
+    let calibration = load_text(path, &text)?;
     Ok((calibration, text))
 }
 
-/// The checks of [`load`] on a file's text.
-fn check(path: &Path, text: &str) -> Result<Calibration> {
+/// The checks of [`load`] on a text already read from `path` (named in the errors).
+pub fn load_text(path: &Path, text: &str) -> Result<Calibration> {
     let in_file = |source: Error| Error::CalibrationFile {
         path: path.to_path_buf(),
         source: Box::new(source),
