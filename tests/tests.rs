@@ -17,6 +17,9 @@ mod registration_opencv;
 mod timing;
 
 mod demo;
+mod fault_calib;
+mod fault_flags;
+mod fault_signals;
 mod proxy_clients;
 mod proxy_common;
 mod proxy_device;
