@@ -43,12 +43,12 @@ use crate::{Error, Result};
 pub const MIN_AXIS_WIDTH_MM: f64 = 1.0;
 
 /// Order of the differences of the coefficient net that the smoothness penalty takes (module docs).
-const PENALTY_ORDER: usize = 3;
+pub(crate) const PENALTY_ORDER: usize = 3;
 
 /// Rows of the design matrix built at a time while accumulating the normal equations.
-const BLOCK_ROWS: usize = 512;
+pub(crate) const BLOCK_ROWS: usize = 512;
 
-const MAX_BASIS: usize = MAX_DEGREE as usize + 1;
+pub(crate) const MAX_BASIS: usize = MAX_DEGREE as usize + 1;
 
 /// Binomial coefficients `C(n, k)` for `n ≤ 8`.
 const BINOMIAL: [[f64; MAX_BASIS]; MAX_BASIS] = {
@@ -68,7 +68,7 @@ const BINOMIAL: [[f64; MAX_BASIS]; MAX_BASIS] = {
 
 /// The Bernstein basis `B_{n,k}(u) = C(n,k) (1−u)^(n−k) u^k`, `k = 0..n`, into `out[..=n]`.
 #[inline]
-fn basis(n: usize, u: f64, out: &mut [f64; MAX_BASIS]) {
+pub(crate) fn basis(n: usize, u: f64, out: &mut [f64; MAX_BASIS]) {
     let mut up = [1.0; MAX_BASIS];
     let mut vp = [1.0; MAX_BASIS];
     for k in 1..=n {
@@ -123,25 +123,60 @@ impl TryFrom<BernsteinFile> for BernsteinModel {
                 });
             }
         }
-        let coef = f
-            .position
-            .iter()
-            .zip(&f.rotation)
-            .map(|(p, r)| [p[0], p[1], p[2], r[0], r[1], r[2]])
-            .collect();
+        let coef = join_outputs(&f.position, &f.rotation);
         BernsteinModel::from_coefficients(f.degree, f.bounds, coef)
     }
 }
 
 impl From<BernsteinModel> for BernsteinFile {
     fn from(m: BernsteinModel) -> Self {
+        let (position, rotation) = split_outputs(&m.coef);
         BernsteinFile {
             degree: m.degree,
             bounds: m.bounds,
-            position: m.coef.iter().map(|c| [c[0], c[1], c[2]]).collect(),
-            rotation: m.coef.iter().map(|c| [c[3], c[4], c[5]]).collect(),
+            position,
+            rotation,
         }
     }
+}
+
+/// Refuses an empty or non-finite box and non-finite coefficients of a `kind` model.
+pub(crate) fn check_box_and_coefficients(
+    bounds: &Aabb,
+    coef: &[[f64; 6]],
+    kind: &'static str,
+) -> Result<()> {
+    if !bounds.is_valid() || bounds.widths().iter().any(|w| *w <= 0.0) {
+        return Err(Error::InvalidModel {
+            reason: format!("{kind} box {bounds:?} is empty or not finite"),
+        });
+    }
+    if coef.iter().flatten().any(|v| !v.is_finite()) {
+        return Err(Error::NonFinite {
+            what: match kind {
+                "bernstein" => "bernstein coefficients",
+                _ => "axis model coefficients",
+            },
+        });
+    }
+    Ok(())
+}
+
+/// Sextuples `[e_x, e_y, e_z, r_x, r_y, r_z]` from the file's position and rotation triples.
+pub(crate) fn join_outputs(position: &[[f64; 3]], rotation: &[[f64; 3]]) -> Vec<[f64; 6]> {
+    position
+        .iter()
+        .zip(rotation)
+        .map(|(p, r)| [p[0], p[1], p[2], r[0], r[1], r[2]])
+        .collect()
+}
+
+/// The file's position and rotation triples of sextuples (inverse of [`join_outputs`]).
+pub(crate) fn split_outputs(coef: &[[f64; 6]]) -> (Vec<[f64; 3]>, Vec<[f64; 3]>) {
+    (
+        coef.iter().map(|c| [c[0], c[1], c[2]]).collect(),
+        coef.iter().map(|c| [c[3], c[4], c[5]]).collect(),
+    )
 }
 
 /// `(N+1)³` for a valid degree.
@@ -190,16 +225,7 @@ impl BernsteinModel {
                 ),
             });
         }
-        if !bounds.is_valid() || bounds.widths().iter().any(|w| *w <= 0.0) {
-            return Err(Error::InvalidModel {
-                reason: format!("bernstein box {bounds:?} is empty or not finite"),
-            });
-        }
-        if coef.iter().flatten().any(|v| !v.is_finite()) {
-            return Err(Error::NonFinite {
-                what: "bernstein coefficients",
-            });
-        }
+        check_box_and_coefficients(&bounds, &coef, "bernstein")?;
         Ok(BernsteinModel {
             degree,
             bounds,
@@ -399,7 +425,7 @@ impl NormalEquations {
 
 /// `K = DᵀD` for the difference operator of order [`PENALTY_ORDER`] on `n1` points (row-major
 /// `n1 × n1`; zero when `n1 ≤ PENALTY_ORDER`).
-fn difference_gram(n1: usize) -> Vec<f64> {
+pub(crate) fn difference_gram(n1: usize) -> Vec<f64> {
     // Coefficients of the forward difference of order d: (−1)^(d−i) C(d, i).
     let d = PENALTY_ORDER;
     let w: Vec<f64> = (0..=d)
@@ -424,7 +450,12 @@ fn difference_gram(n1: usize) -> Vec<f64> {
 
 /// `h += λ (K⊗I⊗I + I⊗K⊗I + I⊗I⊗K)` for coefficient index `(j·n1 + k)·n1 + l`.
 fn add_penalty(h: &mut Mat<f64>, k: &[f64], n1: usize, lambda: f64) {
-    let idx = |j: usize, kk: usize, l: usize| (j * n1 + kk) * n1 + l;
+    add_penalty_at(h, k, n1, lambda, 0);
+}
+
+/// [`add_penalty`] on the block of `h` whose coefficient index starts at `offset`.
+pub(crate) fn add_penalty_at(h: &mut Mat<f64>, k: &[f64], n1: usize, lambda: f64, offset: usize) {
+    let idx = |j: usize, kk: usize, l: usize| offset + (j * n1 + kk) * n1 + l;
     for a in 0..n1 {
         for b in 0..n1 {
             let kab = k[a * n1 + b];

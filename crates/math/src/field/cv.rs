@@ -255,13 +255,9 @@ fn score_bernstein(
     Ok((sp, so, (degree as usize + 1).pow(3)))
 }
 
-fn score_kdtree(
-    options: &KdTreeOptions,
-    samples: &[ErrorSample],
-    folds: &[Vec<Range<usize>>],
-) -> Result<(f64, f64, usize)> {
-    let (mut sp, mut so, mut params) = (0.0, 0.0, 0usize);
-    let mut in_fold = vec![usize::MAX; samples.len()];
+/// The fold of every one of `n` samples (`usize::MAX` for a sample in no fold).
+pub(crate) fn fold_membership(n: usize, folds: &[Vec<Range<usize>>]) -> Vec<usize> {
+    let mut in_fold = vec![usize::MAX; n];
     for (f, fold) in folds.iter().enumerate() {
         for r in fold {
             for slot in in_fold.get_mut(r.clone()).unwrap_or(&mut []) {
@@ -269,6 +265,16 @@ fn score_kdtree(
             }
         }
     }
+    in_fold
+}
+
+fn score_kdtree(
+    options: &KdTreeOptions,
+    samples: &[ErrorSample],
+    folds: &[Vec<Range<usize>>],
+) -> Result<(f64, f64, usize)> {
+    let (mut sp, mut so, mut params) = (0.0, 0.0, 0usize);
+    let in_fold = fold_membership(samples.len(), folds);
     for (f, fold) in folds.iter().enumerate() {
         let train: Vec<ErrorSample> = samples
             .iter()
@@ -289,27 +295,38 @@ fn score_kdtree(
 
 /// The selection rule of the module docs.
 fn choose(scores: &[CvScore]) -> Option<ModelSpec> {
+    let triples: Vec<(f64, f64, usize)> = scores
+        .iter()
+        .map(|s| (s.position_mm, s.orientation_deg, s.parameters))
+        .collect();
+    choose_index(&triples).and_then(|i| scores.get(i).map(|s| s.spec))
+}
+
+/// The selection rule of the module docs on `(position_mm, orientation_deg, parameters)` triples:
+/// the index of the chosen candidate (`None` for none).
+pub(crate) fn choose_index(scores: &[(f64, f64, usize)]) -> Option<usize> {
     let best_p = scores
         .iter()
-        .map(|s| s.position_mm)
+        .map(|s| s.0)
         .fold(f64::INFINITY, f64::min)
         .max(1e-12);
     let best_o = scores
         .iter()
-        .map(|s| s.orientation_deg)
+        .map(|s| s.1)
         .fold(f64::INFINITY, f64::min)
         .max(1e-12);
-    let combined = |s: &CvScore| 0.5 * (s.position_mm / best_p + s.orientation_deg / best_o);
-    let min_c = scores.iter().map(combined).fold(f64::INFINITY, f64::min);
+    let combined = |s: (f64, f64, usize)| 0.5 * (s.0 / best_p + s.1 / best_o);
+    let min_c = scores
+        .iter()
+        .map(|s| combined(*s))
+        .fold(f64::INFINITY, f64::min);
     scores
         .iter()
-        .filter(|s| combined(s) <= min_c * (1.0 + SELECTION_TOLERANCE))
-        .min_by(|a, b| {
-            a.parameters
-                .cmp(&b.parameters)
-                .then(combined(a).total_cmp(&combined(b)))
-        })
-        .map(|s| s.spec)
+        .copied()
+        .enumerate()
+        .filter(|&(_, s)| combined(s) <= min_c * (1.0 + SELECTION_TOLERANCE))
+        .min_by(|&(_, a), &(_, b)| a.2.cmp(&b.2).then(combined(a).total_cmp(&combined(b))))
+        .map(|(i, _)| i)
 }
 
 #[cfg(test)]

@@ -13,7 +13,12 @@
 //! Both are used through the [`ErrorField`] trait, so that callers never care which they hold, and
 //! both refuse to extrapolate: [`ErrorField::eval`] is `None` outside the box of the fit data.
 //! [`cross_validate`] picks between candidates with contiguous time blocks as folds.
+//!
+//! Orientation-aware fields `e(p, a)` (the error also depends on the measured sensor axis `a`)
+//! live in [`axis`]: [`AxisBernsteinModel`], spec `bernstein:N+axis:M`, fitted on [`AxisSample`]s.
 
+pub mod axis;
+pub mod axis_cv;
 pub mod bernstein;
 pub mod cv;
 pub mod kdtree;
@@ -24,6 +29,8 @@ use std::str::FromStr;
 use nalgebra::{Point3, Vector3};
 use serde::{Deserialize, Serialize};
 
+pub use axis::{AxisBernsteinModel, AxisCone, AxisModelSpec, AxisSample, sensor_axis};
+pub use axis_cv::{AxisCvReport, AxisCvScore, Candidate, cross_validate_with_axes};
 pub use bernstein::BernsteinModel;
 pub use cv::{
     CvReport, CvScore, cross_validate, cross_validate_with, default_candidates, fold_blocks,

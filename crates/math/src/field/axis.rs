@@ -1,0 +1,864 @@
+//! Orientation-aware error fields: errors that depend on where the sensor points (issue 9).
+//!
+//! Near metal, an EM tracker's error depends on the sensor's orientation as well as its position.
+//! The model here is
+//!
+//! `e(p, a) = f(p) + Σ_k a_k g_k(p)`  (and `r(p, a)` likewise, the same basis for all six outputs),
+//!
+//! with `a` the measured sensor axis ([`sensor_axis`]: the coil's direction, the sensor's `z` axis,
+//! the axis a 5DOF sensor measures), `f` a tensor-product Bernstein polynomial of degree `N` and
+//! each `g_k` one of degree `M` (`M = 0..4`; `M = 0` makes `g_k` a constant), both on the same box
+//! as in [`super::bernstein`]. The spec is `bernstein:N+axis:M` ([`AxisModelSpec`]).
+//!
+//! The model is still linear in its `(N+1)³ + 3·(M+1)³` coefficients, so the fit is the one of
+//! [`super::bernstein`]: normal equations accumulated in blocks, one Cholesky factorisation for all
+//! six outputs, the relative third-difference smoothness penalty applied to the net of `f` and of
+//! each `g_k` separately (each block's weight relative to its own share of `trace(AᵀA)`), and the
+//! tiny ridge.
+//!
+//! # Orientation range
+//! Extrapolation in orientation is refused like extrapolation in space: the model stores the cone
+//! of axes it was fitted on ([`AxisCone`]: the normalised mean axis and the largest angle of any
+//! fitted axis from it), and [`AxisBernsteinModel::eval`] is `None` for a position outside the box
+//! or an axis outside the cone.
+
+use faer::linalg::matmul::matmul;
+use faer::{Accum, Mat, MatRef, Par, Side};
+use nalgebra::{Point3, UnitQuaternion, Vector3};
+use serde::{Deserialize, Serialize};
+use std::fmt;
+use std::str::FromStr;
+
+use super::bernstein::{
+    BLOCK_ROWS, MAX_BASIS, PENALTY_ORDER, add_penalty_at, basis, check_box_and_coefficients,
+    difference_gram, fit_box, join_outputs, split_outputs,
+};
+use super::{Aabb, ErrorSample, FitOptions, MAX_DEGREE, ModelSpec, error_of};
+use crate::{Error, Pose, Result};
+
+/// Largest degree of the axis terms `g_k` (`bernstein:N+axis:0` … `bernstein:N+axis:4`).
+pub const MAX_AXIS_DEGREE: u32 = 4;
+
+/// The sensor axis of a measured rotation: `R · ẑ`, the coil's direction (the sensor's `z` axis,
+/// the one direction a 5DOF sensor measures).
+pub fn sensor_axis(rotation: &UnitQuaternion<f64>) -> Vector3<f64> {
+    rotation * Vector3::z()
+}
+
+/// One EM frame's error against its truth together with the measured sensor axis.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct AxisSample {
+    /// The measured position and the errors, as for position-only models.
+    pub sample: ErrorSample,
+    /// The measured sensor axis (unit vector, field-generator coordinates; [`sensor_axis`]).
+    pub axis: Vector3<f64>,
+}
+
+impl AxisSample {
+    /// The error of a measured pose against its truth ([`error_of`]) with the measured axis.
+    pub fn of(measured: &Pose, truth: &Pose) -> AxisSample {
+        AxisSample {
+            sample: error_of(measured, truth),
+            axis: sensor_axis(&measured.rotation),
+        }
+    }
+
+    /// Whether every number is finite and the axis has unit length (to 1e-6).
+    pub fn is_valid(&self) -> bool {
+        self.sample.is_finite()
+            && self.axis.iter().all(|v| v.is_finite())
+            && (self.axis.norm() - 1.0).abs() < 1e-6
+    }
+}
+
+/// The range of sensor axes a model was fitted on: a cone about a mean axis.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AxisCone {
+    /// The cone's axis (unit vector).
+    pub mean: [f64; 3],
+    /// The largest angle of a fitted axis from `mean` (degrees, 0..=180).
+    pub max_angle_deg: f64,
+}
+
+impl AxisCone {
+    /// The cone holding every axis: about their normalised mean, as wide as the farthest one.
+    /// Axes whose mean nearly cancels give the whole sphere (180°). `None` for no axes or a
+    /// non-finite one.
+    pub fn from_axes<'a>(axes: impl IntoIterator<Item = &'a Vector3<f64>> + Clone) -> Option<Self> {
+        let mut sum = Vector3::zeros();
+        let mut n = 0usize;
+        for a in axes.clone() {
+            if !a.iter().all(|v| v.is_finite()) {
+                return None;
+            }
+            sum += a.normalize();
+            n += 1;
+        }
+        if n == 0 {
+            return None;
+        }
+        if sum.norm() < 1e-6 * n as f64 {
+            return Some(AxisCone {
+                mean: [0.0, 0.0, 1.0],
+                max_angle_deg: 180.0,
+            });
+        }
+        let mean = sum.normalize();
+        let max_angle_deg = axes
+            .into_iter()
+            .map(|a| a.normalize().angle(&mean).to_degrees())
+            .fold(0.0, f64::max);
+        Some(AxisCone {
+            mean: [mean.x, mean.y, mean.z],
+            max_angle_deg,
+        })
+    }
+
+    /// Whether `a` (any length but zero) lies inside the cone or on its surface; false for a
+    /// non-finite or zero axis. Allocation-free.
+    pub fn contains(&self, a: &Vector3<f64>) -> bool {
+        let n = a.norm();
+        if !(n.is_finite() && n > 0.0) {
+            return false;
+        }
+        let c = (a.x * self.mean[0] + a.y * self.mean[1] + a.z * self.mean[2]) / n;
+        // Compare cosines with a rounding allowance of 1e-12 so the fitted axes themselves pass.
+        c >= self.max_angle_deg.to_radians().cos() - 1e-12
+    }
+
+    fn is_valid(&self) -> bool {
+        let m = Vector3::from(self.mean);
+        m.iter().all(|v| v.is_finite())
+            && (m.norm() - 1.0).abs() < 1e-9
+            && (0.0..=180.0).contains(&self.max_angle_deg)
+    }
+}
+
+/// An orientation-aware model specification, `bernstein:N+axis:M` (`N = 1..8`, `M = 0..4`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct AxisModelSpec {
+    /// The degree `N` of the position part `f`.
+    pub degree: u32,
+    /// The degree `M` of the axis terms `g_k`.
+    pub axis_degree: u32,
+}
+
+impl AxisModelSpec {
+    /// Checks both degrees.
+    pub fn validate(&self) -> Result<()> {
+        ModelSpec::Bernstein {
+            degree: self.degree,
+        }
+        .validate()
+        .map_err(|_| self.bad(format!("degree {} is not in 1..={MAX_DEGREE}", self.degree)))?;
+        if self.axis_degree > MAX_AXIS_DEGREE {
+            return Err(self.bad(format!(
+                "axis degree {} is not in 0..={MAX_AXIS_DEGREE}",
+                self.axis_degree
+            )));
+        }
+        Ok(())
+    }
+
+    /// Fitted numbers per output: `(N+1)³ + 3·(M+1)³`.
+    pub fn parameter_count(&self) -> usize {
+        let (n1, m1) = (self.degree as usize + 1, self.axis_degree as usize + 1);
+        n1.pow(3) + 3 * m1.pow(3)
+    }
+
+    fn bad(&self, reason: String) -> Error {
+        Error::BadModelSpec {
+            input: self.to_string(),
+            reason,
+        }
+    }
+}
+
+impl fmt::Display for AxisModelSpec {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "bernstein:{}+axis:{}", self.degree, self.axis_degree)
+    }
+}
+
+impl FromStr for AxisModelSpec {
+    type Err = Error;
+
+    fn from_str(s: &str) -> Result<Self> {
+        let bad = |reason: &str| Error::BadModelSpec {
+            input: s.to_string(),
+            reason: format!("{reason}; accepted: bernstein:N+axis:M (N = 1..8, M = 0..4)"),
+        };
+        let rest = s
+            .strip_prefix("bernstein:")
+            .ok_or_else(|| bad("not a bernstein spec"))?;
+        let (n, m) = rest
+            .split_once("+axis:")
+            .ok_or_else(|| bad("no \"+axis:\" part"))?;
+        let spec = AxisModelSpec {
+            degree: n.parse().map_err(|_| bad("the degree is not a number"))?,
+            axis_degree: m
+                .parse()
+                .map_err(|_| bad("the axis degree is not a number"))?,
+        };
+        spec.validate()?;
+        Ok(spec)
+    }
+}
+
+impl Serialize for AxisModelSpec {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        s.collect_str(self)
+    }
+}
+
+impl<'de> Deserialize<'de> for AxisModelSpec {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
+        String::deserialize(d)?
+            .parse()
+            .map_err(serde::de::Error::custom)
+    }
+}
+
+/// A fitted orientation-aware field `f(p) + Σ_k a_k g_k(p)` (module docs).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(try_from = "AxisFile", into = "AxisFile")]
+pub struct AxisBernsteinModel {
+    spec: AxisModelSpec,
+    bounds: Aabb,
+    cone: AxisCone,
+    /// `[e_x, e_y, e_z, r_x, r_y, r_z]` per basis function: `(N+1)³` of `f`, then `(M+1)³` of
+    /// each of `g_x`, `g_y`, `g_z`.
+    coef: Vec<[f64; 6]>,
+}
+
+/// The calibration file's form of an orientation-aware model.
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct AxisFile {
+    degree: u32,
+    axis_degree: u32,
+    #[serde(rename = "box")]
+    bounds: Aabb,
+    axes: AxisCone,
+    /// Coefficients of `f`, then of `g_x`, `g_y`, `g_z`: position part (mm).
+    position: Vec<[f64; 3]>,
+    /// The same for the rotation part (rad).
+    rotation: Vec<[f64; 3]>,
+}
+
+impl TryFrom<AxisFile> for AxisBernsteinModel {
+    type Error = Error;
+
+    fn try_from(f: AxisFile) -> Result<Self> {
+        if f.position.len() != f.rotation.len() {
+            return Err(Error::InvalidModel {
+                reason: format!(
+                    "an axis model needs as many position as rotation coefficients, found {} and {}",
+                    f.position.len(),
+                    f.rotation.len()
+                ),
+            });
+        }
+        let coef = join_outputs(&f.position, &f.rotation);
+        let spec = AxisModelSpec {
+            degree: f.degree,
+            axis_degree: f.axis_degree,
+        };
+        AxisBernsteinModel::from_parts(spec, f.bounds, f.axes, coef)
+    }
+}
+
+impl From<AxisBernsteinModel> for AxisFile {
+    fn from(m: AxisBernsteinModel) -> Self {
+        let (position, rotation) = split_outputs(&m.coef);
+        AxisFile {
+            degree: m.spec.degree,
+            axis_degree: m.spec.axis_degree,
+            bounds: m.bounds,
+            axes: m.cone,
+            position,
+            rotation,
+        }
+    }
+}
+
+/// The basis values of one sample into `row` (length `spec.parameter_count()`).
+#[inline]
+fn design_row(spec: &AxisModelSpec, bounds: &Aabb, p: &Point3<f64>, a: &Vector3<f64>) -> Basis {
+    let (n, m) = (spec.degree as usize, spec.axis_degree as usize);
+    let mut bn = [[0.0; MAX_BASIS]; 3];
+    let mut bm = [[0.0; MAX_BASIS]; 3];
+    for (i, (bni, bmi)) in bn.iter_mut().zip(bm.iter_mut()).enumerate() {
+        let u = (p[i] - bounds.min[i]) / (bounds.max[i] - bounds.min[i]);
+        basis(n, u, bni);
+        basis(m, u, bmi);
+    }
+    Basis {
+        n1: n + 1,
+        m1: m + 1,
+        bn,
+        bm,
+        a: [a.x, a.y, a.z],
+    }
+}
+
+/// The per-axis Bernstein values of one sample for both degrees, and its axis.
+struct Basis {
+    n1: usize,
+    m1: usize,
+    bn: [[f64; MAX_BASIS]; 3],
+    bm: [[f64; MAX_BASIS]; 3],
+    a: [f64; 3],
+}
+
+impl Basis {
+    /// Calls `visit(index, weight)` for every basis function, in coefficient order.
+    #[inline]
+    fn for_each(&self, mut visit: impl FnMut(usize, f64)) {
+        let mut idx = 0;
+        for j in 0..self.n1 {
+            for k in 0..self.n1 {
+                let bjk = self.bn[0][j] * self.bn[1][k];
+                for l in 0..self.n1 {
+                    visit(idx, bjk * self.bn[2][l]);
+                    idx += 1;
+                }
+            }
+        }
+        for ak in self.a {
+            for j in 0..self.m1 {
+                for k in 0..self.m1 {
+                    let bjk = ak * self.bm[0][j] * self.bm[1][k];
+                    for l in 0..self.m1 {
+                        visit(idx, bjk * self.bm[2][l]);
+                        idx += 1;
+                    }
+                }
+            }
+        }
+    }
+}
+
+impl AxisBernsteinModel {
+    /// Fits `spec` to `samples` by regularised least squares (module docs). Refuses non-finite
+    /// samples and axes that are not unit vectors.
+    pub fn fit(spec: AxisModelSpec, samples: &[AxisSample], options: &FitOptions) -> Result<Self> {
+        spec.validate()?;
+        if let Some(i) = samples.iter().position(|s| !s.is_valid()) {
+            return Err(Error::NonFiniteSample { index: i });
+        }
+        let plain: Vec<ErrorSample> = samples.iter().map(|s| s.sample).collect();
+        let bounds = fit_box(&plain)?;
+        let cone =
+            AxisCone::from_axes(samples.iter().map(|s| &s.axis)).ok_or(Error::TooFewSamples {
+                what: "axis model",
+                need: 1,
+                got: 0,
+            })?;
+        let coef = solve(spec, &bounds, samples, options)?;
+        Self::from_parts(spec, bounds, cone, coef)
+    }
+
+    /// Builds a model from its parts, checking spec, coefficient count, box, cone and finiteness.
+    pub fn from_parts(
+        spec: AxisModelSpec,
+        bounds: Aabb,
+        cone: AxisCone,
+        coef: Vec<[f64; 6]>,
+    ) -> Result<Self> {
+        spec.validate().map_err(|e| Error::InvalidModel {
+            reason: e.to_string(),
+        })?;
+        let need = spec.parameter_count();
+        if coef.len() != need {
+            return Err(Error::InvalidModel {
+                reason: format!("{spec} needs {need} coefficients, found {}", coef.len()),
+            });
+        }
+        check_box_and_coefficients(&bounds, &coef, "axis model")?;
+        if !cone.is_valid() {
+            return Err(Error::InvalidModel {
+                reason: format!("axis cone {cone:?} is not a unit axis with an angle in 0..=180"),
+            });
+        }
+        Ok(AxisBernsteinModel {
+            spec,
+            bounds,
+            cone,
+            coef,
+        })
+    }
+
+    /// The specification.
+    pub fn spec(&self) -> AxisModelSpec {
+        self.spec
+    }
+
+    /// The box of the fit data.
+    pub fn bounds(&self) -> &Aabb {
+        &self.bounds
+    }
+
+    /// The cone of fitted axes.
+    pub fn cone(&self) -> &AxisCone {
+        &self.cone
+    }
+
+    /// The coefficients (module docs for the order).
+    pub fn coefficients(&self) -> &[[f64; 6]] {
+        &self.coef
+    }
+
+    /// The formula at any position and axis, inside the box and cone or not. Allocation-free.
+    pub fn eval_unbounded(&self, p: &Point3<f64>, a: &Vector3<f64>) -> [f64; 6] {
+        let b = design_row(&self.spec, &self.bounds, p, a);
+        let mut out = [0.0; 6];
+        b.for_each(|i, w| {
+            if let Some(c) = self.coef.get(i) {
+                for o in 0..6 {
+                    out[o] += w * c[o];
+                }
+            }
+        });
+        out
+    }
+
+    /// The predicted `[e_x, e_y, e_z, r_x, r_y, r_z]` at measured position `p` and axis `a`, or
+    /// `None` outside the box or the cone of axes (no extrapolation). Allocation-free.
+    pub fn eval(&self, p: &Point3<f64>, a: &Vector3<f64>) -> Option<[f64; 6]> {
+        (self.bounds.contains(p) && self.cone.contains(a)).then(|| self.eval_unbounded(p, a))
+    }
+}
+
+/// Accumulates and solves the regularised normal equations (module docs).
+fn solve(
+    spec: AxisModelSpec,
+    bounds: &Aabb,
+    samples: &[AxisSample],
+    options: &FitOptions,
+) -> Result<Vec<[f64; 6]>> {
+    if samples.is_empty() {
+        return Err(Error::TooFewSamples {
+            what: "axis model",
+            need: 1,
+            got: 0,
+        });
+    }
+    for (what, value) in [("smoothing", options.smoothing), ("ridge", options.ridge)] {
+        if !(value >= 0.0 && value.is_finite()) {
+            return Err(Error::BadOption { what, value });
+        }
+    }
+    let m = spec.parameter_count();
+    let mut gram = Mat::<f64>::zeros(m, m);
+    let mut rhs = Mat::<f64>::zeros(m, 6);
+    let mut a = vec![0.0; BLOCK_ROWS * m];
+    let mut y = vec![0.0; BLOCK_ROWS * 6];
+    for block in samples.chunks(BLOCK_ROWS) {
+        for (s, (arow, yrow)) in block
+            .iter()
+            .zip(a.chunks_exact_mut(m).zip(y.chunks_exact_mut(6)))
+        {
+            design_row(&spec, bounds, &s.sample.p, &s.axis).for_each(|i, w| arow[i] = w);
+            yrow.copy_from_slice(&s.sample.outputs());
+        }
+        let rows = block.len();
+        let ab = MatRef::from_row_major_slice(&a[..rows * m], rows, m);
+        let yb = MatRef::from_row_major_slice(&y[..rows * 6], rows, 6);
+        matmul(gram.as_mut(), Accum::Add, ab.transpose(), ab, 1.0, Par::Seq);
+        matmul(rhs.as_mut(), Accum::Add, ab.transpose(), yb, 1.0, Par::Seq);
+    }
+    let trace: f64 = (0..m).map(|i| gram[(i, i)]).sum();
+    let mut h = gram.clone();
+    let (n1, m1) = (spec.degree as usize + 1, spec.axis_degree as usize + 1);
+    // The blocks of f, g_x, g_y, g_z: (offset, size per axis).
+    let blocks = [
+        (0, n1),
+        (n1.pow(3), m1),
+        (n1.pow(3) + m1.pow(3), m1),
+        (n1.pow(3) + 2 * m1.pow(3), m1),
+    ];
+    for (offset, b1) in blocks {
+        if options.smoothing > 0.0 && b1 > PENALTY_ORDER {
+            let size = b1.pow(3);
+            let block_trace: f64 = (offset..offset + size).map(|i| gram[(i, i)]).sum();
+            let k = difference_gram(b1);
+            let tr_k: f64 = (0..b1).map(|i| k[i * b1 + i]).sum();
+            let tr_p = 3.0 * tr_k * (b1 * b1) as f64;
+            add_penalty_at(
+                &mut h,
+                &k,
+                b1,
+                options.smoothing * block_trace / tr_p,
+                offset,
+            );
+        }
+    }
+    let ridge = options.ridge * trace / m as f64;
+    for i in 0..m {
+        h[(i, i)] += ridge;
+    }
+    let llt = h.llt(Side::Lower).map_err(|_| Error::Singular {
+        what: "the axis fit",
+    })?;
+    let c = faer::linalg::solvers::Solve::solve(&llt, rhs.as_ref());
+    let coef: Vec<[f64; 6]> = (0..m).map(|i| std::array::from_fn(|o| c[(i, o)])).collect();
+    if coef.iter().flatten().any(|v| !v.is_finite()) {
+        return Err(Error::Singular {
+            what: "the axis fit",
+        });
+    }
+    Ok(coef)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::field::test_fields::smooth;
+    use crate::field::{BernsteinModel, ErrorField, residual_after};
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    /// An axis within `max_deg` of `centre` (uniform in angle and azimuth).
+    fn axis_near(rng: &mut ChaCha8Rng, centre: &Vector3<f64>, max_deg: f64) -> Vector3<f64> {
+        let tilt = rng.random_range(0.0..max_deg).to_radians();
+        let az = rng.random_range(0.0..std::f64::consts::TAU);
+        let perp = centre.cross(&Vector3::x()).normalize();
+        let turn = UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(*centre), az);
+        let tilt_axis = nalgebra::Unit::new_normalize(turn * perp);
+        UnitQuaternion::from_axis_angle(&tilt_axis, tilt) * *centre
+    }
+
+    /// `smooth(p)` plus an axis-dependent term `G(p) a` of about 0.5 mm and 0.05°.
+    fn oriented(p: &Point3<f64>, a: &Vector3<f64>) -> [f64; 6] {
+        let s = smooth(p);
+        let (x, y, z) = (p.x / 100.0, p.y / 80.0, (p.z + 200.0) / 100.0);
+        let g = [
+            [0.6 + 0.2 * x, -0.3 * y, 0.4 * z * x],
+            [0.25 * z, 0.5 - 0.2 * x * y, 0.3 * y],
+            [-0.4 * x, 0.2, 0.6 + 0.1 * z * z],
+        ];
+        let mut out = s;
+        for (i, gi) in g.iter().enumerate() {
+            let ga = gi[0] * a.x + gi[1] * a.y + gi[2] * a.z;
+            out[i] += ga;
+            out[3 + i] += 1e-3 * ga;
+        }
+        out
+    }
+
+    fn axis_samples(
+        n: usize,
+        seed: u64,
+        spread_deg: f64,
+        noise: f64,
+        field: impl Fn(&Point3<f64>, &Vector3<f64>) -> [f64; 6],
+    ) -> Vec<AxisSample> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let centre = Vector3::new(0.2, -0.3, 1.0).normalize();
+        (0..n)
+            .map(|_| {
+                let p = Point3::new(
+                    rng.random_range(-100.0..100.0),
+                    rng.random_range(-80.0..80.0),
+                    rng.random_range(-300.0..-100.0),
+                );
+                let axis = axis_near(&mut rng, &centre, spread_deg);
+                let f = field(&p, &axis);
+                let mut nz = || noise * (rng.random_range(-1.0..1.0) + rng.random_range(-1.0..1.0));
+                let e = Vector3::new(f[0] + nz(), f[1] + nz(), f[2] + nz());
+                let r = Vector3::new(f[3], f[4], f[5]);
+                AxisSample {
+                    sample: ErrorSample { p, e, r },
+                    axis,
+                }
+            })
+            .collect()
+    }
+
+    /// Mean position and orientation residuals of `pred` on `check`.
+    fn mean_residual(
+        check: &[AxisSample],
+        pred: impl Fn(&AxisSample) -> Option<[f64; 6]>,
+    ) -> (f64, f64, usize) {
+        let (mut p, mut o, mut n) = (0.0, 0.0, 0);
+        for c in check {
+            if let Some(e) = pred(c) {
+                let (dp, dq) = residual_after(&c.sample, &e);
+                p += dp;
+                o += dq;
+                n += 1;
+            }
+        }
+        (p / n as f64, o / n as f64, n)
+    }
+
+    #[test]
+    fn spec_parses_prints_and_refuses() {
+        let s: AxisModelSpec = "bernstein:4+axis:2".parse().unwrap();
+        assert_eq!(
+            s,
+            AxisModelSpec {
+                degree: 4,
+                axis_degree: 2
+            }
+        );
+        assert_eq!(s.to_string(), "bernstein:4+axis:2");
+        assert_eq!(s.parameter_count(), 125 + 3 * 27);
+        assert_eq!(
+            "bernstein:3+axis:0"
+                .parse::<AxisModelSpec>()
+                .unwrap()
+                .parameter_count(),
+            64 + 3
+        );
+        for bad in [
+            "bernstein:4",
+            "bernstein:9+axis:1",
+            "bernstein:0+axis:1",
+            "bernstein:4+axis:5",
+            "bernstein:x+axis:1",
+            "bernstein:4+axis:",
+            "kdtree+axis:1",
+        ] {
+            let e = bad.parse::<AxisModelSpec>().unwrap_err().to_string();
+            assert!(e.contains(bad), "{bad}: {e}");
+        }
+        let json = serde_json::to_string(&s).unwrap();
+        assert_eq!(json, "\"bernstein:4+axis:2\"");
+        assert_eq!(serde_json::from_str::<AxisModelSpec>(&json).unwrap(), s);
+    }
+
+    #[test]
+    fn reproduces_an_axis_field_of_its_own_degrees() {
+        // f of degree 2, g_k of degree 1: reproduced to 1e-9 without regularisation.
+        let field = |p: &Point3<f64>, a: &Vector3<f64>| {
+            let (x, y, z) = (p.x / 100.0, p.y / 80.0, (p.z + 200.0) / 100.0);
+            let f = 0.3 + x * x * y - z * z + x * y * z;
+            let g = [0.5 + x, -0.2 * y + z, 0.7 * x - 0.1];
+            let ga = g[0] * a.x + g[1] * a.y + g[2] * a.z;
+            [
+                f + ga,
+                f - ga,
+                2.0 * ga,
+                0.01 * f,
+                0.02 * ga,
+                -0.01 * (f + ga),
+            ]
+        };
+        let s = axis_samples(1500, 11, 60.0, 0.0, field);
+        let spec = "bernstein:2+axis:1".parse().unwrap();
+        let opts = FitOptions::default().with_smoothing(0.0).with_ridge(0.0);
+        let m = AxisBernsteinModel::fit(spec, &s, &opts).unwrap();
+        for c in axis_samples(200, 12, 50.0, 0.0, field) {
+            let Some(e) = m.eval(&c.sample.p, &c.axis) else {
+                continue;
+            };
+            let t = field(&c.sample.p, &c.axis);
+            for o in 0..6 {
+                assert!(
+                    (e[o] - t[o]).abs() < 1e-9,
+                    "output {o}: {} vs {}",
+                    e[o],
+                    t[o]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn axis_terms_remove_what_a_position_model_cannot() {
+        let noise = 0.05;
+        let fit = axis_samples(4000, 1, 35.0, noise, oriented);
+        let check = axis_samples(1000, 2, 30.0, noise, oriented);
+        let opts = FitOptions::default();
+        let axis =
+            AxisBernsteinModel::fit("bernstein:6+axis:2".parse().unwrap(), &fit, &opts).unwrap();
+        let plain: Vec<ErrorSample> = fit.iter().map(|s| s.sample).collect();
+        let pos = BernsteinModel::fit(6, &plain, &opts).unwrap();
+        // The noise floor: the residual of the true field itself.
+        let floor = mean_residual(&check, |c| Some(oriented(&c.sample.p, &c.axis)));
+        let with_axis = mean_residual(&check, |c| axis.eval(&c.sample.p, &c.axis));
+        let without = mean_residual(&check, |c| pos.eval(&c.sample.p));
+        assert!(with_axis.2 > 900, "{} checked", with_axis.2);
+        assert!(
+            with_axis.0 < floor.0 + 0.03,
+            "axis model {:.4} mm, floor {:.4} mm",
+            with_axis.0,
+            floor.0
+        );
+        assert!(
+            without.0 > floor.0 + 0.1,
+            "position-only {:.4} mm, floor {:.4} mm",
+            without.0,
+            floor.0
+        );
+        assert!(
+            with_axis.1 < floor.1 + 0.01,
+            "axis model {:.5}°, floor {:.5}°",
+            with_axis.1,
+            floor.1
+        );
+    }
+
+    #[test]
+    fn without_orientation_dependence_it_matches_the_position_model() {
+        let field = |p: &Point3<f64>, _: &Vector3<f64>| smooth(p);
+        let fit = axis_samples(3000, 3, 35.0, 0.05, field);
+        let check = axis_samples(800, 4, 30.0, 0.05, field);
+        let opts = FitOptions::default();
+        let axis =
+            AxisBernsteinModel::fit("bernstein:4+axis:1".parse().unwrap(), &fit, &opts).unwrap();
+        let plain: Vec<ErrorSample> = fit.iter().map(|s| s.sample).collect();
+        let pos = BernsteinModel::fit(4, &plain, &opts).unwrap();
+        let with_axis = mean_residual(&check, |c| axis.eval(&c.sample.p, &c.axis));
+        let without = mean_residual(&check, |c| pos.eval(&c.sample.p));
+        assert!(
+            with_axis.0 < without.0 * 1.05 + 0.002,
+            "axis {:.4} vs position-only {:.4} mm",
+            with_axis.0,
+            without.0
+        );
+    }
+
+    #[test]
+    fn refuses_axes_outside_the_cone_and_positions_outside_the_box() {
+        let fit = axis_samples(800, 5, 35.0, 0.0, oriented);
+        let m = AxisBernsteinModel::fit(
+            "bernstein:2+axis:0".parse().unwrap(),
+            &fit,
+            &FitOptions::default(),
+        )
+        .unwrap();
+        let cone = *m.cone();
+        // The cone is about the data's mean axis, not the sampling centre: a little wider than 35°.
+        assert!(
+            cone.max_angle_deg > 30.0 && cone.max_angle_deg <= 37.0,
+            "{cone:?}"
+        );
+        for s in &fit {
+            assert!(m.eval(&s.sample.p, &s.axis).is_some());
+        }
+        let mean = Vector3::from(cone.mean);
+        let tilt = nalgebra::Unit::new_normalize(mean.cross(&Vector3::x()));
+        let outside =
+            UnitQuaternion::from_axis_angle(&tilt, (cone.max_angle_deg + 1.0).to_radians()) * mean;
+        let inside =
+            UnitQuaternion::from_axis_angle(&tilt, (cone.max_angle_deg - 1.0).to_radians()) * mean;
+        let p = fit[0].sample.p;
+        assert!(m.eval(&p, &outside).is_none());
+        assert!(m.eval(&p, &inside).is_some());
+        assert!(m.eval(&p, &Vector3::zeros()).is_none());
+        assert!(m.eval(&p, &Vector3::new(f64::NAN, 0.0, 1.0)).is_none());
+        let b = *m.bounds();
+        assert!(
+            m.eval(&Point3::new(b.max[0] + 1.0, p.y, p.z), &mean)
+                .is_none()
+        );
+        // Axes all around the sphere: the cone is the whole sphere.
+        let all = [Vector3::x(), -Vector3::x(), Vector3::y(), -Vector3::y()];
+        let c = AxisCone::from_axes(all.iter()).unwrap();
+        assert_eq!(c.max_angle_deg, 180.0);
+        assert!(c.contains(&-Vector3::z()));
+        assert!(AxisCone::from_axes([].iter()).is_none());
+    }
+
+    #[test]
+    fn refuses_bad_samples() {
+        let mut s = axis_samples(100, 6, 20.0, 0.0, oriented);
+        s[7].axis = Vector3::new(0.0, 0.0, 2.0);
+        let err = AxisBernsteinModel::fit(
+            "bernstein:2+axis:1".parse().unwrap(),
+            &s,
+            &FitOptions::default(),
+        )
+        .unwrap_err();
+        assert!(matches!(err, Error::NonFiniteSample { index: 7 }), "{err}");
+        let empty = AxisBernsteinModel::fit(
+            "bernstein:2+axis:1".parse().unwrap(),
+            &[],
+            &FitOptions::default(),
+        );
+        assert!(empty.is_err());
+    }
+
+    #[test]
+    fn serde_round_trips_and_checks_counts() {
+        let s = axis_samples(600, 7, 30.0, 0.0, oriented);
+        let m = AxisBernsteinModel::fit(
+            "bernstein:3+axis:1".parse().unwrap(),
+            &s,
+            &FitOptions::default(),
+        )
+        .unwrap();
+        let mut v = serde_json::to_value(&m).unwrap();
+        assert_eq!(v["degree"], 3);
+        assert_eq!(v["axis_degree"], 1);
+        assert_eq!(v["position"].as_array().unwrap().len(), 64 + 24);
+        let back: AxisBernsteinModel = serde_json::from_value(v.clone()).unwrap();
+        assert_eq!(back, m);
+        v["rotation"].as_array_mut().unwrap().pop();
+        assert!(serde_json::from_value::<AxisBernsteinModel>(v.clone()).is_err());
+        v["position"].as_array_mut().unwrap().pop();
+        let err = serde_json::from_value::<AxisBernsteinModel>(v.clone())
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("needs 88 coefficients, found 87"), "{err}");
+        let mut w = serde_json::to_value(&m).unwrap();
+        w["axes"]["mean"] = serde_json::json!([0.0, 0.0, 2.0]);
+        assert!(serde_json::from_value::<AxisBernsteinModel>(w).is_err());
+    }
+
+    fn auto(samples: &[AxisSample]) -> crate::field::AxisCvReport {
+        let position: Vec<ModelSpec> = (2..=5)
+            .map(|degree| ModelSpec::Bernstein { degree })
+            .collect();
+        let axis: Vec<AxisModelSpec> = ["bernstein:3+axis:1", "bernstein:4+axis:2"]
+            .iter()
+            .map(|s| s.parse().unwrap())
+            .collect();
+        crate::field::cross_validate_with_axes(samples, &position, &axis, 5, &FitOptions::default())
+            .unwrap()
+    }
+
+    #[test]
+    fn auto_picks_axis_terms_only_when_the_data_need_them() {
+        let with = auto(&axis_samples(3000, 8, 35.0, 0.05, oriented));
+        assert!(
+            matches!(with.best, crate::field::Candidate::Axis(_)),
+            "{:?}",
+            with.scores
+        );
+        assert_eq!(with.scores.len(), 6);
+        let flat = auto(&axis_samples(3000, 9, 35.0, 0.05, |p, _| smooth(p)));
+        let best = flat.best_score().unwrap();
+        let best_position = flat
+            .scores
+            .iter()
+            .filter(|s| matches!(s.spec, crate::field::Candidate::Position(_)))
+            .map(|s| s.position_mm)
+            .fold(f64::INFINITY, f64::min);
+        // A position-only model, or one as good (within the selection tolerance).
+        assert!(
+            matches!(flat.best, crate::field::Candidate::Position(_))
+                || best.position_mm <= best_position * 1.01,
+            "{:?}",
+            flat.scores
+        );
+        assert_eq!(
+            flat.best,
+            crate::field::Candidate::Position(flat.position.best)
+        );
+    }
+
+    #[test]
+    fn sensor_axis_is_the_rotated_z_axis() {
+        let q = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::FRAC_PI_2);
+        let a = sensor_axis(&q);
+        assert!((a - Vector3::new(0.0, -1.0, 0.0)).norm() < 1e-12, "{a}");
+        // Roll about the axis does not change it.
+        let roll = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 1.234);
+        assert!((sensor_axis(&(q * roll)) - a).norm() < 1e-12);
+    }
+}
