@@ -14,8 +14,12 @@ mod fit_errors;
 mod other_lab;
 mod record_sim;
 mod registration_opencv;
+mod timing;
 
 mod demo;
+mod fault_calib;
+mod fault_flags;
+mod fault_signals;
 mod proxy_clients;
 mod proxy_common;
 mod proxy_device;
