@@ -133,7 +133,9 @@ def start_proxy(emcal, workdir, device, calib=None, mcap=None, name="proxy", ext
     link = str(Path(workdir) / f"{name}.link")
     argv = [emcal, "proxy", "--device", device, "--link", link]
     if calib:
-        argv += ["--calib", str(calib)]
+        # The calibration comes from simulate-log, whose logs name no device serial number: the
+        # proxy refuses such a calibration unless told to apply it anyway.
+        argv += ["--calib", str(calib), "--force-device"]
     if mcap:
         argv += ["--log", str(mcap)]
     argv += list(extra)

@@ -90,8 +90,10 @@ mkdir -p "$dir/calibration"
 "$emcal" sim --link "$dir/aurora" --rate max --scenario "$scenario" > "$dir/sim.out" 2> "$dir/sim.err" &
 sim_pid=$!
 wait_ready "$dir/sim.out" "$dir/aurora" "$sim_pid"
+# --force-device: the calibration comes from simulate-log, whose logs name no device serial number
+# (the proxy refuses an unverifiable calibration otherwise).
 "$emcal" proxy --device "$dir/aurora" --link "$dir/corrected" --calib "$dir/calib.json" \
-    --log "$dir/proxy.mcap" > "$dir/proxy.out" 2> "$dir/proxy.err" &
+    --force-device --log "$dir/proxy.mcap" > "$dir/proxy.out" 2> "$dir/proxy.err" &
 proxy_pid=$!
 wait_ready "$dir/proxy.out" "$dir/corrected" "$proxy_pid"
 
