@@ -588,8 +588,7 @@ mod tests {
 
     /// Points `link` at a fresh pty that is then closed (its `/dev/pts` node gone), as an
     /// earlier run that died would leave it; `guard` (the live one) is dropped first.
-    fn pty_for_stale_link(link: &Path, guard: LinkGuard) -> PathBuf {
-        drop(guard);
+    fn pty_for_stale_link(link: &Path) -> PathBuf {
         let dead = Pty::open().expect("pty");
         let target = dead.slave_path().to_path_buf();
         std::os::unix::fs::symlink(&target, link).expect("symlink");
@@ -623,8 +622,24 @@ mod tests {
         assert!(format!("{err:#}").contains("live pty"), "{err:#}");
         assert_eq!(fs::read_link(&link).expect("link"), pty.slave_path());
         // A link to a pty whose master closed: stale, replaced.
-        drop(pty_for_stale_link(&link, guard));
-        let guard2 = other.publish(&link).expect("publish over a stale pty link");
+        // The kernel hands a freed pty number to the next opener, and the tests beside this one open
+        // ptys: retry while the dead pty's number was taken again before the publish.
+        drop(guard);
+        let mut guard2 = None;
+        for _ in 0..50 {
+            let dead = pty_for_stale_link(&link);
+            match other.publish(&link) {
+                Ok(g) => {
+                    guard2 = Some(g);
+                    break;
+                }
+                Err(e) => {
+                    assert!(dead.exists(), "refused a stale link: {e:#}");
+                    fs::remove_file(&link).expect("rm");
+                }
+            }
+        }
+        let guard2 = guard2.expect("publish over a stale pty link");
         assert_eq!(fs::read_link(&link).expect("link"), other.slave_path());
         drop(guard2);
         assert!(fs::symlink_metadata(&link).is_err(), "link removed on drop");
