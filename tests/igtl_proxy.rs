@@ -344,7 +344,7 @@ fn max_client_drops(stdout: &str) -> u64 {
 }
 
 #[test]
-#[ignore = "flaky on this 2-core VM: in one idle run of five a stalled client raised another \
+#[ignore = "flaky on this 2-core VM: in one of two idle runs a stalled client raised another \
             reader's server-side p99 delay from 0.5 ms to 4.1 ms (the issue allows 1 ms); nothing \
             was lost. Issue 13 stays open until the cause is found. Run with --ignored."]
 fn igtl_stalled_client_costs_the_others_nothing() {
