@@ -134,3 +134,25 @@ fn read(path: &Path) -> Result<LogData> {
     log.serial = crate::serial::read_serial(path)?;
     Ok(log)
 }
+
+/// Observation constructors shared by the unit tests of this crate.
+#[cfg(test)]
+pub(crate) mod test_obs {
+    use super::{FrameObs, ToolObs};
+
+    /// A tool at a fixed pose.
+    pub(crate) fn tool(handle: u8, ok: bool) -> ToolObs {
+        ToolObs {
+            handle,
+            ok,
+            flagged: false,
+            q: [1.0, 0.0, 0.0, 0.0],
+            t: [1.0, 2.0, 3.0],
+        }
+    }
+
+    /// A frame at `t` with these tools.
+    pub(crate) fn frame(t: u64, tools: Vec<ToolObs>) -> FrameObs {
+        FrameObs { log_time: t, tools }
+    }
+}

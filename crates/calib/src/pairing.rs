@@ -179,21 +179,7 @@ pub fn pairing_for(calibration: &Calibration, choice: &PairingChoice) -> Result<
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::logs::ToolObs;
-
-    fn tool(handle: u8, ok: bool) -> ToolObs {
-        ToolObs {
-            handle,
-            ok,
-            flagged: false,
-            q: [1.0, 0.0, 0.0, 0.0],
-            t: [1.0, 2.0, 3.0],
-        }
-    }
-
-    fn frame(t: u64, tools: Vec<ToolObs>) -> FrameObs {
-        FrameObs { log_time: t, tools }
-    }
+    use crate::logs::test_obs::{frame, tool};
 
     #[test]
     fn auto_pairing_takes_the_single_ok_tool() {

@@ -148,22 +148,8 @@ pub fn corrected_sessions(sessions: &[Session], corrector: &Corrector) -> Vec<Se
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::logs::FrameObs;
+    use crate::logs::test_obs::{frame, tool};
     use nalgebra::{Translation3, UnitQuaternion, Vector3};
-
-    fn tool(handle: u8, ok: bool) -> ToolObs {
-        ToolObs {
-            handle,
-            ok,
-            flagged: false,
-            q: [1.0, 0.0, 0.0, 0.0],
-            t: [1.0, 2.0, 3.0],
-        }
-    }
-
-    fn frame(t: u64, tools: Vec<ToolObs>) -> FrameObs {
-        FrameObs { log_time: t, tools }
-    }
 
     #[test]
     fn tracks_drop_flagged_and_invalid_and_sort() {

@@ -23,10 +23,9 @@ use super::child::ChildProc;
 use super::schedule::{Schedule, wait_until};
 use super::score::{TruthTable, client_check, score_log};
 use super::tables::{
-    ClientCheck, DemoResult, LatencyRow, LiveFrames, OutsideBox, SessionsS, print_tables,
+    ClientCheck, DemoResult, LatencyRow, LiveFrames, OutsideBox, SessionsS, print_result,
 };
 use super::{DemoArgs, fit_and_save, load_scenario};
-use crate::args::JsonArgs;
 use crate::record::{self, DeviceSetup, Recording, Role, RomSpec};
 use emcal_ndi::client::wall_ns as now_ns;
 
@@ -268,14 +267,11 @@ fn live(args: &DemoArgs, stop: &Arc<AtomicBool>, start: Instant) -> anyhow::Resu
         validation_recorded: (validation.window.1 - validation.window.0) as f64 / 1e9,
     });
     result.seconds = start.elapsed().as_secs_f64();
-    if args.json.json {
-        JsonArgs::print(&result)?;
-    } else {
-        print_tables(
-            &result,
-            "virtual Aurora and reference (record → fit → proxy → client), against the simulator's truth",
-        );
-    }
+    print_result(
+        &result,
+        args.json.json,
+        "virtual Aurora and reference (record → fit → proxy → client), against the simulator's truth",
+    )?;
     Ok(ExitCode::SUCCESS)
 }
 

@@ -8,9 +8,8 @@ use anyhow::Context as _;
 use emcal_calib::{PairingChoice, Selection};
 
 use super::score::{TruthTable, score_log};
-use super::tables::{DemoResult, LatencyRow, OutsideBox, print_tables};
+use super::tables::{DemoResult, LatencyRow, OutsideBox, print_result};
 use super::{DemoArgs, fit_and_save, simulate};
-use crate::args::JsonArgs;
 use crate::console;
 
 /// The offline pipeline on `emcal simulate-log` logs.
@@ -77,13 +76,10 @@ pub(super) fn run(args: &DemoArgs) -> anyhow::Result<ExitCode> {
         files,
         seconds: start.elapsed().as_secs_f64(),
     };
-    if args.json.json {
-        JsonArgs::print(&result)?;
-    } else {
-        print_tables(
-            &result,
-            "simulated logs, offline pipeline (simulate → fit → correct → eval)",
-        );
-    }
+    print_result(
+        &result,
+        args.json.json,
+        "simulated logs, offline pipeline (simulate → fit → correct → eval)",
+    )?;
     Ok(ExitCode::SUCCESS)
 }

@@ -94,7 +94,17 @@ pub(super) fn improvement(before: f64, after: f64) -> f64 {
 }
 
 /// Prints Table 1 and Table 2 (and what else the result holds) for a human.
-pub(super) fn print_tables(result: &DemoResult, title: &str) {
+/// Prints the demo's result: the JSON object with `--json`, else the tables under `title`.
+pub(super) fn print_result(result: &DemoResult, json: bool, title: &str) -> anyhow::Result<()> {
+    if json {
+        crate::args::JsonArgs::print(result)?;
+    } else {
+        print_tables(result, title);
+    }
+    Ok(())
+}
+
+fn print_tables(result: &DemoResult, title: &str) {
     let s = &result.fit;
     println!("emcal demo: {title}\n");
     println!(
