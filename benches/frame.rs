@@ -57,6 +57,8 @@ fn samples(n: usize, seed: u64) -> Vec<ErrorSample> {
                 p,
                 e: Vector3::new(f[0], f[1], f[2]),
                 r: Vector3::new(f[3], f[4], f[5]),
+                a: Vector3::z(),
+                w: 1.0,
             }
         })
         .collect()

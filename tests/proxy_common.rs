@@ -51,7 +51,7 @@ pub fn write_calibration(dir: &Path, serial: Option<&str>) -> PathBuf {
                     -400.0 + 50.0 * f64::from(k),
                 );
                 let (e, r) = field(&p);
-                samples.push(ErrorSample { p, e, r });
+                samples.push(ErrorSample::new(p, e, r));
             }
         }
     }

@@ -25,7 +25,7 @@
 //!         for k in 0..6 {
 //!             let p = Point3::new(20.0 * i as f64, 20.0 * j as f64, -100.0 - 20.0 * k as f64);
 //!             let e = Vector3::new(0.01 * p.x, -0.02 * p.y, 0.5);
-//!             samples.push(ErrorSample { p, e, r: Vector3::zeros() });
+//!             samples.push(ErrorSample::new(p, e, Vector3::zeros()));
 //!         }
 //!     }
 //! }

@@ -463,6 +463,8 @@ mod tests {
                         -0.003 * y * z,
                         0.002 * z + 0.001 * x * y - 0.01 * wiggle,
                     ),
+                    a: Vector3::z(),
+                    w: 1.0,
                 }
             })
             .collect()

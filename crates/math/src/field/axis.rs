@@ -570,7 +570,7 @@ mod tests {
                 let e = Vector3::new(f[0] + nz(), f[1] + nz(), f[2] + nz());
                 let r = Vector3::new(f[3], f[4], f[5]);
                 AxisSample {
-                    sample: ErrorSample { p, e, r },
+                    sample: ErrorSample::new(p, e, r),
                     axis,
                 }
             })

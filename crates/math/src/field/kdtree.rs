@@ -550,6 +550,8 @@ mod tests {
                         p,
                         e: Vector3::new(f[0], f[1], f[2]),
                         r: Vector3::new(f[3], f[4], f[5]),
+                        a: Vector3::z(),
+                        w: 1.0,
                     });
                 }
             }

@@ -52,9 +52,32 @@ pub struct ErrorSample {
     pub e: Vector3<f64>,
     /// The rotation error `r = log(R*ᵀ R)` (axis × angle, radians).
     pub r: Vector3<f64>,
+    /// The measured sensor axis `R · ẑ` (unit vector, field-generator coordinates): the coil's
+    /// direction, the one direction a 5DOF sensor measures. Position-only models ignore it.
+    pub a: Vector3<f64>,
+    /// The sample's weight in a fit (`1` unless the truth's uncertainty says otherwise; `> 0`).
+    pub w: f64,
 }
 
 impl ErrorSample {
+    /// A sample with errors `e`, `r` at `p`, the axis `ẑ` and weight 1 (for synthetic data and
+    /// position-only fits; [`error_of`] fills the measured axis).
+    pub fn new(p: Point3<f64>, e: Vector3<f64>, r: Vector3<f64>) -> ErrorSample {
+        ErrorSample {
+            p,
+            e,
+            r,
+            a: Vector3::z(),
+            w: 1.0,
+        }
+    }
+
+    /// The same sample with weight `w`.
+    pub fn with_weight(mut self, w: f64) -> ErrorSample {
+        self.w = w;
+        self
+    }
+
     /// The six outputs `[e_x, e_y, e_z, r_x, r_y, r_z]` in the order every model uses.
     pub fn outputs(&self) -> [f64; 6] {
         [self.e.x, self.e.y, self.e.z, self.r.x, self.r.y, self.r.z]
@@ -66,7 +89,10 @@ impl ErrorSample {
             .iter()
             .chain(self.e.iter())
             .chain(self.r.iter())
+            .chain(self.a.iter())
             .all(|v| v.is_finite())
+            && self.w.is_finite()
+            && self.w > 0.0
     }
 }
 
@@ -80,6 +106,8 @@ pub fn error_of(measured: &Pose, truth: &Pose) -> ErrorSample {
         p,
         e,
         r: r_err.scaled_axis(),
+        a: measured.rotation * Vector3::z(),
+        w: 1.0,
     }
 }
 
@@ -436,7 +464,7 @@ pub(crate) mod test_fields {
                     f[4] + noise * 1e-3 * nz(),
                     f[5] + noise * 1e-3 * nz(),
                 );
-                ErrorSample { p, e, r }
+                ErrorSample::new(p, e, r)
             })
             .collect()
     }

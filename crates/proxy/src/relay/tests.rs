@@ -118,6 +118,8 @@ fn corrector() -> Corrector {
                     ),
                     e: Vector3::new(0.5, -0.25, 1.0),
                     r: Vector3::new(0.001, 0.0, -0.002),
+                    a: Vector3::z(),
+                    w: 1.0,
                 });
             }
         }
