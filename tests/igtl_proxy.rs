@@ -404,6 +404,11 @@ fn igtl_stalled_client_costs_the_others_nothing() {
         }
     }
     eprintln!("igtl stall: without {base:?}; with {with:?}; the stalled client lost {drops:?}");
+    let got: Vec<usize> = base.iter().chain(&with).map(|f| f.transforms).collect();
+    assert!(
+        got.iter().all(|&n| n >= 400),
+        "too few transforms to measure a p99: {got:?}"
+    );
     let med = |v: &[StallFigures], f: fn(&StallFigures) -> i64| median(v.iter().map(f).collect());
     let serial = (med(&base, |f| f.serial_p99), med(&with, |f| f.serial_p99));
     let reader = (med(&base, |f| f.reader_p99), med(&with, |f| f.reader_p99));
