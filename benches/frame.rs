@@ -16,7 +16,8 @@ use std::hint::black_box;
 use std::time::Instant;
 
 use criterion::{BatchSize, Criterion, Throughput, criterion_group, criterion_main};
-use emcal_math::field::{ErrorSample, FitOptions, ModelSpec, fit_model};
+use emcal_math::field::moments::BernsteinMoments;
+use emcal_math::field::{Aabb, ErrorSample, FitOptions, ModelSpec, fit_model};
 use emcal_math::{
     Corrector, Pose, PosePair, RegistrationOptions, SafetyBound, horn, pose::pose_from_ndi,
     register,
@@ -311,6 +312,17 @@ fn bench_fit(c: &mut Criterion) {
                 |s| black_box(fit_model(&spec, &s, &FitOptions::default())),
                 BatchSize::LargeInput,
             )
+        });
+    }
+    // The same fits from one pass of weighted moments (`emcal_math::field::moments`).
+    let bounds = Aabb::from_points(s.iter().map(|x| &x.p)).expect("box");
+    for degree in [4, 8] {
+        g.bench_function(format!("bernstein-deg{degree}-moments/3000pts"), |b| {
+            b.iter(|| {
+                let m =
+                    BernsteinMoments::accumulate(degree, &bounds, black_box(&s)).expect("moments");
+                black_box(m.fit(degree, &FitOptions::default()))
+            })
         });
     }
     g.finish();

@@ -50,11 +50,14 @@ pub(crate) const BLOCK_ROWS: usize = 512;
 
 pub(crate) const MAX_BASIS: usize = MAX_DEGREE as usize + 1;
 
-/// Binomial coefficients `C(n, k)` for `n ≤ 8`.
-const BINOMIAL: [[f64; MAX_BASIS]; MAX_BASIS] = {
-    let mut t = [[0.0; MAX_BASIS]; MAX_BASIS];
+/// Basis functions of the degree-`2N` products the moment fit uses ([`super::moments`]).
+pub(crate) const MAX_WIDE_BASIS: usize = 2 * MAX_DEGREE as usize + 1;
+
+/// Binomial coefficients `C(n, k)` for `n ≤ 16` (exact in `f64`).
+pub(crate) const BINOMIAL: [[f64; MAX_WIDE_BASIS]; MAX_WIDE_BASIS] = {
+    let mut t = [[0.0; MAX_WIDE_BASIS]; MAX_WIDE_BASIS];
     let mut n = 0;
-    while n < MAX_BASIS {
+    while n < MAX_WIDE_BASIS {
         t[n][0] = 1.0;
         let mut k = 1;
         while k <= n {
@@ -66,11 +69,12 @@ const BINOMIAL: [[f64; MAX_BASIS]; MAX_BASIS] = {
     t
 };
 
-/// The Bernstein basis `B_{n,k}(u) = C(n,k) (1−u)^(n−k) u^k`, `k = 0..n`, into `out[..=n]`.
+/// The Bernstein basis `B_{n,k}(u) = C(n,k) (1−u)^(n−k) u^k`, `k = 0..n`, into `out[..=n]`
+/// (`n < K ≤ 17`).
 #[inline]
-pub(crate) fn basis(n: usize, u: f64, out: &mut [f64; MAX_BASIS]) {
-    let mut up = [1.0; MAX_BASIS];
-    let mut vp = [1.0; MAX_BASIS];
+pub(crate) fn basis<const K: usize>(n: usize, u: f64, out: &mut [f64; K]) {
+    let mut up = [1.0; K];
+    let mut vp = [1.0; K];
     for k in 1..=n {
         up[k] = up[k - 1] * u;
         vp[k] = vp[k - 1] * (1.0 - u);
@@ -339,6 +343,22 @@ impl NormalEquations {
             rhs,
             n: samples.len(),
         })
+    }
+
+    /// Normal equations from their parts (`gram` `m × m`, `rhs` `m × 6`, `m = (N+1)³`).
+    pub(crate) fn from_parts(degree: u32, gram: Mat<f64>, rhs: Mat<f64>, n: usize) -> Self {
+        NormalEquations {
+            degree,
+            gram,
+            rhs,
+            n,
+        }
+    }
+
+    /// `AᵀA` and `AᵀY`.
+    #[cfg(test)]
+    pub(crate) fn parts(&self) -> (&Mat<f64>, &Mat<f64>) {
+        (&self.gram, &self.rhs)
     }
 
     /// `self − other` (the training system of a fold: total minus the fold's block).

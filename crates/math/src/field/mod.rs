@@ -22,6 +22,7 @@ pub mod axis_cv;
 pub mod bernstein;
 pub mod cv;
 pub mod kdtree;
+pub mod moments;
 
 use std::fmt;
 use std::str::FromStr;
