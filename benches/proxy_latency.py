@@ -11,6 +11,7 @@ For each rate (`max`: `emcal sim --rate max` and the client polls back to back; 
 simulator paced at 40 Hz and the client sends one BX every 25 ms) and each configuration
 
 - `direct`:      ndicapi -> emcal sim
+- `naive`:       ndicapi -> benches/peers/naive_passthrough.py (a select-loop byte copier) -> emcal sim
 - `proxy`:       ndicapi -> emcal proxy (no calibration: transparent logger) -> emcal sim
 - `proxy+calib`: ndicapi -> emcal proxy --calib (every ok tool corrected) -> emcal sim
 
@@ -20,7 +21,8 @@ checks that every reply came back without an ndicapi error (a wrong CRC would be
 logs to MCAP as in production (`--log`). Configurations alternate within each round so that load
 from other processes on the machine falls on all of them alike; a fresh simulator (and proxy) is
 started for each run. Printed per rate: round-trip p50/p99/max per configuration, the difference of
-the proxy's quantiles from the direct ones (the added latency as the client sees it), and the
+each configuration's quantiles from the direct ones (the added latency as the client sees it), the
+proxy's p50 minus the naive pass-through's (`-naive`: negative means emcal adds less), and the
 proxy's own summary (added latency per reply from the last device byte read to the last client byte
 written, p50/p99/max; log records written/dropped).
 
@@ -48,7 +50,8 @@ from pathlib import Path
 import ndicapy
 
 ROOT = Path(__file__).resolve().parent.parent
-CONFIGS = ("direct", "proxy", "proxy+calib")
+CONFIGS = ("direct", "naive", "proxy", "proxy+calib")
+NAIVE = ROOT / "benches" / "peers" / "naive_passthrough.py"
 
 
 def log(msg):
@@ -286,14 +289,20 @@ def run_one(emcal, workdir, config, rate, frames, calib, scenario):
     proxy = None
     try:
         link = device
-        if config != "direct":
+        if config == "naive":
+            link = str(Path(workdir) / "naive.link")
+            proxy = Child("naive", [sys.executable, str(NAIVE), device, link], workdir)
+            proxy.wait_ready(link)
+        elif config != "direct":
             mcap = Path(workdir) / f"{config.replace('+', '_')}.mcap"
             proxy, link = start_proxy(emcal, workdir, device,
                                       calib if config == "proxy+calib" else None, mcap)
         times, errors, handles = time_bx(link, frames, period, warmup=min(100, frames // 10))
     finally:
         summary = None
-        if proxy is not None:
+        if proxy is not None and config == "naive":
+            proxy.stop()
+        elif proxy is not None:
             rc = proxy.stop()
             summary = parse_proxy_summary(proxy.stdout())
             summary["exit"] = rc
@@ -309,7 +318,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--frames-max", type=int, default=5000, help="timed BX per run at --rate max")
     ap.add_argument("--frames-40hz", type=int, default=600, help="timed BX per run at a paced rate (40 Hz)")
-    ap.add_argument("--rounds", type=int, default=3, help="rounds over the three configurations")
+    ap.add_argument("--rounds", type=int, default=3, help="rounds over the four configurations")
     ap.add_argument("--rates", default="max,40", help="comma-separated: max and/or 40")
     ap.add_argument("--emcal", help="emcal binary (default: build and use target/release/emcal)")
     ap.add_argument("--no-build", action="store_true", help="do not run cargo build first")
@@ -335,7 +344,8 @@ def main():
             pooled = {c: [] for c in CONFIGS}
             per_run = {c: [] for c in CONFIGS}
             for rnd in range(args.rounds):
-                order = CONFIGS[rnd % 3:] + CONFIGS[:rnd % 3]
+                k = rnd % len(CONFIGS)
+                order = CONFIGS[k:] + CONFIGS[:k]
                 for config in order:
                     log(f"rate {rate}, round {rnd + 1}/{args.rounds}: {config} ({frames} BX)")
                     times, errors, handles, summary = run_one(
@@ -361,11 +371,14 @@ def main():
                                  "p99_us": us(quantile(s, 0.99)),
                                  "max_us": us(s[-1] if s else None), "runs": per_run[config]}
             d = table["direct"]
-            for config in ("proxy", "proxy+calib"):
+            naive = table["naive"]
+            for config in ("naive", "proxy", "proxy+calib"):
                 t = table[config]
                 if d["n"] and t["n"]:
                     t["added_p50_us"] = t["p50_us"] - d["p50_us"]
                     t["added_p99_us"] = t["p99_us"] - d["p99_us"]
+                if config != "naive" and naive["n"] and t["n"]:
+                    t["vs_naive_p50_us"] = t["p50_us"] - naive["p50_us"]
             results["rates"][rate] = table
     results["loadavg_end"] = os.getloadavg()
     results["finished"] = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
@@ -380,7 +393,7 @@ def main():
     for rate, table in results["rates"].items():
         print(f"\nrate {rate}{' Hz' if rate != 'max' else ''}:")
         print(f"  {'config':<12} {'n':>6} {'p50':>7} {'p99':>7} {'max':>7} {'+p50':>6} {'+p99':>6}"
-              f"   proxy's own added p50/p99/max (µs), log records dropped")
+              f" {'-naive':>6}   proxy's own added p50/p99/max (µs), log records dropped")
         for config, t in table.items():
             own = ""
             for r in t["runs"]:
@@ -390,7 +403,7 @@ def main():
                     own += f" [{f(a['p50'])}/{f(a['p99'])}/{f(a['max'])}, {s.get('log_dropped')}]"
             print(f"  {config:<12} {t['n']:>6} {f(t['p50_us']):>7} {f(t['p99_us']):>7} "
                   f"{f(t['max_us']):>7} {f(t.get('added_p50_us')):>6} "
-                  f"{f(t.get('added_p99_us')):>6}  {own}")
+                  f"{f(t.get('added_p99_us')):>6} {f(t.get('vs_naive_p50_us')):>6}  {own}")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1) + "\n")
     if failed:
