@@ -11,7 +11,7 @@ other handles (EM 0B, reference 03), repeated frames from a fast poller, and the
 writer.
 
   other_lab.py simulate OUT_DIR [--seed N] [--latency-ms X] [--ref-hz F] [--scale S]
-                       [--drift] [--arrival] [--fast]
+                       [--drift] [--arrival] [--fast] [--metal T,X,Y,Z,MM]
   other_lab.py score LOG.mcap     # corrected vs true poses after rigid alignment, as JSON
 
 `simulate` writes registration.mcap, calibration.mcap, validation.mcap (each with /truth/aurora)
@@ -85,6 +85,8 @@ class Lab:
         self.rbumps = [(CENTER + HALF * rng.uniform(-0.6, 0.6, 3), rng.normal(size=3) * 0.006, 70.0)
                        for _ in range(2)]
         self.k = scale / 3.0
+        self.metal_dir = np.random.default_rng(seed + 99).normal(size=3)
+        self.metal_dir /= np.linalg.norm(self.metal_dir)
 
     def distortion(self, p):
         d = p - CENTER
@@ -95,6 +97,16 @@ class Lab:
         for c, a, s in self.rbumps:
             r = r + a * math.exp(-np.sum((p - c) ** 2) / (2 * s * s))
         return self.k * e, self.k * r
+
+    def metal(self, p, t, phase, spec):
+        """A metal object of this lab's own form (--metal T,X,Y,Z,MM): from T seconds into the
+        validation session, a Lorentzian-shaped pull along a direction drawn from the seed (MM mm at
+        the object, half of it 40 mm away) and a matching twist."""
+        if spec is None or phase != 2 or t < spec[0]:
+            return np.zeros(3), np.zeros(3)
+        d2 = float(np.sum((p - np.array(spec[1:4])) ** 2))
+        w = spec[4] / (1.0 + d2 * (math.sqrt(2) - 1) / 40.0 ** 2) ** 2
+        return w * self.metal_dir, w * 0.004 * self.metal_dir[::-1]
 
 
 def static_pose(k):
@@ -186,6 +198,8 @@ def simulate(args):
             t = i / args.em_hz / em_fast + rng.normal() * 0.0005
             R, p = fast_pose_at(t, phase) if fast else pose_at(t, phase, static)
             e, r = lab.distortion(p)
+            e_m, r_m = lab.metal(p, t, phase, args.metal)
+            e, r = e + e_m, r + r_m
             Rm = R @ exp_so3(r + math.radians(EM_NOISE_DEG) * rng.normal(size=3))
             pm = p + e + EM_NOISE_MM * rng.normal(size=3)
             lt = int((t0 + t + latency_s + EM_DELAY_S + abs(rng.normal()) * EM_DELAY_JITTER_S) * 1e9)
@@ -274,6 +288,8 @@ def main():
     s.add_argument("--drift", action="store_true", help="device clocks off their nominal rates")
     s.add_argument("--arrival", action="store_true", help="a loaded host: bursts, stalls, queueing")
     s.add_argument("--fast", action="store_true", help="fast point-to-point moves for calibration and validation")
+    s.add_argument("--metal", type=lambda v: [float(x) for x in v.split(",")], default=None,
+                   help="T,X,Y,Z,MM: a metal object at X,Y,Z (mm) from T s into the validation session")
     c = sub.add_parser("score")
     c.add_argument("log")
     args = ap.parse_args()

@@ -32,6 +32,7 @@
 
 pub mod clock;
 mod error;
+pub mod events;
 pub mod field;
 pub mod field_config;
 pub mod live;

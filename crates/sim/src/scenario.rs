@@ -43,6 +43,9 @@ pub struct Scenario {
     pub tools: Vec<ToolConfig>,
     /// Host arrival delays of both devices (default none).
     pub arrival: crate::clock::ArrivalConfig,
+    /// Events that change the field during a run (`[[events]]`, default none).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub events: Vec<crate::events::EventConfig>,
 }
 
 impl Default for Scenario {
@@ -61,6 +64,7 @@ impl Default for Scenario {
             validation: TrajectoryConfig::default(),
             tools: vec![ToolConfig::default()],
             arrival: crate::clock::ArrivalConfig::default(),
+            events: Vec::new(),
         }
     }
 }

@@ -8,6 +8,7 @@ use rand_distr::StandardNormal;
 
 use emcal_math::PoseJson;
 
+use crate::events::{EventClock, events_error};
 use crate::field::DistortionField;
 use crate::scenario::{ClockConfig, EpisodeKind, Phase, Scenario, ToolKind, parse_handle};
 use crate::trajectory::Trajectory;
@@ -432,10 +433,25 @@ impl Scene {
         t_s: f64,
         rng: &mut ChaCha8Rng,
     ) -> Result<Sample> {
+        let clock = EventClock::Session { phase, t_s };
+        self.sample_em_clocked(phase, sensor, t_s, clock, rng)
+    }
+
+    /// [`Scene::sample_em_in`] with the scenario's `[[events]]` on `clock`.
+    fn sample_em_clocked(
+        &self,
+        phase: Phase,
+        sensor: usize,
+        t_s: f64,
+        clock: EventClock,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Sample> {
         let s = *self.sensor(sensor)?;
         let truth = self.sensor_truth(phase, sensor, t_s)?;
         let p = Point3::from(truth.translation.vector);
         let (e, r) = self.field.eval(&p);
+        let (e_ev, r_ev) = events_error(&self.scenario.events, clock, &p);
+        let (e, r) = (e + e_ev, r + r_ev);
         let distorted = Pose::from_parts(
             Translation3::from(truth.translation.vector + e),
             truth.rotation * UnitQuaternion::from_scaled_axis(r),
@@ -500,7 +516,8 @@ impl Scene {
     /// schedule.
     pub fn sample_em(&self, sensor: usize, t_phys_s: f64, rng: &mut ChaCha8Rng) -> Result<Sample> {
         let (phase, t) = self.phase_at(t_phys_s);
-        self.sample_em_in(phase, sensor, t, rng)
+        let clock = EventClock::Live { t_s: t_phys_s };
+        self.sample_em_clocked(phase, sensor, t, clock, rng)
     }
 
     /// Live sampling of reference body `body` (see [`Scene::sample_em`]).

@@ -30,6 +30,31 @@ impl Scenario {
         self.validate_reference()?;
         self.validate_phases()?;
         self.validate_tools()?;
+        self.validate_events()?;
+        Ok(())
+    }
+
+    /// The ranges of the `[[events]]`.
+    fn validate_events(&self) -> Result<()> {
+        for (i, e) in self.events.iter().enumerate() {
+            let k = |name: &str| format!("events[{i}].{name}");
+            check(&k("start_s"), e.start_s, e.start_s >= 0.0, NONNEG)?;
+            check(&k("strength"), e.strength, e.strength >= 0.0, NONNEG)?;
+            check(&k("radius_mm"), e.radius_mm, e.radius_mm > 0.0, POS)?;
+            check(
+                &k("rotation_deg"),
+                e.rotation_deg,
+                e.rotation_deg >= 0.0,
+                NONNEG,
+            )?;
+            check(&k("ramp_s"), e.ramp_s, e.ramp_s >= 0.0, NONNEG)?;
+            for c in e.centre {
+                check(&k("centre"), c, true, FIN)?;
+            }
+            if let Some(d) = e.duration_s {
+                check(&k("duration_s"), d, d > 0.0, POS)?;
+            }
+        }
         Ok(())
     }
 
