@@ -53,10 +53,10 @@ pub use reader::{
     ChannelInfo, LogReader, LogRecord, Message, ReaderOptions, ReaderStats, SchemaInfo, Truncation,
 };
 pub use schema::{
-    AURORA_CORRECTED, AURORA_FRAMES, EVENTS, Event, FOXGLOVE_CORRECTED, FOXGLOVE_RAW,
-    FoxgloveTopic, FrameRecord, FrameTopic, FrameTransforms, MAX_TOOLS, Port, REFERENCE_FRAMES,
-    Reason, SERIAL, SerialDirection, SerialMessage, TRUTH_AURORA, TRUTH_REFERENCE, ToolRecord,
-    ToolSample, ToolStatus, TrackerFrame,
+    AURORA_CORRECTED, AURORA_FRAMES, AlarmState, EVENTS, Event, FOXGLOVE_CORRECTED, FOXGLOVE_RAW,
+    FoxgloveTopic, FrameRecord, FrameTopic, FrameTransforms, MAX_TOOLS, MonitorSpec, Port,
+    REFERENCE_FRAMES, Reason, SERIAL, SerialDirection, SerialMessage, TRUTH_AURORA,
+    TRUTH_REFERENCE, ToolRecord, ToolSample, ToolStatus, TrackerFrame,
 };
 pub use writer::{
     CALIBRATION_ATTACHMENT, CALIBRATION_MEDIA_TYPE, Compression, LogOptions, LogWriter, RawChannel,

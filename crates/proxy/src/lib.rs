@@ -7,6 +7,7 @@
 //!   one place a pose is corrected.
 //! - [`records`]: the one BX/TX → log-record conversion and the 16-tool policy.
 //! - [`latency`]: the added-latency histogram.
+//! - [`monitor`]: the live distortion alarm (`--monitor`), a pure state machine fed corrected frames.
 //! - [`igtl`]: frame records to OpenIGTLink `TRANSFORM` messages (for the proxy's server).
 //!
 //! The `emcal proxy` command owns the ports, the pseudo-terminal and the loop; everything it decides
@@ -14,6 +15,7 @@
 
 pub mod igtl;
 pub mod latency;
+pub mod monitor;
 pub mod policy;
 pub mod records;
 pub mod relay;

@@ -7,11 +7,13 @@
 //! - [`TrackerFrame`] / [`ToolRecord`]: the serde form of the JSON message body, used when
 //!   encoding on the logger thread and when reading logs back.
 
+mod alarm;
 mod foxglove;
 mod json;
 mod realtime;
 mod serial;
 
+pub use alarm::*;
 pub use foxglove::*;
 pub use json::*;
 pub use realtime::*;

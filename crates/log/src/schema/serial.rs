@@ -103,7 +103,7 @@ pub enum Port {
 }
 
 /// A session event on `/emcal/events` (`Copy`, no heap, for the real-time path).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum Event {
     /// Logging of a session began.
@@ -155,6 +155,17 @@ pub enum Event {
     RecordsDropped {
         /// Records dropped.
         count: u64,
+    },
+    /// The proxy's distortion monitor raised or cleared its alarm (`--monitor`).
+    DistortionAlarm {
+        /// Raised or cleared.
+        state: AlarmState,
+        /// What is monitored (`"fixed:0B"`, `"pair:0A:0B"`).
+        spec: MonitorSpec,
+        /// The filtered position deviation from the reference (mm).
+        deviation_mm: f64,
+        /// The filtered orientation deviation from the reference (degrees).
+        deviation_deg: f64,
     },
 }
 
