@@ -33,6 +33,8 @@ pub enum Command {
     Correct(crate::cmd::correct::CorrectArgs),
     /// The paper's Table 2 on a validation log: error before and after correction.
     Eval(crate::cmd::eval::EvalArgs),
+    /// Whether a calibration still holds, from a short verification recording (per region).
+    Check(crate::cmd::check::CheckArgs),
     /// Write synthetic logs with their ground truth.
     SimulateLog(crate::cmd::simulate_log::SimulateLogArgs),
 }

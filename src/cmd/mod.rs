@@ -4,6 +4,7 @@ use std::process::ExitCode;
 
 use crate::cli::Command;
 
+pub mod check;
 pub mod correct;
 pub mod demo;
 pub mod eval;
@@ -23,6 +24,7 @@ pub fn run(command: Command) -> anyhow::Result<ExitCode> {
         Command::Fit(a) => fit::run(a),
         Command::Correct(a) => correct::run(a),
         Command::Eval(a) => eval::run(a),
+        Command::Check(a) => check::run(a),
         Command::SimulateLog(a) => simulate_log::run(a),
     }
 }

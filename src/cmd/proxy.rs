@@ -30,6 +30,7 @@ use emcal_calib::parse_handle;
 use emcal_ndi::CommSettings;
 use emcal_ndi::client::requests::{Ack, Comm, Ver};
 use emcal_ndi::client::{Client, ClientOptions, Request};
+use emcal_proxy::monitor::{MonitorOptions, Threshold};
 use emcal_proxy::relay::{DEFAULT_BAUD, Relay, RelayOptions};
 use io_loop::IoLoop;
 
@@ -77,6 +78,19 @@ pub struct ProxyArgs {
     /// OpenIGTLink (`--igtl-*`).
     #[command(flatten)]
     pub igtl: igtl::IgtlArgs,
+    /// The live distortion alarm: watch the corrected pose of a sensor fixed in the field
+    /// (`fixed:0B`) or the relative pose of two sensors on one rigid tool (`pair:0A:0B`); an alarm
+    /// is an /emcal/events record, a line on stderr and a count in the summary.
+    #[arg(long, value_name = "SPEC")]
+    pub monitor: Option<emcal_log::MonitorSpec>,
+    /// The alarm threshold, mm and degrees (default: twice the calibration's cross-validated error,
+    /// at least 0.5 mm and 0.25°).
+    #[arg(long, value_name = "MM,DEG", requires = "monitor", value_parser = emcal_calib::check::parse_limits)]
+    pub monitor_threshold: Option<emcal_calib::check::Limits>,
+    /// While the alarm lasts, set the "partially out of volume" bit (0x80 in BX port status, its TX
+    /// digit) on every corrected tool, CRC fixed; without this flag no byte changes.
+    #[arg(long, requires = "monitor")]
+    pub flag_distortion: bool,
 }
 
 /// The longest `--device-timeout` (s): a year. Longer is "for ever" (leave the flag out), and
@@ -220,10 +234,12 @@ pub fn run(args: ProxyArgs) -> anyhow::Result<ExitCode> {
         None => None,
     };
 
+    let monitor = monitor_options(&args, calibration.as_ref().map(|(c, _)| c));
     let options = RelayOptions::default()
         .with_device_bauds(device_bauds)
         .with_check_client_baud(!args.ignore_client_baud)
-        .with_tools(args.tools.clone());
+        .with_tools(args.tools.clone())
+        .with_monitor(monitor, args.flag_distortion);
     let mut state = Session {
         calib_serial,
         force_device: args.force_device,
@@ -283,6 +299,31 @@ pub fn run(args: ProxyArgs) -> anyhow::Result<ExitCode> {
     igtl::finish(state.igtl.take())?;
     outcome?;
     Ok(ExitCode::SUCCESS)
+}
+
+/// The monitor's options from `--monitor`, `--monitor-threshold` and the calibration.
+fn monitor_options(
+    args: &ProxyArgs,
+    calibration: Option<&emcal_math::Calibration>,
+) -> Option<MonitorOptions> {
+    let spec = args.monitor?;
+    let threshold = match (args.monitor_threshold, calibration) {
+        (Some(l), _) => Threshold {
+            position_mm: l.position_mm,
+            orientation_deg: l.orientation_deg,
+        },
+        (None, Some(c)) => Threshold::from_cross_validation(&c.cross_validation),
+        (None, None) => Threshold {
+            position_mm: 0.5,
+            orientation_deg: 0.25,
+        },
+    };
+    tracing::info!(
+        "monitor {spec}: alarm over {} mm or {} deg",
+        threshold.position_mm,
+        threshold.orientation_deg
+    );
+    Some(MonitorOptions::new(spec, threshold))
 }
 
 /// What the loop learns about the session.
@@ -520,6 +561,15 @@ fn print_summary(
             l.written, l.dropped
         )?,
         None => writeln!(out, "log records: no log")?,
+    }
+    if let Some(m) = relay.monitor() {
+        writeln!(
+            out,
+            "distortion alarms ({}): {} raised{}",
+            m.options().spec,
+            m.raised(),
+            if m.alarm() { ", one still up" } else { "" }
+        )?;
     }
     writeln!(
         out,

@@ -36,6 +36,8 @@ pub struct Evaluation {
     pub frames_bound_exceeded: usize,
     /// Per frame: whether the correction was applied.
     pub corrected: Vec<bool>,
+    /// Per frame: the measured EM position (mm), for per-region figures (`emcal check`).
+    pub positions: Vec<[f64; 3]>,
 }
 
 /// Percentiles of one error distribution.
@@ -178,6 +180,7 @@ pub fn evaluate_frames(
             .push((after.translation.vector - truth.translation.vector).norm());
         ev.orientation_after.push(angle_deg(&after, &truth));
         ev.corrected.push(outcome == Outcome::Corrected);
+        ev.positions.push(pair.em.translation.vector.into());
     }
     if ev.position_before.is_empty() {
         return Err(Error::NothingToEvaluate {
@@ -306,6 +309,7 @@ mod tests {
             frames_outside: 1,
             frames_bound_exceeded: 0,
             corrected: vec![true, false],
+            positions: vec![[0.0; 3]; 2],
         };
         let v = serde_json::to_value(ev.report()).unwrap();
         let keys: Vec<&str> = v.as_object().unwrap().keys().map(String::as_str).collect();

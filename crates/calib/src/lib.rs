@@ -7,6 +7,7 @@
 //! - [`fit`]: latency, registration, error field, model choice, safety bound and the calibration
 //!   ([`fit()`] → [`FitOutcome`] with a typed [`FitReport`]);
 //! - [`eval`]: Table 2 of a calibration on a validation log ([`evaluate`] → [`EvalReport`]);
+//! - [`check`]: whether a calibration still holds, per region ([`check::check_log`] → [`check::CheckReport`]);
 //! - [`correct`]: offline correction of a log file, with the proxy's own policy
 //!   ([`emcal_proxy::policy::correct_record`]);
 //! - [`calibfile`]: calibration files on disk (strict load, atomic save);
@@ -17,6 +18,7 @@
 //! One error type, [`Error`].
 
 pub mod calibfile;
+pub mod check;
 pub mod clock;
 pub mod correct;
 mod error;

@@ -30,7 +30,7 @@
 //! ```
 
 use crate::codec::bx::{HEADER_LEN, START, STATUS_DISABLED, STATUS_MISSING, STATUS_VALID};
-use crate::codec::tx::{POSE_TEXT_LEN, parse_pose_text, write_pose_text};
+use crate::codec::tx::{ERR_WIDTH, POSE_TEXT_LEN, parse_pose_text, write_pose_text};
 use crate::crc::{Crc16, crc16};
 use crate::error::{Error, Result};
 use crate::hex::{parse_hex, write_hex};
@@ -105,6 +105,12 @@ pub struct PoseRewriter {
     /// Bytes still held from the previous reply when `start` was called; they go out first.
     pending: [u8; MAX_HELD],
     pending_len: usize,
+    /// Port status bits set on every tool whose pose the callback changed ([`Self::set_status_flags`]).
+    status_flags: u32,
+    /// Whether the tool being passed changed (its port status takes `status_flags`).
+    flag_tool: bool,
+    /// TX: characters of the current tool passed since its pose.
+    tx_after: usize,
 }
 
 impl std::fmt::Debug for PoseRewriter {
@@ -188,7 +194,43 @@ impl PoseRewriter {
             complete: false,
             pending: [0; MAX_HELD],
             pending_len: 0,
+            status_flags: 0,
+            flag_tool: false,
+            tx_after: 0,
         }
+    }
+
+    /// Port status bits to set (OR) on every tool whose pose the callback changes, from the next
+    /// tool on (the proxy's `--flag-distortion`: 0x80, "partially out of volume"); 0 sets none.
+    /// The CRC follows by the same linear rule as the poses.
+    pub fn set_status_flags(&mut self, bits: u32) {
+        self.status_flags = bits;
+    }
+
+    /// The port status byte or character `b` at `index` (BX: byte of the little-endian u32; TX:
+    /// hex digit, most significant first) with [`Self::set_status_flags`]'s bits.
+    fn flagged(&mut self, b: u8, index: usize, tx: bool) -> u8 {
+        let out = if tx {
+            let shift = 4 * (7 - index.min(7));
+            let nibble = (self.status_flags >> shift) & 0xF;
+            match char::from(b).to_digit(16) {
+                Some(d) if nibble != 0 => {
+                    let mut c = [b];
+                    write_hex(&mut c, d | nibble);
+                    c[0]
+                }
+                _ => b,
+            }
+        } else {
+            b | self
+                .status_flags
+                .to_le_bytes()
+                .get(index)
+                .copied()
+                .unwrap_or(0)
+        };
+        self.changed |= out != b;
+        out
     }
 
     /// Get ready for the reply to the command just sent. Bytes still held from an unfinished previous
@@ -377,6 +419,15 @@ impl PoseRewriter {
                 BxBody::Handle { left: left - 1 }
             }
         };
+        let b = match parse {
+            // The port status follows the 4 RMS bytes after a pose.
+            BxBody::Skip { n: n @ 5..=8, .. } if self.flag_tool => self.flagged(b, 8 - n, false),
+            BxBody::Handle { .. } => {
+                self.flag_tool = false;
+                b
+            }
+            _ => b,
+        };
         if !matches!(parse, BxBody::Pose { .. }) {
             self.bx_emit(&[b], o);
         }
@@ -418,7 +469,9 @@ impl PoseRewriter {
                 let mut q = [f(0), f(1), f(2), f(3)];
                 let mut t = [f(4), f(5), f(6)];
                 let mut fields = raw;
-                if corrector(handle, &mut q, &mut t) {
+                let fixed = corrector(handle, &mut q, &mut t);
+                self.flag_tool = fixed && self.status_flags != 0;
+                if fixed {
                     for (i, v) in q.iter().chain(&t).enumerate() {
                         // Narrowing to the wire's f32 is the point here.
                         #[allow(clippy::cast_possible_truncation)]
@@ -474,6 +527,22 @@ impl PoseRewriter {
                     value: 0,
                 }
             }
+        };
+        let b = match parse {
+            // After the pose: the error, then the 8 port status digits.
+            TxBody::ToLf { .. } if self.flag_tool => {
+                let i = self.tx_after;
+                self.tx_after += 1;
+                match i.checked_sub(ERR_WIDTH) {
+                    Some(k) if k < 8 => self.flagged(b, k, true),
+                    _ => b,
+                }
+            }
+            TxBody::Handle { .. } => {
+                self.flag_tool = false;
+                b
+            }
+            _ => b,
         };
         if !matches!(parse, TxBody::Pose { .. } | TxBody::First { .. }) {
             self.tx_emit(b, o);
@@ -537,11 +606,14 @@ impl PoseRewriter {
                     let raw = self.pose;
                     let mut fields = raw;
                     let parsed = parse_pose_text(&raw);
+                    self.flag_tool = false;
+                    self.tx_after = 0;
                     if let Some((mut q, mut t)) = parsed
                         && corrector(handle, &mut q, &mut t)
                     {
                         write_pose_text(&mut fields, q, t);
                         self.changed |= fields != raw;
+                        self.flag_tool = self.status_flags != 0;
                     }
                     for &c in &fields {
                         self.tx_emit(c, o);

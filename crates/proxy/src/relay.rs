@@ -36,6 +36,7 @@ use emcal_ndi::{
 };
 
 pub use crate::latency::LatencyHistogram;
+use crate::monitor::{Monitor, MonitorOptions};
 use crate::policy::{CorrectStats, Selection, ToolOutcome, correct_tool};
 use crate::records::{Fixes, RecordBuilder, bx_tool, tx_tool};
 use restore::Restore;
@@ -52,6 +53,9 @@ pub const RESTORE_STEP_TIMEOUT: Duration = Duration::from_millis(1500);
 pub const BREAK_RESET_TIMEOUT: Duration = Duration::from_secs(12);
 /// Client bytes kept while the device is being reset (more are dropped).
 const HELD_CLIENT_MAX: usize = 4096;
+/// Port status bit 7, "partially out of volume": set on corrected tools while the distortion alarm
+/// lasts, with `--flag-distortion`.
+pub const PARTIALLY_OUT_OF_VOLUME: u32 = 0x80;
 /// The default 9600 baud after any reset.
 pub const DEFAULT_BAUD: u32 = 9600;
 /// A reply outstanding without a byte for this long no longer holds back a client's break.
@@ -129,6 +133,10 @@ pub struct RelayOptions {
     pub check_client_baud: bool,
     /// Which tools to correct (hex handles; empty: every ok tool).
     pub tools: Vec<u8>,
+    /// The distortion monitor (`--monitor`), fed every corrected frame.
+    pub monitor: Option<MonitorOptions>,
+    /// While its alarm lasts, set the partially-out-of-volume bit on corrected tools.
+    pub flag_distortion: bool,
 }
 
 impl Default for RelayOptions {
@@ -139,6 +147,8 @@ impl Default for RelayOptions {
             ],
             check_client_baud: true,
             tools: Vec::new(),
+            monitor: None,
+            flag_distortion: false,
         }
     }
 }
@@ -157,6 +167,12 @@ impl RelayOptions {
     /// Sets [`RelayOptions::tools`].
     pub fn with_tools(mut self, tools: Vec<u8>) -> Self {
         self.tools = tools;
+        self
+    }
+    /// Sets [`RelayOptions::monitor`] and [`RelayOptions::flag_distortion`].
+    pub fn with_monitor(mut self, monitor: Option<MonitorOptions>, flag_distortion: bool) -> Self {
+        self.monitor = monitor;
+        self.flag_distortion = flag_distortion;
         self
     }
 }
@@ -219,6 +235,8 @@ pub struct Relay {
     latency: LatencyHistogram,
     /// When a command last went to the device or device bytes last came.
     last_activity: Option<Instant>,
+    /// The distortion monitor, with `--monitor`.
+    monitor: Option<Monitor>,
 }
 
 impl std::fmt::Debug for Relay {
@@ -237,6 +255,7 @@ impl Relay {
     pub fn new(options: RelayOptions, corrector: Option<Corrector>, device_baud: u32) -> Relay {
         Relay {
             selection: Selection::new(options.tools.clone()),
+            monitor: options.monitor.map(Monitor::new),
             options,
             corrector,
             cmd: [0; MAX_COMMAND],
@@ -263,6 +282,11 @@ impl Relay {
     /// Added latency per reply so far.
     pub fn latency(&self) -> &LatencyHistogram {
         &self.latency
+    }
+
+    /// The distortion monitor, with `--monitor`.
+    pub fn monitor(&self) -> Option<&Monitor> {
+        self.monitor.as_ref()
     }
 
     /// Whether a calibration is applied.
@@ -394,6 +418,13 @@ impl Relay {
         self.pending = pending;
         self.framer.expect(expectation);
         self.rewriter.start(format);
+        let alarm = self.monitor.as_ref().is_some_and(Monitor::alarm);
+        let flags = if alarm && self.options.flag_distortion {
+            PARTIALLY_OUT_OF_VOLUME
+        } else {
+            0
+        };
+        self.rewriter.set_status_flags(flags);
         self.fixes.clear();
         if pending == Pending::Reset {
             // The reply to RESET comes at 9600, whatever the rate was.
@@ -537,8 +568,19 @@ impl Relay {
         if self.corrector.is_some() {
             let corrected = self.fixes.corrected(&raw, &mut self.stats.correction);
             io.frame(&raw, Some(&corrected));
+            self.watch(&corrected, log_time, io);
         } else {
             io.frame(&raw, None);
+            self.watch(&raw, log_time, io);
+        }
+    }
+
+    /// Feeds the monitor one frame; an alarm raised or cleared is an event.
+    fn watch<I: RelayIo>(&mut self, frame: &FrameRecord, log_time: u64, io: &mut I) {
+        if let Some(m) = self.monitor.as_mut()
+            && let Some(change) = m.feed(frame)
+        {
+            io.event(log_time, change.event(m.options().spec));
         }
     }
 }

@@ -351,6 +351,19 @@ impl RelayIo for ProxyIo<'_> {
     }
 
     fn event(&mut self, log_time: u64, event: Event) {
+        if let Event::DistortionAlarm {
+            state,
+            spec,
+            deviation_mm,
+            deviation_deg,
+        } = event
+        {
+            // Rare (an alarm raised or cleared): one line for whoever watches the proxy.
+            eprintln!(
+                "emcal proxy: distortion alarm {state} ({spec}): deviation {deviation_mm:.2} mm, \
+                 {deviation_deg:.2} deg"
+            );
+        }
         if let Some(l) = self.log {
             l.try_event(log_time, event);
         }

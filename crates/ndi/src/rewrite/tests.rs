@@ -352,3 +352,70 @@ fn regression_flush_keeps_order_of_delay_line_and_held_pose() {
         assert_eq!(out, &OBSERVED[..cut], "cut {cut}");
     }
 }
+
+/// [`run`] with status flags set, in one chunk.
+fn run_flagged<F>(format: RewriteFormat, input: &[u8], bits: u32, mut corrector: F) -> Vec<u8>
+where
+    F: FnMut(u8, &mut [f64; 4], &mut [f64; 3]) -> bool,
+{
+    let mut rw = PoseRewriter::new();
+    rw.set_status_flags(bits);
+    rw.start(format);
+    let mut buf = [0u8; 512 + MAX_HELD];
+    let n = rw.push(input, &mut buf, &mut corrector).unwrap();
+    assert!(rw.is_complete());
+    buf[..n].to_vec()
+}
+
+#[test]
+fn status_flags_mark_only_changed_tools_and_keep_the_crc_right() {
+    // BX: handle 01 corrected, 02 passed: only 01's port status takes 0x80.
+    let input = guide_example_bytes();
+    let only_first = |h: u8, q: &mut [f64; 4], t: &mut [f64; 3]| h == 0x01 && shift(h, q, t);
+    let plain = run(RewriteFormat::Bx, &input, &[], only_first).0;
+    let flagged = run_flagged(RewriteFormat::Bx, &input, 0x80, only_first);
+    let before = BxReply::decode(&plain).unwrap();
+    let after = BxReply::decode(&flagged).unwrap(); // CRC right
+    let status = |r: &BxReply, i: usize| match r.handles[i].data {
+        HandleData::Valid { port_status, .. } | HandleData::Missing { port_status, .. } => {
+            port_status
+        }
+        HandleData::Disabled => 0,
+    };
+    assert_eq!(status(&after, 0), status(&before, 0) | 0x80);
+    assert_eq!(status(&after, 1), status(&before, 1));
+    let differ: Vec<usize> = (0..plain.len() - 2)
+        .filter(|&i| plain[i] != flagged[i])
+        .collect();
+    assert!(
+        differ.len() <= 1,
+        "only the status byte changes: {differ:?}"
+    );
+    // TX: the valid tool's status 31 -> B1; the missing one keeps 31.
+    let flagged = run_flagged(RewriteFormat::Tx, OBSERVED, 0x80, shift);
+    let plain = run(RewriteFormat::Tx, OBSERVED, &[], shift).0;
+    let r = TxReply::decode(&flagged).unwrap(); // CRC right
+    assert!(matches!(
+        r.handles[0].data,
+        TxData::Valid {
+            port_status: 0xB1,
+            ..
+        }
+    ));
+    assert!(matches!(
+        r.handles[1].data,
+        TxData::Missing {
+            port_status: 0x31,
+            ..
+        }
+    ));
+    let differ = (0..plain.len() - 5)
+        .filter(|&i| plain[i] != flagged[i])
+        .count();
+    assert_eq!(differ, 1);
+    // No change, no flag: a tool the callback leaves alone keeps its bytes.
+    assert_eq!(
+        run_flagged(RewriteFormat::Tx, OBSERVED, 0x80, identity),
+        OBSERVED
+    );
+}
