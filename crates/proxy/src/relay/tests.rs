@@ -494,3 +494,112 @@ fn more_than_16_tools_log_the_first_16_and_count_the_rest() {
     assert!(sent.handles.iter().zip(&raw.handles).all(|(a, b)| a != b));
     let _: ToolSample = io.frames[0].0.tools()[15];
 }
+
+/// A BX reply of one valid tool 0x0A at `t`, frame `frame`, and a missing 0x0B.
+fn bx_at(t: [f32; 3], frame: u32) -> Vec<u8> {
+    BxReply {
+        handles: vec![
+            BxHandle {
+                handle: 0x0A,
+                data: HandleData::Valid {
+                    q: [0.5, 0.5, -0.5, 0.5],
+                    t,
+                    rms: 0.1,
+                    port_status: 0x31,
+                    frame,
+                },
+            },
+            BxHandle {
+                handle: 0x0B,
+                data: HandleData::Missing {
+                    port_status: 0x31,
+                    frame,
+                },
+            },
+        ],
+        system_status: 0,
+    }
+    .to_bytes()
+    .expect("encode BX")
+}
+
+#[test]
+fn the_distortion_flag_changes_only_status_and_crc_while_the_alarm_lasts() {
+    use crate::monitor::{MonitorOptions, Threshold};
+    use emcal_log::{AlarmState, MonitorSpec};
+    let threshold = Threshold {
+        position_mm: 0.5,
+        orientation_deg: 0.5,
+    };
+    let monitor = MonitorOptions::new(MonitorSpec::Fixed(0x0A), threshold);
+    let make = |monitor: Option<MonitorOptions>, flag: bool| {
+        let options = RelayOptions::default().with_monitor(monitor, flag);
+        Relay::new(options, Some(corrector()), DEFAULT_BAUD)
+    };
+    let mut plain = make(None, false);
+    let mut watched = make(Some(monitor), false);
+    let mut flagged = make(Some(monitor), true);
+    let (mut io_p, mut io_w, mut io_f) = (Mock::default(), Mock::default(), Mock::default());
+    let mut flagged_replies = Vec::new();
+    for k in 0..240u32 {
+        // 3 s quiet, 2 s moved by 1 mm, then back.
+        let moved = (120..160).contains(&k);
+        let x = if moved { 11.0 } else { 10.0 };
+        let reply = bx_at([x, -20.0, -200.0], 1000 + k);
+        let mut outs = Vec::new();
+        for (r, io) in [
+            (&mut plain, &mut io_p),
+            (&mut watched, &mut io_w),
+            (&mut flagged, &mut io_f),
+        ] {
+            io.client.clear();
+            r.on_client_bytes(b"BX 0801\r", None, io).unwrap();
+            r.on_device_bytes(&reply, Instant::now(), io).unwrap();
+            outs.push(io.client.clone());
+        }
+        // Without --flag-distortion no byte changes, alarm or not.
+        assert_eq!(outs[0], outs[1], "reply {k}");
+        let sent = BxReply::decode(&outs[2]).expect("a right CRC");
+        let HandleData::Valid { port_status, .. } = sent.handles[0].data else {
+            panic!("reply {k}: {sent:?}")
+        };
+        let differ: Vec<usize> = (0..outs[0].len())
+            .filter(|&i| outs[0][i] != outs[2][i])
+            .collect();
+        if port_status & 0x80 != 0 {
+            flagged_replies.push(k);
+            // The status byte (6 header + count + handle + status + 28 pose + 4 rms) and the CRC.
+            let n = outs[0].len();
+            assert!(
+                differ.iter().all(|&i| i == 6 + 3 + 28 + 4 || i >= n - 2),
+                "{differ:?}"
+            );
+            assert!(matches!(
+                sent.handles[1].data,
+                HandleData::Missing {
+                    port_status: 0x31,
+                    ..
+                }
+            ));
+        } else {
+            assert!(differ.is_empty(), "reply {k}: {differ:?}");
+        }
+    }
+    let states: Vec<AlarmState> = io_f
+        .events
+        .iter()
+        .filter_map(|e| match e {
+            Event::DistortionAlarm { state, .. } => Some(*state),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(states, [AlarmState::Raised, AlarmState::Cleared]);
+    assert_eq!(io_w.events.len(), 2);
+    // Raised within 0.5 s of the move (20 frames at 40 Hz), flagged on every reply from then on,
+    // cleared 1 s after the move ended (hysteresis).
+    let (first, last) = (flagged_replies[0], flagged_replies[flagged_replies.len() - 1]);
+    assert!((121..=140).contains(&first), "{first}");
+    assert_eq!(flagged_replies.len() as u32, last - first + 1);
+    assert!((200..=205).contains(&last), "{last}");
+    assert_eq!(flagged.monitor().map(|m| m.raised()), Some(1));
+}
