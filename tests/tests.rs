@@ -25,3 +25,4 @@ mod proxy_common;
 mod proxy_device;
 
 mod igtl_proxy;
+mod monitor;

@@ -597,7 +597,10 @@ fn the_distortion_flag_changes_only_status_and_crc_while_the_alarm_lasts() {
     assert_eq!(io_w.events.len(), 2);
     // Raised within 0.5 s of the move (20 frames at 40 Hz), flagged on every reply from then on,
     // cleared 1 s after the move ended (hysteresis).
-    let (first, last) = (flagged_replies[0], flagged_replies[flagged_replies.len() - 1]);
+    let (first, last) = (
+        flagged_replies[0],
+        flagged_replies[flagged_replies.len() - 1],
+    );
     assert!((121..=140).contains(&first), "{first}");
     assert_eq!(flagged_replies.len() as u32, last - first + 1);
     assert!((200..=205).contains(&last), "{last}");
