@@ -8,6 +8,7 @@ mod sim_sksurgery;
 mod simulate_log;
 
 mod calib_files;
+mod check;
 mod end_to_end;
 mod fit_common;
 mod fit_errors;
