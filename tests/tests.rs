@@ -9,6 +9,7 @@ mod simulate_log;
 
 mod calib_files;
 mod check;
+mod check_other_lab;
 mod end_to_end;
 mod fit_common;
 mod fit_errors;

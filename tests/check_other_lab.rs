@@ -1,0 +1,72 @@
+//! `emcal check` on the other lab (`tests/python/other_lab.py`, written apart from emcal-sim): a
+//! calibration fitted on its calibration session holds on its validation session, and fails,
+//! naming the region, when the lab's own metal object (`--metal`) is put near the +x +y +z corner
+//! of its box before the validation session.
+
+use std::path::Path;
+use std::process::Command;
+
+use crate::fit_common::{emcal, emcal_json, emcal_ok};
+use crate::util::{python, python_script};
+
+fn lab(dir: &Path, extra: &[&str]) -> String {
+    let d = dir.to_str().expect("utf-8").to_owned();
+    let out = Command::new(python())
+        .arg(python_script("other_lab.py"))
+        .args(["simulate", &d])
+        .args(extra)
+        .output()
+        .expect("run other_lab.py");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    d
+}
+
+#[test]
+fn check_on_the_other_lab_holds_then_fails_near_its_metal() {
+    let (a, b) = (
+        tempfile::tempdir().expect("tmp"),
+        tempfile::tempdir().expect("tmp"),
+    );
+    let quiet = lab(a.path(), &[]);
+    // The lab's box is centred on (10, -20, -280) with half-sizes (140, 120, 100).
+    let metal = lab(b.path(), &["--metal", "0,80,40,-230,3"]);
+    let calib = format!("{quiet}/calib.json");
+    emcal_ok(&[
+        "fit",
+        &format!("{quiet}/calibration.mcap"),
+        "--registration",
+        &format!("{quiet}/registration.mcap"),
+        "--out",
+        &calib,
+    ]);
+    let same = emcal_json(&[
+        "check",
+        &format!("{quiet}/validation.mcap"),
+        "--calib",
+        &calib,
+        "--json",
+    ]);
+    eprintln!("other lab, same field: {same}");
+    assert_eq!(same["holds"], true, "{same}");
+    let out = emcal(&[
+        "check",
+        &format!("{metal}/validation.mcap"),
+        "--calib",
+        &calib,
+        "--json",
+    ]);
+    assert_eq!(
+        out.status.code(),
+        Some(2),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let moved: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
+    eprintln!("other lab, metal: {moved}");
+    assert_eq!(moved["holds"], false);
+    assert_eq!(moved["regions"][0]["name"], "x+ y+ z+", "{moved}");
+}
