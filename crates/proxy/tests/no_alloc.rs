@@ -8,6 +8,7 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 use std::time::Instant;
 
+use emcal_log::MonitorSpec;
 use emcal_math::Calibration;
 use emcal_ndi::Reply;
 use emcal_ndi::codec::bx::{BxHandle, BxReply, HandleData};
@@ -109,7 +110,14 @@ fn bx_and_tx_through_the_relay_do_not_allocate() {
     let corrector = Calibration::from_json(text)
         .expect("the shipped calibration loads")
         .corrector();
-    let mut relay = Relay::new(RelayOptions::default(), Some(corrector), DEFAULT_BAUD);
+    // With the distortion monitor (and its flag) on the path too.
+    let threshold = emcal_proxy::monitor::Threshold {
+        position_mm: 0.5,
+        orientation_deg: 0.25,
+    };
+    let monitor = emcal_proxy::monitor::MonitorOptions::new(MonitorSpec::Fixed(0x0A), threshold);
+    let options = RelayOptions::default().with_monitor(Some(monitor), true);
+    let mut relay = Relay::new(options, Some(corrector), DEFAULT_BAUD);
     let mut io = NullIo::default();
     let rounds: [(&[u8], Vec<u8>); 3] = [
         (b"BX:080100EC\r", bx(1)),
