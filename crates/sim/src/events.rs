@@ -180,4 +180,34 @@ mod tests {
         let (e, _) = events_error(&[ev, ev], EventClock::Live { t_s: 4.0 }, &p);
         assert!((e.norm() - 3.0).abs() < 1e-12);
     }
+
+    #[test]
+    fn the_scene_feels_an_event_on_both_clocks() {
+        use crate::scenario::{NoiseConfig, Scenario};
+        use crate::{Sample, Scene};
+        use rand::SeedableRng;
+        let text = "[field]\nfamily = \"none\"\n[[events]]\nkind = \"distortion\"\n\
+                    start_s = 1.0\nstrength = 2.0\ncentre = [0.0, 0.0, 750.0]\n\
+                    radius_mm = 1000.0\nphase = \"validation\"\n";
+        let mut s = Scenario::from_toml_str(text).unwrap();
+        s.noise = NoiseConfig {
+            em_position_mm: 0.0,
+            em_orientation_deg: 0.0,
+            reference_position_mm: 0.0,
+            reference_orientation_deg: 0.0,
+        };
+        let scene = Scene::new(&s, 3).unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let off = |sample: Sample| {
+            (sample.measured.translation.vector - sample.truth.translation.vector).norm()
+        };
+        let mut session = |phase, t| off(scene.sample_em_in(phase, 0, t, &mut rng).unwrap());
+        assert!(session(Phase::Validation, 0.5) < 1e-9);
+        assert!((session(Phase::Validation, 1.5) - 2.0).abs() < 0.05);
+        assert!(session(Phase::Calibration, 1.5) < 1e-9);
+        // Live: from the device's start, whatever phase plays.
+        let mut live = |t| off(scene.sample_em(0, t, &mut rng).unwrap());
+        assert!(live(0.5) < 1e-9);
+        assert!((live(1.5) - 2.0).abs() < 0.05);
+    }
 }
