@@ -8,6 +8,8 @@ mod sim_sksurgery;
 mod simulate_log;
 
 mod calib_files;
+mod check;
+mod check_other_lab;
 mod end_to_end;
 mod fit_common;
 mod fit_errors;
@@ -25,3 +27,4 @@ mod proxy_common;
 mod proxy_device;
 
 mod igtl_proxy;
+mod monitor;
