@@ -10,7 +10,7 @@ use std::path::Path;
 
 use emcal_log::{FrameRecord, FrameTopic, LogOptions, LogWriter, SessionInfo, ToolSample};
 use emcal_math::pose::{pose_to_ndi, same_hemisphere};
-use emcal_sim::{EmFrame, Flags, Pose, RefFrame, Scene, SimSession};
+use emcal_sim::{EmFrame, Flags, Pose, RefFrame, Scene, SensorKind, SimSession};
 
 use crate::{Error, Result};
 
@@ -70,8 +70,14 @@ macro_rules! impl_reported {
 
 impl_reported!(EmFrame, RefFrame);
 
-/// The raw and the truth record of one device reply (all tools of one device frame).
-fn records<T: Reported>(group: &[T], rms: f64) -> Result<(FrameRecord, FrameRecord)> {
+/// The raw and the truth record of one device reply (all tools of one device frame). Handles
+/// `five_dof` says are 5DOF report indicator value 0 and never "partially out of volume"
+/// (`ndi-protocol.md` §7), as the virtual Aurora does.
+fn records<T: Reported>(
+    group: &[T],
+    rms: f64,
+    five_dof: &dyn Fn(u8) -> bool,
+) -> Result<(FrameRecord, FrameRecord)> {
     let first = group.first().map_or(0, |f| f.log_time_ns());
     let log_time = u64::try_from(first).map_err(|_| Error::BeforeEpoch { log_time_ns: first })?;
     let mut raw = FrameRecord::new(log_time);
@@ -79,12 +85,13 @@ fn records<T: Reported>(group: &[T], rms: f64) -> Result<(FrameRecord, FrameReco
     for f in group {
         let (handle, frame, flags) = f.tool();
         let (measured, true_pose) = f.poses();
-        let ps = port_status(flags.out_of_volume, flags.partially_out_of_volume);
+        let five = five_dof(handle);
+        let ps = port_status(flags.out_of_volume, flags.partially_out_of_volume && !five);
         let sample = if flags.missing {
             ToolSample::missing(handle, ps, frame)
         } else {
             let (q, t) = ndi_pose(measured);
-            ToolSample::ok(handle, q, t, rms, ps, frame)
+            ToolSample::ok(handle, q, t, if five { 0.0 } else { rms }, ps, frame)
         };
         raw.push(sample)?;
         // The truth exists whether or not the device saw the tool.
@@ -156,6 +163,13 @@ pub fn write_session(
     // A plausible device RMS: the size of the measurement noise.
     let em_rms = sc.noise.em_position_mm * 3f64.sqrt();
     let ref_rms = sc.noise.reference_position_mm * 3f64.sqrt();
+    let five_dof_handles: Vec<u8> = scene
+        .sensors()
+        .iter()
+        .filter(|s| s.kind == SensorKind::FiveDof)
+        .map(|s| s.handle)
+        .collect();
+    let em_five = |h: u8| five_dof_handles.contains(&h);
     let em = groups(&session.em, |f| f.log_time_ns);
     let reference = groups(&session.reference, |f| f.log_time_ns);
     // Merge both devices' replies in log-time order, as a recorder would see them.
@@ -173,14 +187,14 @@ pub fn write_session(
         };
         if take_em {
             if let Some(group) = em.get(i) {
-                let (raw, truth) = records(group, em_rms)?;
+                let (raw, truth) = records(group, em_rms, &em_five)?;
                 writer.frame(FrameTopic::AuroraFrames, &raw)?;
                 writer.frame(FrameTopic::TruthAurora, &truth)?;
             }
             i += 1;
         } else {
             if let Some(group) = reference.get(j) {
-                let (raw, truth) = records(group, ref_rms)?;
+                let (raw, truth) = records(group, ref_rms, &|_| false)?;
                 writer.frame(FrameTopic::ReferenceFrames, &raw)?;
                 writer.frame(FrameTopic::TruthReference, &truth)?;
             }

@@ -12,6 +12,13 @@
 //! sum is scaled so that its mean magnitude over the cube is the configured one (position in mm,
 //! orientation in degrees). The whole field, coefficients included, serialises to JSON, so that
 //! `truth.json` describes it completely.
+//!
+//! An optional orientation-dependent term (`[field.axis]`, off by default) adds `M(p)·a` to the
+//! position error and `N(p)·a` to the rotation error, where `a = R·ẑ` is the true sensor axis and
+//! `M`, `N` are 3×3 matrices whose entries are polynomials of total degree 0..=`axis.degree` in the
+//! normalised position, scaled so that the mean `|M(p)·u|` over the cube and unit vectors `u` is
+//! `axis.position_mm` (and `|N(p)·u|` is `axis.orientation_deg`). It is drawn from its own random
+//! stream, so switching it on leaves the position-only part unchanged.
 
 use nalgebra::{Point3, Vector3};
 use rand::{Rng, SeedableRng};
@@ -20,7 +27,7 @@ use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use crate::Result;
-use crate::field_config::FieldConfig;
+use crate::field_config::{AxisConfig, FieldConfig};
 pub use crate::field_config::{Family, parse_family};
 
 /// A polynomial term: `coefficient · u_x^i u_y^j u_z^k`.
@@ -82,6 +89,110 @@ pub struct DistortionField {
     pub position: Channel,
     /// Rotation error vector `r(p)` in radians.
     pub rotation: Channel,
+    /// The orientation-dependent term, when configured (absent from the JSON otherwise).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub axis: Option<AxisTerm>,
+}
+
+/// A matrix-valued polynomial term: `matrix · u_x^i u_y^j u_z^k`, applied to the sensor axis.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct AxisMonomial {
+    /// Exponents `[i, j, k]`.
+    pub exponents: [u8; 3],
+    /// Row-major 3×3 coefficient matrix: output `i` gains `Σ_j matrix[i][j] · a_j`.
+    pub matrix: [[f64; 3]; 3],
+}
+
+/// The orientation-dependent part of a field: `e += M(p)·a`, `r += N(p)·a`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct AxisTerm {
+    /// Terms of `M(p)` (position error, mm per unit axis).
+    pub position: Vec<AxisMonomial>,
+    /// Terms of `N(p)` (rotation error, radians per unit axis).
+    pub rotation: Vec<AxisMonomial>,
+}
+
+/// `Σ matrix · monomial(u)` applied to `a`, with `u` the clamped normalised position.
+fn eval_matrix(
+    terms: &[AxisMonomial],
+    p: &Point3<f64>,
+    centre: &Point3<f64>,
+    half: f64,
+    a: &Vector3<f64>,
+) -> Vector3<f64> {
+    let u = ((p - centre) / half).map(|v| v.clamp(-3.0, 3.0));
+    let mut out = Vector3::zeros();
+    for m in terms {
+        let [i, j, k] = m.exponents;
+        let b = u.x.powi(i32::from(i)) * u.y.powi(i32::from(j)) * u.z.powi(i32::from(k));
+        let mat = nalgebra::Matrix3::from_row_slice(&m.matrix.concat());
+        out += mat * a * b;
+    }
+    out
+}
+
+impl AxisTerm {
+    /// Draws the term of a configuration (`None` when both strengths are zero), normalised over
+    /// the cube `pts` samples.
+    fn new(
+        config: &AxisConfig,
+        pts: &[Point3<f64>],
+        centre: &Point3<f64>,
+        half: f64,
+        seed: u64,
+    ) -> Option<AxisTerm> {
+        if config.position_mm <= 0.0 && config.orientation_deg <= 0.0 {
+            return None;
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xA715_0F1E_1D00);
+        // One random unit direction per sample point, for the normalisation.
+        let mut dir_rng = ChaCha8Rng::seed_from_u64(seed ^ 0xD1EC_7104);
+        let dirs: Vec<Vector3<f64>> = pts
+            .iter()
+            .map(|_| {
+                loop {
+                    let v = Vector3::from(normal3(&mut dir_rng));
+                    if v.norm() > 1e-6 {
+                        break v.normalize();
+                    }
+                }
+            })
+            .collect();
+        let mut draw = |target: f64| -> Vec<AxisMonomial> {
+            let n = config.degree;
+            let mut terms = Vec::new();
+            for i in 0..=n {
+                for j in 0..=(n - i) {
+                    for k in 0..=(n - i - j) {
+                        let s = 1.0 / f64::from(1 + i + j + k);
+                        let rows = [0, 1, 2].map(|_| normal3(&mut rng).map(|v| v * s));
+                        terms.push(AxisMonomial {
+                            exponents: [i as u8, j as u8, k as u8],
+                            matrix: rows,
+                        });
+                    }
+                }
+            }
+            if target <= 0.0 {
+                return Vec::new();
+            }
+            let mean = pts
+                .iter()
+                .zip(&dirs)
+                .map(|(p, u)| eval_matrix(&terms, p, centre, half, u).norm())
+                .sum::<f64>()
+                / pts.len().max(1) as f64;
+            if mean > 0.0 {
+                for t in &mut terms {
+                    t.matrix = t.matrix.map(|row| row.map(|c| c * target / mean));
+                }
+            }
+            terms
+        };
+        let position = draw(config.position_mm);
+        let rotation = draw(config.orientation_deg.to_radians());
+        Some(AxisTerm { position, rotation })
+    }
 }
 
 impl Channel {
@@ -241,6 +352,7 @@ impl DistortionField {
         };
         let position = make(config.position_mm, &mut rng);
         let rotation = make(config.orientation_deg.to_radians(), &mut rng);
+        let axis = AxisTerm::new(&config.axis, &pts, &centre, half, seed);
         Ok(DistortionField {
             family: config.family.clone(),
             seed,
@@ -249,6 +361,7 @@ impl DistortionField {
             half_size_mm: half,
             position,
             rotation,
+            axis,
         })
     }
 
@@ -259,6 +372,32 @@ impl DistortionField {
             self.position.eval(p, &c, self.half_size_mm),
             self.rotation.eval(p, &c, self.half_size_mm),
         )
+    }
+
+    /// The orientation-dependent part alone at a true position and sensor axis `a = R·ẑ`:
+    /// `(M(p)·a mm, N(p)·a rad)`; zero without `[field.axis]`.
+    pub fn axis_part(&self, p: &Point3<f64>, a: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
+        let Some(axis) = &self.axis else {
+            return (Vector3::zeros(), Vector3::zeros());
+        };
+        let c = Point3::from(self.centre_mm);
+        let h = self.half_size_mm;
+        (
+            eval_matrix(&axis.position, p, &c, h, a),
+            eval_matrix(&axis.rotation, p, &c, h, a),
+        )
+    }
+
+    /// The whole error at a true position and sensor axis `a = R·ẑ`: [`DistortionField::eval`]
+    /// plus [`DistortionField::axis_part`].
+    pub fn eval_with_axis(
+        &self,
+        p: &Point3<f64>,
+        a: &Vector3<f64>,
+    ) -> (Vector3<f64>, Vector3<f64>) {
+        let (e, r) = self.eval(p);
+        let (ea, ra) = self.axis_part(p, a);
+        (e + ea, r + ra)
     }
 }
 
@@ -359,5 +498,85 @@ mod tests {
         let (e1, r1) = a.eval(&p);
         let (e2, r2) = back.eval(&p);
         assert!((e1 - e2).norm() < 1e-12 && (r1 - r2).norm() < 1e-15);
+    }
+
+    fn axis_field(position_mm: f64, orientation_deg: f64, seed: u64) -> DistortionField {
+        let mut config = FieldConfig::default();
+        config.axis.position_mm = position_mm;
+        config.axis.orientation_deg = orientation_deg;
+        DistortionField::new(&config, [0.0, 0.0, -250.0], 200.0, seed).unwrap()
+    }
+
+    #[test]
+    fn axis_term_is_off_at_strength_zero() {
+        let off = field("smooth", 4);
+        assert!(off.axis.is_none());
+        let json = serde_json::to_string(&off).unwrap();
+        assert!(!json.contains("axis"), "{json}");
+        let p = Point3::new(30.0, -60.0, -200.0);
+        for a in [Vector3::z(), Vector3::x(), Vector3::new(0.6, 0.0, 0.8)] {
+            assert_eq!(off.eval_with_axis(&p, &a), off.eval(&p));
+        }
+        // Switching it on leaves the position-only part as it was.
+        let on = axis_field(0.9, 0.3, 4);
+        assert_eq!((&on.position, &on.rotation), (&off.position, &off.rotation));
+        assert_ne!(on.eval_with_axis(&p, &Vector3::x()), on.eval(&p));
+        let back: DistortionField =
+            serde_json::from_str(&serde_json::to_string(&on).unwrap()).unwrap();
+        assert_eq!(back, on);
+    }
+
+    /// `a0` tilted by `angle` about the unit `w ⟂ a0`.
+    fn tilt(a0: &Vector3<f64>, w: &Vector3<f64>, angle: f64) -> Vector3<f64> {
+        a0 * angle.cos() + w * angle.sin()
+    }
+
+    #[test]
+    fn axis_term_has_the_stated_size_at_35_degrees() {
+        for seed in [1, 9] {
+            let f = axis_field(0.9, 0.3, seed);
+            let mut rng = ChaCha8Rng::seed_from_u64(seed + 100);
+            let (mut de, mut dr, n) = (0.0, 0.0, 20_000);
+            for _ in 0..n {
+                let p = Point3::new(
+                    rng.random_range(-100.0..100.0),
+                    rng.random_range(-100.0..100.0),
+                    rng.random_range(-350.0..-150.0),
+                );
+                let a0 = Vector3::from(normal3(&mut rng)).normalize();
+                let w = a0.cross(&Vector3::from(normal3(&mut rng))).normalize();
+                let th = 35f64.to_radians();
+                let (e1, r1) = f.eval_with_axis(&p, &tilt(&a0, &w, th));
+                let (e2, r2) = f.eval_with_axis(&p, &tilt(&a0, &w, -th));
+                de += (e1 - e2).norm();
+                dr += (r1 - r2).norm();
+            }
+            let chord = 2.0 * 35f64.to_radians().sin();
+            let (de, dr) = (de / f64::from(n), (dr / f64::from(n)).to_degrees());
+            // From -35° to +35°: about 1 mm and 0.34°.
+            assert!(
+                (de / (0.9 * chord) - 1.0).abs() < 0.1,
+                "seed {seed}: {de} mm"
+            );
+            assert!((dr / (0.3 * chord) - 1.0).abs() < 0.1, "seed {seed}: {dr}°");
+        }
+    }
+
+    #[test]
+    fn axis_term_is_continuous() {
+        let f = axis_field(0.9, 0.3, 2);
+        let p = Point3::new(12.0, -40.0, -280.0);
+        let a = Vector3::new(0.3, -0.2, 0.93).normalize();
+        let (e0, r0) = f.eval_with_axis(&p, &a);
+        let mut last = f64::INFINITY;
+        for step in [1e-2, 1e-4, 1e-6] {
+            let q = p + Vector3::new(1.0, -1.0, 0.5) * step;
+            let b = (a + Vector3::new(-0.2, 0.4, 0.1) * step).normalize();
+            let (e, r) = f.eval_with_axis(&q, &b);
+            let d = (e - e0).norm() + (r - r0).norm();
+            assert!(d < 10.0 * step, "step {step}: {d}");
+            assert!(d < last);
+            last = d;
+        }
     }
 }

@@ -64,6 +64,10 @@ pub struct FieldConfig {
     pub bump: BumpConfig,
     /// The ripple.
     pub ripple: RippleConfig,
+    /// The orientation-dependent term (off by default, and then not written out, so that a
+    /// scenario without it serialises exactly as before).
+    #[serde(skip_serializing_if = "AxisConfig::is_off")]
+    pub axis: AxisConfig,
 }
 
 impl Default for FieldConfig {
@@ -75,6 +79,7 @@ impl Default for FieldConfig {
             smooth: SmoothConfig::default(),
             bump: BumpConfig::default(),
             ripple: RippleConfig::default(),
+            axis: AxisConfig::default(),
         }
     }
 }
@@ -139,5 +144,36 @@ impl Default for RippleConfig {
             wavelength_mm: 30.0,
             weight: 0.3,
         }
+    }
+}
+
+/// The orientation-dependent term: smooth matrix fields `M(p)`, `N(p)` applied to the sensor axis
+/// `a = R·ẑ`, adding `M(p)·a` to the position error and `N(p)·a` to the rotation error.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AxisConfig {
+    /// Mean `|M(p)·u|` over the calibration cube and unit vectors `u` (mm): turning the axis by
+    /// `θ` changes the position error by `2 sin(θ/2)` times this on average. 0 turns it off.
+    pub position_mm: f64,
+    /// Mean `|N(p)·u|` likewise, for the rotation error (degrees). 0 turns it off.
+    pub orientation_deg: f64,
+    /// Highest total degree of the polynomial entries of `M` and `N` (0..=4; constants included).
+    pub degree: u32,
+}
+
+impl Default for AxisConfig {
+    fn default() -> Self {
+        AxisConfig {
+            position_mm: 0.0,
+            orientation_deg: 0.0,
+            degree: 2,
+        }
+    }
+}
+
+impl AxisConfig {
+    /// Whether the term is absent: both strengths zero, the degree at its default.
+    pub fn is_off(&self) -> bool {
+        *self == AxisConfig::default()
     }
 }

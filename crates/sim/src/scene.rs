@@ -110,6 +110,14 @@ pub fn five_dof(r: &UnitQuaternion<f64>) -> UnitQuaternion<f64> {
     })
 }
 
+/// The roll a 5DOF sensor reports about its coil axis (radians): the device does not measure it,
+/// so it is an arbitrary but deterministic slow drift in the session time `t_s`, with its own
+/// offset per sensor, never the true roll. The reported rotation is `five_dof(R) · Rz(roll)`.
+pub fn five_dof_roll(sensor: usize, t_s: f64) -> f64 {
+    let k = sensor as f64;
+    0.7 * k + 0.05 * t_s + 0.4 * (std::f64::consts::TAU * 0.031 * t_s + k).sin()
+}
+
 impl Scene {
     /// Builds the scene of a scenario with a seed (use `scenario.seed` unless overridden).
     pub fn new(scenario: &Scenario, seed: u64) -> Result<Scene> {
@@ -435,7 +443,9 @@ impl Scene {
         let s = *self.sensor(sensor)?;
         let truth = self.sensor_truth(phase, sensor, t_s)?;
         let p = Point3::from(truth.translation.vector);
-        let (e, r) = self.field.eval(&p);
+        let (e, r) = self
+            .field
+            .eval_with_axis(&p, &(truth.rotation * Vector3::z()));
         let distorted = Pose::from_parts(
             Translation3::from(truth.translation.vector + e),
             truth.rotation * UnitQuaternion::from_scaled_axis(r),
@@ -448,7 +458,9 @@ impl Scene {
             n.em_orientation_deg.to_radians(),
         );
         if s.kind == SensorKind::FiveDof {
-            measured.rotation = five_dof(&measured.rotation);
+            let roll =
+                UnitQuaternion::from_axis_angle(&Vector3::z_axis(), five_dof_roll(sensor, t_s));
+            measured.rotation = five_dof(&measured.rotation) * roll;
         }
         Ok(Sample {
             measured,
@@ -792,8 +804,11 @@ mod tests {
             let axis = s.truth.rotation * UnitQuaternion::from_scaled_axis(r) * Vector3::z();
             assert!((s.measured.rotation * Vector3::z() - axis).norm() < 1e-9);
             if scene.sensors()[i].kind == SensorKind::FiveDof {
-                // No roll: the reported rotation's axis is perpendicular to z.
-                assert!(s.measured.rotation.scaled_axis().z.abs() < 1e-9);
+                // The roll is the drift, about the measured axis: swing from z, then Rz(roll).
+                let roll =
+                    UnitQuaternion::from_axis_angle(&Vector3::z_axis(), five_dof_roll(i, 1.0));
+                let swing = s.measured.rotation * roll.inverse();
+                assert!(swing.scaled_axis().z.abs() < 1e-9);
             }
         }
         // All sensors sit on one rigid body: their relative pose never changes.
@@ -934,7 +949,15 @@ mod tests {
             }
         }
         names.sort();
-        for expected in ["bump.toml", "default.toml", "dynamic.toml", "ripple.toml"] {
+        for expected in [
+            "bump.toml",
+            "default.toml",
+            "dynamic.toml",
+            "ripple.toml",
+            "orientation.toml",
+            "5dof.toml",
+            "multi-sensor.toml",
+        ] {
             assert!(
                 names.iter().any(|n| n == expected),
                 "{expected} missing: {names:?}"
@@ -955,5 +978,97 @@ mod tests {
         written.calibration = TrajectoryConfig::default();
         written.validation = TrajectoryConfig::default();
         assert_eq!(written, default);
+    }
+
+    #[test]
+    fn axis_term_at_zero_changes_nothing() {
+        // An explicit zero strength is the default scenario, byte for byte.
+        let text = "[field.axis]\nposition_mm = 0.0\norientation_deg = 0.0\n";
+        let explicit = Scenario::from_toml_str(text).unwrap();
+        let mut a = short();
+        let mut b = short();
+        b.field = explicit.field;
+        a.calibration.duration_s = Some(2.0);
+        b.calibration.duration_s = Some(2.0);
+        let (sa, sb) = (Scene::new(&a, 1).unwrap(), Scene::new(&b, 1).unwrap());
+        let ja = serde_json::to_string(&sa.truth()).unwrap();
+        assert_eq!(ja, serde_json::to_string(&sb.truth()).unwrap());
+        assert!(!ja.contains("axis"));
+        assert_eq!(
+            sa.simulate_session(Phase::Calibration),
+            sb.simulate_session(Phase::Calibration)
+        );
+    }
+
+    #[test]
+    fn em_samples_feel_the_axis_term() {
+        let mut sc = quiet(short());
+        sc.field.axis.position_mm = 0.9;
+        sc.field.axis.orientation_deg = 0.3;
+        sc.tools = vec![ToolConfig::default(), ToolConfig::default()];
+        let scene = Scene::new(&sc, 3).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        for sensor in 0..2 {
+            let s = scene
+                .sample_em_in(Phase::Calibration, sensor, 1.7, &mut rng)
+                .unwrap();
+            let p = Point3::from(s.truth.translation.vector);
+            let a = s.truth.rotation * Vector3::z();
+            let (e, r) = scene.field().eval_with_axis(&p, &a);
+            assert!(scene.field().axis_part(&p, &a).0.norm() > 0.05);
+            let expected = Pose::from_parts(
+                Translation3::from(s.truth.translation.vector + e),
+                s.truth.rotation * UnitQuaternion::from_scaled_axis(r),
+            );
+            assert!(
+                close(&s.measured, &expected, 1e-9, 1e-12),
+                "sensor {sensor}"
+            );
+        }
+    }
+
+    #[test]
+    fn five_dof_roll_is_not_the_true_roll_but_the_axis_is_exact() {
+        let mut sc = quiet(short());
+        sc.field.family = "none".into();
+        sc.tools = vec![
+            ToolConfig {
+                kind: ToolKind::FiveDof,
+                ..ToolConfig::default()
+            },
+            ToolConfig {
+                kind: ToolKind::Dual5Dof,
+                ..ToolConfig::default()
+            },
+        ];
+        let scene = Scene::new(&sc, 12).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let (mut far, mut n) = (0, 0);
+        for sensor in 0..3 {
+            for k in 0..40 {
+                let t = 0.1 * f64::from(k);
+                let s = scene
+                    .sample_em_in(Phase::Calibration, sensor, t, &mut rng)
+                    .unwrap();
+                let z = Vector3::z();
+                let axis_err = (s.measured.rotation * z - s.truth.rotation * z).norm();
+                assert!(
+                    axis_err < 1e-9,
+                    "sensor {sensor} t {t}: axis off {axis_err}"
+                );
+                // Same axis, so truth⁻¹ · measured is a pure twist about z: the roll difference.
+                let twist = (s.truth.rotation.inverse() * s.measured.rotation).angle();
+                if twist > 2f64.to_radians() {
+                    far += 1;
+                }
+                n += 1;
+                // Deterministic: the same time gives the same report.
+                let again = scene
+                    .sample_em_in(Phase::Calibration, sensor, t, &mut rng)
+                    .unwrap();
+                assert_eq!(again.measured.rotation, s.measured.rotation);
+            }
+        }
+        assert!(far > n * 9 / 10, "{far} of {n} reports carry another roll");
     }
 }

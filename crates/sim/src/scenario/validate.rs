@@ -24,6 +24,7 @@ impl Scenario {
     pub fn validate(&self) -> Result<()> {
         self.validate_lab()?;
         self.validate_field()?;
+        self.validate_field_axis()?;
         self.validate_noise()?;
         self.validate_clocks()?;
         self.arrival.validate()?;
@@ -143,6 +144,29 @@ impl Scenario {
             NONNEG,
         )?;
         Ok(())
+    }
+
+    /// The ranges of the orientation-dependent term (`[field.axis]`).
+    fn validate_field_axis(&self) -> Result<()> {
+        let a = &self.field.axis;
+        check(
+            "field.axis.position_mm",
+            a.position_mm,
+            (0.0..=50.0).contains(&a.position_mm),
+            "must be in [0, 50] mm",
+        )?;
+        check(
+            "field.axis.orientation_deg",
+            a.orientation_deg,
+            (0.0..=10.0).contains(&a.orientation_deg),
+            "must be in [0, 10] degrees",
+        )?;
+        check(
+            "field.axis.degree",
+            f64::from(a.degree),
+            a.degree <= 4,
+            "must be 0..=4",
+        )
     }
 
     /// The ranges of the measurement noise.
