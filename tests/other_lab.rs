@@ -139,3 +139,51 @@ fn other_lab_late_aurora_slow_reference_strong_field() {
         ],
     );
 }
+
+/// The lab's issue-9 mode (`--orient 1 --five-dof --sensors 3`) carries what it claims: truth.json
+/// lists three 5DOF sensors and their `F_B`s, every reply carries the three handles with indicator
+/// value 0, the truth keeps them on one rigid body, the measured axis is near the true one while
+/// the reported roll is another (`simulate_log::check_five_dof_body`), and the stated change of
+/// the error from −35° to +35° is the one asked for.
+#[test]
+fn other_lab_five_dof_sensors_on_one_body_in_an_orientation_field() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let d = dir.path().to_str().expect("utf-8 path");
+    let truth = lab_json(&[
+        "simulate",
+        d,
+        "--seed",
+        "5",
+        "--orient",
+        "1.0",
+        "--five-dof",
+        "--sensors",
+        "3",
+    ]);
+    let change = num(&truth["orient_change_mm"], "orient_change_mm");
+    assert!((change - 1.0).abs() < 0.1, "orient_change_mm {change}");
+    let change_deg = num(&truth["orient_change_deg"], "orient_change_deg");
+    assert!(
+        (change_deg - 0.3).abs() < 0.03,
+        "orient_change_deg {change_deg}"
+    );
+    let sensors = crate::simulate_log::five_dof_sensors(&truth);
+    assert_eq!(
+        sensors.iter().map(|s| s.0).collect::<Vec<_>>(),
+        vec![0x0B, 0x0C, 0x0D]
+    );
+    // Different directions: each further axis 55-70° from the first.
+    let z = nalgebra::Vector3::z();
+    for s in &sensors[1..] {
+        let angle = (sensors[0].1.rotation * z)
+            .angle(&(s.1.rotation * z))
+            .to_degrees();
+        assert!((54.9..70.1).contains(&angle), "{angle}°");
+    }
+    let n = crate::simulate_log::check_five_dof_body(
+        &dir.path().join("validation.mcap"),
+        &sensors,
+        3.0,
+    );
+    assert!(n >= 3 * 2400, "{n} sensor frames");
+}

@@ -470,3 +470,59 @@ episodes = [{ kind = "out_of_volume", start_s = 0.0, duration_s = 10000.0 }]
     drop(c);
     sim.stop_ok();
 }
+
+#[test]
+fn five_dof_and_dual_ports_enumerate_and_report_as_the_notes_say() {
+    // ndi-protocol.md §7: a 5DOF tool on port 1, a dual-5DOF tool on port 2. The first PHSR shows
+    // one handle per port; after PINIT the dual port's second handle appears, already
+    // initialised (in PHSR 03, never in PHSR 02); PHINF 0020 gives the channel; BX reports every
+    // 5DOF sensor with indicator value 0.
+    let scenario = "[[tools]]\nkind = \"5dof\"\n[[tools]]\nkind = \"dual-5dof\"\n";
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (sim, link) = start_sim(dir.path(), Some(scenario), &[]);
+    let mut c = Client::open(&link);
+    assert_eq!(c.command(&colon("INIT:")), ascii("OKAY"));
+    assert_eq!(
+        phsr_handles(&c.command(&colon("PHSR:02"))),
+        vec![0x0A, 0x0B]
+    );
+    for h in ["0A", "0B"] {
+        assert_eq!(c.command(&colon(&format!("PINIT:{h}"))), ascii("OKAY"));
+    }
+    assert!(phsr_handles(&c.command(&colon("PHSR:02"))).is_empty());
+    let to_enable = phsr_handles(&c.command(&colon("PHSR:03")));
+    assert_eq!(to_enable, vec![0x0A, 0x0B, 0x0C]);
+    for h in &to_enable {
+        assert_eq!(c.command(&colon(&format!("PENA:{h:02X}D"))), ascii("OKAY"));
+    }
+    // Tool type 0B (5DOF) on all three; ports 01, 02, 02 and channels 00, 00, 01.
+    for (h, port, channel) in [("0A", "01", "00"), ("0B", "02", "00"), ("0C", "02", "01")] {
+        let info = c.command(&colon(&format!("PHINF:{h}0021")));
+        let text = String::from_utf8_lossy(&info).into_owned();
+        assert!(text.starts_with("0B000000"), "{h}: {text}");
+        // Tool information is 33 characters (port status included), then SCU serial (8) and
+        // reserved (2): port and channel follow.
+        assert_eq!(
+            &text[33 + 10..33 + 14],
+            format!("{port}{channel}"),
+            "{h}: {text}"
+        );
+    }
+    assert_eq!(c.command(&colon("TSTART:")), ascii("OKAY"));
+    std::thread::sleep(Duration::from_millis(60));
+    let reply = c.command(&colon("BX:0001"));
+    assert!(complete(&reply), "{reply:02X?}");
+    let body = &reply[6..reply.len() - 2];
+    assert_eq!(body[0], 3, "three handles");
+    for i in 0..3 {
+        let at = 1 + 42 * i;
+        assert_eq!((body[at], body[at + 1]), (0x0A + i as u8, 0x01), "valid");
+        let f = |k: usize| f32::from_le_bytes([body[k], body[k + 1], body[k + 2], body[k + 3]]);
+        let q = [f(at + 2), f(at + 6), f(at + 10), f(at + 14)];
+        let norm = q.iter().map(|v| v * v).sum::<f32>().sqrt();
+        assert!((norm - 1.0).abs() < 1e-3, "unit quaternion {q:?}");
+        assert_eq!(f(at + 2 + 28), 0.0, "5DOF indicator of {:02X}", 0x0A + i);
+    }
+    drop(c);
+    sim.stop_ok();
+}

@@ -217,7 +217,8 @@ fn simulate_log_refuses_bad_input_in_one_line() {
     assert!(err.contains("output directory"), "{err}");
 }
 
-fn pose_of(q: &serde_json::Value, t: &serde_json::Value) -> nalgebra::Isometry3<f64> {
+/// A pose from JSON `q` (scalar first) and `t` arrays.
+pub(crate) fn pose_of(q: &serde_json::Value, t: &serde_json::Value) -> nalgebra::Isometry3<f64> {
     let f = |v: &serde_json::Value, i: usize| v[i].as_f64().expect("number");
     nalgebra::Isometry3::from_parts(
         nalgebra::Translation3::new(f(t, 0), f(t, 1), f(t, 2)),
@@ -315,4 +316,130 @@ fn simulate_log_latency_convention_holds_in_the_files() {
             "{shift_ms} ms off: {off} mm vs {at_truth} mm"
         );
     }
+}
+
+/// What a log of several 5DOF sensors on one body must carry, checked through the files only:
+/// every `/aurora/frames` reply lists every handle of `sensors` (handle, `F_B`), with indicator
+/// value 0; `/truth/aurora` keeps the sensors in the rigid relation their `F_B`s give
+/// (`T_G_Sk = T_G_S1 · F_B1⁻¹ · F_Bk`); the measured coil axis is within `max_axis_deg` of the
+/// true one, and the reported roll is another than the true roll in most frames. Returns the
+/// number of sensor frames checked.
+pub(crate) fn check_five_dof_body(
+    log: &Path,
+    sensors: &[(u8, nalgebra::Isometry3<f64>)],
+    max_axis_deg: f64,
+) -> usize {
+    let topics = [emcal_log::AURORA_FRAMES, emcal_log::TRUTH_AURORA];
+    let frames = emcal_log::read_frame_topics(log, &topics).expect("read log");
+    let truth: std::collections::BTreeMap<(u8, u32), nalgebra::Isometry3<f64>> = frames
+        [emcal_log::TRUTH_AURORA]
+        .frames
+        .iter()
+        .flat_map(|(_, f)| f.tools.iter())
+        .filter_map(|t| Some(((t.handle, t.frame?), record_pose(t)?)))
+        .collect();
+    let handles: Vec<u8> = sensors.iter().map(|(h, _)| *h).collect();
+    let (first, f_b1) = sensors[0];
+    let z = nalgebra::Vector3::z();
+    let (mut checked, mut other_roll) = (0, 0);
+    for (_, f) in &frames[emcal_log::AURORA_FRAMES].frames {
+        let got: Vec<u8> = f.tools.iter().map(|t| t.handle).collect();
+        assert_eq!(got, handles, "every reply carries every sensor");
+        for tool in &f.tools {
+            let frame = tool.frame.expect("frame number");
+            let Some(measured) = record_pose(tool) else {
+                continue;
+            };
+            assert_eq!(tool.rms, Some(0.0), "5DOF indicator of {:02X}", tool.handle);
+            let true_pose = truth[&(tool.handle, frame)];
+            let f_b = sensors[handles
+                .iter()
+                .position(|h| *h == tool.handle)
+                .expect("known")]
+            .1;
+            let expected = truth[&(first, frame)] * f_b1.inverse() * f_b;
+            assert!(
+                (expected.translation.vector - true_pose.translation.vector).norm() < 1e-6
+                    && expected.rotation.angle_to(&true_pose.rotation) < 1e-6,
+                "{:02X} frame {frame}: not on the rigid body",
+                tool.handle
+            );
+            let axis = (measured.rotation * z).angle(&(true_pose.rotation * z));
+            assert!(
+                axis.to_degrees() < max_axis_deg,
+                "{:02X} frame {frame}: axis off by {}°",
+                tool.handle,
+                axis.to_degrees()
+            );
+            if (true_pose.rotation.inverse() * measured.rotation).angle() > 2f64.to_radians() {
+                other_roll += 1;
+            }
+            checked += 1;
+        }
+    }
+    assert!(
+        other_roll * 10 > checked * 7,
+        "the reported roll is the true one in {} of {checked} frames",
+        checked - other_roll
+    );
+    checked
+}
+
+/// A body of three 5DOF sensors 60° apart (as `calib/scenarios/multi-sensor.toml`, with short
+/// sessions) in an orientation-dependent field: truth.json lists every sensor and `F_B`, and the
+/// logs carry them as [`check_five_dof_body`] says.
+#[test]
+fn simulate_log_writes_a_multi_sensor_five_dof_body() {
+    let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("calib/scenarios/multi-sensor.toml");
+    let text = std::fs::read_to_string(file).expect("multi-sensor.toml");
+    let tools = &text[text.find("[[tools]]").expect("tools")..];
+    let scenario = format!(
+        "[field.axis]\nposition_mm = 0.9\norientation_deg = 0.3\n\
+         [registration]\nposes = 10\n[calibration]\nduration_s = 3.0\nrotation_deg = 35.0\n\
+         [validation]\nduration_s = 3.0\n{tools}"
+    );
+    let tmp = tempfile::tempdir().unwrap();
+    let path = tmp.path().join("multi.toml");
+    std::fs::write(&path, scenario).unwrap();
+    let out = tmp.path().join("logs");
+    let run = simulate(&out, &path, "2");
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let truth = read_json(&out.join("truth.json"));
+    let sensors = five_dof_sensors(&truth);
+    assert_eq!(
+        sensors.iter().map(|s| s.0).collect::<Vec<_>>(),
+        vec![0x0A, 0x0B, 0x0C]
+    );
+    // The F_Bs of the file, axes 60° apart.
+    let z = nalgebra::Vector3::z();
+    let axis = |i: usize| sensors[i].1.rotation * z;
+    assert!((axis(0).angle(&axis(1)).to_degrees() - 60.0).abs() < 1e-6);
+    assert!((axis(0).angle(&axis(2)).to_degrees() - 60.0).abs() < 1e-6);
+    assert_eq!(truth["field"]["config"]["axis"]["position_mm"], 0.9);
+    assert!(
+        truth["field"]["axis"]["position"]
+            .as_array()
+            .is_some_and(|m| !m.is_empty())
+    );
+    for phase in ["registration", "calibration", "validation"] {
+        let n = check_five_dof_body(&out.join(format!("{phase}.mcap")), &sensors, 3.0);
+        assert!(n > 300, "{phase}: {n} sensor frames");
+    }
+}
+
+/// The sensors truth.json lists, each asserted 5DOF: `(handle, F_B)`.
+pub(crate) fn five_dof_sensors(truth: &serde_json::Value) -> Vec<(u8, nalgebra::Isometry3<f64>)> {
+    let listed = truth["sensors"].as_array().expect("sensors");
+    listed
+        .iter()
+        .map(|s| {
+            assert_eq!(s["kind"], "5dof");
+            let h = u8::from_str_radix(s["handle"].as_str().expect("handle"), 16).expect("hex");
+            (h, pose_of(&s["f_b"]["q"], &s["f_b"]["t"]))
+        })
+        .collect()
 }

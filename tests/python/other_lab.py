@@ -11,12 +11,31 @@ other handles (EM 0B, reference 03), repeated frames from a fast poller, and the
 writer.
 
   other_lab.py simulate OUT_DIR [--seed N] [--latency-ms X] [--ref-hz F] [--scale S]
-                       [--drift] [--arrival] [--fast]
+                       [--drift] [--arrival] [--fast] [--orient MM] [--five-dof] [--sensors N]
   other_lab.py score LOG.mcap     # corrected vs true poses after rigid alignment, as JSON
 
 `simulate` writes registration.mcap, calibration.mcap, validation.mcap (each with /truth/aurora)
 and truth.json (`latency_ms`: the effective latency the contract defines, transport delays
-included; `noise_floor_mm`, `noise_floor_deg`: the mean error that the EM noise alone leaves).
+included; `noise_floor_mm`, `noise_floor_deg`: the mean error that the EM noise alone leaves;
+`noise_floor_axis_deg`: the same for the sensor axis alone; `sensors`: handle, kind and F_B of every
+EM sensor; `orient_change_mm`, `orient_change_deg`: the mean change of the error as the axis turns
+from -35 to +35 degrees, 0 without --orient).
+
+Issue 9 (errors that depend on where the sensor points, 5DOF sensors, several sensors on one body):
+  --orient MM   near-metal errors that depend on the sensor axis a = R z: two "plates" (a unit
+                normal n, a centre, a Gaussian reach w) add g(p) (alpha (a.n) n + beta n x a) to the
+                position error and g(p) gamma n x a to the rotation error, g = exp(-|p-c|^2 / 2w^2),
+                scaled so that tilting the axis from -35 to +35 degrees about a random horizontal
+                line changes the position error by MM on average over the box (and the rotation
+                error by 0.3 * MM degrees). Calibration sweeps then rotate +-35 degrees, validation
+                +-30 (40 otherwise).
+  --five-dof    the EM sensors are 5DOF: the device reports the measured axis, and a roll of its own
+                making (the frame whose x axis is nearest a helper direction turning at 3 degrees/s),
+                with indicator value 0; /truth/aurora keeps the true pose.
+  --sensors N   N sensors (1-3) on the one body, handles 0B, 0C, 0D: each further sensor's axis is
+                tilted 55-70 degrees from the first's (azimuths about 120 degrees apart), 25-45 mm away.
+`score` also gives `axis_deg` (the sensor axis alone, after the alignment and the constant rotation)
+and `axis_raw_deg` (after the alignment only: the figure for 5DOF sensors).
 """
 import argparse
 import json
@@ -97,12 +116,77 @@ class Lab:
         return self.k * e, self.k * r
 
 
+class AxisDistortion:
+    """This lab's orientation-dependent distortion (--orient): see the module docs."""
+
+    def __init__(self, seed, change_mm):
+        rng = np.random.default_rng(seed + 9001)
+        self.plates = []
+        for _ in range(2):
+            n = rng.normal(size=3)
+            n /= np.linalg.norm(n)
+            c = CENTER + HALF * rng.uniform(-0.7, 0.7, 3)
+            self.plates.append((n, c, rng.uniform(90.0, 140.0), rng.uniform(0.6, 1.4),
+                                rng.uniform(-0.8, 0.8), rng.choice([-1.0, 1.0]) * rng.uniform(0.5, 1.0)))
+        self.ke, self.kr = 1.0, 1.0
+        de, dr = self.change(np.random.default_rng(seed + 9002), 2000)
+        self.ke = change_mm / de if de > 0 else 0.0
+        self.kr = math.radians(0.3 * change_mm) / dr if dr > 0 else 0.0
+
+    def eval(self, p, a):
+        e, r = np.zeros(3), np.zeros(3)
+        for n, c, w, alpha, beta, gamma in self.plates:
+            g = math.exp(-np.sum((p - c) ** 2) / (2 * w * w))
+            e = e + g * (alpha * (a @ n) * n + beta * np.cross(n, a))
+            r = r + g * gamma * np.cross(n, a)
+        return self.ke * e, self.kr * r
+
+    def change(self, rng, count):
+        """Mean |error(+35 deg) - error(-35 deg)| (mm, rad) for axes tilted about random horizontal lines."""
+        de = dr = 0.0
+        for _ in range(count):
+            p = CENTER + HALF * rng.uniform(-1, 1, 3)
+            phi = rng.uniform(0, 2 * math.pi)
+            s, c = math.sin(math.radians(35)), math.cos(math.radians(35))
+            e1, r1 = self.eval(p, np.array([s * math.cos(phi), s * math.sin(phi), c]))
+            e2, r2 = self.eval(p, np.array([-s * math.cos(phi), -s * math.sin(phi), c]))
+            de += np.linalg.norm(e1 - e2)
+            dr += np.linalg.norm(r1 - r2)
+        return de / count, dr / count
+
+
+def body_sensors(seed, count, RB, tB):
+    """Each sensor's pose relative to the first, (R_k, t_k), and its F_B (sensor -> body)."""
+    rng = np.random.default_rng(seed + 31337)
+    out = [(np.eye(3), np.zeros(3))]
+    for k in range(1, count):
+        az = math.radians(120.0 * (k - 1) + rng.uniform(-20, 20))
+        tilt = math.radians(rng.uniform(55, 70))
+        d = rng.normal(size=3)
+        out.append((exp_so3(np.array([math.cos(az), math.sin(az), 0.0]) * tilt),
+                    d / np.linalg.norm(d) * rng.uniform(25, 45)))
+    f_b = [(RB @ R, RB @ t + tB) for R, t in out]
+    return out, f_b
+
+
+def five_dof_report(Rm, t, k):
+    """A 5DOF report: the measured axis, and the roll nearest a helper direction turning at 3 deg/s."""
+    a = Rm[:, 2]
+    w = math.radians(3.0) * t + 2.0 * k
+    h = np.array([math.cos(w), math.sin(w), 0.3])
+    x = h - (h @ a) * a
+    if np.linalg.norm(x) < 1e-6:
+        x = np.array([1.0, 0.0, 0.0]) - a[0] * a
+    x /= np.linalg.norm(x)
+    return np.column_stack([x, np.cross(a, x), a])
+
+
 def static_pose(k):
     r = np.random.default_rng(1000 + k)
     return random_rotation(r, 40), CENTER + HALF * r.uniform(-0.8, 0.8, 3)
 
 
-def pose_at(t, phase, static):
+def pose_at(t, phase, static, rot_deg=40.0):
     if static:  # a pose held for 1.5 s, then a smooth 0.5 s move to the next
         k = int(t // 2.0)
         R0, p0 = static_pose(k)
@@ -114,7 +198,7 @@ def pose_at(t, phase, static):
         return R0 @ exp_so3(u * log_so3(R0.T @ R1)), p0 + u * (p1 - p0)
     f = np.array([0.071, 0.053, 0.089]) * (1 + 0.1 * phase)
     p = CENTER + 0.92 * HALF * np.sin(2 * math.pi * f * t + np.array([0.3, 1.1, 2.0]) * (phase + 1))
-    rv = np.radians(40) * np.sin(2 * math.pi * np.array([0.11, 0.07, 0.13]) * t + phase)
+    rv = np.radians(rot_deg) * np.sin(2 * math.pi * np.array([0.11, 0.07, 0.13]) * t + phase)
     return exp_so3(rv), p
 
 
@@ -163,15 +247,24 @@ def fast_pose_at(t, phase):
     return R0 @ exp_so3(u * log_so3(R0.T @ R1)), p0 + u * (p1 - p0)
 
 
-def message(handle, R, p, frame):
-    tool = {"handle": handle, "status": "ok", "q": [float(v) for v in to_quat(R)],
-            "t": [float(v) for v in p], "rms": 0.1, "port_status": 49, "frame": frame,
-            "out_of_volume": False, "partially_out_of_volume": False}
-    return json.dumps({"tools": [tool]}).encode()
+def message(handle, R, p, frame, rms=0.1, more=()):
+    """One reply: the tool `handle`, then `more` tools as (handle, R, p, rms), same frame."""
+    tools = [{"handle": h, "status": "ok", "q": [float(v) for v in to_quat(Rk)],
+              "t": [float(v) for v in pk], "rms": r, "port_status": 49, "frame": frame,
+              "out_of_volume": False, "partially_out_of_volume": False}
+             for h, Rk, pk, r in [(handle, R, p, rms), *more]]
+    return json.dumps({"tools": tools}).encode()
+
+
+EM_HANDLES = ["0B", "0C", "0D"]
 
 
 def simulate(args):
     lab = Lab(args.seed, args.scale)
+    axis_field = AxisDistortion(args.seed, args.orient) if args.orient > 0 else None
+    rel, f_bs = body_sensors(args.seed, args.sensors, lab.RB, lab.tB)
+    rot = {0: 40.0, 1: 35.0, 2: 30.0} if axis_field else {0: 40.0, 1: 40.0, 2: 40.0}
+    em_rms = 0.0 if args.five_dof else 0.1
     rng = np.random.default_rng(args.seed + 1)
     latency_s = args.latency_ms / 1000.0
     t0 = 1.7e9
@@ -184,19 +277,30 @@ def simulate(args):
         fast = args.fast and not static
         for i in range(int(duration * args.em_hz)):
             t = i / args.em_hz / em_fast + rng.normal() * 0.0005
-            R, p = fast_pose_at(t, phase) if fast else pose_at(t, phase, static)
-            e, r = lab.distortion(p)
-            Rm = R @ exp_so3(r + math.radians(EM_NOISE_DEG) * rng.normal(size=3))
-            pm = p + e + EM_NOISE_MM * rng.normal(size=3)
+            R1, p1 = fast_pose_at(t, phase) if fast else pose_at(t, phase, static, rot[phase])
+            meas, true = [], []
+            for k, (Dr, Dt) in enumerate(rel):
+                R, p = R1 @ Dr, p1 + R1 @ Dt
+                e, r = lab.distortion(p)
+                if axis_field:
+                    de, dr = axis_field.eval(p, R[:, 2])
+                    e, r = e + de, r + dr
+                Rm = R @ exp_so3(r + math.radians(EM_NOISE_DEG) * rng.normal(size=3))
+                pm = p + e + EM_NOISE_MM * rng.normal(size=3)
+                if args.five_dof:
+                    Rm = five_dof_report(Rm, t, k)
+                meas.append((EM_HANDLES[k], Rm, pm, em_rms))
+                true.append((EM_HANDLES[k], R, p, 0.1))
             lt = int((t0 + t + latency_s + EM_DELAY_S + abs(rng.normal()) * EM_DELAY_JITTER_S) * 1e9)
-            row = [(0, "/aurora/frames", message("0B", Rm, pm, 5000 + i)),
-                   (0, "/truth/aurora", message("0B", R, p, 5000 + i))]
+            raw = message(*meas[0][:3], 5000 + i, em_rms, meas[1:])
+            row = [(0, "/aurora/frames", raw),
+                   (0, "/truth/aurora", message(*true[0][:3], 5000 + i, 0.1, true[1:]))]
             if rng.uniform() < 0.05:  # a fast poller reads the same frame again
-                row.append((2_000_000, "/aurora/frames", message("0B", Rm, pm, 5000 + i)))
+                row.append((2_000_000, "/aurora/frames", raw))
             em_rows.append((lt, row))
         for j in range(int(duration * args.ref_hz)):
             t = j / args.ref_hz / ref_fast + 0.0031
-            R, p = fast_pose_at(t, phase) if fast else pose_at(t, phase, static)
+            R, p = fast_pose_at(t, phase) if fast else pose_at(t, phase, static, rot[phase])
             Rot = lab.RA @ R @ lab.RB.T
             pot = lab.RA @ p + lab.tA - Rot @ lab.tB
             Rot = Rot @ exp_so3(math.radians(REF_NOISE_DEG) * rng.normal(size=3))
@@ -224,7 +328,16 @@ def simulate(args):
     chi3_mean = math.sqrt(8 / math.pi)  # mean norm of a 3-vector of unit normals
     truth = {"latency_ms": effective, "em_hz": args.em_hz, "ref_hz": args.ref_hz, "scale": args.scale,
              "seed": args.seed, "noise_floor_mm": EM_NOISE_MM * chi3_mean,
-             "noise_floor_deg": EM_NOISE_DEG * chi3_mean}
+             "noise_floor_deg": EM_NOISE_DEG * chi3_mean,
+             # the axis moves with two of the three rotation noise components: a Rayleigh mean
+             "noise_floor_axis_deg": EM_NOISE_DEG * math.sqrt(math.pi / 2),
+             "sensors": [{"handle": EM_HANDLES[k], "kind": "5dof" if args.five_dof else "6dof",
+                          "f_b": {"q": [float(v) for v in to_quat(Rb)], "t": [float(v) for v in tb]}}
+                         for k, (Rb, tb) in enumerate(f_bs)],
+             "orient_change_mm": 0.0, "orient_change_deg": 0.0}
+    if axis_field:
+        de, dr = axis_field.change(np.random.default_rng(args.seed + 9003), 2000)
+        truth["orient_change_mm"], truth["orient_change_deg"] = float(de), math.degrees(dr)
     with open(f"{args.out}/truth.json", "w") as f:
         json.dump(truth, f, indent=1)
     print(json.dumps(truth))
@@ -256,7 +369,18 @@ def score(args):
         E = [from_quat(data["/truth/aurora"][k]["q"]).T @ R @ from_quat(data[topic][k]["q"]) for k in keys]
         C = exp_so3(np.mean([log_so3(e) for e in E], axis=0))
         ori = [math.degrees(np.linalg.norm(log_so3(e @ C.T))) for e in E]
+        # The sensor axis alone, after the same alignment: `axis_deg` also removes the constant
+        # rotation C (the 6DOF figure), `axis_raw_deg` does not (5DOF: with an arbitrary roll a
+        # constant rotation in the sensor's frame means nothing, so compare the axes as reported).
+        def axis_angle(k, offset):
+            a = R @ from_quat(data[topic][k]["q"]) @ offset.T @ np.array([0.0, 0.0, 1.0])
+            b = from_quat(data["/truth/aurora"][k]["q"])[:, 2]
+            return math.degrees(math.acos(max(-1.0, min(1.0, a @ b))))
+        ax = [axis_angle(k, C) for k in keys]
+        ax_raw = [axis_angle(k, np.eye(3)) for k in keys]
         out[name] = {"frames": len(keys), "position_mm": float(pos.mean()), "orientation_deg": float(np.mean(ori)),
+                     "axis_deg": float(np.mean(ax)),
+                     "axis_raw_deg": float(np.mean(ax_raw)),
                      "alignment_deg": math.degrees(np.linalg.norm(log_so3(R))), "alignment_mm": float(np.linalg.norm(t))}
     print(json.dumps(out))
 
@@ -274,6 +398,10 @@ def main():
     s.add_argument("--drift", action="store_true", help="device clocks off their nominal rates")
     s.add_argument("--arrival", action="store_true", help="a loaded host: bursts, stalls, queueing")
     s.add_argument("--fast", action="store_true", help="fast point-to-point moves for calibration and validation")
+    s.add_argument("--orient", type=float, default=0.0, metavar="MM",
+                   help="errors that depend on the sensor axis: MM of change from -35 to +35 degrees")
+    s.add_argument("--five-dof", action="store_true", help="5DOF sensors: the axis, an arbitrary roll, indicator 0")
+    s.add_argument("--sensors", type=int, default=1, choices=[1, 2, 3], help="sensors on the one body")
     c = sub.add_parser("score")
     c.add_argument("log")
     args = ap.parse_args()

@@ -112,7 +112,7 @@ pub fn five_dof(r: &UnitQuaternion<f64>) -> UnitQuaternion<f64> {
 
 /// The roll a 5DOF sensor reports about its coil axis (radians): the device does not measure it,
 /// so it is an arbitrary but deterministic slow drift in the session time `t_s`, with its own
-/// offset per sensor, never the true roll. The reported rotation is `five_dof(R) · Rz(roll)`.
+/// offset per sensor, unrelated to the true roll. The reported rotation is `five_dof(R) · Rz(roll)`.
 pub fn five_dof_roll(sensor: usize, t_s: f64) -> f64 {
     let k = sensor as f64;
     0.7 * k + 0.05 * t_s + 0.4 * (std::f64::consts::TAU * 0.031 * t_s + k).sin()
