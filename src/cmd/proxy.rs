@@ -513,6 +513,12 @@ fn print_summary(
         s.device_breaks,
         s.dropped_tools
     )?;
+    writeln!(
+        out,
+        "BX/TX replies not logged as frames (in the serial log only, passed on as they were): {} \
+         with a bad CRC, {} with other reply options than transforms, {} that do not decode",
+        s.bad_crc_replies, s.other_layout_replies, s.undecoded_replies
+    )?;
     match log {
         Some(l) => writeln!(
             out,

@@ -167,6 +167,9 @@ enum Pending {
     None,
     Bx,
     Tx,
+    /// BX or TX asking for a layout other than transforms alone (reply options beyond
+    /// 0x0001/0x0800, e.g. Polaris tool info or marker positions): passed through byte-exact.
+    OtherLayout,
     Comm(u32),
     Ver0,
     Reset,
@@ -197,6 +200,12 @@ pub struct RelayStats {
     /// Tools of logged replies beyond the record's capacity (the first 16 of a reply are logged;
     /// the wire carries all of them).
     pub dropped_tools: u64,
+    /// BX/TX replies whose command asked for another layout than transforms alone (reply options
+    /// other than 0x0001 and 0x0801): forwarded byte-exact, uncorrected, only in the serial log.
+    pub other_layout_replies: u64,
+    /// BX/TX replies with a right CRC that do not decode as transforms: forwarded as they came
+    /// (the rewriter stops at the first field it cannot parse), only in the serial log.
+    pub undecoded_replies: u64,
 }
 
 /// The relay state machine. See the module docs.
@@ -493,7 +502,10 @@ impl Relay {
             return self.switch_baud(DEFAULT_BAUD, io);
         }
         match pending {
-            Pending::Bx | Pending::Tx if !crc_ok => self.stats.bad_crc_replies += 1,
+            Pending::Bx | Pending::Tx | Pending::OtherLayout if !crc_ok => {
+                self.stats.bad_crc_replies += 1;
+            }
+            Pending::OtherLayout => self.stats.other_layout_replies += 1,
             Pending::Bx | Pending::Tx => self.log_frame(pending, kind, log_time, io),
             Pending::Comm(bps) if self.framer.frame() == OKAY_BYTES => {
                 // The device switches right after its OKAY: so do we.
@@ -529,6 +541,9 @@ impl Relay {
             _ => false,
         };
         if !decoded {
+            if kind != ReplyKind::Ascii || !self.framer.frame().starts_with(b"ERROR") {
+                self.stats.undecoded_replies += 1;
+            }
             return;
         }
         let (raw, dropped) = raw.finish();
@@ -543,9 +558,24 @@ impl Relay {
     }
 }
 
-/// What a command is, by its name (the leading `[A-Za-z0-9]` run, any case).
+/// What a command is, by its name (the leading `[A-Za-z0-9]` run, any case). Whitespace and LF in
+/// front of the name are skipped: a client that ends its commands with CR LF puts the LF in front
+/// of its next command (the bytes are forwarded as sent; only the classification skips it).
 fn classify(cmd: &[u8]) -> (Pending, ReplyExpectation, RewriteFormat) {
+    let start = cmd
+        .iter()
+        .position(|b| !matches!(b, b'\n' | b' ' | b'\t'))
+        .unwrap_or(cmd.len());
+    let cmd = cmd.get(start..).unwrap_or_default();
     let head = CommandHead::of(cmd);
+    let pose = head.is("BX") || head.is("TX");
+    if pose && !transforms_only(cmd, head.name.len()) {
+        return (
+            Pending::OtherLayout,
+            head.reply_expectation(),
+            RewriteFormat::Passthrough,
+        );
+    }
     let pending = if head.is("BX") {
         Pending::Bx
     } else if head.is("TX") {
@@ -562,6 +592,28 @@ fn classify(cmd: &[u8]) -> (Pending, ReplyExpectation, RewriteFormat) {
         Pending::Other
     };
     (pending, head.reply_expectation(), head.rewrite_format())
+}
+
+/// The reply option of a BX/TX command (`name_len` bytes of name first), or `None` when its
+/// parameters cannot be read. `BX:<opt><crc>`, `BX <opt>`; `BX:<crc>` and `BX ` ask for the
+/// default 0x0001.
+fn reply_option(cmd: &[u8], name_len: usize) -> Option<u16> {
+    let rest = cmd.get(name_len + 1..).unwrap_or_default();
+    let digits = rest.iter().take_while(|b| b.is_ascii_hexdigit()).count();
+    let ends = |n: usize| matches!(rest.get(n), None | Some(b'\r'));
+    let option = match (cmd.get(name_len), digits) {
+        (None | Some(b'\r'), _) => return Some(0x0001),
+        (Some(b':'), 4) | (Some(b' '), 0) if ends(digits) => return Some(0x0001),
+        (Some(b':'), 8) | (Some(b' '), 4) if ends(digits) => rest.get(..4)?,
+        _ => return None,
+    };
+    u16::from_str_radix(std::str::from_utf8(option).ok()?, 16).ok()
+}
+
+/// Whether a BX/TX command asks for transforms alone (reply option 0x0001, optionally with
+/// 0x0800 "report all"), the one layout the rewriter and the decoders read.
+fn transforms_only(cmd: &[u8], name_len: usize) -> bool {
+    reply_option(cmd, name_len).is_some_and(|o| o & 0x0001 != 0 && o & !0x0801 == 0)
 }
 
 #[cfg(test)]

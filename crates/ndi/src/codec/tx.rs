@@ -215,7 +215,7 @@ impl Reply for TxReply {
 
     fn decode(bytes: &[u8]) -> Result<Self> {
         let mut handles = Vec::new();
-        let system_status = visit(bytes, |h| handles.push(h))?;
+        let system_status = visit_with(bytes, false, |h| handles.push(h))?;
         Ok(TxReply {
             handles,
             system_status,
@@ -226,7 +226,27 @@ impl Reply for TxReply {
 /// A complete TX reply (text, CRC, optional CR) checked and decoded without allocating: `each` sees
 /// every handle in order; returns the system status. The one TX decoder: [`TxReply::decode`] is
 /// built on it. On an error `each` may already have seen the handles before it.
-pub fn visit<F: FnMut(TxHandle)>(bytes: &[u8], mut each: F) -> Result<u16> {
+///
+/// Unlike [`TxReply::decode`] (which must re-encode byte for byte), it accepts what devices and
+/// clients are known to put after `DISABLED` and `UNOCCUPIED` (ndicapi reads a port status and a
+/// frame there, SAW skips 8 characters): any printable characters up to the handle's LF.
+pub fn visit<F: FnMut(TxHandle)>(bytes: &[u8], each: F) -> Result<u16> {
+    visit_with(bytes, true, each)
+}
+
+/// After `DISABLED` / `UNOCCUPIED`: with `lenient`, skip printable characters up to the LF.
+fn skip_to_lf(c: &mut Cursor<'_>, lenient: bool) {
+    if lenient {
+        let n = c
+            .remaining()
+            .iter()
+            .take_while(|b| **b != b'\n' && b.is_ascii_graphic())
+            .count();
+        let _ = c.take(n);
+    }
+}
+
+fn visit_with<F: FnMut(TxHandle)>(bytes: &[u8], lenient: bool, mut each: F) -> Result<u16> {
     let mut c = Cursor::new(ascii_text(bytes)?);
     let n = c.hex(2)?;
     for _ in 0..n {
@@ -238,8 +258,10 @@ pub fn visit<F: FnMut(TxHandle)>(bytes: &[u8], mut each: F) -> Result<u16> {
                 frame: c.hex(8)?,
             }
         } else if c.eat(b"DISABLED") {
+            skip_to_lf(&mut c, lenient);
             TxData::Disabled
         } else if c.eat(b"UNOCCUPIED") {
+            skip_to_lf(&mut c, lenient);
             TxData::Unoccupied
         } else {
             let mut q = [0.0; 4];
@@ -375,6 +397,24 @@ pub(crate) mod tests {
         ]
         .concat();
         assert_eq!(TxReply::decode(&bytes), Err(Error::BadText { offset: 12 }));
+    }
+
+    #[test]
+    fn visit_reads_what_follows_disabled_and_unoccupied_up_to_lf() {
+        let text =
+            b"030ADISABLED000000310000007B\n0BUNOCCUPIED00000000\n0CMISSING0000003100001235\n0000";
+        let bytes = [
+            &text[..],
+            format!("{:04X}\r", crate::crc16(text)).as_bytes(),
+        ]
+        .concat();
+        let mut seen = Vec::new();
+        assert_eq!(visit(&bytes, |h| seen.push(h.data)), Ok(0));
+        assert_eq!(seen.len(), 3);
+        assert_eq!(seen[0], TxData::Disabled);
+        assert_eq!(seen[1], TxData::Unoccupied);
+        // The strict decoder (it must re-encode byte for byte) still refuses it.
+        assert!(TxReply::decode(&bytes).is_err());
     }
 
     fn grid(max: i64, scale: f64) -> impl Strategy<Value = f64> {

@@ -494,3 +494,102 @@ fn more_than_16_tools_log_the_first_16_and_count_the_rest() {
     assert!(sent.handles.iter().zip(&raw.handles).all(|(a, b)| a != b));
     let _: ToolSample = io.frames[0].0.tools()[15];
 }
+
+/// A BX reply with a right header and body CRC around `body`.
+fn bx_frame(body: &[u8]) -> Vec<u8> {
+    let n = u16::try_from(body.len()).unwrap();
+    let mut v = vec![0xC4, 0xA5];
+    v.extend(n.to_le_bytes());
+    v.extend(crc16(&v).to_le_bytes());
+    v.extend(body);
+    v.extend(crc16(body).to_le_bytes());
+    v
+}
+
+#[test]
+fn bx_with_another_reply_option_passes_through_byte_exact_and_is_counted() {
+    // Option 0x0008 (tool marker positions, Polaris): after the status come markers, not a
+    // transform, although they look like one (a unit quaternion and a point in the box).
+    let mut body = vec![1u8, 0x0A, 0x01];
+    for v in [1.0f32, 0.0, 0.0, 0.0, 10.0, -20.0, -200.0, 0.0, 0.0, 0.0] {
+        body.extend(v.to_le_bytes());
+    }
+    body.extend([0u8; 2]);
+    let reply = bx_frame(&body);
+    for cmd in [
+        &b"BX 0008\r"[..],
+        b"BX 0009\r",
+        b"bx:00031234\r",
+        b"BX 0801x\r",
+    ] {
+        let mut r = relay(Some(corrector()));
+        let mut io = Mock::default();
+        r.on_client_bytes(cmd, None, &mut io).unwrap();
+        feed_bytewise(&mut r, &reply, &mut io);
+        assert_eq!(io.client, reply, "{:?}", String::from_utf8_lossy(cmd));
+        assert!(io.frames.is_empty());
+        assert_eq!(r.stats().other_layout_replies, 1);
+        assert_eq!(r.stats().correction.corrected, 0);
+    }
+}
+
+#[test]
+fn reply_options_are_read_in_both_command_forms() {
+    for (cmd, want) in [
+        (&b"BX:080100EC\r"[..], Some(0x0801)),
+        (b"BX 0801\r", Some(0x0801)),
+        (b"BX:0008ABCD\r", Some(0x0008)),
+        (b"BX 0003\r", Some(0x0003)),
+        (b"BX\r", Some(0x0001)),
+        (b"BX \r", Some(0x0001)),
+        (b"BX:8F59\r", Some(0x0001)),
+        (b"TX:0801C19B\r", Some(0x0801)),
+        (b"BX 08\r", None),
+    ] {
+        assert_eq!(
+            reply_option(cmd, 2),
+            want,
+            "{:?}",
+            String::from_utf8_lossy(cmd)
+        );
+    }
+}
+
+#[test]
+fn a_crlf_client_is_corrected_and_logged_on_every_command() {
+    let mut r = relay(Some(corrector()));
+    let mut io = Mock::default();
+    for _ in 0..3 {
+        r.on_client_bytes(b"BX:080100EC\r\n", None, &mut io)
+            .unwrap();
+        feed_bytewise(&mut r, &bx_reply(), &mut io);
+    }
+    assert_eq!(io.device, b"BX:080100EC\r\n".repeat(3)[..38].to_vec());
+    assert_eq!(io.frames.len(), 3, "every reply logged");
+    assert_eq!(r.stats().correction.corrected, 3);
+}
+
+#[test]
+fn tx_with_data_after_disabled_is_logged_and_undecodable_replies_counted() {
+    let mut r = relay(Some(corrector()));
+    let mut io = Mock::default();
+    r.on_client_bytes(b"TX:0801C19B\r", None, &mut io).unwrap();
+    let good = tx_reply();
+    let text = &good[..good.len() - 5];
+    let extra = [b"010BDISABLED00000031\n", &text[2..]].concat();
+    let mut with_disabled = extra.clone();
+    with_disabled[1] = b'2';
+    let reply = encoded(std::str::from_utf8(&with_disabled).unwrap());
+    r.on_device_bytes(&reply, Instant::now(), &mut io).unwrap();
+    assert_eq!(io.frames.len(), 1, "logged");
+    assert_eq!(io.frames[0].0.len(), 2);
+    assert_eq!(r.stats().correction.corrected, 1);
+    // A BX whose handle status is unknown: forwarded, counted, not a frame.
+    r.on_client_bytes(b"BX:080100EC\r", None, &mut io).unwrap();
+    let reply = bx_frame(&[1, 0x0A, 0x08, 0, 0]);
+    let before = io.client.len();
+    r.on_device_bytes(&reply, Instant::now(), &mut io).unwrap();
+    assert_eq!(&io.client[before..], &reply[..]);
+    assert_eq!(io.frames.len(), 1);
+    assert_eq!(r.stats().undecoded_replies, 1);
+}
