@@ -7,14 +7,21 @@
 //! Safety: emcal never extrapolates. A position outside the model's box is passed unchanged
 //! ([`Outcome::OutsideBox`]) unless clamping was asked for; a correction larger than the
 //! [`SafetyBound`] is not applied ([`Outcome::BoundExceeded`]). Uncorrected poses are returned
-//! bit-identical. The per-frame path ([`Corrector::correct`], [`Corrector::correct_ndi`])
+//! bit-identical.
+//!
+//! Continuity ([`edge_taper`]): where the correction stops (the box's faces, the safety bound) it
+//! would jump from the whole correction to none, and a tool crossing a face would jump by it. So
+//! the correction is scaled down smoothly to zero over [`Corrector::edge_taper_mm`] inside each
+//! face (at most a tenth of the box's width on that axis; not when clamping, which has no face),
+//! and over the last [`BOUND_TAPER`] of the safety bound. The fit's own data lie below
+//! `1 / BOUND_FACTOR` of the bound, so the bound's taper never touches them. The per-frame path ([`Corrector::correct`], [`Corrector::correct_ndi`])
 //! allocates nothing (tested with a counting allocator).
 
 use nalgebra::{Point3, Quaternion, Translation3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::Pose;
-use crate::field::{ErrorField, ErrorSample, Model};
+use crate::field::{Aabb, ErrorField, ErrorSample, Model};
 use crate::pose::same_hemisphere;
 
 /// How much larger than the largest error seen in the fit data a correction may be: factor.
@@ -23,6 +30,52 @@ pub const BOUND_FACTOR: f64 = 1.5;
 pub const BOUND_MARGIN_MM: f64 = 1.0;
 /// Added to the orientation bound (degrees).
 pub const BOUND_MARGIN_DEG: f64 = 0.5;
+
+/// Default of [`Corrector::edge_taper_mm`]: the correction reaches zero at the box's face over
+/// this depth, mm.
+pub const EDGE_TAPER_MM: f64 = 10.0;
+/// The fraction of the safety bound over which the correction tapers to zero before the bound
+/// (from `1 − BOUND_TAPER` of it to all of it).
+pub const BOUND_TAPER: f64 = 0.2;
+
+/// `3s² − 2s³` of `s` clamped to `[0, 1]`: 0 at 0, 1 at 1, flat at both ends.
+fn smoothstep(s: f64) -> f64 {
+    let s = s.clamp(0.0, 1.0);
+    s * s * (3.0 - 2.0 * s)
+}
+
+/// The weight in `[0, 1]` of the correction at `p` in `bounds`: 1 deeper than `margin_mm` inside
+/// every face, falling smoothly (C¹) to 0 on the faces; the margin is at most a tenth of the
+/// box's width on each axis. 1 everywhere for a margin of 0; 0 outside the box.
+pub fn edge_taper(bounds: &Aabb, p: &Point3<f64>, margin_mm: f64) -> f64 {
+    if margin_mm.is_nan() || margin_mm <= 0.0 {
+        return 1.0;
+    }
+    let w = bounds.widths();
+    (0..3).fold(1.0, |acc, i| {
+        let m = margin_mm.min(0.1 * w[i]);
+        if m <= 0.0 {
+            return acc;
+        }
+        let depth = (p[i] - bounds.min[i]).min(bounds.max[i] - p[i]);
+        acc * smoothstep(depth / m)
+    })
+}
+
+/// The weight in `[0, 1]` of a predicted error `[e; r]` (mm, rad) under `bound`: 1 up to
+/// `1 − BOUND_TAPER` of the bound (position and orientation each), falling smoothly to 0 at it.
+pub fn bound_taper(bound: &SafetyBound, pred: &[f64; 6]) -> f64 {
+    let e = Vector3::new(pred[0], pred[1], pred[2]).norm();
+    let r = Vector3::new(pred[3], pred[4], pred[5]).norm().to_degrees();
+    let of = |v: f64, b: f64| {
+        if b > 0.0 {
+            smoothstep((1.0 - v / b) / BOUND_TAPER)
+        } else {
+            1.0
+        }
+    };
+    of(e, bound.position_mm).min(of(r, bound.orientation_deg))
+}
 
 /// The largest correction the proxy applies (magnitudes of `ê` in mm and of `r̂` in degrees).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -84,6 +137,9 @@ pub struct Corrector {
     /// Outside the box, correct with the field at the nearest point of the box instead of passing
     /// the pose unchanged.
     pub clamp_outside: bool,
+    /// Depth inside the box's faces over which the correction tapers to zero ([`edge_taper`]),
+    /// mm; 0 turns the taper off. Ignored with [`Corrector::clamp_outside`].
+    pub edge_taper_mm: f64,
 }
 
 impl Corrector {
@@ -93,7 +149,14 @@ impl Corrector {
             model,
             bound,
             clamp_outside: false,
+            edge_taper_mm: EDGE_TAPER_MM,
         }
+    }
+
+    /// Sets [`Corrector::edge_taper_mm`].
+    pub fn with_edge_taper(mut self, margin_mm: f64) -> Corrector {
+        self.edge_taper_mm = margin_mm;
+        self
     }
 
     /// Sets [`Corrector::clamp_outside`].
@@ -116,7 +179,13 @@ impl Corrector {
         if !self.bound.allows(&pred) {
             return Err(Outcome::BoundExceeded);
         }
-        Ok(pred)
+        let edge = if self.clamp_outside {
+            1.0
+        } else {
+            edge_taper(self.model.bounds(), p, self.edge_taper_mm)
+        };
+        let w = edge * bound_taper(&self.bound, &pred);
+        Ok(if w < 1.0 { pred.map(|v| v * w) } else { pred })
     }
 
     /// Corrects a pose: `p − ê(p)`, `R · exp(−r̂(p))`. Uncorrected poses come back unchanged.
@@ -261,6 +330,86 @@ mod tests {
                 "rotation {rot_err}° vs raw {raw_err}°"
             );
         }
+    }
+
+    /// Corrected positions (mm) and orientations along a straight path of `n` steps.
+    fn path(c: &Corrector, from: Vector3<f64>, to: Vector3<f64>, n: usize) -> Vec<Pose> {
+        let q = UnitQuaternion::from_euler_angles(0.3, -0.2, 0.9);
+        (0..=n)
+            .map(|i| {
+                let t = from + (to - from) * (i as f64 / n as f64);
+                c.correct(&pose(q, t)).0
+            })
+            .collect()
+    }
+
+    /// Largest step between consecutive poses: (mm, degrees).
+    fn max_step(poses: &[Pose]) -> (f64, f64) {
+        poses.windows(2).fold((0.0f64, 0.0f64), |(dt, dr), w| {
+            let t = (w[1].translation.vector - w[0].translation.vector).norm();
+            let r = w[0].rotation.angle_to(&w[1].rotation).to_degrees();
+            (dt.max(t), dr.max(r))
+        })
+    }
+
+    #[test]
+    fn crossing_a_box_face_does_not_jump() {
+        let (c, _) = corrector("bernstein:3");
+        let b = *c.model.bounds();
+        let step = 0.05;
+        for axis in 0..3 {
+            let mut from = Vector3::new(0.0, 0.0, -200.0);
+            let mut to = from;
+            from[axis] = b.max[axis] - 30.0;
+            to[axis] = b.max[axis] + 10.0;
+            let n = (40.0 / step) as usize;
+            let (dt, dr) = max_step(&path(&c, from, to, n));
+            assert!(dt < 2.0 * step, "axis {axis}: a step of {dt} mm");
+            assert!(dr < 0.005, "axis {axis}: a step of {dr}°");
+            // Without the taper the pose jumps by the whole correction at the face.
+            let (jump, _) = max_step(&path(&c.clone().with_edge_taper(0.0), from, to, n));
+            assert!(
+                jump > 0.5,
+                "axis {axis}: the field is {jump} mm at the face"
+            );
+        }
+        assert_eq!(edge_taper(&b, &Point3::new(0.0, 0.0, -200.0), 10.0), 1.0);
+        assert_eq!(
+            edge_taper(&b, &Point3::new(b.max[0], 0.0, -200.0), 10.0),
+            0.0
+        );
+    }
+
+    #[test]
+    fn crossing_the_safety_bound_does_not_jump() {
+        let (mut c, _) = corrector("bernstein:3");
+        // A bound the field crosses along the path (|ê| varies by a few mm along x).
+        let from = Vector3::new(-70.0, 0.0, -160.0);
+        let to = Vector3::new(70.0, 0.0, -160.0);
+        let mags: Vec<f64> = (0..=100)
+            .map(|i| {
+                let t = from + (to - from) * (f64::from(i) / 100.0);
+                let e = c.model.eval(&Point3::from(t)).unwrap();
+                Vector3::new(e[0], e[1], e[2]).norm()
+            })
+            .collect();
+        let (lo, hi) = mags
+            .iter()
+            .fold((f64::MAX, 0.0f64), |(l, h), m| (l.min(*m), h.max(*m)));
+        assert!(hi - lo > 0.3, "the field varies along the path: {lo}..{hi}");
+        c.bound.position_mm = 0.5 * (lo + hi);
+        c.bound.orientation_deg = 90.0;
+        let poses = path(&c, from, to, 4000);
+        let (dt, _) = max_step(&poses);
+        assert!(dt < 0.1, "a step of {dt} mm at the bound");
+        let outcomes: Vec<Outcome> = (0..=4000)
+            .map(|i| {
+                let t = from + (to - from) * (f64::from(i) / 4000.0);
+                c.correct(&pose(UnitQuaternion::identity(), t)).1
+            })
+            .collect();
+        assert!(outcomes.contains(&Outcome::BoundExceeded));
+        assert!(outcomes.contains(&Outcome::Corrected));
     }
 
     #[test]
