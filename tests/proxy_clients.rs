@@ -267,3 +267,56 @@ fn sksurgery_two_sessions_reset_locally_and_read_the_correction() {
         port: emcal_log::Port::Client
     }));
 }
+
+/// Four dual-5DOF ports: eight handles, 0A to 11.
+const SOAK_SCENARIO: &str = r#"
+seed = 12
+[[tools]]
+kind = "dual-5dof"
+[[tools]]
+kind = "dual-5dof"
+[[tools]]
+kind = "dual-5dof"
+[[tools]]
+kind = "dual-5dof"
+"#;
+
+/// Issue 11's soak in CI: 20 000 replies (10 000 BX and 10 000 TX, back to back, the sim at
+/// `--rate max`) with eight tools through the correcting proxy. ndicapi checks every CRC; every
+/// reply the client read is logged, in order, and equals the logged correction; every device byte
+/// reached the client (same count: the correction keeps lengths); nothing was dropped from the
+/// log; `emcal correct` of the raw log gives the proxy's corrected log exactly.
+#[test]
+fn soak_20000_replies_with_eight_tools() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let calib = write_calibration(dir.path(), Some(SIM_SERIAL));
+    let (sim, device) = start_sim(dir.path(), Some(SOAK_SCENARIO), &["--rate", "max"]);
+    let calib_arg = calib.to_str().expect("utf-8");
+    let (proxy, link, log_path) = start_proxy(dir.path(), &device, &["--calib", calib_arg]);
+    let report = run_python("ndicapi_client.py", &link, &["10000", "0"]);
+    let (status, stderr) = proxy.terminate(Duration::from_secs(20));
+    assert!(status.success(), "proxy: {stderr}");
+    sim.stop_ok();
+    let log = read_log(&log_path);
+    assert_eq!(
+        log.raw.len(),
+        20_000,
+        "10 000 BX + 10 000 TX, every one logged"
+    );
+    assert_eq!(log.corrected.len(), log.raw.len());
+    assert!(
+        log.raw.iter().all(|(_, f)| f.tools.len() == 8),
+        "eight tools in every frame"
+    );
+    let (compared, moved) = compare_ndicapi(&report, &log.corrected, &log.raw);
+    eprintln!("soak: {compared} tool samples compared, {moved} moved by the correction");
+    assert!(compared >= 8 * 15_000, "only {compared} ok samples");
+    assert_eq!(log.to_client.len(), log.from_device.len(), "no byte lost");
+    assert!(
+        !log.events
+            .iter()
+            .any(|e| matches!(e, Event::RecordsDropped { .. })),
+        "no log record dropped"
+    );
+    assert_offline_correction_agrees(dir.path(), &log_path, &calib, &log);
+}

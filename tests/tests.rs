@@ -20,6 +20,7 @@ mod demo;
 mod fault_calib;
 mod fault_flags;
 mod fault_signals;
+mod misbehaving;
 mod proxy_clients;
 mod proxy_common;
 mod proxy_device;

@@ -203,8 +203,14 @@ pub fn run(args: ProxyArgs) -> anyhow::Result<ExitCode> {
         Some(path) => {
             let writer = LogWriter::create(path, LogOptions::default())
                 .with_context(|| format!("cannot create the log {}", path.display()))?;
-            let bg = BackgroundWriter::spawn(writer, BackgroundOptions::default())
-                .context("cannot start the log writer")?;
+            let options = BackgroundOptions::default().with_on_failure(|e| {
+                tracing::error!(
+                    "the log writer stopped: {e}; forwarding goes on, records from now on are \
+                     lost (counted in the summary)"
+                );
+            });
+            let bg =
+                BackgroundWriter::spawn(writer, options).context("cannot start the log writer")?;
             bg.try_metadata(SESSION_METADATA, info.to_map());
             if let Some((_, text)) = &calibration {
                 bg.try_attachment(
@@ -275,13 +281,23 @@ pub fn run(args: ProxyArgs) -> anyhow::Result<ExitCode> {
     if let Some(bg) = &log {
         bg.try_event(wall_ns(), Event::SessionStopped);
     }
-    let log_stats = match log {
-        Some(bg) => Some(bg.finish().context("finishing the log")?),
-        None => None,
+    // A failed log writer is reported after the summary, which is printed in any case.
+    let (log_stats, log_error) = match log {
+        Some(bg) => {
+            let before = bg.stats();
+            match bg.finish() {
+                Ok(stats) => (Some(stats), None),
+                Err(e) => (Some(before), Some(e)),
+            }
+        }
+        None => (None, None),
     };
     print_summary(&relay, log_stats, state.client_drops)?;
     igtl::finish(state.igtl.take())?;
     outcome?;
+    if let Some(e) = log_error {
+        return Err(anyhow::Error::new(e).context("the log is incomplete: its writer failed"));
+    }
     Ok(ExitCode::SUCCESS)
 }
 

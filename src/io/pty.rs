@@ -227,20 +227,45 @@ impl Pty {
 }
 
 /// Puts a symlink at `link` pointing to `target` (a pty slave), with the rules of [`Pty::publish`].
+///
+/// The link's directory is opened once (`O_DIRECTORY | O_NOFOLLOW`: its last component may not be
+/// a symlink) and the temporary link is made and renamed into place relative to that open
+/// directory (`symlinkat`, `renameat`): once the checks have passed, swapping the directory path
+/// (or a component of it) for a symlink cannot redirect where the link lands.
 fn publish_link(target: &Path, link: &Path) -> anyhow::Result<LinkGuard> {
     check_link_path(link)?;
+    let dir = open_link_dir(link)?;
+    publish_in(&dir, target, link)
+}
+
+/// The directory of `link`, opened without following a symlink in its last component.
+fn open_link_dir(link: &Path) -> anyhow::Result<OwnedFd> {
+    let dir = match link.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    let flags = OFlag::O_DIRECTORY | OFlag::O_NOFOLLOW | OFlag::O_CLOEXEC | OFlag::O_RDONLY;
+    nix::fcntl::open(dir, flags, nix::sys::stat::Mode::empty())
+        .with_context(|| format!("cannot open the directory of the link {}", link.display()))
+}
+
+/// [`publish_link`] in the directory already open as `dir`.
+fn publish_in(dir: &OwnedFd, target: &Path, link: &Path) -> anyhow::Result<LinkGuard> {
     let name = link
         .file_name()
         .with_context(|| format!("link path {} has no file name", link.display()))?;
     let mut tmp_name = std::ffi::OsString::from(".");
     tmp_name.push(name);
     tmp_name.push(format!(".emcal-{}.tmp", std::process::id()));
-    let tmp = link.with_file_name(tmp_name);
-    let _ = fs::remove_file(&tmp);
-    std::os::unix::fs::symlink(target, &tmp)
-        .with_context(|| format!("cannot create a symlink at {}", tmp.display()))?;
-    if let Err(e) = fs::rename(&tmp, link) {
-        let _ = fs::remove_file(&tmp);
+    let tmp = Path::new(&tmp_name);
+    let unlink = |p: &Path| {
+        let _ = nix::unistd::unlinkat(dir, p, nix::unistd::UnlinkatFlags::NoRemoveDir);
+    };
+    unlink(tmp);
+    nix::unistd::symlinkat(target, dir, tmp)
+        .with_context(|| format!("cannot create a symlink beside {}", link.display()))?;
+    if let Err(e) = nix::fcntl::renameat(dir, tmp, dir, Path::new(name)) {
+        unlink(tmp);
         return Err(e).with_context(|| format!("cannot create the link {}", link.display()));
     }
     Ok(LinkGuard {
@@ -605,6 +630,31 @@ mod tests {
         assert!(format!("{err:#}").contains("sticky"), "{err:#}");
         fs::set_permissions(dir.path(), fs::Permissions::from_mode(0o1777)).expect("chmod");
         check_link_arg(&dir.path().join("aurora")).expect("sticky: as /tmp");
+    }
+
+    #[test]
+    fn the_link_lands_in_the_directory_checked_even_if_its_path_is_swapped() {
+        let root = tempfile::tempdir().expect("tempdir");
+        let checked = root.path().join("run");
+        let elsewhere = root.path().join("elsewhere");
+        fs::create_dir(&checked).expect("mkdir");
+        fs::create_dir(&elsewhere).expect("mkdir");
+        let link = checked.join("aurora");
+        let dir = open_link_dir(&link).expect("open the directory");
+        // Between the checks and the link: the directory path now names another directory.
+        fs::rename(&checked, root.path().join("moved")).expect("mv");
+        std::os::unix::fs::symlink(&elsewhere, &checked).expect("symlink");
+        let _guard = publish_in(&dir, Path::new("/dev/pts/0"), &link).expect("publish");
+        assert!(
+            fs::symlink_metadata(root.path().join("moved/aurora")).is_ok(),
+            "in the directory that was checked"
+        );
+        assert!(
+            fs::symlink_metadata(elsewhere.join("aurora")).is_err(),
+            "not redirected"
+        );
+        // A directory path whose last component is a symlink is not opened.
+        assert!(open_link_dir(&checked.join("aurora")).is_err());
     }
 
     #[test]

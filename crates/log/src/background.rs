@@ -23,6 +23,9 @@ pub struct BackgroundOptions {
     pub capacity: usize,
     /// How often the idle logger thread wakes to close an old chunk.
     pub poll_interval: Duration,
+    /// Called once, on the logger thread, the moment a write error stops it (disk full, an
+    /// unwritable file), so that the owner can warn at once rather than at the end.
+    pub on_failure: Option<fn(&Error)>,
 }
 
 impl Default for BackgroundOptions {
@@ -30,6 +33,7 @@ impl Default for BackgroundOptions {
         BackgroundOptions {
             capacity: 4096,
             poll_interval: Duration::from_millis(100),
+            on_failure: None,
         }
     }
 }
@@ -43,6 +47,11 @@ impl BackgroundOptions {
     /// Sets [`BackgroundOptions::poll_interval`].
     pub fn with_poll_interval(mut self, interval: Duration) -> Self {
         self.poll_interval = interval;
+        self
+    }
+    /// Sets [`BackgroundOptions::on_failure`].
+    pub fn with_on_failure(mut self, hook: fn(&Error)) -> Self {
+        self.on_failure = Some(hook);
         self
     }
 }
@@ -135,6 +144,7 @@ impl BackgroundWriter {
         let shared = Arc::new(Shared::default());
         let thread_shared = Arc::clone(&shared);
         let poll = options.poll_interval;
+        let on_failure = options.on_failure;
         let thread = std::thread::Builder::new()
             .name("emcal-log".to_owned())
             .spawn(move || {
@@ -146,7 +156,10 @@ impl BackgroundWriter {
                     capacity,
                     poll,
                 );
-                if result.is_err() {
+                if let Err(e) = &result {
+                    if let Some(hook) = on_failure {
+                        hook(e);
+                    }
                     thread_shared.failed.store(true, Ordering::SeqCst);
                 }
                 result
@@ -502,10 +515,15 @@ mod tests {
 
     #[test]
     fn write_failure_stops_the_logger_with_an_error_and_callers_go_on() {
+        static HOOK_CALLS: AtomicU64 = AtomicU64::new(0);
         let sink = FailingSink::new(4_000);
         let writer = LogWriter::new(sink, LogOptions::default().with_chunk_size(256)).unwrap();
-        let bg =
-            BackgroundWriter::spawn(writer, BackgroundOptions::default().with_capacity(8)).unwrap();
+        let options = BackgroundOptions::default()
+            .with_capacity(8)
+            .with_on_failure(|_| {
+                HOOK_CALLS.fetch_add(1, Ordering::SeqCst);
+            });
+        let bg = BackgroundWriter::spawn(writer, options).unwrap();
         let mut i = 0u64;
         while !bg.failed() && i < 1_000_000 {
             let _ = bg.try_frame(FrameTopic::AuroraFrames, em_frame(i, i as u32));
@@ -515,6 +533,7 @@ mod tests {
             }
         }
         assert!(bg.failed(), "the budget must run out");
+        assert_eq!(HOOK_CALLS.load(Ordering::SeqCst), 1, "warned at once, once");
         // After the failure, calls still return at once, refusing (and counting) their records
         // once the logger thread is gone.
         let refused = (0..200).any(|_| {

@@ -54,6 +54,10 @@ pub const BREAK_RESET_TIMEOUT: Duration = Duration::from_secs(12);
 const HELD_CLIENT_MAX: usize = 4096;
 /// The default 9600 baud after any reset.
 pub const DEFAULT_BAUD: u32 = 9600;
+/// Device silence after which the bytes the rewriter still holds (a reply cut short: a byte lost
+/// on the line) go to the client unchanged, as a cable would have delivered them. Longer than any
+/// pause inside a reply of a working device; a new command flushes them at once.
+pub const HELD_FLUSH_QUIET: Duration = Duration::from_millis(100);
 /// A reply outstanding without a byte for this long no longer holds back a client's break.
 pub const STALLED_REPLY: Duration = Duration::from_secs(1);
 
@@ -296,7 +300,35 @@ impl Relay {
 
     /// When [`Relay::poll`] must run next, if a timer is armed.
     pub fn deadline(&self) -> Option<Instant> {
-        self.restore.map(|r| r.deadline)
+        self.restore
+            .map(|r| r.deadline)
+            .or_else(|| self.held_deadline())
+    }
+
+    /// When the bytes the rewriter holds go out if the device stays quiet.
+    fn held_deadline(&self) -> Option<Instant> {
+        if self.rewriter.held() == 0 {
+            return None;
+        }
+        self.last_activity.map(|t| t + HELD_FLUSH_QUIET)
+    }
+
+    /// Writes the bytes the rewriter still holds to the client, unchanged (the reply was cut
+    /// short, or its rest comes late); the rest of that reply passes through unchanged.
+    fn flush_held<I: RelayIo>(&mut self, io: &mut I) -> io::Result<()> {
+        if self.rewriter.held() == 0 {
+            return Ok(());
+        }
+        let n = self
+            .rewriter
+            .flush(&mut self.out)
+            .map_err(|e| io::Error::other(format!("pose rewriter: {e}")))?;
+        let bytes = self.out.get(..n).unwrap_or(&[]);
+        if !bytes.is_empty() {
+            io.to_client(bytes)?;
+            io.serial(SerialDirection::ToClient, io.wall_ns(), bytes);
+        }
+        Ok(())
     }
 
     /// The rate the device port is at now (the last COMM the device accepted, or 9600).
@@ -396,6 +428,9 @@ impl Relay {
             io.serial(SerialDirection::ToClient, io.wall_ns(), &reply);
             return Ok(());
         }
+        // What a reply cut short left held goes out before the next command (never glued to the
+        // next reply).
+        self.flush_held(io)?;
         io.to_device(cmd)?;
         io.serial(SerialDirection::ToDevice, io.wall_ns(), cmd);
         self.last_activity = Some(Instant::now());

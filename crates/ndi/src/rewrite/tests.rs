@@ -319,26 +319,6 @@ proptest! {
     }
 }
 
-#[test]
-fn start_mid_reply_loses_nothing() {
-    let input = guide_example_bytes();
-    let mut rw = PoseRewriter::new();
-    rw.start(RewriteFormat::Bx);
-    let mut out = [0u8; 256];
-    let mut got = Vec::new();
-    let n = rw.push(&input[..20], &mut out, &mut shift).unwrap();
-    got.extend_from_slice(&out[..n]);
-    assert_eq!(rw.held(), 11);
-    // The reply is abandoned (a new command went out): the held pose bytes come out first, unchanged.
-    rw.start(RewriteFormat::Tx);
-    assert_eq!(rw.held(), 11);
-    let n = rw.push(OBSERVED, &mut out, &mut identity).unwrap();
-    got.extend_from_slice(&out[..n]);
-    let n = rw.flush(&mut out).unwrap();
-    got.extend_from_slice(&out[..n]);
-    assert_eq!(got, [&input[..20], OBSERVED].concat());
-}
-
 /// Found by the `rewriter` fuzz target: a TX reply cut inside a pose came out of `flush` with the
 /// delay-line bytes after the held pose bytes.
 #[test]

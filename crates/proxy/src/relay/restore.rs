@@ -117,11 +117,14 @@ impl Relay {
         }
     }
 
-    /// Timers: the steps of the gentle device reset.
+    /// Timers: the steps of the gentle device reset; held bytes of a reply cut short once the
+    /// device has been quiet for [`super::HELD_FLUSH_QUIET`].
     pub fn poll<I: RelayIo>(&mut self, now: Instant, io: &mut I) -> io::Result<()> {
         match self.restore {
             Some(r) if now >= r.deadline => self.next_restore_step(now, io),
-            _ => Ok(()),
+            Some(_) => Ok(()),
+            None if self.held_deadline().is_some_and(|d| now >= d) => self.flush_held(io),
+            None => Ok(()),
         }
     }
 

@@ -593,3 +593,51 @@ fn tx_with_data_after_disabled_is_logged_and_undecodable_replies_counted() {
     assert_eq!(io.frames.len(), 1);
     assert_eq!(r.stats().undecoded_replies, 1);
 }
+
+/// Finding 1 (replaces the rewriter's `start_mid_reply_loses_nothing`, which asserted that held
+/// bytes of a reply cut short went out in front of the next reply): they go out before the next
+/// command, or once the device has been quiet for `HELD_FLUSH_QUIET`, never glued to a reply.
+#[test]
+fn held_bytes_of_a_reply_cut_short_go_out_before_the_next_command() {
+    let reply = bx_reply();
+    let mut r = relay(Some(corrector()));
+    let mut io = Mock::default();
+    r.on_client_bytes(b"BX:080100EC\r", None, &mut io).unwrap();
+    // Cut inside the first pose: 11 pose bytes held.
+    r.on_device_bytes(&reply[..20], Instant::now(), &mut io)
+        .unwrap();
+    assert_eq!(io.client, &reply[..9]);
+    r.on_client_bytes(b"TX:0801C19B\r", None, &mut io).unwrap();
+    assert_eq!(
+        io.client,
+        &reply[..20],
+        "delivered before the command went out"
+    );
+    let tx = tx_reply();
+    r.on_device_bytes(&tx, Instant::now(), &mut io).unwrap();
+    assert_eq!(io.client.len(), 20 + tx.len());
+    assert!(
+        TxReply::decode(&io.client[20..]).is_ok(),
+        "the TX reply stands alone"
+    );
+}
+
+#[test]
+fn held_bytes_of_a_reply_cut_short_go_out_when_the_device_goes_quiet() {
+    let reply = bx_reply();
+    let mut r = relay(Some(corrector()));
+    let mut io = Mock::default();
+    r.on_client_bytes(b"BX:080100EC\r", None, &mut io).unwrap();
+    let at = Instant::now();
+    r.on_device_bytes(&reply[..20], at, &mut io).unwrap();
+    assert_eq!(r.deadline(), Some(at + HELD_FLUSH_QUIET));
+    r.poll(at + HELD_FLUSH_QUIET / 2, &mut io).unwrap();
+    assert_eq!(io.client, &reply[..9], "a short pause inside a reply holds");
+    r.poll(at + HELD_FLUSH_QUIET, &mut io).unwrap();
+    assert_eq!(io.client, &reply[..20], "quiet: delivered unchanged");
+    assert_eq!(r.deadline(), None);
+    // The rest, if it comes late, passes unchanged.
+    r.on_device_bytes(&reply[20..], Instant::now(), &mut io)
+        .unwrap();
+    assert_eq!(io.client, reply);
+}

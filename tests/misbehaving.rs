@@ -1,0 +1,227 @@
+//! Issue 11, the scripted misbehaving device: a fake Aurora on a pty that answers each `BX` with
+//! the next step of a script of replies and faults (junk between replies, a reply cut short, a
+//! wrong length field, a wrong header or body CRC, one byte at a time with gaps, two replies in
+//! one write, a reset inside a binary reply, an answer after 4.9 s). The same script is played
+//! twice: to a client on the device's own pty (a cable), and to a client through `emcal proxy`
+//! (no calibration). The client must read the same bytes after every command, and the proxy's
+//! log must hold every byte the device sent and a frame for every well-formed BX reply.
+
+use std::fs::File;
+use std::io::{Read, Write};
+use std::os::fd::AsFd;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::thread;
+use std::time::{Duration, Instant};
+
+use emcal_ndi::codec::Reply;
+use emcal_ndi::codec::bx::{BxHandle, BxReply, HandleData};
+use emcal_ndi::crc16;
+use nix::sys::termios::{SetArg, cfmakeraw, tcgetattr, tcsetattr};
+
+use crate::proxy_common::{RawClient, read_log, start_proxy};
+
+/// One reply of the script: pieces written in order, each followed by its pause.
+type Step = Vec<(Vec<u8>, Duration)>;
+
+/// A well-formed BX reply with `tools` valid tools, frame number `frame`.
+fn bx(tools: u8, frame: u32) -> Vec<u8> {
+    BxReply {
+        handles: (0..tools)
+            .map(|k| BxHandle {
+                handle: 0x0A + k,
+                data: HandleData::Valid {
+                    q: [0.5, 0.5, -0.5, 0.5],
+                    t: [10.0 + f32::from(k), -20.0, -250.0],
+                    rms: 0.1,
+                    port_status: 0x31,
+                    frame,
+                },
+            })
+            .collect(),
+        system_status: 0,
+    }
+    .to_bytes()
+    .expect("encode BX")
+}
+
+fn at_once(bytes: Vec<u8>) -> Step {
+    vec![(bytes, Duration::ZERO)]
+}
+
+/// The script: (what it tries, the reply to the BX it answers).
+fn script() -> Vec<(&'static str, Step)> {
+    let ms = Duration::from_millis;
+    let good = bx(4, 1);
+    let mut wrong_length = bx(4, 4);
+    wrong_length[2] = wrong_length[2].wrapping_add(7);
+    let head_crc = crc16(&wrong_length[..4]).to_le_bytes();
+    wrong_length[4..6].copy_from_slice(&head_crc);
+    let mut wrong_header_crc = bx(4, 5);
+    wrong_header_crc[4] ^= 0x21;
+    let mut wrong_body_crc = bx(4, 6);
+    let n = wrong_body_crc.len();
+    wrong_body_crc[n - 1] ^= 0x5A;
+    let cut = bx(4, 3);
+    let mid = bx(8, 9);
+    vec![
+        ("a good reply", at_once(good.clone())),
+        (
+            "junk after a reply",
+            vec![(bx(4, 2), ms(30)), (b"\x00junk\xFF\r\n".to_vec(), ms(0))],
+        ),
+        // 30 bytes lost: the reply ends inside the last tool's pose, which the proxy holds.
+        ("a reply cut short", at_once(cut[..cut.len() - 30].to_vec())),
+        (
+            "a wrong length field (right header CRC)",
+            at_once(wrong_length),
+        ),
+        ("a wrong header CRC", at_once(wrong_header_crc)),
+        ("a wrong body CRC", at_once(wrong_body_crc)),
+        (
+            "one byte at a time with gaps",
+            bx(2, 7).into_iter().map(|b| (vec![b], ms(3))).collect(),
+        ),
+        (
+            "two replies in one write",
+            at_once([bx(1, 8), bx(1, 8)].concat()),
+        ),
+        (
+            "a reset inside a binary reply",
+            vec![
+                (mid[..40].to_vec(), ms(20)),
+                (b"RESETBE6F\r".to_vec(), ms(0)),
+            ],
+        ),
+        (
+            "an answer after 4.9 s",
+            vec![(Vec::new(), ms(4900)), (bx(4, 10), ms(0))],
+        ),
+        ("a good reply again", at_once(good)),
+    ]
+}
+
+/// `body` + CRC + CR.
+fn ascii(body: &str) -> Vec<u8> {
+    format!("{body}{:04X}\r", crc16(body.as_bytes())).into_bytes()
+}
+
+/// The fake device: a pty whose master this thread plays. `VER` gets a version text, anything
+/// but `BX` an `OKAY`; the n-th `BX` the n-th step of the script. Returns the slave path, the
+/// bytes it wrote, and a stop flag.
+fn fake_device(script: Vec<Step>) -> (PathBuf, Arc<std::sync::Mutex<Vec<u8>>>, Arc<AtomicBool>) {
+    let pair = nix::pty::openpty(None, None).expect("openpty");
+    let slave_path = nix::unistd::ttyname(&pair.slave).expect("ttyname");
+    let mut tio = tcgetattr(&pair.slave).expect("tcgetattr");
+    cfmakeraw(&mut tio);
+    tcsetattr(&pair.slave, SetArg::TCSANOW, &tio).expect("raw slave");
+    let sent = Arc::new(std::sync::Mutex::new(Vec::new()));
+    let stop = Arc::new(AtomicBool::new(false));
+    let (sent2, stop2) = (Arc::clone(&sent), Arc::clone(&stop));
+    let step = AtomicUsize::new(0);
+    thread::spawn(move || {
+        let _slave = pair.slave; // kept open: no hang-up between opens
+        let mut master = File::from(pair.master);
+        let mut buf = [0u8; 256];
+        let mut line = Vec::new();
+        while !stop2.load(Ordering::SeqCst) {
+            let mut fds = [nix::poll::PollFd::new(
+                master.as_fd(),
+                nix::poll::PollFlags::POLLIN,
+            )];
+            if nix::poll::poll(&mut fds, nix::poll::PollTimeout::from(50u16)).unwrap_or(0) == 0 {
+                continue;
+            }
+            let Ok(n) = master.read(&mut buf) else { break };
+            for &b in &buf[..n] {
+                line.push(b);
+                if b != b'\r' {
+                    continue;
+                }
+                let pieces = if line.starts_with(b"BX") {
+                    let k = step.fetch_add(1, Ordering::SeqCst);
+                    script.get(k).cloned().unwrap_or_default()
+                } else if line.starts_with(b"VER") {
+                    at_once(ascii("Fake Aurora\nSerial Number: FAKE-0001\n"))
+                } else {
+                    at_once(b"OKAYA896\r".to_vec())
+                };
+                for (bytes, pause) in pieces {
+                    let _ = master.write_all(&bytes);
+                    sent2.lock().expect("lock").extend_from_slice(&bytes);
+                    thread::sleep(pause);
+                }
+                line.clear();
+            }
+        }
+    });
+    (slave_path, sent, stop)
+}
+
+/// What the client reads after sending `BX:0801`: everything until 400 ms of silence after the
+/// first byte (at most 7 s).
+fn read_answer(c: &mut RawClient) -> Vec<u8> {
+    c.send("BX:0801");
+    let start = Instant::now();
+    let mut got = Vec::new();
+    let mut last = Instant::now();
+    while start.elapsed() < Duration::from_secs(7) {
+        let more = c.try_read_line(Duration::from_millis(50));
+        if more.is_empty() {
+            if !got.is_empty() && last.elapsed() > Duration::from_millis(400) {
+                break;
+            }
+        } else {
+            got.extend(more);
+            last = Instant::now();
+        }
+    }
+    got
+}
+
+#[test]
+fn the_client_sees_through_the_proxy_what_it_sees_on_a_cable() {
+    let steps = script();
+    let replies: Vec<Step> = steps.iter().map(|(_, s)| s.clone()).collect();
+
+    let (device, _, stop) = fake_device(replies.clone());
+    let mut direct = RawClient::open(&device);
+    let on_cable: Vec<Vec<u8>> = steps.iter().map(|_| read_answer(&mut direct)).collect();
+    drop(direct);
+    stop.store(true, Ordering::SeqCst);
+
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (device, sent, stop) = fake_device(replies);
+    let (proxy, link, log_path) = start_proxy(dir.path(), &device, &[]);
+    let mut c = RawClient::open(&link);
+    let through: Vec<Vec<u8>> = steps.iter().map(|_| read_answer(&mut c)).collect();
+    drop(c);
+    let (status, stderr) = proxy.terminate(Duration::from_secs(20));
+    stop.store(true, Ordering::SeqCst);
+    assert!(status.success(), "{stderr}");
+
+    for (((what, _), cable), proxied) in steps.iter().zip(&on_cable).zip(&through) {
+        assert!(!cable.is_empty(), "{what}: the cable gave nothing");
+        assert_eq!(proxied, cable, "{what}: the proxy's client saw other bytes");
+    }
+    let log = read_log(&log_path);
+    let sent = sent.lock().expect("lock").clone();
+    assert_eq!(
+        log.from_device, sent,
+        "the log holds every byte the device sent"
+    );
+    assert_eq!(
+        log.to_client,
+        on_cable.concat(),
+        "and every byte the client got"
+    );
+    // Frames: the good replies, junk after a reply, one byte at a time, two replies in one write
+    // (the second is an extra reply to no command: bytes only), after 4.9 s, good again.
+    let frames: Vec<u32> = log
+        .raw
+        .iter()
+        .filter_map(|(_, f)| f.tools.first().and_then(|t| t.frame))
+        .collect();
+    assert_eq!(frames, [1, 2, 7, 8, 10, 1], "{frames:?}");
+}
