@@ -7,8 +7,7 @@
 //! log must hold every byte the device sent and a frame for every well-formed BX reply.
 
 use std::fs::File;
-use std::io::{Read, Write};
-use std::os::fd::AsFd;
+use std::io::Write;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -20,7 +19,7 @@ use emcal_ndi::codec::bx::{BxHandle, BxReply, HandleData};
 use emcal_ndi::crc16;
 use nix::sys::termios::{SetArg, cfmakeraw, tcgetattr, tcsetattr};
 
-use crate::proxy_common::{RawClient, read_log, start_proxy};
+use crate::proxy_common::{RawClient, next_commands, read_log, start_proxy};
 
 /// One reply of the script: pieces written in order, each followed by its pause.
 type Step = Vec<(Vec<u8>, Duration)>;
@@ -123,22 +122,12 @@ fn fake_device(script: Vec<Step>) -> (PathBuf, Arc<std::sync::Mutex<Vec<u8>>>, A
     thread::spawn(move || {
         let _slave = pair.slave; // kept open: no hang-up between opens
         let mut master = File::from(pair.master);
-        let mut buf = [0u8; 256];
         let mut line = Vec::new();
         while !stop2.load(Ordering::SeqCst) {
-            let mut fds = [nix::poll::PollFd::new(
-                master.as_fd(),
-                nix::poll::PollFlags::POLLIN,
-            )];
-            if nix::poll::poll(&mut fds, nix::poll::PollTimeout::from(50u16)).unwrap_or(0) == 0 {
-                continue;
-            }
-            let Ok(n) = master.read(&mut buf) else { break };
-            for &b in &buf[..n] {
-                line.push(b);
-                if b != b'\r' {
-                    continue;
-                }
+            let Some(commands) = next_commands(&mut master, &mut line) else {
+                break;
+            };
+            for line in commands {
                 let pieces = if line.starts_with(b"BX") {
                     let k = step.fetch_add(1, Ordering::SeqCst);
                     script.get(k).cloned().unwrap_or_default()
@@ -152,7 +141,6 @@ fn fake_device(script: Vec<Step>) -> (PathBuf, Arc<std::sync::Mutex<Vec<u8>>>, A
                     sent2.lock().expect("lock").extend_from_slice(&bytes);
                     thread::sleep(pause);
                 }
-                line.clear();
             }
         }
     });
@@ -207,8 +195,14 @@ fn the_client_sees_through_the_proxy_what_it_sees_on_a_cable() {
     }
     let log = read_log(&log_path);
     let sent = sent.lock().expect("lock").clone();
+    // The device's answer to the proxy's start-up `VER 0` comes before the log is opened.
+    let script_bytes: Vec<u8> = steps
+        .iter()
+        .flat_map(|(_, s)| s.iter().flat_map(|(b, _)| b.clone()))
+        .collect();
+    assert!(sent.ends_with(&script_bytes), "the device sent its script");
     assert_eq!(
-        log.from_device, sent,
+        log.from_device, script_bytes,
         "the log holds every byte the device sent"
     );
     assert_eq!(
@@ -224,4 +218,137 @@ fn the_client_sees_through_the_proxy_what_it_sees_on_a_cable() {
         .filter_map(|(_, f)| f.tools.first().and_then(|t| t.frame))
         .collect();
     assert_eq!(frames, [1, 2, 7, 8, 10, 1], "{frames:?}");
+}
+
+/// A device behind a symlink at `link` (as `/dev/serial/by-id/...`) that vanishes in the middle
+/// of its third BX reply (the pty closes: the port's fd hangs up, as at a USB re-enumeration)
+/// and comes back 500 ms later on a new pty behind the same link, still at the rate it was at.
+/// Returns the bytes it sent and a stop flag.
+fn vanishing_device(link: PathBuf) -> (Arc<std::sync::Mutex<Vec<u8>>>, Arc<AtomicBool>) {
+    let sent = Arc::new(std::sync::Mutex::new(Vec::new()));
+    let stop = Arc::new(AtomicBool::new(false));
+    let (sent2, stop2) = (Arc::clone(&sent), Arc::clone(&stop));
+    let publish = move |slave: &std::path::Path| {
+        let tmp = link.with_extension("tmp");
+        let _ = std::fs::remove_file(&tmp);
+        std::os::unix::fs::symlink(slave, &tmp).expect("symlink");
+        std::fs::rename(&tmp, &link).expect("rename");
+    };
+    let pty = || {
+        let pair = nix::pty::openpty(None, None).expect("openpty");
+        // Not inherited by the proxy started next (its copy would keep the master open, and the
+        // device could never vanish).
+        for fd in [&pair.master, &pair.slave] {
+            let cloexec = nix::fcntl::FcntlArg::F_SETFD(nix::fcntl::FdFlag::FD_CLOEXEC);
+            nix::fcntl::fcntl(fd, cloexec).expect("FD_CLOEXEC");
+        }
+        let mut tio = tcgetattr(&pair.slave).expect("tcgetattr");
+        cfmakeraw(&mut tio);
+        tcsetattr(&pair.slave, SetArg::TCSANOW, &tio).expect("raw slave");
+        pair
+    };
+    let first = pty();
+    publish(&nix::unistd::ttyname(&first.slave).expect("ttyname"));
+    thread::spawn(move || {
+        let mut pair = Some(first);
+        let mut count = 0u32;
+        for life in 0..2 {
+            let p = pair.take().unwrap_or_else(pty);
+            if life > 0 {
+                publish(&nix::unistd::ttyname(&p.slave).expect("ttyname"));
+            }
+            let _slave = p.slave;
+            let mut master = File::from(p.master);
+            let mut line = Vec::new();
+            'serve: while !stop2.load(Ordering::SeqCst) {
+                let Some(commands) = next_commands(&mut master, &mut line) else {
+                    break;
+                };
+                for line in commands {
+                    let mut reply = if line.starts_with(b"BX") {
+                        count += 1;
+                        bx(4, count)
+                    } else if line.starts_with(b"VER") {
+                        ascii("Fake Aurora\nSerial Number: FAKE-0001\n")
+                    } else {
+                        b"OKAYA896\r".to_vec()
+                    };
+                    let vanish = life == 0 && count == 3 && reply.starts_with(&[0xC4, 0xA5]);
+                    if vanish {
+                        reply.truncate(60); // inside the second tool's pose
+                    }
+                    let _ = master.write_all(&reply);
+                    sent2.lock().expect("lock").extend_from_slice(&reply);
+                    if vanish {
+                        thread::sleep(Duration::from_millis(50));
+                        break 'serve;
+                    }
+                }
+            }
+            drop(master);
+            thread::sleep(Duration::from_millis(500));
+        }
+    });
+    (sent, stop)
+}
+
+/// The device vanishes inside a reply while the session runs at 115200 (finding 4) and returns
+/// at that rate: the proxy reopens the port at 115200 and the client, still at 115200, is heard
+/// again; the bytes of the reply cut short reach the client (before its next command), and the
+/// client got exactly the bytes the device sent, all of them in the log.
+#[test]
+fn a_device_vanishing_mid_reply_returns_at_115200_and_nothing_is_lost() {
+    let t = Duration::from_secs(10);
+    let dir = tempfile::tempdir().expect("tempdir");
+    let device = dir.path().join("by-id");
+    let (sent, stop) = vanishing_device(device.clone());
+    let (proxy, link, log_path) = start_proxy(dir.path(), &device, &["--device-timeout", "30"]);
+    let mut c = RawClient::open(&link);
+    assert_eq!(c.ask("INIT:"), "OKAYA896\r");
+    assert_eq!(c.ask("COMM:50000"), "OKAYA896\r");
+    c.set_baud(nix::sys::termios::BaudRate::B115200);
+    for _ in 0..2 {
+        c.send("BX:0801");
+        let _ = c.read_bx(t);
+    }
+    // The third reply is cut by the device vanishing; the client keeps asking until a whole
+    // reply comes again.
+    c.send("BX:0801");
+    let mut got = c.try_read_line(Duration::from_millis(500));
+    let deadline = Instant::now() + Duration::from_secs(15);
+    let whole = |got: &[u8]| {
+        let at = got.windows(2).rposition(|w| w == [0xC4, 0xA5]);
+        at.is_some_and(|i| BxReply::decode(&got[i..]).is_ok())
+    };
+    while !whole(&got) && Instant::now() < deadline {
+        c.send("BX:0801");
+        got.extend(c.try_read_line(Duration::from_millis(500)));
+        got.extend(c.try_read_line(Duration::from_millis(100)));
+    }
+    drop(c);
+    let (status, stderr) = proxy.terminate(Duration::from_secs(20));
+    stop.store(true, Ordering::SeqCst);
+    assert!(status.success(), "{stderr}");
+    assert!(whole(&got), "never heard again: {got:02X?}\n{stderr}");
+    assert!(
+        got.starts_with(&bx(4, 3)[..60]),
+        "the cut reply's bytes came first"
+    );
+    assert!(stderr.contains("at 115200 baud"), "{stderr}");
+    let log = read_log(&log_path);
+    let sent = sent.lock().expect("lock").clone();
+    // All but the two `VER 0` answers (to the proxy's start-up and reopen probes) are in the log.
+    let ver = ascii("Fake Aurora\nSerial Number: FAKE-0001\n").len();
+    assert_eq!(log.from_device.len() + 2 * ver, sent.len());
+    assert_eq!(
+        log.to_client, log.from_device,
+        "every device byte reached the client"
+    );
+    assert!(
+        log.events
+            .iter()
+            .any(|e| matches!(e, emcal_log::Event::DeviceReconnected { .. })),
+        "{:?}",
+        log.events
+    );
 }

@@ -314,3 +314,24 @@ impl RawClient {
         String::from_utf8_lossy(&self.read_line(Duration::from_secs(5))).into_owned()
     }
 }
+
+/// One turn of a fake device on a pty master: waits up to 50 ms for bytes and returns the
+/// commands they complete (each up to its CR; a partial one stays in `line`). `None` once the
+/// pty is gone.
+pub fn next_commands(master: &mut File, line: &mut Vec<u8>) -> Option<Vec<Vec<u8>>> {
+    use nix::poll::{PollFd, PollFlags, PollTimeout, poll};
+    let mut fds = [PollFd::new(master.as_fd(), PollFlags::POLLIN)];
+    if poll(&mut fds, PollTimeout::from(50u16)).unwrap_or(0) == 0 {
+        return Some(Vec::new());
+    }
+    let mut buf = [0u8; 256];
+    let n = master.read(&mut buf).ok()?;
+    let mut done = Vec::new();
+    for &b in &buf[..n] {
+        line.push(b);
+        if b == b'\r' {
+            done.push(std::mem::take(line));
+        }
+    }
+    Some(done)
+}

@@ -4,8 +4,7 @@
 //! killed with SIGKILL.
 
 use std::fs::File;
-use std::io::{Read, Write};
-use std::os::fd::AsFd;
+use std::io::Write;
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::sync::Arc;
@@ -20,8 +19,8 @@ use emcal_ndi::crc16;
 use nix::sys::termios::{BaudRate, SetArg, cfmakeraw, tcgetattr, tcsetattr};
 
 use crate::proxy_common::{
-    RawClient, SIM_SERIAL, assert_calibration_refused_unless_forced, read_log, start_proxy,
-    write_calibration,
+    RawClient, SIM_SERIAL, assert_calibration_refused_unless_forced, next_commands, read_log,
+    start_proxy, write_calibration,
 };
 use crate::util::{emcal, python, python_script, run_with_timeout, start_sim, wait_deadline};
 
@@ -146,23 +145,13 @@ fn fake_device() -> (PathBuf, Sent, Arc<AtomicBool>) {
     thread::spawn(move || {
         let _slave = pair.slave; // kept open: no hang-up between the proxy's opens
         let mut master = File::from(pair.master);
-        let mut buf = [0u8; 256];
         let mut line = Vec::new();
         let mut bx = 0u32;
         while !stop2.load(Ordering::SeqCst) {
-            let mut fds = [nix::poll::PollFd::new(
-                master.as_fd(),
-                nix::poll::PollFlags::POLLIN,
-            )];
-            if nix::poll::poll(&mut fds, nix::poll::PollTimeout::from(50u16)).unwrap_or(0) == 0 {
-                continue;
-            }
-            let Ok(n) = master.read(&mut buf) else { break };
-            for &b in &buf[..n] {
-                line.push(b);
-                if b != b'\r' {
-                    continue;
-                }
+            let Some(commands) = next_commands(&mut master, &mut line) else {
+                break;
+            };
+            for line in commands {
                 let reply = if line.starts_with(b"BX") {
                     bx += 1;
                     let mut r = BxReply {
@@ -190,7 +179,6 @@ fn fake_device() -> (PathBuf, Sent, Arc<AtomicBool>) {
                 };
                 let _ = master.write_all(&reply);
                 sent2.lock().expect("lock").push(reply);
-                line.clear();
             }
         }
     });

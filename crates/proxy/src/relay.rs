@@ -349,6 +349,8 @@ impl Relay {
         self.cmd_len = 0;
         if self.restore.is_none() {
             self.reset_framing();
+            // Held bytes were meant for the client that left (a closed port reads nothing).
+            self.rewriter = PoseRewriter::new();
         }
     }
 
@@ -356,7 +358,9 @@ impl Relay {
         self.pending = Pending::None;
         self.framer.cancel();
         while !matches!(self.framer.next_event(), ReplyEvent::NeedMore) {}
-        self.rewriter = PoseRewriter::new();
+        // Bytes held from a reply cut short (the device vanished inside it) are kept: they go to
+        // the client before its next command, unchanged.
+        self.rewriter.start(RewriteFormat::Passthrough);
         self.fixes.clear();
     }
 

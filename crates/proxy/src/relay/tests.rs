@@ -594,18 +594,24 @@ fn tx_with_data_after_disabled_is_logged_and_undecodable_replies_counted() {
     assert_eq!(r.stats().undecoded_replies, 1);
 }
 
+/// A correcting relay after `BX` and the first 20 bytes of its reply (cut inside the first pose:
+/// 11 pose bytes held, 9 bytes out).
+fn cut_inside_the_first_pose() -> (Vec<u8>, Relay, Mock) {
+    let reply = bx_reply();
+    let mut r = relay(Some(corrector()));
+    let mut io = Mock::default();
+    r.on_client_bytes(b"BX:080100EC\r", None, &mut io).unwrap();
+    r.on_device_bytes(&reply[..20], Instant::now(), &mut io)
+        .unwrap();
+    (reply, r, io)
+}
+
 /// Finding 1 (replaces the rewriter's `start_mid_reply_loses_nothing`, which asserted that held
 /// bytes of a reply cut short went out in front of the next reply): they go out before the next
 /// command, or once the device has been quiet for `HELD_FLUSH_QUIET`, never glued to a reply.
 #[test]
 fn held_bytes_of_a_reply_cut_short_go_out_before_the_next_command() {
-    let reply = bx_reply();
-    let mut r = relay(Some(corrector()));
-    let mut io = Mock::default();
-    r.on_client_bytes(b"BX:080100EC\r", None, &mut io).unwrap();
-    // Cut inside the first pose: 11 pose bytes held.
-    r.on_device_bytes(&reply[..20], Instant::now(), &mut io)
-        .unwrap();
+    let (reply, mut r, mut io) = cut_inside_the_first_pose();
     assert_eq!(io.client, &reply[..9]);
     r.on_client_bytes(b"TX:0801C19B\r", None, &mut io).unwrap();
     assert_eq!(
@@ -640,4 +646,21 @@ fn held_bytes_of_a_reply_cut_short_go_out_when_the_device_goes_quiet() {
     r.on_device_bytes(&reply[20..], Instant::now(), &mut io)
         .unwrap();
     assert_eq!(io.client, reply);
+}
+
+/// The client closes in the middle of a reply and a new one opens: the old reply's held bytes
+/// are not handed to the new client (a closed port reads nothing); after the device is reopened
+/// they are kept and delivered (the same client is still there).
+#[test]
+fn held_bytes_go_to_the_client_that_was_waiting_for_them_only() {
+    let (reply, mut r, mut io) = cut_inside_the_first_pose();
+    r.client_changed();
+    assert_eq!(r.deadline(), None, "nothing held for the new client");
+    r.on_client_bytes(b"TX:0801C19B\r", None, &mut io).unwrap();
+    assert_eq!(io.client, &reply[..9]);
+    // The device vanishes inside a reply and is reopened: the bytes wait for the next command.
+    let (reply, mut r, mut io) = cut_inside_the_first_pose();
+    r.device_reopened(DEFAULT_BAUD);
+    r.on_client_bytes(b"TX:0801C19B\r", None, &mut io).unwrap();
+    assert_eq!(io.client, &reply[..20]);
 }
