@@ -9,9 +9,9 @@
 //! [`SafetyBound`] is not applied ([`Outcome::BoundExceeded`]). Uncorrected poses are returned
 //! bit-identical.
 //!
-//! Continuity ([`edge_taper`]): where the correction stops (the box's faces, the safety bound) it
-//! would jump from the whole correction to none, and a tool crossing a face would jump by it. So
-//! the correction is scaled down smoothly to zero over [`Corrector::edge_taper_mm`] inside each
+//! Continuity ([`edge_taper`], opt-in with [`Corrector::with_edge_taper`]): where the correction
+//! stops (the box's faces, the safety bound) it would jump from the whole correction to none, and
+//! a tool crossing a face would jump by it. With a taper the correction is scaled down smoothly to zero over [`Corrector::edge_taper_mm`] inside each
 //! face (at most a tenth of the box's width on that axis; not when clamping, which has no face),
 //! and over the last [`BOUND_TAPER`] of the safety bound. The fit's own data lie below
 //! `1 / BOUND_FACTOR` of the bound, so the bound's taper never touches them. The per-frame path ([`Corrector::correct`], [`Corrector::correct_ndi`])
@@ -138,7 +138,10 @@ pub struct Corrector {
     /// the pose unchanged.
     pub clamp_outside: bool,
     /// Depth inside the box's faces over which the correction tapers to zero ([`edge_taper`]),
-    /// mm; 0 turns the taper off. Ignored with [`Corrector::clamp_outside`].
+    /// mm; 0 (the default) turns both tapers off (the box's and the bound's). The box's taper is
+    /// ignored with [`Corrector::clamp_outside`]. Off by default: a taper inside the box gives up
+    /// part of the correction where the fit has data (the accuracy tests of the workspace lose
+    /// up to several tenths of a mm with [`EDGE_TAPER_MM`]); see `docs/reliability.md`.
     pub edge_taper_mm: f64,
 }
 
@@ -149,11 +152,11 @@ impl Corrector {
             model,
             bound,
             clamp_outside: false,
-            edge_taper_mm: EDGE_TAPER_MM,
+            edge_taper_mm: 0.0,
         }
     }
 
-    /// Sets [`Corrector::edge_taper_mm`].
+    /// Sets [`Corrector::edge_taper_mm`] ([`EDGE_TAPER_MM`] is the depth the tests use).
     pub fn with_edge_taper(mut self, margin_mm: f64) -> Corrector {
         self.edge_taper_mm = margin_mm;
         self
@@ -178,6 +181,9 @@ impl Corrector {
         };
         if !self.bound.allows(&pred) {
             return Err(Outcome::BoundExceeded);
+        }
+        if self.edge_taper_mm.is_nan() || self.edge_taper_mm <= 0.0 {
+            return Ok(pred);
         }
         let edge = if self.clamp_outside {
             1.0
@@ -355,6 +361,7 @@ mod tests {
     #[test]
     fn crossing_a_box_face_does_not_jump() {
         let (c, _) = corrector("bernstein:3");
+        let c = c.with_edge_taper(EDGE_TAPER_MM);
         let b = *c.model.bounds();
         let step = 0.05;
         for axis in 0..3 {
@@ -382,7 +389,8 @@ mod tests {
 
     #[test]
     fn crossing_the_safety_bound_does_not_jump() {
-        let (mut c, _) = corrector("bernstein:3");
+        let (c, _) = corrector("bernstein:3");
+        let mut c = c.with_edge_taper(EDGE_TAPER_MM);
         // A bound the field crosses along the path (|ê| varies by a few mm along x).
         let from = Vector3::new(-70.0, 0.0, -160.0);
         let to = Vector3::new(70.0, 0.0, -160.0);
