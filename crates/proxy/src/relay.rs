@@ -58,6 +58,10 @@ const HELD_CLIENT_MAX: usize = 4096;
 pub const PARTIALLY_OUT_OF_VOLUME: u32 = 0x80;
 /// The default 9600 baud after any reset.
 pub const DEFAULT_BAUD: u32 = 9600;
+/// Device silence after which the bytes the rewriter still holds (a reply cut short: a byte lost
+/// on the line) go to the client unchanged, as a cable would have delivered them. Longer than any
+/// pause inside a reply of a working device; a new command flushes them at once.
+pub const HELD_FLUSH_QUIET: Duration = Duration::from_millis(100);
 /// A reply outstanding without a byte for this long no longer holds back a client's break.
 pub const STALLED_REPLY: Duration = Duration::from_secs(1);
 
@@ -183,6 +187,9 @@ enum Pending {
     None,
     Bx,
     Tx,
+    /// BX or TX asking for a layout other than transforms alone (reply options beyond
+    /// 0x0001/0x0800, e.g. Polaris tool info or marker positions): passed through byte-exact.
+    OtherLayout,
     Comm(u32),
     Ver0,
     Reset,
@@ -213,6 +220,12 @@ pub struct RelayStats {
     /// Tools of logged replies beyond the record's capacity (the first 16 of a reply are logged;
     /// the wire carries all of them).
     pub dropped_tools: u64,
+    /// BX/TX replies whose command asked for another layout than transforms alone (reply options
+    /// other than 0x0001 and 0x0801): forwarded byte-exact, uncorrected, only in the serial log.
+    pub other_layout_replies: u64,
+    /// BX/TX replies with a right CRC that do not decode as transforms: forwarded as they came
+    /// (the rewriter stops at the first field it cannot parse), only in the serial log.
+    pub undecoded_replies: u64,
 }
 
 /// The relay state machine. See the module docs.
@@ -311,7 +324,35 @@ impl Relay {
 
     /// When [`Relay::poll`] must run next, if a timer is armed.
     pub fn deadline(&self) -> Option<Instant> {
-        self.restore.map(|r| r.deadline)
+        self.restore
+            .map(|r| r.deadline)
+            .or_else(|| self.held_deadline())
+    }
+
+    /// When the bytes the rewriter holds go out if the device stays quiet.
+    fn held_deadline(&self) -> Option<Instant> {
+        if self.rewriter.held() == 0 {
+            return None;
+        }
+        self.last_activity.map(|t| t + HELD_FLUSH_QUIET)
+    }
+
+    /// Writes the bytes the rewriter still holds to the client, unchanged (the reply was cut
+    /// short, or its rest comes late); the rest of that reply passes through unchanged.
+    fn flush_held<I: RelayIo>(&mut self, io: &mut I) -> io::Result<()> {
+        if self.rewriter.held() == 0 {
+            return Ok(());
+        }
+        let n = self
+            .rewriter
+            .flush(&mut self.out)
+            .map_err(|e| io::Error::other(format!("pose rewriter: {e}")))?;
+        let bytes = self.out.get(..n).unwrap_or(&[]);
+        if !bytes.is_empty() {
+            io.to_client(bytes)?;
+            io.serial(SerialDirection::ToClient, io.wall_ns(), bytes);
+        }
+        Ok(())
     }
 
     /// The rate the device port is at now (the last COMM the device accepted, or 9600).
@@ -332,6 +373,8 @@ impl Relay {
         self.cmd_len = 0;
         if self.restore.is_none() {
             self.reset_framing();
+            // Held bytes were meant for the client that left (a closed port reads nothing).
+            self.rewriter = PoseRewriter::new();
         }
     }
 
@@ -339,7 +382,9 @@ impl Relay {
         self.pending = Pending::None;
         self.framer.cancel();
         while !matches!(self.framer.next_event(), ReplyEvent::NeedMore) {}
-        self.rewriter = PoseRewriter::new();
+        // Bytes held from a reply cut short (the device vanished inside it) are kept: they go to
+        // the client before its next command, unchanged.
+        self.rewriter.start(RewriteFormat::Passthrough);
         self.fixes.clear();
     }
 
@@ -411,6 +456,9 @@ impl Relay {
             io.serial(SerialDirection::ToClient, io.wall_ns(), &reply);
             return Ok(());
         }
+        // What a reply cut short left held goes out before the next command (never glued to the
+        // next reply).
+        self.flush_held(io)?;
         io.to_device(cmd)?;
         io.serial(SerialDirection::ToDevice, io.wall_ns(), cmd);
         self.last_activity = Some(Instant::now());
@@ -524,7 +572,10 @@ impl Relay {
             return self.switch_baud(DEFAULT_BAUD, io);
         }
         match pending {
-            Pending::Bx | Pending::Tx if !crc_ok => self.stats.bad_crc_replies += 1,
+            Pending::Bx | Pending::Tx | Pending::OtherLayout if !crc_ok => {
+                self.stats.bad_crc_replies += 1;
+            }
+            Pending::OtherLayout => self.stats.other_layout_replies += 1,
             Pending::Bx | Pending::Tx => self.log_frame(pending, kind, log_time, io),
             Pending::Comm(bps) if self.framer.frame() == OKAY_BYTES => {
                 // The device switches right after its OKAY: so do we.
@@ -560,6 +611,9 @@ impl Relay {
             _ => false,
         };
         if !decoded {
+            if kind != ReplyKind::Ascii || !self.framer.frame().starts_with(b"ERROR") {
+                self.stats.undecoded_replies += 1;
+            }
             return;
         }
         let (raw, dropped) = raw.finish();
@@ -585,9 +639,24 @@ impl Relay {
     }
 }
 
-/// What a command is, by its name (the leading `[A-Za-z0-9]` run, any case).
+/// What a command is, by its name (the leading `[A-Za-z0-9]` run, any case). Whitespace and LF in
+/// front of the name are skipped: a client that ends its commands with CR LF puts the LF in front
+/// of its next command (the bytes are forwarded as sent; only the classification skips it).
 fn classify(cmd: &[u8]) -> (Pending, ReplyExpectation, RewriteFormat) {
+    let start = cmd
+        .iter()
+        .position(|b| !matches!(b, b'\n' | b' ' | b'\t'))
+        .unwrap_or(cmd.len());
+    let cmd = cmd.get(start..).unwrap_or_default();
     let head = CommandHead::of(cmd);
+    let pose = head.is("BX") || head.is("TX");
+    if pose && !transforms_only(cmd, head.name.len()) {
+        return (
+            Pending::OtherLayout,
+            head.reply_expectation(),
+            RewriteFormat::Passthrough,
+        );
+    }
     let pending = if head.is("BX") {
         Pending::Bx
     } else if head.is("TX") {
@@ -604,6 +673,28 @@ fn classify(cmd: &[u8]) -> (Pending, ReplyExpectation, RewriteFormat) {
         Pending::Other
     };
     (pending, head.reply_expectation(), head.rewrite_format())
+}
+
+/// The reply option of a BX/TX command (`name_len` bytes of name first), or `None` when its
+/// parameters cannot be read. `BX:<opt><crc>`, `BX <opt>`; `BX:<crc>` and `BX ` ask for the
+/// default 0x0001.
+fn reply_option(cmd: &[u8], name_len: usize) -> Option<u16> {
+    let rest = cmd.get(name_len + 1..).unwrap_or_default();
+    let digits = rest.iter().take_while(|b| b.is_ascii_hexdigit()).count();
+    let ends = |n: usize| matches!(rest.get(n), None | Some(b'\r'));
+    let option = match (cmd.get(name_len), digits) {
+        (None | Some(b'\r'), _) => return Some(0x0001),
+        (Some(b':'), 4) | (Some(b' '), 0) if ends(digits) => return Some(0x0001),
+        (Some(b':'), 8) | (Some(b' '), 4) if ends(digits) => rest.get(..4)?,
+        _ => return None,
+    };
+    u16::from_str_radix(std::str::from_utf8(option).ok()?, 16).ok()
+}
+
+/// Whether a BX/TX command asks for transforms alone (reply option 0x0001, optionally with
+/// 0x0800 "report all"), the one layout the rewriter and the decoders read.
+fn transforms_only(cmd: &[u8], name_len: usize) -> bool {
+    reply_option(cmd, name_len).is_some_and(|o| o & 0x0001 != 0 && o & !0x0801 == 0)
 }
 
 #[cfg(test)]

@@ -606,3 +606,173 @@ fn the_distortion_flag_changes_only_status_and_crc_while_the_alarm_lasts() {
     assert!((200..=205).contains(&last), "{last}");
     assert_eq!(flagged.monitor().map(|m| m.raised()), Some(1));
 }
+
+/// A BX reply with a right header and body CRC around `body`.
+fn bx_frame(body: &[u8]) -> Vec<u8> {
+    let n = u16::try_from(body.len()).unwrap();
+    let mut v = vec![0xC4, 0xA5];
+    v.extend(n.to_le_bytes());
+    v.extend(crc16(&v).to_le_bytes());
+    v.extend(body);
+    v.extend(crc16(body).to_le_bytes());
+    v
+}
+
+#[test]
+fn bx_with_another_reply_option_passes_through_byte_exact_and_is_counted() {
+    // Option 0x0008 (tool marker positions, Polaris): after the status come markers, not a
+    // transform, although they look like one (a unit quaternion and a point in the box).
+    let mut body = vec![1u8, 0x0A, 0x01];
+    for v in [1.0f32, 0.0, 0.0, 0.0, 10.0, -20.0, -200.0, 0.0, 0.0, 0.0] {
+        body.extend(v.to_le_bytes());
+    }
+    body.extend([0u8; 2]);
+    let reply = bx_frame(&body);
+    for cmd in [
+        &b"BX 0008\r"[..],
+        b"BX 0009\r",
+        b"bx:00031234\r",
+        b"BX 0801x\r",
+    ] {
+        let mut r = relay(Some(corrector()));
+        let mut io = Mock::default();
+        r.on_client_bytes(cmd, None, &mut io).unwrap();
+        feed_bytewise(&mut r, &reply, &mut io);
+        assert_eq!(io.client, reply, "{:?}", String::from_utf8_lossy(cmd));
+        assert!(io.frames.is_empty());
+        assert_eq!(r.stats().other_layout_replies, 1);
+        assert_eq!(r.stats().correction.corrected, 0);
+    }
+}
+
+#[test]
+fn reply_options_are_read_in_both_command_forms() {
+    for (cmd, want) in [
+        (&b"BX:080100EC\r"[..], Some(0x0801)),
+        (b"BX 0801\r", Some(0x0801)),
+        (b"BX:0008ABCD\r", Some(0x0008)),
+        (b"BX 0003\r", Some(0x0003)),
+        (b"BX\r", Some(0x0001)),
+        (b"BX \r", Some(0x0001)),
+        (b"BX:8F59\r", Some(0x0001)),
+        (b"TX:0801C19B\r", Some(0x0801)),
+        (b"BX 08\r", None),
+    ] {
+        assert_eq!(
+            reply_option(cmd, 2),
+            want,
+            "{:?}",
+            String::from_utf8_lossy(cmd)
+        );
+    }
+}
+
+#[test]
+fn a_crlf_client_is_corrected_and_logged_on_every_command() {
+    let mut r = relay(Some(corrector()));
+    let mut io = Mock::default();
+    for _ in 0..3 {
+        r.on_client_bytes(b"BX:080100EC\r\n", None, &mut io)
+            .unwrap();
+        feed_bytewise(&mut r, &bx_reply(), &mut io);
+    }
+    assert_eq!(io.device, b"BX:080100EC\r\n".repeat(3)[..38].to_vec());
+    assert_eq!(io.frames.len(), 3, "every reply logged");
+    assert_eq!(r.stats().correction.corrected, 3);
+}
+
+#[test]
+fn tx_with_data_after_disabled_is_logged_and_undecodable_replies_counted() {
+    let mut r = relay(Some(corrector()));
+    let mut io = Mock::default();
+    r.on_client_bytes(b"TX:0801C19B\r", None, &mut io).unwrap();
+    let good = tx_reply();
+    let text = &good[..good.len() - 5];
+    let extra = [b"010BDISABLED00000031\n", &text[2..]].concat();
+    let mut with_disabled = extra.clone();
+    with_disabled[1] = b'2';
+    let reply = encoded(std::str::from_utf8(&with_disabled).unwrap());
+    r.on_device_bytes(&reply, Instant::now(), &mut io).unwrap();
+    assert_eq!(io.frames.len(), 1, "logged");
+    assert_eq!(io.frames[0].0.len(), 2);
+    assert_eq!(r.stats().correction.corrected, 1);
+    // A BX whose handle status is unknown: forwarded, counted, not a frame.
+    r.on_client_bytes(b"BX:080100EC\r", None, &mut io).unwrap();
+    let reply = bx_frame(&[1, 0x0A, 0x08, 0, 0]);
+    let before = io.client.len();
+    r.on_device_bytes(&reply, Instant::now(), &mut io).unwrap();
+    assert_eq!(&io.client[before..], &reply[..]);
+    assert_eq!(io.frames.len(), 1);
+    assert_eq!(r.stats().undecoded_replies, 1);
+}
+
+/// A correcting relay after `BX` and the first 20 bytes of its reply (cut inside the first pose:
+/// 11 pose bytes held, 9 bytes out).
+fn cut_inside_the_first_pose() -> (Vec<u8>, Relay, Mock) {
+    let reply = bx_reply();
+    let mut r = relay(Some(corrector()));
+    let mut io = Mock::default();
+    r.on_client_bytes(b"BX:080100EC\r", None, &mut io).unwrap();
+    r.on_device_bytes(&reply[..20], Instant::now(), &mut io)
+        .unwrap();
+    (reply, r, io)
+}
+
+/// Finding 1 (replaces the rewriter's `start_mid_reply_loses_nothing`, which asserted that held
+/// bytes of a reply cut short went out in front of the next reply): they go out before the next
+/// command, or once the device has been quiet for `HELD_FLUSH_QUIET`, never glued to a reply.
+#[test]
+fn held_bytes_of_a_reply_cut_short_go_out_before_the_next_command() {
+    let (reply, mut r, mut io) = cut_inside_the_first_pose();
+    assert_eq!(io.client, &reply[..9]);
+    r.on_client_bytes(b"TX:0801C19B\r", None, &mut io).unwrap();
+    assert_eq!(
+        io.client,
+        &reply[..20],
+        "delivered before the command went out"
+    );
+    let tx = tx_reply();
+    r.on_device_bytes(&tx, Instant::now(), &mut io).unwrap();
+    assert_eq!(io.client.len(), 20 + tx.len());
+    assert!(
+        TxReply::decode(&io.client[20..]).is_ok(),
+        "the TX reply stands alone"
+    );
+}
+
+#[test]
+fn held_bytes_of_a_reply_cut_short_go_out_when_the_device_goes_quiet() {
+    let reply = bx_reply();
+    let mut r = relay(Some(corrector()));
+    let mut io = Mock::default();
+    r.on_client_bytes(b"BX:080100EC\r", None, &mut io).unwrap();
+    let at = Instant::now();
+    r.on_device_bytes(&reply[..20], at, &mut io).unwrap();
+    assert_eq!(r.deadline(), Some(at + HELD_FLUSH_QUIET));
+    r.poll(at + HELD_FLUSH_QUIET / 2, &mut io).unwrap();
+    assert_eq!(io.client, &reply[..9], "a short pause inside a reply holds");
+    r.poll(at + HELD_FLUSH_QUIET, &mut io).unwrap();
+    assert_eq!(io.client, &reply[..20], "quiet: delivered unchanged");
+    assert_eq!(r.deadline(), None);
+    // The rest, if it comes late, passes unchanged.
+    r.on_device_bytes(&reply[20..], Instant::now(), &mut io)
+        .unwrap();
+    assert_eq!(io.client, reply);
+}
+
+/// The client closes in the middle of a reply and a new one opens: the old reply's held bytes
+/// are not handed to the new client (a closed port reads nothing); after the device is reopened
+/// they are kept and delivered (the same client is still there).
+#[test]
+fn held_bytes_go_to_the_client_that_was_waiting_for_them_only() {
+    let (reply, mut r, mut io) = cut_inside_the_first_pose();
+    r.client_changed();
+    assert_eq!(r.deadline(), None, "nothing held for the new client");
+    r.on_client_bytes(b"TX:0801C19B\r", None, &mut io).unwrap();
+    assert_eq!(io.client, &reply[..9]);
+    // The device vanishes inside a reply and is reopened: the bytes wait for the next command.
+    let (reply, mut r, mut io) = cut_inside_the_first_pose();
+    r.device_reopened(DEFAULT_BAUD);
+    r.on_client_bytes(b"TX:0801C19B\r", None, &mut io).unwrap();
+    assert_eq!(io.client, &reply[..20]);
+}
