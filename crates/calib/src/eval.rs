@@ -17,7 +17,8 @@ use serde::Serialize;
 use crate::clock::Timing;
 use crate::logs::LogData;
 use crate::pairing::Pairing;
-use crate::{Error, MAX_GAP_NS, Result};
+use crate::tracks::REFERENCE_GAP;
+use crate::{Error, Result};
 
 /// Error magnitudes of the evaluated frames, frame by frame.
 #[derive(Clone, Debug, Default)]
@@ -154,7 +155,7 @@ pub fn evaluate_frames(
     sessions: &[Session],
 ) -> Result<Evaluation> {
     let (f_a, f_b) = crate::calibfile::registration(calibration)?;
-    let pairs = pair_at_latency(sessions, calibration.latency_ms, MAX_GAP_NS);
+    let pairs = pair_at_latency(sessions, calibration.latency_ms, REFERENCE_GAP);
     let mut ev = Evaluation::default();
     for (_, _, pair) in &pairs {
         let truth = truth_pose(&f_a, &f_b, &pair.reference);

@@ -6,11 +6,15 @@
 //! frame.
 
 use emcal_math::correction::{Corrector, Outcome};
-use emcal_math::{Pose, Session, Stamped, pose::pose_from_ndi};
+use emcal_math::{DEFAULT_MAX_GAP_PERIODS, GapLimit, Pose, Session, Stamped, pose::pose_from_ndi};
 
 use crate::logs::{LogData, ToolObs};
 use crate::pairing::Pairing;
-use crate::{Error, Result};
+use crate::{Error, MAX_GAP_NS, Result};
+
+/// The reference gaps interpolated across: at most [`MAX_GAP_NS`] and at most
+/// [`DEFAULT_MAX_GAP_PERIODS`] local reference periods ([`GapLimit`]).
+pub const REFERENCE_GAP: GapLimit = GapLimit::new(MAX_GAP_NS, DEFAULT_MAX_GAP_PERIODS);
 
 /// Counts of frames dropped while building tracks (for diagnostics and the report).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]

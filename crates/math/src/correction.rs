@@ -17,8 +17,12 @@ use crate::Pose;
 use crate::field::{ErrorField, ErrorSample, Model};
 use crate::pose::same_hemisphere;
 
-/// How much larger than the largest error seen in the fit data a correction may be: factor.
+/// How much larger than the [`BOUND_PERCENTILE`] of the errors seen in the fit data a correction
+/// may be: factor.
 pub const BOUND_FACTOR: f64 = 1.5;
+/// The percentile of the fit data's error magnitudes the bound starts from (not the largest: one
+/// bad frame must not widen it).
+pub const BOUND_PERCENTILE: f64 = 99.5;
 /// Added to the position bound (mm), so that a nearly error-free fit still corrects its noise.
 pub const BOUND_MARGIN_MM: f64 = 1.0;
 /// Added to the orientation bound (degrees).
@@ -35,19 +39,20 @@ pub struct SafetyBound {
 }
 
 impl SafetyBound {
-    /// The bound derived from fit data: `BOUND_FACTOR ×` the largest error magnitude seen, plus
-    /// [`BOUND_MARGIN_MM`] / [`BOUND_MARGIN_DEG`]. A model asking for more than anything in its
-    /// own data (plus half again) is extrapolating wildly: the frame is better left raw.
+    /// The bound derived from fit data: `BOUND_FACTOR ×` the [`BOUND_PERCENTILE`] of the error
+    /// magnitudes seen (nearest rank, over the finite samples), plus [`BOUND_MARGIN_MM`] /
+    /// [`BOUND_MARGIN_DEG`]. A model asking for more than nearly anything in its own data (plus
+    /// half again) is extrapolating wildly: the frame is better left raw. With fewer than 200
+    /// samples the percentile is the largest.
     pub fn from_samples(samples: &[ErrorSample]) -> SafetyBound {
-        let finite = samples.iter().filter(|s| s.is_finite());
-        let (mut p, mut o) = (0.0f64, 0.0f64);
-        for s in finite {
-            p = p.max(s.e.norm());
-            o = o.max(s.r.norm().to_degrees());
-        }
+        let (mut p, mut o): (Vec<f64>, Vec<f64>) = samples
+            .iter()
+            .filter(|s| s.is_finite())
+            .map(|s| (s.e.norm(), s.r.norm().to_degrees()))
+            .unzip();
         SafetyBound {
-            position_mm: BOUND_FACTOR * p + BOUND_MARGIN_MM,
-            orientation_deg: BOUND_FACTOR * o + BOUND_MARGIN_DEG,
+            position_mm: BOUND_FACTOR * percentile(&mut p, BOUND_PERCENTILE) + BOUND_MARGIN_MM,
+            orientation_deg: BOUND_FACTOR * percentile(&mut o, BOUND_PERCENTILE) + BOUND_MARGIN_DEG,
         }
     }
 
@@ -57,6 +62,17 @@ impl SafetyBound {
         let r = Vector3::new(pred[3], pred[4], pred[5]).norm().to_degrees();
         e <= self.position_mm && r <= self.orientation_deg
     }
+}
+
+/// The nearest-rank `pct` percentile of `v` (reordered); 0 when empty.
+fn percentile(v: &mut [f64], pct: f64) -> f64 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    let rank = ((pct / 100.0) * v.len() as f64).ceil() as usize;
+    let k = rank.clamp(1, v.len()) - 1;
+    let (_, x, _) = v.select_nth_unstable_by(k, f64::total_cmp);
+    *x
 }
 
 /// What [`Corrector::correct`] did with a pose.
@@ -354,9 +370,34 @@ mod tests {
     fn bound_from_samples() {
         let (_, s) = corrector("bernstein:1");
         let b = SafetyBound::from_samples(&s);
-        let max = s.iter().map(|s| s.e.norm()).fold(0.0, f64::max);
-        assert!((b.position_mm - (1.5 * max + 1.0)).abs() < 1e-12);
-        assert!(b.allows(&[max, 0.0, 0.0, 0.0, 0.0, 0.0]));
-        assert!(!b.allows(&[2.0 * max + 1.0, 0.0, 0.0, 0.0, 0.0, 0.0]));
+        let mut mags: Vec<f64> = s.iter().map(|s| s.e.norm()).collect();
+        mags.sort_by(f64::total_cmp);
+        let rank = (0.995 * mags.len() as f64).ceil() as usize;
+        let q = mags[rank - 1];
+        assert!(mags.len() >= 200 && q < mags[mags.len() - 1]);
+        assert!((b.position_mm - (1.5 * q + 1.0)).abs() < 1e-12);
+        assert!(b.allows(&[q, 0.0, 0.0, 0.0, 0.0, 0.0]));
+        assert!(!b.allows(&[2.0 * q + 1.0, 0.0, 0.0, 0.0, 0.0, 0.0]));
+    }
+
+    #[test]
+    fn one_bad_frame_does_not_widen_the_bound() {
+        let (_, s) = corrector("bernstein:1");
+        let clean = SafetyBound::from_samples(&s);
+        let mut bad = s.clone();
+        bad.push(ErrorSample::new(
+            s[0].p,
+            Vector3::new(80.0, 0.0, 0.0),
+            Vector3::new(0.0, 0.3, 0.0),
+        ));
+        let b = SafetyBound::from_samples(&bad);
+        assert!(
+            b.position_mm <= clean.position_mm * 1.01,
+            "{b:?} vs {clean:?}"
+        );
+        assert!(b.orientation_deg <= clean.orientation_deg * 1.01);
+        // Small data: the largest error still counts.
+        let few = SafetyBound::from_samples(&bad[bad.len() - 10..]);
+        assert!((few.position_mm - (1.5 * 80.0 + 1.0)).abs() < 1e-9);
     }
 }

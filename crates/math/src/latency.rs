@@ -29,7 +29,9 @@
 //! point restarts the search there. The reported latency is the lowest evaluated point of the reported
 //! refinement curve and the reported residual is the objective there.
 
-use crate::interp::{DEFAULT_MAX_GAP_NS, Session, interpolate, pair_at_latency};
+use crate::interp::{
+    DEFAULT_MAX_GAP_NS, DEFAULT_MAX_GAP_PERIODS, GapLimit, Session, interpolate, pair_at_latency,
+};
 use crate::registration::{
     PosePair, Registration, RegistrationOptions, combined_residuals, median_residuals,
     refine_huber, refine_registration, register,
@@ -49,6 +51,9 @@ pub struct LatencyOptions {
     pub tolerance_ms: f64,
     /// Longest reference gap interpolated across, ns. 0.5 s.
     pub max_gap_ns: i64,
+    /// Longest reference gap interpolated across, in local reference periods
+    /// ([`GapLimit`](crate::interp::GapLimit)). 4.
+    pub max_gap_periods: f64,
     /// EM frames (evenly subsampled) per coarse registration. 150.
     pub coarse_pairs: usize,
     /// EM frames (evenly subsampled) for the refinement and the final registration. 3000.
@@ -72,6 +77,7 @@ impl Default for LatencyOptions {
             step_ms: 5.0,
             tolerance_ms: 0.1,
             max_gap_ns: DEFAULT_MAX_GAP_NS,
+            max_gap_periods: DEFAULT_MAX_GAP_PERIODS,
             coarse_pairs: 150,
             refine_pairs: 3000,
             huber_k: 3.0,
@@ -101,6 +107,15 @@ impl LatencyOptions {
     pub fn with_max_gap_ns(mut self, max_gap_ns: i64) -> Self {
         self.max_gap_ns = max_gap_ns;
         self
+    }
+    /// Sets [`max_gap_periods`](Self::max_gap_periods).
+    pub fn with_max_gap_periods(mut self, periods: f64) -> Self {
+        self.max_gap_periods = periods;
+        self
+    }
+    /// Both gap limits as one [`GapLimit`].
+    pub fn gap(&self) -> GapLimit {
+        GapLimit::new(self.max_gap_ns, self.max_gap_periods)
     }
     /// Sets [`coarse_pairs`](Self::coarse_pairs).
     pub fn with_coarse_pairs(mut self, n: usize) -> Self {
@@ -139,6 +154,9 @@ impl LatencyOptions {
         }
         if self.max_gap_ns <= 0 {
             return bad("max_gap_ns", self.max_gap_ns as f64);
+        }
+        if self.max_gap_periods.is_nan() || self.max_gap_periods <= 0.0 {
+            return bad("max_gap_periods", self.max_gap_periods);
         }
         if self.coarse_pairs < 3 || self.refine_pairs < 3 {
             return bad(
@@ -204,7 +222,7 @@ fn pairs_of(
     sessions: &[Session],
     frames: &[(usize, usize)],
     latency_ms: f64,
-    max_gap_ns: i64,
+    gap: GapLimit,
 ) -> Vec<PosePair> {
     let tau_ns = (latency_ms * 1e6).round() as i64;
     frames
@@ -212,8 +230,7 @@ fn pairs_of(
         .filter_map(|&(s, i)| {
             let session = sessions.get(s)?;
             let em = session.em.get(i)?;
-            let reference =
-                interpolate(&session.reference, em.t_ns.checked_sub(tau_ns)?, max_gap_ns)?;
+            let reference = interpolate(&session.reference, em.t_ns.checked_sub(tau_ns)?, gap)?;
             Some(PosePair {
                 em: em.pose,
                 reference,
@@ -227,7 +244,7 @@ fn frames_pairing_at(
     sessions: &[Session],
     frames: &[(usize, usize)],
     latencies: &[f64],
-    max_gap_ns: i64,
+    gap: GapLimit,
 ) -> Vec<(usize, usize)> {
     frames
         .iter()
@@ -235,7 +252,7 @@ fn frames_pairing_at(
         .filter(|&f| {
             latencies
                 .iter()
-                .all(|&tau| !pairs_of(sessions, &[f], tau, max_gap_ns).is_empty())
+                .all(|&tau| !pairs_of(sessions, &[f], tau, gap).is_empty())
         })
         .collect()
 }
@@ -245,10 +262,10 @@ fn frames_pairing_at(
 pub fn register_at_latency(
     sessions: &[Session],
     latency_ms: f64,
-    max_gap_ns: i64,
+    gap: impl Into<GapLimit>,
     options: &RegistrationOptions,
 ) -> Result<Registration> {
-    let pairs: Vec<PosePair> = pair_at_latency(sessions, latency_ms, max_gap_ns)
+    let pairs: Vec<PosePair> = pair_at_latency(sessions, latency_ms, gap)
         .into_iter()
         .map(|p| p.2)
         .collect();
@@ -262,7 +279,7 @@ struct Pass<'a> {
     start: Registration,
     mm_per_rad: f64,
     delta_mm: f64,
-    max_gap_ns: i64,
+    gap: GapLimit,
     options: RegistrationOptions,
     evaluations: Vec<(f64, f64)>,
     best: Option<(f64, f64, Registration)>,
@@ -279,14 +296,14 @@ impl<'a> Pass<'a> {
         start: &Registration,
         options: &LatencyOptions,
     ) -> Option<Self> {
-        let max_gap_ns = options.max_gap_ns;
+        let gap = options.gap();
         let frames = frames_pairing_at(
             sessions,
             frames,
             &[tau0 - reach_ms, tau0, tau0 + reach_ms],
-            max_gap_ns,
+            gap,
         );
-        let pairs = pairs_of(sessions, &frames, tau0, max_gap_ns);
+        let pairs = pairs_of(sessions, &frames, tau0, gap);
         let start = refine_registration(&pairs, &start.f_a, &start.f_b, &options.registration)
             .ok()
             .unwrap_or_else(|| start.clone());
@@ -306,7 +323,7 @@ impl<'a> Pass<'a> {
             start,
             mm_per_rad,
             delta_mm,
-            max_gap_ns,
+            gap,
             options: options.registration.clone().with_lm_max_iter(lm),
             evaluations: Vec::new(),
             best: None,
@@ -315,7 +332,7 @@ impl<'a> Pass<'a> {
 
     /// The objective `J(τ)` (returned as `√J`, infinite when `τ` cannot be registered).
     fn eval(&mut self, tau: f64) -> f64 {
-        let pairs = pairs_of(self.sessions, &self.frames, tau, self.max_gap_ns);
+        let pairs = pairs_of(self.sessions, &self.frames, tau, self.gap);
         let r = refine_huber(
             &pairs,
             &self.start.f_a,
@@ -404,7 +421,7 @@ pub fn estimate_latency(sessions: &[Session], options: &LatencyOptions) -> Resul
     let mut best: Option<(f64, f64, Registration)> = None;
     for i in 0..=steps {
         let tau = options.min_ms + i as f64 * options.step_ms;
-        let pairs = pairs_of(sessions, &coarse_frames, tau, options.max_gap_ns);
+        let pairs = pairs_of(sessions, &coarse_frames, tau, options.gap());
         let Ok(reg) = register(&pairs, &coarse_opts) else {
             continue;
         };
@@ -424,7 +441,7 @@ pub fn estimate_latency(sessions: &[Session], options: &LatencyOptions) -> Resul
     };
     let Some((coarse_best, _, coarse_reg)) = best else {
         let centre = 0.5 * (options.min_ms + options.max_ms);
-        let pairs: Vec<PosePair> = pair_at_latency(sessions, centre, options.max_gap_ns)
+        let pairs: Vec<PosePair> = pair_at_latency(sessions, centre, options.gap())
             .into_iter()
             .map(|p| p.2)
             .collect();
@@ -482,14 +499,14 @@ pub fn estimate_latency(sessions: &[Session], options: &LatencyOptions) -> Resul
         pass.search(t_new, (t_new - t).abs().max(tol), tol, min, max);
     }
     let (latency_ms, residual_mm, huber_reg) = pass.best.ok_or_else(no_overlap)?;
-    let pairs = pairs_of(sessions, &pass.frames, latency_ms, options.max_gap_ns);
+    let pairs = pairs_of(sessions, &pass.frames, latency_ms, options.gap());
     let registration = refine_registration(
         &pairs,
         &huber_reg.f_a,
         &huber_reg.f_b,
         &options.registration,
     )?;
-    let paired = pair_at_latency(sessions, latency_ms, options.max_gap_ns).len();
+    let paired = pair_at_latency(sessions, latency_ms, options.gap()).len();
     Ok(LatencyEstimate {
         latency_ms,
         residual_mm,

@@ -60,7 +60,10 @@ pub use field::{
     KdTreeOptions, Model, ModelSpec, cross_validate, error_of, fit_model,
 };
 pub use horn::{horn, horn_rotation};
-pub use interp::{DEFAULT_MAX_GAP_NS, Session, interpolate, pair_at_latency};
+pub use interp::{
+    DEFAULT_MAX_GAP_NS, DEFAULT_MAX_GAP_PERIODS, GapLimit, Interpolated, Session, TruthNoise,
+    interpolate, interpolate_kinematics, normalised_weights, pair_at_latency, truth_variances,
+};
 pub use latency::{LatencyEstimate, LatencyOptions, estimate_latency, register_at_latency};
 pub use pose::{Pose, PoseJson, Stamped};
 pub use registration::{

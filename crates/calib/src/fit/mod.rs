@@ -143,7 +143,12 @@ pub fn fit_with_progress(
 ) -> Result<FitOutcome> {
     let cal_timed = crate::clock::retime(calibration, options.timing);
     let reg_timed = crate::clock::retime(registration, options.timing);
-    let inputs = Inputs::new(&cal_timed.logs, &reg_timed.logs, &options.pairing)?;
+    let inputs = Inputs::new(
+        &cal_timed.logs,
+        &reg_timed.logs,
+        &options.pairing,
+        options.timing,
+    )?;
     let latency = steps::initial_latency(&inputs, options.latency_ms, progress)?;
     progress("registering");
     let mut state = State::first(&inputs, latency.latency_ms)?;

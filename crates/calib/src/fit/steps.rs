@@ -7,14 +7,18 @@ use emcal_math::field::{
     ModelSpec, fit_model,
 };
 use emcal_math::registration::{self, PosePair, Registration, RegistrationOptions};
-use emcal_math::{LatencyEstimate, LatencyOptions, Session, estimate_latency, pair_at_latency};
+use emcal_math::{
+    LatencyEstimate, LatencyOptions, Session, TruthNoise, estimate_latency, normalised_weights,
+    pair_at_latency, truth_variances,
+};
 
 use super::options::{FitOptions, ORIENTATION_WEIGHT_MM_PER_RAD, REFINE_LATENCY_SPAN_MS, RefineOn};
+use crate::clock::Timing;
 use crate::handle::Handle;
 use crate::logs::LogData;
 use crate::pairing::{Pairing, PairingChoice, resolve_pairing};
-use crate::tracks::{corrected_sessions, sessions};
-use crate::{CV_FOLDS, Error, MAX_GAP_NS, MIN_FIT_SAMPLES, Result};
+use crate::tracks::{REFERENCE_GAP, corrected_sessions, sessions};
+use crate::{CV_FOLDS, Error, MIN_FIT_SAMPLES, Result};
 
 /// The logs of a fit as sessions under one pairing.
 #[derive(Debug)]
@@ -31,7 +35,15 @@ pub struct Inputs<'a> {
     pub reg_sessions: Vec<Session>,
     /// Every session: registration then calibration.
     pub all_sessions: Vec<Session>,
+    /// What the truth of a calibration frame is uncertain by (its weight in the fit).
+    pub noise: TruthNoise,
 }
+
+/// The residual timing error of a frame timed by its device's clock (s): the clock line's own
+/// error is microseconds; this is the latency estimate's resolution (0.1 ms) and a margin.
+pub const DEVICE_TIMING_SIGMA_S: f64 = 0.2e-3;
+/// The timing error of a frame timed by its host arrival (s): a nominal USB-serial jitter.
+pub const HOST_TIMING_SIGMA_S: f64 = 2e-3;
 
 fn names(logs: &[LogData]) -> String {
     logs.iter()
@@ -46,6 +58,7 @@ impl<'a> Inputs<'a> {
         calibration: &'a [LogData],
         registration: &'a [LogData],
         choice: &PairingChoice,
+        timing: Timing,
     ) -> Result<Inputs<'a>> {
         let all: Vec<&LogData> = calibration.iter().chain(registration.iter()).collect();
         let pairing = resolve_pairing(&all, choice)?;
@@ -66,6 +79,16 @@ impl<'a> Inputs<'a> {
         } else {
             reg_sessions.iter().chain(&cal_sessions).cloned().collect()
         };
+        let sigma_t_s = match timing {
+            Timing::Device => DEVICE_TIMING_SIGMA_S,
+            Timing::Host => HOST_TIMING_SIGMA_S,
+        };
+        let noise = TruthNoise::estimate(&cal_sessions, sigma_t_s);
+        tracing::info!(
+            sigma_mm = noise.sigma_mm,
+            sigma_t_ms = noise.sigma_t_s * 1e3,
+            "truth noise"
+        );
         Ok(Inputs {
             calibration,
             registration,
@@ -73,6 +96,7 @@ impl<'a> Inputs<'a> {
             cal_sessions,
             reg_sessions,
             all_sessions,
+            noise,
         })
     }
 
@@ -100,10 +124,33 @@ impl<'a> Inputs<'a> {
             .collect()
     }
 
-    /// The error samples of the calibration frames through `reg` at `latency_ms`.
+    /// The error samples of the calibration frames through `reg` at `latency_ms`, each weighted
+    /// by the inverse variance of its truth (`emcal_math::truth_variances`, mean weight 1).
     fn cal_samples(&self, reg: &Registration, latency_ms: f64) -> Vec<ErrorSample> {
-        let pairs = pair_at_latency(&self.cal_sessions, latency_ms, MAX_GAP_NS);
-        error_samples(reg, &pairs)
+        let pairs = pair_at_latency(&self.cal_sessions, latency_ms, REFERENCE_GAP);
+        let var = truth_variances(
+            &self.cal_sessions,
+            &pairs,
+            latency_ms,
+            REFERENCE_GAP,
+            &self.noise,
+        );
+        let mut samples: Vec<ErrorSample> = pairs
+            .iter()
+            .zip(normalised_weights(&var))
+            .map(|((_, _, pair), w)| {
+                let truth = registration::truth_pose(&reg.f_a, &reg.f_b, &pair.reference);
+                field::error_of(&pair.em, &truth).with_weight(w)
+            })
+            .filter(|s| s.is_finite())
+            .collect();
+        let mean = samples.iter().map(|s| s.w).sum::<f64>() / samples.len().max(1) as f64;
+        if mean > 0.0 {
+            for s in &mut samples {
+                s.w /= mean;
+            }
+        }
+        samples
     }
 
     /// The registration frames' pose pairs at `latency_ms`.
@@ -113,21 +160,9 @@ impl<'a> Inputs<'a> {
 }
 
 fn pose_pairs(sessions: &[Session], latency_ms: f64) -> Vec<PosePair> {
-    pair_at_latency(sessions, latency_ms, MAX_GAP_NS)
+    pair_at_latency(sessions, latency_ms, REFERENCE_GAP)
         .into_iter()
         .map(|p| p.2)
-        .collect()
-}
-
-/// Error samples of paired frames against their truth through a registration ([35], [23-24]).
-pub fn error_samples(reg: &Registration, pairs: &[(usize, usize, PosePair)]) -> Vec<ErrorSample> {
-    pairs
-        .iter()
-        .map(|(_, _, pair)| {
-            let truth = registration::truth_pose(&reg.f_a, &reg.f_b, &pair.reference);
-            field::error_of(&pair.em, &truth)
-        })
-        .filter(|s| s.is_finite())
         .collect()
 }
 

@@ -322,11 +322,15 @@ impl NormalEquations {
                     let u = (s.p[i] - bounds.min[i]) / (bounds.max[i] - bounds.min[i]);
                     basis(n, u, bi);
                 }
+                // Weighted least squares: each row scaled by √w (`ErrorSample::w`).
+                let sw = s.w.sqrt();
                 for (idx, v) in arow.iter_mut().enumerate() {
                     let (j, k, l) = (idx / (n1 * n1), (idx / n1) % n1, idx % n1);
-                    *v = b[0][j] * b[1][k] * b[2][l];
+                    *v = sw * b[0][j] * b[1][k] * b[2][l];
                 }
-                yrow.copy_from_slice(&s.outputs());
+                for (y, o) in yrow.iter_mut().zip(s.outputs()) {
+                    *y = sw * o;
+                }
             }
             let ab = MatRef::from_row_major_slice(&a[..rows * m], rows, m);
             let yb = MatRef::from_row_major_slice(&y[..rows * 6], rows, 6);
@@ -476,7 +480,7 @@ pub(crate) fn add_penalty_at(h: &mut Mat<f64>, k: &[f64], n1: usize, lambda: f64
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::field::test_fields::{samples, smooth};
+    use crate::field::test_fields::{down_weighted_outliers, samples, smooth};
     use nalgebra::Vector3;
 
     fn mean_error(
@@ -492,6 +496,50 @@ mod tests {
             })
             .sum::<f64>()
             / s.len() as f64
+    }
+
+    #[test]
+    fn honours_sample_weights() {
+        // Every 7th sample is 3 mm off; weighted down, it barely moves the fit.
+        let clean = samples(1500, 11, 0.02, smooth);
+        let bad = down_weighted_outliers(&clean);
+        let unweighted: Vec<ErrorSample> = bad.iter().map(|s| s.with_weight(1.0)).collect();
+        let opts = FitOptions::default();
+        let w = BernsteinModel::fit(3, &bad, &opts).unwrap();
+        let u = BernsteinModel::fit(3, &unweighted, &opts).unwrap();
+        let c = BernsteinModel::fit(3, &clean, &opts).unwrap();
+        let (ew, eu) = (
+            mean_error(&w, &clean, smooth),
+            mean_error(&u, &clean, smooth),
+        );
+        let ec = mean_error(&c, &clean, smooth);
+        assert!(
+            ew < ec + 0.01 && eu > ec + 0.2,
+            "weighted {ew} mm, unweighted {eu} mm, clean {ec} mm"
+        );
+        // Weight 2 on a sample is the sample twice.
+        let twice: Vec<ErrorSample> = clean
+            .iter()
+            .chain(clean.iter().take(100))
+            .copied()
+            .collect();
+        let heavy: Vec<ErrorSample> = clean
+            .iter()
+            .enumerate()
+            .map(|(i, s)| if i < 100 { s.with_weight(2.0) } else { *s })
+            .collect();
+        let (a, b) = (
+            BernsteinModel::fit(2, &twice, &opts).unwrap(),
+            BernsteinModel::fit(2, &heavy, &opts).unwrap(),
+        );
+        for (x, y) in a
+            .coefficients()
+            .iter()
+            .flatten()
+            .zip(b.coefficients().iter().flatten())
+        {
+            assert!((x - y).abs() < 1e-9, "{x} vs {y}");
+        }
     }
 
     #[test]

@@ -463,6 +463,7 @@ fn linear_fit(samples: &[ErrorSample], idx: &[u32]) -> Result<KdLeaf> {
     let mut h = Matrix4::<f64>::zeros();
     let mut rhs = [Vector4::<f64>::zeros(); 6];
     let mut n = 0usize;
+    let mut w_sum = 0.0;
     for s in idx.iter().filter_map(|&i| samples.get(i as usize)) {
         let u = Vector4::new(
             1.0,
@@ -470,11 +471,13 @@ fn linear_fit(samples: &[ErrorSample], idx: &[u32]) -> Result<KdLeaf> {
             (s.p.y - center[1]) / scale[1],
             (s.p.z - center[2]) / scale[2],
         );
-        h += u * u.transpose();
+        // Weighted least squares (`ErrorSample::w`).
+        h += u * u.transpose() * s.w;
         for (r, y) in rhs.iter_mut().zip(s.outputs()) {
-            *r += u * y;
+            *r += u * (y * s.w);
         }
         n += 1;
+        w_sum += s.w;
     }
     if n == 0 {
         return Err(Error::TooFewSamples {
@@ -485,7 +488,7 @@ fn linear_fit(samples: &[ErrorSample], idx: &[u32]) -> Result<KdLeaf> {
     }
     // A tiny ridge on the slopes keeps coplanar or collinear cells definite.
     for d in 1..4 {
-        h[(d, d)] += 1e-9 * n as f64;
+        h[(d, d)] += 1e-9 * w_sum;
     }
     let chol = h.cholesky().ok_or(Error::Singular {
         what: "a kdtree leaf fit",
@@ -515,7 +518,7 @@ fn linear_fit(samples: &[ErrorSample], idx: &[u32]) -> Result<KdLeaf> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::field::test_fields::{samples, smooth};
+    use crate::field::test_fields::{down_weighted_outliers, samples, smooth};
     use nalgebra::Vector3;
 
     /// Linear in each of the eight octants around (0, 0, -200): piecewise linear with the splits
@@ -531,6 +534,29 @@ mod tests {
             -2e-4 * p.x,
             1e-5 * a * p.y,
         ]
+    }
+
+    #[test]
+    fn honours_sample_weights() {
+        let clean = samples(3000, 12, 0.02, smooth);
+        let bad = down_weighted_outliers(&clean);
+        let unweighted: Vec<ErrorSample> = bad.iter().map(|s| s.with_weight(1.0)).collect();
+        let opts = KdTreeOptions::default();
+        let err = |m: &KdTreeModel| {
+            clean
+                .iter()
+                .map(|s| {
+                    let (e, t) = (m.eval(&s.p).unwrap(), smooth(&s.p));
+                    (e[0] - t[0]).abs()
+                })
+                .sum::<f64>()
+                / clean.len() as f64
+        };
+        let (ew, eu) = (
+            err(&KdTreeModel::fit(&opts, &bad).unwrap()),
+            err(&KdTreeModel::fit(&opts, &unweighted).unwrap()),
+        );
+        assert!(ew < 0.3 * eu, "weighted {ew} mm, unweighted {eu} mm");
     }
 
     #[test]

@@ -433,6 +433,14 @@ pub(crate) mod test_fields {
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
+    /// `samples` with every 7th one 3 mm off in x and weighted 1e-4 (for weighted fits).
+    pub fn down_weighted_outliers(samples: &[ErrorSample]) -> Vec<ErrorSample> {
+        let off = Vector3::new(3.0, 0.0, 0.0);
+        let bad = |s: &ErrorSample| ErrorSample::new(s.p, s.e + off, s.r).with_weight(1e-4);
+        let pick = |(i, s): (usize, &ErrorSample)| if i % 7 == 0 { bad(s) } else { *s };
+        samples.iter().enumerate().map(pick).collect()
+    }
+
     /// `n` uniformly random points in a box of `[-100, 100] × [-80, 80] × [-300, -100]` mm with
     /// errors from `field` and optional Gaussian-ish noise of standard deviation `noise`.
     pub fn samples(
