@@ -246,11 +246,9 @@ fn timing_other_lab_device_clocks_hide_host_arrival_jitter() {
     }
 }
 
-/// Not met yet (issue 8, part 2: a higher-order reference interpolation and per-frame truth
-/// weights are still to come): on the lab's fast moves the corrected error is 0.156 mm against a
-/// floor of 0.128 mm (seed 7). Run with `--ignored` to see where it stands.
+/// The lab's fast moves: before the local-cubic reference interpolation and the per-frame truth
+/// weights (issue 8 part 2) the corrected error was 0.156 mm against a floor of 0.128 mm (seed 7).
 #[test]
-#[ignore = "fails until the reference interpolation of issue 8 part 2 lands (0.156 vs 0.128 + 0.02 mm)"]
 fn timing_other_lab_fast_moves_stay_at_the_noise_floor() {
     let dir = tempfile::tempdir().expect("tempdir");
     for seed in ["7", "12"] {

@@ -57,6 +57,19 @@ pub struct FitArgs {
     /// warning) or `host` (the arrival times as logged).
     #[arg(long, default_value = "device", value_name = "device|host")]
     pub timing: Timing,
+    /// The Bernstein smoothness weight (relative to the data, ≥ 0; 0: none). Without it, chosen by
+    /// cross-validation among 0, 0.03, 0.3 and 3 (`--json` key `smoothing`).
+    #[arg(long, value_name = "X", value_parser = parse_smoothing)]
+    pub smoothing: Option<f64>,
+}
+
+fn parse_smoothing(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && (0.0..=1e6).contains(&v) => Ok(v),
+        _ => Err(format!(
+            "`{s}` is not a smoothness weight (a finite number in 0..=1e6)"
+        )),
+    }
 }
 
 /// `--refine-on`: the logs whose corrected frames the refinement rounds register on.
@@ -106,6 +119,7 @@ pub fn run(args: FitArgs) -> anyhow::Result<ExitCode> {
         refine_rounds: args.refine_rounds,
         refine_on: args.refine_on.into(),
         timing: args.timing,
+        smoothing: args.smoothing,
     };
     let outcome = console::fit_logs(&args.logs, &args.registration, &options)?;
     console::save_fit(&outcome, &args.out, args.report.as_deref())?;

@@ -87,6 +87,7 @@ fn fit_and_save(
         refine_rounds: emcal_calib::fit::REFINE_ROUNDS,
         refine_on: RefineOn::All,
         timing: emcal_calib::clock::Timing::Device,
+        smoothing: None,
     };
     let outcome = crate::console::fit_logs(
         &[calibration_log.to_path_buf()],

@@ -111,6 +111,9 @@ pub struct FitReport {
     pub sha256: String,
     /// Each device's clock (`null` under `--timing host`).
     pub clock: Option<DeviceClocks>,
+    /// The Bernstein smoothness weight of the chosen model (`--smoothing`, or chosen by
+    /// cross-validation; `null` for a KD-tree).
+    pub smoothing: Option<f64>,
 }
 
 /// Everything the fit produced.
@@ -159,7 +162,13 @@ pub fn fit_with_progress(
     progress("cross-validating the error models");
     let first = steps::cross_validate(&state.samples, &candidates)?;
     steps::refine(&inputs, options, &mut state, &first.best, progress)?;
-    let chosen = steps::choose_model(&state.samples, &candidates, options.plots, progress)?;
+    let chosen = steps::choose_model(
+        &state.samples,
+        &candidates,
+        options.plots,
+        options.smoothing,
+        progress,
+    )?;
     state.final_residual();
     let bound = SafetyBound::from_samples(&state.samples);
     let calibration = seal::calibration(&inputs, &state, &chosen, bound)?;
@@ -238,6 +247,7 @@ fn summary(
             .collect(),
         sha256: calibration.sha256.clone(),
         clock: None,
+        smoothing: chosen.smoothing,
     }
 }
 
@@ -307,6 +317,7 @@ mod tests {
             }],
             sha256: "ab".into(),
             clock: None,
+            smoothing: Some(0.3),
         };
         let v = serde_json::to_value(&report).unwrap();
         let keys: Vec<&str> = v.as_object().unwrap().keys().map(String::as_str).collect();
@@ -331,8 +342,10 @@ mod tests {
                 "registration_rms_mm",
                 "safety_bound",
                 "sha256",
+                "smoothing",
             ]
         );
+        assert_eq!(v["smoothing"], 0.3);
         assert_eq!(v["refine_on"], "registration");
         assert!(
             v["fit_error_before"]["position_mm"].is_null(),

@@ -72,6 +72,9 @@ pub struct FitOptions {
     pub refine_on: RefineOn,
     /// Frame times from the devices' clocks or the host's arrivals.
     pub timing: Timing,
+    /// The Bernstein smoothness weight (`FitOptions::smoothing` of emcal-math), or `None`: chosen
+    /// by cross-validation among `emcal_math::field::SMOOTHING_CANDIDATES`.
+    pub smoothing: Option<f64>,
 }
 
 impl Default for FitOptions {
@@ -84,6 +87,7 @@ impl Default for FitOptions {
             refine_rounds: REFINE_ROUNDS,
             refine_on: RefineOn::All,
             timing: Timing::Device,
+            smoothing: None,
         }
     }
 }

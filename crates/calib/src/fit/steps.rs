@@ -4,7 +4,7 @@
 use emcal_math::correction::{Corrector, SafetyBound};
 use emcal_math::field::{
     self, CvReport, CvScore, ErrorField as _, ErrorSample, FitOptions as FieldOptions, Model,
-    ModelSpec, fit_model,
+    ModelSpec, RobustOptions, fit_model,
 };
 use emcal_math::registration::{self, PosePair, Registration, RegistrationOptions};
 use emcal_math::{
@@ -392,6 +392,8 @@ pub struct ChosenModel {
     pub model: Model,
     /// Held-out residual magnitudes (position mm, orientation degrees), when asked for.
     pub held_out: (Vec<f64>, Vec<f64>),
+    /// The Bernstein smoothness weight it was fitted with (`None` for other kinds).
+    pub smoothing: Option<f64>,
 }
 
 /// Step 6: the final choice among all candidates, on the final samples.
@@ -399,6 +401,7 @@ pub fn choose_model(
     samples: &[ErrorSample],
     candidates: &[ModelSpec],
     held_out: bool,
+    smoothing: Option<f64>,
     progress: &mut dyn FnMut(&str),
 ) -> Result<ChosenModel> {
     progress("cross-validating the error models");
@@ -408,10 +411,18 @@ pub fn choose_model(
         spec: spec.to_string(),
     })?;
     progress(&format!("fitting {spec}"));
-    let options = FieldOptions::default();
-    let model = fit_model(&spec, samples, &options).map_err(|e| Error::model_fit(&spec, "", e))?;
+    // Robust reweighting (Huber, field::robust) on top of the truth weights, then the smoothing.
+    let samples = field::robust_samples(
+        &spec,
+        samples,
+        &FieldOptions::default(),
+        &RobustOptions::default(),
+    )
+    .map_err(|e| Error::model_fit(&spec, " (robust reweighting)", e))?;
+    let (options, best, smoothing) = smoothing_of(&spec, &samples, smoothing, best)?;
+    let model = fit_model(&spec, &samples, &options).map_err(|e| Error::model_fit(&spec, "", e))?;
     let held_out = if held_out {
-        held_out_residuals(&spec, samples, CV_FOLDS, &options)?
+        held_out_residuals(&spec, &samples, CV_FOLDS, &options)?
     } else {
         (Vec::new(), Vec::new())
     };
@@ -421,7 +432,39 @@ pub fn choose_model(
         best,
         model,
         held_out,
+        smoothing,
     })
+}
+
+/// The smoothing of a Bernstein model: `fixed`, or chosen by cross-validation among
+/// [`field::SMOOTHING_CANDIDATES`] (then `best` is its score); `None` for other kinds.
+fn smoothing_of(
+    spec: &ModelSpec,
+    samples: &[ErrorSample],
+    fixed: Option<f64>,
+    best: CvScore,
+) -> Result<(FieldOptions, CvScore, Option<f64>)> {
+    let defaults = FieldOptions::default();
+    let ModelSpec::Bernstein { degree } = spec else {
+        return Ok((defaults, best, None));
+    };
+    if let Some(l) = fixed {
+        return Ok((defaults.with_smoothing(l), best, Some(l)));
+    }
+    let c = field::choose_smoothing(
+        samples,
+        *degree,
+        CV_FOLDS,
+        &defaults,
+        &field::SMOOTHING_CANDIDATES,
+    )
+    .map_err(Error::CrossValidation)?;
+    tracing::info!(smoothing = c.smoothing, scores = ?c.scores, "smoothing chosen by cross-validation");
+    Ok((
+        defaults.with_smoothing(c.smoothing),
+        c.score,
+        Some(c.smoothing),
+    ))
 }
 
 /// The held-out residual magnitudes of `spec` under the cross-validation's own folds

@@ -22,6 +22,16 @@
 //! the data plus `k` Cholesky factorisations. Polynomials are normalised over the box of all
 //! samples, so held-out samples are always inside the normalisation range.
 //!
+//! # Weights
+//! Training honours each sample's weight ([`ErrorSample::w`]: the truth's inverse variance, and
+//! any robust factor); the scores are *unweighted* means of the held-out residual magnitudes, so
+//! they read in the same units as a validation log's error.
+//!
+//! # Smoothing
+//! [`choose_smoothing`] scores one Bernstein degree at each of a few smoothness weights
+//! ([`SMOOTHING_CANDIDATES`], 0 included) on the same folds and keeps the best combined score,
+//! the larger weight on a tie within [`SELECTION_TOLERANCE`].
+//!
 //! # Selection rule
 //! With `P_i`, `O_i` the candidates' position and orientation scores and `P*`, `O*` their minima,
 //! the combined score is `S_i = (P_i/P* + O_i/O*) / 2` (1 for a candidate that is best at both).
@@ -293,6 +303,75 @@ fn score_kdtree(
     Ok((sp, so, params / folds.len().max(1)))
 }
 
+/// The smoothness weights [`choose_smoothing`] tries by default (`FitOptions::smoothing` units).
+pub const SMOOTHING_CANDIDATES: [f64; 4] = [0.0, 0.03, 0.3, 3.0];
+
+/// What [`choose_smoothing`] found.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SmoothingChoice {
+    /// The chosen smoothness weight.
+    pub smoothing: f64,
+    /// Its held-out score.
+    pub score: CvScore,
+    /// Every weight tried with its score.
+    pub scores: Vec<(f64, CvScore)>,
+}
+
+/// The held-out scores of Bernstein `degree` at each smoothing of `smoothings` (module docs,
+/// "Smoothing") and the chosen one.
+pub fn choose_smoothing(
+    samples: &[ErrorSample],
+    degree: u32,
+    folds: usize,
+    options: &FitOptions,
+    smoothings: &[f64],
+) -> Result<SmoothingChoice> {
+    let spec = ModelSpec::Bernstein { degree };
+    let mut scored = Vec::new();
+    let mut first_error = None;
+    for &smoothing in smoothings {
+        let opts = options.with_smoothing(smoothing);
+        match cross_validate_with(samples, &[spec], folds, &opts) {
+            Ok(r) => {
+                if let Some(score) = r.best_score() {
+                    scored.push((smoothing, *score));
+                }
+            }
+            Err(e) => {
+                first_error.get_or_insert(e);
+            }
+        }
+    }
+    let (p_min, o_min) = scored
+        .iter()
+        .fold((f64::INFINITY, f64::INFINITY), |m, (_, s)| {
+            (m.0.min(s.position_mm), m.1.min(s.orientation_deg))
+        });
+    let combined = |s: &CvScore| {
+        (s.position_mm / p_min.max(1e-12) + s.orientation_deg / o_min.max(1e-12)) / 2.0
+    };
+    let best = scored
+        .iter()
+        .map(|(_, s)| combined(s))
+        .fold(f64::INFINITY, f64::min);
+    let chosen = scored
+        .iter()
+        .filter(|(_, s)| combined(s) <= best * (1.0 + SELECTION_TOLERANCE))
+        .max_by(|a, b| a.0.total_cmp(&b.0))
+        .copied();
+    match chosen {
+        Some((smoothing, score)) => Ok(SmoothingChoice {
+            smoothing,
+            score,
+            scores: scored,
+        }),
+        None => Err(first_error.unwrap_or(Error::BadOption {
+            what: "smoothing candidates",
+            value: 0.0,
+        })),
+    }
+}
+
 /// The selection rule of the module docs.
 fn choose(scores: &[CvScore]) -> Option<ModelSpec> {
     let triples: Vec<(f64, f64, usize)> = scores
@@ -332,7 +411,7 @@ pub(crate) fn choose_index(scores: &[(f64, f64, usize)]) -> Option<usize> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::field::test_fields::{quadratic, samples};
+    use crate::field::test_fields::{quadratic, samples, smooth};
 
     #[test]
     fn folds_are_contiguous_and_cover_everything() {
@@ -408,6 +487,29 @@ mod tests {
             linear.position_mm > 2.0 * best.position_mm,
             "{linear:?} vs {best:?}"
         );
+    }
+
+    #[test]
+    fn smoothing_is_chosen_by_held_out_error() {
+        // Few noisy samples for a degree-7 polynomial: unpenalised it overfits, so some smoothing
+        // wins; the chosen weight scores within the tolerance of the best.
+        let s = samples(500, 23, 0.2, quadratic);
+        let c = choose_smoothing(&s, 7, 5, &FitOptions::default(), &SMOOTHING_CANDIDATES).unwrap();
+        let (chosen, score, all) = (c.smoothing, c.score, c.scores);
+        assert_eq!(all.len(), SMOOTHING_CANDIDATES.len());
+        let at = |l: f64| all.iter().find(|(x, _)| *x == l).unwrap().1;
+        assert!(chosen > 0.0, "{all:?}");
+        assert!(score.position_mm < at(0.0).position_mm, "{all:?}");
+        let best = all
+            .iter()
+            .map(|(_, s)| s.position_mm)
+            .fold(f64::INFINITY, f64::min);
+        assert!(score.position_mm <= best * 1.03, "{all:?}");
+        // With much data and little noise, a sharp field prefers little or no smoothing.
+        let s = samples(4000, 24, 0.01, smooth);
+        let c = choose_smoothing(&s, 6, 5, &FitOptions::default(), &SMOOTHING_CANDIDATES).unwrap();
+        let (chosen, all) = (c.smoothing, c.scores);
+        assert!(chosen < 3.0, "{all:?}");
     }
 
     #[test]

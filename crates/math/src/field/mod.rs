@@ -22,6 +22,7 @@ pub mod axis_cv;
 pub mod bernstein;
 pub mod cv;
 pub mod kdtree;
+pub mod robust;
 
 use std::fmt;
 use std::str::FromStr;
@@ -33,10 +34,11 @@ pub use axis::{AxisBernsteinModel, AxisCone, AxisModelSpec, AxisSample, sensor_a
 pub use axis_cv::{AxisCvReport, AxisCvScore, Candidate, cross_validate_with_axes};
 pub use bernstein::BernsteinModel;
 pub use cv::{
-    CvReport, CvScore, cross_validate, cross_validate_with, default_candidates, fold_blocks,
-    fold_ranges,
+    CvReport, CvScore, SMOOTHING_CANDIDATES, SmoothingChoice, choose_smoothing, cross_validate,
+    cross_validate_with, default_candidates, fold_blocks, fold_ranges,
 };
 pub use kdtree::{KdTreeModel, KdTreeOptions};
+pub use robust::{Loss, RobustOptions, fit_robust, robust_samples};
 
 use crate::{Error, Pose, Result};
 
