@@ -53,6 +53,30 @@ pub struct ArrivalDelays {
 }
 
 impl ArrivalConfig {
+    /// A loaded host (the demo's default, `calib/scenarios/jitter.toml`): 1 ms transport delay,
+    /// USB-serial bursts (15 % of EM frames 2-8 ms late, 5 % of reference frames 1-4 ms), three
+    /// 20-60 ms stalls a minute on each device.
+    pub fn loaded_host() -> ArrivalConfig {
+        let stalls = |fraction: f64, min: f64, max: f64| ArrivalDelays {
+            base_ms: 1.0,
+            burst_fraction: fraction,
+            burst_min_ms: min,
+            burst_max_ms: max,
+            stalls_per_min: 3.0,
+            stall_min_ms: 20.0,
+            stall_max_ms: 60.0,
+        };
+        ArrivalConfig {
+            em: stalls(0.15, 2.0, 8.0),
+            reference: stalls(0.05, 1.0, 4.0),
+        }
+    }
+
+    /// Whether neither device is delayed.
+    pub fn is_off(&self) -> bool {
+        self.em.is_off() && self.reference.is_off()
+    }
+
     /// Refuses negative or inverted values, naming the key.
     pub fn validate(&self) -> Result<()> {
         self.em.validate("arrival.em")?;

@@ -67,6 +67,11 @@ pub struct DemoArgs {
     /// for 3D Slicer; docs/slicer.md).
     #[arg(long, value_name = "N", conflicts_with = "offline")]
     pub igtl_port: Option<u16>,
+    /// Offline: simulate clean host arrival times. By default a scenario without `[arrival]`
+    /// tables gets a loaded host's (`ArrivalConfig::loaded_host`, as `calib/scenarios/jitter.toml`);
+    /// the live demo's arrivals are this machine's own.
+    #[arg(long)]
+    pub clean_times: bool,
 }
 
 /// The fit on one calibration log and one registration log; writes the calibration file and the
@@ -147,6 +152,25 @@ fn emcal_exe() -> anyhow::Result<PathBuf> {
         Some(p) if Path::new(p).exists() => Ok(PathBuf::from(p)),
         _ => bail!("the emcal executable {} is gone", exe.display()),
     }
+}
+
+/// The offline demo's scenario file: `--scenario` (or simulate-log's default) with a loaded
+/// host's arrival delays unless it has its own or `--clean-times` asks for none; written to
+/// `out/scenario.toml`.
+fn offline_scenario(args: &DemoArgs, out: &Path) -> anyhow::Result<PathBuf> {
+    let mut scenario = match &args.scenario {
+        Some(_) => load_scenario(args)?,
+        None => Scenario::default(),
+    };
+    if args.clean_times {
+        scenario.arrival = emcal_sim::clock::ArrivalConfig::default();
+    } else if scenario.arrival.is_off() {
+        scenario.arrival = emcal_sim::clock::ArrivalConfig::loaded_host();
+    }
+    let path = out.join("scenario.toml");
+    std::fs::write(&path, scenario.to_toml_string())
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(path)
 }
 
 /// Simulates the lab into `dir` with `emcal simulate-log` (run as a child of this same executable,

@@ -9,7 +9,7 @@ use emcal_calib::{PairingChoice, Selection};
 
 use super::score::{TruthTable, score_log};
 use super::tables::{DemoResult, LatencyRow, OutsideBox, print_result};
-use super::{DemoArgs, fit_and_save, simulate};
+use super::{DemoArgs, fit_and_save, offline_scenario, simulate};
 use crate::console;
 
 /// The offline pipeline on `emcal simulate-log` logs.
@@ -19,7 +19,8 @@ pub(super) fn run(args: &DemoArgs) -> anyhow::Result<ExitCode> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let sim_dir = out.join("sim");
     let pb = console::spinner("simulating the lab");
-    simulate(&sim_dir, args.scenario.as_deref(), args.seed).context("simulating the logs")?;
+    let scenario = offline_scenario(args, out)?;
+    simulate(&sim_dir, Some(&scenario), args.seed).context("simulating the logs")?;
     pb.finish_and_clear();
     let registration = sim_dir.join("registration.mcap");
     let calibration_log = sim_dir.join("calibration.mcap");
