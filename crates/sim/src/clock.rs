@@ -187,6 +187,15 @@ fn uniform(rng: &mut ChaCha8Rng, lo: f64, hi: f64) -> f64 {
 mod tests {
     use super::*;
 
+    #[test]
+    fn the_loaded_host_is_valid_and_on() {
+        let l = ArrivalConfig::loaded_host();
+        assert!(l.validate().is_ok());
+        assert!(!l.em.is_off() && !l.reference.is_off() && !l.is_off());
+        assert!(ArrivalConfig::default().is_off());
+        assert_eq!(l.em.burst_fraction, 0.15);
+    }
+
     fn frames(n: usize) -> Vec<(f64, i64, u32)> {
         (0..n)
             .map(|k| (k as f64 * 0.025, k as i64 * 25_000_000, k as u32))
