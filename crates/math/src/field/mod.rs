@@ -23,6 +23,7 @@ pub mod bernstein;
 pub mod cv;
 pub mod kdtree;
 pub mod moments;
+pub mod robust;
 
 use std::fmt;
 use std::str::FromStr;
@@ -34,10 +35,11 @@ pub use axis::{AxisBernsteinModel, AxisCone, AxisModelSpec, AxisSample, sensor_a
 pub use axis_cv::{AxisCvReport, AxisCvScore, Candidate, cross_validate_with_axes};
 pub use bernstein::BernsteinModel;
 pub use cv::{
-    CvReport, CvScore, cross_validate, cross_validate_with, default_candidates, fold_blocks,
-    fold_ranges,
+    CvReport, CvScore, SMOOTHING_CANDIDATES, SmoothingChoice, choose_smoothing, cross_validate,
+    cross_validate_with, default_candidates, fold_blocks, fold_ranges,
 };
 pub use kdtree::{KdTreeModel, KdTreeOptions};
+pub use robust::{Loss, RobustOptions, fit_robust, robust_samples};
 
 use crate::{Error, Pose, Result};
 
@@ -433,6 +435,14 @@ pub(crate) mod test_fields {
     use super::*;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
+
+    /// `samples` with every 7th one 3 mm off in x and weighted 1e-4 (for weighted fits).
+    pub fn down_weighted_outliers(samples: &[ErrorSample]) -> Vec<ErrorSample> {
+        let off = Vector3::new(3.0, 0.0, 0.0);
+        let bad = |s: &ErrorSample| ErrorSample::new(s.p, s.e + off, s.r).with_weight(1e-4);
+        let pick = |(i, s): (usize, &ErrorSample)| if i % 7 == 0 { bad(s) } else { *s };
+        samples.iter().enumerate().map(pick).collect()
+    }
 
     /// `n` uniformly random points in a box of `[-100, 100] × [-80, 80] × [-300, -100]` mm with
     /// errors from `field` and optional Gaussian-ish noise of standard deviation `noise`.
