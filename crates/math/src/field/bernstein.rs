@@ -4,10 +4,12 @@
 //! the six outputs share one basis `B_{N,j}(x̄) B_{N,k}(ȳ) B_{N,l}(z̄)`, `j, k, l = 0..N`, with
 //! coefficient index `(j·(N+1) + k)·(N+1) + l`.
 //!
-//! # Least squares: normal equations, accumulated in blocks
-//! The fit minimises `‖A c − Y‖² + λ_s ‖D c‖² + λ_r ‖c‖²` for all six columns of `Y` at once. We
-//! accumulate `AᵀA` and `AᵀY` block by block (512 rows at a time, one faer matrix product per
-//! block), so memory stays `O((N+1)⁶)` whatever the number of samples, and factorise the
+//! # Least squares: normal equations, from moments
+//! The fit minimises `‖A c − Y‖² + λ_s ‖D c‖² + λ_r ‖c‖²` (rows weighted by `ErrorSample::w`) for
+//! all six columns of `Y` at once. `AᵀWA` and `AᵀWY` are built from one pass of weighted moments
+//! ([`super::moments`]: `(2N+1)³ + 6(N+1)³` multiply-adds per sample), so memory stays
+//! `O((N+1)⁶)` whatever the number of samples; a dense block-by-block accumulation remains as the
+//! tests' reference. We factorise the
 //! `(N+1)³`-square system once by Cholesky for all six outputs. Normal equations square the
 //! condition number, which a QR would not; we accept that because (a) the Bernstein basis on
 //! `[0, 1]` is far better conditioned than monomials, (b) the smoothness penalty bounds the
@@ -31,8 +33,7 @@
 //! centre, so normalisation never divides by zero; the penalty and the ridge then fix the
 //! polynomial along that axis.
 
-use faer::linalg::matmul::matmul;
-use faer::{Accum, Mat, MatRef, Par, Side};
+use faer::{Mat, Side};
 use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 
@@ -211,8 +212,7 @@ impl BernsteinModel {
     /// Fits a degree-`degree` field to `samples` by regularised least squares (module docs).
     pub fn fit(degree: u32, samples: &[ErrorSample], options: &FitOptions) -> Result<Self> {
         let bounds = fit_box(samples)?;
-        let normal = NormalEquations::accumulate(degree, &bounds, samples)?;
-        normal.solve(&bounds, options)
+        super::moments::BernsteinMoments::accumulate(degree, &bounds, samples)?.fit(degree, options)
     }
 
     /// Builds a model from its coefficients (`[e_x, e_y, e_z, r_x, r_y, r_z]` per basis function,
@@ -303,8 +303,12 @@ pub(crate) struct NormalEquations {
 }
 
 impl NormalEquations {
-    /// Sums the normal equations of `samples` (blocked; module docs).
+    /// Sums the normal equations of `samples` densely, row by row (blocked; module docs): the
+    /// reference the moment accumulation ([`super::moments`]) is tested against.
+    #[cfg(test)]
     pub(crate) fn accumulate(degree: u32, bounds: &Aabb, samples: &[ErrorSample]) -> Result<Self> {
+        use faer::linalg::matmul::matmul;
+        use faer::{Accum, MatRef, Par};
         let m = coefficient_count(degree).ok_or_else(|| Error::BadModelSpec {
             input: format!("bernstein:{degree}"),
             reason: "degree is not in 1..=8".into(),

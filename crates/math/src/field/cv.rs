@@ -43,7 +43,8 @@ use std::ops::Range;
 
 use serde::{Deserialize, Serialize};
 
-use super::bernstein::{NormalEquations, fit_box};
+use super::bernstein::fit_box;
+use super::moments::BernsteinMoments;
 use super::{
     ErrorField, ErrorSample, FitOptions, KdTreeModel, KdTreeOptions, ModelSpec, residual_after,
 };
@@ -233,17 +234,19 @@ fn score_bernstein(
     bbox: &super::Aabb,
     options: &FitOptions,
 ) -> Result<(f64, f64, usize)> {
+    // Each fold's normal equations from one pass of its weighted moments (`moments.rs`):
+    // `(2N+1)³ + 6(N+1)³` multiply-adds per sample instead of a dense row's `(N+1)⁶`.
     let mut fold_systems = Vec::with_capacity(folds.len());
     for fold in folds {
-        let mut sys = NormalEquations::accumulate(degree, bbox, &[])?;
+        let mut m = BernsteinMoments::accumulate(degree, bbox, &[])?;
         for r in fold {
-            sys = sys.plus(&NormalEquations::accumulate(
+            m = m.plus(&BernsteinMoments::accumulate(
                 degree,
                 bbox,
                 samples.get(r.clone()).unwrap_or(&[]),
-            )?);
+            )?)?;
         }
-        fold_systems.push(sys);
+        fold_systems.push(m.normal_equations(degree)?);
     }
     let mut total = fold_systems.first().cloned().ok_or(Error::TooFewSamples {
         what: "cross-validation",

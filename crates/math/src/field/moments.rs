@@ -286,7 +286,7 @@ mod tests {
 
     #[test]
     fn moments_give_the_dense_normal_equations_for_every_degree() {
-        let s = samples(700, false);
+        let s = samples(700, true);
         let bounds = fit_box(&s).expect("box");
         let moments = BernsteinMoments::accumulate(6, &bounds, &s).expect("moments");
         for degree in 1..=6 {
