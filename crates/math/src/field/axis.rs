@@ -33,8 +33,8 @@ use super::bernstein::{
     BLOCK_ROWS, MAX_BASIS, PENALTY_ORDER, add_penalty_at, basis, check_box_and_coefficients,
     difference_gram, fit_box, join_outputs, split_outputs,
 };
-use super::{Aabb, ErrorSample, FitOptions, MAX_DEGREE, ModelSpec, error_of};
-use crate::{Error, Pose, Result};
+use super::{Aabb, ErrorSample, FitOptions, MAX_DEGREE, ModelSpec};
+use crate::{Error, Result};
 
 /// Largest degree of the axis terms `g_k` (`bernstein:N+axis:0` … `bernstein:N+axis:4`).
 pub const MAX_AXIS_DEGREE: u32 = 4;
@@ -45,30 +45,10 @@ pub fn sensor_axis(rotation: &UnitQuaternion<f64>) -> Vector3<f64> {
     rotation * Vector3::z()
 }
 
-/// One EM frame's error against its truth together with the measured sensor axis.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct AxisSample {
-    /// The measured position and the errors, as for position-only models.
-    pub sample: ErrorSample,
-    /// The measured sensor axis (unit vector, field-generator coordinates; [`sensor_axis`]).
-    pub axis: Vector3<f64>,
-}
-
-impl AxisSample {
-    /// The error of a measured pose against its truth ([`error_of`]) with the measured axis.
-    pub fn of(measured: &Pose, truth: &Pose) -> AxisSample {
-        AxisSample {
-            sample: error_of(measured, truth),
-            axis: sensor_axis(&measured.rotation),
-        }
-    }
-
-    /// Whether every number is finite and the axis has unit length (to 1e-6).
-    pub fn is_valid(&self) -> bool {
-        self.sample.is_finite()
-            && self.axis.iter().all(|v| v.is_finite())
-            && (self.axis.norm() - 1.0).abs() < 1e-6
-    }
+/// Whether a sample can enter an axis fit: finite numbers, positive weight and a unit axis (to
+/// 1e-6).
+pub(crate) fn is_axis_sample(s: &ErrorSample) -> bool {
+    s.is_finite() && (s.a.norm() - 1.0).abs() < 1e-6
 }
 
 /// The range of sensor axes a model was fitted on: a cone about a mean axis.
@@ -341,22 +321,22 @@ impl Basis {
 }
 
 impl AxisBernsteinModel {
-    /// Fits `spec` to `samples` by regularised least squares (module docs). Refuses non-finite
-    /// samples and axes that are not unit vectors.
-    pub fn fit(spec: AxisModelSpec, samples: &[AxisSample], options: &FitOptions) -> Result<Self> {
+    /// Fits `spec` to `samples` by weighted regularised least squares (module docs; each sample
+    /// counts with its weight `w`, its axis is `a`). Refuses non-finite samples and axes that are
+    /// not unit vectors.
+    pub fn fit(spec: AxisModelSpec, samples: &[ErrorSample], options: &FitOptions) -> Result<Self> {
         spec.validate()?;
-        if let Some(i) = samples.iter().position(|s| !s.is_valid()) {
+        if let Some(i) = samples.iter().position(|s| !is_axis_sample(s)) {
             return Err(Error::NonFiniteSample { index: i });
         }
-        let plain: Vec<ErrorSample> = samples.iter().map(|s| s.sample).collect();
-        let bounds = fit_box(&plain)?;
+        let bounds = fit_box(samples)?;
         let cone =
-            AxisCone::from_axes(samples.iter().map(|s| &s.axis)).ok_or(Error::TooFewSamples {
+            AxisCone::from_axes(samples.iter().map(|s| &s.a)).ok_or(Error::TooFewSamples {
                 what: "axis model",
                 need: 1,
                 got: 0,
             })?;
-        let coef = solve(spec, &bounds, samples, options)?;
+        let coef = AxisNormalEquations::accumulate(spec, &bounds, samples.iter()).solve(options)?;
         Self::from_parts(spec, bounds, cone, coef)
     }
 
@@ -431,85 +411,143 @@ impl AxisBernsteinModel {
     }
 }
 
-/// Accumulates and solves the regularised normal equations (module docs).
-fn solve(
+/// The weighted normal equations `AᵀWA`, `AᵀWY` of a set of samples for one axis spec and box
+/// (sums over samples, so the training system of a cross-validation fold is `total − fold`).
+#[derive(Clone, Debug)]
+pub(crate) struct AxisNormalEquations {
     spec: AxisModelSpec,
-    bounds: &Aabb,
-    samples: &[AxisSample],
-    options: &FitOptions,
-) -> Result<Vec<[f64; 6]>> {
-    if samples.is_empty() {
-        return Err(Error::TooFewSamples {
-            what: "axis model",
-            need: 1,
-            got: 0,
-        });
+    /// `AᵀWA`, `m × m`, `m = spec.parameter_count()`.
+    gram: Mat<f64>,
+    /// `AᵀWY`, `m × 6`.
+    rhs: Mat<f64>,
+    /// Number of samples summed.
+    n: usize,
+}
+
+impl AxisNormalEquations {
+    /// Sums the normal equations of `samples` in blocks of [`BLOCK_ROWS`] rows, each row and its
+    /// outputs scaled by `√w`.
+    pub(crate) fn accumulate<'a>(
+        spec: AxisModelSpec,
+        bounds: &Aabb,
+        samples: impl Iterator<Item = &'a ErrorSample>,
+    ) -> Self {
+        let m = spec.parameter_count();
+        let mut gram = Mat::<f64>::zeros(m, m);
+        let mut rhs = Mat::<f64>::zeros(m, 6);
+        let mut a = vec![0.0; BLOCK_ROWS * m];
+        let mut y = vec![0.0; BLOCK_ROWS * 6];
+        let mut rows = 0;
+        let mut n = 0;
+        let flush = |rows: usize, a: &[f64], y: &[f64], gram: &mut Mat<f64>, rhs: &mut Mat<f64>| {
+            if rows > 0 {
+                let ab = MatRef::from_row_major_slice(&a[..rows * m], rows, m);
+                let yb = MatRef::from_row_major_slice(&y[..rows * 6], rows, 6);
+                matmul(gram.as_mut(), Accum::Add, ab.transpose(), ab, 1.0, Par::Seq);
+                matmul(rhs.as_mut(), Accum::Add, ab.transpose(), yb, 1.0, Par::Seq);
+            }
+        };
+        for s in samples {
+            let sw = s.w.sqrt();
+            if let (Some(arow), Some(yrow)) = (
+                a.get_mut(rows * m..(rows + 1) * m),
+                y.get_mut(rows * 6..(rows + 1) * 6),
+            ) {
+                design_row(&spec, bounds, &s.p, &s.a).for_each(|i, v| arow[i] = sw * v);
+                for (yo, v) in yrow.iter_mut().zip(s.outputs()) {
+                    *yo = sw * v;
+                }
+            }
+            rows += 1;
+            n += 1;
+            if rows == BLOCK_ROWS {
+                flush(rows, &a, &y, &mut gram, &mut rhs);
+                rows = 0;
+            }
+        }
+        flush(rows, &a, &y, &mut gram, &mut rhs);
+        AxisNormalEquations { spec, gram, rhs, n }
     }
-    for (what, value) in [("smoothing", options.smoothing), ("ridge", options.ridge)] {
-        if !(value >= 0.0 && value.is_finite()) {
-            return Err(Error::BadOption { what, value });
+
+    /// `self − other`.
+    pub(crate) fn minus(&self, other: &AxisNormalEquations) -> AxisNormalEquations {
+        AxisNormalEquations {
+            spec: self.spec,
+            gram: &self.gram - &other.gram,
+            rhs: &self.rhs - &other.rhs,
+            n: self.n.saturating_sub(other.n),
         }
     }
-    let m = spec.parameter_count();
-    let mut gram = Mat::<f64>::zeros(m, m);
-    let mut rhs = Mat::<f64>::zeros(m, 6);
-    let mut a = vec![0.0; BLOCK_ROWS * m];
-    let mut y = vec![0.0; BLOCK_ROWS * 6];
-    for block in samples.chunks(BLOCK_ROWS) {
-        for (s, (arow, yrow)) in block
-            .iter()
-            .zip(a.chunks_exact_mut(m).zip(y.chunks_exact_mut(6)))
-        {
-            design_row(&spec, bounds, &s.sample.p, &s.axis).for_each(|i, w| arow[i] = w);
-            yrow.copy_from_slice(&s.sample.outputs());
-        }
-        let rows = block.len();
-        let ab = MatRef::from_row_major_slice(&a[..rows * m], rows, m);
-        let yb = MatRef::from_row_major_slice(&y[..rows * 6], rows, 6);
-        matmul(gram.as_mut(), Accum::Add, ab.transpose(), ab, 1.0, Par::Seq);
-        matmul(rhs.as_mut(), Accum::Add, ab.transpose(), yb, 1.0, Par::Seq);
-    }
-    let trace: f64 = (0..m).map(|i| gram[(i, i)]).sum();
-    let mut h = gram.clone();
-    let (n1, m1) = (spec.degree as usize + 1, spec.axis_degree as usize + 1);
-    // The blocks of f, g_x, g_y, g_z: (offset, size per axis).
-    let blocks = [
-        (0, n1),
-        (n1.pow(3), m1),
-        (n1.pow(3) + m1.pow(3), m1),
-        (n1.pow(3) + 2 * m1.pow(3), m1),
-    ];
-    for (offset, b1) in blocks {
-        if options.smoothing > 0.0 && b1 > PENALTY_ORDER {
-            let size = b1.pow(3);
-            let block_trace: f64 = (offset..offset + size).map(|i| gram[(i, i)]).sum();
-            let k = difference_gram(b1);
-            let tr_k: f64 = (0..b1).map(|i| k[i * b1 + i]).sum();
-            let tr_p = 3.0 * tr_k * (b1 * b1) as f64;
-            add_penalty_at(
-                &mut h,
-                &k,
-                b1,
-                options.smoothing * block_trace / tr_p,
-                offset,
-            );
+
+    /// `self + other`.
+    pub(crate) fn plus(&self, other: &AxisNormalEquations) -> AxisNormalEquations {
+        AxisNormalEquations {
+            spec: self.spec,
+            gram: &self.gram + &other.gram,
+            rhs: &self.rhs + &other.rhs,
+            n: self.n + other.n,
         }
     }
-    let ridge = options.ridge * trace / m as f64;
-    for i in 0..m {
-        h[(i, i)] += ridge;
-    }
-    let llt = h.llt(Side::Lower).map_err(|_| Error::Singular {
-        what: "the axis fit",
-    })?;
-    let c = faer::linalg::solvers::Solve::solve(&llt, rhs.as_ref());
-    let coef: Vec<[f64; 6]> = (0..m).map(|i| std::array::from_fn(|o| c[(i, o)])).collect();
-    if coef.iter().flatten().any(|v| !v.is_finite()) {
-        return Err(Error::Singular {
+
+    /// Solves the regularised system (module docs) for the coefficients.
+    pub(crate) fn solve(&self, options: &FitOptions) -> Result<Vec<[f64; 6]>> {
+        let spec = self.spec;
+        if self.n == 0 {
+            return Err(Error::TooFewSamples {
+                what: "axis model",
+                need: 1,
+                got: 0,
+            });
+        }
+        for (what, value) in [("smoothing", options.smoothing), ("ridge", options.ridge)] {
+            if !(value >= 0.0 && value.is_finite()) {
+                return Err(Error::BadOption { what, value });
+            }
+        }
+        let m = spec.parameter_count();
+        let gram = &self.gram;
+        let trace: f64 = (0..m).map(|i| gram[(i, i)]).sum();
+        let mut h = gram.clone();
+        let (n1, m1) = (spec.degree as usize + 1, spec.axis_degree as usize + 1);
+        // The blocks of f, g_x, g_y, g_z: (offset, size per axis).
+        let blocks = [
+            (0, n1),
+            (n1.pow(3), m1),
+            (n1.pow(3) + m1.pow(3), m1),
+            (n1.pow(3) + 2 * m1.pow(3), m1),
+        ];
+        for (offset, b1) in blocks {
+            if options.smoothing > 0.0 && b1 > PENALTY_ORDER {
+                let size = b1.pow(3);
+                let block_trace: f64 = (offset..offset + size).map(|i| gram[(i, i)]).sum();
+                let k = difference_gram(b1);
+                let tr_k: f64 = (0..b1).map(|i| k[i * b1 + i]).sum();
+                let tr_p = 3.0 * tr_k * (b1 * b1) as f64;
+                add_penalty_at(
+                    &mut h,
+                    &k,
+                    b1,
+                    options.smoothing * block_trace / tr_p,
+                    offset,
+                );
+            }
+        }
+        let ridge = options.ridge * trace / m as f64;
+        for i in 0..m {
+            h[(i, i)] += ridge;
+        }
+        let llt = h.llt(Side::Lower).map_err(|_| Error::Singular {
             what: "the axis fit",
-        });
+        })?;
+        let c = faer::linalg::solvers::Solve::solve(&llt, self.rhs.as_ref());
+        let coef: Vec<[f64; 6]> = (0..m).map(|i| std::array::from_fn(|o| c[(i, o)])).collect();
+        if coef.iter().flatten().any(|v| !v.is_finite()) {
+            return Err(Error::Singular {
+                what: "the axis fit",
+            });
+        }
+        Ok(coef)
     }
-    Ok(coef)
 }
 
 #[cfg(test)]
@@ -554,7 +592,7 @@ mod tests {
         spread_deg: f64,
         noise: f64,
         field: impl Fn(&Point3<f64>, &Vector3<f64>) -> [f64; 6],
-    ) -> Vec<AxisSample> {
+    ) -> Vec<ErrorSample> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let centre = Vector3::new(0.2, -0.3, 1.0).normalize();
         (0..n)
@@ -569,9 +607,9 @@ mod tests {
                 let mut nz = || noise * (rng.random_range(-1.0..1.0) + rng.random_range(-1.0..1.0));
                 let e = Vector3::new(f[0] + nz(), f[1] + nz(), f[2] + nz());
                 let r = Vector3::new(f[3], f[4], f[5]);
-                AxisSample {
-                    sample: ErrorSample::new(p, e, r),
-                    axis,
+                ErrorSample {
+                    a: axis,
+                    ..ErrorSample::new(p, e, r)
                 }
             })
             .collect()
@@ -579,13 +617,13 @@ mod tests {
 
     /// Mean position and orientation residuals of `pred` on `check`.
     fn mean_residual(
-        check: &[AxisSample],
-        pred: impl Fn(&AxisSample) -> Option<[f64; 6]>,
+        check: &[ErrorSample],
+        pred: impl Fn(&ErrorSample) -> Option<[f64; 6]>,
     ) -> (f64, f64, usize) {
         let (mut p, mut o, mut n) = (0.0, 0.0, 0);
         for c in check {
             if let Some(e) = pred(c) {
-                let (dp, dq) = residual_after(&c.sample, &e);
+                let (dp, dq) = residual_after(c, &e);
                 p += dp;
                 o += dq;
                 n += 1;
@@ -652,10 +690,10 @@ mod tests {
         let opts = FitOptions::default().with_smoothing(0.0).with_ridge(0.0);
         let m = AxisBernsteinModel::fit(spec, &s, &opts).unwrap();
         for c in axis_samples(200, 12, 50.0, 0.0, field) {
-            let Some(e) = m.eval(&c.sample.p, &c.axis) else {
+            let Some(e) = m.eval(&c.p, &c.a) else {
                 continue;
             };
-            let t = field(&c.sample.p, &c.axis);
+            let t = field(&c.p, &c.a);
             for o in 0..6 {
                 assert!(
                     (e[o] - t[o]).abs() < 1e-9,
@@ -675,12 +713,11 @@ mod tests {
         let opts = FitOptions::default();
         let axis =
             AxisBernsteinModel::fit("bernstein:6+axis:2".parse().unwrap(), &fit, &opts).unwrap();
-        let plain: Vec<ErrorSample> = fit.iter().map(|s| s.sample).collect();
-        let pos = BernsteinModel::fit(6, &plain, &opts).unwrap();
+        let pos = BernsteinModel::fit(6, &fit, &opts).unwrap();
         // The noise floor: the residual of the true field itself.
-        let floor = mean_residual(&check, |c| Some(oriented(&c.sample.p, &c.axis)));
-        let with_axis = mean_residual(&check, |c| axis.eval(&c.sample.p, &c.axis));
-        let without = mean_residual(&check, |c| pos.eval(&c.sample.p));
+        let floor = mean_residual(&check, |c| Some(oriented(&c.p, &c.a)));
+        let with_axis = mean_residual(&check, |c| axis.eval(&c.p, &c.a));
+        let without = mean_residual(&check, |c| pos.eval(&c.p));
         assert!(with_axis.2 > 900, "{} checked", with_axis.2);
         assert!(
             with_axis.0 < floor.0 + 0.03,
@@ -710,10 +747,9 @@ mod tests {
         let opts = FitOptions::default();
         let axis =
             AxisBernsteinModel::fit("bernstein:4+axis:1".parse().unwrap(), &fit, &opts).unwrap();
-        let plain: Vec<ErrorSample> = fit.iter().map(|s| s.sample).collect();
-        let pos = BernsteinModel::fit(4, &plain, &opts).unwrap();
-        let with_axis = mean_residual(&check, |c| axis.eval(&c.sample.p, &c.axis));
-        let without = mean_residual(&check, |c| pos.eval(&c.sample.p));
+        let pos = BernsteinModel::fit(4, &fit, &opts).unwrap();
+        let with_axis = mean_residual(&check, |c| axis.eval(&c.p, &c.a));
+        let without = mean_residual(&check, |c| pos.eval(&c.p));
         assert!(
             with_axis.0 < without.0 * 1.05 + 0.002,
             "axis {:.4} vs position-only {:.4} mm",
@@ -738,7 +774,7 @@ mod tests {
             "{cone:?}"
         );
         for s in &fit {
-            assert!(m.eval(&s.sample.p, &s.axis).is_some());
+            assert!(m.eval(&s.p, &s.a).is_some());
         }
         let mean = Vector3::from(cone.mean);
         let tilt = nalgebra::Unit::new_normalize(mean.cross(&Vector3::x()));
@@ -746,7 +782,7 @@ mod tests {
             UnitQuaternion::from_axis_angle(&tilt, (cone.max_angle_deg + 1.0).to_radians()) * mean;
         let inside =
             UnitQuaternion::from_axis_angle(&tilt, (cone.max_angle_deg - 1.0).to_radians()) * mean;
-        let p = fit[0].sample.p;
+        let p = fit[0].p;
         assert!(m.eval(&p, &outside).is_none());
         assert!(m.eval(&p, &inside).is_some());
         assert!(m.eval(&p, &Vector3::zeros()).is_none());
@@ -767,7 +803,7 @@ mod tests {
     #[test]
     fn refuses_bad_samples() {
         let mut s = axis_samples(100, 6, 20.0, 0.0, oriented);
-        s[7].axis = Vector3::new(0.0, 0.0, 2.0);
+        s[7].a = Vector3::new(0.0, 0.0, 2.0);
         let err = AxisBernsteinModel::fit(
             "bernstein:2+axis:1".parse().unwrap(),
             &s,
@@ -810,45 +846,103 @@ mod tests {
         assert!(serde_json::from_value::<AxisBernsteinModel>(w).is_err());
     }
 
-    fn auto(samples: &[AxisSample]) -> crate::field::AxisCvReport {
-        let position: Vec<ModelSpec> = (2..=5)
-            .map(|degree| ModelSpec::Bernstein { degree })
-            .collect();
-        let axis: Vec<AxisModelSpec> = ["bernstein:3+axis:1", "bernstein:4+axis:2"]
-            .iter()
-            .map(|s| s.parse().unwrap())
-            .collect();
-        crate::field::cross_validate_with_axes(samples, &position, &axis, 5, &FitOptions::default())
-            .unwrap()
+    const POSITION: [ModelSpec; 4] = [
+        ModelSpec::Bernstein { degree: 2 },
+        ModelSpec::Bernstein { degree: 3 },
+        ModelSpec::Bernstein { degree: 4 },
+        ModelSpec::Bernstein { degree: 5 },
+    ];
+
+    /// Cross-validation over four position-only and (with `axes`) two axis candidates.
+    fn auto(samples: &[ErrorSample], axes: bool) -> crate::field::CvReport {
+        let mut specs = POSITION.to_vec();
+        if axes {
+            specs.push("bernstein:3+axis:1".parse().unwrap());
+            specs.push("bernstein:4+axis:2".parse().unwrap());
+        }
+        crate::field::cross_validate_with(samples, &specs, 5, &FitOptions::default()).unwrap()
     }
 
     #[test]
     fn auto_picks_axis_terms_only_when_the_data_need_them() {
-        let with = auto(&axis_samples(3000, 8, 35.0, 0.05, oriented));
-        assert!(
-            matches!(with.best, crate::field::Candidate::Axis(_)),
-            "{:?}",
-            with.scores
-        );
+        let with = auto(&axis_samples(3000, 8, 35.0, 0.05, oriented), true);
+        assert!(with.best.uses_axis(), "{:?}", with.scores);
         assert_eq!(with.scores.len(), 6);
-        let flat = auto(&axis_samples(3000, 9, 35.0, 0.05, |p, _| smooth(p)));
-        let best = flat.best_score().unwrap();
-        let best_position = flat
-            .scores
-            .iter()
-            .filter(|s| matches!(s.spec, crate::field::Candidate::Position(_)))
-            .map(|s| s.position_mm)
-            .fold(f64::INFINITY, f64::min);
-        // A position-only model, or one as good (within the selection tolerance).
-        assert!(
-            matches!(flat.best, crate::field::Candidate::Position(_))
-                || best.position_mm <= best_position * 1.01,
-            "{:?}",
-            flat.scores
+        let flat_samples = axis_samples(3000, 9, 35.0, 0.05, |p, _| smooth(p));
+        let flat = auto(&flat_samples, true);
+        // A position-only model, the one chosen among position-only candidates alone.
+        assert!(!flat.best.uses_axis(), "{:?}", flat.scores);
+        assert_eq!(flat.best, auto(&flat_samples, false).best);
+        // The position-only scores do not change when axis candidates are added.
+        assert_eq!(flat.scores[..4], auto(&flat_samples, false).scores[..]);
+    }
+
+    #[test]
+    fn auto_offers_axis_candidates_only_for_spread_axes() {
+        let wide = axis_samples(500, 10, 35.0, 0.0, oriented);
+        let specs = crate::field::axis_candidates(&wide);
+        assert_eq!(specs.len(), 3);
+        assert!(specs.iter().all(ModelSpec::uses_axis));
+        let narrow = axis_samples(500, 10, 5.0, 0.0, oriented);
+        assert!(crate::field::axis_candidates(&narrow).is_empty());
+    }
+
+    #[test]
+    fn weights_count_like_repeated_samples() {
+        let s = axis_samples(400, 13, 30.0, 0.05, oriented);
+        let mut repeated = s.clone();
+        repeated.extend_from_slice(&s[..100]);
+        let mut weighted = s.clone();
+        for w in &mut weighted[..100] {
+            w.w = 2.0;
+        }
+        let spec = "bernstein:2+axis:1".parse().unwrap();
+        let opts = FitOptions::default().with_smoothing(0.0);
+        let a = AxisBernsteinModel::fit(spec, &repeated, &opts).unwrap();
+        let b = AxisBernsteinModel::fit(spec, &weighted, &opts).unwrap();
+        for (ca, cb) in a.coefficients().iter().zip(b.coefficients()) {
+            for o in 0..6 {
+                assert!(
+                    (ca[o] - cb[o]).abs() < 1e-8 * (1.0 + ca[o].abs()),
+                    "{ca:?} {cb:?}"
+                );
+            }
+        }
+        let plain = AxisBernsteinModel::fit(spec, &s, &opts).unwrap();
+        assert_ne!(plain.coefficients(), b.coefficients());
+    }
+
+    #[test]
+    fn model_spec_and_model_carry_axis_models() {
+        let spec: ModelSpec = "bernstein:3+axis:1".parse().unwrap();
+        assert_eq!(
+            spec,
+            ModelSpec::BernsteinAxis {
+                degree: 3,
+                axis_degree: 1
+            }
+        );
+        assert_eq!(spec.to_string(), "bernstein:3+axis:1");
+        assert!("bernstein:3+axis:5".parse::<ModelSpec>().is_err());
+        let s = axis_samples(600, 14, 30.0, 0.0, oriented);
+        let m = crate::field::fit_model(&spec, &s, &FitOptions::default()).unwrap();
+        assert_eq!(m.spec(), spec);
+        assert_eq!(m.parameter_count(), 64 + 24);
+        let v = serde_json::to_value(&m).unwrap();
+        assert_eq!(v["type"], "bernstein_axis");
+        assert_eq!(serde_json::from_value::<crate::field::Model>(v).unwrap(), m);
+        let c = *m.axes().unwrap();
+        let p = s[0].p;
+        let crate::field::Model::BernsteinAxis(inner) = &m else {
+            panic!("not an axis model")
+        };
+        assert_eq!(
+            m.eval_unbounded_axis(&p, &s[0].a),
+            inner.eval_unbounded(&p, &s[0].a)
         );
         assert_eq!(
-            flat.best,
-            crate::field::Candidate::Position(flat.position.best)
+            m.eval_unbounded(&p),
+            inner.eval_unbounded(&p, &Vector3::from(c.mean))
         );
     }
 

@@ -177,6 +177,19 @@ pub fn cross_validate_with(
                 score_bernstein(*degree, samples, &ranges, &bbox, options)
             }
             ModelSpec::KdTree(o) => score_kdtree(o, samples, &ranges),
+            ModelSpec::BernsteinAxis {
+                degree,
+                axis_degree,
+            } => super::axis_cv::score_axis(
+                super::AxisModelSpec {
+                    degree: *degree,
+                    axis_degree: *axis_degree,
+                },
+                samples,
+                &ranges,
+                &bbox,
+                options,
+            ),
         };
         match result {
             Ok((p, o, parameters)) => scores.push(CvScore {

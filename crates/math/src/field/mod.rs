@@ -14,8 +14,11 @@
 //! both refuse to extrapolate: [`ErrorField::eval`] is `None` outside the box of the fit data.
 //! [`cross_validate`] picks between candidates with contiguous time blocks as folds.
 //!
-//! Orientation-aware fields `e(p, a)` (the error also depends on the measured sensor axis `a`)
-//! live in [`axis`]: [`AxisBernsteinModel`], spec `bernstein:N+axis:M`, fitted on [`AxisSample`]s.
+//! Orientation-aware fields `e(p, a)` (the error also depends on the measured sensor axis `a`,
+//! [`ErrorSample::a`]) live in [`axis`]: [`AxisBernsteinModel`], spec `bernstein:N+axis:M`
+//! ([`ModelSpec::BernsteinAxis`], [`Model::BernsteinAxis`]). Callers that have the measured axis
+//! use [`ErrorField::eval_unbounded_axis`] and [`ErrorField::axes`]; position-only models ignore
+//! the axis there.
 
 pub mod axis;
 pub mod axis_cv;
@@ -29,8 +32,8 @@ use std::str::FromStr;
 use nalgebra::{Point3, Vector3};
 use serde::{Deserialize, Serialize};
 
-pub use axis::{AxisBernsteinModel, AxisCone, AxisModelSpec, AxisSample, sensor_axis};
-pub use axis_cv::{AxisCvReport, AxisCvScore, Candidate, cross_validate_with_axes};
+pub use axis::{AxisBernsteinModel, AxisCone, AxisModelSpec, MAX_AXIS_DEGREE, sensor_axis};
+pub use axis_cv::{MIN_AXIS_SPREAD_DEG, axis_candidates};
 pub use bernstein::BernsteinModel;
 pub use cv::{
     CvReport, CvScore, cross_validate, cross_validate_with, default_candidates, fold_blocks,
@@ -199,11 +202,24 @@ pub trait ErrorField: Send + Sync {
 
     /// The specification this model was fitted with.
     fn spec(&self) -> ModelSpec;
+
+    /// The model's formula at measured position `p` and sensor axis `a` (unit vector), inside the
+    /// box and cone or not. Position-only models ignore `a`. Allocation-free.
+    fn eval_unbounded_axis(&self, p: &Point3<f64>, a: &Vector3<f64>) -> [f64; 6] {
+        let _ = a;
+        self.eval_unbounded(p)
+    }
+
+    /// The cone of sensor axes the model was fitted on, for models whose errors depend on the
+    /// axis (`None`: the model holds for every axis).
+    fn axes(&self) -> Option<&AxisCone> {
+        None
+    }
 }
 
 /// Which model to fit, in the `--model` syntax of `interfaces.md`: `bernstein:N` (N = 1..8),
-/// `kdtree` (default settings) or `kdtree:key=value,...` (see [`KdTreeOptions`]).
-/// `auto` is not a model: the caller resolves it by [`cross_validate`].
+/// `kdtree` (default settings), `kdtree:key=value,...` (see [`KdTreeOptions`]) or
+/// `bernstein:N+axis:M` (orientation-aware, M = 0..4, see [`axis`]). `auto` is not a model: the caller resolves it by [`cross_validate`].
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum ModelSpec {
     /// Tensor-product Bernstein polynomials of this degree (1..=8).
@@ -213,10 +229,26 @@ pub enum ModelSpec {
     },
     /// KD-tree cells with a linear model per leaf.
     KdTree(KdTreeOptions),
+    /// Orientation-aware Bernstein polynomials `f(p) + Σ_k a_k g_k(p)` ([`axis`]).
+    BernsteinAxis {
+        /// The degree N of the position part `f` (1..=8).
+        degree: u32,
+        /// The degree M of the axis terms `g_k` (0..=4).
+        axis_degree: u32,
+    },
 }
 
-const ACCEPTED_MODELS: &str = "bernstein:N (N = 1..8), kdtree, or kdtree:key=value,... with keys \
-    min_points, fit_points, residual_mm, min_size_mm, max_depth";
+impl From<AxisModelSpec> for ModelSpec {
+    fn from(s: AxisModelSpec) -> ModelSpec {
+        ModelSpec::BernsteinAxis {
+            degree: s.degree,
+            axis_degree: s.axis_degree,
+        }
+    }
+}
+
+const ACCEPTED_MODELS: &str = "bernstein:N (N = 1..8), bernstein:N+axis:M (M = 0..4), kdtree, or \
+    kdtree:key=value,... with keys min_points, fit_points, residual_mm, min_size_mm, max_depth";
 
 impl ModelSpec {
     /// Checks the numbers of the specification (degree range, KD-tree options).
@@ -231,7 +263,20 @@ impl ModelSpec {
                 input: self.to_string(),
                 reason,
             }),
+            ModelSpec::BernsteinAxis {
+                degree,
+                axis_degree,
+            } => AxisModelSpec {
+                degree: *degree,
+                axis_degree: *axis_degree,
+            }
+            .validate(),
         }
+    }
+
+    /// Whether the model's errors depend on the sensor axis (`bernstein:N+axis:M`).
+    pub fn uses_axis(&self) -> bool {
+        matches!(self, ModelSpec::BernsteinAxis { .. })
     }
 }
 
@@ -245,6 +290,10 @@ impl fmt::Display for ModelSpec {
                 "kdtree:min_points={},fit_points={},residual_mm={},min_size_mm={},max_depth={}",
                 o.min_points, o.fit_points, o.residual_mm, o.min_size_mm, o.max_depth
             ),
+            ModelSpec::BernsteinAxis {
+                degree,
+                axis_degree,
+            } => write!(f, "bernstein:{degree}+axis:{axis_degree}"),
         }
     }
 }
@@ -257,7 +306,9 @@ impl FromStr for ModelSpec {
             input: s.to_string(),
             reason,
         };
-        let spec = if let Some(n) = s.strip_prefix("bernstein:") {
+        let spec = if s.starts_with("bernstein:") && s.contains("+axis:") {
+            ModelSpec::from(s.parse::<AxisModelSpec>()?)
+        } else if let Some(n) = s.strip_prefix("bernstein:") {
             let degree: u32 = n.parse().map_err(|_| {
                 bad(format!(
                     "degree {n:?} is not a number; accepted: {ACCEPTED_MODELS}"
@@ -359,7 +410,8 @@ impl FitOptions {
     }
 }
 
-/// A fitted error field of either family (serialised in the calibration file, tagged by `"type"`).
+/// A fitted error field of any family (serialised in the calibration file, tagged by `"type"`:
+/// `"bernstein"`, `"kdtree"`, `"bernstein_axis"`; the last only in version 2 files).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "type", rename_all = "lowercase")]
 pub enum Model {
@@ -367,6 +419,10 @@ pub enum Model {
     Bernstein(BernsteinModel),
     /// A KD-tree field.
     Kdtree(KdTreeModel),
+    /// An orientation-aware Bernstein field. As an [`ErrorField`] without an axis it is evaluated
+    /// at the mean axis of its cone; the correction always passes the measured axis.
+    #[serde(rename = "bernstein_axis")]
+    BernsteinAxis(AxisBernsteinModel),
 }
 
 impl ErrorField for Model {
@@ -374,6 +430,7 @@ impl ErrorField for Model {
         match self {
             Model::Bernstein(m) => m.bounds(),
             Model::Kdtree(m) => m.bounds(),
+            Model::BernsteinAxis(m) => m.bounds(),
         }
     }
 
@@ -381,6 +438,22 @@ impl ErrorField for Model {
         match self {
             Model::Bernstein(m) => m.eval_unbounded(p),
             Model::Kdtree(m) => m.eval_unbounded(p),
+            Model::BernsteinAxis(m) => m.eval_unbounded(p, &Vector3::from(m.cone().mean)),
+        }
+    }
+
+    #[inline]
+    fn eval_unbounded_axis(&self, p: &Point3<f64>, a: &Vector3<f64>) -> [f64; 6] {
+        match self {
+            Model::BernsteinAxis(m) => m.eval_unbounded(p, a),
+            _ => self.eval_unbounded(p),
+        }
+    }
+
+    fn axes(&self) -> Option<&AxisCone> {
+        match self {
+            Model::BernsteinAxis(m) => Some(m.cone()),
+            _ => None,
         }
     }
 
@@ -388,21 +461,25 @@ impl ErrorField for Model {
         match self {
             Model::Bernstein(m) => m.spec(),
             Model::Kdtree(m) => m.spec(),
+            Model::BernsteinAxis(m) => m.spec().into(),
         }
     }
 }
 
 impl Model {
-    /// The number of fitted numbers per output (Bernstein `(N+1)³`, KD-tree 4 per leaf).
+    /// The number of fitted numbers per output (Bernstein `(N+1)³`, KD-tree 4 per leaf, axis
+    /// models `(N+1)³ + 3·(M+1)³`).
     pub fn parameter_count(&self) -> usize {
         match self {
             Model::Bernstein(m) => m.coefficient_count(),
             Model::Kdtree(m) => 4 * m.leaf_count(),
+            Model::BernsteinAxis(m) => m.spec().parameter_count(),
         }
     }
 }
 
-/// Fits the model `spec` to `samples` (non-finite samples are refused).
+/// Fits the model `spec` to `samples` (non-finite samples are refused; axis models read each
+/// sample's axis `a` and weight `w`).
 pub fn fit_model(spec: &ModelSpec, samples: &[ErrorSample], options: &FitOptions) -> Result<Model> {
     spec.validate()?;
     if let Some(i) = samples.iter().position(|s| !s.is_finite()) {
@@ -413,6 +490,17 @@ pub fn fit_model(spec: &ModelSpec, samples: &[ErrorSample], options: &FitOptions
             *degree, samples, options,
         )?)),
         ModelSpec::KdTree(o) => Ok(Model::Kdtree(KdTreeModel::fit(o, samples)?)),
+        ModelSpec::BernsteinAxis {
+            degree,
+            axis_degree,
+        } => Ok(Model::BernsteinAxis(AxisBernsteinModel::fit(
+            AxisModelSpec {
+                degree: *degree,
+                axis_degree: *axis_degree,
+            },
+            samples,
+            options,
+        )?)),
     }
 }
 
