@@ -51,11 +51,12 @@ pub fn run(args: CorrectArgs) -> anyhow::Result<ExitCode> {
     } else {
         println!(
             "{} frames: {} tool samples corrected; passed raw: {} outside the box, {} over the \
-             safety bound, {} not ok, {} not selected{}",
+             safety bound, {} outside the calibrated axes, {} not ok, {} not selected{}",
             stats.frames,
             stats.corrected,
             stats.outside_box,
             stats.bound_exceeded,
+            stats.outside_orientations,
             stats.not_ok,
             stats.not_selected,
             if args.tools.is_empty() {

@@ -62,4 +62,10 @@ fn print_table(r: &EvalReport) {
         "frames: {} ({} outside the calibrated box and {} over the safety bound, counted at their raw error)",
         r.frames, r.frames_outside, r.frames_bound_exceeded
     );
+    if r.frames_outside_orientations > 0 {
+        println!(
+            "{} frames with a sensor axis outside the calibrated axes, counted at their raw error",
+            r.frames_outside_orientations
+        );
+    }
 }

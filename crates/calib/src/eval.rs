@@ -34,6 +34,8 @@ pub struct Evaluation {
     pub frames_outside: usize,
     /// Frames left raw because the correction exceeded the safety bound.
     pub frames_bound_exceeded: usize,
+    /// Frames left raw because the sensor axis lies outside the calibrated axes.
+    pub frames_outside_orientations: usize,
     /// Per frame: whether the correction was applied.
     pub corrected: Vec<bool>,
 }
@@ -127,8 +129,16 @@ pub struct EvalReport {
     pub frames_outside: usize,
     /// Frames left raw over the safety bound.
     pub frames_bound_exceeded: usize,
+    /// Frames left raw with a sensor axis outside the calibrated axes (orientation-aware models;
+    /// in the JSON only when not zero, so position-only reports keep the contract's keys).
+    #[serde(skip_serializing_if = "is_zero")]
+    pub frames_outside_orientations: usize,
     /// The same figures on the corrected frames only.
     pub corrected_frames: CorrectedFrames,
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 impl EvalReport {
@@ -168,6 +178,10 @@ pub fn evaluate_frames(
             }
             Outcome::BoundExceeded => {
                 ev.frames_bound_exceeded += 1;
+                pair.em
+            }
+            Outcome::OutsideOrientations => {
+                ev.frames_outside_orientations += 1;
                 pair.em
             }
             _ => pair.em,
@@ -252,6 +266,7 @@ impl Evaluation {
             frames: self.position_before.len(),
             frames_outside: self.frames_outside,
             frames_bound_exceeded: self.frames_bound_exceeded,
+            frames_outside_orientations: self.frames_outside_orientations,
             corrected_frames: CorrectedFrames {
                 frames: self.corrected.iter().filter(|c| **c).count(),
                 position_error_mm: Figure::new(
@@ -305,6 +320,7 @@ mod tests {
             orientation_after: vec![0.1, 0.4],
             frames_outside: 1,
             frames_bound_exceeded: 0,
+            frames_outside_orientations: 0,
             corrected: vec![true, false],
         };
         let v = serde_json::to_value(ev.report()).unwrap();

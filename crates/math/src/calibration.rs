@@ -29,8 +29,13 @@ use crate::{Error, Pose, PoseJson, Result};
 
 /// The `"format"` string of every calibration file.
 pub const FORMAT: &str = "emcal-calibration";
-/// The file format version this emcal writes and reads.
+/// The file format version of calibrations with a position-only model (what emcal has always
+/// written; such files are written and read exactly as before version 2 existed).
 pub const VERSION: u32 = 1;
+/// The file format version of calibrations with an orientation-aware model
+/// (`"type": "bernstein_axis"`, which stores the cone of fitted sensor axes, `calib/README.md`).
+/// Version 1 files never hold such a model.
+pub const VERSION_2: u32 = 2;
 
 /// A calibration: everything the proxy, `correct` and `eval` need, plus the figures of the fit.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -38,7 +43,9 @@ pub const VERSION: u32 = 1;
 pub struct Calibration {
     /// Always [`FORMAT`] (written by [`Calibration::to_json`] whatever the field holds).
     pub format: String,
-    /// Always [`VERSION`] (written by [`Calibration::to_json`] whatever the field holds).
+    /// [`VERSION`], or [`VERSION_2`] for an orientation-aware model
+    /// ([`Calibration::required_version`], written by [`Calibration::to_json`] whatever the field
+    /// holds).
     pub version: u32,
     /// The error field.
     pub model: Model,
@@ -174,7 +181,7 @@ impl FitSummary {
     pub fn from_samples(samples: &[ErrorSample], model: &Model) -> FitSummary {
         let after: Vec<(f64, f64)> = samples
             .iter()
-            .map(|s| residual_after(s, &model.eval_unbounded(&s.p)))
+            .map(|s| residual_after(s, &model.eval_unbounded_axis(&s.p, &s.a)))
             .collect();
         FitSummary {
             frames: samples.len(),
@@ -230,6 +237,16 @@ pub struct ValidationSummary {
 }
 
 impl Calibration {
+    /// The file version this calibration needs: [`VERSION_2`] for an orientation-aware model,
+    /// else [`VERSION`].
+    pub fn required_version(&self) -> u32 {
+        if self.model.axes().is_some() {
+            VERSION_2
+        } else {
+            VERSION
+        }
+    }
+
     /// `F_A` as a pose.
     pub fn f_a(&self) -> Result<Pose> {
         self.registration.f_a.to_pose()
@@ -288,7 +305,7 @@ impl Calibration {
         let mut value = serde_json::to_value(self).unwrap_or(Value::Null);
         if let Value::Object(map) = &mut value {
             map.insert("format".into(), Value::from(FORMAT));
-            map.insert("version".into(), Value::from(VERSION));
+            map.insert("version".into(), Value::from(self.required_version()));
             map.remove("sha256");
             let sum = checksum(&Value::Object(map.clone()));
             map.insert("sha256".into(), Value::from(sum));
@@ -325,17 +342,19 @@ impl Calibration {
             }
         }
         match map.get("version") {
-            Some(v) if v.as_u64() == Some(u64::from(VERSION)) => {}
+            Some(v)
+                if (u64::from(VERSION)..=u64::from(VERSION_2))
+                    .contains(&v.as_u64().unwrap_or(0)) => {}
             Some(v) => {
                 return Err(Error::CalibrationVersion {
                     found: v.to_string(),
-                    supported: VERSION,
+                    supported: VERSION_2,
                 });
             }
             None => {
                 return Err(Error::CalibrationVersion {
                     found: "missing".into(),
-                    supported: VERSION,
+                    supported: VERSION_2,
                 });
             }
         }
@@ -358,6 +377,16 @@ impl Calibration {
             }
         })?;
         calibration.validate()?;
+        if calibration.version != calibration.required_version() {
+            return Err(Error::CalibrationInvalid {
+                message: format!(
+                    "a {} model is stored in version {} files, this one says version {}",
+                    calibration.model.spec(),
+                    calibration.required_version(),
+                    calibration.version
+                ),
+            });
+        }
         let computed = checksum_without(map);
         if stored != computed {
             return Err(Error::CalibrationChecksum { stored, computed });
@@ -639,7 +668,12 @@ mod tests {
 
     #[test]
     fn refuses_unknown_version_and_wrong_format() {
-        for (version, shown) in [(json!(2), "2"), (json!("1"), "\"1\""), (json!(1.5), "1.5")] {
+        for (version, shown) in [
+            (json!(3), "3"),
+            (json!(0), "0"),
+            (json!("1"), "\"1\""),
+            (json!(1.5), "1.5"),
+        ] {
             let mut v = value(&example("bernstein:2"));
             v["version"] = version;
             let err = Calibration::from_json(&text_of(&v)).unwrap_err();
@@ -659,6 +693,56 @@ mod tests {
             Calibration::from_json(&text_of(&v)),
             Err(Error::CalibrationFormat { .. })
         ));
+    }
+
+    fn axis_example() -> Calibration {
+        use crate::field::test_fields::{axis_samples, oriented};
+        let s = axis_samples(800, 42, 30.0, 0.01, oriented);
+        let spec: ModelSpec = "bernstein:2+axis:1".parse().unwrap();
+        let model = fit_model(&spec, &s, &FitOptions::default()).unwrap();
+        let cv = cross_validate(&s, &[ModelSpec::Bernstein { degree: 1 }, spec], 5).unwrap();
+        Calibration {
+            version: VERSION_2,
+            fit_summary: FitSummary::from_samples(&s, &model),
+            model,
+            safety_bound: SafetyBound::from_samples(&s),
+            cross_validation: cv,
+            ..example("bernstein:1")
+        }
+    }
+
+    #[test]
+    fn axis_models_are_version_2_files() {
+        let c = axis_example();
+        assert_eq!(c.required_version(), VERSION_2);
+        let text = c.to_json();
+        let v: Value = serde_json::from_str(&text).unwrap();
+        assert_eq!(v["version"], 2);
+        assert_eq!(v["model"]["type"], "bernstein_axis");
+        assert_eq!(v["model"]["axes"]["mean"].as_array().unwrap().len(), 3);
+        assert!(v["model"]["axes"]["max_angle_deg"].as_f64().unwrap() > 25.0);
+        let back = Calibration::from_json(&text).unwrap();
+        assert_eq!(back.model, c.model);
+        assert_eq!(back.to_json(), text);
+        // Even with the version field of the struct wrong, the file says 2.
+        let mut wrong = c.clone();
+        wrong.version = VERSION;
+        assert_eq!(wrong.to_json(), text);
+        // A version 1 file cannot hold an axis model, a version 2 file must.
+        let mut v1 = v.clone();
+        v1["version"] = json!(1);
+        v1["sha256"] = json!(checksum_without(v1.as_object().unwrap()));
+        let err = Calibration::from_json(&text_of(&v1)).unwrap_err();
+        assert!(err.to_string().contains("version 2"), "{err}");
+        let mut p2 = value(&example("bernstein:2"));
+        assert_eq!(p2["version"], 1);
+        p2["version"] = json!(2);
+        p2["sha256"] = json!(checksum_without(p2.as_object().unwrap()));
+        let err = Calibration::from_json(&text_of(&p2)).unwrap_err();
+        assert!(matches!(err, Error::CalibrationInvalid { .. }), "{err}");
+        // The corrector reads the axis: outside the cone, frames pass raw.
+        let corrector = back.corrector();
+        assert!(corrector.model.axes().is_some());
     }
 
     #[test]

@@ -2,11 +2,15 @@
 //!
 //! For a measured pose `(R, p)` and predicted errors `ê(p)`, `r̂(p)`, the corrected pose is
 //! `p_c = p − ê(p)`, `R_c = R · exp(−r̂(p))` (undoing `R = R*·R_err`). The corrected quaternion keeps
-//! the sign hemisphere of the raw one, so downstream filters see no sign flips.
+//! the sign hemisphere of the raw one, so downstream filters see no sign flips. With an
+//! orientation-aware model the predicted errors are `ê(p, a)`, `r̂(p, a)` at the measured sensor
+//! axis `a = R·ẑ`.
 //!
 //! Safety: emcal never extrapolates. A position outside the model's box is passed unchanged
 //! ([`Outcome::OutsideBox`]) unless clamping was asked for; a correction larger than the
-//! [`SafetyBound`] is not applied ([`Outcome::BoundExceeded`]). Uncorrected poses are returned
+//! [`SafetyBound`] is not applied ([`Outcome::BoundExceeded`]); with an orientation-aware model, a
+//! sensor axis outside the cone of fitted axes is passed unchanged too
+//! ([`Outcome::OutsideOrientations`], never clamped). Uncorrected poses are returned
 //! bit-identical. The per-frame path ([`Corrector::correct`], [`Corrector::correct_ndi`])
 //! allocates nothing (tested with a counting allocator).
 
@@ -69,6 +73,9 @@ pub enum Outcome {
     OutsideBox,
     /// The model asked for more than the safety bound; the pose is unchanged.
     BoundExceeded,
+    /// The sensor axis lies outside the cone of axes an orientation-aware model was fitted on;
+    /// the pose is unchanged.
+    OutsideOrientations,
     /// The raw pose was not a pose (non-finite numbers, zero quaternion); unchanged. Report it as
     /// `not_ok`.
     Invalid,
@@ -102,16 +109,36 @@ impl Corrector {
         self
     }
 
-    /// The predicted error to apply at `p`, or why none is applied.
+    /// The predicted error to apply at `p` for a sensor of rotation `rotation` (its axis
+    /// `rotation·ẑ` is read only by orientation-aware models), or why none is applied.
     #[inline]
-    fn prediction(&self, p: &Point3<f64>) -> Result<[f64; 6], Outcome> {
+    fn prediction(
+        &self,
+        p: &Point3<f64>,
+        rotation: &UnitQuaternion<f64>,
+    ) -> Result<[f64; 6], Outcome> {
         if !p.iter().all(|v| v.is_finite()) {
             return Err(Outcome::Invalid);
         }
-        let pred = match self.model.eval(p) {
-            Some(pred) => pred,
-            None if self.clamp_outside => self.model.eval_clamped(p),
-            None => return Err(Outcome::OutsideBox),
+        let inside = self.model.bounds().contains(p);
+        if !inside && !self.clamp_outside {
+            return Err(Outcome::OutsideBox);
+        }
+        let pred = match self.model.axes() {
+            None if inside => self.model.eval_unbounded(p),
+            None => self.model.eval_clamped(p),
+            Some(cone) => {
+                let a = rotation * Vector3::z();
+                if !cone.contains(&a) {
+                    return Err(Outcome::OutsideOrientations);
+                }
+                let at = if inside {
+                    *p
+                } else {
+                    self.model.bounds().clamp(p)
+                };
+                self.model.eval_unbounded_axis(&at, &a)
+            }
         };
         if !self.bound.allows(&pred) {
             return Err(Outcome::BoundExceeded);
@@ -123,7 +150,7 @@ impl Corrector {
     /// Allocation-free.
     pub fn correct(&self, pose: &Pose) -> (Pose, Outcome) {
         let p = Point3::from(pose.translation.vector);
-        match self.prediction(&p) {
+        match self.prediction(&p, &pose.rotation) {
             Ok(pred) => {
                 let t = pose.translation.vector - Vector3::new(pred[0], pred[1], pred[2]);
                 let dr = UnitQuaternion::from_scaled_axis(-Vector3::new(pred[3], pred[4], pred[5]));
@@ -145,10 +172,11 @@ impl Corrector {
         if !(norm.is_finite() && norm > 1e-6) {
             return (q, t, Outcome::Invalid);
         }
-        match self.prediction(&Point3::new(t[0], t[1], t[2])) {
+        let unit = UnitQuaternion::new_unchecked(raw / norm);
+        match self.prediction(&Point3::new(t[0], t[1], t[2]), &unit) {
             Ok(pred) => {
                 let dr = UnitQuaternion::from_scaled_axis(-Vector3::new(pred[3], pred[4], pred[5]));
-                let c = UnitQuaternion::new_unchecked(raw / norm) * dr;
+                let c = unit * dr;
                 let cq = same_hemisphere([c.w, c.i, c.j, c.k], q);
                 (
                     cq,
@@ -174,7 +202,7 @@ impl Corrector {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::field::test_fields::{samples, smooth};
+    use crate::field::test_fields::{axis_samples, oriented, samples, smooth};
     use crate::field::{FitOptions, ModelSpec, fit_model};
     use std::alloc::{GlobalAlloc, Layout, System};
     use std::cell::Cell;
@@ -348,6 +376,99 @@ mod tests {
             assert_eq!(allocations() - before, 0, "{spec} allocated");
             assert!(sum.is_finite());
         }
+    }
+
+    /// A corrector with an orientation-aware model fitted on axes within 35° of a centre.
+    fn axis_corrector() -> (Corrector, Vec<ErrorSample>) {
+        let s = axis_samples(2000, 41, 35.0, 0.0, oriented);
+        let spec: ModelSpec = "bernstein:4+axis:2".parse().unwrap();
+        let model = fit_model(&spec, &s, &FitOptions::default()).unwrap();
+        (Corrector::new(model, SafetyBound::from_samples(&s)), s)
+    }
+
+    /// A rotation whose sensor axis (`R·ẑ`) is `a`, rolled by `roll` radians about it.
+    fn with_axis(a: &Vector3<f64>, roll: f64) -> UnitQuaternion<f64> {
+        let to = UnitQuaternion::rotation_between(&Vector3::z(), a).unwrap();
+        to * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), roll)
+    }
+
+    #[test]
+    fn axis_models_correct_with_the_measured_axis() {
+        let (c, s) = axis_corrector();
+        for (i, smp) in s.iter().take(50).enumerate() {
+            let pred = c.model.eval_unbounded_axis(&smp.p, &smp.a);
+            let q = with_axis(&smp.a, 0.3 * i as f64);
+            let (out, outcome) = c.correct(&pose(q, smp.p.coords));
+            assert_eq!(outcome, Outcome::Corrected);
+            let dt = smp.p.coords - out.translation.vector;
+            assert!((dt - Vector3::new(pred[0], pred[1], pred[2])).norm() < 1e-12);
+            let dr = (q.inverse() * out.rotation).scaled_axis();
+            assert!((dr + Vector3::new(pred[3], pred[4], pred[5])).norm() < 1e-12);
+            // The roll about the axis does not change the prediction.
+            let (rolled, _) = c.correct(&pose(with_axis(&smp.a, 1.7), smp.p.coords));
+            assert!((rolled.translation.vector - out.translation.vector).norm() < 1e-12);
+            // The NDI path agrees.
+            let (qn, tn) = crate::pose::pose_to_ndi(&pose(q, smp.p.coords));
+            let (_, ct, o) = c.correct_ndi(qn, tn);
+            assert_eq!(o, Outcome::Corrected);
+            let d = Vector3::from(ct) - out.translation.vector;
+            assert!(d.norm() < 1e-9, "{d}");
+        }
+        // Different axes at one position: different corrections (the model reads the axis).
+        let p = s[0].p.coords;
+        let (a, _) = c.correct(&pose(with_axis(&s[0].a, 0.0), p));
+        let (b, _) = c.correct(&pose(with_axis(&s[1].a, 0.0), p));
+        assert!((a.translation.vector - b.translation.vector).norm() > 1e-3);
+    }
+
+    #[test]
+    fn axes_outside_the_cone_pass_raw() {
+        let (c, s) = axis_corrector();
+        let cone = *c.model.axes().unwrap();
+        let mean = Vector3::from(cone.mean);
+        let tilt = nalgebra::Unit::new_normalize(mean.cross(&Vector3::x()));
+        let outside =
+            UnitQuaternion::from_axis_angle(&tilt, (cone.max_angle_deg + 2.0).to_radians()) * mean;
+        let raw = pose(with_axis(&outside, 0.4), s[0].p.coords);
+        let (out, outcome) = c.correct(&raw);
+        assert_eq!(outcome, Outcome::OutsideOrientations);
+        assert_eq!(out, raw);
+        let (qn, tn) = crate::pose::pose_to_ndi(&raw);
+        assert_eq!(
+            c.correct_ndi(qn, tn),
+            (qn, tn, Outcome::OutsideOrientations)
+        );
+        // Clamping applies to positions, never to axes.
+        let clamped = c.clone().with_clamp_outside(true);
+        assert_eq!(clamped.correct(&raw).1, Outcome::OutsideOrientations);
+        // Outside the box with an axis inside the cone: OutsideBox as before.
+        let b = *c.model.bounds();
+        let far = pose(
+            with_axis(&mean, 0.0),
+            Vector3::new(b.max[0] + 1.0, 0.0, -200.0),
+        );
+        assert_eq!(c.correct(&far).1, Outcome::OutsideBox);
+    }
+
+    #[test]
+    fn axis_model_path_does_not_allocate() {
+        let (c, s) = axis_corrector();
+        let poses: Vec<Pose> = s
+            .iter()
+            .take(200)
+            .map(|s| pose(with_axis(&s.a, 0.2), s.p.coords))
+            .collect();
+        let before = allocations();
+        let mut sum = 0.0;
+        for p in &poses {
+            let (out, _) = c.correct(p);
+            sum += out.translation.vector.x;
+            let (qn, tn) = crate::pose::pose_to_ndi(p);
+            let (q, t, _) = c.correct_ndi(qn, tn);
+            sum += q[0] + t[0];
+        }
+        assert_eq!(allocations() - before, 0, "the axis model allocated");
+        assert!(sum.is_finite());
     }
 
     #[test]

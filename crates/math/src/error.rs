@@ -157,11 +157,13 @@ pub enum Error {
         found: String,
     },
     /// The calibration file's `"version"` is not one this emcal reads.
-    #[error("unknown calibration file version {found} (this emcal reads version {supported})")]
+    #[error(
+        "unknown calibration file version {found} (this emcal reads versions 1 to {supported})"
+    )]
     CalibrationVersion {
         /// The value found (JSON text), or `missing`.
         found: String,
-        /// The version supported.
+        /// The newest version supported.
         supported: u32,
     },
     /// The calibration file has no `"sha256"` field.

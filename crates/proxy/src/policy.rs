@@ -23,6 +23,8 @@ pub struct CorrectStats {
     pub not_ok: u64,
     /// Passed raw: not selected by `--tools`.
     pub not_selected: u64,
+    /// Passed raw: the sensor axis lies outside the calibrated axes.
+    pub outside_orientations: u64,
 }
 
 /// Which tools to correct.
@@ -58,6 +60,7 @@ impl ToolOutcome {
             ToolOutcome::Raw(Reason::OutsideBox) => stats.outside_box += 1,
             ToolOutcome::Raw(Reason::BoundExceeded) => stats.bound_exceeded += 1,
             ToolOutcome::Raw(Reason::NotSelected) => stats.not_selected += 1,
+            ToolOutcome::Raw(Reason::OutsideOrientations) => stats.outside_orientations += 1,
             ToolOutcome::Raw(_) => stats.not_ok += 1,
         }
     }
@@ -98,6 +101,7 @@ pub fn correct_tool(
         }
         Outcome::OutsideBox => ToolOutcome::Raw(Reason::OutsideBox),
         Outcome::BoundExceeded => ToolOutcome::Raw(Reason::BoundExceeded),
+        Outcome::OutsideOrientations => ToolOutcome::Raw(Reason::OutsideOrientations),
         // Outcome::Invalid: not a usable pose.
         _ => ToolOutcome::Raw(Reason::NotOk),
     }

@@ -37,7 +37,7 @@ pub(super) fn calibration(
     bound: SafetyBound,
 ) -> Result<Calibration> {
     let r = &state.reg.residual;
-    let draft = Calibration {
+    let mut draft = Calibration {
         format: calibration::FORMAT.to_string(),
         version: calibration::VERSION,
         model: chosen.model.clone(),
@@ -63,6 +63,7 @@ pub(super) fn calibration(
         emcal_version: env!("CARGO_PKG_VERSION").to_string(),
         sha256: String::new(),
     };
+    draft.version = draft.required_version();
     let text = crate::calibfile::to_text(&draft)?;
     Calibration::from_json(&text).map_err(Error::CalibrationReload)
 }

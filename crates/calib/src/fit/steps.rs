@@ -426,7 +426,7 @@ pub fn held_out_residuals(
             .zip(slots)
             .filter(|((_, h), _)| **h)
         {
-            (*p, *r) = field::residual_after(s, &model.eval_unbounded(&s.p));
+            (*p, *r) = field::residual_after(s, &model.eval_unbounded_axis(&s.p, &s.a));
         }
     }
     Ok((pos, rot))

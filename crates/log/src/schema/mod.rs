@@ -78,7 +78,7 @@ pub const TRACKER_FRAME_JSON_SCHEMA: &str = r##"{
           "out_of_volume": {"type": "boolean", "description": "port status bit 0x40; absent reads as false"},
           "partially_out_of_volume": {"type": "boolean", "description": "port status bit 0x80; absent reads as false"},
           "corrected": {"type": "boolean", "description": "only on /aurora/corrected"},
-          "reason": {"enum": ["outside_box", "bound_exceeded", "not_ok", "not_selected"], "description": "only on /aurora/corrected when corrected is false"}
+          "reason": {"enum": ["outside_box", "bound_exceeded", "not_ok", "not_selected", "outside_orientations"], "description": "only on /aurora/corrected when corrected is false"}
         },
         "allOf": [
           {"if": {"properties": {"status": {"const": "ok"}}}, "then": {"required": ["q", "t", "rms", "port_status", "frame"]}},

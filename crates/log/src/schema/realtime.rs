@@ -34,6 +34,8 @@ pub enum Reason {
     NotOk,
     /// The user restricted correction to other tools.
     NotSelected,
+    /// The sensor axis lies outside the range of axes an orientation-aware model was fitted on.
+    OutsideOrientations,
 }
 
 /// One tool of one frame, fixed size and `Copy` for the real-time path.

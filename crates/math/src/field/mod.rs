@@ -570,6 +570,64 @@ pub(crate) mod test_fields {
         ]
     }
 
+    /// An axis within `max_deg` of `centre` (uniform in angle and azimuth).
+    pub fn axis_near(rng: &mut ChaCha8Rng, centre: &Vector3<f64>, max_deg: f64) -> Vector3<f64> {
+        let tilt = rng.random_range(0.0..max_deg).to_radians();
+        let az = rng.random_range(0.0..std::f64::consts::TAU);
+        let perp = centre.cross(&Vector3::x()).normalize();
+        let turn =
+            nalgebra::UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(*centre), az);
+        let tilt_axis = nalgebra::Unit::new_normalize(turn * perp);
+        nalgebra::UnitQuaternion::from_axis_angle(&tilt_axis, tilt) * *centre
+    }
+
+    /// `smooth(p)` plus an axis-dependent term `G(p) a` of about 0.5 mm and 0.05°.
+    pub fn oriented(p: &Point3<f64>, a: &Vector3<f64>) -> [f64; 6] {
+        let s = smooth(p);
+        let (x, y, z) = (p.x / 100.0, p.y / 80.0, (p.z + 200.0) / 100.0);
+        let g = [
+            [0.6 + 0.2 * x, -0.3 * y, 0.4 * z * x],
+            [0.25 * z, 0.5 - 0.2 * x * y, 0.3 * y],
+            [-0.4 * x, 0.2, 0.6 + 0.1 * z * z],
+        ];
+        let mut out = s;
+        for (i, gi) in g.iter().enumerate() {
+            let ga = gi[0] * a.x + gi[1] * a.y + gi[2] * a.z;
+            out[i] += ga;
+            out[3 + i] += 1e-3 * ga;
+        }
+        out
+    }
+
+    pub fn axis_samples(
+        n: usize,
+        seed: u64,
+        spread_deg: f64,
+        noise: f64,
+        field: impl Fn(&Point3<f64>, &Vector3<f64>) -> [f64; 6],
+    ) -> Vec<ErrorSample> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let centre = Vector3::new(0.2, -0.3, 1.0).normalize();
+        (0..n)
+            .map(|_| {
+                let p = Point3::new(
+                    rng.random_range(-100.0..100.0),
+                    rng.random_range(-80.0..80.0),
+                    rng.random_range(-300.0..-100.0),
+                );
+                let axis = axis_near(&mut rng, &centre, spread_deg);
+                let f = field(&p, &axis);
+                let mut nz = || noise * (rng.random_range(-1.0..1.0) + rng.random_range(-1.0..1.0));
+                let e = Vector3::new(f[0] + nz(), f[1] + nz(), f[2] + nz());
+                let r = Vector3::new(f[3], f[4], f[5]);
+                ErrorSample {
+                    a: axis,
+                    ..ErrorSample::new(p, e, r)
+                }
+            })
+            .collect()
+    }
+
     /// A quadratic field.
     pub fn quadratic(p: &Point3<f64>) -> [f64; 6] {
         let (x, y, z) = (p.x / 100.0, p.y / 80.0, (p.z + 200.0) / 100.0);
