@@ -64,9 +64,32 @@ fn samples(n: usize, seed: u64) -> Vec<ErrorSample> {
         .collect()
 }
 
+/// [`samples`] with measured axes of [`random_pose`]'s rotations (within 40° of ẑ) and an
+/// axis-dependent term `G a` of about a millimetre added, for orientation-aware models.
+fn axis_samples(n: usize, seed: u64) -> Vec<ErrorSample> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5a);
+    samples(n, seed)
+        .into_iter()
+        .map(|s| {
+            let a = random_pose(&mut rng).rotation * Vector3::z();
+            let g = Vector3::new(0.6 * a.x - 0.2 * a.z, 0.5 * a.y, 0.4 * a.z + 0.1 * a.x);
+            ErrorSample {
+                a,
+                e: s.e + g,
+                r: s.r + 1e-3 * g,
+                ..s
+            }
+        })
+        .collect()
+}
+
 fn corrector(spec: &str, n: usize) -> Corrector {
-    let s = samples(n, 7);
     let spec: ModelSpec = spec.parse().expect("valid model spec");
+    let s = if spec.uses_axis() {
+        axis_samples(n, 7)
+    } else {
+        samples(n, 7)
+    };
     let model = fit_model(&spec, &s, &FitOptions::default()).expect("fit");
     Corrector::new(model, SafetyBound::from_samples(&s))
 }
@@ -149,8 +172,18 @@ fn bench_correct(c: &mut Criterion) {
         ("bernstein-deg4", "bernstein:4"),
         ("bernstein-deg8", "bernstein:8"),
         ("kdtree", "kdtree"),
+        ("bernstein-deg4-axis2", "bernstein:4+axis:2"),
     ] {
         let corr = corrector(spec, 3000);
+        // The timed poses are corrected (not passed raw early), axis models included.
+        let corrected = poses
+            .iter()
+            .filter(|p| corr.correct(p).1 == emcal_math::correction::Outcome::Corrected)
+            .count();
+        assert!(
+            corrected * 10 >= poses.len() * 9,
+            "{name}: {corrected} corrected"
+        );
         let mut i = 0usize;
         g.bench_function(name, |b| {
             b.iter(|| {

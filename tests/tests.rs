@@ -11,6 +11,7 @@ mod calib_files;
 mod end_to_end;
 mod fit_common;
 mod fit_errors;
+mod orientation;
 mod other_lab;
 mod record_sim;
 mod registration_opencv;

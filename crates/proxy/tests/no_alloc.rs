@@ -109,6 +109,45 @@ fn bx_and_tx_through_the_relay_do_not_allocate() {
     let corrector = Calibration::from_json(text)
         .expect("the shipped calibration loads")
         .corrector();
+    assert_relay_does_not_allocate(corrector);
+}
+
+/// The same with an orientation-aware model (`bernstein:2+axis:1`) in the shipped box, fitted on
+/// axes within about 30° of the test poses' axis: the correction reads the measured axis.
+#[test]
+fn an_axis_model_through_the_relay_does_not_allocate() {
+    use emcal_math::field::{ErrorField, ErrorSample, FitOptions, ModelSpec, fit_model};
+    use emcal_math::{Corrector, SafetyBound};
+    use nalgebra::{Point3, UnitQuaternion, Vector3};
+    let text = include_str!("../../../calib/example-default-seed1.json");
+    let shipped = Calibration::from_json(text).expect("the shipped calibration loads");
+    let b = *shipped.model.bounds();
+    let (q, _) = pose(0);
+    let a0 = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[0], q[1], q[2], q[3]))
+        * Vector3::z();
+    let mut samples = Vec::new();
+    for i in 0..1200 {
+        let u = |k: usize| ((i * k) % 97) as f64 / 96.0;
+        let p = Point3::new(
+            b.min[0] + u(13) * (b.max[0] - b.min[0]),
+            b.min[1] + u(29) * (b.max[1] - b.min[1]),
+            b.min[2] + u(53) * (b.max[2] - b.min[2]),
+        );
+        let tilt = UnitQuaternion::from_euler_angles(0.5 * (u(7) - 0.5), 0.5 * (u(11) - 0.5), 0.0);
+        let a = tilt * a0;
+        let e = Vector3::new(0.3 + 0.5 * a.x, -0.2 * a.y, 0.1 * p.x / 100.0 + 0.4 * a.z);
+        samples.push(ErrorSample {
+            a,
+            ..ErrorSample::new(p, e, 1e-3 * e)
+        });
+    }
+    let spec: ModelSpec = "bernstein:2+axis:1".parse().expect("spec");
+    let model = fit_model(&spec, &samples, &FitOptions::default()).expect("axis fit");
+    assert!(model.axes().is_some_and(|c| c.contains(&a0)));
+    assert_relay_does_not_allocate(Corrector::new(model, SafetyBound::from_samples(&samples)));
+}
+
+fn assert_relay_does_not_allocate(corrector: emcal_math::Corrector) {
     let mut relay = Relay::new(RelayOptions::default(), Some(corrector), DEFAULT_BAUD);
     let mut io = NullIo::default();
     let rounds: [(&[u8], Vec<u8>); 3] = [
