@@ -188,6 +188,27 @@ impl Corrector {
         }
     }
 
+    /// Corrects a 5DOF sensor's pose (issue 9): the device measures its position and coil axis
+    /// `a = R·ẑ`, not its roll about that axis. The position is corrected as by
+    /// [`Corrector::correct`]; the rotation becomes `S · R`, with `S` the smallest rotation taking
+    /// the measured axis to the corrected one (`(R·exp(−r̂))·ẑ`), so the reported roll is left as
+    /// it was (`S` turns about an axis perpendicular to `a`). Uncorrected poses come back unchanged.
+    /// Allocation-free.
+    pub fn correct_5dof(&self, pose: &Pose) -> (Pose, Outcome) {
+        let (corrected, outcome) = self.correct(pose);
+        if outcome != Outcome::Corrected {
+            return (corrected, outcome);
+        }
+        let measured = pose.rotation * Vector3::z();
+        let target = corrected.rotation * Vector3::z();
+        let swing = UnitQuaternion::rotation_between(&measured, &target)
+            .unwrap_or_else(UnitQuaternion::identity);
+        (
+            Pose::from_parts(corrected.translation, swing * pose.rotation),
+            outcome,
+        )
+    }
+
     /// [`Corrector::correct_ndi`] for single-precision poses (BX replies). Computed in `f64`.
     pub fn correct_ndi_f32(&self, q: [f32; 4], t: [f32; 3]) -> ([f32; 4], [f32; 3], Outcome) {
         let (cq, ct, outcome) = self.correct_ndi(q.map(f64::from), t.map(f64::from));
@@ -469,6 +490,33 @@ mod tests {
         }
         assert_eq!(allocations() - before, 0, "the axis model allocated");
         assert!(sum.is_finite());
+    }
+
+    #[test]
+    fn five_dof_correction_moves_position_and_axis_and_keeps_the_roll() {
+        let (c, s) = axis_corrector();
+        for (i, smp) in s.iter().take(40).enumerate() {
+            let q = with_axis(&smp.a, 0.37 * i as f64);
+            let raw = pose(q, smp.p.coords);
+            let (six, o6) = c.correct(&raw);
+            let (five, o5) = c.correct_5dof(&raw);
+            assert_eq!((o5, o6), (Outcome::Corrected, Outcome::Corrected));
+            assert_eq!(five.translation, six.translation);
+            // The axis is the 6DOF correction's axis.
+            let (a5, a6) = (five.rotation * Vector3::z(), six.rotation * Vector3::z());
+            assert!((a5 - a6).norm() < 1e-12, "{a5} vs {a6}");
+            // The change is a swing about an axis perpendicular to the measured axis: no roll.
+            let swing = five.rotation * q.inverse();
+            if let Some(axis) = swing.axis() {
+                assert!(
+                    axis.dot(&smp.a).abs() < 1e-9,
+                    "swing {axis:?} has a roll part"
+                );
+            }
+        }
+        // A frame passed raw stays bit-identical.
+        let far = pose(UnitQuaternion::identity(), Vector3::new(1e4, 0.0, 0.0));
+        assert_eq!(c.correct_5dof(&far), (far, Outcome::OutsideBox));
     }
 
     #[test]

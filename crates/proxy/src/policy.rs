@@ -27,19 +27,37 @@ pub struct CorrectStats {
     pub outside_orientations: u64,
 }
 
-/// Which tools to correct.
+/// Which tools to correct, and which of them are 5DOF sensors.
 #[derive(Clone, Debug, Default)]
-pub struct Selection(Vec<u8>);
+pub struct Selection {
+    tools: Vec<u8>,
+    five_dof: Vec<u8>,
+}
 
 impl Selection {
-    /// Every tool (empty list) or only these.
+    /// Every tool (empty list) or only these; all 6DOF.
     pub fn new(tools: Vec<u8>) -> Self {
-        Selection(tools)
+        Selection {
+            tools,
+            five_dof: Vec::new(),
+        }
+    }
+
+    /// The same selection with these handles corrected as 5DOF sensors (position and axis only,
+    /// the reported roll kept: [`Corrector::correct_5dof`]).
+    pub fn with_five_dof(mut self, handles: Vec<u8>) -> Self {
+        self.five_dof = handles;
+        self
     }
 
     /// Whether `handle` is to be corrected.
     pub fn selects(&self, handle: u8) -> bool {
-        self.0.is_empty() || self.0.contains(&handle)
+        self.tools.is_empty() || self.tools.contains(&handle)
+    }
+
+    /// Whether `handle` is a 5DOF sensor.
+    pub fn is_five_dof(&self, handle: u8) -> bool {
+        self.five_dof.contains(&handle)
     }
 }
 
@@ -76,7 +94,8 @@ impl ToolOutcome {
 
 /// The one computation that corrects a pose (quaternion scalar first, mm), for the wire and the
 /// log alike: `q`, `t` are replaced only when the outcome is [`ToolOutcome::Corrected`] (the
-/// quaternion kept in the hemisphere of the measured one). The tool is assumed ok.
+/// quaternion kept in the hemisphere of the measured one). A 5DOF tool ([`Selection::is_five_dof`])
+/// has its position and axis corrected and its reported roll kept. The tool is assumed ok.
 pub fn correct_tool(
     corrector: &Corrector,
     selection: &Selection,
@@ -91,7 +110,11 @@ pub fn correct_tool(
         // A pose the device marked ok but that is not a rigid transform: pass it raw.
         return ToolOutcome::Raw(Reason::NotOk);
     };
-    let (corrected, outcome) = corrector.correct(&pose);
+    let (corrected, outcome) = if selection.is_five_dof(handle) {
+        corrector.correct_5dof(&pose)
+    } else {
+        corrector.correct(&pose)
+    };
     match outcome {
         Outcome::Corrected => {
             let (nq, nt) = pose_to_ndi(&corrected);
@@ -140,4 +163,78 @@ where
         outcome.count(stats);
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use emcal_math::field::{ErrorSample, FitOptions, ModelSpec, fit_model};
+    use emcal_math::{Pose, SafetyBound};
+    use nalgebra::{Point3, Translation3, UnitQuaternion, Vector3};
+
+    /// A corrector with an orientation-aware model on a 200 mm cube, axes within ~30° of ẑ.
+    fn axis_corrector() -> Corrector {
+        let samples: Vec<ErrorSample> = (0..1500)
+            .map(|i| {
+                let u = |k: usize| ((i * k) % 101) as f64 / 100.0;
+                let p = Point3::new(
+                    200.0 * u(7) - 100.0,
+                    200.0 * u(13) - 100.0,
+                    -300.0 + 200.0 * u(31),
+                );
+                let tilt = UnitQuaternion::from_euler_angles(u(17) - 0.5, u(23) - 0.5, 0.0);
+                let a = tilt * Vector3::z();
+                let e = Vector3::new(0.4 * a.x + 0.01 * p.x, -0.3 * a.y, 0.5 * a.z);
+                ErrorSample {
+                    a,
+                    ..ErrorSample::new(p, e, Vector3::new(0.01 * a.y, -0.02 * a.x, 0.003))
+                }
+            })
+            .collect();
+        let spec: ModelSpec = "bernstein:2+axis:1".parse().unwrap();
+        let model = fit_model(&spec, &samples, &FitOptions::default()).unwrap();
+        Corrector::new(model, SafetyBound::from_samples(&samples))
+    }
+
+    #[test]
+    fn five_dof_tools_keep_their_roll_through_correct_tool() {
+        let c = axis_corrector();
+        let selection = Selection::new(Vec::new()).with_five_dof(vec![0x0B]);
+        for i in 0..30 {
+            let k = i as f64;
+            let rot = UnitQuaternion::from_euler_angles(0.02 * k - 0.3, 0.3 - 0.015 * k, 0.2 * k);
+            let raw = Pose::from_parts(Translation3::new(3.0 * k - 40.0, 20.0 - k, -210.0), rot);
+            let (q0, t0) = pose_to_ndi(&raw);
+            let (mut q5, mut t5) = (q0, t0);
+            let (mut q6, mut t6) = (q0, t0);
+            assert_eq!(
+                correct_tool(&c, &selection, 0x0B, &mut q5, &mut t5),
+                ToolOutcome::Corrected
+            );
+            assert_eq!(
+                correct_tool(&c, &selection, 0x0A, &mut q6, &mut t6),
+                ToolOutcome::Corrected
+            );
+            // Position as 6DOF; the axis as 6DOF; the rest of the rotation as reported.
+            assert_eq!(t5, t6);
+            let (p5, p6) = (
+                pose_from_ndi(q5, t5).unwrap(),
+                pose_from_ndi(q6, t6).unwrap(),
+            );
+            let axis = |p: &Pose| p.rotation * Vector3::z();
+            assert!((axis(&p5) - axis(&p6)).norm() < 1e-12);
+            let swing = p5.rotation * raw.rotation.inverse();
+            if let Some(s) = swing.axis() {
+                assert!(
+                    s.dot(&axis(&raw)).abs() < 1e-9,
+                    "the 5DOF rewrite turned the roll"
+                );
+            }
+            // Bit for bit what the corrector's 5DOF correction gives for the decoded pose.
+            let (expected, _) = c.correct_5dof(&pose_from_ndi(q0, t0).unwrap());
+            let (qe, te) = pose_to_ndi(&expected);
+            assert_eq!(te, t5);
+            assert_eq!(same_hemisphere(qe, q0), q5);
+        }
+    }
 }
