@@ -2,8 +2,8 @@
 //! depends on the sensor axis → `fit --model bernstein:N+axis:M` and a position-only fit of the same
 //! degree → `correct` → scored against the simulator's truth.
 //!
-//! What is asserted: `auto` chooses an orientation-aware model (a version 2 file) that removes
-//! at least a quarter of what the position-only `bernstein:4` leaves, in position and orientation,
+//! What is asserted: `bernstein:4+axis:1` (a version 2 file) removes at least a quarter of what
+//! the position-only `bernstein:4` leaves, in position and orientation,
 //! where the position-only model stays above the noise floor + 0.1 mm (both printed). Issue 9
 //! asks for the floor + 0.03 mm; on these sweeps the orientation-aware fits reach the floor +
 //! 0.06-0.19 mm (the constant part of the axis term and `F_B`'s offset along the coil axis are the
@@ -18,7 +18,7 @@ use crate::fit_common::{
 /// The EM sensor's handle (the simulator's default first handle).
 const EM: u8 = 0x0A;
 
-/// Fits `model` (`--model` syntax or `auto`) on the calibration and registration logs, corrects the validation log; returns the
+/// Fits `model` (`--model` syntax) on the calibration and registration logs, corrects the validation log; returns the
 /// fit report, the calibration file's JSON and the corrected frames' truth score.
 fn run(
     sim: &Simulated,
@@ -56,24 +56,23 @@ fn orientation_dependent_field_is_corrected(seed: u64) {
         floor.mean_position_error_mm,
         floor.mean_orientation_error_deg,
     );
-    let (auto_fit, auto_file, axis) = run(&sim, "auto");
+    let (axis_fit, axis_file, axis) = run(&sim, "bernstein:4+axis:1");
     let (_, pos_file, pos) = run(&sim, "bernstein:4");
     let (ap, ao) = (axis.mean_position_error_mm, axis.mean_orientation_error_deg);
     let (pp, po) = (pos.mean_position_error_mm, pos.mean_orientation_error_deg);
     eprintln!(
-        "seed {seed}: floor {fp:.4} mm {fo:.4} deg; auto ({}) {ap:.4} mm {ao:.4} deg (floor + \
+        "seed {seed}: floor {fp:.4} mm {fo:.4} deg; {} {ap:.4} mm {ao:.4} deg (floor + \
          {:.4} mm + {:.4} deg); bernstein:4 {pp:.4} mm {po:.4} deg (floor + {:.4} mm); n {}",
-        auto_fit["model"],
+        axis_fit["model"],
         ap - fp,
         ao - fo,
         pp - fp,
         axis.n
     );
-    // auto chooses an orientation-aware model, stored in a version 2 file.
-    let chosen = auto_fit["model"].as_str().unwrap_or_default();
-    assert!(chosen.contains("+axis:"), "auto chose {chosen}");
-    assert_eq!(auto_file["version"], 2);
-    assert_eq!(auto_file["model"]["type"], "bernstein_axis");
+    // The orientation-aware model is stored in a version 2 file.
+    assert_eq!(axis_fit["model"], "bernstein:4+axis:1");
+    assert_eq!(axis_file["version"], 2);
+    assert_eq!(axis_file["model"]["type"], "bernstein_axis");
     assert_eq!(pos_file["version"], 1);
     // The position-only model is left with the part that changes with the axis...
     assert!(
@@ -84,12 +83,15 @@ fn orientation_dependent_field_is_corrected(seed: u64) {
     // floor: see the report; the constant axis term is F_B's offset along the coil axis.)
     assert!(
         ap < 0.75 * pp,
-        "auto {ap:.4} mm vs position-only {pp:.4} mm"
+        "axis model {ap:.4} mm vs position-only {pp:.4} mm"
     );
-    assert!(ap < fp + 0.25, "auto {ap:.4} mm vs floor {fp:.4} mm");
-    assert!(ao < po, "auto {ao:.4} deg vs position-only {po:.4} deg");
+    assert!(ap < fp + 0.15, "axis model {ap:.4} mm vs floor {fp:.4} mm");
+    assert!(
+        ao < po,
+        "axis model {ao:.4} deg vs position-only {po:.4} deg"
+    );
     // eval counts no frame outside the calibrated axes (validation ±30° inside ±35°).
-    let calib = sim.arg("calib-auto.json");
+    let calib = sim.arg("calib-bernstein-4-axis-1.json");
     let eval = emcal_json(&[
         "eval",
         &sim.arg("validation.mcap"),

@@ -9,9 +9,8 @@
 //! 5. (beyond the paper) rounds of alternating refinement: fit the field, correct the frames,
 //!    re-estimate latency and registration on the corrected frames of every log (or of the
 //!    registration logs only, [`RefineOn::Registration`]), re-measure the errors;
-//! 6. the model: the one asked for, or the best of 5-fold contiguous-block cross-validation
-//!    (position-only candidates, and orientation-aware ones when the sensor axes spread over at
-//!    least [`field::MIN_AXIS_SPREAD_DEG`]);
+//! 6. the model: the one asked for (orientation-aware `bernstein:N+axis:M` included), or the best
+//!    position-only model of 5-fold contiguous-block cross-validation;
 //! 7. the safety bound and the calibration file.
 //!
 //! The options are in `options`, the steps in `steps`, the report's extra numbers (slices,
@@ -151,11 +150,12 @@ pub fn fit_with_progress(
     let mut state = State::first(&inputs, latency.latency_ms)?;
     let candidates = match options.model {
         ModelChoice::Spec(spec) => vec![spec],
-        ModelChoice::Auto => {
-            let mut c = field::default_candidates();
-            c.extend(field::axis_candidates(&state.samples));
-            c
-        }
+        // Position-only: with orientation-aware candidates beside them, the time-block
+        // cross-validation chose axis models on other_lab's sweeps (no orientation dependence)
+        // that validated at 0.25 mm against a 0.13 mm floor (a sweep covers the joint (p, a)
+        // space thinly; the folds do not see that extrapolation). `field::axis_candidates` is
+        // there for when a selection rule that does see it exists.
+        ModelChoice::Auto => field::default_candidates(),
     };
     progress("cross-validating the error models");
     let first = steps::cross_validate(&state.samples, &candidates)?;
