@@ -13,6 +13,7 @@ mod check_other_lab;
 mod end_to_end;
 mod fit_common;
 mod fit_errors;
+mod orientation;
 mod other_lab;
 mod record_sim;
 mod registration_opencv;
