@@ -21,6 +21,7 @@ pub mod axis;
 pub mod axis_cv;
 pub mod bernstein;
 pub mod cv;
+pub mod expected;
 pub mod kdtree;
 pub mod moments;
 
@@ -37,6 +38,7 @@ pub use cv::{
     CvReport, CvScore, cross_validate, cross_validate_with, default_candidates, fold_blocks,
     fold_ranges,
 };
+pub use expected::{ExpectedError, ExpectedErrorModel};
 pub use kdtree::{KdTreeModel, KdTreeOptions};
 
 use crate::{Error, Pose, Result};
