@@ -95,9 +95,11 @@ pub fn correct_file(
     output: &Path,
     corrector: &emcal_math::correction::Corrector,
     selection: &emcal_calib::Selection,
+    expected: Option<&emcal_math::field::ExpectedErrorModel>,
 ) -> anyhow::Result<emcal_calib::CorrectStats> {
     let pb = spinner(&format!("correcting {}", input.display()));
-    let result = emcal_calib::correct_file(input, output, corrector, selection);
+    let result =
+        emcal_calib::correct::correct_file_expected(input, output, corrector, selection, expected);
     pb.finish_and_clear();
     let corrected = result?;
     if let Some(t) = &corrected.truncated {

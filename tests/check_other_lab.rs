@@ -9,7 +9,8 @@ use std::process::Command;
 use crate::fit_common::{emcal, emcal_json, emcal_ok};
 use crate::util::{python, python_script};
 
-fn lab(dir: &Path, extra: &[&str]) -> String {
+/// Simulates the other lab into `dir` (`other_lab.py simulate`, with `extra` arguments).
+pub(crate) fn lab(dir: &Path, extra: &[&str]) -> String {
     let d = dir.to_str().expect("utf-8").to_owned();
     let out = Command::new(python())
         .arg(python_script("other_lab.py"))

@@ -28,3 +28,5 @@ mod proxy_device;
 
 mod igtl_proxy;
 mod monitor;
+
+mod expected_error;

@@ -44,7 +44,8 @@ pub fn run(args: CorrectArgs) -> anyhow::Result<ExitCode> {
     let calibration = emcal_calib::calibfile::load(&args.calib)?;
     let corrector = emcal_calib::calibfile::corrector(&calibration, args.clamp);
     let selection = Selection::new(args.tools.clone());
-    let stats = console::correct_file(&args.log, &args.out, &corrector, &selection)?;
+    let expected = calibration.expected_error.as_ref();
+    let stats = console::correct_file(&args.log, &args.out, &corrector, &selection, expected)?;
     if args.json.json {
         // The counts in their declaration order (as `emcal correct --json` has printed them).
         println!("{}", serde_json::to_string_pretty(&stats)?);

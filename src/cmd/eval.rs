@@ -62,4 +62,28 @@ fn print_table(r: &EvalReport) {
         "frames: {} ({} outside the calibrated box and {} over the safety bound, counted at their raw error)",
         r.frames, r.frames_outside, r.frames_bound_exceeded
     );
+    if let Some(c) = &r.expected_error_coverage {
+        println!("{}", expected_line(c));
+    }
+}
+
+/// The expected error's coverage in one line: overall, then the octants' range.
+fn expected_line(c: &emcal_calib::coverage::ExpectedCoverage) -> String {
+    let pct = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{:.1}%", 100.0 * x));
+    let (lo, hi) = c
+        .regions
+        .iter()
+        .filter_map(|g| g.covered.position)
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| {
+            (a.min(x), b.max(x))
+        });
+    format!(
+        "expected error ({:.0}% bound) held on {} of {} corrected frames in position, {} in orientation; per octant {}..{} in position",
+        100.0 * c.target,
+        pct(c.overall.position),
+        c.overall.frames,
+        pct(c.overall.orientation),
+        pct(lo.is_finite().then_some(lo)),
+        pct(hi.is_finite().then_some(hi)),
+    )
 }

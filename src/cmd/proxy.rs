@@ -239,7 +239,8 @@ pub fn run(args: ProxyArgs) -> anyhow::Result<ExitCode> {
         .with_device_bauds(device_bauds)
         .with_check_client_baud(!args.ignore_client_baud)
         .with_tools(args.tools.clone())
-        .with_monitor(monitor, args.flag_distortion);
+        .with_monitor(monitor, args.flag_distortion)
+        .with_expected(calibration.as_ref().and_then(|(c, _)| c.expected_error));
     let mut state = Session {
         calib_serial,
         force_device: args.force_device,

@@ -13,6 +13,7 @@ use emcal_log::{
     LogWriter, Truncation,
 };
 use emcal_math::correction::Corrector;
+use emcal_math::field::ExpectedErrorModel;
 use emcal_proxy::policy::{CorrectStats, Selection, correct_record};
 
 use crate::{Error, Result};
@@ -34,6 +35,18 @@ pub fn correct_file(
     corrector: &Corrector,
     selection: &Selection,
 ) -> Result<Corrected> {
+    correct_file_expected(input, output, corrector, selection, None)
+}
+
+/// [`correct_file`], every corrected tool also given `expected`'s bound at its measured position
+/// ([`emcal_proxy::expected::annotate`], as the proxy gives it).
+pub fn correct_file_expected(
+    input: &Path,
+    output: &Path,
+    corrector: &Corrector,
+    selection: &Selection,
+    expected: Option<&ExpectedErrorModel>,
+) -> Result<Corrected> {
     let same = match (input.canonicalize(), output.canonicalize()) {
         (Ok(a), Ok(b)) => a == b,
         _ => false,
@@ -43,12 +56,13 @@ pub fn correct_file(
             path: output.to_path_buf(),
         });
     }
-    let result =
-        copy_corrected(input, output, corrector, selection).map_err(|source| Error::Correct {
+    let result = copy_corrected(input, output, corrector, selection, expected).map_err(|source| {
+        Error::Correct {
             input: input.to_path_buf(),
             output: output.to_path_buf(),
             source: Box::new(source),
-        });
+        }
+    });
     if result.is_err() {
         let _ = std::fs::remove_file(output);
     }
@@ -60,6 +74,7 @@ fn copy_corrected(
     output: &Path,
     corrector: &Corrector,
     selection: &Selection,
+    expected: Option<&ExpectedErrorModel>,
 ) -> Result<Corrected> {
     let mut reader = LogReader::open(input)?;
     let mut writer =
@@ -77,7 +92,10 @@ fn copy_corrected(
                 return Ok(());
             }
             let raw = m.tracker_frame()?.to_record(m.log_time)?;
-            let corrected = correct_record(&raw, corrector, selection, &mut stats);
+            let mut corrected = correct_record(&raw, corrector, selection, &mut stats);
+            if let Some(m) = expected {
+                emcal_proxy::expected::annotate(&raw, &mut corrected, m);
+            }
             // `frame` mirrors the corrected frame onto /foxglove/corrected.
             w.frame(FrameTopic::AuroraCorrected, &corrected)
         },

@@ -131,6 +131,9 @@ pub struct EvalReport {
     pub frames_bound_exceeded: usize,
     /// The same figures on the corrected frames only.
     pub corrected_frames: CorrectedFrames,
+    /// How often the calibration's expected error bounded the actual error (when it has one).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub expected_error_coverage: Option<crate::coverage::ExpectedCoverage>,
 }
 
 impl EvalReport {
@@ -196,7 +199,11 @@ pub fn evaluate(
     corrector: &Corrector,
     sessions: &[Session],
 ) -> Result<EvalReport> {
-    Ok(evaluate_frames(calibration, corrector, sessions)?.report())
+    let ev = evaluate_frames(calibration, corrector, sessions)?;
+    let mut report = ev.report();
+    report.expected_error_coverage =
+        (calibration.expected_error.as_ref()).and_then(|m| crate::coverage::coverage(&ev, m));
+    Ok(report)
 }
 
 /// Evaluates a calibration on one validation log under a pairing, its frames timed by the
@@ -266,6 +273,7 @@ impl Evaluation {
                     &only(&self.orientation_after),
                 ),
             },
+            expected_error_coverage: None,
         }
     }
 

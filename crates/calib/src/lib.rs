@@ -21,6 +21,7 @@ pub mod calibfile;
 pub mod check;
 pub mod clock;
 pub mod correct;
+pub mod coverage;
 mod error;
 pub mod eval;
 pub mod fit;

@@ -53,9 +53,9 @@ pub use reader::{
     ChannelInfo, LogReader, LogRecord, Message, ReaderOptions, ReaderStats, SchemaInfo, Truncation,
 };
 pub use schema::{
-    AURORA_CORRECTED, AURORA_FRAMES, AlarmState, EVENTS, Event, FOXGLOVE_CORRECTED, FOXGLOVE_RAW,
-    FoxgloveTopic, FrameRecord, FrameTopic, FrameTransforms, MAX_TOOLS, MonitorSpec, Port,
-    REFERENCE_FRAMES, Reason, SERIAL, SerialDirection, SerialMessage, TRUTH_AURORA,
+    AURORA_CORRECTED, AURORA_FRAMES, AlarmState, EVENTS, Event, ExpectedError, FOXGLOVE_CORRECTED,
+    FOXGLOVE_RAW, FoxgloveTopic, FrameRecord, FrameTopic, FrameTransforms, MAX_TOOLS, MonitorSpec,
+    Port, REFERENCE_FRAMES, Reason, SERIAL, SerialDirection, SerialMessage, TRUTH_AURORA,
     TRUTH_REFERENCE, ToolRecord, ToolSample, ToolStatus, TrackerFrame,
 };
 pub use writer::{

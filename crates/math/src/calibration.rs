@@ -24,7 +24,9 @@ use serde_json::Value;
 use sha2::{Digest, Sha256};
 
 use crate::correction::{Corrector, SafetyBound};
-use crate::field::{Aabb, CvReport, ErrorField, ErrorSample, Model, residual_after};
+use crate::field::{
+    Aabb, CvReport, ErrorField, ErrorSample, ExpectedErrorModel, Model, residual_after,
+};
 use crate::{Error, Pose, PoseJson, Result};
 
 /// The `"format"` string of every calibration file.
@@ -59,6 +61,9 @@ pub struct Calibration {
     /// Figures on held-out validation data, when there were any.
     #[serde(default)]
     pub validation: Option<ValidationSummary>,
+    /// The 95 % bound of the remaining error over the box (absent in files written without it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub expected_error: Option<ExpectedErrorModel>,
     /// The version of emcal that wrote the file.
     pub emcal_version: String,
     /// The checksum (module docs); filled by [`Calibration::to_json`].
@@ -277,6 +282,10 @@ impl Calibration {
         let b = &self.safety_bound;
         if !(b.position_mm >= 0.0 && b.orientation_deg >= 0.0) {
             return Err(invalid(format!("safety_bound {b:?} must be ≥ 0")));
+        }
+        if let Some(m) = &self.expected_error {
+            m.validate()
+                .map_err(|e| invalid(format!("expected_error: {e}")))?;
         }
         Ok(())
     }
@@ -514,6 +523,7 @@ mod tests {
                 position_error_mm: Improvement::new(2.22, 0.19),
                 orientation_error_deg: Improvement::new(0.64, 0.05),
             }),
+            expected_error: None,
             emcal_version: "0.1.0".into(),
             sha256: String::new(),
         }

@@ -13,6 +13,7 @@
 //! The `emcal proxy` command owns the ports, the pseudo-terminal and the loop; everything it decides
 //! per byte is here, so it can be benchmarked and fuzzed from outside.
 
+pub mod expected;
 pub mod igtl;
 pub mod latency;
 pub mod monitor;

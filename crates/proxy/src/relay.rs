@@ -28,6 +28,7 @@ use std::time::{Duration, Instant};
 
 use emcal_log::{Event, FrameRecord, Port, SerialDirection};
 use emcal_math::correction::Corrector;
+use emcal_math::field::ExpectedErrorModel;
 use emcal_ndi::codec::okay::{ErrorReply, OKAY_BYTES};
 use emcal_ndi::codec::{bx, tx};
 use emcal_ndi::rewrite::MAX_HELD;
@@ -137,6 +138,8 @@ pub struct RelayOptions {
     pub monitor: Option<MonitorOptions>,
     /// While its alarm lasts, set the partially-out-of-volume bit on corrected tools.
     pub flag_distortion: bool,
+    /// The calibration's expected error, set on every corrected tool of the corrected record.
+    pub expected: Option<ExpectedErrorModel>,
 }
 
 impl Default for RelayOptions {
@@ -149,6 +152,7 @@ impl Default for RelayOptions {
             tools: Vec::new(),
             monitor: None,
             flag_distortion: false,
+            expected: None,
         }
     }
 }
@@ -173,6 +177,11 @@ impl RelayOptions {
     pub fn with_monitor(mut self, monitor: Option<MonitorOptions>, flag_distortion: bool) -> Self {
         self.monitor = monitor;
         self.flag_distortion = flag_distortion;
+        self
+    }
+    /// Sets [`RelayOptions::expected`].
+    pub fn with_expected(mut self, expected: Option<ExpectedErrorModel>) -> Self {
+        self.expected = expected;
         self
     }
 }
@@ -566,7 +575,10 @@ impl Relay {
         self.stats.frames += 1;
         self.stats.dropped_tools += dropped as u64;
         if self.corrector.is_some() {
-            let corrected = self.fixes.corrected(&raw, &mut self.stats.correction);
+            let mut corrected = self.fixes.corrected(&raw, &mut self.stats.correction);
+            if let Some(m) = &self.options.expected {
+                crate::expected::annotate(&raw, &mut corrected, m);
+            }
             io.frame(&raw, Some(&corrected));
             self.watch(&corrected, log_time, io);
         } else {

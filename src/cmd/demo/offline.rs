@@ -39,7 +39,9 @@ pub(super) fn run(args: &DemoArgs) -> anyhow::Result<ExitCode> {
     let calibration = &outcome.calibration;
     let corrector = emcal_calib::calibfile::corrector(calibration, false);
     let corrected = out.join("validation-corrected.mcap");
-    let stats = console::correct_file(&validation, &corrected, &corrector, &Selection::default())?;
+    let expected = calibration.expected_error.as_ref();
+    let selection = Selection::default();
+    let stats = console::correct_file(&validation, &corrected, &corrector, &selection, expected)?;
     let pairing = emcal_calib::pairing_for(calibration, &PairingChoice::default())?;
     let log = console::load_log(&validation)?;
     let ev = emcal_calib::evaluate_log(calibration, &corrector, &log, &pairing)?;

@@ -15,6 +15,7 @@
 //! The options are in `options`, the steps in `steps`, the report's extra numbers (slices,
 //! held-out errors) in [`plots`], the calibration file's assembly in `seal`.
 
+mod expected;
 mod options;
 pub mod plots;
 mod seal;
@@ -154,7 +155,8 @@ pub fn fit_with_progress(
     progress("cross-validating the error models");
     let first = steps::cross_validate(&state.samples, &candidates)?;
     steps::refine(&inputs, options, &mut state, &first.best, progress)?;
-    let chosen = steps::choose_model(&state.samples, &candidates, options.plots, progress)?;
+    // The held-out residuals always: the expected error (fit/expected.rs) is fitted on them.
+    let chosen = steps::choose_model(&state.samples, &candidates, true, progress)?;
     state.final_residual();
     let bound = SafetyBound::from_samples(&state.samples);
     let calibration = seal::calibration(&inputs, &state, &chosen, bound)?;

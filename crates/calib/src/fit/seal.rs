@@ -60,6 +60,7 @@ pub(super) fn calibration(
         fit_summary: FitSummary::from_samples(&state.samples, &chosen.model),
         cross_validation: chosen.cv.clone(),
         validation: None,
+        expected_error: super::expected::model(&state.samples, chosen),
         emcal_version: env!("CARGO_PKG_VERSION").to_string(),
         sha256: String::new(),
     };

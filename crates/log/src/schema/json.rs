@@ -83,6 +83,9 @@ pub struct ToolRecord {
     /// Only on `/aurora/corrected`, when not corrected.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reason: Option<Reason>,
+    /// Only on `/aurora/corrected`, on a corrected tool, when the calibration has one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub expected_error: Option<ExpectedError>,
 }
 
 impl ToolRecord {
@@ -112,6 +115,11 @@ impl ToolRecord {
             } else {
                 None
             },
+            expected_error: if corrected == Some(true) {
+                sample.expected_error
+            } else {
+                None
+            },
         }
     }
 
@@ -129,6 +137,7 @@ impl ToolRecord {
             partially_out_of_volume: self.partially_out_of_volume,
             corrected: self.corrected,
             reason: self.reason,
+            expected_error: self.expected_error,
         }
     }
 
@@ -166,7 +175,12 @@ impl ToolRecord {
             .iter()
             .flatten()
             .chain(self.t.iter().flatten())
-            .chain(self.rms.iter());
+            .chain(self.rms.iter())
+            .chain(
+                self.expected_error
+                    .iter()
+                    .flat_map(|x| [&x.pos_mm, &x.rot_deg]),
+            );
         for v in numbers {
             if !v.is_finite() {
                 return Err(format!("tool {h:02X} has a non-finite number {v}"));

@@ -65,6 +65,19 @@ pub struct ToolSample {
     pub corrected: Option<bool>,
     /// Why not, when `corrected` is `Some(false)`.
     pub reason: Option<Reason>,
+    /// The bound of the remaining error at this pose (only on corrected tools of
+    /// `/aurora/corrected`, when the calibration has one).
+    pub expected_error: Option<ExpectedError>,
+}
+
+/// The 95 % bound of the remaining error at a corrected pose (`"expected_error"`).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExpectedError {
+    /// Position (mm).
+    pub pos_mm: f64,
+    /// Orientation (degrees).
+    pub rot_deg: f64,
 }
 
 impl ToolSample {
@@ -89,6 +102,7 @@ impl ToolSample {
             partially_out_of_volume: port_status & 0x80 != 0,
             corrected: None,
             reason: None,
+            expected_error: None,
         }
     }
 

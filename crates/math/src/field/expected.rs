@@ -190,6 +190,11 @@ impl ExpectedErrorModel {
         }
     }
 
+    /// [`ExpectedErrorModel::eval`] at `[x, y, z]` (mm), as log records hold positions.
+    pub fn eval_at(&self, p: [f64; 3]) -> ExpectedError {
+        self.eval(&Point3::from(p))
+    }
+
     /// Whether the model is usable: coverage in (0, 1), a valid box, finite positive corners.
     pub fn validate(&self) -> Result<()> {
         let corners_ok = self

@@ -1,0 +1,177 @@
+//! The expected error of a calibration (issue 12, section 2): fitted by `emcal fit` on the
+//! cross-validation residuals, its 95 % bound holds for 90-98 % of the validation frames
+//! (`emcal eval --json`, key `expected_error_coverage`) on two scenario families of
+//! calib/scenarios and on the other lab (tests/python/other_lab.py, written apart); and through
+//! the proxy every corrected tool on `/aurora/corrected` carries it, equal to `emcal correct`'s.
+
+use std::path::Path;
+use std::process::Command;
+use std::time::Duration;
+
+use emcal_log::{ToolStatus, TrackerFrame};
+use emcal_math::Calibration;
+use serde_json::Value;
+
+use crate::fit_common::{emcal_json, emcal_ok};
+use crate::proxy_common::{SIM_SERIAL, read_log, start_proxy, write_calibration};
+use crate::util::{emcal, python, python_script, run_with_timeout, start_sim};
+
+fn scenario(name: &str) -> String {
+    format!("{}/calib/scenarios/{name}.toml", env!("CARGO_MANIFEST_DIR"))
+}
+
+/// Fits the lab in `dir` (calibration.mcap, registration.mcap) and evaluates its validation log.
+fn fit_and_eval(dir: &str) -> Value {
+    let calib = format!("{dir}/calib.json");
+    emcal_ok(&[
+        "fit",
+        &format!("{dir}/calibration.mcap"),
+        "--registration",
+        &format!("{dir}/registration.mcap"),
+        "--out",
+        &calib,
+    ]);
+    emcal_json(&[
+        "eval",
+        &format!("{dir}/validation.mcap"),
+        "--calib",
+        &calib,
+        "--json",
+    ])
+}
+
+/// The coverage of the evaluation: overall within 90-98 % in position and orientation, and
+/// reported for the octants.
+fn assert_calibrated(what: &str, eval: &Value) {
+    let c = &eval["expected_error_coverage"];
+    eprintln!("{what}: expected-error coverage {c}");
+    assert_eq!(c["target"], 0.95, "{what}: {eval}");
+    assert_eq!(c["frames"], eval["corrected_frames"]["frames"], "{what}");
+    for key in ["position", "orientation"] {
+        let v = c[key].as_f64().expect("a fraction");
+        assert!((0.90..=0.98).contains(&v), "{what}: {key} coverage {v}");
+    }
+    let regions = c["regions"].as_array().expect("regions");
+    assert_eq!(regions.len(), 8, "{what}");
+    let counted: u64 = regions.iter().filter_map(|r| r["frames"].as_u64()).sum();
+    assert_eq!(
+        Some(counted),
+        c["frames"].as_u64(),
+        "{what}: octants add up"
+    );
+}
+
+#[test]
+fn expected_error_holds_for_90_to_98_percent_on_two_scenario_families() {
+    for family in ["default", "jitter"] {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let out = dir.path().join(family);
+        let out = out.to_str().expect("utf-8");
+        emcal_ok(&[
+            "simulate-log",
+            "--out",
+            out,
+            "--scenario",
+            &scenario(family),
+        ]);
+        assert_calibrated(family, &fit_and_eval(out));
+    }
+}
+
+#[test]
+fn expected_error_holds_for_90_to_98_percent_on_the_other_lab() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let d = crate::check_other_lab::lab(dir.path(), &[]);
+    assert_calibrated("other lab", &fit_and_eval(&d));
+}
+
+/// The test calibration of the proxy tests with an expected error: 0.2 mm at x = −150 growing to
+/// 0.5 mm at x = 150, 0.05 degrees, over its box.
+fn calibration_with_expected(dir: &Path) -> (std::path::PathBuf, Calibration) {
+    let path = write_calibration(dir, Some(SIM_SERIAL));
+    let text = std::fs::read_to_string(&path).expect("read the calibration");
+    let mut c = Calibration::from_json(&text).expect("load the calibration");
+    let x = |lo: f64, hi: f64| std::array::from_fn(|i| if i & 1 == 1 { hi } else { lo });
+    c.expected_error = Some(emcal_math::field::ExpectedErrorModel {
+        coverage: 0.95,
+        bounds: *emcal_math::ErrorField::bounds(&c.model),
+        position_mm: x(0.2, 0.5),
+        orientation_deg: x(0.05, 0.05),
+    });
+    std::fs::write(&path, c.try_to_json().expect("valid")).expect("write the calibration");
+    (path, c)
+}
+
+/// `(raw t, expected_error)` of every ok tool of the corrected frames, in order.
+fn expected_of(raw: &[(u64, TrackerFrame)], corrected: &[(u64, TrackerFrame)]) -> Vec<Value> {
+    let mut out = Vec::new();
+    for ((_, r), (_, c)) in raw.iter().zip(corrected) {
+        for (rt, ct) in r.tools.iter().zip(&c.tools) {
+            if ct.status == ToolStatus::Ok {
+                let json = serde_json::to_value(ct).expect("json");
+                out.push(serde_json::json!([
+                    rt.t,
+                    ct.corrected,
+                    json.get("expected_error")
+                ]));
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn proxy_logs_the_expected_error_of_each_corrected_tool_as_emcal_correct_does() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (calib, c) = calibration_with_expected(dir.path());
+    let model = c.expected_error.expect("set");
+    let (sim, device) = start_sim(dir.path(), None, &[]);
+    let calib_arg = calib.to_str().expect("utf-8");
+    let (proxy, link, log_path) = start_proxy(dir.path(), &device, &["--calib", calib_arg]);
+    let mut client = Command::new(python());
+    client
+        .arg(python_script("ndicapi_client.py"))
+        .arg(&link)
+        .arg("20");
+    let out = run_with_timeout(client, Duration::from_secs(120));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let (status, stderr) = proxy.terminate(Duration::from_secs(10));
+    assert!(status.success(), "proxy: {stderr}");
+    sim.stop_ok();
+    let log = read_log(&log_path);
+    let live = expected_of(&log.raw, &log.corrected);
+    let mut with = 0;
+    for v in &live {
+        let x = &v[2];
+        if v[1] == true {
+            let t: [f64; 3] = serde_json::from_value(v[0].clone()).expect("raw t");
+            let want = model.eval_at(t);
+            assert_eq!(x["pos_mm"].as_f64(), Some(want.position_mm), "{v}");
+            assert_eq!(x["rot_deg"].as_f64(), Some(want.orientation_deg), "{v}");
+            with += 1;
+        } else {
+            assert!(x.is_null(), "a tool left raw has no expected error: {v}");
+        }
+    }
+    assert!(with >= 20, "only {with} corrected tools in {}", live.len());
+
+    let offline = dir.path().join("offline.mcap");
+    let mut cmd = emcal(&["correct"]);
+    cmd.arg(&log_path)
+        .arg("--calib")
+        .arg(&calib)
+        .arg("--out")
+        .arg(&offline);
+    let out = run_with_timeout(cmd, Duration::from_secs(60));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let off = read_log(&offline);
+    assert_eq!(expected_of(&off.raw, &off.corrected), live);
+}
