@@ -107,16 +107,24 @@ fn tx(tools: usize) -> Vec<u8> {
 #[test]
 fn bx_and_tx_through_the_relay_do_not_allocate() {
     let text = include_str!("../../../calib/example-default-seed1.json");
-    let corrector = Calibration::from_json(text)
-        .expect("the shipped calibration loads")
-        .corrector();
+    let calibration = Calibration::from_json(text).expect("the shipped calibration loads");
+    let corrector = calibration.corrector();
+    // With an expected error set on every corrected tool.
+    let expected = emcal_math::field::ExpectedErrorModel {
+        coverage: 0.95,
+        bounds: *emcal_math::ErrorField::bounds(&calibration.model),
+        position_mm: [0.2; 8],
+        orientation_deg: [0.05; 8],
+    };
     // With the distortion monitor (and its flag) on the path too.
     let threshold = emcal_proxy::monitor::Threshold {
         position_mm: 0.5,
         orientation_deg: 0.25,
     };
     let monitor = emcal_proxy::monitor::MonitorOptions::new(MonitorSpec::Fixed(0x0A), threshold);
-    let options = RelayOptions::default().with_monitor(Some(monitor), true);
+    let options = RelayOptions::default()
+        .with_monitor(Some(monitor), true)
+        .with_expected(Some(expected));
     let mut relay = Relay::new(options, Some(corrector), DEFAULT_BAUD);
     let mut io = NullIo::default();
     let rounds: [(&[u8], Vec<u8>); 3] = [
