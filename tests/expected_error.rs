@@ -1,7 +1,7 @@
 //! The expected error of a calibration (issue 12, section 2): fitted by `emcal fit` on the
 //! cross-validation residuals, its 95 % bound holds for 90-98 % of the validation frames
 //! (`emcal eval --json`, key `expected_error_coverage`) on two scenario families of
-//! calib/scenarios and on the other lab (tests/python/other_lab.py, written apart); and through
+//! calib/scenarios and on the other lab, two seeds each (tests/python/other_lab.py, written apart); and through
 //! the proxy every corrected tool on `/aurora/corrected` carries it, equal to `emcal correct`'s.
 
 use std::path::Path;
@@ -63,26 +63,35 @@ fn assert_calibrated(what: &str, eval: &Value) {
 
 #[test]
 fn expected_error_holds_for_90_to_98_percent_on_two_scenario_families() {
-    for family in ["default", "jitter"] {
+    // Each family at its own seed and at seed 7.
+    for (family, seed) in [
+        ("default", None),
+        ("jitter", None),
+        ("default", Some("7")),
+        ("jitter", Some("7")),
+    ] {
         let dir = tempfile::tempdir().expect("tempdir");
         let out = dir.path().join(family);
         let out = out.to_str().expect("utf-8");
-        emcal_ok(&[
-            "simulate-log",
-            "--out",
-            out,
-            "--scenario",
-            &scenario(family),
-        ]);
-        assert_calibrated(family, &fit_and_eval(out));
+        let mut args = vec!["simulate-log", "--out", out, "--scenario"];
+        let path = scenario(family);
+        args.push(&path);
+        if let Some(seed) = seed {
+            args.extend(["--seed", seed]);
+        }
+        emcal_ok(&args);
+        assert_calibrated(&format!("{family} (seed {seed:?})"), &fit_and_eval(out));
     }
 }
 
 #[test]
 fn expected_error_holds_for_90_to_98_percent_on_the_other_lab() {
-    let dir = tempfile::tempdir().expect("tempdir");
-    let d = crate::check_other_lab::lab(dir.path(), &[]);
-    assert_calibrated("other lab", &fit_and_eval(&d));
+    // Its own default seed (7) and seed 3.
+    for extra in [&[][..], &["--seed", "3"][..]] {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let d = crate::check_other_lab::lab(dir.path(), extra);
+        assert_calibrated(&format!("other lab {extra:?}"), &fit_and_eval(&d));
+    }
 }
 
 /// The test calibration of the proxy tests with an expected error: 0.2 mm at x = −150 growing to
