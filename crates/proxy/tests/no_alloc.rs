@@ -107,10 +107,9 @@ fn tx(tools: usize) -> Vec<u8> {
 #[test]
 fn bx_and_tx_through_the_relay_do_not_allocate() {
     let text = include_str!("../../../calib/example-default-seed1.json");
-    let corrector = Calibration::from_json(text)
-        .expect("the shipped calibration loads")
-        .corrector();
-    assert_relay_does_not_allocate(corrector);
+    let calibration = Calibration::from_json(text).expect("the shipped calibration loads");
+    let bounds = *emcal_math::ErrorField::bounds(&calibration.model);
+    assert_relay_does_not_allocate(calibration.corrector(), bounds);
 }
 
 /// The same with an orientation-aware model (`bernstein:2+axis:1`) in the shipped box, fitted on
@@ -145,17 +144,32 @@ fn an_axis_model_through_the_relay_does_not_allocate() {
     let spec: ModelSpec = "bernstein:2+axis:1".parse().expect("spec");
     let model = fit_model(&spec, &samples, &FitOptions::default()).expect("axis fit");
     assert!(model.axes().is_some_and(|c| c.contains(&a0)));
-    assert_relay_does_not_allocate(Corrector::new(model, SafetyBound::from_samples(&samples)));
+    assert_relay_does_not_allocate(
+        Corrector::new(model, SafetyBound::from_samples(&samples)),
+        b,
+    );
 }
 
-fn assert_relay_does_not_allocate(corrector: emcal_math::Corrector) {
+fn assert_relay_does_not_allocate(
+    corrector: emcal_math::Corrector,
+    bounds: emcal_math::field::Aabb,
+) {
+    // With an expected error set on every corrected tool.
+    let expected = emcal_math::field::ExpectedErrorModel {
+        coverage: 0.95,
+        bounds,
+        position_mm: [0.2; 8],
+        orientation_deg: [0.05; 8],
+    };
     // With the distortion monitor (and its flag) on the path too.
     let threshold = emcal_proxy::monitor::Threshold {
         position_mm: 0.5,
         orientation_deg: 0.25,
     };
     let monitor = emcal_proxy::monitor::MonitorOptions::new(MonitorSpec::Fixed(0x0A), threshold);
-    let options = RelayOptions::default().with_monitor(Some(monitor), true);
+    let options = RelayOptions::default()
+        .with_monitor(Some(monitor), true)
+        .with_expected(Some(expected));
     let mut relay = Relay::new(options, Some(corrector), DEFAULT_BAUD);
     let mut io = NullIo::default();
     let rounds: [(&[u8], Vec<u8>); 3] = [

@@ -16,6 +16,7 @@
 //! The options are in `options`, the steps in `steps`, the report's extra numbers (slices,
 //! held-out errors) in [`plots`], the calibration file's assembly in `seal`.
 
+mod expected;
 mod options;
 pub mod plots;
 mod seal;
@@ -168,10 +169,11 @@ pub fn fit_with_progress(
     progress("cross-validating the error models");
     let first = steps::cross_validate(&state.samples, &candidates)?;
     steps::refine(&inputs, options, &mut state, &first.best, progress)?;
+    // The held-out residuals always: the expected error (fit/expected.rs) is fitted on them.
     let chosen = steps::choose_model(
         &state.samples,
         &candidates,
-        options.plots,
+        true,
         options.smoothing,
         progress,
     )?;

@@ -24,6 +24,7 @@ pub mod axis;
 pub mod axis_cv;
 pub mod bernstein;
 pub mod cv;
+pub mod expected;
 pub mod kdtree;
 pub mod moments;
 pub mod robust;
@@ -41,6 +42,7 @@ pub use cv::{
     CvReport, CvScore, SMOOTHING_CANDIDATES, SmoothingChoice, choose_smoothing, cross_validate,
     cross_validate_with, default_candidates, fold_blocks, fold_ranges,
 };
+pub use expected::{ExpectedError, ExpectedErrorModel};
 pub use kdtree::{KdTreeModel, KdTreeOptions};
 pub use robust::{Loss, RobustOptions, fit_robust, robust_samples};
 
