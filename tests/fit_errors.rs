@@ -195,6 +195,43 @@ fn static_log_cannot_be_registered() {
 }
 
 #[test]
+fn five_dof_logs_are_refused_at_fit_time_not_at_load_time() {
+    // A 5DOF sensor's roll is arbitrary: read as a 6DOF rotation its "error" is tens of degrees.
+    // The fit must say so and write nothing, not write a file its own loader then refuses.
+    let dir = tempfile::tempdir().unwrap();
+    let scenario = crate::fit_common::root().join("calib/scenarios/5dof.toml");
+    let sim = emcal(&[
+        "simulate-log",
+        "--out",
+        &path_str(dir.path()),
+        "--scenario",
+        &path_str(&scenario),
+        "--seed",
+        "1",
+    ]);
+    assert!(
+        sim.status.success(),
+        "{}",
+        String::from_utf8_lossy(&sim.stderr)
+    );
+    let out = dir.path().join("calib.json");
+    emcal_fails(
+        &[
+            "fit",
+            &path_str(&dir.path().join("calibration.mcap")),
+            "--registration",
+            &path_str(&dir.path().join("registration.mcap")),
+            "--em-tool",
+            "0A",
+            "--out",
+            &path_str(&out),
+        ],
+        &["safety bound", "ceiling", "5DOF", "no calibration written"],
+    );
+    assert!(!out.exists(), "a calibration was written");
+}
+
+#[test]
 fn unknown_tool_handle_is_refused() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("c.json");

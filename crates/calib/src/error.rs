@@ -165,6 +165,21 @@ pub enum Error {
         #[source]
         source: std::io::Error,
     },
+    /// The fit's errors need a safety bound beyond
+    /// [`MAX_SAFETY_BOUND`](crate::calibfile::MAX_SAFETY_BOUND): no file is written.
+    #[error(
+        "the fitted errors need a safety bound of {position_mm:.1} mm / {orientation_deg:.1}°, \
+         beyond the ceiling of 50 mm / 30° a calibration file may carry; no calibration written. \
+         These logs are not a field this model can represent: a 5DOF sensor's arbitrary roll read \
+         as a 6DOF rotation (5DOF registration is not supported yet), a wrong --em-tool / \
+         --ref-tool pairing, or frames from another setup"
+    )]
+    FitBoundTooLarge {
+        /// The bound the fit asked for, mm.
+        position_mm: f64,
+        /// The bound the fit asked for, degrees.
+        orientation_deg: f64,
+    },
     /// A calibration's `safety_bound` is beyond
     /// [`MAX_SAFETY_BOUND`](crate::calibfile::MAX_SAFETY_BOUND).
     #[error(

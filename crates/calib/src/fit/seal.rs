@@ -36,6 +36,15 @@ pub(super) fn calibration(
     chosen: &ChosenModel,
     bound: SafetyBound,
 ) -> Result<Calibration> {
+    let ceiling = crate::calibfile::MAX_SAFETY_BOUND;
+    if !(bound.position_mm <= ceiling.position_mm
+        && bound.orientation_deg <= ceiling.orientation_deg)
+    {
+        return Err(crate::Error::FitBoundTooLarge {
+            position_mm: bound.position_mm,
+            orientation_deg: bound.orientation_deg,
+        });
+    }
     let r = &state.reg.residual;
     let mut draft = Calibration {
         format: calibration::FORMAT.to_string(),
