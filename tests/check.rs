@@ -75,20 +75,7 @@ fn check_holds_on_the_same_field_and_fails_where_metal_arrived() {
     assert!(regions.len() >= 6, "{same}");
     assert!(regions.iter().all(|r| r["holds"] == true));
 
-    let out = emcal(&[
-        "check",
-        &format!("{tray}/validation.mcap"),
-        "--calib",
-        &calib,
-        "--json",
-    ]);
-    assert_eq!(
-        out.status.code(),
-        Some(2),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let moved: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
+    let moved = check_fails(&format!("{tray}/validation.mcap"), &calib);
     eprintln!("after the tray: {moved}");
     assert_eq!(moved["holds"], false);
     // The worst region, first, is the octant of the tray, and it fails.
@@ -115,4 +102,17 @@ fn check_holds_on_the_same_field_and_fails_where_metal_arrived() {
         text.starts_with("fails") && text.contains("x+ y+ z+") && text.contains("FAILS"),
         "{text}"
     );
+}
+
+/// `emcal check LOG --calib CALIB --json` on a log where the calibration fails: exit code 2 and
+/// the JSON verdict.
+pub(crate) fn check_fails(log: &str, calib: &str) -> serde_json::Value {
+    let out = emcal(&["check", log, "--calib", calib, "--json"]);
+    assert_eq!(
+        out.status.code(),
+        Some(2),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).expect("JSON")
 }

@@ -6,7 +6,7 @@
 use std::path::Path;
 use std::process::Command;
 
-use crate::fit_common::{emcal, emcal_json, emcal_ok};
+use crate::fit_common::{emcal_json, emcal_ok};
 use crate::util::{python, python_script};
 
 /// Simulates the other lab into `dir` (`other_lab.py simulate`, with `extra` arguments).
@@ -53,20 +53,7 @@ fn check_on_the_other_lab_holds_then_fails_near_its_metal() {
     ]);
     eprintln!("other lab, same field: {same}");
     assert_eq!(same["holds"], true, "{same}");
-    let out = emcal(&[
-        "check",
-        &format!("{metal}/validation.mcap"),
-        "--calib",
-        &calib,
-        "--json",
-    ]);
-    assert_eq!(
-        out.status.code(),
-        Some(2),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let moved: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
+    let moved = crate::check::check_fails(&format!("{metal}/validation.mcap"), &calib);
     eprintln!("other lab, metal: {moved}");
     assert_eq!(moved["holds"], false);
     assert_eq!(moved["regions"][0]["name"], "x+ y+ z+", "{moved}");
