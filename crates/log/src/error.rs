@@ -64,6 +64,17 @@ pub enum Error {
         /// The message's `log_time` (ns).
         log_time: u64,
     },
+    /// A record of the file whose length prefixes (strings, maps, byte arrays) claim more bytes
+    /// than the record holds: refused before it is parsed, so nothing is allocated for it.
+    #[error("bad MCAP record (opcode {opcode:#04x}) after byte {offset}: {reason}")]
+    BadRecord {
+        /// The record's opcode.
+        opcode: u8,
+        /// Bytes of the file read when it was found.
+        offset: u64,
+        /// Which field overflows, and by how much.
+        reason: String,
+    },
 }
 
 /// The crate's result type.

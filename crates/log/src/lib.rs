@@ -39,6 +39,7 @@ mod background;
 mod error;
 mod frames;
 mod reader;
+mod record_check;
 pub mod schema;
 mod writer;
 

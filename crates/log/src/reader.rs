@@ -320,6 +320,13 @@ impl<R: Read> LogReader<R> {
                 }
                 LinearReadEvent::Record { opcode, data } => {
                     self.stats.largest_record = self.stats.largest_record.max(data.len());
+                    if let Err(reason) = crate::record_check::check_lengths(opcode, data) {
+                        return Some(Err(Error::BadRecord {
+                            opcode,
+                            offset: self.stats.bytes_read,
+                            reason,
+                        }));
+                    }
                     let record = match mcap::parse_record(opcode, data) {
                         Ok(record) => record,
                         Err(e) => return Some(Err(e.into())),
