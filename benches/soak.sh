@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Soak run of the correcting proxy: `emcal sim --rate max` (calib/scenarios/dynamic.toml: a 6DOF
-# sensor and a dual-5DOF port with a missing episode) behind `emcal proxy --calib --log`, with an
+# Soak run of the correcting proxy: `emcal sim --rate max` (benches/soak-eight-tools.toml: four
+# dual-5DOF ports, eight handles; or SOAK_PACE_HZ, below) behind `emcal proxy --calib --log`, with an
 # ndicapi client polling through the proxy back to back (BX:0801, every 10th a TX:0801) for
 # SOAK_SECONDS (default 600). Then it checks:
 #   - every ndicapi command came back without an error (ndicapi verifies every reply's CRC, the
@@ -25,17 +25,24 @@
 # Environment: SOAK_SECONDS; SOAK_COMMIT (the commit reported; default: HEAD at the start);
 # SOAK_DIR (keep everything there; default: a temporary directory removed at the end; the proxy's
 # log grows by ~3 MB/s); EMCAL (binary; default: cargo build --release, target/release/emcal);
-# SOAK_SCENARIO (default calib/scenarios/dynamic.toml); SOAK_RSS_PERIOD; SOAK_RSS_SLACK_KB;
-# SOAK_TX_EVERY (default 10; 0 = BX only).
+# SOAK_SCENARIO (default benches/soak-eight-tools.toml); SOAK_RSS_PERIOD; SOAK_RSS_SLACK_KB;
+# SOAK_TX_EVERY (default 10; 0 = BX only); SOAK_REPLIES (stop after this many replies, even before
+# SOAK_SECONDS); SOAK_PACE_HZ (poll at this rate, sleeping between commands as navigation software
+# does, with the simulator at the Aurora's own 40 Hz instead of --rate max; e.g. 40 for the 2-hour
+# run: SOAK_PACE_HZ=40 SOAK_SECONDS=7200).
 # Everything runs on pseudo-terminals of this host; nothing touches a real serial port.
 set -euo pipefail
 
 root="$(cd "$(dirname "$0")/.." && pwd)"
 seconds="${SOAK_SECONDS:-600}"
-scenario="${SOAK_SCENARIO:-$root/calib/scenarios/dynamic.toml}"
+scenario="${SOAK_SCENARIO:-$root/benches/soak-eight-tools.toml}"
 rss_period="${SOAK_RSS_PERIOD:-5}"
 rss_slack="${SOAK_RSS_SLACK_KB:-4096}"
 tx_every="${SOAK_TX_EVERY:-10}"
+max_replies="${SOAK_REPLIES:-0}"
+pace_hz="${SOAK_PACE_HZ:-0}"
+sim_rate=(--rate max)
+if [[ "$pace_hz" != 0 ]]; then sim_rate=(); fi
 py="$(bash "$root/.ci/python-env")"
 
 if [[ -n "${EMCAL:-}" ]]; then
@@ -87,7 +94,7 @@ mkdir -p "$dir/calibration"
 "$emcal" fit "$dir/calibration/calibration.mcap" --registration "$dir/calibration/registration.mcap" \
     --out "$dir/calib.json" > /dev/null
 
-"$emcal" sim --link "$dir/aurora" --rate max --scenario "$scenario" > "$dir/sim.out" 2> "$dir/sim.err" &
+"$emcal" sim --link "$dir/aurora" "${sim_rate[@]}" --scenario "$scenario" > "$dir/sim.out" 2> "$dir/sim.err" &
 sim_pid=$!
 wait_ready "$dir/sim.out" "$dir/aurora" "$sim_pid"
 # --force-device: the calibration comes from simulate-log, whose logs name no device serial number
@@ -100,13 +107,14 @@ wait_ready "$dir/proxy.out" "$dir/corrected" "$proxy_pid"
 # The client: polls for the duration, writes every reply it read to records.bin, samples RSS.
 client_status=0
 PYTHONPATH="$root/benches" "$py" - "$dir/corrected" "$seconds" "$proxy_pid" "$sim_pid" "$dir" \
-    "$rss_period" "$tx_every" <<'EOF' || client_status=$?
+    "$rss_period" "$tx_every" "$max_replies" "$pace_hz" <<'EOF' || client_status=$?
 import json, struct, sys, time
 import ndicapy
 from proxy_latency import NdiSession
 
 link, seconds, proxy_pid, sim_pid, out = sys.argv[1], float(sys.argv[2]), sys.argv[3], sys.argv[4], sys.argv[5]
 rss_period, tx_every = float(sys.argv[6]), int(sys.argv[7])
+max_replies, pace_hz = int(sys.argv[8]), float(sys.argv[9])
 
 def rss_kb(pid):
     try:
@@ -140,8 +148,13 @@ with open(f"{out}/records.bin", "wb", buffering=1 << 20) as rec:
             print(f"soak: {now - t0:.0f} s, {replies} replies, proxy RSS {rss[-1][1]} kB",
                   file=sys.stderr, flush=True)
             next_note += 60
-        if now - t0 >= seconds:
+        if now - t0 >= seconds or (max_replies and replies >= max_replies):
             break
+        if pace_hz:
+            # Paced as a navigation program polls: one command per period, asleep in between.
+            due = t0 + replies / pace_hz
+            if due > now:
+                time.sleep(due - now)
         kind = "TX" if tx_every and replies % tx_every == tx_every - 1 else "BX"
         err = session.command(f"{kind}:0801")
         replies += 1
