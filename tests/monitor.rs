@@ -50,6 +50,8 @@ struct Polled {
     log: ProxyLog,
     alarms: Vec<Alarm>,
     stderr: String,
+    /// The proxy's stdout (its exit summary).
+    stdout: String,
     /// Wall time of the polling.
     wall: Duration,
     /// The frame numbers of 0x0A in the BX replies the client got.
@@ -59,12 +61,17 @@ struct Polled {
 /// Runs the sim (unpaced) and the proxy with the monitor, polls `n` BX through the proxy with the
 /// typed client; returns the proxy's log, its alarms and stderr, and the wall time of the polling.
 fn poll_through_proxy(scenario: &str, n: usize) -> Polled {
+    poll_with(scenario, n, &MONITOR)
+}
+
+/// [`poll_through_proxy`] with other monitor flags.
+fn poll_with(scenario: &str, n: usize, monitor: &[&str]) -> Polled {
     let dir = tempfile::tempdir().expect("tempdir");
     let calib = write_calibration(dir.path(), None);
     let (sim, device) = start_sim(dir.path(), Some(scenario), &["--rate", "max"]);
     let calib_arg = calib.to_str().expect("utf-8");
     let mut extra = vec!["--calib", calib_arg, "--force-device"];
-    extra.extend(MONITOR);
+    extra.extend(monitor);
     let (proxy, link, log) = start_proxy(dir.path(), &device, &extra);
     let started = Instant::now();
     let mut frames = Vec::with_capacity(n);
@@ -86,13 +93,14 @@ fn poll_through_proxy(scenario: &str, n: usize) -> Polled {
         c.close().expect("close");
     }
     let wall = started.elapsed();
-    let (status, stderr) = proxy.terminate(Duration::from_secs(20));
+    let (status, stderr, stdout) = proxy.terminate_with_stdout(Duration::from_secs(20));
     assert!(status.success(), "{stderr}");
     sim.stop_ok();
     Polled {
         log: read_log(&log),
         alarms: alarms(&log),
         stderr,
+        stdout: stdout.join("\n") + "\n",
         wall,
         frames,
     }
@@ -139,61 +147,68 @@ fn mean(points: &[[f64; 3]]) -> [f64; 3] {
     [0, 1, 2].map(|i| points.iter().map(|p| p[i]).sum::<f64>() / n)
 }
 
+/// The one alarm of a run whose `track` (log time, frame, position) moves by 1 mm after the first
+/// 3 s: asserts the move (0.8-1.2 mm, from the first frame 0.5 mm off the first 3 s's mean and
+/// staying off), one `raised` alarm for `want` with a deviation over the threshold, logged at a
+/// frame of the track within 0.5 s of device time of the move; returns (move mm, onset frame,
+/// alarm frame, delay s).
+fn assert_alarm_follows_move(
+    track: &[(u64, u32, [f64; 3])],
+    events: &[Alarm],
+    want: MonitorSpec,
+) -> (f64, u32, u32, f64) {
+    assert!(track.len() >= 470, "{} frames tracked", track.len());
+    let before = mean(&track[..120].iter().map(|c| c.2).collect::<Vec<_>>());
+    let off = |k: usize| dist(track[k].2, before) > 0.5;
+    let onset = (120..track.len() - 5)
+        .find(|&k| (k..k + 5).all(off))
+        .expect("the event moves the watched pose");
+    let after = mean(&track[onset + 40..].iter().map(|c| c.2).collect::<Vec<_>>());
+    let moved = dist(after, before);
+    assert!((0.8..1.2).contains(&moved), "moved {moved} mm");
+    assert_eq!(events.len(), 1, "{events:?}");
+    let (t, state, spec, deviation) = events[0];
+    assert_eq!((state, spec), (AlarmState::Raised, want));
+    assert!(deviation > 0.5, "{deviation}");
+    let alarm_frame = track
+        .iter()
+        .find(|c| c.0 == t)
+        .expect("the alarm is logged at its frame's time")
+        .1;
+    let delay_s = f64::from(alarm_frame - track[onset].1) / 40.0;
+    assert!(
+        (0.0..=0.5).contains(&delay_s),
+        "alarm {delay_s} s after the move"
+    );
+    (moved, track[onset].1, alarm_frame, delay_s)
+}
+
 #[test]
 fn monitor_raises_within_half_a_second_of_a_1mm_distortion() {
     let Polled {
         log,
         alarms: events,
         stderr,
+        stdout,
         wall,
         ..
     } = poll_through_proxy(&with_event(6.0), 480);
     let corrected = track(&log.corrected);
-    assert!(
-        corrected.len() >= 470,
-        "{} corrected frames",
-        corrected.len()
-    );
-    // Where the corrected pose moved: the first frame 0.5 mm off the first 3 s, staying off.
-    let before = mean(&corrected[..120].iter().map(|c| c.2).collect::<Vec<_>>());
-    let off = |k: usize| dist(corrected[k].2, before) > 0.5;
-    let onset = (120..corrected.len() - 5)
-        .find(|&k| (k..k + 5).all(off))
-        .expect("the event moves the corrected pose");
-    let after = mean(
-        &corrected[onset + 40..]
-            .iter()
-            .map(|c| c.2)
-            .collect::<Vec<_>>(),
-    );
-    let moved = dist(after, before);
-    assert!((0.8..1.2).contains(&moved), "moved {moved} mm");
-    assert_eq!(events.len(), 1, "{events:?}");
-    let (t, state, spec, deviation) = events[0];
-    assert_eq!(
-        (state, spec),
-        (AlarmState::Raised, MonitorSpec::Fixed(0x0A))
-    );
-    assert!(deviation > 0.5, "{deviation}");
-    let alarm_frame = corrected
-        .iter()
-        .find(|c| c.0 == t)
-        .expect("the alarm is logged at its frame's time")
-        .1;
-    let delay_s = f64::from(alarm_frame - corrected[onset].1) / 40.0;
+    let (moved, onset, alarm_frame, delay_s) =
+        assert_alarm_follows_move(&corrected, &events, MonitorSpec::Fixed(0x0A));
     eprintln!(
-        "moved {moved:.3} mm at frame {}; alarm at frame {alarm_frame}: {delay_s:.3} s of device \
-         time later ({} BX in {wall:?} of wall time)",
-        corrected[onset].1,
+        "moved {moved:.3} mm at frame {onset}; alarm at frame {alarm_frame}: {delay_s:.3} s of \
+         device time later ({} BX in {wall:?} of wall time)",
         corrected.len()
-    );
-    assert!(
-        (0.0..=0.5).contains(&delay_s),
-        "alarm {delay_s} s after the move"
     );
     assert!(
         stderr.contains("distortion alarm raised (fixed:0A)"),
         "{stderr}"
+    );
+    // The exit summary counts it, and the event has not gone: the alarm is still up.
+    assert!(
+        stdout.contains("distortion alarms (fixed:0A): 1 raised, one still up\n"),
+        "{stdout}"
     );
 }
 
@@ -222,6 +237,93 @@ fn ten_quiet_minutes_raise_no_alarm() {
         polled.stderr
     );
     assert!(polled.alarms.is_empty(), "{:?}", polled.alarms);
+    // The exit summary's count.
+    assert!(
+        polled
+            .stdout
+            .contains("distortion alarms (fixed:0A): 0 raised\n"),
+        "{}",
+        polled.stdout
+    );
+}
+
+/// Two 6DOF sensors on one tool (0A, and 0B 70 mm beside it), held still as in [`STILL`].
+fn pair_scenario() -> String {
+    format!(
+        "{STILL}\n[[tools]]\nkind = \"6dof\"\nf_b = {{ q = [1.0, 0.0, 0.0, 0.0], t = [0.0, 0.0, 80.0] }}\n\
+         [[tools]]\nkind = \"6dof\"\nf_b = {{ q = [1.0, 0.0, 0.0, 0.0], t = [70.0, 0.0, 80.0] }}\n"
+    )
+}
+
+/// The mean raw position of `handle` over a proxy log's frames.
+fn raw_position(log: &ProxyLog, handle: u8) -> [f64; 3] {
+    let at: Vec<[f64; 3]> = log
+        .raw
+        .iter()
+        .filter_map(|(_, f)| f.tools.iter().find(|t| t.handle == handle)?.t)
+        .collect();
+    assert!(at.len() > 100, "{} frames of {handle:02X}", at.len());
+    mean(&at)
+}
+
+const PAIR_MONITOR: [&str; 4] = ["--monitor", "pair:0A:0B", "--monitor-threshold", "0.5,0.5"];
+
+#[test]
+fn pair_monitor_raises_within_half_a_second_of_a_1mm_relative_move_and_not_without_one() {
+    // Quiet: ten minutes of device time with both sensors still raise nothing.
+    let quiet = poll_with(&pair_scenario(), 600 * 40 + 100, &PAIR_MONITOR);
+    assert!(quiet.alarms.is_empty(), "{:?}", quiet.alarms);
+    assert!(
+        quiet
+            .stdout
+            .contains("distortion alarms (pair:0A:0B): 0 raised\n"),
+        "{}",
+        quiet.stdout
+    );
+    // Where the two sensors are (no field: measured is true up to noise), then a metal object
+    // centred on 0B reaching 0A: 0A is pushed by 1 mm, 0B not at all (docs/scenario.md, events).
+    let (a, b) = (
+        raw_position(&quiet.log, 0x0A),
+        raw_position(&quiet.log, 0x0B),
+    );
+    let reach = dist(a, b);
+    let scenario = format!(
+        "{}\n[[events]]\nkind = \"distortion\"\nstart_s = 6.0\nstrength = 1.0\n\
+         centre = [{}, {}, {}]\nradius_mm = {reach}\n",
+        pair_scenario(),
+        b[0],
+        b[1],
+        b[2]
+    );
+    let polled = poll_with(&scenario, 480, &PAIR_MONITOR);
+    let a_track = track(&polled.log.corrected);
+    let b_of = |frame: u32| {
+        polled.log.corrected.iter().find_map(|(_, f)| {
+            let t = f.tools.iter().find(|t| t.handle == 0x0B)?;
+            (t.frame == Some(frame)).then_some(t.t).flatten()
+        })
+    };
+    // The relative position (B − A in the field's axes; the tool does not turn) per frame.
+    let rel: Vec<(u64, u32, [f64; 3])> = a_track
+        .iter()
+        .filter_map(|&(lt, frame, pa)| {
+            let pb = b_of(frame)?;
+            Some((lt, frame, [0, 1, 2].map(|i| pb[i] - pa[i])))
+        })
+        .collect();
+    let (moved, onset, alarm_frame, delay_s) =
+        assert_alarm_follows_move(&rel, &polled.alarms, MonitorSpec::Pair(0x0A, 0x0B));
+    eprintln!(
+        "pair: relative move {moved:.3} mm at frame {onset}; alarm at frame {alarm_frame}: \
+         {delay_s:.3} s later"
+    );
+    assert!(
+        polled
+            .stdout
+            .contains("distortion alarms (pair:0A:0B): 1 raised, one still up\n"),
+        "{}",
+        polled.stdout
+    );
 }
 
 #[test]

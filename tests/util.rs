@@ -222,6 +222,21 @@ impl Running {
         (status, self.take_stderr())
     }
 
+    /// [`Running::terminate`], also returning every stdout line of the run (the proxy's summary
+    /// is printed there at its exit).
+    pub fn terminate_with_stdout(mut self, timeout: Duration) -> (ExitStatus, String, Vec<String>) {
+        let pid = nix::unistd::Pid::from_raw(self.child.id() as i32);
+        let _ = nix::sys::signal::kill(pid, nix::sys::signal::Signal::SIGTERM);
+        let status = wait_deadline(&mut self.child, timeout)
+            .unwrap_or_else(|| panic!("child did not exit within {timeout:?} of SIGTERM"));
+        let stderr = self.take_stderr();
+        // The reader thread ends at the end of stdout, which closes the channel.
+        while let Ok(line) = self.lines.recv_timeout(Duration::from_secs(5)) {
+            self.seen.push(line);
+        }
+        (status, stderr, std::mem::take(&mut self.seen))
+    }
+
     /// SIGTERM, then asserts a clean exit (status 0); returns stderr.
     pub fn stop_ok(self) -> String {
         let (status, stderr) = self.terminate(Duration::from_secs(10));
