@@ -90,17 +90,30 @@ fn check_holds_on_the_same_field_and_fails_where_metal_arrived() {
         .find(|r| r["name"] == "x- y- z-")
         .expect("the opposite octant");
     assert_eq!(far["holds"], true, "{moved}");
-    // The text form names the failing region too.
+    // The text form names the failing region too, and so does the HTML page on its slices.
+    let page = dir.path().join("check.html");
     let text = emcal(&[
         "check",
         &format!("{tray}/validation.mcap"),
         "--calib",
         &calib,
+        "--report",
+        page.to_str().expect("utf-8"),
     ]);
     let text = String::from_utf8_lossy(&text.stdout);
     assert!(
         text.starts_with("fails") && text.contains("x+ y+ z+") && text.contains("FAILS"),
         "{text}"
+    );
+    let page = std::fs::read_to_string(&page).expect("the HTML page");
+    assert!(page.contains("the calibration fails"), "{page}");
+    assert_eq!(page.matches("<svg").count(), 6);
+    // x+ y+ z+ lies in the upper half of every axis: named under those three slices.
+    assert!(
+        page.matches("fails here: ").count() >= 3
+            && page.matches("x+ y+ z+").count() >= 4
+            && !page.contains("fails here: x- y- z-"),
+        "{page}"
     );
 }
 

@@ -23,6 +23,10 @@ pub struct CheckArgs {
     /// the calibration's cross-validated error doubled, at least 0.3 mm and 0.15° above it).
     #[arg(long, value_name = "MM,DEG", value_parser = parse_limits)]
     pub max_error: Option<Limits>,
+    /// Also write an HTML page: the verdict, the regions, and the regions on slices of the
+    /// calibrated box, failing ones named.
+    #[arg(long, value_name = "FILE.html")]
+    pub report: Option<PathBuf>,
     /// JSON output.
     #[command(flatten)]
     pub json: JsonArgs,
@@ -42,6 +46,12 @@ pub fn run(args: CheckArgs) -> anyhow::Result<ExitCode> {
         .unwrap_or_else(|| Limits::from_cross_validation(&calibration.cross_validation));
     let report =
         emcal_calib::check::check_log(&calibration, &corrector, &log, &pairing, Some(limits))?;
+    if let Some(path) = &args.report {
+        let page =
+            emcal_calib::report::check::render(&report, limits, &calibration.fit_summary.bounds);
+        std::fs::write(path, page)
+            .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", path.display()))?;
+    }
     if args.json.json {
         JsonArgs::print(&report)?;
     } else {

@@ -5,6 +5,7 @@
 //! tested without any fit; [`from_fit`] gathers them from a fit's typed [`FitReport`] and
 //! [`FitPlots`], and [`render_fit`] does both.
 
+pub mod check;
 mod svg;
 
 use std::fmt::Write as _;
