@@ -2,16 +2,23 @@
 //! `#[command(flatten)]`.
 
 use anyhow::Context;
+use emcal_calib::pairing::parse_em_tool;
 use emcal_calib::{ModelChoice, PairingChoice, parse_handle};
+use emcal_math::registration::SensorKind;
 use emcal_sim::Scenario;
 use std::path::PathBuf;
 
 /// The tool-pairing flags (`fit`, `eval`).
-#[derive(Clone, Copy, Debug, Default, clap::Args)]
+#[derive(Clone, Debug, Default, clap::Args)]
 pub struct PairingArgs {
-    /// EM sensor port handle on /aurora/frames (two hex digits, e.g. 0A). Default: auto-paired.
-    #[arg(long, value_name = "HANDLE", value_parser = parse_handle)]
-    pub em_tool: Option<u8>,
+    /// EM sensor port handle on /aurora/frames (two hex digits, e.g. 0A), optionally with the
+    /// sensor's kind: 0A:5dof for a 5DOF sensor (position and axis calibrated and corrected, its
+    /// reported roll kept), 0A:6dof (the default for a fit; for eval, the calibration's).
+    /// Repeat it for several sensors on one calibration body: `fit` registers each (one F_B per
+    /// sensor in the file) and fits one field from all of them; `eval` and `check` take the first.
+    /// Default: auto-paired.
+    #[arg(long, value_name = "HANDLE[:KIND]", value_parser = parse_em_tool)]
+    pub em_tool: Vec<(u8, Option<SensorKind>)>,
     /// Reference body on the calibration object, on /reference/frames (hex). Default: auto-paired.
     #[arg(long, value_name = "HANDLE", value_parser = parse_handle)]
     pub ref_tool: Option<u8>,
@@ -23,7 +30,9 @@ pub struct PairingArgs {
 impl From<PairingArgs> for PairingChoice {
     fn from(a: PairingArgs) -> PairingChoice {
         PairingChoice {
-            em_tool: a.em_tool,
+            em_tool: a.em_tool.first().map(|t| t.0),
+            em_kind: a.em_tool.first().and_then(|t| t.1),
+            more_em_tools: a.em_tool.iter().skip(1).copied().collect(),
             ref_tool: a.ref_tool,
             ref_base: a.ref_base,
         }

@@ -96,6 +96,7 @@ pub fn write_calibration(dir: &Path, serial: Option<&str>) -> PathBuf {
         cross_validation: cv,
         validation: None,
         expected_error: None,
+        sensors: Vec::new(),
         emcal_version: "0.1.0".into(),
         sha256: String::new(),
     };

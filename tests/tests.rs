@@ -32,3 +32,5 @@ mod igtl_proxy;
 mod monitor;
 
 mod expected_error;
+mod five_dof;
+mod multi_sensor;

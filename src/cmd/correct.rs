@@ -43,7 +43,9 @@ pub struct CorrectArgs {
 pub fn run(args: CorrectArgs) -> anyhow::Result<ExitCode> {
     let calibration = emcal_calib::calibfile::load(&args.calib)?;
     let corrector = emcal_calib::calibfile::corrector(&calibration, args.clamp);
-    let selection = Selection::new(args.tools.clone());
+    // 5DOF sensors of the calibration: position and axis corrected, the reported roll kept.
+    let selection = Selection::new(args.tools.clone())
+        .with_five_dof(emcal_calib::calibfile::five_dof_handles(&calibration));
     let expected = calibration.expected_error.as_ref();
     let stats = console::correct_file(&args.log, &args.out, &corrector, &selection, expected)?;
     if args.json.json {

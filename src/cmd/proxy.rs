@@ -245,6 +245,9 @@ pub fn run(args: ProxyArgs) -> anyhow::Result<ExitCode> {
         .with_device_bauds(device_bauds)
         .with_check_client_baud(!args.ignore_client_baud)
         .with_tools(args.tools.clone())
+        .with_five_dof(calibration.as_ref().map_or_else(Vec::new, |(c, _)| {
+            emcal_calib::calibfile::five_dof_handles(c)
+        }))
         .with_monitor(monitor, args.flag_distortion)
         .with_expected(calibration.as_ref().and_then(|(c, _)| c.expected_error));
     let mut state = Session {

@@ -109,6 +109,31 @@ pub fn registration(calibration: &Calibration) -> Result<(Pose, Pose)> {
     Ok((f_a, f_b))
 }
 
+/// `F_B` of the EM sensor with this handle: its entry in the calibration's `sensors`, or the
+/// registration's `F_B` for a handle not listed (the one sensor of a file without the list; other
+/// sensors in the same field are corrected with the same model, and evaluated through it).
+pub fn f_b_of(calibration: &Calibration, em_tool: u8) -> Result<Pose> {
+    let handle = crate::handle::Handle(em_tool).to_string();
+    match calibration.sensors.iter().find(|s| s.em_tool == handle) {
+        Some(s) => s.f_b.to_pose().map_err(|source| Error::CalibrationField {
+            field: "sensors.f_b",
+            source,
+        }),
+        None => registration(calibration).map(|(_, f_b)| f_b),
+    }
+}
+
+/// The handles a calibration lists as 5DOF sensors (corrected by position and axis, their
+/// reported roll kept: `Selection::with_five_dof`).
+pub fn five_dof_handles(calibration: &Calibration) -> Vec<u8> {
+    calibration
+        .sensors
+        .iter()
+        .filter(|s| s.kind == emcal_math::registration::SensorKind::FiveDof)
+        .filter_map(|s| crate::handle::parse_handle(&s.em_tool).ok())
+        .collect()
+}
+
 /// The stored tool pairing.
 pub fn pairing(calibration: &Calibration) -> Result<Pairing> {
     Pairing::from_record(&calibration.pairing)

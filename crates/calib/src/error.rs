@@ -72,6 +72,12 @@ pub enum Error {
         /// The handle.
         handle: u8,
     },
+    /// `--em-tool` names the same handle twice.
+    #[error("--em-tool names {handle:02X} twice")]
+    SameEmHandle {
+        /// The handle.
+        handle: u8,
+    },
     /// A chosen tool is never `ok` in one of the logs.
     #[error("{}: tool {handle:02X} ({flag}) is never ok in this log", path.display())]
     ToolNeverOk {
@@ -171,7 +177,7 @@ pub enum Error {
         "the fitted errors need a safety bound of {position_mm:.1} mm / {orientation_deg:.1}°, \
          beyond the ceiling of 50 mm / 30° a calibration file may carry; no calibration written. \
          These logs are not a field this model can represent: a 5DOF sensor's arbitrary roll read \
-         as a 6DOF rotation (5DOF registration is not supported yet), a wrong --em-tool / \
+         as a 6DOF rotation (name it as one: --em-tool HANDLE:5dof), a wrong --em-tool / \
          --ref-tool pairing, or frames from another setup"
     )]
     FitBoundTooLarge {

@@ -10,7 +10,7 @@
 use emcal_math::calibration::Calibration;
 use emcal_math::correction::{Corrector, Outcome};
 use emcal_math::field::error_of;
-use emcal_math::registration::truth_pose;
+use emcal_math::registration::{SensorKind, truth_pose};
 use emcal_math::{Pose, Session, pair_at_latency};
 use serde::Serialize;
 
@@ -162,20 +162,55 @@ fn angle_deg(a: &Pose, b: &Pose) -> f64 {
     a.rotation.angle_to(&b.rotation).to_degrees()
 }
 
+/// The orientation error of a sensor of this kind: the rotation's angle, or a 5DOF sensor's axis
+/// angle (its reported roll is arbitrary).
+fn orientation_error_deg(kind: SensorKind, measured: &Pose, truth: &Pose) -> f64 {
+    match kind {
+        SensorKind::SixDof => angle_deg(measured, truth),
+        SensorKind::FiveDof => {
+            let z = nalgebra::Vector3::z();
+            (measured.rotation * z)
+                .angle(&(truth.rotation * z))
+                .to_degrees()
+        }
+    }
+}
+
 /// Evaluates a calibration on sessions, frame by frame: errors against the reference before and
-/// after correction.
+/// after correction (the sessions of the calibration's own EM sensor, `pairing.em_tool`).
 pub fn evaluate_frames(
     calibration: &Calibration,
     corrector: &Corrector,
     sessions: &[Session],
 ) -> Result<Evaluation> {
-    let (f_a, f_b) = crate::calibfile::registration(calibration)?;
+    let pairing = crate::calibfile::pairing(calibration)?;
+    let kind = calibration
+        .sensor_kind(&calibration.pairing.em_tool)
+        .unwrap_or_default();
+    evaluate_sensor_frames(calibration, corrector, sessions, pairing.em_tool, kind)
+}
+
+/// [`evaluate_frames`] of the sessions of EM sensor `em_tool`, of this kind: its truth through its
+/// own `F_B` ([`crate::calibfile::f_b_of`]); a 5DOF sensor corrected as the proxy corrects it
+/// ([`Corrector::correct_5dof`]) and its orientation error the axis angle.
+pub fn evaluate_sensor_frames(
+    calibration: &Calibration,
+    corrector: &Corrector,
+    sessions: &[Session],
+    em_tool: u8,
+    kind: SensorKind,
+) -> Result<Evaluation> {
+    let (f_a, _) = crate::calibfile::registration(calibration)?;
+    let f_b = crate::calibfile::f_b_of(calibration, em_tool)?;
     let pairs = pair_at_latency(sessions, calibration.latency_ms, REFERENCE_GAP);
     let mut ev = Evaluation::default();
     for (_, _, pair) in &pairs {
         let truth = truth_pose(&f_a, &f_b, &pair.reference);
         let before = error_of(&pair.em, &truth);
-        let (corrected, outcome) = corrector.correct(&pair.em);
+        let (corrected, outcome) = match kind {
+            SensorKind::SixDof => corrector.correct(&pair.em),
+            SensorKind::FiveDof => corrector.correct_5dof(&pair.em),
+        };
         let after = match outcome {
             Outcome::Corrected => corrected,
             Outcome::OutsideBox => {
@@ -193,10 +228,12 @@ pub fn evaluate_frames(
             _ => pair.em,
         };
         ev.position_before.push(before.e.norm());
-        ev.orientation_before.push(angle_deg(&pair.em, &truth));
+        ev.orientation_before
+            .push(orientation_error_deg(kind, &pair.em, &truth));
         ev.position_after
             .push((after.translation.vector - truth.translation.vector).norm());
-        ev.orientation_after.push(angle_deg(&after, &truth));
+        ev.orientation_after
+            .push(orientation_error_deg(kind, &after, &truth));
         ev.corrected.push(outcome == Outcome::Corrected);
         ev.positions.push(pair.em.translation.vector.into());
     }
@@ -215,10 +252,15 @@ pub fn evaluate(
     sessions: &[Session],
 ) -> Result<EvalReport> {
     let ev = evaluate_frames(calibration, corrector, sessions)?;
+    Ok(report_with_coverage(calibration, &ev))
+}
+
+/// Table 2 of evaluated frames, with the expected error's coverage when the calibration has one.
+fn report_with_coverage(calibration: &Calibration, ev: &Evaluation) -> EvalReport {
     let mut report = ev.report();
     report.expected_error_coverage =
-        (calibration.expected_error.as_ref()).and_then(|m| crate::coverage::coverage(&ev, m));
-    Ok(report)
+        (calibration.expected_error.as_ref()).and_then(|m| crate::coverage::coverage(ev, m));
+    report
 }
 
 /// Evaluates a calibration on one validation log under a pairing, its frames timed by the
@@ -243,7 +285,14 @@ pub fn evaluate_log_timed(
     let timed = crate::clock::retime(std::slice::from_ref(log), timing);
     let log = timed.logs.first().unwrap_or(log);
     let session = crate::tracks::session(log, pairing)?;
-    evaluate(calibration, corrector, &[session])
+    let ev = evaluate_sensor_frames(
+        calibration,
+        corrector,
+        &[session],
+        pairing.em_tool,
+        pairing.em_kind,
+    )?;
+    Ok(report_with_coverage(calibration, &ev))
 }
 
 fn mean(v: &[f64]) -> f64 {

@@ -4,6 +4,7 @@
 use std::collections::BTreeMap;
 
 use emcal_math::calibration::Calibration;
+use emcal_math::registration::SensorKind;
 
 use crate::handle::{Handle, parse_handle};
 use crate::logs::{FrameObs, LogData};
@@ -14,6 +15,8 @@ use crate::{Error, Result};
 pub struct Pairing {
     /// EM sensor handle on `/aurora/frames`.
     pub em_tool: u8,
+    /// What that sensor measures (a 5DOF sensor: position and axis, its roll not).
+    pub em_kind: SensorKind,
     /// Reference body on the calibration object, on `/reference/frames`.
     pub ref_tool: u8,
     /// Reference body fixed to the field generator, if any.
@@ -28,6 +31,7 @@ impl Pairing {
         };
         Ok(Pairing {
             em_tool: handle("em_tool", &p.em_tool)?,
+            em_kind: SensorKind::SixDof,
             ref_tool: handle("ref_tool", &p.ref_tool)?,
             ref_base: p
                 .ref_base
@@ -49,14 +53,28 @@ impl Pairing {
 
 /// The handles chosen explicitly (`--em-tool`, `--ref-tool`, `--ref-base`); `None`: auto-paired
 /// (or, for evaluation, the calibration's).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
 pub struct PairingChoice {
     /// EM sensor handle.
     pub em_tool: Option<u8>,
+    /// Its kind (`--em-tool 0A:5dof`); `None`: 6DOF for a fit, the calibration's for an
+    /// evaluation.
+    pub em_kind: Option<SensorKind>,
     /// Reference body on the calibration object.
     pub ref_tool: Option<u8>,
     /// Reference body fixed to the field generator.
     pub ref_base: Option<u8>,
+    /// Further EM sensors on the same calibration body (`--em-tool` repeated), each with its kind
+    /// (`None`: 6DOF). A fit registers each and fits one field from all of them.
+    pub more_em_tools: Vec<(u8, Option<SensorKind>)>,
+}
+
+/// Parses `--em-tool`: a handle (`0A`), optionally with the sensor's kind (`0A:5dof`, `0A:6dof`).
+pub fn parse_em_tool(s: &str) -> std::result::Result<(u8, Option<SensorKind>), String> {
+    match s.split_once(':') {
+        None => Ok((parse_handle(s)?, None)),
+        Some((h, kind)) => Ok((parse_handle(h)?, Some(kind.parse()?))),
+    }
 }
 
 /// Chooses the handle of one topic by the contract's rule: the messages that have exactly one tool
@@ -138,6 +156,7 @@ pub fn resolve_pairing(logs: &[&LogData], choice: &PairingChoice) -> Result<Pair
     }
     let pairing = Pairing {
         em_tool,
+        em_kind: choice.em_kind.unwrap_or_default(),
         ref_tool,
         ref_base: choice.ref_base,
     };
@@ -161,12 +180,49 @@ pub fn resolve_pairing(logs: &[&LogData], choice: &PairingChoice) -> Result<Pair
     Ok(pairing)
 }
 
+/// The pairings of the further EM sensors of `choice` ([`PairingChoice::more_em_tools`]): the
+/// reference bodies of `primary`; each sensor must be ok somewhere in every log, and no handle
+/// may be given twice.
+pub fn more_sensors(
+    logs: &[&LogData],
+    primary: &Pairing,
+    choice: &PairingChoice,
+) -> Result<Vec<Pairing>> {
+    let mut out: Vec<Pairing> = Vec::new();
+    for &(handle, kind) in &choice.more_em_tools {
+        if handle == primary.em_tool || out.iter().any(|p| p.em_tool == handle) {
+            return Err(Error::SameEmHandle { handle });
+        }
+        for log in logs {
+            if !log.em.iter().any(|f| f.tool(handle).is_some_and(|t| t.ok)) {
+                return Err(Error::ToolNeverOk {
+                    path: log.path.clone(),
+                    handle,
+                    flag: "--em-tool".to_string(),
+                });
+            }
+        }
+        out.push(Pairing {
+            em_tool: handle,
+            em_kind: kind.unwrap_or_default(),
+            ..*primary
+        });
+    }
+    Ok(out)
+}
+
 /// The pairing for evaluating a calibration: the explicit handles override the calibration's (an
 /// explicit reference tool drops the stored base body unless a base is given too).
 pub fn pairing_for(calibration: &Calibration, choice: &PairingChoice) -> Result<Pairing> {
     let stored = Pairing::from_record(&calibration.pairing)?;
+    let em_tool = choice.em_tool.unwrap_or(stored.em_tool);
     Ok(Pairing {
-        em_tool: choice.em_tool.unwrap_or(stored.em_tool),
+        em_tool,
+        em_kind: choice.em_kind.unwrap_or_else(|| {
+            calibration
+                .sensor_kind(&Handle(em_tool).to_string())
+                .unwrap_or_default()
+        }),
         ref_tool: choice.ref_tool.unwrap_or(stored.ref_tool),
         ref_base: choice.ref_base.or(if choice.ref_tool.is_some() {
             None
@@ -229,6 +285,19 @@ mod tests {
     }
 
     #[test]
+    fn em_tools_parse_with_an_optional_kind() {
+        assert_eq!(parse_em_tool("0A"), Ok((10, None)));
+        assert_eq!(
+            parse_em_tool("0b:5dof"),
+            Ok((11, Some(SensorKind::FiveDof)))
+        );
+        assert_eq!(parse_em_tool("0A:6DOF"), Ok((10, Some(SensorKind::SixDof))));
+        for bad in ["0A:", "0A:4dof", "XY:5dof", ":5dof", "0A:5dof:x"] {
+            assert!(parse_em_tool(bad).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
     fn pairing_checks_tools_exist() {
         let log = LogData {
             path: "a.mcap".into(),
@@ -241,6 +310,7 @@ mod tests {
             p,
             Pairing {
                 em_tool: 10,
+                em_kind: SensorKind::SixDof,
                 ref_tool: 1,
                 ref_base: None
             }

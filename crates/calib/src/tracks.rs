@@ -6,6 +6,7 @@
 //! frame.
 
 use emcal_math::correction::{Corrector, Outcome};
+use emcal_math::registration::SensorKind;
 use emcal_math::{DEFAULT_MAX_GAP_PERIODS, GapLimit, Pose, Session, Stamped, pose::pose_from_ndi};
 
 use crate::logs::{LogData, ToolObs};
@@ -133,13 +134,27 @@ pub fn sessions(logs: &[LogData], pairing: &Pairing) -> Result<Vec<Session>> {
 /// The sessions with every EM frame corrected; frames the corrector leaves raw (outside the box,
 /// over the bound) are left out.
 pub fn corrected_sessions(sessions: &[Session], corrector: &Corrector) -> Vec<Session> {
+    corrected_sessions_as(sessions, corrector, SensorKind::SixDof)
+}
+
+/// [`corrected_sessions`] of a sensor of this kind: a 5DOF sensor's frames are corrected by
+/// [`Corrector::correct_5dof`] (position and axis; the reported roll kept).
+pub fn corrected_sessions_as(
+    sessions: &[Session],
+    corrector: &Corrector,
+    kind: SensorKind,
+) -> Vec<Session> {
+    let correct = |pose: &Pose| match kind {
+        SensorKind::SixDof => corrector.correct(pose),
+        SensorKind::FiveDof => corrector.correct_5dof(pose),
+    };
     sessions
         .iter()
         .map(|s| Session {
             em: s
                 .em
                 .iter()
-                .filter_map(|f| match corrector.correct(&f.pose) {
+                .filter_map(|f| match correct(&f.pose) {
                     (pose, Outcome::Corrected) => Some(Stamped { t_ns: f.t_ns, pose }),
                     _ => None,
                 })

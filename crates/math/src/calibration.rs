@@ -27,6 +27,7 @@ use crate::correction::{Corrector, SafetyBound};
 use crate::field::{
     Aabb, CvReport, ErrorField, ErrorSample, ExpectedErrorModel, Model, residual_after,
 };
+use crate::registration::SensorKind;
 use crate::{Error, Pose, PoseJson, Result};
 
 /// The `"format"` string of every calibration file.
@@ -71,6 +72,12 @@ pub struct Calibration {
     /// The 95 % bound of the remaining error over the box (absent in files written without it).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub expected_error: Option<ExpectedErrorModel>,
+    /// The EM sensors of the calibration body, each with its kind and `F_B` (issue 9 §2-3):
+    /// written only for a 5DOF sensor or several sensors (then the file is version 2); absent, the
+    /// body has one 6DOF sensor, `pairing.em_tool` with `registration.f_b`. When present, its first
+    /// entry is `pairing.em_tool` and `registration.f_b`.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub sensors: Vec<SensorRecord>,
     /// The version of emcal that wrote the file.
     pub emcal_version: String,
     /// The checksum (module docs); filled by [`Calibration::to_json`].
@@ -86,6 +93,24 @@ pub struct RegistrationRecord {
     /// Maps EM sensor coordinates into the reference tool's.
     pub f_b: PoseJson,
     /// The residual `E_R` on the registration data (`method.md` [30-31]).
+    pub residual: RegistrationResidual,
+}
+
+/// One EM sensor of the calibration body (`calib/README.md`, "sensors").
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SensorRecord {
+    /// Its handle on `/aurora/frames` (two upper-case hex digits).
+    pub em_tool: String,
+    /// `"6dof"` or `"5dof"`: a 5DOF sensor's position and axis are corrected, its reported roll
+    /// kept.
+    pub kind: SensorKind,
+    /// Maps this sensor's coordinates into the reference tool's.
+    pub f_b: PoseJson,
+    /// Whether `f_b`'s rotation about the sensor's axis was determined: false for a 5DOF sensor,
+    /// whose `f_b` rotation is by convention the smallest taking `ẑ` to its axis.
+    pub f_b_roll_observable: bool,
+    /// The registration residual of this sensor's frames.
     pub residual: RegistrationResidual,
 }
 
@@ -245,7 +270,7 @@ impl Calibration {
     /// The file version this calibration needs: [`VERSION_2`] for an orientation-aware model,
     /// else [`VERSION`].
     pub fn required_version(&self) -> u32 {
-        if self.model.axes().is_some() {
+        if self.model.axes().is_some() || !self.sensors.is_empty() {
             VERSION_2
         } else {
             VERSION
@@ -260,6 +285,18 @@ impl Calibration {
     /// `F_B` as a pose.
     pub fn f_b(&self) -> Result<Pose> {
         self.registration.f_b.to_pose()
+    }
+
+    /// The kind of the sensor with this handle (two hex digits): from [`Calibration::sensors`],
+    /// or 6DOF for the one sensor of a file without them; `None` for a handle not calibrated.
+    pub fn sensor_kind(&self, em_tool: &str) -> Option<SensorKind> {
+        if self.sensors.is_empty() {
+            return (self.pairing.em_tool == em_tool).then_some(SensorKind::SixDof);
+        }
+        self.sensors
+            .iter()
+            .find(|s| s.em_tool == em_tool)
+            .map(|s| s.kind)
     }
 
     /// The corrector of this calibration (passes poses outside the box unchanged).
@@ -303,6 +340,45 @@ impl Calibration {
         if let Some(m) = &self.expected_error {
             m.validate()
                 .map_err(|e| invalid(format!("expected_error: {e}")))?;
+        }
+        self.validate_sensors()
+    }
+
+    /// The checks of [`Calibration::sensors`]: handles, unit quaternions, no handle twice, the
+    /// first one the pairing's with the registration's `F_B`, and roll observable for 6DOF only.
+    fn validate_sensors(&self) -> Result<()> {
+        let invalid = |message: String| Error::CalibrationInvalid { message };
+        for (i, s) in self.sensors.iter().enumerate() {
+            if !(s.em_tool.len() == 2
+                && s.em_tool
+                    .bytes()
+                    .all(|b| b.is_ascii_digit() || (b'A'..=b'F').contains(&b)))
+            {
+                return Err(invalid(format!(
+                    "sensors[{i}].em_tool {:?} is not two upper-case hex digits",
+                    s.em_tool
+                )));
+            }
+            s.f_b
+                .to_pose()
+                .map_err(|e| invalid(format!("sensors[{i}].f_b: {e}")))?;
+            if s.f_b_roll_observable != (s.kind == SensorKind::SixDof) {
+                return Err(invalid(format!(
+                    "sensors[{i}]: f_b_roll_observable must be {} for a {} sensor",
+                    s.kind == SensorKind::SixDof,
+                    s.kind
+                )));
+            }
+            if self.sensors[..i].iter().any(|o| o.em_tool == s.em_tool) {
+                return Err(invalid(format!("sensors: {} appears twice", s.em_tool)));
+            }
+        }
+        if let Some(first) = self.sensors.first()
+            && (first.em_tool != self.pairing.em_tool || first.f_b != self.registration.f_b)
+        {
+            return Err(invalid(
+                "sensors[0] must be pairing.em_tool with registration.f_b".into(),
+            ));
         }
         Ok(())
     }
@@ -389,8 +465,13 @@ impl Calibration {
         if calibration.version != calibration.required_version() {
             return Err(Error::CalibrationInvalid {
                 message: format!(
-                    "a {} model is stored in version {} files, this one says version {}",
+                    "a {} model{} is stored in version {} files, this one says version {}",
                     calibration.model.spec(),
+                    if calibration.sensors.is_empty() {
+                        ""
+                    } else {
+                        " with a sensors list"
+                    },
                     calibration.required_version(),
                     calibration.version
                 ),
@@ -553,6 +634,7 @@ mod tests {
                 orientation_error_deg: Improvement::new(0.64, 0.05),
             }),
             expected_error: None,
+            sensors: Vec::new(),
             emcal_version: "0.1.0".into(),
             sha256: String::new(),
         }
@@ -719,6 +801,65 @@ mod tests {
             cross_validation: cv,
             ..example("bernstein:1")
         }
+    }
+
+    #[test]
+    fn sensor_lists_are_version_2_files_and_are_checked() {
+        let plain = example("bernstein:2");
+        assert_eq!(plain.sensor_kind("0A"), Some(SensorKind::SixDof));
+        assert_eq!(plain.sensor_kind("0B"), None);
+        assert!(!plain.to_json().contains("sensors"));
+        let mut c = plain.clone();
+        let residual = c.registration.residual;
+        c.sensors = vec![
+            SensorRecord {
+                em_tool: "0A".into(),
+                kind: SensorKind::FiveDof,
+                f_b: c.registration.f_b,
+                f_b_roll_observable: false,
+                residual,
+            },
+            SensorRecord {
+                em_tool: "0B".into(),
+                kind: SensorKind::SixDof,
+                f_b: PoseJson {
+                    q: [0.0, 1.0, 0.0, 0.0],
+                    t: [1.0, 2.0, 3.0],
+                },
+                f_b_roll_observable: true,
+                residual,
+            },
+        ];
+        assert_eq!(c.required_version(), VERSION_2);
+        let text = c.to_json();
+        let v: Value = serde_json::from_str(&text).unwrap();
+        assert_eq!(v["version"], 2);
+        assert_eq!(v["sensors"][0]["kind"], "5dof");
+        assert_eq!(v["sensors"][1]["kind"], "6dof");
+        assert_eq!(v["sensors"][0]["f_b_roll_observable"], false);
+        let back = Calibration::from_json(&text).unwrap();
+        assert_eq!(back.sensors, c.sensors);
+        assert_eq!(back.sensor_kind("0A"), Some(SensorKind::FiveDof));
+        assert_eq!(back.sensor_kind("0B"), Some(SensorKind::SixDof));
+        assert_eq!(back.sensor_kind("0C"), None);
+        // A sensors list in a version 1 file is refused.
+        let mut v1 = v.clone();
+        v1["version"] = json!(1);
+        assert!(Calibration::from_json(&text_of(&v1)).is_err());
+        let refused = |f: &dyn Fn(&mut Calibration)| {
+            let mut bad = c.clone();
+            f(&mut bad);
+            assert!(
+                matches!(bad.validate(), Err(Error::CalibrationInvalid { .. })),
+                "{:?}",
+                bad.sensors
+            );
+        };
+        refused(&|b| b.sensors[0].f_b_roll_observable = true);
+        refused(&|b| b.sensors[1].em_tool = "0A".into());
+        refused(&|b| b.sensors[1].em_tool = "0b".into());
+        refused(&|b| b.sensors.swap(0, 1));
+        refused(&|b| b.sensors[1].f_b.q = [0.0, 0.0, 0.0, 0.0]);
     }
 
     #[test]

@@ -307,12 +307,12 @@ impl<'a> Pass<'a> {
         let start = refine_registration(&pairs, &start.f_a, &start.f_b, &options.registration)
             .ok()
             .unwrap_or_else(|| start.clone());
-        let (mp, mr) = median_residuals(&start.f_a, &start.f_b, &pairs);
+        let (mp, mr) = median_residuals(&start.f_a, &start.f_b, &pairs, start.sensor);
         let mm_per_rad = match options.registration.orientation_weight_mm_per_rad {
             Some(w) => w,
             None => (mp.max(1e-9) / mr.max(1e-11)).clamp(1.0, 1e4),
         };
-        let mut d = combined_residuals(&start.f_a, &start.f_b, &pairs, mm_per_rad);
+        let mut d = combined_residuals(&start.f_a, &start.f_b, &pairs, mm_per_rad, start.sensor);
         d.sort_by(f64::total_cmp);
         let median_d = d.get(d.len() / 2).copied()?;
         let delta_mm = (options.huber_k * median_d).max(1e-9);

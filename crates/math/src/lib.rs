@@ -67,7 +67,7 @@ pub use interp::{
 pub use latency::{LatencyEstimate, LatencyOptions, estimate_latency, register_at_latency};
 pub use pose::{Pose, PoseJson, Stamped};
 pub use registration::{
-    PosePair, Registration, RegistrationOptions, ResidualStats, RobustLoss, refine_registration,
-    register, residual_stats, truth_pose,
+    PosePair, Registration, RegistrationOptions, ResidualStats, RobustLoss, SensorKind,
+    refine_registration, register, residual_stats, truth_pose,
 };
 pub use score::{TruthScore, score_against_truth};

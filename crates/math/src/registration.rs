@@ -18,14 +18,63 @@
 //!
 //! Motion that cannot determine the transforms is refused with a message naming what is missing
 //! (too few poses, too little rotation, rotation about a single axis).
+//!
+//! A 5DOF sensor ([`SensorKind::FiveDof`], [`RegistrationOptions::sensor`]) reports its position
+//! and coil axis `R·ẑ`, not its roll: its registration is in [`five_dof`] (another first estimate;
+//! the same refinement, with the orientation residual reduced to the axis), and `F_B`'s roll about
+//! the sensor's axis, which no data can determine, is fixed by the convention of
+//! [`five_dof::axis_convention`].
 
 use nalgebra::{Matrix3, Point3, SMatrix, SVector, UnitQuaternion, Vector3};
 
 use crate::horn::{horn, horn_rotation};
 use crate::{Error, Pose, Result};
 
+pub mod five_dof;
 #[cfg(test)]
 pub(crate) mod testgen;
+
+/// What an EM sensor measures of its rotation (issue 9 §2).
+#[derive(
+    Clone, Copy, Debug, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize,
+)]
+pub enum SensorKind {
+    /// Position and the full rotation.
+    #[default]
+    #[serde(rename = "6dof")]
+    SixDof,
+    /// Position and coil axis `R·ẑ`; the roll it reports about that axis is arbitrary.
+    #[serde(rename = "5dof")]
+    FiveDof,
+}
+
+impl SensorKind {
+    /// `"6dof"` or `"5dof"` (the spelling of `--em-tool 0A:5dof` and of the calibration file).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            SensorKind::SixDof => "6dof",
+            SensorKind::FiveDof => "5dof",
+        }
+    }
+}
+
+impl std::fmt::Display for SensorKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl std::str::FromStr for SensorKind {
+    type Err = String;
+
+    fn from_str(s: &str) -> std::result::Result<SensorKind, String> {
+        match s.to_ascii_lowercase().as_str() {
+            "6dof" => Ok(SensorKind::SixDof),
+            "5dof" => Ok(SensorKind::FiveDof),
+            _ => Err(format!("unknown sensor kind {s:?} (6dof or 5dof)")),
+        }
+    }
+}
 
 /// One sample `k`: the EM sensor pose `F_m(k)` (sensor `S` in `G`) and the reference pose
 /// `F_OT(k)` (body `B` in `W`) of the same physical instant.
@@ -105,6 +154,11 @@ pub struct RegistrationOptions {
     pub min_poses: usize,
     /// Number of anchor samples for the relative motions \[2-4\]. 8.
     pub anchors: usize,
+    /// What the EM sensor measures: a 5DOF sensor's reported roll is ignored ([`five_dof`]).
+    /// 6DOF.
+    pub sensor: SensorKind,
+    /// Hold `F_A` in the refinement (set by [`register_f_b`]).
+    hold_f_a: bool,
 }
 
 impl Default for RegistrationOptions {
@@ -123,6 +177,8 @@ impl Default for RegistrationOptions {
             min_axis_spread_deg: 2.0,
             min_poses: 6,
             anchors: 8,
+            sensor: SensorKind::SixDof,
+            hold_f_a: false,
         }
     }
 }
@@ -191,6 +247,11 @@ impl RegistrationOptions {
     /// Sets [`anchors`](Self::anchors).
     pub fn with_anchors(mut self, anchors: usize) -> Self {
         self.anchors = anchors;
+        self
+    }
+    /// Sets [`sensor`](Self::sensor).
+    pub fn with_sensor(mut self, sensor: SensorKind) -> Self {
+        self.sensor = sensor;
         self
     }
 
@@ -274,6 +335,17 @@ pub struct Registration {
     pub weighted_rms_mm: f64,
     /// Relative motions used for the initial rotation \[12\].
     pub motions_used: usize,
+    /// The sensor kind registered: for [`SensorKind::FiveDof`] the orientation residuals are those
+    /// of the axis alone and `F_B`'s roll is the convention's ([`Registration::f_b_roll_observable`]).
+    pub sensor: SensorKind,
+}
+
+impl Registration {
+    /// Whether `F_B`'s rotation about the sensor's axis was determined by the data: false for a
+    /// 5DOF sensor, whose `F_B` roll is fixed by [`five_dof::axis_convention`].
+    pub fn f_b_roll_observable(&self) -> bool {
+        self.sensor == SensorKind::SixDof
+    }
 }
 
 /// The true sensor pose of a reference pose: `F* = F_A⁻¹ · F_OT · F_B`  \[35\].
@@ -314,19 +386,9 @@ pub fn residual_stats(f_a: &Pose, f_b: &Pose, pairs: &[PosePair]) -> ResidualSta
 /// [`Error::NonFinite`], [`Error::BadOption`], and [`Error::Degenerate`] if a closed-form step
 /// still finds the data degenerate.
 pub fn register(pairs: &[PosePair], options: &RegistrationOptions) -> Result<Registration> {
-    options.validate()?;
-    let need = options.min_poses.max(3);
-    if pairs.len() < need {
-        return Err(Error::TooFewPoses {
-            need,
-            got: pairs.len(),
-        });
-    }
-    if pairs
-        .iter()
-        .any(|p| !pose_is_finite(&p.em) || !pose_is_finite(&p.reference))
-    {
-        return Err(Error::NonFinite { what: "pose pairs" });
+    check_pairs(pairs, options)?;
+    if options.sensor == SensorKind::FiveDof {
+        return five_dof::register(pairs, options);
     }
     let motions = relative_motions(pairs, options.anchors);
     let (r_a0, motions_used) = initial_rotation(&motions, options)?;
@@ -343,11 +405,55 @@ pub fn register(pairs: &[PosePair], options: &RegistrationOptions) -> Result<Reg
         weights: vec![1.0; pairs.len()],
         weighted_rms_mm: 0.0,
         motions_used,
+        sensor: SensorKind::SixDof,
     };
     if options.refine {
         refine(pairs, &mut reg, options);
     }
     Ok(finish(pairs, reg))
+}
+
+/// Registers a further sensor of the same calibration body (issue 9 §3) with `F_A` known (from the
+/// first sensor's registration): its `F_B` alone, by a closed form (Horn from points \[16-19\] for a
+/// 6DOF sensor, [`five_dof::f_b_given_f_a`] for a 5DOF one), then the robust refinement with `F_A`
+/// held. Errors: [`Error::TooFewPoses`], [`Error::NonFinite`], [`Error::BadOption`],
+/// [`Error::Degenerate`].
+pub fn register_f_b(
+    pairs: &[PosePair],
+    f_a: &Pose,
+    options: &RegistrationOptions,
+) -> Result<Registration> {
+    check_pairs(pairs, options)?;
+    let f_b = match options.sensor {
+        SensorKind::SixDof => solve_f_b(pairs, f_a, None)?,
+        SensorKind::FiveDof => five_dof::f_b_given_f_a(pairs, f_a)?,
+    };
+    let mut held = options.clone();
+    held.hold_f_a = true;
+    let mut reg = checked_start(pairs, f_a, &f_b, &held)?;
+    if options.refine {
+        refine(pairs, &mut reg, &held);
+    }
+    Ok(finish(pairs, reg))
+}
+
+/// The input checks of [`register`] and [`register_f_b`]: the options, enough and finite pairs.
+fn check_pairs(pairs: &[PosePair], options: &RegistrationOptions) -> Result<()> {
+    options.validate()?;
+    let need = options.min_poses.max(3);
+    if pairs.len() < need {
+        return Err(Error::TooFewPoses {
+            need,
+            got: pairs.len(),
+        });
+    }
+    if pairs
+        .iter()
+        .any(|p| !pose_is_finite(&p.em) || !pose_is_finite(&p.reference))
+    {
+        return Err(Error::NonFinite { what: "pose pairs" });
+    }
+    Ok(())
 }
 
 /// Refines a known registration (`f_a`, `f_b`, e.g. from a neighbouring latency candidate or an
@@ -399,6 +505,7 @@ fn checked_start(
         weights: vec![1.0; pairs.len()],
         weighted_rms_mm: 0.0,
         motions_used: 0,
+        sensor: options.sensor,
     })
 }
 
@@ -409,12 +516,13 @@ pub(crate) fn combined_residuals(
     f_b: &Pose,
     pairs: &[PosePair],
     mm_per_rad: f64,
+    sensor: SensorKind,
 ) -> Vec<f64> {
     let f_a_inv = f_a.inverse();
     pairs
         .iter()
         .map(|pair| {
-            let (ep, er) = residuals_inv(&f_a_inv, f_b, pair);
+            let (ep, er) = residuals_inv(&f_a_inv, f_b, pair, sensor);
             (ep.norm_squared() + mm_per_rad * mm_per_rad * er.norm_squared()).sqrt()
         })
         .collect()
@@ -422,12 +530,17 @@ pub(crate) fn combined_residuals(
 
 /// Medians of the position residual norm (mm) and of the orientation residual norm (rad) of a
 /// registration on some pairs (0 for empty input).
-pub(crate) fn median_residuals(f_a: &Pose, f_b: &Pose, pairs: &[PosePair]) -> (f64, f64) {
+pub(crate) fn median_residuals(
+    f_a: &Pose,
+    f_b: &Pose,
+    pairs: &[PosePair],
+    sensor: SensorKind,
+) -> (f64, f64) {
     let f_a_inv = f_a.inverse();
     let (mut np, mut nr): (Vec<f64>, Vec<f64>) = pairs
         .iter()
         .map(|pair| {
-            let (ep, er) = residuals_inv(&f_a_inv, f_b, pair);
+            let (ep, er) = residuals_inv(&f_a_inv, f_b, pair, sensor);
             (ep.norm(), er.norm())
         })
         .unzip();
@@ -467,7 +580,7 @@ pub(crate) fn refine_huber(
         });
     }
     let weights_of = |reg: &Registration| -> Vec<f64> {
-        combined_residuals(&reg.f_a, &reg.f_b, pairs, mm_per_rad)
+        combined_residuals(&reg.f_a, &reg.f_b, pairs, mm_per_rad, reg.sensor)
             .into_iter()
             .map(|d| if d <= delta_mm { 1.0 } else { delta_mm / d })
             .collect()
@@ -485,7 +598,7 @@ pub(crate) fn refine_huber(
         }
     }
     let n = pairs.len().max(1) as f64;
-    let cost = combined_residuals(&reg.f_a, &reg.f_b, pairs, mm_per_rad)
+    let cost = combined_residuals(&reg.f_a, &reg.f_b, pairs, mm_per_rad, reg.sensor)
         .into_iter()
         .map(|d| huber_cost(d, delta_mm))
         .sum::<f64>()
@@ -496,13 +609,16 @@ pub(crate) fn refine_huber(
 
 /// Fills the residual figures of a registration.
 fn finish(pairs: &[PosePair], mut reg: Registration) -> Registration {
+    if reg.sensor == SensorKind::FiveDof {
+        reg.f_b = five_dof::axis_convention(&reg.f_b);
+    }
     reg.residual = residual_stats(&reg.f_a, &reg.f_b, pairs);
     let mut sum_rot = 0.0;
     let mut sum_w = 0.0;
     let mut sum_wsq = 0.0;
     let f_a_inv = reg.f_a.inverse();
     for (pair, &w) in pairs.iter().zip(&reg.weights) {
-        let (ep, er) = residuals_inv(&f_a_inv, &reg.f_b, pair);
+        let (ep, er) = residuals_inv(&f_a_inv, &reg.f_b, pair, reg.sensor);
         sum_rot += er.norm();
         sum_w += w;
         sum_wsq += w * ep.norm_squared();
@@ -580,8 +696,23 @@ fn initial_rotation(
         b.push(rd.into_inner());
         w.push(wk);
     }
+    check_motion(!a.is_empty(), max_seen, &scatter, options)?;
+    // [12]: w q̄ = R_A w r̄, solved by Horn.
+    let r = horn_rotation(&a, &b, Some(&w))?;
+    Ok((r, a.len()))
+}
+
+/// The motion checks: refuses too little rotation (`any_axis`: some motion carried an axis;
+/// `max_seen`: the largest relative angle, radians) and rotation about a single axis (`scatter`:
+/// `Σ θ·n·nᵀ` over the motions' axes `n`).
+fn check_motion(
+    any_axis: bool,
+    max_seen: f64,
+    scatter: &Matrix3<f64>,
+    options: &RegistrationOptions,
+) -> Result<()> {
     let need_deg = options.min_total_rotation_deg.max(options.min_angle_deg);
-    if a.is_empty() || max_seen.to_degrees() < options.min_total_rotation_deg {
+    if !any_axis || max_seen.to_degrees() < options.min_total_rotation_deg {
         return Err(Error::TooLittleRotation {
             max_deg: max_seen.to_degrees(),
             need_deg,
@@ -600,9 +731,7 @@ fn initial_rotation(
             need_deg: options.min_axis_spread_deg,
         });
     }
-    // [12]: w q̄ = R_A w r̄, solved by Horn.
-    let r = horn_rotation(&a, &b, Some(&w))?;
-    Ok((r, a.len()))
+    Ok(())
 }
 
 fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
@@ -742,11 +871,18 @@ fn solve_f_b(pairs: &[PosePair], f_a: &Pose, w: Option<&[f64]>) -> Result<Pose> 
     horn(&src, &dst, w)
 }
 
-/// Position residual in `G` and orientation residual `log(R*ᵀ R_m)` of one pair, with `F_A⁻¹` given.
-fn residuals_inv(f_a_inv: &Pose, f_b: &Pose, pair: &PosePair) -> (Vector3<f64>, Vector3<f64>) {
+/// Position residual in `G` and orientation residual `log(R*ᵀ R_m)` of one pair, with `F_A⁻¹` given
+/// (for a 5DOF sensor `R_m` is [`five_dof::measured_rotation`]: the axis residual alone).
+fn residuals_inv(
+    f_a_inv: &Pose,
+    f_b: &Pose,
+    pair: &PosePair,
+    sensor: SensorKind,
+) -> (Vector3<f64>, Vector3<f64>) {
     let truth = f_a_inv * pair.reference * f_b;
     let ep = pair.em.translation.vector - truth.translation.vector;
-    let er = (truth.rotation.inverse() * pair.em.rotation).scaled_axis();
+    let measured = five_dof::measured_rotation(sensor, &truth.rotation, &pair.em.rotation);
+    let er = (truth.rotation.inverse() * measured).scaled_axis();
     (ep, er)
 }
 
@@ -787,14 +923,22 @@ type Mat12 = SMatrix<f64, 12, 12>;
 type Vec12 = SVector<f64, 12>;
 
 /// Weighted cost `Σ w (|e_p|²/σ_p² + |e_r|²/σ_r²)`.
-fn cost(f_a: &Pose, f_b: &Pose, pairs: &[PosePair], w: &[f64], sp: f64, sr: f64) -> f64 {
+fn cost(
+    reg: &Registration,
+    f_a: &Pose,
+    f_b: &Pose,
+    pairs: &[PosePair],
+    w: &[f64],
+    sp: f64,
+    sr: f64,
+) -> f64 {
     let f_a_inv = f_a.inverse();
     pairs
         .iter()
         .zip(w)
         .filter(|(_, wk)| **wk > 0.0)
         .map(|(pair, &wk)| {
-            let (ep, er) = residuals_inv(&f_a_inv, f_b, pair);
+            let (ep, er) = residuals_inv(&f_a_inv, f_b, pair, reg.sensor);
             wk * (ep.norm_squared() / (sp * sp) + er.norm_squared() / (sr * sr))
         })
         .sum()
@@ -855,7 +999,7 @@ fn robust_weights(
     let (np, nr): (Vec<f64>, Vec<f64>) = pairs
         .iter()
         .map(|pair| {
-            let (ep, er) = residuals_inv(&f_a_inv, &reg.f_b, pair);
+            let (ep, er) = residuals_inv(&f_a_inv, &reg.f_b, pair, reg.sensor);
             (ep.norm(), er.norm())
         })
         .unzip();
@@ -879,7 +1023,7 @@ fn levenberg_marquardt(
     options: &RegistrationOptions,
 ) -> usize {
     let mut mu = 1e-6;
-    let mut current = cost(&reg.f_a, &reg.f_b, pairs, w, sp, sr);
+    let mut current = cost(reg, &reg.f_a, &reg.f_b, pairs, w, sp, sr);
     let mut iterations = 0;
     for _ in 0..options.lm_max_iter {
         iterations += 1;
@@ -898,17 +1042,15 @@ fn levenberg_marquardt(
                 continue;
             }
             let rot = pair.reference.rotation.to_rotation_matrix().into_inner();
-            let rm_t = pair
-                .em
-                .rotation
-                .to_rotation_matrix()
-                .into_inner()
-                .transpose();
             let v = rot * pb + pair.reference.translation.vector - pa;
             let u = ra_t * v;
             let ep = pair.em.translation.vector - u;
             let truth_rot = reg.f_a.rotation.inverse() * pair.reference.rotation * reg.f_b.rotation;
-            let e_rot = truth_rot.inverse() * pair.em.rotation;
+            // A 5DOF sensor's roll is aligned with the current truth (the minimum over the roll,
+            // whose gradient is this one at fixed roll).
+            let measured = five_dof::measured_rotation(reg.sensor, &truth_rot, &pair.em.rotation);
+            let rm_t = measured.to_rotation_matrix().into_inner().transpose();
+            let e_rot = truth_rot.inverse() * measured;
             let er = e_rot.scaled_axis();
             let jinv = right_jacobian_inv(&er);
             let e_t = e_rot.to_rotation_matrix().into_inner().transpose();
@@ -950,6 +1092,17 @@ fn levenberg_marquardt(
                 h[(i, j)] = h[(j, i)];
             }
         }
+        if options.hold_f_a {
+            // F_A's six parameters out of the step: zero gradient, identity rows and columns.
+            for i in 0..6 {
+                g[i] = 0.0;
+                for j in 0..12 {
+                    h[(i, j)] = 0.0;
+                    h[(j, i)] = 0.0;
+                }
+                h[(i, i)] = 1.0;
+            }
+        }
         let mut improved = false;
         let mut small_step = false;
         for _ in 0..10 {
@@ -963,7 +1116,7 @@ fn levenberg_marquardt(
             };
             let step = -chol.solve(&g);
             let (a, b) = apply(&reg.f_a, &reg.f_b, &step);
-            let c = cost(&a, &b, pairs, w, sp, sr);
+            let c = cost(reg, &a, &b, pairs, w, sp, sr);
             let rot_step = Vector3::new(step[0], step[1], step[2])
                 .norm()
                 .max(Vector3::new(step[6], step[7], step[8]).norm());

@@ -144,6 +144,8 @@ pub struct RelayOptions {
     pub flag_distortion: bool,
     /// The calibration's expected error, set on every corrected tool of the corrected record.
     pub expected: Option<ExpectedErrorModel>,
+    /// The handles of 5DOF sensors (position and axis corrected, the reported roll kept).
+    pub five_dof: Vec<u8>,
 }
 
 impl Default for RelayOptions {
@@ -157,6 +159,7 @@ impl Default for RelayOptions {
             monitor: None,
             flag_distortion: false,
             expected: None,
+            five_dof: Vec::new(),
         }
     }
 }
@@ -175,6 +178,11 @@ impl RelayOptions {
     /// Sets [`RelayOptions::tools`].
     pub fn with_tools(mut self, tools: Vec<u8>) -> Self {
         self.tools = tools;
+        self
+    }
+    /// Sets [`RelayOptions::five_dof`].
+    pub fn with_five_dof(mut self, handles: Vec<u8>) -> Self {
+        self.five_dof = handles;
         self
     }
     /// Sets [`RelayOptions::monitor`] and [`RelayOptions::flag_distortion`].
@@ -276,7 +284,8 @@ impl Relay {
     /// A relay for a device whose port is at `device_baud`; `corrector` `None` = transparent logger.
     pub fn new(options: RelayOptions, corrector: Option<Corrector>, device_baud: u32) -> Relay {
         Relay {
-            selection: Selection::new(options.tools.clone()),
+            selection: Selection::new(options.tools.clone())
+                .with_five_dof(options.five_dof.clone()),
             monitor: options.monitor.map(Monitor::new),
             options,
             corrector,

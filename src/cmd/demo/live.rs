@@ -296,6 +296,7 @@ fn recorded_pairing(infos: &[record::DeviceInfo]) -> PairingChoice {
             .then(|| assigned_ref.first().copied())
             .flatten(),
         ref_base: assigned_ref.get(1).copied(),
+        ..PairingChoice::default()
     }
 }
 

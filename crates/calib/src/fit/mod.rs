@@ -116,6 +116,15 @@ pub struct FitReport {
     /// The Bernstein smoothness weight of the chosen model (`--smoothing`, or chosen by
     /// cross-validation; `null` for a KD-tree).
     pub smoothing: Option<f64>,
+    /// The calibration body's sensors as the calibration file lists them (kind, `F_B`, whether its
+    /// roll was observable, residual); in the JSON only for a 5DOF sensor or several sensors.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub sensors: Vec<calibration::SensorRecord>,
+    /// Whether `F_B`'s rotation about the (first) sensor's axis was determined by the data: false
+    /// for a 5DOF sensor (its roll is the convention's, `calib/README.md`); in the JSON only with
+    /// `sensors`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub f_b_roll_observable: Option<bool>,
 }
 
 /// Everything the fit produced.
@@ -256,6 +265,9 @@ fn summary(
         sha256: calibration.sha256.clone(),
         clock: None,
         smoothing: chosen.smoothing,
+        sensors: calibration.sensors.clone(),
+        f_b_roll_observable: (!calibration.sensors.is_empty())
+            .then(|| state.reg.f_b_roll_observable()),
     }
 }
 
@@ -326,6 +338,8 @@ mod tests {
             sha256: "ab".into(),
             clock: None,
             smoothing: Some(0.3),
+            sensors: Vec::new(),
+            f_b_roll_observable: None,
         };
         let v = serde_json::to_value(&report).unwrap();
         let keys: Vec<&str> = v.as_object().unwrap().keys().map(String::as_str).collect();

@@ -4,8 +4,10 @@
 use emcal_math::PoseJson;
 use emcal_math::calibration::{
     self, Calibration, DeviceInfo, FitSummary, RegistrationRecord, RegistrationResidual,
+    SensorRecord,
 };
 use emcal_math::correction::SafetyBound;
+use emcal_math::registration::{Registration, SensorKind};
 
 use super::steps::{ChosenModel, Inputs, State};
 use crate::logs::LogData;
@@ -27,6 +29,38 @@ fn device_serial<'a>(logs: impl Iterator<Item = &'a LogData>) -> Option<String> 
         }
     }
     found
+}
+
+/// The calibration body's sensors as the file lists them: none for one 6DOF sensor (the file as it
+/// always was), else each with its kind and `F_B`.
+pub(super) fn sensors(inputs: &Inputs<'_>, state: &State) -> Vec<SensorRecord> {
+    if inputs.pairing.em_kind == SensorKind::SixDof && inputs.more.is_empty() {
+        return Vec::new();
+    }
+    let record = |pairing: &crate::pairing::Pairing, reg: &Registration| {
+        let r = &reg.residual;
+        SensorRecord {
+            em_tool: crate::handle::Handle(pairing.em_tool).to_string(),
+            kind: pairing.em_kind,
+            f_b: PoseJson::from(&reg.f_b),
+            f_b_roll_observable: reg.f_b_roll_observable(),
+            residual: RegistrationResidual {
+                mean_abs_mm: r.mean_abs_mm,
+                rms_mm: r.rms_mm,
+                max_mm: r.max_mm,
+                n: r.n,
+            },
+        }
+    };
+    std::iter::once(record(&inputs.pairing, &state.reg))
+        .chain(
+            inputs
+                .more
+                .iter()
+                .zip(&state.more_regs)
+                .map(|(s, reg)| record(&s.pairing, reg)),
+        )
+        .collect()
 }
 
 /// Assembles the calibration file's content and seals it.
@@ -70,6 +104,7 @@ pub(super) fn calibration(
         cross_validation: chosen.cv.clone(),
         validation: None,
         expected_error: super::expected::model(&state.samples, chosen),
+        sensors: sensors(inputs, state),
         emcal_version: env!("CARGO_PKG_VERSION").to_string(),
         sha256: String::new(),
     };

@@ -6,7 +6,9 @@ use emcal_math::field::{
     self, CvReport, CvScore, ErrorField as _, ErrorSample, FitOptions as FieldOptions, Model,
     ModelSpec, RobustOptions, fit_model,
 };
-use emcal_math::registration::{self, PosePair, Registration, RegistrationOptions};
+use emcal_math::registration::{
+    self, PosePair, Registration, RegistrationOptions, SensorKind, five_dof,
+};
 use emcal_math::{
     LatencyEstimate, LatencyOptions, Session, TruthNoise, estimate_latency, normalised_weights,
     pair_at_latency, truth_variances,
@@ -17,7 +19,7 @@ use crate::clock::Timing;
 use crate::handle::Handle;
 use crate::logs::LogData;
 use crate::pairing::{Pairing, PairingChoice, resolve_pairing};
-use crate::tracks::{REFERENCE_GAP, corrected_sessions, sessions};
+use crate::tracks::{REFERENCE_GAP, corrected_sessions_as, sessions};
 use crate::{CV_FOLDS, Error, MIN_FIT_SAMPLES, Result};
 
 /// The logs of a fit as sessions under one pairing.
@@ -37,6 +39,37 @@ pub struct Inputs<'a> {
     pub all_sessions: Vec<Session>,
     /// What the truth of a calibration frame is uncertain by (its weight in the fit).
     pub noise: TruthNoise,
+    /// Further EM sensors of the calibration body (`--em-tool` repeated), each registered against
+    /// the first sensor's `F_A`; their error samples join the first one's in one field.
+    pub more: Vec<Sensor>,
+}
+
+/// A further EM sensor of the calibration body: its pairing and sessions.
+#[derive(Debug)]
+pub struct Sensor {
+    /// Its pairing (the first sensor's reference bodies).
+    pub pairing: Pairing,
+    /// Its calibration logs' sessions.
+    pub cal_sessions: Vec<Session>,
+    /// Its registration logs' sessions (the calibration logs' without registration logs).
+    pub reg_sessions: Vec<Session>,
+    /// Every session of it: registration then calibration.
+    pub all_sessions: Vec<Session>,
+}
+
+/// The calibration, registration and all sessions of a pairing (module docs of `fit`).
+fn session_sets(
+    calibration: &[LogData],
+    registration: &[LogData],
+    pairing: &Pairing,
+) -> Result<(Vec<Session>, Vec<Session>, Vec<Session>)> {
+    let cal_sessions = sessions(calibration, pairing)?;
+    if registration.is_empty() {
+        return Ok((cal_sessions.clone(), cal_sessions.clone(), cal_sessions));
+    }
+    let reg_sessions = sessions(registration, pairing)?;
+    let all_sessions = reg_sessions.iter().chain(&cal_sessions).cloned().collect();
+    Ok((cal_sessions, reg_sessions, all_sessions))
 }
 
 /// The residual timing error of a frame timed by its device's clock (s): the clock line's own
@@ -68,17 +101,20 @@ impl<'a> Inputs<'a> {
             ref_base = ?pairing.ref_base.map(|h| Handle(h).to_string()),
             "pairing"
         );
-        let cal_sessions = sessions(calibration, &pairing)?;
-        let reg_sessions = if registration.is_empty() {
-            cal_sessions.clone()
-        } else {
-            sessions(registration, &pairing)?
-        };
-        let all_sessions = if registration.is_empty() {
-            cal_sessions.clone()
-        } else {
-            reg_sessions.iter().chain(&cal_sessions).cloned().collect()
-        };
+        let (cal_sessions, reg_sessions, all_sessions) =
+            session_sets(calibration, registration, &pairing)?;
+        let mut more = Vec::new();
+        for p in crate::pairing::more_sensors(&all, &pairing, choice)? {
+            let (cal_sessions, reg_sessions, all_sessions) =
+                session_sets(calibration, registration, &p)?;
+            tracing::info!(em_tool = %Handle(p.em_tool), kind = %p.em_kind, "further sensor");
+            more.push(Sensor {
+                pairing: p,
+                cal_sessions,
+                reg_sessions,
+                all_sessions,
+            });
+        }
         let sigma_t_s = match timing {
             Timing::Device => DEVICE_TIMING_SIGMA_S,
             Timing::Host => HOST_TIMING_SIGMA_S,
@@ -97,6 +133,7 @@ impl<'a> Inputs<'a> {
             reg_sessions,
             all_sessions,
             noise,
+            more,
         })
     }
 
@@ -124,26 +161,36 @@ impl<'a> Inputs<'a> {
             .collect()
     }
 
-    /// The error samples of the calibration frames through `reg` at `latency_ms`, each weighted
+    /// The error samples of the calibration frames through `reg` at `latency_ms` (and of each
+    /// further sensor's through `reg`'s `F_A` and its own `F_B` in `more`, in order), each weighted
     /// by the inverse variance of its truth (`emcal_math::truth_variances`, mean weight 1).
-    fn cal_samples(&self, reg: &Registration, latency_ms: f64) -> Vec<ErrorSample> {
-        let pairs = pair_at_latency(&self.cal_sessions, latency_ms, REFERENCE_GAP);
-        let var = truth_variances(
-            &self.cal_sessions,
-            &pairs,
-            latency_ms,
-            REFERENCE_GAP,
-            &self.noise,
+    fn cal_samples(
+        &self,
+        reg: &Registration,
+        more: &[Registration],
+        latency_ms: f64,
+    ) -> Vec<ErrorSample> {
+        let sensors = std::iter::once((&self.cal_sessions, self.pairing.em_kind, &reg.f_b)).chain(
+            self.more
+                .iter()
+                .zip(more)
+                .map(|(s, r)| (&s.cal_sessions, s.pairing.em_kind, &r.f_b)),
         );
-        let mut samples: Vec<ErrorSample> = pairs
-            .iter()
-            .zip(normalised_weights(&var))
-            .map(|((_, _, pair), w)| {
-                let truth = registration::truth_pose(&reg.f_a, &reg.f_b, &pair.reference);
-                field::error_of(&pair.em, &truth).with_weight(w)
-            })
-            .filter(|s| s.is_finite())
-            .collect();
+        let mut samples: Vec<ErrorSample> = Vec::new();
+        for (sessions, kind, f_b) in sensors {
+            let pairs = pair_at_latency(sessions, latency_ms, REFERENCE_GAP);
+            let var = truth_variances(sessions, &pairs, latency_ms, REFERENCE_GAP, &self.noise);
+            samples.extend(
+                pairs
+                    .iter()
+                    .zip(normalised_weights(&var))
+                    .map(|((_, _, pair), w)| {
+                        let truth = registration::truth_pose(&reg.f_a, f_b, &pair.reference);
+                        sample_of(kind, &pair.em, &truth).with_weight(w)
+                    })
+                    .filter(|s| s.is_finite()),
+            );
+        }
         let mean = samples.iter().map(|s| s.w).sum::<f64>() / samples.len().max(1) as f64;
         if mean > 0.0 {
             for s in &mut samples {
@@ -157,6 +204,24 @@ impl<'a> Inputs<'a> {
     fn reg_pairs(&self, latency_ms: f64) -> Vec<PosePair> {
         pose_pairs(&self.reg_sessions, latency_ms)
     }
+}
+
+/// The error sample of a frame against its truth: a 5DOF sensor's compares axes only
+/// ([`five_dof::axis_error_sample`]).
+fn sample_of(
+    kind: SensorKind,
+    measured: &emcal_math::Pose,
+    truth: &emcal_math::Pose,
+) -> ErrorSample {
+    match kind {
+        SensorKind::SixDof => field::error_of(measured, truth),
+        SensorKind::FiveDof => five_dof::axis_error_sample(measured, truth),
+    }
+}
+
+/// The latency search's options for a sensor of this kind.
+fn latency_options(kind: SensorKind) -> LatencyOptions {
+    LatencyOptions::default().with_registration(RegistrationOptions::default().with_sensor(kind))
 }
 
 fn pose_pairs(sessions: &[Session], latency_ms: f64) -> Vec<PosePair> {
@@ -205,12 +270,14 @@ pub fn initial_latency(
         },
         None => {
             progress("estimating the latency");
-            let est = estimate_latency(&inputs.all_sessions, &LatencyOptions::default()).map_err(
-                |source| Error::Latency {
-                    logs: inputs.all_names(),
-                    source,
-                },
-            )?;
+            let est = estimate_latency(
+                &inputs.all_sessions,
+                &latency_options(inputs.pairing.em_kind),
+            )
+            .map_err(|source| Error::Latency {
+                logs: inputs.all_names(),
+                source,
+            })?;
             Latency {
                 latency_ms: est.latency_ms,
                 estimate: Some(est),
@@ -221,9 +288,10 @@ pub fn initial_latency(
     Ok(latency)
 }
 
-fn registration_options() -> RegistrationOptions {
+fn registration_options(kind: SensorKind) -> RegistrationOptions {
     RegistrationOptions::default()
         .with_orientation_weight_mm_per_rad(Some(ORIENTATION_WEIGHT_MM_PER_RAD))
+        .with_sensor(kind)
 }
 
 /// What the refinement rounds update: latency, registration and the samples through them.
@@ -239,20 +307,21 @@ pub struct State {
     pub reg_input: Vec<PosePair>,
     /// The calibration frames' error samples through the registration.
     pub samples: Vec<ErrorSample>,
+    /// The further sensors' registrations (`Inputs::more`, in order), against `reg`'s `F_A`.
+    pub more_regs: Vec<Registration>,
 }
 
 impl State {
     /// Steps 3 and 4: the registration on the raw registration frames, and the error samples.
     pub fn first(inputs: &Inputs<'_>, latency_ms: f64) -> Result<State> {
         let reg_input = inputs.reg_pairs(latency_ms);
-        let reg =
-            registration::register(&reg_input, &registration_options()).map_err(|source| {
-                Error::Registration {
-                    logs: inputs.registration_names(),
-                    source,
-                }
+        let reg = registration::register(&reg_input, &registration_options(inputs.pairing.em_kind))
+            .map_err(|source| Error::Registration {
+                logs: inputs.registration_names(),
+                source,
             })?;
-        let samples = inputs.cal_samples(&reg, latency_ms);
+        let more_regs = register_more(inputs, &reg.f_a, latency_ms, None)?;
+        let samples = inputs.cal_samples(&reg, &more_regs, latency_ms);
         if samples.len() < MIN_FIT_SAMPLES {
             return Err(Error::TooFewFrames {
                 found: samples.len(),
@@ -265,6 +334,7 @@ impl State {
             reg,
             reg_input,
             samples,
+            more_regs,
         })
     }
 
@@ -273,6 +343,42 @@ impl State {
         self.reg.residual =
             registration::residual_stats(&self.reg.f_a, &self.reg.f_b, &self.reg_input);
     }
+}
+
+/// The further sensors' `F_B` against `f_a` (`registration::register_f_b`), on their raw
+/// registration frames, or (`corrected`: a corrector and the refinement's choice of logs) on their
+/// corrected frames.
+fn register_more(
+    inputs: &Inputs<'_>,
+    f_a: &emcal_math::Pose,
+    latency_ms: f64,
+    corrected: Option<(&Corrector, RefineOn)>,
+) -> Result<Vec<Registration>> {
+    let mut out = Vec::with_capacity(inputs.more.len());
+    for s in &inputs.more {
+        let kind = s.pairing.em_kind;
+        let pairs = match corrected {
+            None => pose_pairs(&s.reg_sessions, latency_ms),
+            Some((c, RefineOn::All)) => {
+                pose_pairs(&corrected_sessions_as(&s.all_sessions, c, kind), latency_ms)
+            }
+            Some((c, RefineOn::Registration)) => {
+                pose_pairs(&corrected_sessions_as(&s.reg_sessions, c, kind), latency_ms)
+            }
+        };
+        let reg = registration::register_f_b(&pairs, f_a, &registration_options(kind)).map_err(
+            |source| Error::Registration {
+                logs: format!(
+                    "{} (sensor {})",
+                    inputs.registration_names(),
+                    Handle(s.pairing.em_tool)
+                ),
+                source,
+            },
+        )?;
+        out.push(reg);
+    }
+    Ok(out)
 }
 
 /// The cross-validation of candidates on samples.
@@ -316,8 +422,9 @@ fn refine_round(
     let model = fit_model(spec, &state.samples, &FieldOptions::default())
         .map_err(|e| Error::model_fit(spec, "", e))?;
     let corrector = Corrector::new(model, SafetyBound::from_samples(&state.samples));
+    let kind = inputs.pairing.em_kind;
     if options.latency_ms.is_none() {
-        refine_latency(&inputs.all_sessions, &corrector, state, round);
+        refine_latency(&inputs.all_sessions, &corrector, kind, state, round);
     }
     // The registration of a round uses every corrected frame by default: with a separate
     // registration log of a few static poses, its re-registration alone settles where the
@@ -325,11 +432,11 @@ fn refine_round(
     // many orientations at each position tell the two apart (alternating least squares on
     // the joint problem). The first registration stays on the registration logs.
     let corrected_reg = match options.refine_on {
-        RefineOn::All => corrected_sessions(&inputs.all_sessions, &corrector),
-        RefineOn::Registration => corrected_sessions(&inputs.reg_sessions, &corrector),
+        RefineOn::All => corrected_sessions_as(&inputs.all_sessions, &corrector, kind),
+        RefineOn::Registration => corrected_sessions_as(&inputs.reg_sessions, &corrector, kind),
     };
     let pairs = pose_pairs(&corrected_reg, state.latency_ms);
-    match registration::register(&pairs, &registration_options()) {
+    match registration::register(&pairs, &registration_options(kind)) {
         Ok(r) => {
             let moved = (r.f_b.translation.vector - state.reg.f_b.translation.vector).norm();
             tracing::info!(
@@ -338,6 +445,18 @@ fn refine_round(
                 f_b_moved_mm = moved,
                 "refined"
             );
+            match register_more(
+                inputs,
+                &r.f_a,
+                state.latency_ms,
+                Some((&corrector, options.refine_on)),
+            ) {
+                Ok(more) => state.more_regs = more,
+                Err(e) => {
+                    tracing::warn!("further sensors on corrected frames (round {round}): {e}");
+                    return Ok(false);
+                }
+            }
             state.reg = r;
             state.reg_input = inputs.reg_pairs(state.latency_ms);
         }
@@ -346,14 +465,20 @@ fn refine_round(
             return Ok(false);
         }
     }
-    state.samples = inputs.cal_samples(&state.reg, state.latency_ms);
+    state.samples = inputs.cal_samples(&state.reg, &state.more_regs, state.latency_ms);
     Ok(true)
 }
 
 /// The latency re-estimated on the corrected frames, in a narrow range around the current one.
-fn refine_latency(sessions: &[Session], corrector: &Corrector, state: &mut State, round: usize) {
-    let corrected = corrected_sessions(sessions, corrector);
-    let opts = LatencyOptions::default()
+fn refine_latency(
+    sessions: &[Session],
+    corrector: &Corrector,
+    kind: SensorKind,
+    state: &mut State,
+    round: usize,
+) {
+    let corrected = corrected_sessions_as(sessions, corrector, kind);
+    let opts = latency_options(kind)
         .with_range_ms(
             state.latency_ms - REFINE_LATENCY_SPAN_MS,
             state.latency_ms + REFINE_LATENCY_SPAN_MS,

@@ -1,0 +1,388 @@
+//! Registration with a 5DOF sensor on the calibration body (issue 9 §2).
+//!
+//! A 5DOF sensor reports its position and its coil axis `a_m = R_m·ẑ`; the roll it reports about
+//! that axis is arbitrary (it may drift from frame to frame). So in `F_A · F_m = F_OT · F_B` only
+//! these are observed: the positions, `R_A·p_m + p_A = R_OT·p_B + p_OT`, and the axes,
+//! `R_A·a_m = R_OT·b` with `b = R_B·ẑ` the sensor's axis in the marker body. `F_A` (6 degrees of
+//! freedom), `p_B` (3) and `b` (2) are determined; `F_B`'s roll about `b` is not, by any data.
+//!
+//! The steps:
+//! 1. the motion checks of [`super::register`] on the reference body's rotations (the EM rotations'
+//!    rolls are not data);
+//! 2. a first estimate from one linear least-squares problem in `R_A` (nine entries, projected on
+//!    the rotations afterwards), `p_A`, `p_B` and `b`, stacking the position and the axis equations
+//!    above (the axis rows weighted by the orientation weight in mm per radian), then `p_A`, `p_B`
+//!    again with the projected `R_A`;
+//! 3. the robust joint refinement of [`super::register`], its orientation residual taken against
+//!    the measured rotation with its roll aligned to the current truth
+//!    ([`measured_rotation`]): what is left is the rotation between the true and the measured
+//!    axis, so the refinement fits positions and axes only;
+//! 4. the convention for the roll ([`axis_convention`]): `F_B`'s rotation is the smallest rotation
+//!    taking `ẑ` to `b`. The truth `F_A⁻¹·F_OT·F_B` of a frame then has the right position and axis
+//!    and a roll of no meaning; error samples compare axes only ([`axis_error_sample`]).
+
+use nalgebra::{Matrix3, SMatrix, SVector, UnitQuaternion, Vector3};
+
+use super::{
+    PosePair, Registration, RegistrationOptions, SensorKind, check_motion, checked_start, finish,
+    refine, relative_motions, solve_normal_6,
+};
+use crate::field::{ErrorSample, error_of};
+use crate::{Error, Pose, Result};
+
+/// The smallest rotation taking `ẑ` to `r·ẑ` (a half turn about `x` when `r·ẑ = −ẑ`): the frame of
+/// a 5DOF sensor's axis with the reported roll taken out, a function of the axis alone.
+pub fn axis_frame(r: &UnitQuaternion<f64>) -> UnitQuaternion<f64> {
+    frame_of_axis(&(r * Vector3::z()))
+}
+
+/// The smallest rotation taking `ẑ` to `axis` (a half turn about `x` for `−ẑ`).
+fn frame_of_axis(axis: &Vector3<f64>) -> UnitQuaternion<f64> {
+    UnitQuaternion::rotation_between(&Vector3::z(), axis).unwrap_or_else(|| {
+        UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI)
+    })
+}
+
+/// The convention that fixes a 5DOF sensor's unobservable `F_B` roll: the same position, and the
+/// rotation [`axis_frame`] of `F_B`'s (the smallest rotation taking the sensor's `ẑ` to its axis in
+/// the marker body).
+pub fn axis_convention(f_b: &Pose) -> Pose {
+    Pose::from_parts(f_b.translation, axis_frame(&f_b.rotation))
+}
+
+/// The rotation a frame's orientation residual is taken against: the reported one for a 6DOF
+/// sensor; for a 5DOF sensor the truth turned by the smallest rotation taking the true axis to the
+/// measured one (the reported rotation with its roll aligned to the truth, the closest rotation to
+/// the truth that has the measured axis), so `log(R*ᵀ·R)` is the axis error alone.
+pub fn measured_rotation(
+    sensor: SensorKind,
+    truth: &UnitQuaternion<f64>,
+    reported: &UnitQuaternion<f64>,
+) -> UnitQuaternion<f64> {
+    match sensor {
+        SensorKind::SixDof => *reported,
+        SensorKind::FiveDof => {
+            let (a_t, a_m) = (truth * Vector3::z(), reported * Vector3::z());
+            match UnitQuaternion::rotation_between(&a_t, &a_m) {
+                Some(s) => s * truth,
+                None => *reported,
+            }
+        }
+    }
+}
+
+/// The error sample of a 5DOF frame: `e` as [`error_of`]; `r` the rotation vector, in the measured
+/// axis's frame `C` ([`axis_frame`], not the reported rotation, whose roll is arbitrary), of the
+/// smallest rotation between the axes, so that `C·exp(−r)·ẑ` is the true axis and `|r|` the axis
+/// error. A correction of such samples reads the same frame ([`crate::correction::Corrector::correct_5dof`]).
+pub fn axis_error_sample(measured: &Pose, truth: &Pose) -> ErrorSample {
+    let c = axis_frame(&measured.rotation);
+    let (a_m, a_t) = (c * Vector3::z(), truth.rotation * Vector3::z());
+    let s = UnitQuaternion::rotation_between(&a_m, &a_t).unwrap_or_else(UnitQuaternion::identity);
+    error_of(
+        &Pose::from_parts(measured.translation, c),
+        &Pose::from_parts(truth.translation, s * c),
+    )
+}
+
+/// The registration of a 5DOF sensor (module docs), called by [`super::register`] after its input
+/// checks.
+pub(super) fn register(pairs: &[PosePair], options: &RegistrationOptions) -> Result<Registration> {
+    let motions_used = check_rotation(pairs, options)?;
+    let (f_a, f_b) = first_estimate(pairs, options)?;
+    let mut reg = checked_start(pairs, &f_a, &f_b, options)?;
+    reg.initial_iterations = 1;
+    reg.motions_used = motions_used;
+    if options.refine {
+        refine(pairs, &mut reg, options);
+    }
+    Ok(finish(pairs, reg))
+}
+
+/// The motion checks on the reference body's relative rotations; the motions with an axis.
+fn check_rotation(pairs: &[PosePair], options: &RegistrationOptions) -> Result<usize> {
+    let min_angle = options.min_angle_deg.to_radians();
+    let mut max_seen: f64 = 0.0;
+    let mut scatter = Matrix3::zeros();
+    let mut used = 0;
+    for m in relative_motions(pairs, options.anchors) {
+        let q = m.d.rotation.angle();
+        max_seen = max_seen.max(q);
+        if q < min_angle {
+            continue;
+        }
+        if let Some(axis) = m.d.rotation.axis() {
+            scatter += q * axis.into_inner() * axis.into_inner().transpose();
+            used += 1;
+        }
+    }
+    check_motion(used > 0, max_seen, &scatter, options)?;
+    Ok(used)
+}
+
+type Mat18 = SMatrix<f64, 18, 18>;
+type Vec18 = SVector<f64, 18>;
+
+/// Step 2: the linear first estimate of `F_A` and `F_B` (roll by the convention).
+fn first_estimate(pairs: &[PosePair], options: &RegistrationOptions) -> Result<(Pose, Pose)> {
+    let degenerate = || Error::Degenerate {
+        what: "the 5DOF registration's linear first estimate is rank deficient",
+    };
+    let w = options.orientation_weight_mm_per_rad.unwrap_or(100.0);
+    let mut ata = Mat18::zeros();
+    let mut atb = Vec18::zeros();
+    let mut add_row = |row: &[(usize, f64)], rhs: f64| {
+        for &(i, vi) in row {
+            atb[i] += vi * rhs;
+            for &(j, vj) in row {
+                ata[(i, j)] += vi * vj;
+            }
+        }
+    };
+    for pair in pairs {
+        let r_ot = pair.reference.rotation.to_rotation_matrix().into_inner();
+        let p_ot = pair.reference.translation.vector;
+        let p_m = pair.em.translation.vector;
+        let a_m = pair.em.rotation * Vector3::z();
+        for i in 0..3 {
+            // R_A p_m + p_A − R_OT p_B = p_OT
+            let mut row = Vec::with_capacity(7);
+            for j in 0..3 {
+                row.push((3 * i + j, p_m[j]));
+                row.push((12 + j, -r_ot[(i, j)]));
+            }
+            row.push((9 + i, 1.0));
+            add_row(&row, p_ot[i]);
+            // w (R_A a_m − R_OT b) = 0
+            let row: Vec<(usize, f64)> = (0..3)
+                .flat_map(|j| [(3 * i + j, w * a_m[j]), (15 + j, -w * r_ot[(i, j)])])
+                .collect();
+            add_row(&row, 0.0);
+        }
+    }
+    let x = solve_scaled(ata, atb).ok_or_else(degenerate)?;
+    let m = Matrix3::from_fn(|i, j| x[3 * i + j]);
+    let r_a = nearest_rotation(&m).ok_or_else(degenerate)?;
+    // p_A, p_B again with the rotation: p_A − R_OT p_B = p_OT − R_A p_m.
+    let mut ata6 = [[0.0f64; 6]; 6];
+    let mut atb6 = [0.0f64; 6];
+    let mut b = Vector3::zeros();
+    for pair in pairs {
+        let r_ot = pair.reference.rotation.to_rotation_matrix().into_inner();
+        let rhs = pair.reference.translation.vector - r_a * pair.em.translation.vector;
+        for i in 0..3 {
+            let mut row = [0.0f64; 6];
+            row[i] = 1.0;
+            for j in 0..3 {
+                row[3 + j] = -r_ot[(i, j)];
+            }
+            for r in 0..6 {
+                atb6[r] += row[r] * rhs[i];
+                for c in r..6 {
+                    ata6[r][c] += row[r] * row[c];
+                }
+            }
+        }
+        b += pair.reference.rotation.inverse() * (r_a * (pair.em.rotation * Vector3::z()));
+    }
+    let p = solve_normal_6(&ata6, &atb6).ok_or_else(degenerate)?;
+    let (p_a, p_b) = (
+        Vector3::new(p[0], p[1], p[2]),
+        Vector3::new(p[3], p[4], p[5]),
+    );
+    let b = b.try_normalize(1e-9).ok_or_else(degenerate)?;
+    let f_b_rot = frame_of_axis(&b);
+    let f_a = Pose::from_parts(p_a.into(), UnitQuaternion::from_matrix(&r_a));
+    let f_b = Pose::from_parts(p_b.into(), f_b_rot);
+    if [p_a, p_b].iter().any(|v| v.iter().any(|c| !c.is_finite())) {
+        return Err(Error::NonFinite {
+            what: "5DOF registration first estimate",
+        });
+    }
+    Ok((f_a, f_b))
+}
+
+/// `F_B` of a 5DOF sensor with `F_A` known (a further sensor of the body, [`super::register_f_b`]):
+/// `p_B` the mean of `R_OTᵀ·(R_A·p_m + p_A − p_OT)`, the axis `b` the normalised mean of
+/// `R_OTᵀ·R_A·a_m`, the roll by [`axis_convention`].
+pub(super) fn f_b_given_f_a(pairs: &[PosePair], f_a: &Pose) -> Result<Pose> {
+    let (mut p, mut b) = (Vector3::zeros(), Vector3::zeros());
+    for pair in pairs {
+        let inv = pair.reference.rotation.inverse();
+        let in_g = f_a.rotation * pair.em.translation.vector + f_a.translation.vector;
+        p += inv * (in_g - pair.reference.translation.vector);
+        b += inv * (f_a.rotation * (pair.em.rotation * Vector3::z()));
+    }
+    let n = pairs.len().max(1) as f64;
+    let b = b.try_normalize(1e-9).ok_or(Error::Degenerate {
+        what: "the 5DOF sensor's axes cancel out",
+    })?;
+    Ok(Pose::from_parts((p / n).into(), frame_of_axis(&b)))
+}
+
+/// Solves symmetric normal equations with Jacobi scaling (Cholesky, else an SVD pseudo-inverse).
+fn solve_scaled(mut m: Mat18, rhs: Vec18) -> Option<Vec18> {
+    let d = Vec18::from_fn(|i, _| {
+        if m[(i, i)] > 0.0 {
+            1.0 / m[(i, i)].sqrt()
+        } else {
+            1.0
+        }
+    });
+    for r in 0..18 {
+        for c in 0..18 {
+            m[(r, c)] *= d[r] * d[c];
+        }
+    }
+    let scaled = rhs.component_mul(&d);
+    let y = match m.cholesky() {
+        Some(ch) => ch.solve(&scaled),
+        None => m.svd(true, true).solve(&scaled, 1e-12).ok()?,
+    };
+    let x = y.component_mul(&d);
+    x.iter().all(|v| v.is_finite()).then_some(x)
+}
+
+/// The rotation nearest to `m` in the Frobenius norm (`U·diag(1, 1, ±1)·Vᵀ`).
+fn nearest_rotation(m: &Matrix3<f64>) -> Option<Matrix3<f64>> {
+    let svd = m.svd(true, true);
+    let (u, v_t) = (svd.u?, svd.v_t?);
+    if svd.singular_values.min() <= 1e-9 * svd.singular_values.max() {
+        return None;
+    }
+    let sign = (u * v_t).determinant().signum();
+    let fix = Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, sign));
+    Some(u * fix * v_t)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::testgen::{Noise, generate};
+    use super::super::{RegistrationOptions, register};
+    use super::*;
+
+    /// The generated pairs as a 5DOF sensor reports them: the rotation replaced by its axis frame
+    /// turned by a roll that drifts from frame to frame.
+    fn as_five_dof(pairs: &mut [PosePair]) {
+        for (k, p) in pairs.iter_mut().enumerate() {
+            let roll = 0.37 * k as f64 + (0.11 * k as f64).sin();
+            p.em.rotation = axis_frame(&p.em.rotation)
+                * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), roll);
+        }
+    }
+
+    fn axis_deg(a: &Pose, b: &Pose) -> f64 {
+        (a.rotation * Vector3::z())
+            .angle(&(b.rotation * Vector3::z()))
+            .to_degrees()
+    }
+
+    fn five_dof_options() -> RegistrationOptions {
+        RegistrationOptions::default().with_sensor(SensorKind::FiveDof)
+    }
+
+    #[test]
+    fn noise_free_five_dof_recovers_f_a_position_and_axis_of_f_b() {
+        for seed in [11, 12] {
+            let mut g = generate(80, seed, Noise::none());
+            as_five_dof(&mut g.pairs);
+            let reg = register(&g.pairs, &five_dof_options()).unwrap();
+            assert!(!reg.f_b_roll_observable());
+            assert!(reg.f_a.rotation.angle_to(&g.f_a.rotation) < 1e-8);
+            assert!((reg.f_a.translation.vector - g.f_a.translation.vector).norm() < 1e-6);
+            assert!((reg.f_b.translation.vector - g.f_b.translation.vector).norm() < 1e-6);
+            assert!(axis_deg(&reg.f_b, &g.f_b) < 1e-6);
+            // The roll is the convention's, not the truth's.
+            assert!(reg.f_b.rotation.angle_to(&axis_convention(&g.f_b).rotation) < 1e-8);
+            assert!(reg.residual.rms_mm < 1e-6);
+            assert!(reg.orientation_residual_deg < 1e-6);
+        }
+    }
+
+    #[test]
+    fn noisy_five_dof_registration_is_the_truth_to_the_noise() {
+        for seed in [3, 4] {
+            let mut g = generate(300, seed, Noise::default());
+            as_five_dof(&mut g.pairs);
+            let reg = register(&g.pairs, &five_dof_options()).unwrap();
+            let ra = reg.f_a.rotation.angle_to(&g.f_a.rotation).to_degrees();
+            let pa = (reg.f_a.translation.vector - g.f_a.translation.vector).norm();
+            let pb = (reg.f_b.translation.vector - g.f_b.translation.vector).norm();
+            let ab = axis_deg(&reg.f_b, &g.f_b);
+            assert!(ra < 0.05 && ab < 0.05, "rotation errors {ra} {ab} deg");
+            assert!(pa < 0.1 && pb < 0.1, "translation errors {pa} {pb} mm");
+            let expect = (3.0f64 * (0.06f64.powi(2) + 0.03f64.powi(2))).sqrt();
+            assert!(
+                (reg.residual.rms_mm - expect).abs() < 0.5 * expect,
+                "rms {} vs {expect}",
+                reg.residual.rms_mm
+            );
+            // Read as 6DOF, the drifting roll spoils the registration.
+            let six = register(&g.pairs, &RegistrationOptions::default());
+            assert!(!six.is_ok_and(|r| r.orientation_residual_deg <= 1.0));
+        }
+    }
+
+    #[test]
+    fn a_second_sensor_is_registered_against_the_first_ones_f_a() {
+        for (seed, kind) in [(21, SensorKind::FiveDof), (22, SensorKind::SixDof)] {
+            let g = generate(200, seed, Noise::default());
+            let f_b2 = Pose::from_parts(
+                Vector3::new(40.0, -25.0, 55.0).into(),
+                UnitQuaternion::from_euler_angles(1.0, 0.2, -0.4),
+            );
+            let mut pairs: Vec<PosePair> = g
+                .pairs
+                .iter()
+                .zip(&g.truth_em)
+                .map(|(p, em)| {
+                    // The same instants: the second sensor's true pose, with the first's noise.
+                    let truth2 = g.f_a.inverse() * (g.f_a * em * g.f_b.inverse()) * f_b2;
+                    let noise = em.inverse() * p.em;
+                    PosePair {
+                        em: truth2 * noise,
+                        reference: p.reference,
+                    }
+                })
+                .collect();
+            if kind == SensorKind::FiveDof {
+                as_five_dof(&mut pairs);
+            }
+            let opts = RegistrationOptions::default().with_sensor(kind);
+            let reg = super::super::register_f_b(&pairs, &g.f_a, &opts).unwrap();
+            assert_eq!(reg.f_a, g.f_a, "F_A is held");
+            let pb = (reg.f_b.translation.vector - f_b2.translation.vector).norm();
+            let ab = axis_deg(&reg.f_b, &f_b2);
+            assert!(pb < 0.1 && ab < 0.05, "{kind}: {pb} mm, {ab} deg");
+            if kind == SensorKind::SixDof {
+                assert!(reg.f_b.rotation.angle_to(&f_b2.rotation).to_degrees() < 0.05);
+            }
+        }
+    }
+
+    #[test]
+    fn axis_error_samples_ignore_the_reported_roll() {
+        let truth = Pose::from_parts(
+            Vector3::new(1.0, 2.0, -250.0).into(),
+            UnitQuaternion::from_euler_angles(0.3, -0.2, 1.1),
+        );
+        let tilt = UnitQuaternion::from_euler_angles(0.004, -0.003, 0.0);
+        let mut first: Option<ErrorSample> = None;
+        for k in 0..8 {
+            let roll = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.8 * k as f64);
+            let measured = Pose::from_parts(
+                Vector3::new(1.5, 2.0, -249.0).into(),
+                tilt * truth.rotation * roll,
+            );
+            let s = axis_error_sample(&measured, &truth);
+            let want = axis_deg(&measured, &truth);
+            assert!((s.r.norm().to_degrees() - want).abs() < 1e-9);
+            let c = axis_frame(&measured.rotation);
+            let back = c * UnitQuaternion::from_scaled_axis(-s.r) * Vector3::z();
+            assert!((back - truth.rotation * Vector3::z()).norm() < 1e-12);
+            assert!((s.e - Vector3::new(0.5, 0.0, 1.0)).norm() < 1e-12);
+            let f = *first.get_or_insert(s);
+            assert!((f.r - s.r).norm() < 1e-12, "r depends on the roll");
+        }
+    }
+}
