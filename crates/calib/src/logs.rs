@@ -6,7 +6,9 @@
 
 use std::path::{Path, PathBuf};
 
-use emcal_log::{AURORA_FRAMES, REFERENCE_FRAMES, ToolStatus, TrackerFrame, Truncation};
+use emcal_log::{
+    AURORA_FRAMES, FrameStream, REFERENCE_FRAMES, ToolStatus, TrackerFrame, Truncation,
+};
 
 use crate::{Error, Result};
 
@@ -90,40 +92,40 @@ pub fn load_log(path: &Path) -> Result<LogData> {
     read(path).map_err(wrap)
 }
 
+// One pass over the file: each frame becomes its compact observation as it is decoded, so no
+// decoded message (nor its JSON) is kept beyond the frame being read.
 fn read(path: &Path) -> Result<LogData> {
-    let topics = emcal_log::read_frame_topics(path, &[AURORA_FRAMES, REFERENCE_FRAMES])?;
     let mut log = LogData {
         path: path.to_path_buf(),
         ..Default::default()
     };
-    for (name, frames) in topics {
-        if let Some(t) = &frames.truncated {
-            log.truncations.push(t.clone());
-        }
-        let converted: Vec<FrameObs> = frames
-            .frames
-            .iter()
-            .map(|(t, f)| FrameObs {
-                log_time: *t,
-                tools: obs(f),
-            })
-            .collect();
-        if frames.duplicates_dropped > 0 {
-            tracing::info!(topic = %name, dropped = frames.duplicates_dropped, "repeated frames ignored");
-        }
-        let numbers = frames
-            .frames
-            .iter()
-            .map(|(_, f)| f.tools.iter().find_map(|t| t.frame))
-            .collect();
-        if name == AURORA_FRAMES {
-            log.em = converted;
-            log.em_frame_numbers = numbers;
+    let mut stream = FrameStream::open(path, &[AURORA_FRAMES, REFERENCE_FRAMES])?;
+    for item in stream.by_ref() {
+        let m = item?;
+        let number = m.frame.tools.iter().find_map(|t| t.frame);
+        let frame = FrameObs {
+            log_time: m.log_time,
+            tools: obs(&m.frame),
+        };
+        if m.topic == AURORA_FRAMES {
+            log.em.push(frame);
+            log.em_frame_numbers.push(number);
         } else {
-            log.reference = converted;
-            log.reference_frame_numbers = numbers;
+            log.reference.push(frame);
+            log.reference_frame_numbers.push(number);
         }
     }
+    for name in [AURORA_FRAMES, REFERENCE_FRAMES] {
+        if let Some(t) = stream.reader().truncation() {
+            log.truncations.push(t.clone());
+        }
+        let dropped = stream.duplicates_dropped_on(name);
+        if dropped > 0 {
+            tracing::info!(topic = %name, dropped, "repeated frames ignored");
+        }
+    }
+    log.em.shrink_to_fit();
+    log.reference.shrink_to_fit();
     for (topic, frames) in [(AURORA_FRAMES, &log.em), (REFERENCE_FRAMES, &log.reference)] {
         if frames.is_empty() {
             return Err(Error::NoMessages {

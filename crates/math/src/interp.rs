@@ -99,19 +99,27 @@ fn spacing(track: &[Stamped], a: usize) -> Option<i64> {
     hi.t_ns.checked_sub(lo.t_ns)
 }
 
-/// The median of the spacings around interval `i − 1 .. i` (not counting it), ns.
+/// The median of the spacings around interval `i − 1 .. i` (not counting it), ns. (On the stack:
+/// this runs for every interpolation.)
 fn local_period(track: &[Stamped], i: usize) -> Option<f64> {
-    let mut around: Vec<i64> = [i.checked_sub(3), i.checked_sub(2), Some(i), Some(i + 1)]
+    let mut around = [0i64; 4];
+    let mut m = 0;
+    for a in [i.checked_sub(3), i.checked_sub(2), Some(i), Some(i + 1)]
         .into_iter()
         .flatten()
-        .filter_map(|a| spacing(track, a))
-        .filter(|&d| d > 0)
-        .collect();
-    if around.is_empty() {
+    {
+        if let Some(d) = spacing(track, a).filter(|&d| d > 0)
+            && let Some(slot) = around.get_mut(m)
+        {
+            *slot = d;
+            m += 1;
+        }
+    }
+    if m == 0 {
         return None;
     }
+    let around = around.get_mut(..m)?;
     around.sort_unstable();
-    let m = around.len();
     Some(if m % 2 == 1 {
         around[m / 2] as f64
     } else {
@@ -169,20 +177,31 @@ fn interpolate_between(
         a.and_then(|a| spacing(track, a))
             .is_some_and(|s| allowed(s, gap, period) && 2 * s >= d)
     };
-    let mut idx = Vec::with_capacity(4);
+    // At most four nodes, on the stack (this runs for every interpolation).
+    let mut idx = [0usize; 4];
+    let mut n_idx = 0;
+    let mut push = |j: usize| {
+        if let Some(slot) = idx.get_mut(n_idx) {
+            *slot = j;
+            n_idx += 1;
+        }
+    };
     if outer_ok(i.checked_sub(2)) {
-        idx.push(i - 2);
+        push(i - 2);
     }
-    idx.extend([i - 1, i]);
+    push(i - 1);
+    push(i);
     if outer_ok(Some(i)) {
-        idx.push(i + 1);
+        push(i + 1);
     }
     // Rotations relative to the earlier neighbour, in one hemisphere.
     let q_lo = lo.pose.rotation;
-    let mut nodes: Vec<(f64, Vector6<f64>)> = Vec::with_capacity(4);
-    for &j in &idx {
+    let q_lo_inv = q_lo.inverse();
+    let mut nodes = [(0.0, Vector6::zeros()); 4];
+    let mut n = 0;
+    for &j in idx.get(..n_idx)? {
         let s = track.get(j)?;
-        let rel = q_lo.inverse() * s.pose.rotation;
+        let rel = q_lo_inv * s.pose.rotation;
         let mut q = *rel.quaternion();
         if q.w < 0.0 {
             q = -q;
@@ -198,10 +217,14 @@ fn interpolate_between(
         let v = rel.scaled_axis();
         let p = s.pose.translation.vector;
         let u = (s.t_ns - lo.t_ns) as f64 / d as f64;
-        nodes.push((u, Vector6::new(p.x, p.y, p.z, v.x, v.y, v.z)));
+        if let Some(slot) = nodes.get_mut(n) {
+            *slot = (u, Vector6::new(p.x, p.y, p.z, v.x, v.y, v.z));
+            n += 1;
+        }
     }
+    let nodes = nodes.get(..n)?;
     let u = (t_ns - lo.t_ns) as f64 / d as f64;
-    let (value, d1, d2, last) = newton(&nodes, u);
+    let (value, d1, d2, last) = newton(nodes, u);
     let h = d as f64 * 1e-9;
     let translation = Vector3::new(value[0], value[1], value[2]);
     let rotation =
@@ -222,9 +245,13 @@ fn newton(
     nodes: &[(f64, Vector6<f64>)],
     u: f64,
 ) -> (Vector6<f64>, Vector6<f64>, Vector6<f64>, f64) {
-    let n = nodes.len();
+    // At most four nodes (the local cubic): the coefficients live on the stack.
+    let n = nodes.len().min(4);
     // Divided differences in place: coef[k] = f[u0..uk].
-    let mut coef: Vec<Vector6<f64>> = nodes.iter().map(|n| n.1).collect();
+    let mut coef = [Vector6::zeros(); 4];
+    for (c, node) in coef.iter_mut().zip(nodes) {
+        *c = node.1;
+    }
     for k in 1..n {
         for j in (k..n).rev() {
             let du = nodes[j].0 - nodes[j - k].0;

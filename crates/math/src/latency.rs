@@ -11,7 +11,8 @@
 //! The latency objective at `τ` is the fixed-scale Huber cost of the combined residual
 //! `d_k = √(|e_p|² + (w·|e_r|)²)` (position mm, orientation at `w` mm/rad), minimised over `F_A`,
 //! `F_B` at that `τ` (a profile: the transforms are re-estimated for every candidate, warm-started
-//! from one fixed start), averaged over a fixed set of EM frames:
+//! from the minimiser of the nearest candidate already evaluated), averaged over a fixed set of EM
+//! frames:
 //! `J(τ) = min_{F_A,F_B} (1/N) Σ_k h_δ(d_k)`, `h_δ(d) = d²` for `d ≤ δ`, `2δd − δ²` beyond. Why:
 //! only frames taken while the tool moves carry timing information (on static hold-and-move data
 //! the holds fit equally well at every `τ`). A robust loss whose scale follows the median residual
@@ -28,6 +29,10 @@
 //! curve on both sides of its answer (0.25, 1 and 3 tolerances away, and 1 and 3 ms away); a lower
 //! point restarts the search there. The reported latency is the lowest evaluated point of the reported
 //! refinement curve and the reported residual is the objective there.
+//!
+//! [`estimate_latency_near`] is the second pass alone, started at a latency already known to be
+//! close (the fit's refinement rounds, where the corrected frames move the answer by hundredths of
+//! a millisecond): no coarse scan, no first pass.
 
 use crate::interp::{
     DEFAULT_MAX_GAP_NS, DEFAULT_MAX_GAP_PERIODS, GapLimit, Session, interpolate, pair_at_latency,
@@ -36,7 +41,7 @@ use crate::registration::{
     PosePair, Registration, RegistrationOptions, combined_residuals, median_residuals,
     refine_huber, refine_registration, register,
 };
-use crate::{Error, Result};
+use crate::{Error, Pose, Result};
 
 /// Options of [`estimate_latency`]. `Default` gives the values documented on each field.
 #[derive(Clone, Debug, PartialEq)]
@@ -246,13 +251,26 @@ fn frames_pairing_at(
     latencies: &[f64],
     gap: GapLimit,
 ) -> Vec<(usize, usize)> {
+    let taus: Vec<i64> = latencies
+        .iter()
+        .map(|&l| (l * 1e6).round() as i64)
+        .collect();
     frames
         .iter()
         .copied()
-        .filter(|&f| {
-            latencies
-                .iter()
-                .all(|&tau| !pairs_of(sessions, &[f], tau, gap).is_empty())
+        .filter(|&(s, i)| {
+            let Some(session) = sessions.get(s) else {
+                return false;
+            };
+            let Some(em) = session.em.get(i) else {
+                return false;
+            };
+            taus.iter().all(|&tau_ns| {
+                em.t_ns
+                    .checked_sub(tau_ns)
+                    .and_then(|t| interpolate(&session.reference, t, gap))
+                    .is_some()
+            })
         })
         .collect()
 }
@@ -282,6 +300,8 @@ struct Pass<'a> {
     gap: GapLimit,
     options: RegistrationOptions,
     evaluations: Vec<(f64, f64)>,
+    /// Every successful evaluation's minimiser (the warm starts).
+    solved: Vec<(f64, Pose, Pose)>,
     best: Option<(f64, f64, Registration)>,
 }
 
@@ -326,17 +346,27 @@ impl<'a> Pass<'a> {
             gap,
             options: options.registration.clone().with_lm_max_iter(lm),
             evaluations: Vec::new(),
+            solved: Vec::new(),
             best: None,
         })
     }
 
     /// The objective `J(τ)` (returned as `√J`, infinite when `τ` cannot be registered).
+    ///
+    /// Each minimisation starts from the minimiser of the nearest evaluated latency (the pass's
+    /// start before the first): the minimum is the same, reached in fewer iterations.
     fn eval(&mut self, tau: f64) -> f64 {
         let pairs = pairs_of(self.sessions, &self.frames, tau, self.gap);
+        let start = self
+            .solved
+            .iter()
+            .min_by(|a, b| (a.0 - tau).abs().total_cmp(&(b.0 - tau).abs()))
+            .map_or((self.start.f_a, self.start.f_b), |n| (n.1, n.2));
+        let (f_a, f_b) = start;
         let r = refine_huber(
             &pairs,
-            &self.start.f_a,
-            &self.start.f_b,
+            &f_a,
+            &f_b,
             self.mm_per_rad,
             self.delta_mm,
             4,
@@ -346,10 +376,11 @@ impl<'a> Pass<'a> {
         .filter(|(_, j)| j.is_finite());
         let value = r.as_ref().map_or(f64::INFINITY, |(_, j)| j.sqrt());
         self.evaluations.push((tau, value));
-        if let Some((reg, _)) = r
-            && self.best.as_ref().is_none_or(|b| value < b.1)
-        {
-            self.best = Some((tau, value, reg));
+        if let Some((reg, _)) = r {
+            self.solved.push((tau, reg.f_a, reg.f_b));
+            if self.best.as_ref().is_none_or(|b| value < b.1) {
+                self.best = Some((tau, value, reg));
+            }
         }
         value
     }
@@ -409,12 +440,7 @@ pub fn estimate_latency(sessions: &[Session], options: &LatencyOptions) -> Resul
     // The coarse scan: a fast registration from scratch at every candidate (no warm start, so
     // that a wrong region of the scan cannot lead the solver astray): the closed-form steps of
     // the paper only, with two anchors and a few iterations of [14].
-    let coarse_opts = options
-        .registration
-        .clone()
-        .with_anchors(options.registration.anchors.min(2))
-        .with_max_iter(options.registration.max_iter.min(8))
-        .with_refine(false);
+    let coarse_opts = coarse_options(options);
     let coarse_frames = frame_subsample(sessions, options.coarse_pairs);
     let steps = ((options.max_ms - options.min_ms) / options.step_ms).floor() as usize;
     let mut curve = Vec::with_capacity(steps + 1);
@@ -434,11 +460,6 @@ pub fn estimate_latency(sessions: &[Session], options: &LatencyOptions) -> Resul
             best = Some((tau, r, reg));
         }
     }
-    let no_overlap = || Error::NoOverlap {
-        min_ms: options.min_ms,
-        max_ms: options.max_ms,
-        max_gap_ms: options.max_gap_ns as f64 / 1e6,
-    };
     let Some((coarse_best, _, coarse_reg)) = best else {
         let centre = 0.5 * (options.min_ms + options.max_ms);
         let pairs: Vec<PosePair> = pair_at_latency(sessions, centre, options.gap())
@@ -448,7 +469,7 @@ pub fn estimate_latency(sessions: &[Session], options: &LatencyOptions) -> Resul
         if !pairs.is_empty() {
             register(&pairs, &options.registration)?;
         }
-        return Err(no_overlap());
+        return Err(no_overlap(options));
     };
     let frames = frame_subsample(sessions, options.refine_pairs);
     let (min, max, step, tol) = (
@@ -467,15 +488,88 @@ pub fn estimate_latency(sessions: &[Session], options: &LatencyOptions) -> Resul
         &coarse_reg,
         options,
     )
-    .ok_or_else(no_overlap)?;
+    .ok_or_else(|| no_overlap(options))?;
     first.search(coarse_best, 2.0 * step, tol.max(0.1 * step), min, max);
     let (tau1, start1) = match first.best {
         Some((t, _, reg)) => (t, reg),
         None => (coarse_best, first.start),
     };
-    // Pass 2: the scale and the start re-taken at pass 1's answer, within half a step of it.
-    let mut pass =
-        Pass::new(sessions, &frames, tau1, 2.0 * step, &start1, options).ok_or_else(no_overlap)?;
+    let near = final_pass(sessions, &frames, tau1, &start1, options)?;
+    Ok(LatencyEstimate {
+        curve,
+        coarse_best_ms: coarse_best,
+        ..near
+    })
+}
+
+/// Re-estimates a latency known to lie near `latency_ms` (a refinement round of the fit, after the
+/// frames were corrected): no coarse scan and no first pass. The closed-form registration of the
+/// coarse subsample at `latency_ms` starts the final pass of [`estimate_latency`] there (search
+/// within half a step, re-centred at an edge, then the check on both sides), bounded by the
+/// options' range. The estimate's [`curve`](LatencyEstimate::curve) is empty and its
+/// [`coarse_best_ms`](LatencyEstimate::coarse_best_ms) is `latency_ms`.
+///
+/// Errors: as [`estimate_latency`]; also the registration's error when the frames at
+/// `latency_ms` cannot be registered.
+pub fn estimate_latency_near(
+    sessions: &[Session],
+    latency_ms: f64,
+    options: &LatencyOptions,
+) -> Result<LatencyEstimate> {
+    options.validate()?;
+    if !(options.min_ms..=options.max_ms).contains(&latency_ms) {
+        return Err(Error::BadOption {
+            what: "latency_ms (outside the range)",
+            value: latency_ms,
+        });
+    }
+    let coarse_frames = frame_subsample(sessions, options.coarse_pairs);
+    let pairs = pairs_of(sessions, &coarse_frames, latency_ms, options.gap());
+    if pairs.is_empty() {
+        return Err(no_overlap(options));
+    }
+    let start = register(&pairs, &coarse_options(options))?;
+    let frames = frame_subsample(sessions, options.refine_pairs);
+    final_pass(sessions, &frames, latency_ms, &start, options)
+}
+
+/// The registration options of the coarse scan: the closed-form steps of the paper only, with two
+/// anchors and a few iterations of \[14\].
+fn coarse_options(options: &LatencyOptions) -> RegistrationOptions {
+    options
+        .registration
+        .clone()
+        .with_anchors(options.registration.anchors.min(2))
+        .with_max_iter(options.registration.max_iter.min(8))
+        .with_refine(false)
+}
+
+fn no_overlap(options: &LatencyOptions) -> Error {
+    Error::NoOverlap {
+        min_ms: options.min_ms,
+        max_ms: options.max_ms,
+        max_gap_ms: options.max_gap_ns as f64 / 1e6,
+    }
+}
+
+/// Pass 2 of the search (the scale and the start taken at `tau1` from `start1`, within half a
+/// step of it), the check of the curve on both sides of its answer, and the registration at the
+/// estimate. The estimate's curve is left empty and its coarse best is `tau1`.
+fn final_pass(
+    sessions: &[Session],
+    frames: &[(usize, usize)],
+    tau1: f64,
+    start1: &Registration,
+    options: &LatencyOptions,
+) -> Result<LatencyEstimate> {
+    let (min, max, step, tol) = (
+        options.min_ms,
+        options.max_ms,
+        options.step_ms,
+        options.tolerance_ms,
+    );
+    let mut pass = Pass::new(sessions, frames, tau1, 2.0 * step, start1, options)
+        .ok_or_else(|| no_overlap(options))?;
     pass.search(tau1, 0.5 * step, tol, min, max);
     // Check the curve on both sides of the answer; restart from a lower point if there is one.
     for _ in 0..3 {
@@ -498,7 +592,7 @@ pub fn estimate_latency(sessions: &[Session], options: &LatencyOptions) -> Resul
         }
         pass.search(t_new, (t_new - t).abs().max(tol), tol, min, max);
     }
-    let (latency_ms, residual_mm, huber_reg) = pass.best.ok_or_else(no_overlap)?;
+    let (latency_ms, residual_mm, huber_reg) = pass.best.ok_or_else(|| no_overlap(options))?;
     let pairs = pairs_of(sessions, &pass.frames, latency_ms, options.gap());
     let registration = refine_registration(
         &pairs,
@@ -510,9 +604,9 @@ pub fn estimate_latency(sessions: &[Session], options: &LatencyOptions) -> Resul
     Ok(LatencyEstimate {
         latency_ms,
         residual_mm,
-        curve,
+        curve: Vec::new(),
         refinement: pass.evaluations,
-        coarse_best_ms: coarse_best,
+        coarse_best_ms: tau1,
         huber_delta_mm: pass.delta_mm,
         orientation_weight_mm_per_rad: pass.mm_per_rad,
         registration,
@@ -803,6 +897,29 @@ mod tests {
             off.residual.mean_abs_mm,
             on.residual.mean_abs_mm
         );
+    }
+
+    #[test]
+    fn the_near_search_agrees_with_the_full_search() {
+        let true_ms = 41.3;
+        let sessions = [session(6.0, true_ms, 6, 0)];
+        let full = estimate_latency(&sessions, &LatencyOptions::default()).unwrap();
+        // As the fit's refinement rounds call it: ±10 ms, 1 ms steps, started 0.4 ms off.
+        let opts = LatencyOptions::default()
+            .with_range_ms(full.latency_ms - 10.0, full.latency_ms + 10.0)
+            .with_step_ms(1.0);
+        let near = estimate_latency_near(&sessions, full.latency_ms + 0.4, &opts).unwrap();
+        assert!(
+            (near.latency_ms - full.latency_ms).abs() <= 0.1,
+            "near {} vs full {} ms",
+            near.latency_ms,
+            full.latency_ms
+        );
+        assert!((near.latency_ms - true_ms).abs() < 1.0);
+        assert!(near.curve.is_empty());
+        assert_consistent(&near);
+        let outside = estimate_latency_near(&sessions, 100.0, &opts);
+        assert!(matches!(outside, Err(Error::BadOption { .. })));
     }
 
     #[test]

@@ -64,7 +64,9 @@ pub use interp::{
     DEFAULT_MAX_GAP_NS, DEFAULT_MAX_GAP_PERIODS, GapLimit, Interpolated, Session, TruthNoise,
     interpolate, interpolate_kinematics, normalised_weights, pair_at_latency, truth_variances,
 };
-pub use latency::{LatencyEstimate, LatencyOptions, estimate_latency, register_at_latency};
+pub use latency::{
+    LatencyEstimate, LatencyOptions, estimate_latency, estimate_latency_near, register_at_latency,
+};
 pub use pose::{Pose, PoseJson, Stamped};
 pub use registration::{
     PosePair, Registration, RegistrationOptions, ResidualStats, RobustLoss, refine_registration,

@@ -8,8 +8,8 @@ use emcal_math::field::{
 };
 use emcal_math::registration::{self, PosePair, Registration, RegistrationOptions};
 use emcal_math::{
-    LatencyEstimate, LatencyOptions, Session, TruthNoise, estimate_latency, normalised_weights,
-    pair_at_latency, truth_variances,
+    LatencyEstimate, LatencyOptions, Session, TruthNoise, estimate_latency, estimate_latency_near,
+    normalised_weights, pair_at_latency, truth_variances,
 };
 
 use super::options::{FitOptions, ORIENTATION_WEIGHT_MM_PER_RAD, REFINE_LATENCY_SPAN_MS, RefineOn};
@@ -293,9 +293,10 @@ pub fn refine(
     spec: &ModelSpec,
     progress: &mut dyn FnMut(&str),
 ) -> Result<()> {
+    let mut latency_still = false;
     for round in 1..=options.refine_rounds {
         progress(&format!("refining registration and field (round {round})"));
-        if !refine_round(inputs, options, state, spec, round)? {
+        if !refine_round(inputs, options, state, spec, round, &mut latency_still)? {
             break;
         }
         if round == options.refine_rounds || state.samples.len() < MIN_FIT_SAMPLES {
@@ -305,19 +306,28 @@ pub fn refine(
     Ok(())
 }
 
+/// A latency re-estimate that moved by less than this (ms, a tenth of the latency search's 0.1 ms
+/// tolerance) is final: the later rounds keep it (refinement rounds stop what no longer moves).
+pub const LATENCY_STILL_MS: f64 = 0.01;
+
 /// One round; `false` when its registration failed (the state keeps the previous one).
+/// `latency_still`: the last re-estimate moved less than [`LATENCY_STILL_MS`] (then this round
+/// keeps the latency; set here for the next round).
 fn refine_round(
     inputs: &Inputs<'_>,
     options: &FitOptions,
     state: &mut State,
     spec: &ModelSpec,
     round: usize,
+    latency_still: &mut bool,
 ) -> Result<bool> {
     let model = fit_model(spec, &state.samples, &FieldOptions::default())
         .map_err(|e| Error::model_fit(spec, "", e))?;
     let corrector = Corrector::new(model, SafetyBound::from_samples(&state.samples));
-    if options.latency_ms.is_none() {
+    if options.latency_ms.is_none() && !*latency_still {
+        let before = state.latency_ms;
         refine_latency(&inputs.all_sessions, &corrector, state, round);
+        *latency_still = (state.latency_ms - before).abs() < LATENCY_STILL_MS;
     }
     // The registration of a round uses every corrected frame by default: with a separate
     // registration log of a few static poses, its re-registration alone settles where the
@@ -350,7 +360,9 @@ fn refine_round(
     Ok(true)
 }
 
-/// The latency re-estimated on the corrected frames, in a narrow range around the current one.
+/// The latency re-estimated on the corrected frames, in a narrow range around the current one
+/// (`emcal_math::estimate_latency_near`: the final pass of the search, started at the current
+/// latency, without a coarse scan).
 fn refine_latency(sessions: &[Session], corrector: &Corrector, state: &mut State, round: usize) {
     let corrected = corrected_sessions(sessions, corrector);
     let opts = LatencyOptions::default()
@@ -359,7 +371,7 @@ fn refine_latency(sessions: &[Session], corrector: &Corrector, state: &mut State
             state.latency_ms + REFINE_LATENCY_SPAN_MS,
         )
         .with_step_ms(1.0);
-    match estimate_latency(&corrected, &opts) {
+    match estimate_latency_near(&corrected, state.latency_ms, &opts) {
         Ok(est) => {
             state.latency_ms = est.latency_ms;
             // The report keeps round 0's wide scan of the raw frames and shows the last round's
