@@ -133,8 +133,25 @@ fn read(path: &Path) -> Result<LogData> {
             });
         }
     }
-    log.serial = crate::serial::read_serial(path)?;
+    log.serial = serial_of(stream.metadata());
     Ok(log)
+}
+
+/// The serial number in a log's metadata maps (as [`crate::serial::read_serial`], from the maps
+/// the frame pass collected): `device_serial` of the first map that has one, else the first
+/// `NDI S/N` line in any value.
+fn serial_of(maps: &[std::collections::BTreeMap<String, String>]) -> Option<String> {
+    let direct = maps.iter().find_map(|map| {
+        map.get("device_serial")
+            .filter(|s| !s.trim().is_empty())
+            .map(|s| s.trim().to_string())
+    });
+    direct.or_else(|| {
+        maps.iter().find_map(|map| {
+            map.values()
+                .find_map(|v| crate::serial::serial_from_text(v))
+        })
+    })
 }
 
 /// Observation constructors shared by the unit tests of this crate.

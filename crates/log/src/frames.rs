@@ -70,6 +70,7 @@ pub struct FrameStream<R: Read> {
     topics: Vec<String>,
     recent: HashMap<(usize, u8), RecentFrames>,
     duplicates: Vec<u64>,
+    metadata: Vec<BTreeMap<String, String>>,
 }
 
 impl FrameStream<File> {
@@ -87,7 +88,14 @@ impl<R: Read> FrameStream<R> {
             topics: topics.iter().map(|t| (*t).to_owned()).collect(),
             recent: HashMap::new(),
             duplicates: vec![0; topics.len()],
+            metadata: Vec::new(),
         }
+    }
+
+    /// The key-value maps of the metadata records passed so far, in file order (a session's
+    /// metadata is a few small records: they are kept so that one pass over the log serves both).
+    pub fn metadata(&self) -> &[BTreeMap<String, String>] {
+        &self.metadata
     }
 
     /// Tool records dropped as repeats so far (all topics).
@@ -115,8 +123,13 @@ impl<R: Read> Iterator for FrameStream<R> {
 
     fn next(&mut self) -> Option<Result<FrameMessage>> {
         loop {
-            let message = match self.reader.next()? {
-                Ok(m) => m,
+            let message = match self.reader.next_record()? {
+                Ok(LogRecord::Message(m)) => m,
+                Ok(LogRecord::Metadata { map, .. }) => {
+                    self.metadata.push(map);
+                    continue;
+                }
+                Ok(LogRecord::Attachment { .. }) => continue,
                 Err(e) => return Some(Err(e)),
             };
             let Some(topic_index) = self.topics.iter().position(|t| t == message.topic()) else {
