@@ -219,6 +219,11 @@ fn a_bad_crc_reaches_the_client_exactly_as_bad() {
         let n = s.len();
         assert_eq!(g.len(), n);
         assert_eq!(&g[..6], &s[..6], "header unchanged");
+        if k % 2 == 1 {
+            // Reliability 5: a reply with a bad CRC goes out as the device sent it.
+            assert_eq!(g, s, "reply {k}: a bad CRC reaches the client byte-exact");
+            continue;
+        }
         let (body_s, body_g) = (&s[6..n - 2], &g[6..n - 2]);
         assert_ne!(body_s, body_g, "reply {k}: the pose was corrected");
         let crc_s = u16::from_le_bytes([s[n - 2], s[n - 1]]);

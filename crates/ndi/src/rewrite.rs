@@ -1,12 +1,18 @@
-//! Cut-through rewriting of the poses in BX and TX replies, for the correcting proxy.
+//! Rewriting of the poses in BX and TX replies, for the correcting proxy.
 //!
-//! The rewriter is fed the bytes of one reply in arbitrary chunks, as they arrive from the device, and
-//! writes bytes into the caller's buffer as early as allowed: bytes that need no change go out at once;
-//! the seven pose fields of a valid tool are held only until that tool's pose is complete, then the
-//! corrector is called and the (possibly rewritten) fields go out; the CRC is held until the body ends.
-//! The length never changes. The outgoing CRC is `crc_in ⊕ CRC(body_in) ⊕ CRC(body_out)`: CRC-16/ARC
-//! with init 0 and no final XOR is linear over messages of equal length, so a right CRC stays right and
-//! a device's wrong CRC stays exactly as wrong.
+//! The rewriter is fed the bytes of one reply in arbitrary chunks, as they arrive from the device. A
+//! reply it may rewrite (started as [`RewriteFormat::Bx`] or [`RewriteFormat::Tx`]) is held whole, in
+//! a fixed buffer allocated once ([`MAX_HELD`] bytes), until its CRC is known: the corrector is
+//! called as each valid tool's pose completes, and when the reply ends
+//! - with a right CRC, the rewritten reply goes out (its CRC refitted);
+//! - with a wrong CRC, the bytes the device sent go out byte-exact (the client sees exactly the
+//!   device's bad CRC, and nothing computed from corrupted bytes reaches it).
+//!
+//! A client cannot use a reply before its last byte, so the price is the write of the held bytes at
+//! the end. A reply cut short stays held until [`PoseRewriter::flush`] (or the next
+//! [`PoseRewriter::start`]) lets its bytes out unchanged; what follows passes through. The length
+//! never changes. The outgoing CRC is `crc_in ⊕ CRC(body_in) ⊕ CRC(body_out)`: CRC-16/ARC with init 0
+//! and no final XOR is linear over messages of equal length.
 //!
 //! Anything that is not a well-formed reply (an ASCII `ERROR` to BX, a bad header CRC, an implausible
 //! length, an unknown status) passes through unchanged until [`PoseRewriter::start`] is called for the
@@ -35,9 +41,13 @@ use crate::crc::{Crc16, crc16};
 use crate::error::{Error, Result};
 use crate::hex::{parse_hex, write_hex};
 
-/// The most bytes the rewriter ever holds back; `push` needs `input.len() + held()` bytes of output
-/// room, which is at most `input.len() + MAX_HELD`.
-pub const MAX_HELD: usize = 64;
+/// The most bytes the rewriter ever holds back: the longest BX reply it rewrites (header, a
+/// 32 KiB body, CRC), more than the longest ASCII reply the reply framer accepts. `push` needs
+/// `input.len() + held()` bytes of output room, at most `input.len() + MAX_HELD`. A reply longer
+/// than this passes through unchanged from the byte that does not fit.
+pub const MAX_HELD: usize = HEADER_LEN + MAX_BODY + 2;
+/// The most bytes one input byte releases from the inner rewriter (a TX pose and the CRC tail).
+const STEP_MAX: usize = 2 * POSE_TEXT_LEN + 16;
 
 /// BX pose: 7 little-endian f32.
 const BX_POSE_LEN: usize = 28;
@@ -102,9 +112,16 @@ pub struct PoseRewriter {
     ring_out: Ring,
     changed: bool,
     complete: bool,
-    /// Bytes still held from the previous reply when `start` was called; they go out first.
-    pending: [u8; MAX_HELD],
+    /// The reply held so far, as it came (`raw`) and as rewritten (`cooked`, never longer).
+    raw: Box<[u8]>,
+    raw_len: usize,
+    cooked: Box<[u8]>,
+    cooked_len: usize,
+    /// Bytes at the front of `raw` left from the previous reply when `start` was called: they go
+    /// out first, unchanged.
     pending_len: usize,
+    /// Whether the reply that ended had a right CRC.
+    crc_ok: bool,
     /// Port status bits set on every tool whose pose the callback changed ([`Self::set_status_flags`]).
     status_flags: u32,
     /// Whether the tool being passed changed (its port status takes `status_flags`).
@@ -192,8 +209,12 @@ impl PoseRewriter {
             ring_out: Ring::default(),
             changed: false,
             complete: false,
-            pending: [0; MAX_HELD],
+            raw: vec![0; MAX_HELD].into_boxed_slice(),
+            raw_len: 0,
+            cooked: vec![0; MAX_HELD].into_boxed_slice(),
+            cooked_len: 0,
             pending_len: 0,
+            crc_ok: false,
             status_flags: 0,
             flag_tool: false,
             tx_after: 0,
@@ -236,14 +257,8 @@ impl PoseRewriter {
     /// Get ready for the reply to the command just sent. Bytes still held from an unfinished previous
     /// reply are not lost: they go out unchanged, first, at the next `push` or `flush`.
     pub fn start(&mut self, format: RewriteFormat) {
-        let mut pending = self.pending;
-        let mut o = Out {
-            buf: &mut pending[self.pending_len..],
-            n: 0,
-        };
-        self.drain_held(&mut o);
-        self.pending_len += o.n;
-        self.pending = pending;
+        self.pending_len = self.raw_len;
+        self.cooked_len = 0;
         self.state = match format {
             RewriteFormat::Bx => State::BxHeader { got: 0 },
             RewriteFormat::Tx => State::Tx(TxBody::Count { got: 0, value: 0 }),
@@ -255,20 +270,19 @@ impl PoseRewriter {
         self.ring_out.clear();
         self.changed = false;
         self.complete = false;
+        self.crc_ok = false;
+    }
+
+    /// Drop every held byte (they were meant for a client that left) and pass through.
+    pub fn discard(&mut self) {
+        self.start(RewriteFormat::Passthrough);
+        self.raw_len = 0;
+        self.pending_len = 0;
     }
 
     /// Bytes currently held back.
     pub fn held(&self) -> usize {
-        let pose = match self.state {
-            State::BxBody {
-                parse: BxBody::Pose { got, .. },
-                ..
-            } => got,
-            State::BxCrc { got } => got,
-            State::Tx(TxBody::Pose { got, .. }) => got,
-            _ => 0,
-        };
-        self.pending_len + pose + self.ring_out.len
+        self.raw_len
     }
 
     /// Whether the reply has ended (body CRC or final CR seen).
@@ -276,14 +290,19 @@ impl PoseRewriter {
         self.complete
     }
 
-    /// Whether any output byte of this reply differs from its input byte so far.
+    /// Whether the reply that ended had a right CRC (a reply with a wrong one went out as it came).
+    pub fn crc_ok(&self) -> bool {
+        self.crc_ok
+    }
+
+    /// Whether an output byte of this reply differs from its input byte (so far: of the held
+    /// rewrite; a reply that went out as it came changed nothing).
     pub fn changed(&self) -> bool {
         self.changed
     }
 
     /// Emit every held byte unchanged (e.g. the reply was cut short) and pass everything through
-    /// from here on. A TX reply is complete only at its CR: if it never comes, the CRC characters are
-    /// flushed as they arrived, so poses rewritten earlier in that reply leave it with a wrong CRC. Returns the bytes written; `out` needs [`held`](Self::held) bytes.
+    /// from here on. Returns the bytes written; `out` needs [`held`](Self::held) bytes.
     pub fn flush(&mut self, out: &mut [u8]) -> Result<usize> {
         let need = self.held();
         if out.len() < need {
@@ -293,30 +312,9 @@ impl PoseRewriter {
             });
         }
         let mut o = Out { buf: out, n: 0 };
-        o.put_all(&self.pending[..self.pending_len]);
-        self.pending_len = 0;
-        self.drain_held(&mut o);
+        o.put_all(&self.raw[..self.raw_len]);
+        self.discard();
         Ok(o.n)
-    }
-
-    /// Write the bytes held by the current reply unchanged and switch to pass-through.
-    fn drain_held(&mut self, o: &mut Out<'_>) {
-        // The delay line holds older bytes than a held pose.
-        o.put_all(self.ring_out.as_slice());
-        match self.state {
-            State::BxBody {
-                parse: BxBody::Pose { got, .. },
-                ..
-            }
-            | State::Tx(TxBody::Pose { got, .. }) => {
-                o.put_all(&self.pose[..got]);
-            }
-            State::BxCrc { got } => o.put_all(&self.crc_bytes[..got]),
-            _ => {}
-        }
-        self.ring_out.clear();
-        self.ring_in.clear();
-        self.state = State::Passthrough;
     }
 
     /// Feed reply bytes; the bytes that may go out are written to `out` and their count returned.
@@ -335,12 +333,59 @@ impl PoseRewriter {
             });
         }
         let mut o = Out { buf: out, n: 0 };
-        o.put_all(&self.pending[..self.pending_len]);
-        self.pending_len = 0;
+        if self.pending_len > 0 {
+            o.put_all(&self.raw[..self.pending_len]);
+            self.raw_len = 0;
+            self.pending_len = 0;
+        }
         for &b in input {
-            self.byte(b, &mut o, corrector);
+            if self.state == State::Passthrough {
+                o.put(b);
+            } else {
+                self.held_byte(b, &mut o, corrector);
+            }
         }
         Ok(o.n)
+    }
+
+    /// One byte of a held reply: kept as it came and as rewritten; when the reply ends (or turns
+    /// out not to be one), the rewritten bytes go out if its CRC is right, else the bytes as they
+    /// came.
+    fn held_byte<F>(&mut self, b: u8, o: &mut Out<'_>, corrector: &mut F)
+    where
+        F: FnMut(u8, &mut [f64; 4], &mut [f64; 3]) -> bool,
+    {
+        let Some(slot) = self.raw.get_mut(self.raw_len) else {
+            // Longer than any reply the framer accepts: out as it came, the rest passes through.
+            o.put_all(&self.raw[..self.raw_len]);
+            o.put(b);
+            self.discard();
+            return;
+        };
+        *slot = b;
+        self.raw_len += 1;
+        let mut step = [0u8; STEP_MAX];
+        let mut s = Out {
+            buf: &mut step,
+            n: 0,
+        };
+        self.byte(b, &mut s, corrector);
+        let n = s.n;
+        if let Some(dst) = self.cooked.get_mut(self.cooked_len..self.cooked_len + n) {
+            dst.copy_from_slice(&step[..n]);
+            self.cooked_len += n;
+        }
+        if self.state == State::Passthrough {
+            let rewritten = self.complete && self.crc_ok && self.cooked_len == self.raw_len;
+            if rewritten {
+                o.put_all(&self.cooked[..self.cooked_len]);
+            } else {
+                self.changed = false;
+                o.put_all(&self.raw[..self.raw_len]);
+            }
+            self.raw_len = 0;
+            self.cooked_len = 0;
+        }
     }
 
     fn byte<F>(&mut self, b: u8, o: &mut Out<'_>, corrector: &mut F)
@@ -393,6 +438,7 @@ impl PoseRewriter {
                     self.state = State::BxCrc { got: 1 };
                 } else {
                     let sent = u16::from_le_bytes(self.crc_bytes);
+                    self.crc_ok = sent == self.crc_in.value();
                     let crc = sent ^ self.crc_in.value() ^ self.crc_out.value();
                     o.put_all(&crc.to_le_bytes());
                     self.complete = true;
@@ -648,6 +694,8 @@ impl PoseRewriter {
         let mut tail = [0u8; 4];
         let len = self.ring_out.len;
         tail[..len].copy_from_slice(self.ring_out.as_slice());
+        self.crc_ok = self.ring_in.len == 4
+            && parse_hex(self.ring_in.as_slice()) == Some(u32::from(self.crc_in.value()));
         let delta = self.crc_in.value() ^ self.crc_out.value();
         if delta != 0
             && len == 4

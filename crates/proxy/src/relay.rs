@@ -9,9 +9,10 @@
 //!   While the client's pty is set to a baud other than the device port's, its bytes would arrive
 //!   garbled on a real line; they are not forwarded (as on a wire: the client's own recovery, a break,
 //!   then follows).
-//! - Device → client: every byte goes out as it arrives, through the [`PoseRewriter`], which holds
-//!   only the pose fields of each valid tool until complete (and the body CRC until the body ends).
-//!   The rewriter's callback is the only place a pose is corrected ([`correct_tool`]); it leaves
+//! - Device → client: with a calibration, a BX/TX reply goes through the [`PoseRewriter`], which
+//!   holds it whole (a fixed buffer) until its CRC is known: with a right CRC the corrected reply
+//!   goes out, with a wrong one the device's bytes go out byte-exact (counted, only in the serial
+//!   log). Every other byte goes out as it arrives. The rewriter's callback is the only place a pose is corrected ([`correct_tool`]); it leaves
 //!   each ok tool's outcome and corrected pose in a fixed per-reply buffer ([`Fixes`]). A
 //!   [`ReplyFramer`] fed the same bytes marks the end of each reply: a BX/TX frame with a right CRC
 //!   is decoded once (emcal_ndi's allocation-free `visit` decoders) into the raw record, and the
@@ -383,7 +384,7 @@ impl Relay {
         if self.restore.is_none() {
             self.reset_framing();
             // Held bytes were meant for the client that left (a closed port reads nothing).
-            self.rewriter = PoseRewriter::new();
+            self.rewriter.discard();
         }
     }
 
@@ -474,7 +475,12 @@ impl Relay {
         self.stats.commands += 1;
         self.pending = pending;
         self.framer.expect(expectation);
-        self.rewriter.start(format);
+        // Without a calibration nothing is rewritten, so nothing is held.
+        self.rewriter.start(if self.corrector.is_some() {
+            format
+        } else {
+            RewriteFormat::Passthrough
+        });
         let alarm = self.monitor.as_ref().is_some_and(Monitor::alarm);
         let flags = if alarm && self.options.flag_distortion {
             PARTIALLY_OUT_OF_VOLUME

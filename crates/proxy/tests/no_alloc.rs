@@ -177,6 +177,8 @@ fn assert_relay_does_not_allocate(
         (b"BX:080100EC\r", bx(8)),
         (b"TX:0801C19B\r", tx(4)),
     ];
+    let mut bad = rounds[1].1.clone();
+    bad[20] ^= 0x01;
     let round = |relay: &mut Relay, io: &mut NullIo| {
         for (cmd, reply) in &rounds {
             relay.on_client_bytes(cmd, None, io).expect("command");
@@ -188,6 +190,17 @@ fn assert_relay_does_not_allocate(
                 relay.on_device_bytes(b, Instant::now(), io).expect("byte");
             }
         }
+        // A byte flipped inside a pose (bad CRC: the held bytes go out as they came), and a
+        // reply cut short inside a pose (flushed by the next command).
+        let (cmd, reply) = &rounds[1];
+        relay.on_client_bytes(cmd, None, io).expect("command");
+        relay
+            .on_device_bytes(&bad, Instant::now(), io)
+            .expect("bad reply");
+        relay.on_client_bytes(cmd, None, io).expect("command");
+        relay
+            .on_device_bytes(&reply[..30], Instant::now(), io)
+            .expect("cut reply");
     };
     round(&mut relay, &mut io);
 
@@ -197,6 +210,7 @@ fn assert_relay_does_not_allocate(
     }
     let during = allocations() - before;
     assert_eq!(during, 0, "the relay allocated {during} times");
+    assert_eq!(relay.stats().bad_crc_replies, 201);
     assert_eq!(io.frames, 201 * 6);
     assert_eq!(io.corrected_frames, io.frames);
     let c = relay.stats().correction;

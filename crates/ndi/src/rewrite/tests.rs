@@ -90,22 +90,59 @@ fn bx_correction_keeps_length_and_fixes_crc() {
     assert_eq!(after.system_status, before.system_status);
 }
 
+/// A reply whose body CRC turns out wrong goes out as the device sent it (nothing rewritten from
+/// corrupted bytes), though the corrector saw its poses.
 #[test]
-fn bx_wrong_crc_stays_exactly_as_wrong() {
+fn bx_with_a_wrong_crc_goes_out_byte_exact() {
     let mut input = guide_example_bytes();
     let n = input.len();
     input[n - 2] ^= 0x5A;
-    let (out, _) = run(RewriteFormat::Bx, &input, &[], shift);
-    let body = |b: &[u8]| crc16(&b[6..n - 2]);
-    let carried = |b: &[u8]| u16::from_le_bytes([b[n - 2], b[n - 1]]);
-    assert_ne!(body(&out), body(&input));
-    assert_eq!(carried(&out) ^ body(&out), carried(&input) ^ body(&input));
-    assert_eq!(carried(&out) ^ body(&out), 0x005A);
+    for cuts in [&[][..], &[7, 40, 93], &[n - 1]] {
+        let mut calls = 0;
+        let (out, complete) = run(RewriteFormat::Bx, &input, cuts, |h, q, t| {
+            calls += 1;
+            shift(h, q, t)
+        });
+        assert!(complete);
+        assert_eq!(calls, 2);
+        assert_eq!(out, input);
+    }
+    // A byte flipped inside a pose (the body CRC then wrong): byte-exact too.
+    let mut input = guide_example_bytes();
+    input[20] ^= 0x01;
+    let mut rw = PoseRewriter::new();
+    rw.start(RewriteFormat::Bx);
+    let mut out = [0u8; 256];
+    let k = rw.push(&input, &mut out, &mut shift).unwrap();
+    assert_eq!(&out[..k], &input[..]);
+    assert!(rw.is_complete() && !rw.crc_ok() && !rw.changed());
+}
+
+/// The same for TX: a wrong CRC, or a character flipped inside a pose, reaches the client as sent.
+#[test]
+fn tx_with_a_wrong_crc_goes_out_byte_exact() {
+    let good = OBSERVED.to_vec();
+    let n = good.len();
+    let mut bad_crc = good.clone();
+    bad_crc[n - 2] = if bad_crc[n - 2] == b'0' { b'1' } else { b'0' };
+    let mut bad_pose = good.clone();
+    bad_pose[10] = if bad_pose[10] == b'3' { b'4' } else { b'3' };
+    for input in [bad_crc, bad_pose] {
+        for cuts in [&[][..], &[5, 30, n - 1]] {
+            let (out, complete) = run(RewriteFormat::Tx, &input, cuts, shift);
+            assert!(complete);
+            assert_eq!(out, input);
+        }
+    }
+    let (out, _) = run(RewriteFormat::Tx, &good, &[], shift);
+    assert_ne!(out, good);
+    assert!(crate::reply::ascii_crc_ok(&out));
 }
 
 #[test]
-fn bx_cut_through_holds_only_the_pose() {
+fn bx_is_held_whole_until_its_crc() {
     let input = guide_example_bytes();
+    let len = input.len();
     let mut rw = PoseRewriter::new();
     rw.start(RewriteFormat::Bx);
     let mut out = [0u8; 256];
@@ -114,25 +151,41 @@ fn bx_cut_through_holds_only_the_pose() {
         calls += 1;
         shift(h, q, t)
     };
-    // Header, count, handle, status and 27 of 28 pose bytes: all but the pose go out.
-    let n = rw.push(&input[..9 + 27], &mut out, &mut c).unwrap();
-    assert_eq!(n, 9);
-    assert_eq!(&out[..9], &input[..9]);
-    assert_eq!(rw.held(), 27);
-    // The last pose byte releases the (rewritten) pose; then RMS etc. stream through.
-    let n = rw.push(&input[36..40], &mut out, &mut c).unwrap();
-    assert_eq!(n, 28 + 3);
-    assert_eq!(rw.held(), 0);
-    assert_eq!(&out[28..31], &input[37..40]);
-    // The body CRC is held until both bytes are in.
-    let n = rw.push(&input[40..94], &mut out, &mut c).unwrap();
-    assert_eq!(n, 54 - 1);
+    // Header, count, handle, status and the first pose: nothing goes out, all is held.
+    let n = rw.push(&input[..40], &mut out, &mut c).unwrap();
+    assert_eq!((n, rw.held()), (0, 40));
+    let n = rw.push(&input[40..len - 1], &mut out, &mut c).unwrap();
+    assert_eq!((n, rw.held()), (0, len - 1));
     assert!(!rw.is_complete());
-    let n = rw.push(&input[94..], &mut out, &mut c).unwrap();
-    assert_eq!(n, 2);
-    assert!(rw.is_complete());
-    assert!(rw.changed());
+    // The last CRC byte releases the whole (rewritten) reply, CRC right.
+    let n = rw.push(&input[len - 1..], &mut out, &mut c).unwrap();
+    assert_eq!((n, rw.held()), (len, 0));
+    assert!(rw.is_complete() && rw.crc_ok() && rw.changed());
+    assert!(BxReply::decode(&out[..n]).is_ok());
+    assert_ne!(&out[..n], &input[..]);
     assert_eq!(calls, 2);
+    // A reply cut short: flush lets the held bytes out as they came; what follows passes through.
+    rw.start(RewriteFormat::Bx);
+    assert_eq!(rw.push(&input[..50], &mut out, &mut shift).unwrap(), 0);
+    let n = rw.flush(&mut out).unwrap();
+    assert_eq!(&out[..n], &input[..50]);
+    let n = rw.push(&input[50..], &mut out, &mut shift).unwrap();
+    assert_eq!(&out[..n], &input[50..]);
+    // Held bytes of an unfinished reply go out first, unchanged, after the next start.
+    rw.start(RewriteFormat::Bx);
+    assert_eq!(rw.push(&input[..30], &mut out, &mut shift).unwrap(), 0);
+    rw.start(RewriteFormat::Bx);
+    assert_eq!(rw.held(), 30);
+    let n = rw.push(&input, &mut out, &mut shift).unwrap();
+    assert_eq!(n, 30 + len);
+    assert_eq!(&out[..30], &input[..30]);
+    assert!(BxReply::decode(&out[30..n]).is_ok());
+    // `discard` drops them.
+    rw.start(RewriteFormat::Bx);
+    assert_eq!(rw.push(&input[..30], &mut out, &mut shift).unwrap(), 0);
+    rw.discard();
+    assert_eq!(rw.held(), 0);
+    assert_eq!(rw.flush(&mut out).unwrap(), 0);
 }
 
 #[test]
@@ -222,25 +275,40 @@ fn tx_correction_reencodes_fixed_width_and_fixes_crc() {
 }
 
 #[test]
-fn tx_cut_through() {
+fn tx_is_held_whole_until_its_cr() {
     let mut rw = PoseRewriter::new();
     rw.start(RewriteFormat::Tx);
     let mut out = [0u8; 256];
-    // "020A" then 44 of the 45 pose characters: only "020A" minus the 4-byte CRC delay line is out.
-    let n = rw
-        .push(&OBSERVED[..4 + 44], &mut out, &mut identity)
-        .unwrap();
-    assert_eq!(n, 0);
-    assert_eq!(rw.held(), 44 + 4);
-    let n = rw.push(&OBSERVED[48..49], &mut out, &mut identity).unwrap();
-    // The whole pose is released; the last 4 characters wait in the CRC delay line.
-    assert_eq!(n, 45);
-    assert_eq!(&out[..45], &OBSERVED[..45]);
-    assert_eq!(rw.held(), 4);
+    let n = OBSERVED.len();
+    assert_eq!(
+        rw.push(&OBSERVED[..n - 1], &mut out, &mut identity)
+            .unwrap(),
+        0
+    );
+    assert_eq!(rw.held(), n - 1);
+    // The CR releases it; the output room must cover the held bytes.
     assert!(
-        rw.push(&OBSERVED[49..], &mut [0u8; 10], &mut identity)
+        rw.push(&OBSERVED[n - 1..], &mut [0u8; 10], &mut identity)
             .is_err()
     );
+    let k = rw
+        .push(&OBSERVED[n - 1..], &mut out, &mut identity)
+        .unwrap();
+    assert_eq!(&out[..k], OBSERVED);
+    assert!(rw.is_complete() && rw.crc_ok());
+}
+
+/// A reply longer than the hold passes through as it came, from the byte that does not fit.
+#[test]
+fn a_reply_longer_than_the_hold_passes_through() {
+    let mut rw = PoseRewriter::new();
+    rw.start(RewriteFormat::Tx);
+    let mut out = vec![0u8; 2 * MAX_HELD];
+    let junk = vec![b'A'; MAX_HELD + 10];
+    let n = rw.push(&junk, &mut out, &mut shift).unwrap();
+    assert_eq!(n, junk.len());
+    assert_eq!(&out[..n], &junk[..]);
+    assert_eq!(rw.held(), 0);
 }
 
 fn mutate(mut bytes: Vec<u8>, edits: &[(usize, u8)]) -> Vec<u8> {

@@ -24,6 +24,17 @@ struct Mock {
     serial: Vec<(SerialDirection, Vec<u8>)>,
 }
 
+impl Mock {
+    /// The device bytes in the serial log, in order.
+    fn device_bytes_logged(&self) -> Vec<u8> {
+        self.serial
+            .iter()
+            .filter(|(d, _)| *d == SerialDirection::FromDevice)
+            .flat_map(|(_, b)| b.iter().copied())
+            .collect()
+    }
+}
+
 impl RelayIo for Mock {
     fn to_device(&mut self, bytes: &[u8]) -> io::Result<()> {
         self.device.extend_from_slice(bytes);
@@ -228,28 +239,47 @@ fn corrected_tx_in_one_byte_chunks() {
     assert!((t[0] - 9.5).abs() < 0.011);
 }
 
+/// Finding 5: a reply whose CRC is wrong reaches the client byte-exact (the device's bad CRC, no
+/// pose rewritten from corrupted bytes), is in the serial log, counted, and makes no frame.
 #[test]
-fn bad_body_crc_reaches_the_client_exactly_as_wrong() {
+fn bad_body_crc_reaches_the_client_byte_exact() {
+    let good = bx_reply();
+    let n = good.len();
+    let mut wrong_crc = good.clone();
+    wrong_crc[n - 1] ^= 0x5A;
+    // One bit flipped inside the first tool's x (a pose the corrector would rewrite).
+    let mut flipped_pose = good.clone();
+    flipped_pose[9 + 16] ^= 0x01;
+    for (k, reply) in [wrong_crc, flipped_pose].iter().enumerate() {
+        for bytewise in [false, true] {
+            let mut r = relay(Some(corrector()));
+            let mut io = Mock::default();
+            r.on_client_bytes(b"BX:080100EC\r", None, &mut io).unwrap();
+            if bytewise {
+                feed_bytewise(&mut r, reply, &mut io);
+            } else {
+                r.on_device_bytes(reply, Instant::now(), &mut io).unwrap();
+            }
+            assert_eq!(&io.client, reply, "case {k}: the device's bytes exactly");
+            assert_eq!(
+                &io.device_bytes_logged(),
+                reply,
+                "case {k}: in the serial log"
+            );
+            assert!(
+                io.frames.is_empty(),
+                "case {k}: no frame from corrupt bytes"
+            );
+            assert_eq!(r.stats().bad_crc_replies, 1);
+        }
+    }
+    // The same reply with its CRC right is corrected (the test above would see a change).
     let mut r = relay(Some(corrector()));
     let mut io = Mock::default();
     r.on_client_bytes(b"BX:080100EC\r", None, &mut io).unwrap();
-    let mut reply = bx_reply();
-    let n = reply.len();
-    reply[n - 1] ^= 0x5A;
-    feed_bytewise(&mut r, &reply, &mut io);
-    let got = &io.client;
-    let body_in = &reply[6..n - 2];
-    let body_out = &got[6..n - 2];
-    let crc_in = u16::from_le_bytes([reply[n - 2], reply[n - 1]]);
-    let crc_out = u16::from_le_bytes([got[n - 2], got[n - 1]]);
-    assert_ne!(body_in, body_out);
-    assert_eq!(crc_out ^ crc16(body_out), crc_in ^ crc16(body_in));
-    assert_ne!(crc_out, crc16(body_out), "still wrong");
-    assert!(
-        io.frames.is_empty(),
-        "a corrupt reply is not logged as a frame"
-    );
-    assert_eq!(r.stats().bad_crc_replies, 1);
+    r.on_device_bytes(&good, Instant::now(), &mut io).unwrap();
+    assert_ne!(io.client, good);
+    assert_eq!(io.frames.len(), 1);
 }
 
 #[test]
@@ -707,7 +737,7 @@ fn tx_with_data_after_disabled_is_logged_and_undecodable_replies_counted() {
 }
 
 /// A correcting relay after `BX` and the first 20 bytes of its reply (cut inside the first pose:
-/// 11 pose bytes held, 9 bytes out).
+/// all 20 held, none out).
 fn cut_inside_the_first_pose() -> (Vec<u8>, Relay, Mock) {
     let reply = bx_reply();
     let mut r = relay(Some(corrector()));
@@ -724,7 +754,7 @@ fn cut_inside_the_first_pose() -> (Vec<u8>, Relay, Mock) {
 #[test]
 fn held_bytes_of_a_reply_cut_short_go_out_before_the_next_command() {
     let (reply, mut r, mut io) = cut_inside_the_first_pose();
-    assert_eq!(io.client, &reply[..9]);
+    assert!(io.client.is_empty());
     r.on_client_bytes(b"TX:0801C19B\r", None, &mut io).unwrap();
     assert_eq!(
         io.client,
@@ -750,7 +780,7 @@ fn held_bytes_of_a_reply_cut_short_go_out_when_the_device_goes_quiet() {
     r.on_device_bytes(&reply[..20], at, &mut io).unwrap();
     assert_eq!(r.deadline(), Some(at + HELD_FLUSH_QUIET));
     r.poll(at + HELD_FLUSH_QUIET / 2, &mut io).unwrap();
-    assert_eq!(io.client, &reply[..9], "a short pause inside a reply holds");
+    assert!(io.client.is_empty(), "a short pause inside a reply holds");
     r.poll(at + HELD_FLUSH_QUIET, &mut io).unwrap();
     assert_eq!(io.client, &reply[..20], "quiet: delivered unchanged");
     assert_eq!(r.deadline(), None);
@@ -769,7 +799,7 @@ fn held_bytes_go_to_the_client_that_was_waiting_for_them_only() {
     r.client_changed();
     assert_eq!(r.deadline(), None, "nothing held for the new client");
     r.on_client_bytes(b"TX:0801C19B\r", None, &mut io).unwrap();
-    assert_eq!(io.client, &reply[..9]);
+    assert!(io.client.is_empty(), "{:?}", reply.len());
     // The device vanishes inside a reply and is reopened: the bytes wait for the next command.
     let (reply, mut r, mut io) = cut_inside_the_first_pose();
     r.device_reopened(DEFAULT_BAUD);
