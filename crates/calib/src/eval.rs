@@ -177,7 +177,7 @@ pub fn evaluate_frames(
         let before = error_of(&pair.em, &truth);
         let (corrected, outcome) = corrector.correct(&pair.em);
         let after = match outcome {
-            Outcome::Corrected => corrected,
+            Outcome::Corrected | Outcome::Tapered => corrected,
             Outcome::OutsideBox => {
                 ev.frames_outside += 1;
                 pair.em

@@ -13,14 +13,17 @@
 //! ([`Outcome::OutsideOrientations`], never clamped). Uncorrected poses are returned
 //! bit-identical.
 //!
-//! Continuity ([`edge_taper`], opt-in with [`Corrector::with_edge_taper`]): where the correction
-//! stops (the box's faces, the safety bound) it would jump from the whole correction to none, and
-//! a tool crossing a face would jump by it. With a taper the correction is scaled down smoothly to
-//! zero over [`Corrector::edge_taper_mm`] inside each face (at most a tenth of the box's width on
-//! that axis; not when clamping, which has no face), and over the last [`BOUND_TAPER`] of the
-//! safety bound. The fit's own data lie below `1 / BOUND_FACTOR` of the bound, so the bound's
-//! taper never touches them. The per-frame path ([`Corrector::correct`], [`Corrector::correct_ndi`])
-//! allocates nothing (tested with a counting allocator).
+//! Continuity (on by default, [`Corrector::edge_taper_mm`]): where the correction stops it would
+//! jump from the whole correction to none, and a tool crossing the box's face or the bound would
+//! jump by it. So the correction is faded *outside* what the fit covers, never inside: full inside
+//! the box and below the bound (bit for bit as without the taper); beyond a face, the model at the
+//! nearest point of the box, scaled down smoothly to zero over [`Corrector::edge_taper_mm`] outside
+//! each face (at most a tenth of the box's width on that axis; [`outer_taper`]); beyond the bound
+//! `B`, a correction of size `2B − |ê|` (position and orientation each, the smaller scale of the
+//! two), so the output is continuous and reaches no correction at `2B` ([`bound_scale`]). Frames so
+//! treated are [`Outcome::Tapered`] (reason `edge_taper` in the log). With clamping there is no
+//! face; the bound's rule still applies. The per-frame path ([`Corrector::correct`],
+//! [`Corrector::correct_ndi`]) allocates nothing (tested with a counting allocator).
 
 use nalgebra::{Point3, Quaternion, Translation3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
@@ -40,12 +43,9 @@ pub const BOUND_MARGIN_MM: f64 = 1.0;
 /// Added to the orientation bound (degrees).
 pub const BOUND_MARGIN_DEG: f64 = 0.5;
 
-/// Default of [`Corrector::edge_taper_mm`]: the correction reaches zero at the box's face over
-/// this depth, mm.
+/// Default of [`Corrector::edge_taper_mm`]: beyond a face of the box the correction fades to
+/// zero over this distance, mm.
 pub const EDGE_TAPER_MM: f64 = 10.0;
-/// The fraction of the safety bound over which the correction tapers to zero before the bound
-/// (from `1 − BOUND_TAPER` of it to all of it).
-pub const BOUND_TAPER: f64 = 0.2;
 
 /// `3s² − 2s³` of `s` clamped to `[0, 1]`: 0 at 0, 1 at 1, flat at both ends.
 fn smoothstep(s: f64) -> f64 {
@@ -53,34 +53,37 @@ fn smoothstep(s: f64) -> f64 {
     s * s * (3.0 - 2.0 * s)
 }
 
-/// The weight in `[0, 1]` of the correction at `p` in `bounds`: 1 deeper than `margin_mm` inside
-/// every face, falling smoothly (C¹) to 0 on the faces; the margin is at most a tenth of the
-/// box's width on each axis. 1 everywhere for a margin of 0; 0 outside the box.
-pub fn edge_taper(bounds: &Aabb, p: &Point3<f64>, margin_mm: f64) -> f64 {
-    if margin_mm.is_nan() || margin_mm <= 0.0 {
-        return 1.0;
-    }
+/// The weight in `[0, 1]` of the correction at `p` for `bounds`: 1 inside the box, falling
+/// smoothly (C¹) to 0 at `margin_mm` outside each face; the margin is at most a tenth of the box's
+/// width on each axis. 0 outside the box for a margin of 0 (or NaN).
+pub fn outer_taper(bounds: &Aabb, p: &Point3<f64>, margin_mm: f64) -> f64 {
     let w = bounds.widths();
     (0..3).fold(1.0, |acc, i| {
-        let m = margin_mm.min(0.1 * w[i]);
-        if m <= 0.0 {
+        let beyond = (bounds.min[i] - p[i]).max(p[i] - bounds.max[i]);
+        if beyond <= 0.0 {
             return acc;
         }
-        let depth = (p[i] - bounds.min[i]).min(bounds.max[i] - p[i]);
-        acc * smoothstep(depth / m)
+        let m = margin_mm.min(0.1 * w[i]);
+        if m.is_nan() || m <= 0.0 {
+            return 0.0;
+        }
+        acc * smoothstep(1.0 - beyond / m)
     })
 }
 
-/// The weight in `[0, 1]` of a predicted error `[e; r]` (mm, rad) under `bound`: 1 up to
-/// `1 − BOUND_TAPER` of the bound (position and orientation each), falling smoothly to 0 at it.
-pub fn bound_taper(bound: &SafetyBound, pred: &[f64; 6]) -> f64 {
+/// The scale in `[0, 1]` of a predicted error `[e; r]` (mm, rad) under `bound` `B`: 1 up to `B`;
+/// beyond it `(2B − |e|) / |e|`, so the correction applied is `2B − |e|` (continuous at `B`, zero
+/// at `2B` and beyond); the smaller of the position and orientation scales.
+pub fn bound_scale(bound: &SafetyBound, pred: &[f64; 6]) -> f64 {
     let e = Vector3::new(pred[0], pred[1], pred[2]).norm();
     let r = Vector3::new(pred[3], pred[4], pred[5]).norm().to_degrees();
     let of = |v: f64, b: f64| {
-        if b > 0.0 {
-            smoothstep((1.0 - v / b) / BOUND_TAPER)
-        } else {
+        if v <= b {
             1.0
+        } else if v.is_finite() {
+            ((2.0 * b - v) / v).max(0.0)
+        } else {
+            0.0
         }
     };
     of(e, bound.position_mm).min(of(r, bound.orientation_deg))
@@ -149,6 +152,17 @@ pub enum Outcome {
     /// The raw pose was not a pose (non-finite numbers, zero quaternion); unchanged. Report it as
     /// `not_ok`.
     Invalid,
+    /// Partially corrected (reason `edge_taper`): outside the box within the taper's margin, or a
+    /// correction past the safety bound below twice it; the pose moved by part of the correction,
+    /// so that it stays continuous where the correction stops (see the module docs).
+    Tapered,
+}
+
+impl Outcome {
+    /// Whether the pose was moved ([`Outcome::Corrected`] or [`Outcome::Tapered`]).
+    pub fn moves_pose(self) -> bool {
+        matches!(self, Outcome::Corrected | Outcome::Tapered)
+    }
 }
 
 /// Applies a fitted error field to poses.
@@ -161,11 +175,11 @@ pub struct Corrector {
     /// Outside the box, correct with the field at the nearest point of the box instead of passing
     /// the pose unchanged.
     pub clamp_outside: bool,
-    /// Depth inside the box's faces over which the correction tapers to zero ([`edge_taper`]),
-    /// mm; 0 (the default) turns both tapers off (the box's and the bound's). The box's taper is
-    /// ignored with [`Corrector::clamp_outside`]. Off by default: a taper inside the box gives up
-    /// part of the correction where the fit has data (the accuracy tests of the workspace lose
-    /// up to several tenths of a mm with [`EDGE_TAPER_MM`]); see `docs/reliability.md`.
+    /// Distance outside the box's faces over which the correction fades to zero ([`outer_taper`],
+    /// mm), also turning on the bound's continuous cap ([`bound_scale`]); [`EDGE_TAPER_MM`] by
+    /// default; 0 turns both off (a pose outside the box or past the bound passes raw, and the
+    /// output jumps there by the whole correction). Inside the box and below the bound it
+    /// changes nothing.
     pub edge_taper_mm: f64,
 }
 
@@ -176,11 +190,11 @@ impl Corrector {
             model,
             bound,
             clamp_outside: false,
-            edge_taper_mm: 0.0,
+            edge_taper_mm: EDGE_TAPER_MM,
         }
     }
 
-    /// Sets [`Corrector::edge_taper_mm`] ([`EDGE_TAPER_MM`] is the depth the tests use).
+    /// Sets [`Corrector::edge_taper_mm`] (0: no taper).
     pub fn with_edge_taper(mut self, margin_mm: f64) -> Corrector {
         self.edge_taper_mm = margin_mm;
         self
@@ -193,18 +207,27 @@ impl Corrector {
     }
 
     /// The predicted error to apply at `p` for a sensor of rotation `rotation` (its axis
-    /// `rotation·ẑ` is read only by orientation-aware models), or why none is applied.
+    /// `rotation·ẑ` is read only by orientation-aware models) and whether it is whole
+    /// ([`Outcome::Corrected`]) or tapered ([`Outcome::Tapered`]), or why none is applied.
     #[inline]
     fn prediction(
         &self,
         p: &Point3<f64>,
         rotation: &UnitQuaternion<f64>,
-    ) -> Result<[f64; 6], Outcome> {
+    ) -> Result<([f64; 6], Outcome), Outcome> {
         if !p.iter().all(|v| v.is_finite()) {
             return Err(Outcome::Invalid);
         }
+        let taper = !self.edge_taper_mm.is_nan() && self.edge_taper_mm > 0.0;
         let inside = self.model.bounds().contains(p);
-        if !inside && !self.clamp_outside {
+        let edge = if inside || self.clamp_outside {
+            1.0
+        } else if taper {
+            outer_taper(self.model.bounds(), p, self.edge_taper_mm)
+        } else {
+            0.0
+        };
+        if edge <= 0.0 {
             return Err(Outcome::OutsideBox);
         }
         let pred = match self.model.axes() {
@@ -223,19 +246,22 @@ impl Corrector {
                 self.model.eval_unbounded_axis(&at, &a)
             }
         };
-        if !self.bound.allows(&pred) {
+        let scale = if self.bound.allows(&pred) {
+            1.0
+        } else if taper {
+            bound_scale(&self.bound, &pred)
+        } else {
+            0.0
+        };
+        if scale <= 0.0 {
             return Err(Outcome::BoundExceeded);
         }
-        if self.edge_taper_mm.is_nan() || self.edge_taper_mm <= 0.0 {
-            return Ok(pred);
-        }
-        let edge = if self.clamp_outside {
-            1.0
+        let w = edge * scale;
+        Ok(if w < 1.0 {
+            (pred.map(|v| v * w), Outcome::Tapered)
         } else {
-            edge_taper(self.model.bounds(), p, self.edge_taper_mm)
-        };
-        let w = edge * bound_taper(&self.bound, &pred);
-        Ok(if w < 1.0 { pred.map(|v| v * w) } else { pred })
+            (pred, Outcome::Corrected)
+        })
     }
 
     /// Corrects a pose: `p − ê(p)`, `R · exp(−r̂(p))`. Uncorrected poses come back unchanged.
@@ -243,12 +269,12 @@ impl Corrector {
     pub fn correct(&self, pose: &Pose) -> (Pose, Outcome) {
         let p = Point3::from(pose.translation.vector);
         match self.prediction(&p, &pose.rotation) {
-            Ok(pred) => {
+            Ok((pred, outcome)) => {
                 let t = pose.translation.vector - Vector3::new(pred[0], pred[1], pred[2]);
                 let dr = UnitQuaternion::from_scaled_axis(-Vector3::new(pred[3], pred[4], pred[5]));
                 (
                     Pose::from_parts(Translation3::from(t), pose.rotation * dr),
-                    Outcome::Corrected,
+                    outcome,
                 )
             }
             Err(outcome) => (*pose, outcome),
@@ -266,14 +292,14 @@ impl Corrector {
         }
         let unit = UnitQuaternion::new_unchecked(raw / norm);
         match self.prediction(&Point3::new(t[0], t[1], t[2]), &unit) {
-            Ok(pred) => {
+            Ok((pred, outcome)) => {
                 let dr = UnitQuaternion::from_scaled_axis(-Vector3::new(pred[3], pred[4], pred[5]));
                 let c = unit * dr;
                 let cq = same_hemisphere([c.w, c.i, c.j, c.k], q);
                 (
                     cq,
                     [t[0] - pred[0], t[1] - pred[1], t[2] - pred[2]],
-                    Outcome::Corrected,
+                    outcome,
                 )
             }
             Err(outcome) => (q, t, outcome),
@@ -288,7 +314,7 @@ impl Corrector {
     /// Allocation-free.
     pub fn correct_5dof(&self, pose: &Pose) -> (Pose, Outcome) {
         let (corrected, outcome) = self.correct(pose);
-        if outcome != Outcome::Corrected {
+        if !outcome.moves_pose() {
             return (corrected, outcome);
         }
         let measured = pose.rotation * Vector3::z();
@@ -304,7 +330,7 @@ impl Corrector {
     /// [`Corrector::correct_ndi`] for single-precision poses (BX replies). Computed in `f64`.
     pub fn correct_ndi_f32(&self, q: [f32; 4], t: [f32; 3]) -> ([f32; 4], [f32; 3], Outcome) {
         let (cq, ct, outcome) = self.correct_ndi(q.map(f64::from), t.map(f64::from));
-        if outcome == Outcome::Corrected {
+        if outcome.moves_pose() {
             (cq.map(|v| v as f32), ct.map(|v| v as f32), outcome)
         } else {
             (q, t, outcome)
@@ -424,39 +450,72 @@ mod tests {
         })
     }
 
+    /// Outcomes along the same path as [`path`].
+    fn outcomes(c: &Corrector, from: Vector3<f64>, to: Vector3<f64>, n: usize) -> Vec<Outcome> {
+        let q = UnitQuaternion::from_euler_angles(0.3, -0.2, 0.9);
+        (0..=n)
+            .map(|i| {
+                let t = from + (to - from) * (i as f64 / n as f64);
+                c.correct(&pose(q, t)).1
+            })
+            .collect()
+    }
+
     #[test]
     fn crossing_a_box_face_does_not_jump() {
         let (c, _) = corrector("bernstein:3");
-        let c = c.with_edge_taper(EDGE_TAPER_MM);
+        assert_eq!(c.edge_taper_mm, EDGE_TAPER_MM, "on by default");
         let b = *c.model.bounds();
         let step = 0.05;
         for axis in 0..3 {
-            let mut from = Vector3::new(0.0, 0.0, -200.0);
-            let mut to = from;
-            from[axis] = b.max[axis] - 30.0;
-            to[axis] = b.max[axis] + 10.0;
-            let n = (40.0 / step) as usize;
-            let (dt, dr) = max_step(&path(&c, from, to, n));
-            assert!(dt < 2.0 * step, "axis {axis}: a step of {dt} mm");
-            assert!(dr < 0.005, "axis {axis}: a step of {dr}°");
-            // Without the taper the pose jumps by the whole correction at the face.
-            let (jump, _) = max_step(&path(&c.clone().with_edge_taper(0.0), from, to, n));
-            assert!(
-                jump > 0.5,
-                "axis {axis}: the field is {jump} mm at the face"
-            );
+            for dir in [-1.0, 1.0] {
+                let face = if dir > 0.0 { b.max[axis] } else { b.min[axis] };
+                let mut from = Vector3::new(0.0, 0.0, -200.0);
+                let mut to = from;
+                from[axis] = face - dir * 30.0;
+                to[axis] = face + dir * 30.0;
+                let n = (60.0 / step) as usize;
+                let (dt, dr) = max_step(&path(&c, from, to, n));
+                assert!(dt < 0.1, "axis {axis} {dir}: a step of {dt} mm");
+                assert!(dr < 0.005, "axis {axis} {dir}: a step of {dr}°");
+                let o = outcomes(&c, from, to, n);
+                assert_eq!(o[0], Outcome::Corrected);
+                assert!(o.contains(&Outcome::Tapered), "axis {axis} {dir}");
+                assert_eq!(o[n], Outcome::OutsideBox, "raw beyond the margin");
+                // Without the taper the pose jumps by the whole correction at the face.
+                let (jump, _) = max_step(&path(&c.clone().with_edge_taper(0.0), from, to, n));
+                assert!(
+                    jump > 0.5,
+                    "axis {axis}: the field is {jump} mm at the face"
+                );
+            }
         }
-        assert_eq!(edge_taper(&b, &Point3::new(0.0, 0.0, -200.0), 10.0), 1.0);
-        assert_eq!(
-            edge_taper(&b, &Point3::new(b.max[0], 0.0, -200.0), 10.0),
-            0.0
-        );
+        let m = EDGE_TAPER_MM.min(0.1 * b.widths()[0]);
+        let at = |dx: f64| outer_taper(&b, &Point3::new(b.max[0] + dx, 0.0, -200.0), 10.0);
+        assert_eq!(at(-1.0), 1.0);
+        assert_eq!(at(0.0), 1.0);
+        assert!(at(0.5 * m) > 0.0 && at(0.5 * m) < 1.0);
+        assert_eq!(at(m), 0.0);
+    }
+
+    /// Inside the box and below the bound the taper changes nothing, bit for bit.
+    #[test]
+    fn the_taper_changes_nothing_inside_the_box_and_below_the_bound() {
+        let (c, s) = corrector("bernstein:3");
+        let off = c.clone().with_edge_taper(0.0);
+        let q = UnitQuaternion::from_euler_angles(0.3, -0.2, 0.9);
+        for smp in &s {
+            let raw = pose(q, smp.p.coords);
+            let (on, o1) = c.correct(&raw);
+            let (without, o2) = off.correct(&raw);
+            assert_eq!(o1, o2);
+            assert_eq!(on, without);
+        }
     }
 
     #[test]
     fn crossing_the_safety_bound_does_not_jump() {
         let (c, _) = corrector("bernstein:3");
-        let mut c = c.with_edge_taper(EDGE_TAPER_MM);
         // A bound the field crosses along the path (|ê| varies by a few mm along x).
         let from = Vector3::new(-70.0, 0.0, -160.0);
         let to = Vector3::new(70.0, 0.0, -160.0);
@@ -471,26 +530,43 @@ mod tests {
             .iter()
             .fold((f64::MAX, 0.0f64), |(l, h), m| (l.min(*m), h.max(*m)));
         assert!(hi - lo > 0.3, "the field varies along the path: {lo}..{hi}");
-        c.bound.position_mm = 0.5 * (lo + hi);
-        c.bound.orientation_deg = 90.0;
-        let poses = path(&c, from, to, 4000);
-        let (dt, _) = max_step(&poses);
-        assert!(dt < 0.1, "a step of {dt} mm at the bound");
-        let outcomes: Vec<Outcome> = (0..=4000)
-            .map(|i| {
-                let t = from + (to - from) * (f64::from(i) / 4000.0);
-                c.correct(&pose(UnitQuaternion::identity(), t)).1
-            })
-            .collect();
-        assert!(outcomes.contains(&Outcome::BoundExceeded));
-        assert!(outcomes.contains(&Outcome::Corrected));
+        // A bound crossed at B only (2B above the field everywhere), then one whose 2B is
+        // crossed too.
+        let mid = lo.max(0.5 * hi);
+        for bound in [0.5 * (mid + hi), 0.45 * hi] {
+            let mut c = c.clone();
+            c.bound.position_mm = bound;
+            c.bound.orientation_deg = 90.0;
+            let n = 2800; // 0.05 mm steps
+            let (dt, _) = max_step(&path(&c, from, to, n));
+            assert!(dt < 0.1, "a step of {dt} mm at the bound {bound}");
+            let o = outcomes(&c, from, to, n);
+            assert!(o.contains(&Outcome::Tapered));
+            assert!(lo >= bound || o.contains(&Outcome::Corrected));
+            assert_eq!(o.contains(&Outcome::BoundExceeded), 2.0 * bound < hi);
+            // Without the taper: a jump by the whole correction (at least B).
+            let (jump, _) = max_step(&path(&c.clone().with_edge_taper(0.0), from, to, n));
+            assert!(lo >= bound || jump > 0.5 * bound, "{jump}");
+        }
+        // The applied correction is 2B − |ê| between B and 2B.
+        let b = SafetyBound {
+            position_mm: 1.0,
+            orientation_deg: 1.0,
+        };
+        assert_eq!(bound_scale(&b, &[1.0, 0.0, 0.0, 0.0, 0.0, 0.0]), 1.0);
+        assert!((bound_scale(&b, &[1.5, 0.0, 0.0, 0.0, 0.0, 0.0]) * 1.5 - 0.5).abs() < 1e-12);
+        assert_eq!(bound_scale(&b, &[2.0, 0.0, 0.0, 0.0, 0.0, 0.0]), 0.0);
+        assert_eq!(
+            bound_scale(&b, &[f64::INFINITY, 0.0, 0.0, 0.0, 0.0, 0.0]),
+            0.0
+        );
     }
 
     #[test]
     fn uncorrected_poses_are_bit_identical() {
         let (c, _) = corrector("bernstein:3");
         let q = UnitQuaternion::from_euler_angles(0.1, 0.2, 0.3);
-        let outside = pose(q, Vector3::new(0.1 + c.model.bounds().max[0], 0.0, -200.0));
+        let outside = pose(q, Vector3::new(10.1 + c.model.bounds().max[0], 0.0, -200.0));
         let (out, outcome) = c.correct(&outside);
         assert_eq!(outcome, Outcome::OutsideBox);
         assert_eq!(out, outside);
@@ -640,7 +716,7 @@ mod tests {
         let b = *c.model.bounds();
         let far = pose(
             with_axis(&mean, 0.0),
-            Vector3::new(b.max[0] + 1.0, 0.0, -200.0),
+            Vector3::new(b.max[0] + EDGE_TAPER_MM + 1.0, 0.0, -200.0),
         );
         assert_eq!(c.correct(&far).1, Outcome::OutsideBox);
     }

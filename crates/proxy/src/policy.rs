@@ -25,6 +25,9 @@ pub struct CorrectStats {
     pub not_selected: u64,
     /// Passed raw: the sensor axis lies outside the calibrated axes.
     pub outside_orientations: u64,
+    /// Partially corrected (also in `corrected`): just outside the box or past the safety bound,
+    /// where the correction fades out (reason `edge_taper`).
+    pub tapered: u64,
 }
 
 /// Which tools to correct, and which of them are 5DOF sensors.
@@ -66,15 +69,27 @@ impl Selection {
 pub enum ToolOutcome {
     /// Corrected: the pose was replaced.
     Corrected,
+    /// Partially corrected (the correction fades out beyond the box or the bound): the pose was
+    /// replaced; logged `corrected` with reason `edge_taper`.
+    Tapered,
     /// Passed raw for this reason.
     Raw(Reason),
 }
 
 impl ToolOutcome {
+    /// Whether the pose was replaced ([`ToolOutcome::Corrected`] or [`ToolOutcome::Tapered`]).
+    pub fn moves_pose(self) -> bool {
+        matches!(self, ToolOutcome::Corrected | ToolOutcome::Tapered)
+    }
+
     /// Counts the outcome in `stats`.
     pub fn count(self, stats: &mut CorrectStats) {
         match self {
             ToolOutcome::Corrected => stats.corrected += 1,
+            ToolOutcome::Tapered => {
+                stats.corrected += 1;
+                stats.tapered += 1;
+            }
             ToolOutcome::Raw(Reason::OutsideBox) => stats.outside_box += 1,
             ToolOutcome::Raw(Reason::BoundExceeded) => stats.bound_exceeded += 1,
             ToolOutcome::Raw(Reason::NotSelected) => stats.not_selected += 1,
@@ -87,6 +102,9 @@ impl ToolOutcome {
     pub fn apply(self, tool: ToolSample, q: [f64; 4], t: [f64; 3]) -> ToolSample {
         match self {
             ToolOutcome::Corrected => ToolSample { q, t, ..tool }.with_correction(true, None),
+            ToolOutcome::Tapered => {
+                ToolSample { q, t, ..tool }.with_correction(true, Some(Reason::EdgeTaper))
+            }
             ToolOutcome::Raw(reason) => tool.with_correction(false, Some(reason)),
         }
     }
@@ -116,11 +134,15 @@ pub fn correct_tool(
         corrector.correct(&pose)
     };
     match outcome {
-        Outcome::Corrected => {
+        Outcome::Corrected | Outcome::Tapered => {
             let (nq, nt) = pose_to_ndi(&corrected);
             *q = same_hemisphere(nq, *q);
             *t = nt;
-            ToolOutcome::Corrected
+            if outcome == Outcome::Tapered {
+                ToolOutcome::Tapered
+            } else {
+                ToolOutcome::Corrected
+            }
         }
         Outcome::OutsideBox => ToolOutcome::Raw(Reason::OutsideBox),
         Outcome::BoundExceeded => ToolOutcome::Raw(Reason::BoundExceeded),

@@ -39,7 +39,7 @@ use emcal_ndi::{
 
 pub use crate::latency::LatencyHistogram;
 use crate::monitor::{Monitor, MonitorOptions};
-use crate::policy::{CorrectStats, Selection, ToolOutcome, correct_tool};
+use crate::policy::{CorrectStats, Selection, correct_tool};
 use crate::records::{Fixes, RecordBuilder, bx_tool, tx_tool};
 use restore::Restore;
 
@@ -542,7 +542,7 @@ impl Relay {
                     };
                     let outcome = correct_tool(c, selection, handle, q, t);
                     fixes.push(handle, outcome, *q, *t);
-                    outcome == ToolOutcome::Corrected
+                    outcome.moves_pose()
                 };
                 rewriter
                     .push(chunk, out, &mut fix)

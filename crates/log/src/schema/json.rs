@@ -110,10 +110,9 @@ impl ToolRecord {
             out_of_volume: sample.out_of_volume,
             partially_out_of_volume: sample.partially_out_of_volume,
             corrected,
-            reason: if corrected == Some(false) {
-                sample.reason
-            } else {
-                None
+            reason: match (corrected, sample.reason) {
+                (Some(false), r) | (Some(true), r @ Some(Reason::EdgeTaper)) => r,
+                _ => None,
             },
             expected_error: if corrected == Some(true) {
                 sample.expected_error
@@ -194,7 +193,7 @@ impl ToolRecord {
                         "tool {h:02X} is not corrected but has no \"reason\""
                     ));
                 }
-                (Some(true), Some(_)) => {
+                (Some(true), Some(r)) if r != Reason::EdgeTaper => {
                     return Err(format!(
                         "tool {h:02X} is corrected but carries a \"reason\""
                     ));

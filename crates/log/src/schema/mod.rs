@@ -80,7 +80,7 @@ pub const TRACKER_FRAME_JSON_SCHEMA: &str = r##"{
           "out_of_volume": {"type": "boolean", "description": "port status bit 0x40; absent reads as false"},
           "partially_out_of_volume": {"type": "boolean", "description": "port status bit 0x80; absent reads as false"},
           "corrected": {"type": "boolean", "description": "only on /aurora/corrected"},
-          "reason": {"enum": ["outside_box", "bound_exceeded", "not_ok", "not_selected", "outside_orientations"], "description": "only on /aurora/corrected when corrected is false"},
+          "reason": {"enum": ["outside_box", "bound_exceeded", "not_ok", "not_selected", "outside_orientations", "edge_taper"], "description": "only on /aurora/corrected: why not, when corrected is false; edge_taper (partially corrected, near the box's faces or the safety bound) when corrected is true"},
           "expected_error": {"type": "object", "required": ["pos_mm", "rot_deg"], "properties": {"pos_mm": {"type": "number"}, "rot_deg": {"type": "number"}}, "description": "only on /aurora/corrected, on a corrected tool whose calibration has an expected error: the 95 % bound of the remaining error at that pose (mm, degrees)"}
         },
         "allOf": [

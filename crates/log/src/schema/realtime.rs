@@ -36,6 +36,9 @@ pub enum Reason {
     NotSelected,
     /// The sensor axis lies outside the range of axes an orientation-aware model was fitted on.
     OutsideOrientations,
+    /// Partially corrected (on a tool with `corrected` true): just outside the box's faces or past
+    /// the safety bound, where the correction fades to zero so the pose moves continuously.
+    EdgeTaper,
 }
 
 /// One tool of one frame, fixed size and `Copy` for the real-time path.
@@ -142,7 +145,11 @@ impl ToolSample {
     /// The same sample with the correction outcome set (for `/aurora/corrected`).
     pub fn with_correction(mut self, corrected: bool, reason: Option<Reason>) -> Self {
         self.corrected = Some(corrected);
-        self.reason = if corrected { None } else { reason };
+        self.reason = match reason {
+            Some(Reason::EdgeTaper) if corrected => reason,
+            _ if corrected => None,
+            _ => reason,
+        };
         self
     }
 }

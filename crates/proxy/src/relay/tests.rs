@@ -806,3 +806,72 @@ fn held_bytes_go_to_the_client_that_was_waiting_for_them_only() {
     r.on_client_bytes(b"TX:0801C19B\r", None, &mut io).unwrap();
     assert_eq!(io.client, &reply[..20]);
 }
+
+/// Finding 11: a tool crossing the box's face moves continuously on the wire (steps of 0.05 mm in,
+/// no step over 0.1 mm out), the frames in the margin outside the face are logged corrected with
+/// reason `edge_taper`, and the log equals offline `emcal correct` of the raw records.
+#[test]
+fn crossing_the_box_face_is_continuous_on_the_wire_and_equals_offline_correction() {
+    let c = corrector();
+    let mut r = relay(Some(c.clone()));
+    let mut io = Mock::default();
+    let mut wire = Vec::new();
+    for k in 0..600u32 {
+        // From 10 mm inside the face x = 300 to 20 mm outside it.
+        let x = 290.0 + 0.05 * k as f32;
+        r.on_client_bytes(b"BX:080100EC\r", None, &mut io).unwrap();
+        let before = io.client.len();
+        r.on_device_bytes(&bx_at([x, 0.0, -250.0], k), Instant::now(), &mut io)
+            .unwrap();
+        let reply = BxReply::decode(&io.client[before..]).expect("a right CRC");
+        let HandleData::Valid { t, .. } = reply.handles[0].data else {
+            panic!("valid");
+        };
+        wire.push(t);
+    }
+    let step = wire
+        .windows(2)
+        .map(|w| {
+            (0..3)
+                .map(|i| (w[1][i] - w[0][i]).powi(2))
+                .sum::<f32>()
+                .sqrt()
+        })
+        .fold(0.0f32, f32::max);
+    assert!(step < 0.1, "a step of {step} mm on the wire");
+    let reasons: Vec<Option<Reason>> = io
+        .frames
+        .iter()
+        .map(|(_, c)| c.as_ref().expect("corrected").tools()[0].reason)
+        .collect();
+    assert_eq!(reasons[0], None, "corrected inside");
+    assert!(reasons.contains(&Some(Reason::EdgeTaper)));
+    assert_eq!(
+        reasons[599],
+        Some(Reason::OutsideBox),
+        "raw beyond the margin"
+    );
+    assert!(r.stats().correction.tapered > 0);
+    assert_log_matches_offline(&r, &io, &c, vec![]);
+    // Without the taper the wire jumps by the whole correction at the face.
+    let mut r = relay(Some(c.with_edge_taper(0.0)));
+    let mut io = Mock::default();
+    let mut xs = Vec::new();
+    for k in [199u32, 201] {
+        r.on_client_bytes(b"BX:080100EC\r", None, &mut io).unwrap();
+        let before = io.client.len();
+        let x = 290.0 + 0.05 * k as f32;
+        r.on_device_bytes(&bx_at([x, 0.0, -250.0], k), Instant::now(), &mut io)
+            .unwrap();
+        let reply = BxReply::decode(&io.client[before..]).expect("a right CRC");
+        let HandleData::Valid { t, .. } = reply.handles[0].data else {
+            panic!("valid");
+        };
+        xs.push(t);
+    }
+    let jump = (0..3)
+        .map(|i| (xs[1][i] - xs[0][i]).powi(2))
+        .sum::<f32>()
+        .sqrt();
+    assert!(jump > 1.0, "{jump}");
+}
