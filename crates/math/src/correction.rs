@@ -430,15 +430,20 @@ mod tests {
         }
     }
 
-    /// Corrected positions (mm) and orientations along a straight path of `n` steps.
-    fn path(c: &Corrector, from: Vector3<f64>, to: Vector3<f64>, n: usize) -> Vec<Pose> {
+    /// Corrected poses and their outcomes along a straight path of `n` steps.
+    fn walk(c: &Corrector, from: Vector3<f64>, to: Vector3<f64>, n: usize) -> Vec<(Pose, Outcome)> {
         let q = UnitQuaternion::from_euler_angles(0.3, -0.2, 0.9);
         (0..=n)
             .map(|i| {
                 let t = from + (to - from) * (i as f64 / n as f64);
-                c.correct(&pose(q, t)).0
+                c.correct(&pose(q, t))
             })
             .collect()
+    }
+
+    /// Corrected positions (mm) and orientations along a straight path of `n` steps.
+    fn path(c: &Corrector, from: Vector3<f64>, to: Vector3<f64>, n: usize) -> Vec<Pose> {
+        walk(c, from, to, n).into_iter().map(|(p, _)| p).collect()
     }
 
     /// Largest step between consecutive poses: (mm, degrees).
@@ -452,13 +457,7 @@ mod tests {
 
     /// Outcomes along the same path as [`path`].
     fn outcomes(c: &Corrector, from: Vector3<f64>, to: Vector3<f64>, n: usize) -> Vec<Outcome> {
-        let q = UnitQuaternion::from_euler_angles(0.3, -0.2, 0.9);
-        (0..=n)
-            .map(|i| {
-                let t = from + (to - from) * (i as f64 / n as f64);
-                c.correct(&pose(q, t)).1
-            })
-            .collect()
+        walk(c, from, to, n).into_iter().map(|(_, o)| o).collect()
     }
 
     #[test]

@@ -807,6 +807,23 @@ fn held_bytes_go_to_the_client_that_was_waiting_for_them_only() {
     assert_eq!(io.client, &reply[..20]);
 }
 
+/// The wire position of tool 0A in the relay's reply to a BX whose tool is at `x` (frame `k`).
+fn wire_position(r: &mut Relay, io: &mut Mock, x: f32, k: u32) -> [f32; 3] {
+    r.on_client_bytes(b"BX:080100EC\r", None, io).unwrap();
+    let before = io.client.len();
+    r.on_device_bytes(&bx_at([x, 0.0, -250.0], k), Instant::now(), io)
+        .unwrap();
+    let reply = BxReply::decode(&io.client[before..]).expect("a right CRC");
+    match reply.handles[0].data {
+        HandleData::Valid { t, .. } => t,
+        _ => panic!("valid"),
+    }
+}
+
+fn distance(a: [f32; 3], b: [f32; 3]) -> f32 {
+    (0..3).map(|i| (b[i] - a[i]).powi(2)).sum::<f32>().sqrt()
+}
+
 /// Finding 11: a tool crossing the box's face moves continuously on the wire (steps of 0.05 mm in,
 /// no step over 0.1 mm out), the frames in the margin outside the face are logged corrected with
 /// reason `edge_taper`, and the log equals offline `emcal correct` of the raw records.
@@ -815,28 +832,13 @@ fn crossing_the_box_face_is_continuous_on_the_wire_and_equals_offline_correction
     let c = corrector();
     let mut r = relay(Some(c.clone()));
     let mut io = Mock::default();
-    let mut wire = Vec::new();
-    for k in 0..600u32 {
-        // From 10 mm inside the face x = 300 to 20 mm outside it.
-        let x = 290.0 + 0.05 * k as f32;
-        r.on_client_bytes(b"BX:080100EC\r", None, &mut io).unwrap();
-        let before = io.client.len();
-        r.on_device_bytes(&bx_at([x, 0.0, -250.0], k), Instant::now(), &mut io)
-            .unwrap();
-        let reply = BxReply::decode(&io.client[before..]).expect("a right CRC");
-        let HandleData::Valid { t, .. } = reply.handles[0].data else {
-            panic!("valid");
-        };
-        wire.push(t);
-    }
+    // From 10 mm inside the face x = 300 to 20 mm outside it.
+    let wire: Vec<[f32; 3]> = (0..600u32)
+        .map(|k| wire_position(&mut r, &mut io, 290.0 + 0.05 * k as f32, k))
+        .collect();
     let step = wire
         .windows(2)
-        .map(|w| {
-            (0..3)
-                .map(|i| (w[1][i] - w[0][i]).powi(2))
-                .sum::<f32>()
-                .sqrt()
-        })
+        .map(|w| distance(w[0], w[1]))
         .fold(0.0f32, f32::max);
     assert!(step < 0.1, "a step of {step} mm on the wire");
     let reasons: Vec<Option<Reason>> = io
@@ -856,22 +858,7 @@ fn crossing_the_box_face_is_continuous_on_the_wire_and_equals_offline_correction
     // Without the taper the wire jumps by the whole correction at the face.
     let mut r = relay(Some(c.with_edge_taper(0.0)));
     let mut io = Mock::default();
-    let mut xs = Vec::new();
-    for k in [199u32, 201] {
-        r.on_client_bytes(b"BX:080100EC\r", None, &mut io).unwrap();
-        let before = io.client.len();
-        let x = 290.0 + 0.05 * k as f32;
-        r.on_device_bytes(&bx_at([x, 0.0, -250.0], k), Instant::now(), &mut io)
-            .unwrap();
-        let reply = BxReply::decode(&io.client[before..]).expect("a right CRC");
-        let HandleData::Valid { t, .. } = reply.handles[0].data else {
-            panic!("valid");
-        };
-        xs.push(t);
-    }
-    let jump = (0..3)
-        .map(|i| (xs[1][i] - xs[0][i]).powi(2))
-        .sum::<f32>()
-        .sqrt();
-    assert!(jump > 1.0, "{jump}");
+    let a = wire_position(&mut r, &mut io, 290.0 + 0.05 * 199.0, 199);
+    let b = wire_position(&mut r, &mut io, 290.0 + 0.05 * 201.0, 201);
+    assert!(distance(a, b) > 1.0, "{a:?} {b:?}");
 }
