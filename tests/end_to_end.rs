@@ -209,6 +209,8 @@ fn bump_auto_pairing_refuses_two_reference_bodies() {
 }
 
 #[test]
+/// Beyond the taper's margin outside the box (reliability 11) frames are never moved; inside the
+/// margin they are moved partially (reason `edge_taper`) or not at all.
 fn frames_outside_the_box_are_never_moved_and_all_flagged() {
     let sim = simulated("outside");
     let calib = sim.arg("calib.json");
@@ -237,7 +239,8 @@ fn frames_outside_the_box_are_never_moved_and_all_flagged() {
     let raw = emcal_log::read_frames(sim.file("corrected.mcap"), AURORA_FRAMES).unwrap();
     let cor = emcal_log::read_frames(sim.file("corrected.mcap"), AURORA_CORRECTED).unwrap();
     assert_eq!(raw.frames.len(), cor.frames.len());
-    let (mut outside, mut inside) = (0, 0);
+    let (mut outside, mut inside, mut tapered) = (0, 0, 0);
+    let margin = |i: usize| emcal_math::correction::EDGE_TAPER_MM.min(0.1 * (bmax[i] - bmin[i]));
     for ((t_raw, f_raw), (t_cor, f_cor)) in raw.frames.iter().zip(cor.frames.iter()) {
         assert_eq!(t_raw, t_cor);
         assert_eq!(f_raw.tools.len(), f_cor.tools.len());
@@ -249,7 +252,13 @@ fn frames_outside_the_box_are_never_moved_and_all_flagged() {
             }
             let t = a.t.unwrap();
             let is_out = (0..3).any(|i| t[i] < bmin[i] || t[i] > bmax[i]);
-            if is_out {
+            let in_margin =
+                (0..3).all(|i| t[i] > bmin[i] - margin(i) && t[i] < bmax[i] + margin(i));
+            if is_out && in_margin && b.reason == Some(Reason::EdgeTaper) {
+                tapered += 1;
+                assert_eq!(b.corrected, Some(true));
+                assert_ne!(b.t, a.t, "a tapered frame is moved");
+            } else if is_out {
                 outside += 1;
                 assert_eq!(b.corrected, Some(false), "outside frame at {t:?} corrected");
                 assert_eq!(b.reason, Some(Reason::OutsideBox));
@@ -267,8 +276,8 @@ fn frames_outside_the_box_are_never_moved_and_all_flagged() {
         }
     }
     assert!(
-        outside > 50 && inside > 50,
-        "outside {outside}, inside {inside}"
+        outside > 50 && inside > 50 && tapered > 0,
+        "outside {outside}, inside {inside}, tapered {tapered}"
     );
     // eval counts them.
     let eval = emcal_json(&[
