@@ -352,3 +352,83 @@ fn a_device_vanishing_mid_reply_returns_at_115200_and_nothing_is_lost() {
         log.events
     );
 }
+
+/// A client port opened like a serial line: raw, 9600 baud.
+fn open_port(link: &std::path::Path) -> File {
+    let port = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .open(link)
+        .expect("open the link");
+    let mut tio = tcgetattr(&port).expect("tcgetattr");
+    cfmakeraw(&mut tio);
+    nix::sys::termios::cfsetspeed(&mut tio, nix::sys::termios::BaudRate::B9600).expect("9600");
+    tcsetattr(&port, SetArg::TCSANOW, &tio).expect("raw");
+    port
+}
+
+/// What arrives on `port` within `wait` (until 300 ms of silence after the first byte).
+fn read_for(port: &mut File, wait: Duration) -> Vec<u8> {
+    use std::io::Read;
+    use std::os::fd::AsFd;
+    let (start, mut last, mut got) = (Instant::now(), Instant::now(), Vec::new());
+    while start.elapsed() < wait && (got.is_empty() || last.elapsed() < ms(300)) {
+        let mut fds = [nix::poll::PollFd::new(
+            port.as_fd(),
+            nix::poll::PollFlags::POLLIN,
+        )];
+        if nix::poll::poll(&mut fds, nix::poll::PollTimeout::from(50u16)).unwrap_or(0) > 0 {
+            let mut buf = [0u8; 256];
+            if let Ok(n) = port.read(&mut buf) {
+                got.extend_from_slice(&buf[..n]);
+                last = Instant::now();
+            }
+        }
+    }
+    got
+}
+
+fn ms(n: u64) -> Duration {
+    Duration::from_millis(n)
+}
+
+/// Finding 3: a client that opens the port, flushes it as pyserial (`TCIFLUSH`) and ndicapi's
+/// probe (`TCIOFLUSH`) do, and pauses 1 s is not reset (before: reset after 150 ms); ndicapi's own
+/// break (at 9600: `TCIOFLUSH` twice, then `tcflush` + `tcsendbreak`, then waiting) still is.
+#[test]
+fn a_client_pausing_after_open_is_not_reset_and_ndicapis_break_still_is() {
+    use nix::sys::termios::{FlushArg, tcflush, tcsendbreak};
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (device, sent, stop) = fake_device(Vec::new());
+    let (proxy, link, _log) = start_proxy(dir.path(), &device, &[]);
+    let mut port = open_port(&link);
+    tcflush(&port, FlushArg::TCIFLUSH).expect("flush");
+    tcflush(&port, FlushArg::TCIOFLUSH).expect("flush");
+    thread::sleep(ms(1000));
+    port.write_all(b"INIT:E3A5\r").expect("write");
+    assert_eq!(read_for(&mut port, ms(3000)), b"OKAYA896\r", "no reset");
+    thread::sleep(ms(1000));
+    assert_eq!(read_for(&mut port, ms(300)), b"", "nothing unasked");
+    // ndicapi's ndiCommand(NULL) on Linux.
+    tcflush(&port, FlushArg::TCIOFLUSH).expect("flush");
+    tcflush(&port, FlushArg::TCIOFLUSH).expect("flush");
+    let _ = tcsendbreak(&port, 0);
+    let t = Instant::now();
+    assert_eq!(
+        read_for(&mut port, ms(5000)),
+        b"RESETBE6F\r",
+        "ndicapi's break"
+    );
+    assert!(t.elapsed() < ms(5000), "within ndicapi's 5 s");
+    drop(port);
+    let (status, stderr) = proxy.terminate(Duration::from_secs(20));
+    stop.store(true, Ordering::SeqCst);
+    assert!(status.success(), "{stderr}");
+    assert_eq!(
+        stderr.matches("client break inferred").count(),
+        1,
+        "one reset, at the break: {stderr}"
+    );
+    let sent = sent.lock().expect("lock").clone();
+    assert!(!sent.is_empty());
+}

@@ -222,7 +222,7 @@ fn every_comm_rate_then_mismatch_then_break() {
         // Recover the way ndicapi does: full flush + break (a no-op on a pty) and wait.
         termios::tcflush(&c.port, FlushArg::TCIOFLUSH).expect("flush");
         let _ = termios::tcsendbreak(&c.port, 0);
-        let reset = c.read_reply(Duration::from_secs(2));
+        let reset = c.read_reply(Duration::from_secs(5));
         assert_eq!(reset, b"RESETBE6F\r", "break inferred after COMM {code}");
         // The device is back at 9600 and not initialised.
         assert_eq!(c.command(&colon("TSTART:")), ascii("ERROR10"));

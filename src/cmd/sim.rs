@@ -288,7 +288,10 @@ fn device_loop(
                 .context("read from the pty master")?;
             match packet {
                 Packet::Empty => break,
-                Packet::Control(ctrl) => breaks.on_control(ctrl, Instant::now()),
+                Packet::Control(ctrl) => {
+                    let baud = pty.client_line().ok().and_then(|l| l.baud);
+                    breaks.on_control(ctrl, baud, Instant::now());
+                }
                 Packet::Data(bytes) => {
                     breaks.on_data();
                     stats.commands_bytes += bytes.len() as u64;

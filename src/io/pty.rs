@@ -8,7 +8,7 @@
 //!   exclusive `F_SETLK` write lock on open and fails if someone else holds one);
 //! - the master is non-blocking and in `TIOCPKT` packet mode, so the client's `tcflush` calls show up as
 //!   control packets ([`Packet::Control`]); a serial break does not cross a pty, and [`BreakDetector`]
-//!   infers it from a full flush followed by silence;
+//!   infers it from what ndicapi's break leaves visible: a full flush at 9600 baud, then silence;
 //! - [`Pty::client_line`] reads the line settings the client chose (baud, data bits, parity, stop bits)
 //!   with `tcgetattr` on our own slave fd: a pty stores them but ignores them, so this is the only way to
 //!   know whether the client and the (virtual) device agree on the baud rate.
@@ -441,16 +441,29 @@ pub fn stop_on_signals() -> anyhow::Result<Arc<AtomicBool>> {
     Ok(stop)
 }
 
-/// How long the line must stay quiet after a full flush before it counts as a break.
-pub const BREAK_SILENCE: Duration = Duration::from_millis(150);
+/// How long the line must stay quiet after a full flush at 9600 before it counts as a break: longer
+/// than a client's pause after opening the port (1 s is tested not to reset), well inside the 5 s
+/// ndicapi then waits for `RESETBE6F`.
+pub const BREAK_SILENCE: Duration = Duration::from_millis(1500);
 
-/// Infers a client's serial break on a pty (ndi-protocol.md §6.5(a)): ndicapi sends a break as
-/// `tcflush(TCIOFLUSH)` + `tcsendbreak` and then waits for `RESETBE6F`. The break itself never
-/// reaches the master, but the flush does, as a control packet with both flush bits (0x03). A 0x03
-/// followed by [`BREAK_SILENCE`] without a byte from the client, while the device is not in the middle
-/// of a reply, is taken as a break. The same flush also comes when a client opens the port, but there
-/// a command follows at once and cancels it; a `RESETBE6F` sent after a spurious detection is flushed
-/// away by the client's next pre-command `TCIFLUSH`.
+/// The client's line rate at which ndicapi (and emcal's own client) send a break: they set 9600
+/// first, as the device answers a break at 9600.
+pub const BREAK_BAUD: u32 = 9600;
+
+/// Infers a client's serial break on a pty (ndi-protocol.md §6.5(a)). On Linux ndicapi breaks in
+/// two places, both at 9600 baud: its probe's fallback (`INIT` unanswered for 100 ms: two
+/// `tcflush(TCIOFLUSH)`, then `ndiSerialBreak` = `tcflush(TCIOFLUSH)` + `tcsendbreak`, then up to
+/// 5 s waiting for `RESETBE6F`) and `ndiCommand(NULL)` (set 9600, `tcflush(TCIOFLUSH)`, then
+/// `ndiSerialBreak`, then the read). A pty has no `break_ctl`: `tcsendbreak` on the slave returns at
+/// once and nothing of it reaches the master. What the master sees is the flushes, merged by the
+/// kernel into one control packet with both flush bits (0x03) when they come back to back, the
+/// slave's line settings (readable on the master) and timing. So a break is: a 0x03 packet while the
+/// client's line is at [`BREAK_BAUD`] (or its rate cannot be read), followed by [`BREAK_SILENCE`]
+/// without a byte from the client, while the device is not in the middle of a reply. Not a break:
+/// pyserial's open (`TCIFLUSH` only, 0x01), any flush followed by a command within the silence (a
+/// client that opens, flushes as ndicapi's probe does, pauses 1 s and goes on), a flush at another
+/// rate. A client that flushes both queues at 9600 and then says nothing for 1.5 s is taken for
+/// a break: no pty can tell the two apart.
 #[derive(Debug, Clone, Default)]
 pub struct BreakDetector {
     pending_since: Option<Instant>,
@@ -462,10 +475,10 @@ impl BreakDetector {
         BreakDetector::default()
     }
 
-    /// A control packet arrived at `now`.
-    pub fn on_control(&mut self, ctrl: u8, now: Instant) {
+    /// A control packet arrived at `now`; `client_baud`: the client's line rate then, if known.
+    pub fn on_control(&mut self, ctrl: u8, client_baud: Option<u32>, now: Instant) {
         let both = TIOCPKT_FLUSHREAD | TIOCPKT_FLUSHWRITE;
-        if ctrl & both == both {
+        if ctrl & both == both && client_baud.is_none_or(|b| b == BREAK_BAUD) {
             self.pending_since = Some(now);
         }
     }
@@ -719,24 +732,32 @@ mod tests {
         let ms = |n| t0 + Duration::from_millis(n);
         let mut d = BreakDetector::new();
         assert!(!d.poll(ms(1000), false));
-        // A read flush alone (ndicapi's pre-command TCIFLUSH) is not a break.
-        d.on_control(TIOCPKT_FLUSHREAD, ms(0));
+        let at_9600 = Some(BREAK_BAUD);
+        // A read flush alone (pyserial's open, ndicapi's pre-command TCIFLUSH) is not a break.
+        d.on_control(TIOCPKT_FLUSHREAD, at_9600, ms(0));
         assert_eq!(d.deadline(), None);
-        assert!(!d.poll(ms(500), false));
-        // Full flush, then a command at once (client open): not a break.
-        d.on_control(0x03, ms(0));
-        assert_eq!(d.deadline(), Some(ms(150)));
+        assert!(!d.poll(ms(5000), false));
+        // Full flush at another rate: not a break (ndicapi sets 9600 before its break).
+        d.on_control(0x03, Some(115_200), ms(0));
+        assert_eq!(d.deadline(), None);
+        // Full flush, then a command after a pause of 1 s (client open): not a break.
+        d.on_control(0x03, at_9600, ms(0));
+        assert_eq!(d.deadline(), Some(ms(1500)));
+        assert!(!d.poll(ms(1000), false));
         d.on_data();
-        assert!(!d.poll(ms(500), false));
-        // Full flush then silence: a break after 150 ms, not before, once only.
-        d.on_control(0x03, ms(1000));
-        assert!(!d.poll(ms(1149), false));
-        assert!(
-            !d.poll(ms(1150), true),
-            "waits while the device is mid-reply"
-        );
-        assert!(d.poll(ms(1151), false));
-        assert!(!d.poll(ms(2000), false));
+        assert!(!d.poll(ms(5000), false));
+        // Full flush at 9600 (or at a rate not known) then silence: a break after 1.5 s, not
+        // before, once only.
+        for baud in [at_9600, None] {
+            d.on_control(0x03, baud, ms(10_000));
+            assert!(!d.poll(ms(11_499), false));
+            assert!(
+                !d.poll(ms(11_500), true),
+                "waits while the device is mid-reply"
+            );
+            assert!(d.poll(ms(11_501), false));
+            assert!(!d.poll(ms(12_000), false));
+        }
     }
 
     #[test]

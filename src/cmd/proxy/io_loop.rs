@@ -197,7 +197,10 @@ impl<'a> IoLoop<'a> {
                 .context("read from the pty master")?;
             match packet {
                 Packet::Empty => return Ok(()),
-                Packet::Control(ctrl) => self.breaks.on_control(ctrl, Instant::now()),
+                Packet::Control(ctrl) => {
+                    let baud = self.pty.client_line().ok().and_then(|l| l.baud);
+                    self.breaks.on_control(ctrl, baud, Instant::now());
+                }
                 Packet::Data(bytes) => {
                     self.breaks.on_data();
                     let Some(d) = self.dev.as_mut().filter(|_| self.failure.is_none()) else {
