@@ -432,3 +432,46 @@ fn a_client_pausing_after_open_is_not_reset_and_ndicapis_break_still_is() {
     let sent = sent.lock().expect("lock").clone();
     assert!(!sent.is_empty());
 }
+
+/// The client closes in the middle of a reply (the rest comes 300 ms later) and a new client
+/// opens after it: as on a cable (a closed port receives nothing), the new client reads nothing of
+/// the old reply, and its own BX gets exactly its reply; the log holds every byte the device sent
+/// and a frame for both whole replies.
+#[test]
+fn a_client_closing_mid_reply_and_a_new_client() {
+    let first = bx(4, 1);
+    let script = vec![
+        vec![
+            (first[..20].to_vec(), ms(300)),
+            (first[20..].to_vec(), ms(0)),
+        ],
+        at_once(bx(4, 2)),
+    ];
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (device, sent, stop) = fake_device(script);
+    let (proxy, link, log_path) = start_proxy(dir.path(), &device, &[]);
+    let mut a = open_port(&link);
+    a.write_all(b"BX:080100EC\r").expect("write");
+    let got = read_for(&mut a, ms(150));
+    assert_eq!(got, &first[..20], "the first client read the start");
+    drop(a);
+    thread::sleep(ms(600));
+    let mut b = open_port(&link);
+    assert_eq!(read_for(&mut b, ms(400)), b"", "nothing of the old reply");
+    b.write_all(b"BX:080100EC\r").expect("write");
+    assert_eq!(read_for(&mut b, ms(3000)), bx(4, 2), "its own reply, whole");
+    drop(b);
+    let (status, stderr) = proxy.terminate(Duration::from_secs(20));
+    stop.store(true, Ordering::SeqCst);
+    assert!(status.success(), "{stderr}");
+    let log = read_log(&log_path);
+    let script_bytes = [first, bx(4, 2)].concat();
+    assert!(sent.lock().expect("lock").ends_with(&script_bytes));
+    assert_eq!(log.from_device, script_bytes, "every byte the device sent");
+    let frames: Vec<u32> = log
+        .raw
+        .iter()
+        .filter_map(|(_, f)| f.tools.first().and_then(|t| t.frame))
+        .collect();
+    assert_eq!(frames, [1, 2], "{frames:?}");
+}

@@ -14,6 +14,9 @@
 //! never changes. The outgoing CRC is `crc_in ⊕ CRC(body_in) ⊕ CRC(body_out)`: CRC-16/ARC with init 0
 //! and no final XOR is linear over messages of equal length.
 //!
+//! One file of about 700 lines: the hold, the BX and the TX state machines share the output cursor,
+//! the CRC bookkeeping and the status-flag rule; split by format each would need them exported.
+//!
 //! Anything that is not a well-formed reply (an ASCII `ERROR` to BX, a bad header CRC, an implausible
 //! length, an unknown status) passes through unchanged until [`PoseRewriter::start`] is called for the
 //! next reply. With a corrector that changes nothing the output equals the input byte for byte, for

@@ -220,15 +220,23 @@ impl<'a> IoLoop<'a> {
         }
     }
 
+    /// The pty, when a client has it open (or opens are not watched). Reply bytes that come while
+    /// no client has the port open are dropped, as a closed port on a cable receives nothing: a
+    /// client that opens later must not read the rest of the reply its predecessor left.
+    fn open_client(&self) -> Option<&'a Pty> {
+        (self.watch.is_none() || self.openers > 0).then_some(self.pty)
+    }
+
     /// Device bytes, until the port has nothing more or fails.
     fn device_bytes(&mut self) {
+        let client = self.open_client();
         while self.failure.is_none() {
             let Some(d) = self.dev.as_mut() else { return };
             match d.read(&mut self.device_buf) {
                 Ok(DeviceRead::Data(n)) => {
                     let read_at = Instant::now();
                     let bytes = self.device_buf.get(..n).unwrap_or(&[]);
-                    let mut io = ProxyIo::new(d, Some(self.pty), self.log, self.session);
+                    let mut io = ProxyIo::new(d, client, self.log, self.session);
                     if let Err(e) = self.relay.on_device_bytes(bytes, read_at, &mut io) {
                         self.failure = Some(e);
                     }
