@@ -49,8 +49,6 @@ use crate::hex::{parse_hex, write_hex};
 /// `input.len() + held()` bytes of output room, at most `input.len() + MAX_HELD`. A reply longer
 /// than this passes through unchanged from the byte that does not fit.
 pub const MAX_HELD: usize = HEADER_LEN + MAX_BODY + 2;
-/// The most bytes one input byte releases from the inner rewriter (a TX pose and the CRC tail).
-const STEP_MAX: usize = 2 * POSE_TEXT_LEN + 16;
 
 /// BX pose: 7 little-endian f32.
 const BX_POSE_LEN: usize = 28;
@@ -367,17 +365,16 @@ impl PoseRewriter {
         };
         *slot = b;
         self.raw_len += 1;
-        let mut step = [0u8; STEP_MAX];
+        // The rewritten bytes go straight into `cooked` (taken out for the call: an empty boxed
+        // slice in its place allocates nothing). It never outgrows `raw`.
+        let mut cooked = std::mem::take(&mut self.cooked);
         let mut s = Out {
-            buf: &mut step,
+            buf: cooked.get_mut(self.cooked_len..).unwrap_or_default(),
             n: 0,
         };
         self.byte(b, &mut s, corrector);
-        let n = s.n;
-        if let Some(dst) = self.cooked.get_mut(self.cooked_len..self.cooked_len + n) {
-            dst.copy_from_slice(&step[..n]);
-            self.cooked_len += n;
-        }
+        self.cooked_len += s.n;
+        self.cooked = cooked;
         if self.state == State::Passthrough {
             let rewritten = self.complete && self.crc_ok && self.cooked_len == self.raw_len;
             if rewritten {
