@@ -212,7 +212,7 @@ pub fn evaluate_sensor_frames(
             SensorKind::FiveDof => corrector.correct_5dof(&pair.em),
         };
         let after = match outcome {
-            Outcome::Corrected => corrected,
+            Outcome::Corrected | Outcome::Tapered => corrected,
             Outcome::OutsideBox => {
                 ev.frames_outside += 1;
                 pair.em
