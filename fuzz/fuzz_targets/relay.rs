@@ -1,7 +1,8 @@
 //! The relay (emcal-proxy), driven by interleaved client and device bytes as the proxy's loop feeds
 //! it: no panic, no error; without a calibration everything reaches the other side unchanged and in
 //! order (commands up to their CR, replies up to the bytes the rewriter still holds); with the
-//! shipped calibration the same input gives the same device bytes, client bytes of the same length,
+//! shipped calibration the same input gives the same device bytes, client bytes of the same length
+//! (but for at most one reply still held until its CRC),
 //! the same raw log, and corrected records equal to offline correction of the raw ones.
 #![no_main]
 
@@ -102,7 +103,10 @@ fuzz_target!(|data: &[u8]| {
 
     let (fixed, _, _) = run(data, Some(corrector().clone()));
     assert_eq!(fixed.device, plain.device);
-    assert_eq!(fixed.client.len(), plain.client.len());
+    // With a calibration a BX/TX reply is held whole until its CRC is known (issue 11, F5), so at
+    // the end of the input up to one reply may still be held; what went out has the same length.
+    assert!(fixed.client.len() <= plain.client.len());
+    assert!(plain.client.len() - fixed.client.len() <= MAX_HELD);
     assert_eq!(fixed.frames.len(), plain.frames.len());
     let mut stats = CorrectStats::default();
     let selection = Selection::default();
