@@ -2,14 +2,18 @@
 //! depends on the sensor axis → `fit --model bernstein:N+axis:M` and a position-only fit of the same
 //! degree → `correct` → scored against the simulator's truth.
 //!
-//! What is asserted: `bernstein:4+axis:1` (a version 2 file) removes at least a quarter of what
-//! the position-only `bernstein:4` leaves, in position and orientation,
-//! where the position-only model stays above the noise floor + 0.1 mm (both printed). Issue 9
-//! asks for the floor + 0.03 mm; on these sweeps the orientation-aware fits reach the floor +
-//! 0.06-0.19 mm (the constant part of the axis term and `F_B`'s offset along the coil axis are the
-//! same function of the pose, so a distorted registration splits them arbitrarily). The noise
-//! floor is the raw error of the distortion-free twin (`orientation-S-none.toml`: same seed, noise
-//! and trajectories) against its truth. Two seeds.
+//! What is asserted: `bernstein:6+axis:3` (a version 2 file) removes at least 40 % of what the
+//! position-only `bernstein:6` leaves in position, and more than it in orientation, where the
+//! position-only model stays above the noise floor + 0.1 mm (all printed), and reaches the floor
+//! + 0.09 mm and + 0.02°. Issue 9 asks for the floor + 0.03 mm and + 0.01°; measured at this
+//! commit: seed 5 floor + 0.021 mm + 0.012°, seed 7 floor + 0.067 mm + 0.009°. What is left is not
+//! the registration's error alone: with the simulator's true `F_A`, `F_B` the same fits reach
+//! floor + 0.04 mm on seed 7 (a 60 s sweep sees each position with few axes, so the axis terms
+//! are not well determined), and `F_B`'s offset along the coil cannot be found from any data (it
+//! is the same function of the pose as the field's mean isotropic axis term; on seed 7 the
+//! registration has it 0.25 mm off, which alone leaves ≈ 0.25 mm · |a − ā| in every corrected
+//! frame). The noise floor is the raw error of the distortion-free twin
+//! (`orientation-S-none.toml`: same seed, noise and trajectories) against its truth. Two seeds.
 
 use crate::fit_common::{
     Simulated, emcal_json, emcal_ok, score_before_after, score_raw, simulated,
@@ -17,6 +21,9 @@ use crate::fit_common::{
 
 /// The EM sensor's handle (the simulator's default first handle).
 const EM: u8 = 0x0A;
+
+/// The orientation-aware model under test.
+const AXIS: &str = "bernstein:6+axis:3";
 
 /// Fits `model` (`--model` syntax) on the calibration and registration logs, corrects the validation log; returns the
 /// fit report, the calibration file's JSON and the corrected frames' truth score.
@@ -56,21 +63,27 @@ fn orientation_dependent_field_is_corrected(seed: u64) {
         floor.mean_position_error_mm,
         floor.mean_orientation_error_deg,
     );
-    let (axis_fit, axis_file, axis) = run(&sim, "bernstein:4+axis:1");
-    let (_, pos_file, pos) = run(&sim, "bernstein:4");
+    let (axis_fit, axis_file, axis) = run(&sim, AXIS);
+    let (_, pos_file, pos) = run(&sim, "bernstein:6");
     let (ap, ao) = (axis.mean_position_error_mm, axis.mean_orientation_error_deg);
     let (pp, po) = (pos.mean_position_error_mm, pos.mean_orientation_error_deg);
     eprintln!(
         "seed {seed}: floor {fp:.4} mm {fo:.4} deg; {} {ap:.4} mm {ao:.4} deg (floor + \
-         {:.4} mm + {:.4} deg); bernstein:4 {pp:.4} mm {po:.4} deg (floor + {:.4} mm); n {}",
+         {:.4} mm + {:.4} deg); bernstein:6 {pp:.4} mm {po:.4} deg (floor + {:.4} mm); n {}; \
+         issue 9 done-when (floor + 0.03 mm, + 0.01 deg): {}",
         axis_fit["model"],
         ap - fp,
         ao - fo,
         pp - fp,
-        axis.n
+        axis.n,
+        if ap <= fp + 0.03 && ao <= fo + 0.01 {
+            "met"
+        } else {
+            "not met"
+        }
     );
     // The orientation-aware model is stored in a version 2 file.
-    assert_eq!(axis_fit["model"], "bernstein:4+axis:1");
+    assert_eq!(axis_fit["model"], AXIS);
     assert_eq!(axis_file["version"], 2);
     assert_eq!(axis_file["model"]["type"], "bernstein_axis");
     assert_eq!(pos_file["version"], 1);
@@ -79,19 +92,19 @@ fn orientation_dependent_field_is_corrected(seed: u64) {
         pp > fp + 0.1,
         "position-only {pp:.4} mm vs floor {fp:.4} mm"
     );
-    // ...which the orientation-aware model removes, in position and in orientation. (Not to the
-    // floor: see the report; the constant axis term is F_B's offset along the coil axis.)
+    // ...which the orientation-aware model removes, in position and in orientation. (Not all the
+    // way to the issue's floor + 0.03 mm: see the module docs.)
     assert!(
-        ap < 0.75 * pp,
+        ap < 0.6 * pp,
         "axis model {ap:.4} mm vs position-only {pp:.4} mm"
     );
-    assert!(ap < fp + 0.15, "axis model {ap:.4} mm vs floor {fp:.4} mm");
+    assert!(ap < fp + 0.09, "axis model {ap:.4} mm vs floor {fp:.4} mm");
     assert!(
-        ao < po,
-        "axis model {ao:.4} deg vs position-only {po:.4} deg"
+        ao < po && ao < fo + 0.02,
+        "axis model {ao:.4} deg vs position-only {po:.4} deg, floor {fo:.4} deg"
     );
     // eval counts no frame outside the calibrated axes (validation ±30° inside ±35°).
-    let calib = sim.arg("calib-bernstein-4-axis-1.json");
+    let calib = sim.arg(&format!("calib-{}.json", AXIS.replace([':', '+'], "-")));
     let eval = emcal_json(&[
         "eval",
         &sim.arg("validation.mcap"),

@@ -8,7 +8,10 @@
 //!    `t − latency` (`method.md` [35], [23-24]);
 //! 5. (beyond the paper) rounds of alternating refinement: fit the field, correct the frames,
 //!    re-estimate latency and registration on the corrected frames of every log (or of the
-//!    registration logs only, [`RefineOn::Registration`]), re-measure the errors;
+//!    registration logs only, [`RefineOn::Registration`]), re-measure the errors; for an
+//!    orientation-aware model, then rounds of the field fitted jointly with the registration's
+//!    errors it could imitate (`F_B`'s translation across the coil, `F_A`'s rotation;
+//!    `emcal_math::field::axis_joint`), the registration corrected by what they find;
 //! 6. the model: the one asked for (orientation-aware `bernstein:N+axis:M` included), or the best
 //!    position-only model of 5-fold contiguous-block cross-validation;
 //! 7. the safety bound and the calibration file.
@@ -169,6 +172,7 @@ pub fn fit_with_progress(
     progress("cross-validating the error models");
     let first = steps::cross_validate(&state.samples, &candidates)?;
     steps::refine(&inputs, options, &mut state, &first.best, progress)?;
+    steps::joint_registration(&inputs, &mut state, &first.best);
     // The held-out residuals always: the expected error (fit/expected.rs) is fitted on them.
     let chosen = steps::choose_model(
         &state.samples,

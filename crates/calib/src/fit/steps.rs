@@ -7,6 +7,8 @@ use emcal_math::field::{
     ModelSpec, RobustOptions, fit_model,
 };
 use emcal_math::registration::{self, PosePair, Registration, RegistrationOptions};
+use nalgebra::{Translation3, UnitQuaternion, Vector3};
+
 use emcal_math::{
     LatencyEstimate, LatencyOptions, Session, TruthNoise, estimate_latency, normalised_weights,
     pair_at_latency, truth_variances,
@@ -127,6 +129,15 @@ impl<'a> Inputs<'a> {
     /// The error samples of the calibration frames through `reg` at `latency_ms`, each weighted
     /// by the inverse variance of its truth (`emcal_math::truth_variances`, mean weight 1).
     fn cal_samples(&self, reg: &Registration, latency_ms: f64) -> Vec<ErrorSample> {
+        self.cal_samples_rotations(reg, latency_ms).0
+    }
+
+    /// [`Inputs::cal_samples`] and each sample's measured rotation.
+    fn cal_samples_rotations(
+        &self,
+        reg: &Registration,
+        latency_ms: f64,
+    ) -> (Vec<ErrorSample>, Vec<UnitQuaternion<f64>>) {
         let pairs = pair_at_latency(&self.cal_sessions, latency_ms, REFERENCE_GAP);
         let var = truth_variances(
             &self.cal_sessions,
@@ -135,22 +146,25 @@ impl<'a> Inputs<'a> {
             REFERENCE_GAP,
             &self.noise,
         );
-        let mut samples: Vec<ErrorSample> = pairs
+        let (mut samples, rotations): (Vec<ErrorSample>, Vec<UnitQuaternion<f64>>) = pairs
             .iter()
             .zip(normalised_weights(&var))
             .map(|((_, _, pair), w)| {
                 let truth = registration::truth_pose(&reg.f_a, &reg.f_b, &pair.reference);
-                field::error_of(&pair.em, &truth).with_weight(w)
+                (
+                    field::error_of(&pair.em, &truth).with_weight(w),
+                    pair.em.rotation,
+                )
             })
-            .filter(|s| s.is_finite())
-            .collect();
+            .filter(|(s, _)| s.is_finite())
+            .unzip();
         let mean = samples.iter().map(|s| s.w).sum::<f64>() / samples.len().max(1) as f64;
         if mean > 0.0 {
             for s in &mut samples {
                 s.w /= mean;
             }
         }
-        samples
+        (samples, rotations)
     }
 
     /// The registration frames' pose pairs at `latency_ms`.
@@ -348,6 +362,60 @@ fn refine_round(
     }
     state.samples = inputs.cal_samples(&state.reg, state.latency_ms);
     Ok(true)
+}
+
+/// Rounds of [`joint_registration`].
+pub const JOINT_ROUNDS: usize = 3;
+
+/// Step 5b, for an orientation-aware `spec` (nothing for others): the axis field fitted jointly
+/// with the registration's errors it could otherwise imitate (`emcal_math::field::axis_joint`:
+/// `F_B`'s translation across the coil, `F_A`'s rotation), the registration corrected by what that
+/// fit found, the samples re-measured; [`JOINT_ROUNDS`] rounds (the truth is not linear in `F_A`'s
+/// rotation). A round whose fit fails leaves the state as it is.
+pub fn joint_registration(inputs: &Inputs<'_>, state: &mut State, spec: &ModelSpec) {
+    let ModelSpec::BernsteinAxis {
+        degree,
+        axis_degree,
+    } = *spec
+    else {
+        return;
+    };
+    let axis_spec = field::AxisModelSpec {
+        degree,
+        axis_degree,
+    };
+    for round in 1..=JOINT_ROUNDS {
+        let (samples, rotations) = inputs.cal_samples_rotations(&state.reg, state.latency_ms);
+        let offsets = match field::fit_with_registration(
+            axis_spec,
+            &samples,
+            &rotations,
+            &FieldOptions::default(),
+        ) {
+            Ok((_, o)) => o,
+            Err(e) => {
+                tracing::warn!("joint axis and registration fit (round {round}) failed: {e}");
+                return;
+            }
+        };
+        let [ux, uy] = offsets.f_b_translation_mm;
+        let f_b = &mut state.reg.f_b;
+        let shift = f_b.rotation * Vector3::new(ux, uy, 0.0);
+        f_b.translation = Translation3::from(f_b.translation.vector + shift);
+        let eps = Vector3::from(offsets.f_a_rotation_rad);
+        state.reg.f_a *= emcal_math::Pose::from_parts(
+            Translation3::identity(),
+            UnitQuaternion::from_scaled_axis(-eps),
+        );
+        tracing::info!(
+            round,
+            f_b_moved_mm = shift.norm(),
+            f_a_turned_deg = eps.norm().to_degrees(),
+            "joint axis and registration fit"
+        );
+    }
+    state.samples = inputs.cal_samples(&state.reg, state.latency_ms);
+    state.reg_input = inputs.reg_pairs(state.latency_ms);
 }
 
 /// The latency re-estimated on the corrected frames, in a narrow range around the current one.

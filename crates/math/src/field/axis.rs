@@ -12,9 +12,10 @@
 //!
 //! The model is still linear in its `(N+1)³ + 3·(M+1)³` coefficients, so the fit is the one of
 //! [`super::bernstein`]: normal equations accumulated in blocks, one Cholesky factorisation for all
-//! six outputs, the relative third-difference smoothness penalty applied to the net of `f` and of
-//! each `g_k` separately (each block's weight relative to its own share of `trace(AᵀA)`), and the
-//! tiny ridge.
+//! six outputs, the relative smoothness penalty applied to the net of `f` (third differences) and
+//! of each `g_k` (first differences, [`AXIS_PENALTY_ORDER`]) separately (each block's weight
+//! relative to its own share of `trace(AᵀA)`), and the tiny ridge. The fit inside the pipeline
+//! also corrects the registration the samples were measured through ([`super::axis_joint`]).
 //!
 //! # Orientation range
 //! Extrapolation in orientation is refused like extrapolation in space: the model stores the cone
@@ -265,7 +266,12 @@ impl From<AxisBernsteinModel> for AxisFile {
 
 /// The basis values of one sample into `row` (length `spec.parameter_count()`).
 #[inline]
-fn design_row(spec: &AxisModelSpec, bounds: &Aabb, p: &Point3<f64>, a: &Vector3<f64>) -> Basis {
+pub(crate) fn design_row(
+    spec: &AxisModelSpec,
+    bounds: &Aabb,
+    p: &Point3<f64>,
+    a: &Vector3<f64>,
+) -> Basis {
     let (n, m) = (spec.degree as usize, spec.axis_degree as usize);
     let mut bn = [[0.0; MAX_BASIS]; 3];
     let mut bm = [[0.0; MAX_BASIS]; 3];
@@ -284,7 +290,7 @@ fn design_row(spec: &AxisModelSpec, bounds: &Aabb, p: &Point3<f64>, a: &Vector3<
 }
 
 /// The per-axis Bernstein values of one sample for both degrees, and its axis.
-struct Basis {
+pub(crate) struct Basis {
     n1: usize,
     m1: usize,
     bn: [[f64; MAX_BASIS]; 3],
@@ -295,7 +301,7 @@ struct Basis {
 impl Basis {
     /// Calls `visit(index, weight)` for every basis function, in coefficient order.
     #[inline]
-    fn for_each(&self, mut visit: impl FnMut(usize, f64)) {
+    pub(crate) fn for_each(&self, mut visit: impl FnMut(usize, f64)) {
         let mut idx = 0;
         for j in 0..self.n1 {
             for k in 0..self.n1 {
@@ -411,6 +417,25 @@ impl AxisBernsteinModel {
     }
 }
 
+/// The order of the difference penalty on the axis terms' nets: first differences, which pull
+/// each `g_k` towards a constant (the best-determined axis term, `bernstein:N+axis:0`). The third
+/// differences of `f` would leave a net of degree `M ≤ 2` free: the `3·(M+1)³` coefficients would
+/// rest on the ridge alone, and a sweep, which sees each position with few axes, does not
+/// determine them (`bernstein:4+axis:2` validated at 3.1 mm on the orientation scenario).
+const AXIS_PENALTY_ORDER: usize = 1;
+
+/// `K = DᵀD` for first differences on `n1` points (row-major `n1 × n1`; zero for `n1 = 1`).
+fn first_difference_gram(n1: usize) -> Vec<f64> {
+    let mut k = vec![0.0; n1 * n1];
+    for r in 0..n1.saturating_sub(AXIS_PENALTY_ORDER) {
+        k[r * n1 + r] += 1.0;
+        k[(r + 1) * n1 + r + 1] += 1.0;
+        k[r * n1 + r + 1] -= 1.0;
+        k[(r + 1) * n1 + r] -= 1.0;
+    }
+    k
+}
+
 /// The weighted normal equations `AᵀWA`, `AᵀWY` of a set of samples for one axis spec and box
 /// (sums over samples, so the training system of a cross-validation fold is `total − fold`).
 #[derive(Clone, Debug)]
@@ -489,8 +514,30 @@ impl AxisNormalEquations {
         }
     }
 
+    /// A system from its sums (`gram` `m × m`, `rhs` `m × 6`, `n` samples).
+    pub(crate) fn from_sums(spec: AxisModelSpec, gram: Mat<f64>, rhs: Mat<f64>, n: usize) -> Self {
+        AxisNormalEquations { spec, gram, rhs, n }
+    }
+
     /// Solves the regularised system (module docs) for the coefficients.
     pub(crate) fn solve(&self, options: &FitOptions) -> Result<Vec<[f64; 6]>> {
+        let m = self.spec.parameter_count();
+        let llt = self.regularised(options)?;
+        let c = faer::linalg::solvers::Solve::solve(&llt, self.rhs.as_ref());
+        let coef: Vec<[f64; 6]> = (0..m).map(|i| std::array::from_fn(|o| c[(i, o)])).collect();
+        if coef.iter().flatten().any(|v| !v.is_finite()) {
+            return Err(Error::Singular {
+                what: "the axis fit",
+            });
+        }
+        Ok(coef)
+    }
+
+    /// The Cholesky factor of `AᵀWA` with the smoothness penalty and the ridge (module docs).
+    pub(crate) fn regularised(
+        &self,
+        options: &FitOptions,
+    ) -> Result<faer::linalg::solvers::Llt<f64>> {
         let spec = self.spec;
         if self.n == 0 {
             return Err(Error::TooFewSamples {
@@ -516,11 +563,21 @@ impl AxisNormalEquations {
             (n1.pow(3) + m1.pow(3), m1),
             (n1.pow(3) + 2 * m1.pow(3), m1),
         ];
-        for (offset, b1) in blocks {
-            if options.smoothing > 0.0 && b1 > PENALTY_ORDER {
+        for (bi, (offset, b1)) in blocks.into_iter().enumerate() {
+            // f: third differences; each g_k: first differences (AXIS_PENALTY_ORDER).
+            let order = if bi == 0 {
+                PENALTY_ORDER
+            } else {
+                AXIS_PENALTY_ORDER
+            };
+            if options.smoothing > 0.0 && b1 > order {
                 let size = b1.pow(3);
                 let block_trace: f64 = (offset..offset + size).map(|i| gram[(i, i)]).sum();
-                let k = difference_gram(b1);
+                let k = if bi == 0 {
+                    difference_gram(b1)
+                } else {
+                    first_difference_gram(b1)
+                };
                 let tr_k: f64 = (0..b1).map(|i| k[i * b1 + i]).sum();
                 let tr_p = 3.0 * tr_k * (b1 * b1) as f64;
                 add_penalty_at(
@@ -536,17 +593,9 @@ impl AxisNormalEquations {
         for i in 0..m {
             h[(i, i)] += ridge;
         }
-        let llt = h.llt(Side::Lower).map_err(|_| Error::Singular {
+        h.llt(Side::Lower).map_err(|_| Error::Singular {
             what: "the axis fit",
-        })?;
-        let c = faer::linalg::solvers::Solve::solve(&llt, self.rhs.as_ref());
-        let coef: Vec<[f64; 6]> = (0..m).map(|i| std::array::from_fn(|o| c[(i, o)])).collect();
-        if coef.iter().flatten().any(|v| !v.is_finite()) {
-            return Err(Error::Singular {
-                what: "the axis fit",
-            });
-        }
-        Ok(coef)
+        })
     }
 }
 

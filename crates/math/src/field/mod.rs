@@ -22,6 +22,7 @@
 
 pub mod axis;
 pub mod axis_cv;
+pub mod axis_joint;
 pub mod bernstein;
 pub mod cv;
 pub mod expected;
@@ -37,6 +38,7 @@ use serde::{Deserialize, Serialize};
 
 pub use axis::{AxisBernsteinModel, AxisCone, AxisModelSpec, MAX_AXIS_DEGREE, sensor_axis};
 pub use axis_cv::{MIN_AXIS_SPREAD_DEG, axis_candidates};
+pub use axis_joint::{RegistrationOffsets, fit_with_registration};
 pub use bernstein::BernsteinModel;
 pub use cv::{
     CvReport, CvScore, SMOOTHING_CANDIDATES, SmoothingChoice, choose_smoothing, cross_validate,
