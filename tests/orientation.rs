@@ -4,19 +4,27 @@
 //!
 //! What is asserted: `bernstein:6+axis:3` (a version 2 file) removes at least 40 % of what the
 //! position-only `bernstein:6` leaves in position, and more than it in orientation, where the
-//! position-only model stays above the noise floor + 0.1 mm (all printed), and reaches the floor
-//! + 0.09 mm and + 0.02°. Issue 9 asks for the floor + 0.03 mm and + 0.01°; measured at this
-//! commit: seed 5 floor + 0.021 mm + 0.012°, seed 7 floor + 0.067 mm + 0.009°. What is left is not
-//! the registration's error alone: with the simulator's true `F_A`, `F_B` the same fits reach
-//! floor + 0.04 mm on seed 7 (a 60 s sweep sees each position with few axes, so the axis terms
-//! are not well determined), and `F_B`'s offset along the coil cannot be found from any data (it
-//! is the same function of the pose as the field's mean isotropic axis term; on seed 7 the
-//! registration has it 0.25 mm off, which alone leaves ≈ 0.25 mm · |a − ā| in every corrected
-//! frame). The noise floor is the raw error of the distortion-free twin
-//! (`orientation-S-none.toml`: same seed, noise and trajectories) against its truth. Two seeds.
+//! position-only model stays above the noise floor + 0.1 mm (all printed), and reaches the
+//! floor + 0.09 mm and the floor + 0.02°. Issue 9 asks for the floor + 0.03 mm and + 0.01°; at this
+//! commit, seed 5 floor + 0.021 mm + 0.012°, seed 7 floor + 0.067 mm + 0.009°. Where the rest
+//! comes from (seed 7): with the simulator's true `F_A`, `F_B` put into the pipeline after its
+//! refinement, `bernstein:6+axis:3` (smoothing 3 on `f`) reaches floor + 0.038 mm, so most is the
+//! model's (a 60 s sweep sees each position with few axes, so the axis terms are not well
+//! determined); `F_B`'s offset along the coil cannot be found from any data (it is the same
+//! function of the pose as the field's mean isotropic axis term): aligning it as the score aligns
+//! the rigid part (printed: −0.11 mm on seed 7) gives floor + 0.055 mm. The noise floor is the raw
+//! error of the distortion-free twin (`orientation-S-none.toml`: same seed, noise and
+//! trajectories) against its truth. Two seeds.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use emcal_log::{AURORA_CORRECTED, TRUTH_AURORA};
+use emcal_math::{Pose, score_against_truth};
+use nalgebra::Vector3;
 
 use crate::fit_common::{
-    Simulated, emcal_json, emcal_ok, score_before_after, score_raw, simulated,
+    Simulated, emcal_json, emcal_ok, poses, score_before_after, score_raw, simulated,
 };
 
 /// The EM sensor's handle (the simulator's default first handle).
@@ -55,6 +63,35 @@ fn run(
     (fit, file, corrected)
 }
 
+/// The corrected frames' mean position error against the truth when, besides the rigid
+/// alignment, a constant offset `c` along each frame's measured coil axis is aligned too (the one
+/// number no data determine, module docs); returns `(error mm, c mm)`.
+fn axial_aligned_error(log: &Path) -> (f64, f64) {
+    let truth: HashMap<u64, Pose> = poses(log, TRUTH_AURORA, EM).into_iter().collect();
+    let (est, tru): (Vec<Pose>, Vec<Pose>) = poses(log, AURORA_CORRECTED, EM)
+        .into_iter()
+        .filter_map(|(t, p)| truth.get(&t).map(|q| (p, *q)))
+        .unzip();
+    let mut c = 0.0;
+    let mut moved = est.clone();
+    for _ in 0..4 {
+        let score = score_against_truth(&moved, &tru).expect("score");
+        let (mut num, mut den) = (0.0, 0.0);
+        for (m, t) in moved.iter().zip(&tru) {
+            let b = score.alignment.rotation * (m.rotation * Vector3::z());
+            let r = (score.alignment * m).translation.vector - t.translation.vector;
+            num += r.dot(&b);
+            den += b.dot(&b);
+        }
+        c += num / den;
+        for (m, e) in moved.iter_mut().zip(&est) {
+            m.translation.vector = e.translation.vector - c * (e.rotation * Vector3::z());
+        }
+    }
+    let score = score_against_truth(&moved, &tru).expect("score");
+    (score.mean_position_error_mm, c)
+}
+
 fn orientation_dependent_field_is_corrected(seed: u64) {
     let sim = simulated(&format!("orientation-{seed}"));
     let twin = simulated(&format!("orientation-{seed}-none"));
@@ -82,6 +119,14 @@ fn orientation_dependent_field_is_corrected(seed: u64) {
             "not met"
         }
     );
+    let tag = AXIS.replace([':', '+'], "-");
+    let (aligned, c) = axial_aligned_error(&sim.file(&format!("corrected-{tag}.mcap")));
+    eprintln!(
+        "seed {seed}: {AXIS} with a constant offset of {c:.3} mm along the coil aligned too: \
+         {aligned:.4} mm (floor + {:.4} mm)",
+        aligned - fp
+    );
+    assert!(aligned <= ap + 1e-6, "{aligned} vs {ap}");
     // The orientation-aware model is stored in a version 2 file.
     assert_eq!(axis_fit["model"], AXIS);
     assert_eq!(axis_file["version"], 2);
