@@ -127,6 +127,28 @@ fn orientation_dependent_field_is_corrected(seed: u64) {
         aligned - fp
     );
     assert!(aligned <= ap + 1e-6, "{aligned} vs {ap}");
+    // `--model auto` chooses an orientation-aware model here (its refinement runs with the best
+    // position-only model, the axis candidates join the final cross-validation).
+    let (auto_fit, _, auto) = run(&sim, "auto");
+    let (up, uo) = (auto.mean_position_error_mm, auto.mean_orientation_error_deg);
+    eprintln!(
+        "seed {seed}: auto chose {} {up:.4} mm {uo:.4} deg (floor + {:.4} mm + {:.4} deg); \
+         issue 9 done-when: {}",
+        auto_fit["model"],
+        up - fp,
+        uo - fo,
+        if up <= fp + 0.03 && uo <= fo + 0.01 {
+            "met"
+        } else {
+            "not met"
+        }
+    );
+    let chosen = auto_fit["model"].as_str().unwrap_or_default();
+    assert!(chosen.contains("+axis:"), "auto chose {chosen}");
+    assert!(
+        up < 0.6 * pp && up < fp + 0.09 && uo < po,
+        "auto {up:.4} mm {uo:.4} deg vs position-only {pp:.4} mm {po:.4} deg, floor {fp:.4} mm"
+    );
     // The orientation-aware model is stored in a version 2 file.
     assert_eq!(axis_fit["model"], AXIS);
     assert_eq!(axis_file["version"], 2);

@@ -13,7 +13,8 @@
 //!    errors it could imitate (`F_B`'s translation across the coil, `F_A`'s rotation;
 //!    `emcal_math::field::axis_joint`), the registration corrected by what they find;
 //! 6. the model: the one asked for (orientation-aware `bernstein:N+axis:M` included), or the best
-//!    position-only model of 5-fold contiguous-block cross-validation;
+//!    of 5-fold time-block cross-validation (orientation-aware candidates beside the position-only
+//!    ones when the axes spread);
 //! 7. the safety bound and the calibration file.
 //!
 //! The options are in `options`, the steps in `steps`, the report's extra numbers (slices,
@@ -160,27 +161,36 @@ pub fn fit_with_progress(
     let latency = steps::initial_latency(&inputs, options.latency_ms, progress)?;
     progress("registering");
     let mut state = State::first(&inputs, latency.latency_ms)?;
-    let candidates = match options.model {
-        ModelChoice::Spec(spec) => vec![spec],
-        // Position-only: with orientation-aware candidates beside them, the time-block
-        // cross-validation chose axis models on other_lab's sweeps (no orientation dependence)
-        // that validated at 0.25 mm against a 0.13 mm floor (a sweep covers the joint (p, a)
-        // space thinly; the folds do not see that extrapolation). `field::axis_candidates` is
-        // there for when a selection rule that does see it exists.
-        ModelChoice::Auto => field::default_candidates(),
+    // Auto: the refinement rounds run with the best position-only model, which pins all of
+    // `F_B`; orientation-aware candidates join only the final cross-validation. (Refined with an
+    // axis model, a registration error of `F_B` along the coil is never corrected — no data tell
+    // it from the field's isotropic axis term — and the cross-validation, blind to it, then
+    // prefers axis models on data without orientation dependence: other_lab's strong-field lab
+    // validated at 0.48 mm against a 0.13 mm floor.)
+    let (first_candidates, candidates) = match options.model {
+        ModelChoice::Spec(spec) => (vec![spec], vec![spec]),
+        ModelChoice::Auto => {
+            let position = field::default_candidates();
+            let mut all = position.clone();
+            all.extend(field::axis_candidates(&state.samples));
+            (position, all)
+        }
     };
     progress("cross-validating the error models");
-    let first = steps::cross_validate(&state.samples, &candidates)?;
+    let first = steps::cross_validate(&state.samples, &first_candidates)?;
     steps::refine(&inputs, options, &mut state, &first.best, progress)?;
     steps::joint_registration(&inputs, &mut state, &first.best);
     // The held-out residuals always: the expected error (fit/expected.rs) is fitted on them.
-    let chosen = steps::choose_model(
-        &state.samples,
-        &candidates,
-        true,
-        options.smoothing,
-        progress,
-    )?;
+    let choose = |samples: &[field::ErrorSample], progress: &mut dyn FnMut(&str)| {
+        steps::choose_model(samples, &candidates, true, options.smoothing, progress)
+    };
+    let mut chosen = choose(&state.samples, progress)?;
+    if chosen.spec.uses_axis() && !first.best.uses_axis() {
+        // An axis model chosen after a position-only refinement: its joint rounds, and the
+        // choice again on the samples they re-measured.
+        steps::joint_registration(&inputs, &mut state, &chosen.spec);
+        chosen = choose(&state.samples, progress)?;
+    }
     state.final_residual();
     let bound = SafetyBound::from_samples(&state.samples);
     let calibration = seal::calibration(&inputs, &state, &chosen, bound)?;
