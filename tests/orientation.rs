@@ -6,15 +6,14 @@
 //! position-only `bernstein:6` leaves in position, and more than it in orientation, where the
 //! position-only model stays above the noise floor + 0.1 mm (all printed), and reaches the
 //! floor + 0.09 mm and the floor + 0.02°. Issue 9 asks for the floor + 0.03 mm and + 0.01°; at this
-//! commit, seed 5 floor + 0.021 mm + 0.012°, seed 7 floor + 0.067 mm + 0.009°. Where the rest
-//! comes from (seed 7): with the simulator's true `F_A`, `F_B` put into the pipeline after its
-//! refinement, `bernstein:6+axis:3` (smoothing 3 on `f`) reaches floor + 0.038 mm, so most is the
-//! model's (a 60 s sweep sees each position with few axes, so the axis terms are not well
-//! determined); `F_B`'s offset along the coil cannot be found from any data (it is the same
-//! function of the pose as the field's mean isotropic axis term): aligning it as the score aligns
-//! the rigid part (printed: −0.11 mm on seed 7) gives floor + 0.055 mm. The noise floor is the raw
+//! commit, seed 5 floor + 0.021 mm + 0.012°, seed 7 floor + 0.067 mm + 0.009° (printed, with
+//! `auto`'s figures). Part of the rest is `F_B`'s offset along the coil, which no data determine
+//! (it is the same function of the pose as the field's mean isotropic axis term): aligning it as
+//! the score aligns the rigid part (printed: −0.11 mm on seed 7) gives floor + 0.055 mm; the rest
+//! is the model's (a 60 s sweep sees each position with few axes). The noise floor is the raw
 //! error of the distortion-free twin (`orientation-S-none.toml`: same seed, noise and
-//! trajectories) against its truth. Two seeds.
+//! trajectories) against its truth. `--model auto` is asserted to choose an orientation-aware model
+//! and to beat the position-only one likewise. Two seeds.
 
 use std::collections::HashMap;
 use std::path::Path;
