@@ -3,9 +3,9 @@
 //! slices of the fitted field.
 
 use emcal_math::LatencyEstimate;
-use emcal_math::field::{Aabb, ErrorField as _, ErrorSample, Model};
+use emcal_math::field::{Aabb, AxisCone, ErrorField as _, ErrorSample, Model};
 use emcal_math::registration;
-use nalgebra::Point3;
+use nalgebra::{Point3, Vector3};
 
 use super::steps::{ChosenModel, Inputs, State, magnitudes};
 
@@ -62,6 +62,9 @@ pub struct FitPlots {
     pub orientation_after_deg: Vec<f64>,
     /// Heat maps of the fitted error magnitude.
     pub slices: Vec<Slice>,
+    /// Each fit frame's measured sensor axis: its angle from the frames' mean axis (degrees), in
+    /// the order of the error magnitudes (empty when there are no axes).
+    pub axis_angle_deg: Vec<f64>,
     /// Each log's arrival delays above its devices' clocks (empty under `--timing host`).
     pub arrival_delays: Vec<crate::clock::LogDelays>,
 }
@@ -104,8 +107,21 @@ pub(super) fn plots(
         orientation_before_deg,
         orientation_after_deg: chosen.held_out.1.clone(),
         slices: slices(&chosen.model, &state.samples),
+        axis_angle_deg: axis_angles(&state.samples),
         arrival_delays: Vec::new(),
     }
+}
+
+/// Each sample's axis angle from the samples' mean axis (degrees; empty without axes).
+fn axis_angles(samples: &[ErrorSample]) -> Vec<f64> {
+    let Some(cone) = AxisCone::from_axes(samples.iter().map(|s| &s.a)) else {
+        return Vec::new();
+    };
+    let mean = Vector3::from(cone.mean);
+    samples
+        .iter()
+        .map(|s| s.a.angle(&mean).to_degrees())
+        .collect()
 }
 
 /// Heat-map slices of the fitted position-error magnitude through the centre of the box.

@@ -52,6 +52,9 @@ pub struct ReportInput {
     pub orientation_after_deg: Vec<f64>,
     /// Heat maps of the fitted error magnitude.
     pub slices: Vec<Slice>,
+    /// Each fit frame's axis angle from the mean axis (degrees), in the order of the error
+    /// magnitudes (empty: no plot).
+    pub axis_angle_deg: Vec<f64>,
     /// Every cross-validation candidate.
     pub cv: Vec<CvRow>,
     /// Notes printed at the end (what was used, warnings).
@@ -97,6 +100,7 @@ pub fn render(r: &ReportInput) -> String {
     latency(&mut h, r);
     arrival(&mut h, r);
     errors(&mut h, r);
+    axis_angle(&mut h, r);
     slices(&mut h, r);
     cross_validation(&mut h, r);
     notes(&mut h, r);
@@ -177,6 +181,7 @@ pub fn from_fit(report: &FitReport, plots: &FitPlots) -> ReportInput {
         orientation_before_deg: plots.orientation_before_deg.clone(),
         orientation_after_deg: plots.orientation_after_deg.clone(),
         slices: plots.slices.clone(),
+        axis_angle_deg: plots.axis_angle_deg.clone(),
         cv: report
             .cross_validation
             .iter()
@@ -435,6 +440,87 @@ fn errors(h: &mut String, r: &ReportInput) {
     h.push_str("</div>");
 }
 
+/// Width of the axis-angle bins (degrees).
+const AXIS_BIN_DEG: f64 = 5.0;
+/// Fewest frames in a bin for its mean to be drawn.
+const AXIS_BIN_MIN: usize = 10;
+
+/// `(bin centre, mean)` of `values` binned by `angles`, bins with at least [`AXIS_BIN_MIN`] values.
+fn binned_means(angles: &[f64], values: &[f64]) -> Vec<(f64, f64)> {
+    let mut bins: Vec<(f64, usize)> = Vec::new();
+    for (a, v) in angles.iter().zip(values) {
+        if !(a.is_finite() && v.is_finite() && *a >= 0.0) {
+            continue;
+        }
+        let i = (a / AXIS_BIN_DEG) as usize;
+        if bins.len() <= i {
+            bins.resize(i + 1, (0.0, 0));
+        }
+        if let Some(b) = bins.get_mut(i) {
+            b.0 += v;
+            b.1 += 1;
+        }
+    }
+    bins.iter()
+        .enumerate()
+        .filter(|(_, b)| b.1 >= AXIS_BIN_MIN)
+        .map(|(i, b)| ((i as f64 + 0.5) * AXIS_BIN_DEG, b.0 / b.1 as f64))
+        .collect()
+}
+
+/// The mean error against the sensor axis's angle from the mean axis, before and after (held
+/// out): flat after correction when the model captures the error's orientation dependence.
+fn axis_angle(h: &mut String, r: &ReportInput) {
+    let widest = r.axis_angle_deg.iter().copied().fold(0.0, f64::max);
+    if widest < AXIS_BIN_DEG {
+        return;
+    }
+    h.push_str(
+        "<h2>Error against the sensor axis</h2><p class=\"note\">Mean error magnitude of the fit \
+         frames in 5° bins of the angle between the measured sensor axis (R·z) and the frames' mean \
+         axis; after: held out, as above.</p><div class=\"row\">",
+    );
+    let charts = [
+        (
+            "Position error vs axis angle",
+            "mean |e| (mm)",
+            &r.position_before_mm,
+            &r.position_after_mm,
+        ),
+        (
+            "Orientation error vs axis angle",
+            "mean angle (deg)",
+            &r.orientation_before_deg,
+            &r.orientation_after_deg,
+        ),
+    ];
+    for (title, y_label, before, after) in charts {
+        let (b, a) = (
+            binned_means(&r.axis_angle_deg, before),
+            binned_means(&r.axis_angle_deg, after),
+        );
+        h.push_str(&svg::line_chart(
+            title,
+            "axis angle from the mean axis (deg)",
+            y_label,
+            &[
+                Series {
+                    name: "before",
+                    points: &b,
+                    style: Style::Line,
+                },
+                Series {
+                    name: "after (held out)",
+                    points: &a,
+                    style: Style::Line,
+                },
+            ],
+            None,
+        ));
+    }
+    h.push_str("</div>");
+}
+
 /// Heat maps of the fitted field.
 fn slices(h: &mut String, r: &ReportInput) {
     if !r.slices.is_empty() {
@@ -533,6 +619,7 @@ mod tests {
                 nx: 4,
                 points: vec![(0.0, 0.0)],
             }],
+            axis_angle_deg: Vec::new(),
             cv: vec![
                 CvRow {
                     model: "bernstein:3".into(),
@@ -586,6 +673,29 @@ mod tests {
             .next()
             .unwrap();
         svg::tests::assert_well_formed(body);
+    }
+
+    #[test]
+    fn error_against_the_axis_angle_is_plotted_when_the_axes_spread() {
+        let mut r = sample();
+        let n = 400;
+        r.axis_angle_deg = (0..n).map(|i| 30.0 * i as f64 / n as f64).collect();
+        r.position_before_mm = r.axis_angle_deg.iter().map(|a| 0.5 + 0.02 * a).collect();
+        r.position_after_mm = vec![0.1; n];
+        r.orientation_before_deg = vec![0.3; n];
+        r.orientation_after_deg = vec![0.05; n];
+        let html = render(&r);
+        assert!(html.contains("Error against the sensor axis"));
+        // Two more charts than the sample's 7.
+        assert_eq!(html.matches("<svg").count(), 9);
+        // Six 5° bins of 30°: the before curve rises from bin to bin.
+        let b = binned_means(&r.axis_angle_deg, &r.position_before_mm);
+        assert_eq!(b.len(), 6);
+        assert!(b.windows(2).all(|w| w[1].1 > w[0].1), "{b:?}");
+        assert!((b[0].0 - 2.5).abs() < 1e-12);
+        // Narrow axes: no plot.
+        r.axis_angle_deg = vec![1.0; n];
+        assert_eq!(render(&r).matches("<svg").count(), 7);
     }
 
     #[test]
