@@ -9,6 +9,8 @@ use emcal_math::field::{
 use emcal_math::registration::{
     self, PosePair, Registration, RegistrationOptions, SensorKind, five_dof,
 };
+use nalgebra::{Translation3, UnitQuaternion, Vector3};
+
 use emcal_math::{
     LatencyEstimate, LatencyOptions, Session, TruthNoise, estimate_latency, estimate_latency_near,
     normalised_weights, pair_at_latency, truth_variances,
@@ -170,6 +172,16 @@ impl<'a> Inputs<'a> {
         more: &[Registration],
         latency_ms: f64,
     ) -> Vec<ErrorSample> {
+        self.cal_samples_rotations(reg, more, latency_ms).0
+    }
+
+    /// [`Inputs::cal_samples`] and each sample's measured rotation.
+    fn cal_samples_rotations(
+        &self,
+        reg: &Registration,
+        more: &[Registration],
+        latency_ms: f64,
+    ) -> (Vec<ErrorSample>, Vec<UnitQuaternion<f64>>) {
         let sensors = std::iter::once((&self.cal_sessions, self.pairing.em_kind, &reg.f_b)).chain(
             self.more
                 .iter()
@@ -177,19 +189,18 @@ impl<'a> Inputs<'a> {
                 .map(|(s, r)| (&s.cal_sessions, s.pairing.em_kind, &r.f_b)),
         );
         let mut samples: Vec<ErrorSample> = Vec::new();
+        let mut rotations: Vec<UnitQuaternion<f64>> = Vec::new();
         for (sessions, kind, f_b) in sensors {
             let pairs = pair_at_latency(sessions, latency_ms, REFERENCE_GAP);
             let var = truth_variances(sessions, &pairs, latency_ms, REFERENCE_GAP, &self.noise);
-            samples.extend(
-                pairs
-                    .iter()
-                    .zip(normalised_weights(&var))
-                    .map(|((_, _, pair), w)| {
-                        let truth = registration::truth_pose(&reg.f_a, f_b, &pair.reference);
-                        sample_of(kind, &pair.em, &truth).with_weight(w)
-                    })
-                    .filter(|s| s.is_finite()),
-            );
+            for ((_, _, pair), w) in pairs.iter().zip(normalised_weights(&var)) {
+                let truth = registration::truth_pose(&reg.f_a, f_b, &pair.reference);
+                let sample = sample_of(kind, &pair.em, &truth).with_weight(w);
+                if sample.is_finite() {
+                    samples.push(sample);
+                    rotations.push(pair.em.rotation);
+                }
+            }
         }
         let mean = samples.iter().map(|s| s.w).sum::<f64>() / samples.len().max(1) as f64;
         if mean > 0.0 {
@@ -197,7 +208,7 @@ impl<'a> Inputs<'a> {
                 s.w /= mean;
             }
         }
-        samples
+        (samples, rotations)
     }
 
     /// The registration frames' pose pairs at `latency_ms`.
@@ -477,6 +488,67 @@ fn refine_round(
     }
     state.samples = inputs.cal_samples(&state.reg, &state.more_regs, state.latency_ms);
     Ok(true)
+}
+
+/// Rounds of [`joint_registration`].
+pub const JOINT_ROUNDS: usize = 3;
+
+/// Step 5b, for an orientation-aware `spec` (nothing for others): the axis field fitted jointly
+/// with the registration's errors it could otherwise imitate (`emcal_math::field::axis_joint`:
+/// `F_B`'s translation across the coil, `F_A`'s rotation), the registration corrected by what that
+/// fit found, the samples re-measured; [`JOINT_ROUNDS`] rounds (the truth is not linear in `F_A`'s
+/// rotation). A round whose fit fails leaves the state as it is.
+pub fn joint_registration(inputs: &Inputs<'_>, state: &mut State, spec: &ModelSpec) {
+    let ModelSpec::BernsteinAxis {
+        degree,
+        axis_degree,
+    } = *spec
+    else {
+        return;
+    };
+    let axis_spec = field::AxisModelSpec {
+        degree,
+        axis_degree,
+    };
+    if !inputs.more.is_empty() || inputs.pairing.em_kind != SensorKind::SixDof {
+        // The joint fit is written for one 6DOF sensor (its F_B across the coil, the F_A it
+        // shares): with 5DOF or several sensors the axis model is fitted on the registration as is.
+        tracing::info!("joint axis and registration fit skipped: not a single 6DOF sensor");
+        return;
+    }
+    for round in 1..=JOINT_ROUNDS {
+        let (samples, rotations) =
+            inputs.cal_samples_rotations(&state.reg, &state.more_regs, state.latency_ms);
+        let offsets = match field::fit_with_registration(
+            axis_spec,
+            &samples,
+            &rotations,
+            &FieldOptions::default(),
+        ) {
+            Ok((_, o)) => o,
+            Err(e) => {
+                tracing::warn!("joint axis and registration fit (round {round}) failed: {e}");
+                return;
+            }
+        };
+        let [ux, uy] = offsets.f_b_translation_mm;
+        let f_b = &mut state.reg.f_b;
+        let shift = f_b.rotation * Vector3::new(ux, uy, 0.0);
+        f_b.translation = Translation3::from(f_b.translation.vector + shift);
+        let eps = Vector3::from(offsets.f_a_rotation_rad);
+        state.reg.f_a *= emcal_math::Pose::from_parts(
+            Translation3::identity(),
+            UnitQuaternion::from_scaled_axis(-eps),
+        );
+        tracing::info!(
+            round,
+            f_b_moved_mm = shift.norm(),
+            f_a_turned_deg = eps.norm().to_degrees(),
+            "joint axis and registration fit"
+        );
+    }
+    state.samples = inputs.cal_samples(&state.reg, &state.more_regs, state.latency_ms);
+    state.reg_input = inputs.reg_pairs(state.latency_ms);
 }
 
 /// The latency re-estimated on the corrected frames, in a narrow range around the current one
