@@ -15,6 +15,8 @@
 #     client polls ~50 times faster than a real Aurora's 40 Hz. Replies whose frame was dropped
 #     from the log are counted and skipped (an ordered merge by frame number); every other reply
 #     is compared. A reply missing from the log while nothing was dropped fails;
+#   - offline `emcal correct` of the proxy's log gives its /aurora/corrected byte for byte
+#     (benches/cmp_corrected.py; messages of dropped records are left out);
 #   - the proxy's resident memory stays flat: sampled every SOAK_RSS_PERIOD s (default 5), its
 #     largest value after the warm-up (the first 10 % of the run) exceeds the value at the end of
 #     the warm-up by at most SOAK_RSS_SLACK_KB (default 4096 kB); the slope is printed;
@@ -392,5 +394,20 @@ if rss_report:
 print("  PASS" if not failures else "  FAIL: " + "; ".join(failures))
 sys.exit(1 if failures else 0)
 EOF
+# Offline: `emcal correct` of the proxy's own log gives its /aurora/corrected byte for byte
+# (unpaired messages allowed only where the log queue dropped records).
+allow=()
+if grep -qE "^log records: [0-9]+ written, [1-9][0-9]* dropped" "$dir/proxy.out" 2>/dev/null; then
+    allow=(--allow-unpaired)
+fi
+offline_status=0
+"$emcal" correct "$dir/proxy.mcap" --calib "$dir/calib.json" --out "$dir/offline.mcap" > /dev/null \
+    && "$py" "$root/benches/cmp_corrected.py" "$dir/proxy.mcap" "$dir/offline.mcap" "${allow[@]}" \
+    || offline_status=$?
+rm -f "$dir/offline.mcap"
+if [[ "$offline_status" != 0 ]]; then
+    echo "  FAIL: the proxy's corrections differ from offline emcal correct of its log" >&2
+    check_status=1
+fi
 if [[ "$keep" == 1 ]]; then echo "soak: files kept in $dir (summary.json)" >&2; fi
 exit "$check_status"
