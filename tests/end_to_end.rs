@@ -210,7 +210,7 @@ fn bump_auto_pairing_refuses_two_reference_bodies() {
 
 #[test]
 /// Beyond the taper's margin outside the box (reliability 11) frames are never moved; inside the
-/// margin they are moved partially (reason `edge_taper`) or not at all.
+/// margin they are moved partially (`"tapered": true`, no reason) or not at all.
 fn frames_outside_the_box_are_never_moved_and_all_flagged() {
     let sim = simulated("outside");
     let calib = sim.arg("calib.json");
@@ -254,7 +254,8 @@ fn frames_outside_the_box_are_never_moved_and_all_flagged() {
             let is_out = (0..3).any(|i| t[i] < bmin[i] || t[i] > bmax[i]);
             let in_margin =
                 (0..3).all(|i| t[i] > bmin[i] - margin(i) && t[i] < bmax[i] + margin(i));
-            if is_out && in_margin && b.reason == Some(Reason::EdgeTaper) {
+            if is_out && in_margin && b.tapered {
+                assert_eq!(b.reason, None, "a tapered tool has no reason");
                 tapered += 1;
                 assert_eq!(b.corrected, Some(true));
                 assert_ne!(b.t, a.t, "a tapered frame is moved");

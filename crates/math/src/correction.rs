@@ -21,7 +21,7 @@
 //! each face (at most a tenth of the box's width on that axis; [`outer_taper`]); beyond the bound
 //! `B`, a correction of size `2B − |ê|` (position and orientation each, the smaller scale of the
 //! two), so the output is continuous and reaches no correction at `2B` ([`bound_scale`]). Frames so
-//! treated are [`Outcome::Tapered`] (reason `edge_taper` in the log). With clamping there is no
+//! treated are [`Outcome::Tapered`] (`"tapered": true` in the log, no reason). With clamping there is no
 //! face; the bound's rule still applies. The per-frame path ([`Corrector::correct`],
 //! [`Corrector::correct_ndi`]) allocates nothing (tested with a counting allocator).
 
@@ -152,7 +152,7 @@ pub enum Outcome {
     /// The raw pose was not a pose (non-finite numbers, zero quaternion); unchanged. Report it as
     /// `not_ok`.
     Invalid,
-    /// Partially corrected (reason `edge_taper`): outside the box within the taper's margin, or a
+    /// Partially corrected (`"tapered": true` in the log): outside the box within the taper's margin, or a
     /// correction past the safety bound below twice it; the pose moved by part of the correction,
     /// so that it stays continuous where the correction stops (see the module docs).
     Tapered,

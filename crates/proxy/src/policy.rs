@@ -26,7 +26,7 @@ pub struct CorrectStats {
     /// Passed raw: the sensor axis lies outside the calibrated axes.
     pub outside_orientations: u64,
     /// Partially corrected (also in `corrected`): just outside the box or past the safety bound,
-    /// where the correction fades out (reason `edge_taper`).
+    /// where the correction fades out (`"tapered": true`).
     pub tapered: u64,
 }
 
@@ -70,7 +70,7 @@ pub enum ToolOutcome {
     /// Corrected: the pose was replaced.
     Corrected,
     /// Partially corrected (the correction fades out beyond the box or the bound): the pose was
-    /// replaced; logged `corrected` with reason `edge_taper`.
+    /// replaced; logged `corrected` and `tapered`, without a reason.
     Tapered,
     /// Passed raw for this reason.
     Raw(Reason),
@@ -102,9 +102,7 @@ impl ToolOutcome {
     pub fn apply(self, tool: ToolSample, q: [f64; 4], t: [f64; 3]) -> ToolSample {
         match self {
             ToolOutcome::Corrected => ToolSample { q, t, ..tool }.with_correction(true, None),
-            ToolOutcome::Tapered => {
-                ToolSample { q, t, ..tool }.with_correction(true, Some(Reason::EdgeTaper))
-            }
+            ToolOutcome::Tapered => ToolSample { q, t, ..tool }.tapered(),
             ToolOutcome::Raw(reason) => tool.with_correction(false, Some(reason)),
         }
     }

@@ -83,6 +83,10 @@ pub struct ToolRecord {
     /// Only on `/aurora/corrected`, when not corrected.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub reason: Option<Reason>,
+    /// Only on `/aurora/corrected`, on a corrected tool: `true` when the correction was only
+    /// partly applied (the edge taper); absent reads as false.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub tapered: bool,
     /// Only on `/aurora/corrected`, on a corrected tool, when the calibration has one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub expected_error: Option<ExpectedError>,
@@ -110,10 +114,11 @@ impl ToolRecord {
             out_of_volume: sample.out_of_volume,
             partially_out_of_volume: sample.partially_out_of_volume,
             corrected,
-            reason: match (corrected, sample.reason) {
-                (Some(false), r) | (Some(true), r @ Some(Reason::EdgeTaper)) => r,
+            reason: match corrected {
+                Some(false) => sample.reason,
                 _ => None,
             },
+            tapered: corrected == Some(true) && sample.tapered,
             expected_error: if corrected == Some(true) {
                 sample.expected_error
             } else {
@@ -135,7 +140,12 @@ impl ToolRecord {
             out_of_volume: self.out_of_volume,
             partially_out_of_volume: self.partially_out_of_volume,
             corrected: self.corrected,
-            reason: self.reason,
+            // A log of emcal before `"tapered"` wrote the taper as this reason.
+            reason: match self.reason {
+                Some(Reason::EdgeTaper) => None,
+                r => r,
+            },
+            tapered: self.tapered || self.reason == Some(Reason::EdgeTaper),
             expected_error: self.expected_error,
         }
     }
@@ -197,6 +207,9 @@ impl ToolRecord {
                     return Err(format!(
                         "tool {h:02X} is corrected but carries a \"reason\""
                     ));
+                }
+                (Some(false), _) if self.tapered => {
+                    return Err(format!("tool {h:02X} is \"tapered\" but not corrected"));
                 }
                 _ => {}
             }

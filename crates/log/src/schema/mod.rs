@@ -80,7 +80,8 @@ pub const TRACKER_FRAME_JSON_SCHEMA: &str = r##"{
           "out_of_volume": {"type": "boolean", "description": "port status bit 0x40; absent reads as false"},
           "partially_out_of_volume": {"type": "boolean", "description": "port status bit 0x80; absent reads as false"},
           "corrected": {"type": "boolean", "description": "only on /aurora/corrected"},
-          "reason": {"enum": ["outside_box", "bound_exceeded", "not_ok", "not_selected", "outside_orientations", "edge_taper"], "description": "only on /aurora/corrected: why not, when corrected is false; edge_taper (partially corrected, near the box's faces or the safety bound) when corrected is true"},
+          "reason": {"enum": ["outside_box", "bound_exceeded", "not_ok", "not_selected", "outside_orientations"], "description": "only on /aurora/corrected, when corrected is false: why not"},
+          "tapered": {"type": "boolean", "description": "only on /aurora/corrected, on a corrected tool: the correction was applied only partly (just outside the box's faces or past the safety bound, where it fades to zero so the pose moves continuously); absent reads as false"},
           "expected_error": {"type": "object", "required": ["pos_mm", "rot_deg"], "properties": {"pos_mm": {"type": "number"}, "rot_deg": {"type": "number"}}, "description": "only on /aurora/corrected, on a corrected tool whose calibration has an expected error: the 95 % bound of the remaining error at that pose (mm, degrees)"}
         },
         "allOf": [
@@ -286,6 +287,36 @@ mod tests {
             json.contains(r#""corrected":false,"reason":"outside_box""#),
             "{json}"
         );
+    }
+
+    #[test]
+    fn a_tapered_tool_is_corrected_without_a_reason_and_old_logs_read_the_same() {
+        let tapered = ToolRecord::from_sample(&ok_tool(5).tapered(), true);
+        let json = serde_json::to_string(&tapered).unwrap();
+        assert!(
+            json.contains(r#""corrected":true,"tapered":true"#),
+            "{json}"
+        );
+        assert!(!json.contains("reason"), "{json}");
+        assert_eq!(tapered.validate(true), Ok(()));
+        let whole = serde_json::to_string(&ToolRecord::from_sample(
+            &ok_tool(5).with_correction(true, None),
+            true,
+        ))
+        .unwrap();
+        assert!(!whole.contains("tapered"), "absent when false: {whole}");
+        // A log written before the field carried the taper as a reason on a corrected tool.
+        let old = json.replace(r#""tapered":true"#, r#""reason":"edge_taper""#);
+        let old: ToolRecord = serde_json::from_str(&old).unwrap();
+        assert_eq!(old.validate(true), Ok(()));
+        let sample = old.to_sample();
+        assert!(sample.tapered && sample.reason.is_none(), "{sample:?}");
+        assert_eq!(ToolRecord::from_sample(&sample, true), tapered);
+        // Not corrected and tapered contradicts itself.
+        let mut bad = tapered;
+        bad.corrected = Some(false);
+        bad.reason = Some(Reason::OutsideBox);
+        assert!(bad.validate(true).unwrap_err().contains("tapered"));
     }
 
     #[test]

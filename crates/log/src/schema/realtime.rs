@@ -36,8 +36,8 @@ pub enum Reason {
     NotSelected,
     /// The sensor axis lies outside the range of axes an orientation-aware model was fitted on.
     OutsideOrientations,
-    /// Partially corrected (on a tool with `corrected` true): just outside the box's faces or past
-    /// the safety bound, where the correction fades to zero so the pose moves continuously.
+    /// Read only, from logs of emcal before `"tapered"`: such a tool (`corrected` true) is read as
+    /// [`ToolSample::tapered`] and this reason is never written.
     EdgeTaper,
 }
 
@@ -70,6 +70,9 @@ pub struct ToolSample {
     pub corrected: Option<bool>,
     /// Why not, when `corrected` is `Some(false)`.
     pub reason: Option<Reason>,
+    /// Partially corrected (only with `corrected` `Some(true)`): just outside the box's faces or
+    /// past the safety bound, where the correction fades to zero so the pose moves continuously.
+    pub tapered: bool,
     /// The bound of the remaining error at this pose (only on corrected tools of
     /// `/aurora/corrected`, when the calibration has one).
     pub expected_error: Option<ExpectedError>,
@@ -107,6 +110,7 @@ impl ToolSample {
             partially_out_of_volume: port_status & 0x80 != 0,
             corrected: None,
             reason: None,
+            tapered: false,
             expected_error: None,
         }
     }
@@ -142,15 +146,21 @@ impl ToolSample {
         }
     }
 
-    /// The same sample with the correction outcome set (for `/aurora/corrected`).
+    /// The same sample with the correction outcome set (for `/aurora/corrected`): a reason only
+    /// when not corrected, `tapered` false.
     pub fn with_correction(mut self, corrected: bool, reason: Option<Reason>) -> Self {
         self.corrected = Some(corrected);
-        self.reason = match reason {
-            Some(Reason::EdgeTaper) if corrected => reason,
-            _ if corrected => None,
-            _ => reason,
-        };
+        self.reason = if corrected { None } else { reason };
+        self.tapered = false;
         self
+    }
+
+    /// The same sample corrected only partly (`"corrected": true, "tapered": true`).
+    pub fn tapered(self) -> Self {
+        ToolSample {
+            tapered: true,
+            ..self.with_correction(true, None)
+        }
     }
 }
 

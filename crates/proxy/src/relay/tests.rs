@@ -825,8 +825,8 @@ fn distance(a: [f32; 3], b: [f32; 3]) -> f32 {
 }
 
 /// Finding 11: a tool crossing the box's face moves continuously on the wire (steps of 0.05 mm in,
-/// no step over 0.1 mm out), the frames in the margin outside the face are logged corrected with
-/// reason `edge_taper`, and the log equals offline `emcal correct` of the raw records.
+/// no step over 0.1 mm out), the frames in the margin outside the face are logged corrected and
+/// `tapered` (no reason), and the log equals offline `emcal correct` of the raw records.
 #[test]
 fn crossing_the_box_face_is_continuous_on_the_wire_and_equals_offline_correction() {
     let c = corrector();
@@ -841,13 +841,22 @@ fn crossing_the_box_face_is_continuous_on_the_wire_and_equals_offline_correction
         .map(|w| distance(w[0], w[1]))
         .fold(0.0f32, f32::max);
     assert!(step < 0.1, "a step of {step} mm on the wire");
-    let reasons: Vec<Option<Reason>> = io
+    let tools: Vec<_> = io
         .frames
         .iter()
-        .map(|(_, c)| c.as_ref().expect("corrected").tools()[0].reason)
+        .map(|(_, c)| c.as_ref().expect("corrected").tools()[0])
         .collect();
+    let reasons: Vec<Option<Reason>> = tools.iter().map(|t| t.reason).collect();
     assert_eq!(reasons[0], None, "corrected inside");
-    assert!(reasons.contains(&Some(Reason::EdgeTaper)));
+    assert!(!tools[0].tapered, "whole inside");
+    let tapered: Vec<_> = tools.iter().filter(|t| t.tapered).collect();
+    assert!(!tapered.is_empty());
+    assert!(
+        tapered
+            .iter()
+            .all(|t| t.corrected == Some(true) && t.reason.is_none()),
+        "a tapered tool is corrected and has no reason"
+    );
     assert_eq!(
         reasons[599],
         Some(Reason::OutsideBox),
