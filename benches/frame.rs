@@ -213,8 +213,8 @@ fn bench_rewrite(c: &mut Criterion) {
         g.bench_function(name, |b| {
             b.iter(|| {
                 rw.start(format);
-                let mut fix = |h: u8, q: &mut [f64; 4], t: &mut [f64; 3]| {
-                    correct_tool(&corr, &all, h, q, t) == ToolOutcome::Corrected
+                let mut fix = |h: u8, ind: f64, q: &mut [f64; 4], t: &mut [f64; 3]| {
+                    correct_tool(&corr, &all, h, ind, q, t) == ToolOutcome::Corrected
                 };
                 let n = rw
                     .push(black_box(&bytes), &mut out, &mut fix)
@@ -228,8 +228,8 @@ fn bench_rewrite(c: &mut Criterion) {
         g.bench_function(format!("{name}-bytewise"), |b| {
             b.iter(|| {
                 rw.start(format);
-                let mut fix = |h: u8, q: &mut [f64; 4], t: &mut [f64; 3]| {
-                    correct_tool(&corr, &all, h, q, t) == ToolOutcome::Corrected
+                let mut fix = |h: u8, ind: f64, q: &mut [f64; 4], t: &mut [f64; 3]| {
+                    correct_tool(&corr, &all, h, ind, q, t) == ToolOutcome::Corrected
                 };
                 let mut n = 0;
                 for byte in bytes.chunks(1) {

@@ -338,3 +338,48 @@ fn correct_replaces_not_duplicates_and_keeps_everything_else() {
         }
     }
 }
+
+/// A handle the calibration does not name is corrected as 5DOF when its indicator value is 0
+/// (issue 9: a 5DOF needle calibrated by a 6DOF sensor's field): its position is corrected and its
+/// reported roll kept, i.e. the corrected rotation is the smallest rotation from the measured axis
+/// to the corrected one applied to the reported rotation; the calibration's own 6DOF sensor takes
+/// the whole correction.
+#[test]
+fn unnamed_5dof_handles_keep_their_roll_and_are_corrected_by_position() {
+    let sim = simulated("mixed-tools");
+    let run = pipeline(&sim, &["--em-tool", "0A"]);
+    assert!(run.corrected.mean_position_error_mm < 0.5 * run.raw.mean_position_error_mm);
+    let log = sim.file("corrected.mcap");
+    let raw = emcal_log::read_frames(&log, AURORA_FRAMES).expect("raw");
+    let corrected = emcal_log::read_frames(&log, AURORA_CORRECTED).expect("corrected");
+    let mut moved = 0;
+    for ((_, r), (_, c)) in raw.frames.iter().zip(&corrected.frames) {
+        for (a, b) in r.tools.iter().zip(&c.tools) {
+            if a.status != ToolStatus::Ok || a.handle == EM || b.corrected != Some(true) {
+                continue;
+            }
+            assert_eq!(a.rms, Some(0.0), "the simulator's 5DOF sensors report 0");
+            let p = emcal_math::pose::pose_from_ndi(a.q.unwrap(), a.t.unwrap()).unwrap();
+            let q = emcal_math::pose::pose_from_ndi(b.q.unwrap(), b.t.unwrap()).unwrap();
+            let (za, zb) = (
+                p.rotation * nalgebra::Vector3::z(),
+                q.rotation * nalgebra::Vector3::z(),
+            );
+            let swing = nalgebra::UnitQuaternion::rotation_between(&za, &zb)
+                .unwrap_or_else(nalgebra::UnitQuaternion::identity);
+            let roll_kept = (swing * p.rotation).angle_to(&q.rotation);
+            assert!(roll_kept < 1e-6, "{:02X}: {roll_kept} rad", a.handle);
+            moved += 1;
+        }
+    }
+    assert!(moved > 500, "{moved} 5DOF poses corrected");
+    // Their positions improve against the truth like the calibrated sensor's.
+    for handle in [0x0B, 0x0C] {
+        let (raw, corrected) = score_before_after(&log, handle);
+        eprintln!(
+            "{handle:02X}: raw {:.4} mm -> corrected {:.4} mm",
+            raw.mean_position_error_mm, corrected.mean_position_error_mm
+        );
+        assert!(corrected.mean_position_error_mm < 0.5 * raw.mean_position_error_mm);
+    }
+}

@@ -12,7 +12,7 @@ use libfuzzer_sys::fuzz_target;
 
 fn run<F>(format: RewriteFormat, input: &[u8], chunk: usize, mut corrector: F) -> Vec<u8>
 where
-    F: FnMut(u8, &mut [f64; 4], &mut [f64; 3]) -> bool,
+    F: FnMut(u8, f64, &mut [f64; 4], &mut [f64; 3]) -> bool,
 {
     let mut rw = PoseRewriter::new();
     rw.start(format);
@@ -40,7 +40,7 @@ fuzz_target!(|data: &[u8]| {
     };
     let chunk = usize::from(ctl >> 2) + 1;
     assert_eq!(run(format, input, chunk, |_, _, _| false), input);
-    let shifted = run(format, input, chunk, |_, q, t| {
+    let shifted = run(format, input, chunk, |_, _, q, t| {
         t[0] += 1.25;
         t[2] -= 1e6;
         q[0] = -q[0];

@@ -9,7 +9,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use emcal_calib::{Handle, Selection, parse_handle};
+use emcal_calib::{Handle, parse_handle};
 
 use crate::args::JsonArgs;
 use crate::console;
@@ -43,9 +43,7 @@ pub struct CorrectArgs {
 pub fn run(args: CorrectArgs) -> anyhow::Result<ExitCode> {
     let calibration = emcal_calib::calibfile::load(&args.calib)?;
     let corrector = emcal_calib::calibfile::corrector(&calibration, args.clamp);
-    // 5DOF sensors of the calibration: position and axis corrected, the reported roll kept.
-    let selection = Selection::new(args.tools.clone())
-        .with_five_dof(emcal_calib::calibfile::five_dof_handles(&calibration));
+    let selection = emcal_calib::calibfile::selection(Some(&calibration), args.tools.clone());
     let expected = calibration.expected_error.as_ref();
     let stats = console::correct_file(&args.log, &args.out, &corrector, &selection, expected)?;
     if args.json.json {

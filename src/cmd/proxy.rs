@@ -244,10 +244,10 @@ pub fn run(args: ProxyArgs) -> anyhow::Result<ExitCode> {
     let options = RelayOptions::default()
         .with_device_bauds(device_bauds)
         .with_check_client_baud(!args.ignore_client_baud)
-        .with_tools(args.tools.clone())
-        .with_five_dof(calibration.as_ref().map_or_else(Vec::new, |(c, _)| {
-            emcal_calib::calibfile::five_dof_handles(c)
-        }))
+        .with_selection(emcal_calib::calibfile::selection(
+            calibration.as_ref().map(|(c, _)| c),
+            args.tools.clone(),
+        ))
         .with_monitor(monitor, args.flag_distortion)
         .with_expected(calibration.as_ref().and_then(|(c, _)| c.expected_error));
     let mut state = Session {

@@ -8,6 +8,7 @@ use std::path::Path;
 use emcal_math::Pose;
 use emcal_math::calibration::Calibration;
 use emcal_math::correction::{Corrector, SafetyBound};
+use emcal_proxy::policy::Selection;
 
 use crate::pairing::Pairing;
 use crate::{Error, Result};
@@ -123,14 +124,41 @@ pub fn f_b_of(calibration: &Calibration, em_tool: u8) -> Result<Pose> {
     }
 }
 
-/// The handles a calibration lists as 5DOF sensors (corrected by position and axis, their
-/// reported roll kept: `Selection::with_five_dof`).
-pub fn five_dof_handles(calibration: &Calibration) -> Vec<u8> {
+/// Which tools to correct (`tools`; empty: every ok tool) and the sensor kinds `calibration` knows
+/// (the one [`Selection`] of the proxy and `emcal correct`): its 5DOF sensors are corrected by
+/// position and axis, their reported roll kept; its 6DOF ones by the whole pose; any other handle
+/// by its indicator value ([`Selection::is_five_dof`]).
+pub fn selection(calibration: Option<&Calibration>, tools: Vec<u8>) -> Selection {
+    use emcal_math::registration::SensorKind;
+    let selection = Selection::new(tools);
+    match calibration {
+        Some(c) => selection
+            .with_five_dof(sensor_handles(c, SensorKind::FiveDof))
+            .with_six_dof(sensor_handles(c, SensorKind::SixDof)),
+        None => selection,
+    }
+}
+
+/// The handles a calibration lists as sensors of `kind`; a file without `sensors` (version 1) has
+/// one 6DOF sensor, the pairing's EM tool.
+fn sensor_handles(
+    calibration: &Calibration,
+    kind: emcal_math::registration::SensorKind,
+) -> Vec<u8> {
+    let parse = |h: &str| crate::handle::parse_handle(h).ok();
+    if calibration.sensors.is_empty() {
+        let six = kind == emcal_math::registration::SensorKind::SixDof;
+        return six
+            .then(|| parse(&calibration.pairing.em_tool))
+            .flatten()
+            .into_iter()
+            .collect();
+    }
     calibration
         .sensors
         .iter()
-        .filter(|s| s.kind == emcal_math::registration::SensorKind::FiveDof)
-        .filter_map(|s| crate::handle::parse_handle(&s.em_tool).ok())
+        .filter(|s| s.kind == kind)
+        .filter_map(|s| parse(&s.em_tool))
         .collect()
 }
 

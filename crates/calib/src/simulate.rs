@@ -161,8 +161,8 @@ pub fn write_session(
     })?;
 
     // A plausible device RMS: the size of the measurement noise.
-    let em_rms = sc.noise.em_position_mm * 3f64.sqrt();
-    let ref_rms = sc.noise.reference_position_mm * 3f64.sqrt();
+    let em_rms = sc.noise.em_indicator();
+    let ref_rms = sc.noise.reference_indicator();
     let five_dof_handles: Vec<u8> = scene
         .sensors()
         .iter()

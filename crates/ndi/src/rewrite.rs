@@ -3,7 +3,9 @@
 //! The rewriter is fed the bytes of one reply in arbitrary chunks, as they arrive from the device. A
 //! reply it may rewrite (started as [`RewriteFormat::Bx`] or [`RewriteFormat::Tx`]) is held whole, in
 //! a fixed buffer allocated once ([`MAX_HELD`] bytes), until its CRC is known: the corrector is
-//! called as each valid tool's pose completes, and when the reply ends
+//! called as each valid tool's pose and indicator value complete (the indicator follows the pose
+//! in both formats, and is passed so that a 5DOF sensor, whose indicator is always 0, can be told
+//! apart), and when the reply ends
 //! - with a right CRC, the rewritten reply goes out (its CRC refitted);
 //! - with a wrong CRC, the bytes the device sent go out byte-exact (the client sees exactly the
 //!   device's bad CRC, and nothing computed from corrupted bytes reaches it).
@@ -33,13 +35,15 @@
 //! let mut rw = PoseRewriter::new();
 //! rw.start(RewriteFormat::Bx);
 //! let mut out = [0u8; 256];
-//! let n = rw.push(&input, &mut out, &mut |_h, _q, t| { t[0] += 0.5; true }).unwrap();
+//! let n = rw.push(&input, &mut out, &mut |_h, _ind, _q, t| { t[0] += 0.5; true }).unwrap();
 //! let fixed = BxReply::decode(&out[..n]).unwrap(); // CRC right
 //! assert!(matches!(fixed.handles[0].data, HandleData::Valid { t: [1.5, 2.0, 3.0], .. }));
 //! ```
 
 use crate::codec::bx::{HEADER_LEN, START, STATUS_DISABLED, STATUS_MISSING, STATUS_VALID};
-use crate::codec::tx::{ERR_WIDTH, POSE_TEXT_LEN, parse_pose_text, write_pose_text};
+use crate::codec::tx::{
+    ERR_WIDTH, POSE_TEXT_LEN, Q_SCALE, parse_fixed, parse_pose_text, write_pose_text,
+};
 use crate::crc::{Crc16, crc16};
 use crate::error::{Error, Result};
 use crate::hex::{parse_hex, write_hex};
@@ -52,8 +56,10 @@ pub const MAX_HELD: usize = HEADER_LEN + MAX_BODY + 2;
 
 /// BX pose: 7 little-endian f32.
 const BX_POSE_LEN: usize = 28;
-/// Bytes after the BX pose of a valid handle: RMS, port status, frame.
-const BX_AFTER_POSE: usize = 12;
+/// The BX indicator value (RMS error, f32) after the pose: held with it until the callback.
+const BX_INDICATOR_LEN: usize = 4;
+/// Bytes after the BX pose and indicator of a valid handle: port status, frame.
+const BX_AFTER_POSE: usize = 8;
 /// Plausible BX body lengths (as the reply framer's defaults).
 const MIN_BODY: usize = 3;
 const MAX_BODY: usize = 32 * 1024;
@@ -103,8 +109,8 @@ enum State {
 pub struct PoseRewriter {
     state: State,
     header: [u8; HEADER_LEN],
-    /// Held pose bytes (BX floats or TX text).
-    pose: [u8; POSE_TEXT_LEN],
+    /// Held pose and indicator bytes (BX floats or TX text).
+    pose: [u8; POSE_TEXT_LEN + ERR_WIDTH],
     crc_bytes: [u8; 2],
     crc_in: Crc16,
     crc_out: Crc16,
@@ -202,7 +208,7 @@ impl PoseRewriter {
         Self {
             state: State::Passthrough,
             header: [0; HEADER_LEN],
-            pose: [0; POSE_TEXT_LEN],
+            pose: [0; POSE_TEXT_LEN + ERR_WIDTH],
             crc_bytes: [0; 2],
             crc_in: Crc16::new(),
             crc_out: Crc16::new(),
@@ -320,11 +326,12 @@ impl PoseRewriter {
 
     /// Feed reply bytes; the bytes that may go out are written to `out` and their count returned.
     /// `out` must have room for `input.len() + held()` bytes ([`Error::OutputTooSmall`] otherwise,
-    /// with nothing consumed). `corrector(handle, q, t)` is called once per valid tool with its pose
-    /// (quaternion scalar first, mm) and returns whether it changed it.
+    /// with nothing consumed). `corrector(handle, indicator, q, t)` is called once per valid tool
+    /// with its indicator value (BX: the f32 widened; TX: on the 10⁻⁴ grid, as the codecs decode
+    /// it) and its pose (quaternion scalar first, mm), and returns whether it changed the pose.
     pub fn push<F>(&mut self, input: &[u8], out: &mut [u8], corrector: &mut F) -> Result<usize>
     where
-        F: FnMut(u8, &mut [f64; 4], &mut [f64; 3]) -> bool,
+        F: FnMut(u8, f64, &mut [f64; 4], &mut [f64; 3]) -> bool,
     {
         let need = input.len() + self.held();
         if out.len() < need {
@@ -354,7 +361,7 @@ impl PoseRewriter {
     /// came.
     fn held_byte<F>(&mut self, b: u8, o: &mut Out<'_>, corrector: &mut F)
     where
-        F: FnMut(u8, &mut [f64; 4], &mut [f64; 3]) -> bool,
+        F: FnMut(u8, f64, &mut [f64; 4], &mut [f64; 3]) -> bool,
     {
         let Some(slot) = self.raw.get_mut(self.raw_len) else {
             // Longer than any reply the framer accepts: out as it came, the rest passes through.
@@ -390,7 +397,7 @@ impl PoseRewriter {
 
     fn byte<F>(&mut self, b: u8, o: &mut Out<'_>, corrector: &mut F)
     where
-        F: FnMut(u8, &mut [f64; 4], &mut [f64; 3]) -> bool,
+        F: FnMut(u8, f64, &mut [f64; 4], &mut [f64; 3]) -> bool,
     {
         match self.state {
             State::Passthrough => o.put(b),
@@ -456,7 +463,7 @@ impl PoseRewriter {
 
     fn bx_body<F>(&mut self, b: u8, parse: BxBody, o: &mut Out<'_>, corrector: &mut F) -> BxBody
     where
-        F: FnMut(u8, &mut [f64; 4], &mut [f64; 3]) -> bool,
+        F: FnMut(u8, f64, &mut [f64; 4], &mut [f64; 3]) -> bool,
     {
         let next_handle = |left: u8| {
             if left <= 1 {
@@ -466,7 +473,7 @@ impl PoseRewriter {
             }
         };
         let b = match parse {
-            // The port status follows the 4 RMS bytes after a pose.
+            // The port status follows the pose and its 4 indicator bytes.
             BxBody::Skip { n: n @ 5..=8, .. } if self.flag_tool => self.flagged(b, 8 - n, false),
             BxBody::Handle { .. } => {
                 self.flag_tool = false;
@@ -499,11 +506,14 @@ impl PoseRewriter {
             BxBody::Pose { left, handle, got } => {
                 self.pose[got] = b;
                 let got = got + 1;
-                if got < BX_POSE_LEN {
+                if got < BX_POSE_LEN + BX_INDICATOR_LEN {
                     return BxBody::Pose { left, handle, got };
                 }
                 let mut raw = [0u8; BX_POSE_LEN];
                 raw.copy_from_slice(&self.pose[..BX_POSE_LEN]);
+                let mut indicator = [0u8; BX_INDICATOR_LEN];
+                indicator.copy_from_slice(&self.pose[BX_POSE_LEN..BX_POSE_LEN + BX_INDICATOR_LEN]);
+                let indicator = f64::from(f32::from_le_bytes(indicator));
                 let f = |i: usize| {
                     f64::from(f32::from_le_bytes([
                         raw[4 * i],
@@ -515,7 +525,7 @@ impl PoseRewriter {
                 let mut q = [f(0), f(1), f(2), f(3)];
                 let mut t = [f(4), f(5), f(6)];
                 let mut fields = raw;
-                let fixed = corrector(handle, &mut q, &mut t);
+                let fixed = corrector(handle, indicator, &mut q, &mut t);
                 self.flag_tool = fixed && self.status_flags != 0;
                 if fixed {
                     for (i, v) in q.iter().chain(&t).enumerate() {
@@ -526,6 +536,8 @@ impl PoseRewriter {
                     self.changed |= fields != raw;
                 }
                 self.bx_emit(&fields, o);
+                let held = self.pose;
+                self.bx_emit(&held[BX_POSE_LEN..BX_POSE_LEN + BX_INDICATOR_LEN], o);
                 BxBody::Skip {
                     left,
                     n: BX_AFTER_POSE,
@@ -553,7 +565,7 @@ impl PoseRewriter {
 
     fn tx_byte<F>(&mut self, b: u8, parse: TxBody, o: &mut Out<'_>, corrector: &mut F)
     where
-        F: FnMut(u8, &mut [f64; 4], &mut [f64; 3]) -> bool,
+        F: FnMut(u8, f64, &mut [f64; 4], &mut [f64; 3]) -> bool,
     {
         if b == b'\r' {
             self.tx_end(parse, o);
@@ -646,22 +658,28 @@ impl PoseRewriter {
             TxBody::Pose { left, handle, got } => {
                 self.pose[got] = b;
                 let got = got + 1;
-                if got < POSE_TEXT_LEN {
+                if got < POSE_TEXT_LEN + ERR_WIDTH {
                     TxBody::Pose { left, handle, got }
                 } else {
-                    let raw = self.pose;
+                    let held = self.pose;
+                    let (pose, indicator) = held.split_at(POSE_TEXT_LEN);
+                    let mut raw = [0u8; POSE_TEXT_LEN];
+                    raw.copy_from_slice(pose);
                     let mut fields = raw;
-                    let parsed = parse_pose_text(&raw);
+                    let parsed = parse_pose_text(&raw)
+                        .zip(parse_fixed(indicator, Q_SCALE))
+                        .map(|((q, t), e)| (q, t, e));
                     self.flag_tool = false;
-                    self.tx_after = 0;
-                    if let Some((mut q, mut t)) = parsed
-                        && corrector(handle, &mut q, &mut t)
+                    // The indicator's characters go out with the pose.
+                    self.tx_after = ERR_WIDTH;
+                    if let Some((mut q, mut t, e)) = parsed
+                        && corrector(handle, e, &mut q, &mut t)
                     {
                         write_pose_text(&mut fields, q, t);
                         self.changed |= fields != raw;
                         self.flag_tool = self.status_flags != 0;
                     }
-                    for &c in &fields {
+                    for &c in fields.iter().chain(indicator) {
                         self.tx_emit(c, o);
                     }
                     if parsed.is_some() {

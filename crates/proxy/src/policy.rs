@@ -31,10 +31,17 @@ pub struct CorrectStats {
 }
 
 /// Which tools to correct, and which of them are 5DOF sensors.
+///
+/// A handle the calibration names has the kind the calibration gives it. Any other handle is taken
+/// for a 5DOF sensor when its indicator value is exactly 0 (the NDI protocol: a 5DOF sensor always
+/// reports 0; a 6DOF sensor reports the RMS error of its fit, which is not), so a 5DOF needle that
+/// was not on the calibration body keeps its reported roll instead of taking a rotation correction
+/// that means nothing for it.
 #[derive(Clone, Debug, Default)]
 pub struct Selection {
     tools: Vec<u8>,
     five_dof: Vec<u8>,
+    six_dof: Vec<u8>,
 }
 
 impl Selection {
@@ -43,6 +50,7 @@ impl Selection {
         Selection {
             tools,
             five_dof: Vec::new(),
+            six_dof: Vec::new(),
         }
     }
 
@@ -58,9 +66,22 @@ impl Selection {
         self.tools.is_empty() || self.tools.contains(&handle)
     }
 
-    /// Whether `handle` is a 5DOF sensor.
-    pub fn is_five_dof(&self, handle: u8) -> bool {
-        self.five_dof.contains(&handle)
+    /// The same selection with these handles known to be 6DOF sensors (whatever their indicator).
+    pub fn with_six_dof(mut self, handles: Vec<u8>) -> Self {
+        self.six_dof = handles;
+        self
+    }
+
+    /// Whether `handle`, reporting `indicator`, is a 5DOF sensor: named so by the calibration, or
+    /// not named by it and reporting an indicator of exactly 0.
+    pub fn is_five_dof(&self, handle: u8, indicator: f64) -> bool {
+        if self.five_dof.contains(&handle) {
+            true
+        } else if self.six_dof.contains(&handle) {
+            false
+        } else {
+            indicator == 0.0
+        }
     }
 }
 
@@ -110,12 +131,14 @@ impl ToolOutcome {
 
 /// The one computation that corrects a pose (quaternion scalar first, mm), for the wire and the
 /// log alike: `q`, `t` are replaced only when the outcome is [`ToolOutcome::Corrected`] (the
-/// quaternion kept in the hemisphere of the measured one). A 5DOF tool ([`Selection::is_five_dof`])
-/// has its position and axis corrected and its reported roll kept. The tool is assumed ok.
+/// quaternion kept in the hemisphere of the measured one). A 5DOF tool ([`Selection::is_five_dof`]
+/// of its handle and `indicator`) has its position and axis corrected and its reported roll kept.
+/// The tool is assumed ok.
 pub fn correct_tool(
     corrector: &Corrector,
     selection: &Selection,
     handle: u8,
+    indicator: f64,
     q: &mut [f64; 4],
     t: &mut [f64; 3],
 ) -> ToolOutcome {
@@ -126,7 +149,7 @@ pub fn correct_tool(
         // A pose the device marked ok but that is not a rigid transform: pass it raw.
         return ToolOutcome::Raw(Reason::NotOk);
     };
-    let (corrected, outcome) = if selection.is_five_dof(handle) {
+    let (corrected, outcome) = if selection.is_five_dof(handle, indicator) {
         corrector.correct_5dof(&pose)
     } else {
         corrector.correct(&pose)
@@ -160,7 +183,7 @@ pub fn correct_record(
 ) -> FrameRecord {
     mark_record(raw, stats, |tool| {
         let (mut q, mut t) = (tool.q, tool.t);
-        let outcome = correct_tool(corrector, selection, tool.handle, &mut q, &mut t);
+        let outcome = correct_tool(corrector, selection, tool.handle, tool.rms, &mut q, &mut t);
         (outcome, q, t)
     })
 }
@@ -233,15 +256,15 @@ mod tests {
             let (mut q6, mut t6) = (q0, t0);
             let (mut qf, mut tf) = pose_to_ndi(&framed);
             assert_eq!(
-                correct_tool(&c, &selection, 0x0B, &mut q5, &mut t5),
+                correct_tool(&c, &selection, 0x0B, 0.0, &mut q5, &mut t5),
                 ToolOutcome::Corrected
             );
             assert_eq!(
-                correct_tool(&c, &selection, 0x0A, &mut q6, &mut t6),
+                correct_tool(&c, &selection, 0x0A, 0.05, &mut q6, &mut t6),
                 ToolOutcome::Corrected
             );
             assert_eq!(
-                correct_tool(&c, &selection, 0x0A, &mut qf, &mut tf),
+                correct_tool(&c, &selection, 0x0A, 0.05, &mut qf, &mut tf),
                 ToolOutcome::Corrected
             );
             // Position as 6DOF; the axis as 6DOF in the axis frame; the rest as reported.
@@ -265,5 +288,35 @@ mod tests {
             assert_eq!(te, t5);
             assert_eq!(same_hemisphere(qe, q0), q5);
         }
+    }
+
+    #[test]
+    fn a_handle_the_calibration_does_not_name_is_5dof_when_its_indicator_is_zero() {
+        let s = Selection::new(Vec::new())
+            .with_five_dof(vec![0x0B])
+            .with_six_dof(vec![0x0A]);
+        // Named: the calibration's kind, whatever the indicator.
+        assert!(s.is_five_dof(0x0B, 0.02));
+        assert!(!s.is_five_dof(0x0A, 0.0));
+        // Not named: the NDI rule (5DOF sensors report an indicator of 0).
+        assert!(s.is_five_dof(0x0C, 0.0));
+        assert!(!s.is_five_dof(0x0C, 0.0001));
+        // And correct_tool follows it: an unnamed handle with indicator 0 keeps its roll exactly
+        // as the named 5DOF handle does; with an indicator it is corrected as 6DOF.
+        let c = axis_corrector();
+        let rot = UnitQuaternion::from_euler_angles(0.2, -0.1, 1.3);
+        let raw = Pose::from_parts(Translation3::new(-10.0, 5.0, -220.0), rot);
+        let (q0, t0) = pose_to_ndi(&raw);
+        let run = |handle: u8, indicator: f64| {
+            let (mut q, mut t) = (q0, t0);
+            assert_eq!(
+                correct_tool(&c, &s, handle, indicator, &mut q, &mut t),
+                ToolOutcome::Corrected
+            );
+            (q, t)
+        };
+        assert_eq!(run(0x0C, 0.0), run(0x0B, 0.0));
+        assert_eq!(run(0x0C, 0.05), run(0x0A, 0.05));
+        assert_ne!(run(0x0C, 0.0).0, run(0x0C, 0.05).0);
     }
 }

@@ -137,16 +137,15 @@ pub struct RelayOptions {
     pub device_bauds: Vec<u32>,
     /// Drop client bytes while the client's pty baud differs from the device port's (as a wire).
     pub check_client_baud: bool,
-    /// Which tools to correct (hex handles; empty: every ok tool).
-    pub tools: Vec<u8>,
+    /// Which tools to correct, and which are 5DOF sensors (the one [`Selection`] of
+    /// [`correct_tool`]).
+    pub selection: Selection,
     /// The distortion monitor (`--monitor`), fed every corrected frame.
     pub monitor: Option<MonitorOptions>,
     /// While its alarm lasts, set the partially-out-of-volume bit on corrected tools.
     pub flag_distortion: bool,
     /// The calibration's expected error, set on every corrected tool of the corrected record.
     pub expected: Option<ExpectedErrorModel>,
-    /// The handles of 5DOF sensors (position and axis corrected, the reported roll kept).
-    pub five_dof: Vec<u8>,
 }
 
 impl Default for RelayOptions {
@@ -156,11 +155,10 @@ impl Default for RelayOptions {
                 9600, 14_400, 19_200, 38_400, 57_600, 115_200, 230_400, 921_600,
             ],
             check_client_baud: true,
-            tools: Vec::new(),
+            selection: Selection::default(),
             monitor: None,
             flag_distortion: false,
             expected: None,
-            five_dof: Vec::new(),
         }
     }
 }
@@ -176,14 +174,9 @@ impl RelayOptions {
         self.check_client_baud = check;
         self
     }
-    /// Sets [`RelayOptions::tools`].
-    pub fn with_tools(mut self, tools: Vec<u8>) -> Self {
-        self.tools = tools;
-        self
-    }
-    /// Sets [`RelayOptions::five_dof`].
-    pub fn with_five_dof(mut self, handles: Vec<u8>) -> Self {
-        self.five_dof = handles;
+    /// Sets [`RelayOptions::selection`].
+    pub fn with_selection(mut self, selection: Selection) -> Self {
+        self.selection = selection;
         self
     }
     /// Sets [`RelayOptions::monitor`] and [`RelayOptions::flag_distortion`].
@@ -285,8 +278,7 @@ impl Relay {
     /// A relay for a device whose port is at `device_baud`; `corrector` `None` = transparent logger.
     pub fn new(options: RelayOptions, corrector: Option<Corrector>, device_baud: u32) -> Relay {
         Relay {
-            selection: Selection::new(options.tools.clone())
-                .with_five_dof(options.five_dof.clone()),
+            selection: options.selection.clone(),
             monitor: options.monitor.map(Monitor::new),
             options,
             corrector,
@@ -545,11 +537,11 @@ impl Relay {
                     ..
                 } = self;
                 // The one place a pose is corrected: for the wire, and (via `fixes`) the log.
-                let mut fix = |handle: u8, q: &mut [f64; 4], t: &mut [f64; 3]| -> bool {
+                let mut fix = |handle: u8, indicator: f64, q: &mut [f64; 4], t: &mut [f64; 3]| {
                     let Some(c) = corrector.as_ref() else {
                         return false;
                     };
-                    let outcome = correct_tool(c, selection, handle, q, t);
+                    let outcome = correct_tool(c, selection, handle, indicator, q, t);
                     fixes.push(handle, outcome, *q, *t);
                     outcome.moves_pose()
                 };

@@ -339,8 +339,8 @@ impl ToolSource for SimSource {
         // The indicator value: the order of the position noise (5DOF sensors report 0).
         let rms = match self.role {
             Role::Em if slot.five_dof => 0.0,
-            Role::Em => noise.em_position_mm * 3f64.sqrt(),
-            Role::Reference => noise.reference_position_mm * 3f64.sqrt(),
+            Role::Em => noise.em_indicator(),
+            Role::Reference => noise.reference_indicator(),
         };
         Reading::Valid {
             q,

@@ -152,6 +152,20 @@ impl Default for NoiseConfig {
     }
 }
 
+impl NoiseConfig {
+    /// The indicator value a 6DOF EM sensor reports: the order of its position noise, and never
+    /// exactly 0 (the smallest value on the wire's 10⁻⁴ grid at least), since 0 is what a 5DOF
+    /// sensor reports (`ndi-protocol.md` §4.3) and clients tell them apart by it.
+    pub fn em_indicator(&self) -> f64 {
+        (self.em_position_mm * 3f64.sqrt()).max(1e-4)
+    }
+
+    /// The indicator value an optical body reports: the order of its position noise.
+    pub fn reference_indicator(&self) -> f64 {
+        self.reference_position_mm * 3f64.sqrt()
+    }
+}
+
 /// A tracker's clock: frame rate, rate error and host receive-time jitter.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]

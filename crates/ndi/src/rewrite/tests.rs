@@ -9,7 +9,7 @@ use proptest::prelude::*;
 /// Run `input` through a fresh rewriter in chunks cut at `cuts`, then flush.
 fn run<F>(format: RewriteFormat, input: &[u8], cuts: &[usize], mut corrector: F) -> (Vec<u8>, bool)
 where
-    F: FnMut(u8, &mut [f64; 4], &mut [f64; 3]) -> bool,
+    F: FnMut(u8, f64, &mut [f64; 4], &mut [f64; 3]) -> bool,
 {
     let mut rw = PoseRewriter::new();
     rw.start(format);
@@ -31,12 +31,12 @@ where
     (out, complete)
 }
 
-fn identity(_: u8, _: &mut [f64; 4], _: &mut [f64; 3]) -> bool {
+fn identity(_: u8, _: f64, _: &mut [f64; 4], _: &mut [f64; 3]) -> bool {
     false
 }
 
 /// Adds (1, -2, 0.5) mm and flips the quaternion's sign convention-free part slightly.
-fn shift(_: u8, q: &mut [f64; 4], t: &mut [f64; 3]) -> bool {
+fn shift(_: u8, _: f64, q: &mut [f64; 4], t: &mut [f64; 3]) -> bool {
     t[0] += 1.0;
     t[1] -= 2.0;
     t[2] += 0.5;
@@ -48,9 +48,9 @@ fn shift(_: u8, q: &mut [f64; 4], t: &mut [f64; 3]) -> bool {
 fn bx_correction_keeps_length_and_fixes_crc() {
     let input = guide_example_bytes();
     let mut seen = Vec::new();
-    let (out, complete) = run(RewriteFormat::Bx, &input, &[3, 17, 40], |h, q, t| {
+    let (out, complete) = run(RewriteFormat::Bx, &input, &[3, 17, 40], |h, _, q, t| {
         seen.push((h, *q, *t));
-        shift(h, q, t)
+        shift(h, 0.0, q, t)
     });
     assert!(complete);
     assert_eq!(out.len(), input.len());
@@ -99,9 +99,9 @@ fn bx_with_a_wrong_crc_goes_out_byte_exact() {
     input[n - 2] ^= 0x5A;
     for cuts in [&[][..], &[7, 40, 93], &[n - 1]] {
         let mut calls = 0;
-        let (out, complete) = run(RewriteFormat::Bx, &input, cuts, |h, q, t| {
+        let (out, complete) = run(RewriteFormat::Bx, &input, cuts, |h, _, q, t| {
             calls += 1;
-            shift(h, q, t)
+            shift(h, 0.0, q, t)
         });
         assert!(complete);
         assert_eq!(calls, 2);
@@ -147,9 +147,9 @@ fn bx_is_held_whole_until_its_crc() {
     rw.start(RewriteFormat::Bx);
     let mut out = [0u8; 256];
     let mut calls = 0;
-    let mut c = |h: u8, q: &mut [f64; 4], t: &mut [f64; 3]| {
+    let mut c = |h: u8, _: f64, q: &mut [f64; 4], t: &mut [f64; 3]| {
         calls += 1;
-        shift(h, q, t)
+        shift(h, 0.0, q, t)
     };
     // Header, count, handle, status and the first pose: nothing goes out, all is held.
     let n = rw.push(&input[..40], &mut out, &mut c).unwrap();
@@ -205,9 +205,9 @@ fn invalid_replies_pass_through_untouched() {
             RewriteFormat::Passthrough,
         ] {
             let mut calls = 0;
-            let (out, _) = run(format, input, &[1, 5], |h, q, t| {
+            let (out, _) = run(format, input, &[1, 5], |h, _, q, t| {
                 calls += 1;
-                shift(h, q, t)
+                shift(h, 0.0, q, t)
             });
             assert_eq!(out, input, "{format:?}");
             assert_eq!(calls, 0);
@@ -231,7 +231,9 @@ fn invalid_replies_pass_through_untouched() {
         system_status: 0,
     };
     let input = r.to_bytes().unwrap();
-    let (out, complete) = run(RewriteFormat::Bx, &input, &[], |_, _, _| panic!("called"));
+    let (out, complete) = run(RewriteFormat::Bx, &input, &[], |_, _, _, _| {
+        panic!("called")
+    });
     assert_eq!(out, input);
     assert!(complete);
 }
@@ -404,7 +406,7 @@ fn regression_flush_keeps_order_of_delay_line_and_held_pose() {
 /// [`run`] with status flags set, in one chunk.
 fn run_flagged<F>(format: RewriteFormat, input: &[u8], bits: u32, mut corrector: F) -> Vec<u8>
 where
-    F: FnMut(u8, &mut [f64; 4], &mut [f64; 3]) -> bool,
+    F: FnMut(u8, f64, &mut [f64; 4], &mut [f64; 3]) -> bool,
 {
     let mut rw = PoseRewriter::new();
     rw.set_status_flags(bits);
@@ -419,7 +421,8 @@ where
 fn status_flags_mark_only_changed_tools_and_keep_the_crc_right() {
     // BX: handle 01 corrected, 02 passed: only 01's port status takes 0x80.
     let input = guide_example_bytes();
-    let only_first = |h: u8, q: &mut [f64; 4], t: &mut [f64; 3]| h == 0x01 && shift(h, q, t);
+    let only_first =
+        |h: u8, _: f64, q: &mut [f64; 4], t: &mut [f64; 3]| h == 0x01 && shift(h, 0.0, q, t);
     let plain = run(RewriteFormat::Bx, &input, &[], only_first).0;
     let flagged = run_flagged(RewriteFormat::Bx, &input, 0x80, only_first);
     let before = BxReply::decode(&plain).unwrap();
@@ -466,4 +469,51 @@ fn status_flags_mark_only_changed_tools_and_keep_the_crc_right() {
         run_flagged(RewriteFormat::Tx, OBSERVED, 0x80, identity),
         OBSERVED
     );
+}
+
+/// The valid tools' (handle, indicator) of a decoded reply, in order.
+fn valid_indicators_bx(r: &BxReply) -> Vec<(u8, f64)> {
+    r.handles
+        .iter()
+        .filter_map(|h| match h.data {
+            HandleData::Valid { rms, .. } => Some((h.handle, f64::from(rms))),
+            _ => None,
+        })
+        .collect()
+}
+
+fn valid_indicators_tx(r: &TxReply) -> Vec<(u8, f64)> {
+    r.handles
+        .iter()
+        .filter_map(|h| match h.data {
+            TxData::Valid { err, .. } => Some((h.handle, err)),
+            _ => None,
+        })
+        .collect()
+}
+
+proptest! {
+    /// The callback is given each valid tool's indicator value exactly as the codecs decode it
+    /// (a 5DOF sensor reports 0), whatever the chunking.
+    #[test]
+    fn the_callback_sees_the_decoded_indicator(
+        bx in bx_reply(),
+        tx in tx_reply(),
+        cut in 0usize..400,
+    ) {
+        for (format, bytes, want) in [
+            (RewriteFormat::Bx, bx.to_bytes().unwrap(), valid_indicators_bx(&bx)),
+            (RewriteFormat::Tx, tx.to_bytes().unwrap(), valid_indicators_tx(&tx)),
+        ] {
+            let mut seen = Vec::new();
+            let (out, _) = run(format, &bytes, &[cut], |h, ind, _, _| {
+                seen.push((h, ind));
+                false
+            });
+            prop_assert_eq!(out, bytes);
+            // Bits, so that a NaN indicator compares equal to itself.
+            let bits = |v: &[(u8, f64)]| v.iter().map(|&(h, x)| (h, x.to_bits())).collect::<Vec<_>>();
+            prop_assert_eq!(bits(&seen), bits(&want));
+        }
+    }
 }

@@ -477,7 +477,7 @@ fn assert_log_matches_offline(r: &Relay, io: &Mock, c: &Corrector, tools: Vec<u8
 fn logged_corrections_equal_offline_correction_bit_for_bit() {
     let c = corrector();
     for tools in [vec![], vec![0x0B], vec![0x0A]] {
-        let options = RelayOptions::default().with_tools(tools.clone());
+        let options = RelayOptions::default().with_selection(Selection::new(tools.clone()));
         let mut r = Relay::new(options, Some(c.clone()), DEFAULT_BAUD);
         let mut io = Mock::default();
         r.on_client_bytes(b"BX:080100EC\r", None, &mut io).unwrap();
