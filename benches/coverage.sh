@@ -5,7 +5,8 @@
 # written apart) at seeds 7 and 3:
 #   emcal simulate-log (or other_lab.py simulate) → emcal fit (auto) → emcal eval --json,
 # and one markdown table of the fraction of validation frames under the 95 % bound, position and
-# orientation, with the worst octant (at least 100 frames) beside it.
+# orientation, with the worst octant (at least 100 frames) beside it. distortion-event is the
+# negative control (its validation field is not the calibrated one): its bound should fail.
 #
 # Usage: bash benches/coverage.sh          (release build; the other lab needs the test venv:
 #                                           bash .ci/python-env makes it, or set EMCAL_PYTHON)
@@ -28,23 +29,38 @@ lab_seeds="${LAB_SEEDS-7 3}"
 work="$(mktemp -d)"
 trap 'rm -rf "$work"' EXIT
 
-row() { # name dir
-    # Scenarios with several EM sensors cannot be paired automatically: the calibration is then
-    # made for the first sensor, 0A, as benches/accuracy.sh does.
-    local pairing=()
-    if ! "$EMCAL" fit "$2/calibration.mcap" --registration "$2/registration.mcap" \
-        --out "$2/calib.json" --json >"$2/fit.json" 2>"$2/fit.err"; then
-        if grep -q -- "--em-tool" "$2/fit.err"; then
-            pairing=(--em-tool 0A)
-        fi
-        if [[ ${#pairing[@]} -eq 0 ]] || ! "$EMCAL" fit "$2/calibration.mcap" \
-            --registration "$2/registration.mcap" "${pairing[@]}" --out "$2/calib.json" \
-            --json >"$2/fit.json" 2>"$2/fit.err"; then
-            echo "| $1 | fit refused: $(tail -1 "$2/fit.err" | cut -c1-90) | | | | | |"
-            return
-        fi
+# The pairing flags of a scenario's EM sensors (docs/scenario.md, [[tools]]): none for a single
+# 6DOF tool (the default pairing); otherwise `--em-tool` for the first tool with its kind, and for
+# every further single-sensor tool that sets its own `f_b` (a sensor on the same calibration
+# body, as multi-sensor.toml). Handles from 0A in order unless given; a dual-5dof port takes two.
+pairing_of() { # scenario.toml
+    python3 - "$1" <<'PY'
+import sys, tomllib
+tools = tomllib.load(open(sys.argv[1], "rb")).get("tools", [{"kind": "6dof"}])
+flags, handle = [], 0x0A
+for i, t in enumerate(tools):
+    kind = t.get("kind", "6dof")
+    h = int(t["handle"], 16) if "handle" in t else handle
+    handle = h + (2 if kind == "dual-5dof" else 1)
+    if kind != "dual-5dof" and (i == 0 or "f_b" in t):
+        flags += ["--em-tool", f"{h:02X}:{kind}"]
+if len(tools) > 1 or flags[1:2] != ["0A:6dof"]:
+    print(" ".join(flags))
+PY
+}
+
+row() { # name dir [pairing flags...]
+    local name="$1" dir="$2"
+    shift 2
+    local pairing=("$@")
+    if ! "$EMCAL" fit "$dir/calibration.mcap" --registration "$dir/registration.mcap" \
+        "${pairing[@]}" --out "$dir/calib.json" --json >"$dir/fit.json" 2>"$dir/fit.err"; then
+        echo "| $name | fit refused: $(tail -1 "$dir/fit.err" | cut -c1-90) | | | | | |"
+        return
     fi
-    "$EMCAL" eval "$2/validation.mcap" --calib "$2/calib.json" "${pairing[@]}" --json >"$2/eval.json"
+    set -- "$name" "$dir"
+    # eval and check pair the first sensor named.
+    "$EMCAL" eval "$2/validation.mcap" --calib "$2/calib.json" "${pairing[@]:0:2}" --json >"$2/eval.json"
     python3 - "$1" "$2" <<'PY'
 import json, sys
 name, d = sys.argv[1], sys.argv[2]
@@ -60,6 +76,11 @@ worst = min(regions, key=lambda r: min(r["position"], r["orientation"]), default
 w = (f'{worst["region"]}: {worst["position"]:.3f} / {worst["orientation"]:.3f} ({worst["frames"]})'
      if worst else "-")
 verdict = "yes" if ok(c["position"]) and ok(c["orientation"]) else "**no**"
+# distortion-event: the field changed after the calibration (a metal tray in the validation
+# session only), the negative control: the bound should fail there (as `emcal check` does).
+if name.startswith("distortion-event"):
+    low = c["position"] < 0.90 or c["orientation"] < 0.90
+    verdict = "fails, as it should (negative control)" if low else "**holds on a changed field**"
 print(f'| {name} | {model} | {c["frames"]} | {c["position"]:.3f} | {c["orientation"]:.3f} | {w} | {verdict} |')
 PY
 }
@@ -70,7 +91,8 @@ for s in $scenarios; do
     for seed in $seeds; do
         d="$work/$s-$seed"
         "$EMCAL" simulate-log --scenario "calib/scenarios/$s.toml" --seed "$seed" --out "$d" >/dev/null
-        row "$s seed $seed" "$d"
+        # shellcheck disable=SC2046 # the flags are words without spaces
+        row "$s seed $seed" "$d" $(pairing_of "calib/scenarios/$s.toml")
     done
 done
 for seed in $lab_seeds; do
