@@ -114,6 +114,38 @@ fn rotation_from_sums(
     for ((ai, bi), &wi) in a.iter().zip(b).zip(weights) {
         s += wi * ai * bi.transpose();
     }
+    rotation_of_cross(&s)
+}
+
+/// [`horn_rotation`] from its sums over `used` vector pairs of positive weight: `sa = Σ w a aᵀ`,
+/// `sb = Σ w b bᵀ`, `s = Σ w a bᵀ` (for callers that accumulate them in one pass instead of storing
+/// the vectors). The same checks and errors, less those of the input vectors themselves.
+pub(crate) fn horn_rotation_of_sums(
+    used: usize,
+    sa: &Matrix3<f64>,
+    sb: &Matrix3<f64>,
+    s: &Matrix3<f64>,
+) -> Result<UnitQuaternion<f64>> {
+    if used < 2 {
+        return Err(Error::TooFewPoints {
+            what: "vectors",
+            need: 2,
+            got: used,
+        });
+    }
+    if [sa, sb, s].iter().any(|m| m.iter().any(|v| !v.is_finite())) {
+        return Err(Error::NonFinite { what: "vectors" });
+    }
+    if spread_ratio(*sa) < DEGENERACY_RATIO || spread_ratio(*sb) < DEGENERACY_RATIO {
+        return Err(Error::Degenerate {
+            what: "all vectors are parallel (or zero): the rotation about their direction is undetermined",
+        });
+    }
+    rotation_of_cross(s)
+}
+
+/// Horn's eigenvector step on the cross sum `S = Σ w a bᵀ`.
+fn rotation_of_cross(s: &Matrix3<f64>) -> Result<UnitQuaternion<f64>> {
     let (sxx, sxy, sxz) = (s[(0, 0)], s[(0, 1)], s[(0, 2)]);
     let (syx, syy, syz) = (s[(1, 0)], s[(1, 1)], s[(1, 2)]);
     let (szx, szy, szz) = (s[(2, 0)], s[(2, 1)], s[(2, 2)]);

@@ -27,7 +27,7 @@
 
 use nalgebra::{Matrix3, Point3, SMatrix, SVector, UnitQuaternion, Vector3};
 
-use crate::horn::{horn, horn_rotation};
+use crate::horn::{horn, horn_rotation_of_sums};
 use crate::{Error, Pose, Result};
 
 pub mod five_dof;
@@ -390,9 +390,8 @@ pub fn register(pairs: &[PosePair], options: &RegistrationOptions) -> Result<Reg
     if options.sensor == SensorKind::FiveDof {
         return five_dof::register(pairs, options);
     }
-    let motions = relative_motions(pairs, options.anchors);
-    let (r_a0, motions_used) = initial_rotation(&motions, options)?;
-    let (f_a, initial_iterations) = iterate_rotation_translation(&motions, r_a0, options)?;
+    let (r_a0, motions_used, sums) = motion_sums(pairs, options)?;
+    let (f_a, initial_iterations) = iterate_rotation_translation(&sums, r_a0, options)?;
     let f_b = solve_f_b(pairs, &f_a, None)?;
     let mut reg = Registration {
         f_a,
@@ -644,42 +643,117 @@ struct Motion {
 }
 
 /// Relative motions against `anchors` samples spread evenly over the recording \[2-4\]:
-/// `F_C = F_m(k) · F_m(a)⁻¹`, `F_D = F_OT(k) · F_OT(a)⁻¹` for every anchor `a` and sample `k ≠ a`.
-fn relative_motions(pairs: &[PosePair], anchors: usize) -> Vec<Motion> {
+/// `F_C = F_m(k) · F_m(a)⁻¹`, `F_D = F_OT(k) · F_OT(a)⁻¹` for every anchor `a` and sample `k ≠ a`,
+/// made as they are consumed (`anchors · N` motions are never stored: at 120 000 frames and eight
+/// anchors they and their fixed matrices took 280 MB).
+fn relative_motions(pairs: &[PosePair], anchors: usize) -> impl Iterator<Item = Motion> + '_ {
     let n = pairs.len();
-    let anchors = anchors.clamp(1, n);
-    let mut out = Vec::with_capacity(anchors * n);
-    for i in 0..anchors {
-        let a = (2 * i + 1) * n / (2 * anchors);
-        let Some(anchor) = pairs.get(a) else { continue };
-        let m_inv = anchor.em.inverse();
-        let ot_inv = anchor.reference.inverse();
-        for (k, pair) in pairs.iter().enumerate() {
-            if k != a {
-                out.push(Motion {
+    let anchors = anchors.clamp(1, n.max(1));
+    (0..anchors)
+        .filter_map(move |i| {
+            let a = (2 * i + 1) * n / (2 * anchors);
+            let anchor = pairs.get(a)?;
+            Some((a, anchor.em.inverse(), anchor.reference.inverse()))
+        })
+        .flat_map(move |(a, m_inv, ot_inv)| {
+            pairs
+                .iter()
+                .enumerate()
+                .filter(move |(k, _)| *k != a)
+                .map(move |(_, pair)| Motion {
                     c: pair.em * m_inv,
                     d: pair.reference * ot_inv,
-                });
+                })
+        })
+}
+
+/// The sums over every relative motion of the parts of \[14\] that do not depend on `R_A^reg`
+/// (`L = R_D − I`, `S = skew(p_C)`, `c = p_C`, `d = p_D`), so that an iteration of
+/// [`iterate_rotation_translation`] builds its 6×6 normal equations from them in constant time:
+/// `AᵀA = [ΣLᵀL, Σ_ab R_ab·ls_ab; ·, ΣSᵀS]` (`Rᵀ R = I`), `Aᵀb = [Σ_ab R_ab·lc_ab − ΣLᵀd;
+/// ΣSᵀc − Σ_ab R_ba·sd_ab]`, with `ls_ab = Σ L_a,:ᵀ S_b,:`, `lc_ab = Σ L_a,:ᵀ c_b`,
+/// `sd_ab = Σ S_a,:ᵀ d_b` (rows `a`, components `b`).
+#[derive(Clone, Debug, Default)]
+struct LinearSums {
+    ll: Matrix3<f64>,
+    ss: Matrix3<f64>,
+    ls: [[Matrix3<f64>; 3]; 3],
+    lc: [[Vector3<f64>; 3]; 3],
+    sd: [[Vector3<f64>; 3]; 3],
+    ld: Vector3<f64>,
+    sc: Vector3<f64>,
+}
+
+impl LinearSums {
+    /// Adds one motion.
+    fn add(&mut self, m: &Motion) {
+        let c = m.c.translation.vector;
+        let d = m.d.translation.vector;
+        let l = m.d.rotation.to_rotation_matrix().into_inner() - Matrix3::identity();
+        let s = skew(&c);
+        let lt = l.transpose();
+        let st = s.transpose();
+        self.ll += lt * l;
+        self.ss += st * s;
+        self.ld += lt * d;
+        self.sc += st * c;
+        for a in 0..3 {
+            let la = lt.column(a);
+            let sa = st.column(a);
+            for b in 0..3 {
+                self.ls[a][b] += la * s.row(b);
+                self.lc[a][b] += la * c[b];
+                self.sd[a][b] += sa * d[b];
             }
         }
     }
-    out
+
+    /// The normal equations of \[14\] at `R_A^reg = r0` (upper triangle used).
+    fn normal_equations(&self, r0: &Matrix3<f64>) -> ([[f64; 6]; 6], [f64; 6]) {
+        let mut tr = Matrix3::zeros();
+        let mut top = -self.ld;
+        let mut bottom = self.sc;
+        for a in 0..3 {
+            for b in 0..3 {
+                tr += r0[(a, b)] * self.ls[a][b];
+                top += r0[(a, b)] * self.lc[a][b];
+                bottom -= r0[(b, a)] * self.sd[a][b];
+            }
+        }
+        let mut ata = [[0.0f64; 6]; 6];
+        let mut atb = [0.0f64; 6];
+        for i in 0..3 {
+            atb[i] = top[i];
+            atb[i + 3] = bottom[i];
+            for j in 0..3 {
+                ata[i][j] = self.ll[(i, j)];
+                ata[i][j + 3] = tr[(i, j)];
+                ata[i + 3][j] = tr[(j, i)];
+                ata[i + 3][j + 3] = self.ss[(i, j)];
+            }
+        }
+        (ata, atb)
+    }
 }
 
-/// The initial rotation \[6-12\], with the motion checks that refuse undetermined input.
-fn initial_rotation(
-    motions: &[Motion],
+/// One pass over the relative motions (never stored): the initial rotation \[6-12\] with the
+/// motion checks that refuse undetermined input, the number of motions it used, and the sums of
+/// the linearised least squares \[14\].
+fn motion_sums(
+    pairs: &[PosePair],
     options: &RegistrationOptions,
-) -> Result<(UnitQuaternion<f64>, usize)> {
+) -> Result<(UnitQuaternion<f64>, usize, LinearSums)> {
     let min_angle = options.min_angle_deg.to_radians();
     // Axes near 180° lose their sign; they are rare and skipped.
     let max_angle = 175f64.to_radians();
     let mut max_seen: f64 = 0.0;
-    let mut a = Vec::new();
-    let mut b = Vec::new();
-    let mut w = Vec::new();
+    let mut used = 0usize;
+    // Horn's sums Σ w a aᵀ, Σ w b bᵀ, Σ w a bᵀ over the axis pairs.
+    let (mut saa, mut sbb, mut sab) = (Matrix3::zeros(), Matrix3::zeros(), Matrix3::zeros());
     let mut scatter = Matrix3::zeros();
-    for m in motions {
+    let mut sums = LinearSums::default();
+    for m in relative_motions(pairs, options.anchors) {
+        sums.add(&m);
         let (qc, qd) = (m.c.rotation.angle(), m.d.rotation.angle());
         max_seen = max_seen.max(qc);
         if qc < min_angle || qd < min_angle || qc > max_angle || qd > max_angle {
@@ -688,18 +762,20 @@ fn initial_rotation(
         let (Some(rc), Some(rd)) = (m.c.rotation.axis(), m.d.rotation.axis()) else {
             continue;
         };
+        let (rc, rd) = (rc.into_inner(), rd.into_inner());
         // [10-11]: weight by how well the two rotation angles agree.
         let ratio = (qd - qc) / (qd + qc);
         let wk = 1.0 / (1.0 + options.r * ratio * ratio);
-        scatter += qc * rc.into_inner() * rc.into_inner().transpose();
-        a.push(rc.into_inner());
-        b.push(rd.into_inner());
-        w.push(wk);
+        scatter += qc * rc * rc.transpose();
+        saa += wk * rc * rc.transpose();
+        sbb += wk * rd * rd.transpose();
+        sab += wk * rc * rd.transpose();
+        used += 1;
     }
-    check_motion(!a.is_empty(), max_seen, &scatter, options)?;
+    check_motion(used > 0, max_seen, &scatter, options)?;
     // [12]: w q̄ = R_A w r̄, solved by Horn.
-    let r = horn_rotation(&a, &b, Some(&w))?;
-    Ok((r, a.len()))
+    let r = horn_rotation_of_sums(used, &saa, &sbb, &sab)?;
+    Ok((r, used, sums))
 }
 
 /// The motion checks: refuses too little rotation (`any_axis`: some motion carried an axis;
@@ -741,34 +817,20 @@ fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
 /// Iterative linearised least squares for `R_A`, `p_A` \[13-15\].
 ///
 /// Each iteration solves the stacked system \[14\] through its 6×6 normal equations with Jacobi
-/// column scaling (Cholesky, falling back to an SVD pseudo-inverse). The rows are accumulated as
-/// they are built, so the cost is one pass over the motions; a dense QR of the `3M × 6` system
-/// (tried with faer) gave the same answers but dominated unoptimised test builds, where generic
-/// solver code is compiled at this crate's opt-level. The accuracy of this step does not bound the
-/// final answer: the joint refinement iterates on the exact residual.
+/// column scaling (Cholesky, falling back to an SVD pseudo-inverse), built in constant time from
+/// the motions' [`LinearSums`] (one pass over the motions for all iterations, nothing stored per
+/// motion); a dense QR of the `3M × 6` system (tried with faer) gave the same answers but dominated
+/// unoptimised test builds. The accuracy of this step does not bound the final answer: the joint
+/// refinement iterates on the exact residual.
 ///
 /// Stops when the rotation update falls below `eps`, when it stops shrinking (inconsistent data,
 /// e.g. a wrong latency candidate, where Gauss-Newton only oscillates at the noise level), or after
 /// `max_iter` iterations.
 fn iterate_rotation_translation(
-    motions: &[Motion],
+    sums: &LinearSums,
     r_a0: UnitQuaternion<f64>,
     options: &RegistrationOptions,
 ) -> Result<(Pose, usize)> {
-    // The parts of [14] that do not depend on R_A^reg: (R_D − I), skew(p_C), p_C, p_D.
-    type Fixed = (Matrix3<f64>, Matrix3<f64>, Vector3<f64>, Vector3<f64>);
-    let fixed: Vec<Fixed> = motions
-        .iter()
-        .map(|m| {
-            let pc = m.c.translation.vector;
-            (
-                m.d.rotation.to_rotation_matrix().into_inner() - Matrix3::identity(),
-                skew(&pc),
-                pc,
-                m.d.translation.vector,
-            )
-        })
-        .collect();
     let mut r_a = r_a0;
     let mut p_a = Vector3::zeros();
     let mut iterations = 0;
@@ -776,29 +838,7 @@ fn iterate_rotation_translation(
     for _ in 0..options.max_iter.max(1) {
         iterations += 1;
         let r0 = r_a.to_rotation_matrix().into_inner();
-        let mut ata = [[0.0f64; 6]; 6];
-        let mut atb = [0.0f64; 6];
-        for (left, skew_pc, pc, pd) in &fixed {
-            // [14]: (R_D − I) p_A + R_A^reg skew(p_C) a = R_A^reg p_C − p_D
-            let right = r0 * skew_pc;
-            let b = r0 * pc - pd;
-            for i in 0..3 {
-                let row = [
-                    left[(i, 0)],
-                    left[(i, 1)],
-                    left[(i, 2)],
-                    right[(i, 0)],
-                    right[(i, 1)],
-                    right[(i, 2)],
-                ];
-                for (r, &v) in row.iter().enumerate() {
-                    atb[r] += v * b[i];
-                    for (c, &w) in row.iter().enumerate().skip(r) {
-                        ata[r][c] += v * w;
-                    }
-                }
-            }
-        }
+        let (ata, atb) = sums.normal_equations(&r0);
         let x = solve_normal_6(&ata, &atb).ok_or(Error::Degenerate {
             what: "the linearised registration [14] is rank deficient",
         })?;
@@ -1155,6 +1195,51 @@ mod tests {
     }
     fn pos_err(a: &Pose, b: &Pose) -> f64 {
         (a.translation.vector - b.translation.vector).norm()
+    }
+
+    /// The normal equations of [14] from the motions' sums are those of its stacked rows.
+    #[test]
+    fn normal_equations_from_sums_are_those_of_the_rows() {
+        let g = generate(50, 9, Noise::default());
+        let r0 = (g.f_a.rotation
+            * UnitQuaternion::from_scaled_axis(Vector3::new(0.01, -0.02, 0.03)))
+        .to_rotation_matrix()
+        .into_inner();
+        let mut sums = LinearSums::default();
+        let mut ata = [[0.0f64; 6]; 6];
+        let mut atb = [0.0f64; 6];
+        for m in relative_motions(&g.pairs, 3) {
+            sums.add(&m);
+            let pc = m.c.translation.vector;
+            let left = m.d.rotation.to_rotation_matrix().into_inner() - Matrix3::identity();
+            let right = r0 * skew(&pc);
+            let b = r0 * pc - m.d.translation.vector;
+            for i in 0..3 {
+                let row: Vec<f64> = left
+                    .row(i)
+                    .iter()
+                    .chain(right.row(i).iter())
+                    .copied()
+                    .collect();
+                for r in 0..6 {
+                    atb[r] += row[r] * b[i];
+                    for c in 0..6 {
+                        ata[r][c] += row[r] * row[c];
+                    }
+                }
+            }
+        }
+        let (sa, sb) = sums.normal_equations(&r0);
+        let scale = ata.iter().flatten().fold(0.0f64, |m, v| m.max(v.abs()));
+        for r in 0..6 {
+            assert!((sa[r].iter().zip(&ata[r])).all(|(x, y)| (x - y).abs() <= 1e-12 * scale));
+            assert!(
+                (sb[r] - atb[r]).abs() <= 1e-12 * scale,
+                "{} vs {}",
+                sb[r],
+                atb[r]
+            );
+        }
     }
 
     #[test]
