@@ -370,6 +370,7 @@ impl NormalEquations {
     }
 
     /// `self − other` (the training system of a fold: total minus the fold's block).
+    #[allow(dead_code)] // the cross-validation folds subtract moments now (cv.rs)
     pub(crate) fn minus(&self, other: &NormalEquations) -> NormalEquations {
         NormalEquations {
             degree: self.degree,
@@ -380,6 +381,7 @@ impl NormalEquations {
     }
 
     /// `self + other`.
+    #[allow(dead_code)] // the cross-validation folds subtract moments now (cv.rs)
     pub(crate) fn plus(&self, other: &NormalEquations) -> NormalEquations {
         NormalEquations {
             degree: self.degree,

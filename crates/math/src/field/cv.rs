@@ -17,9 +17,11 @@
 //! session of a ripple field where Bernstein degree 3 reaches 0.64 mm; one-second blocks choose
 //! degree 3; on the bump field they choose degree 6 instead of 5.)
 //!
-//! Bernstein candidates share work: the normal equations of each fold are accumulated once per
-//! degree, and the training system of fold `f` is `total − fold f`, so `k` folds cost one pass over
-//! the data plus `k` Cholesky factorisations. Polynomials are normalised over the box of all
+//! Bernstein candidates share work: the weighted moments of each fold are accumulated once, at the
+//! largest Bernstein degree among the candidates (every lower degree is read from them by degree
+//! elevation, `moments.rs`), and the training system of fold `f` is `total − fold f`, so all
+//! degrees and `k` folds cost one pass over the data plus `k` Cholesky factorisations per degree;
+//! [`choose_smoothing`]'s weights share the same pass. Polynomials are normalised over the box of all
 //! samples, so held-out samples are always inside the normalisation range.
 //!
 //! # Weights
@@ -153,6 +155,26 @@ pub fn cross_validate_with(
     folds: usize,
     options: &FitOptions,
 ) -> Result<CvReport> {
+    cross_validate_each(samples, specs, folds, std::slice::from_ref(options))?
+        .into_iter()
+        .next()
+        .unwrap_or(Err(Error::BadOption {
+            what: "cross-validation options",
+            value: 0.0,
+        }))
+}
+
+/// [`cross_validate_with`] under each of `options` (one report each, in order), sharing the work
+/// that does not depend on them: the checks, the folds, the box, and every fold's Bernstein moments,
+/// accumulated once at the largest Bernstein degree among `specs` (lower degrees are read from them
+/// by degree elevation, `moments.rs`), so that eight Bernstein candidates under four smoothings
+/// cost one pass over the samples instead of thirty-two.
+fn cross_validate_each(
+    samples: &[ErrorSample],
+    specs: &[ModelSpec],
+    folds: usize,
+    options: &[FitOptions],
+) -> Result<Vec<Result<CvReport>>> {
     if folds < 2 {
         return Err(Error::BadOption {
             what: "cross-validation folds",
@@ -174,60 +196,131 @@ pub fn cross_validate_with(
         s.validate()?;
     }
     let ranges = fold_blocks(samples.len(), folds);
-    let n = samples.len() as f64;
-    let uncorrected = samples.iter().fold((0.0, 0.0), |acc, s| {
-        let (p, o) = residual_after(s, &[0.0; 6]);
-        (acc.0 + p, acc.1 + o)
-    });
-    let mut scores = Vec::new();
-    let mut first_error = None;
     let bbox = fit_box(samples)?;
-    for spec in specs {
-        let result = match spec {
-            ModelSpec::Bernstein { degree } => {
-                score_bernstein(*degree, samples, &ranges, &bbox, options)
-            }
-            ModelSpec::KdTree(o) => score_kdtree(o, samples, &ranges),
-            ModelSpec::BernsteinAxis {
-                degree,
-                axis_degree,
-            } => super::axis_cv::score_axis(
-                super::AxisModelSpec {
-                    degree: *degree,
-                    axis_degree: *axis_degree,
+    let max_degree = specs
+        .iter()
+        .filter_map(|s| match s {
+            ModelSpec::Bernstein { degree } => Some(*degree),
+            _ => None,
+        })
+        .max();
+    let moments = match max_degree {
+        Some(d) => Some(FoldMoments::accumulate(d, samples, &ranges, &bbox)?),
+        None => None,
+    };
+    let shared = Shared {
+        samples,
+        ranges: &ranges,
+        bbox: &bbox,
+        moments: moments.as_ref(),
+    };
+    Ok(options
+        .iter()
+        .map(|o| shared.report(specs, folds, o))
+        .collect())
+}
+
+/// What the candidates of [`cross_validate_each`] share.
+struct Shared<'a> {
+    samples: &'a [ErrorSample],
+    ranges: &'a [Vec<Range<usize>>],
+    bbox: &'a super::Aabb,
+    moments: Option<&'a FoldMoments>,
+}
+
+impl Shared<'_> {
+    /// The report of every candidate under `options`.
+    fn report(&self, specs: &[ModelSpec], folds: usize, options: &FitOptions) -> Result<CvReport> {
+        let (samples, ranges, bbox) = (self.samples, self.ranges, self.bbox);
+        let n = samples.len() as f64;
+        let uncorrected = samples.iter().fold((0.0, 0.0), |acc, s| {
+            let (p, o) = residual_after(s, &[0.0; 6]);
+            (acc.0 + p, acc.1 + o)
+        });
+        let mut scores = Vec::new();
+        let mut first_error = None;
+        for spec in specs {
+            let result = match spec {
+                ModelSpec::Bernstein { degree } => match self.moments {
+                    Some(m) => score_bernstein(*degree, m, samples, ranges, bbox, options),
+                    None => Err(Error::InvalidModel {
+                        reason: "no Bernstein moments for a Bernstein candidate".into(),
+                    }),
                 },
-                samples,
-                &ranges,
-                &bbox,
-                options,
-            ),
-        };
-        match result {
-            Ok((p, o, parameters)) => scores.push(CvScore {
-                spec: *spec,
-                position_mm: p / n,
-                orientation_deg: o / n,
-                parameters,
-            }),
-            Err(e) => {
-                first_error.get_or_insert(e);
+                ModelSpec::KdTree(o) => score_kdtree(o, samples, ranges),
+                ModelSpec::BernsteinAxis {
+                    degree,
+                    axis_degree,
+                } => super::axis_cv::score_axis(
+                    super::AxisModelSpec {
+                        degree: *degree,
+                        axis_degree: *axis_degree,
+                    },
+                    samples,
+                    ranges,
+                    bbox,
+                    options,
+                ),
+            };
+            match result {
+                Ok((p, o, parameters)) => scores.push(CvScore {
+                    spec: *spec,
+                    position_mm: p / n,
+                    orientation_deg: o / n,
+                    parameters,
+                }),
+                Err(e) => {
+                    first_error.get_or_insert(e);
+                }
             }
         }
-    }
-    let best = choose(&scores).ok_or_else(|| {
-        first_error.unwrap_or(Error::BadOption {
-            what: "cross-validation candidates",
-            value: 0.0,
+        let best = choose(&scores).ok_or_else(|| {
+            first_error.unwrap_or(Error::BadOption {
+                what: "cross-validation candidates",
+                value: 0.0,
+            })
+        })?;
+        Ok(CvReport {
+            folds,
+            samples: samples.len(),
+            uncorrected_position_mm: uncorrected.0 / n,
+            uncorrected_orientation_deg: uncorrected.1 / n,
+            scores,
+            best,
         })
-    })?;
-    Ok(CvReport {
-        folds,
-        samples: samples.len(),
-        uncorrected_position_mm: uncorrected.0 / n,
-        uncorrected_orientation_deg: uncorrected.1 / n,
-        scores,
-        best,
-    })
+    }
+}
+
+/// Every fold's weighted Bernstein moments and their total, at one degree (`moments.rs`).
+struct FoldMoments {
+    folds: Vec<BernsteinMoments>,
+    total: BernsteinMoments,
+}
+
+impl FoldMoments {
+    /// One pass over the samples: `(2N+1)³ + 6(N+1)³` multiply-adds each.
+    fn accumulate(
+        degree: u32,
+        samples: &[ErrorSample],
+        folds: &[Vec<Range<usize>>],
+        bbox: &super::Aabb,
+    ) -> Result<FoldMoments> {
+        let mut total = BernsteinMoments::accumulate(degree, bbox, &[])?;
+        let mut out = Vec::with_capacity(folds.len());
+        for fold in folds {
+            let mut m = BernsteinMoments::accumulate(degree, bbox, &[])?;
+            for r in fold {
+                m = m.plus(&BernsteinMoments::accumulate(
+                    degree,
+                    bbox,
+                    samples.get(r.clone()).unwrap_or(&[]),
+                )?)?;
+            }
+            total = total.plus(&m)?;
+            out.push(m);
+        }
+        Ok(FoldMoments { folds: out, total })
+    }
 }
 
 /// The samples of one fold's blocks.
@@ -239,39 +332,23 @@ fn held_out<'a>(
         .flat_map(|r| samples.get(r.clone()).unwrap_or(&[]).iter())
 }
 
-/// Sums of held-out residuals (position mm, orientation deg) and the parameter count.
+/// Sums of held-out residuals (position mm, orientation deg) and the parameter count of Bernstein
+/// `degree`, each fold's training system from the moments: `total − fold`.
 fn score_bernstein(
     degree: u32,
+    moments: &FoldMoments,
     samples: &[ErrorSample],
     folds: &[Vec<Range<usize>>],
     bbox: &super::Aabb,
     options: &FitOptions,
 ) -> Result<(f64, f64, usize)> {
-    // Each fold's normal equations from one pass of its weighted moments (`moments.rs`):
-    // `(2N+1)³ + 6(N+1)³` multiply-adds per sample instead of a dense row's `(N+1)⁶`.
-    let mut fold_systems = Vec::with_capacity(folds.len());
-    for fold in folds {
-        let mut m = BernsteinMoments::accumulate(degree, bbox, &[])?;
-        for r in fold {
-            m = m.plus(&BernsteinMoments::accumulate(
-                degree,
-                bbox,
-                samples.get(r.clone()).unwrap_or(&[]),
-            )?)?;
-        }
-        fold_systems.push(m.normal_equations(degree)?);
-    }
-    let mut total = fold_systems.first().cloned().ok_or(Error::TooFewSamples {
-        what: "cross-validation",
-        need: 2,
-        got: 0,
-    })?;
-    for b in fold_systems.iter().skip(1) {
-        total = total.plus(b);
-    }
     let (mut sp, mut so) = (0.0, 0.0);
-    for (fold, b) in folds.iter().zip(&fold_systems) {
-        let model = total.minus(b).solve(bbox, options)?;
+    for (fold, m) in folds.iter().zip(&moments.folds) {
+        let model = moments
+            .total
+            .minus(m)?
+            .normal_equations(degree)?
+            .solve(bbox, options)?;
         for s in held_out(samples, fold) {
             let (p, o) = residual_after(s, &model.eval_unbounded(&s.p));
             sp += p;
@@ -345,9 +422,13 @@ pub fn choose_smoothing(
     let spec = ModelSpec::Bernstein { degree };
     let mut scored = Vec::new();
     let mut first_error = None;
-    for &smoothing in smoothings {
-        let opts = options.with_smoothing(smoothing);
-        match cross_validate_with(samples, &[spec], folds, &opts) {
+    let each: Vec<FitOptions> = smoothings
+        .iter()
+        .map(|&l| options.with_smoothing(l))
+        .collect();
+    let reports = cross_validate_each(samples, &[spec], folds, &each)?;
+    for (&smoothing, report) in smoothings.iter().zip(reports) {
+        match report {
             Ok(r) => {
                 if let Some(score) = r.best_score() {
                     scored.push((smoothing, *score));
