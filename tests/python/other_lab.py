@@ -32,7 +32,9 @@ Issue 9 (errors that depend on where the sensor points, 5DOF sensors, several se
                 +-30 (40 otherwise).
   --five-dof    the EM sensors are 5DOF: the device reports the measured axis, and a roll of its own
                 making (the frame whose x axis is nearest a helper direction turning at 3 degrees/s),
-                with indicator value 0; /truth/aurora keeps the true pose.
+                with indicator value 0; /truth/aurora keeps the true pose. A coil senses no roll, so
+                the distortion deflects its axis in the lab frame (a -> a + r x a, normalised), a
+                function of the true position and axis only (6DOF sensors: R exp(r), their frame).
   --sensors N   N sensors (1-3) on the one body, handles 0B, 0C, 0D: each further sensor's axis is
                 tilted 55-70 degrees from the first's (azimuths about 120 degrees apart), 25-45 mm away.
 `score` also gives `axis_deg` (the sensor axis alone, after the alignment and the constant rotation)
@@ -182,6 +184,20 @@ def body_sensors(seed, count, RB, tB):
     return out, f_b
 
 
+def coil_deflected(R, r):
+    """A 5DOF coil's distorted orientation: it senses no roll, so this lab deflects its axis a in the
+    lab frame, to the direction of a + r x a (r the distortion's rotation vector at the true pose),
+    by the smallest turn: the measured axis is a function of the true position and axis alone."""
+    a = R[:, 2]
+    b = a + np.cross(r, a)
+    b /= np.linalg.norm(b)
+    c = np.cross(a, b)
+    s = np.linalg.norm(c)
+    if s < 1e-15:
+        return R
+    return exp_so3(c / s * math.atan2(s, a @ b)) @ R
+
+
 def five_dof_report(Rm, t, k):
     """A 5DOF report: the measured axis, and the roll nearest a helper direction turning at 3 deg/s."""
     a = Rm[:, 2]
@@ -300,10 +316,12 @@ def simulate(args):
                 if axis_field:
                     de, dr = axis_field.eval(p, R[:, 2])
                     e, r = e + de, r + dr
-                Rm = R @ exp_so3(r + math.radians(EM_NOISE_DEG) * rng.normal(size=3))
-                pm = p + e + EM_NOISE_MM * rng.normal(size=3)
+                noise = math.radians(EM_NOISE_DEG) * rng.normal(size=3)
                 if args.five_dof:
-                    Rm = five_dof_report(Rm, t, k)
+                    Rm = five_dof_report(coil_deflected(R, r) @ exp_so3(noise), t, k)
+                else:
+                    Rm = R @ exp_so3(r + noise)
+                pm = p + e + EM_NOISE_MM * rng.normal(size=3)
                 meas.append((EM_HANDLES[k], Rm, pm, em_rms))
                 true.append((EM_HANDLES[k], R, p, 0.1))
             lt = int((t0 + t + latency_s + EM_DELAY_S + abs(rng.normal()) * EM_DELAY_JITTER_S) * 1e9)

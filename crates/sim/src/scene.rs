@@ -119,6 +119,24 @@ pub fn five_dof_roll(sensor: usize, t_s: f64) -> f64 {
     0.7 * k + 0.05 * t_s + 0.4 * (std::f64::consts::TAU * 0.031 * t_s + k).sin()
 }
 
+/// The rotation a sensor of `kind` measures with the field's rotation error `r` at its true pose.
+/// A 6DOF sensor's error is taken in its own frame, `R*·exp(r)` (the error convention of
+/// `method.md`). A 5DOF coil is symmetric about its axis and senses no roll, so its error cannot
+/// depend on the roll it does not sense: it is taken in the tracker's frame, `exp(r)·R*`, whose
+/// axis `exp(r(p*, a*))·a*` is a function of the true position and axis alone (the device's roll
+/// report replaces the rest, [`five_dof_roll`]).
+fn distorted_rotation(
+    kind: SensorKind,
+    truth: &UnitQuaternion<f64>,
+    r: &Vector3<f64>,
+) -> UnitQuaternion<f64> {
+    let err = UnitQuaternion::from_scaled_axis(*r);
+    match kind {
+        SensorKind::SixDof => truth * err,
+        SensorKind::FiveDof => err * truth,
+    }
+}
+
 impl Scene {
     /// Builds the scene of a scenario with a seed (use `scenario.seed` unless overridden).
     pub fn new(scenario: &Scenario, seed: u64) -> Result<Scene> {
@@ -464,7 +482,7 @@ impl Scene {
         let (e, r) = (e + e_ev, r + r_ev);
         let distorted = Pose::from_parts(
             Translation3::from(truth.translation.vector + e),
-            truth.rotation * UnitQuaternion::from_scaled_axis(r),
+            distorted_rotation(s.kind, &truth.rotation, &r),
         );
         let n = &self.scenario.noise;
         let mut measured = noisy(
@@ -818,7 +836,11 @@ mod tests {
             let (_, r) = scene
                 .field()
                 .eval(&Point3::from(s.truth.translation.vector));
-            let axis = s.truth.rotation * UnitQuaternion::from_scaled_axis(r) * Vector3::z();
+            let err = UnitQuaternion::from_scaled_axis(r);
+            let axis = match scene.sensors()[i].kind {
+                SensorKind::SixDof => s.truth.rotation * err * Vector3::z(),
+                SensorKind::FiveDof => err * s.truth.rotation * Vector3::z(),
+            };
             assert!((s.measured.rotation * Vector3::z() - axis).norm() < 1e-9);
             if scene.sensors()[i].kind == SensorKind::FiveDof {
                 // The roll is the drift, about the measured axis: swing from z, then Rz(roll).
@@ -1087,5 +1109,59 @@ mod tests {
             }
         }
         assert!(far > n * 9 / 10, "{far} of {n} reports carry another roll");
+    }
+
+    /// A coil cannot sense its roll: two sensors at the same position with the same axis but a
+    /// different roll (the second's `F_B` is the first's turned about its `ẑ`) measure the same
+    /// axis in an orientation-dependent field when they are 5DOF, and different ones when 6DOF.
+    #[test]
+    fn five_dof_measured_axis_does_not_depend_on_the_true_roll() {
+        let mut sc = quiet(short());
+        sc.field.axis.position_mm = 0.9;
+        sc.field.axis.orientation_deg = 0.3;
+        let f_b = Pose::from_parts(
+            Translation3::new(30.0, -10.0, 40.0),
+            UnitQuaternion::from_euler_angles(0.4, -0.2, 0.9),
+        );
+        let mut largest_six: f64 = 0.0;
+        for kind in [ToolKind::FiveDof, ToolKind::SixDof] {
+            sc.tools = [0.0, 1.3, 2.9]
+                .map(|roll| ToolConfig {
+                    kind,
+                    f_b: Some(PoseJson::from(
+                        &(f_b * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), roll)),
+                    )),
+                    ..ToolConfig::default()
+                })
+                .to_vec();
+            let scene = Scene::new(&sc, 8).unwrap();
+            let mut rng = ChaCha8Rng::seed_from_u64(0);
+            for k in 0..30 {
+                let t = 0.13 * f64::from(k);
+                let s: Vec<Sample> = (0..3)
+                    .map(|i| scene.sample_em_in(Phase::Calibration, i, t, &mut rng))
+                    .collect::<Result<_>>()
+                    .unwrap();
+                let z = Vector3::z();
+                for other in &s[1..] {
+                    // Same true position and axis, another true roll.
+                    assert!(close(&s[0].truth, &other.truth, 1e-9, f64::INFINITY));
+                    let axis = (s[0].truth.rotation * z).angle(&(other.truth.rotation * z));
+                    assert!(axis < 1e-9);
+                    assert!(s[0].truth.rotation.angle_to(&other.truth.rotation) > 1.0);
+                    let p = (s[0].measured.translation.vector - other.measured.translation.vector)
+                        .norm();
+                    let a = (s[0].measured.rotation * z).angle(&(other.measured.rotation * z));
+                    match kind {
+                        ToolKind::FiveDof => {
+                            assert!(p < 1e-9 && a < 1e-12, "t {t}: {p} mm, {a} rad")
+                        }
+                        _ => largest_six = largest_six.max(a),
+                    }
+                }
+            }
+        }
+        // The 6DOF sensors' errors are in their own frames, so their roll moves their axis.
+        assert!(largest_six > 1e-3, "6DOF axes differ by {largest_six} rad");
     }
 }
