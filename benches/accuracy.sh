@@ -28,11 +28,21 @@ for scn in "${scenarios[@]}"; do
         d="$work/$name-$seed"
         "$emcal" simulate-log --out "$d" --scenario "$scn" --seed "$seed" >/dev/null
         # Scenarios with several EM sensors (dynamic.toml) cannot be paired automatically: the
-        # calibration is then made for the first sensor, 0A, as a user would choose it.
+        # calibration is then made for the first sensor, 0A, as a user would choose it. 5DOF
+        # sensors are named as such: 5dof.toml's calibration object carries 5DOF sensor 0A (its
+        # dual-5DOF port rides along, not calibrated here), multi-sensor.toml's body the three
+        # 5DOF sensors 0A, 0B, 0C; eval scores the first.
+        case "$name" in
+            5dof) fit_pairing=(--em-tool 0A:5dof) ;;
+            multi-sensor) fit_pairing=(--em-tool 0A:5dof --em-tool 0B:5dof --em-tool 0C:5dof) ;;
+            *) fit_pairing=() ;;
+        esac
         pairing=()
+        [[ ${#fit_pairing[@]} -gt 0 ]] && pairing=(--em-tool 0A)
         if ! "$emcal" fit "$d/calibration.mcap" --registration "$d/registration.mcap" \
-            --out "$d/calib.json" --json >"$d/fit.json" 2>"$d/fit.err"; then
+            "${fit_pairing[@]}" --out "$d/calib.json" --json >"$d/fit.json" 2>"$d/fit.err"; then
             grep -q -- "--em-tool" "$d/fit.err" || { cat "$d/fit.err" >&2; exit 1; }
+            [[ ${#fit_pairing[@]} -eq 0 ]] || { cat "$d/fit.err" >&2; exit 1; }
             pairing=(--em-tool 0A)
             "$emcal" fit "$d/calibration.mcap" --registration "$d/registration.mcap" \
                 "${pairing[@]}" --out "$d/calib.json" --json >"$d/fit.json"

@@ -54,3 +54,45 @@ print(f"| `{lab}` | {on} | {truth['latency_ms']:.2f} / {fit['latency_ms']:.2f} |
 PY
     done
 done
+
+# 5DOF sensors (issue 9): the lab's orientation-dependent field (--orient 1: the error changes by
+# about 1 mm as the axis turns through ±35°) seen by 5DOF sensors (--five-dof: the axis and an
+# arbitrary roll), one sensor or three on one body (--sensors 3, handles 0B, 0C, 0D), all named as
+# 5DOF to the fit; auto model. The orientation column is the coil axis alone (`axis_raw_deg`).
+echo
+echo "| lab | EM sensors | model | vs truth: position (mm) before → after | axis (°) before → after | eval 0B: position (mm) | eval 0B: axis (°) | noise floor (mm / axis °) |"
+echo "|---|---|---|---|---|---|---|---|"
+labs5=(
+    "--seed 7 --orient 1.0 --five-dof|--em-tool 0B:5dof"
+    "--seed 5 --orient 1.0 --five-dof --sensors 3|--em-tool 0B:5dof --em-tool 0C:5dof --em-tool 0D:5dof"
+)
+for entry in "${labs5[@]}"; do
+    i=$((i + 1))
+    lab="${entry%%|*}"
+    tools="${entry#*|}"
+    d="$work/lab$i"
+    mkdir -p "$d"
+    # shellcheck disable=SC2086
+    "$py" tests/python/other_lab.py simulate "$d" $lab >/dev/null
+    # shellcheck disable=SC2086
+    "$EMCAL" fit "$d/calibration.mcap" --registration "$d/registration.mcap" $tools \
+        --out "$d/calib.json" --json >"$d/fit.json" 2>/dev/null
+    "$EMCAL" correct "$d/validation.mcap" --calib "$d/calib.json" --out "$d/corr.mcap" >/dev/null 2>&1
+    "$py" tests/python/other_lab.py score "$d/corr.mcap" >"$d/score.json"
+    "$EMCAL" eval "$d/validation.mcap" --calib "$d/calib.json" --em-tool 0B --json >"$d/eval.json"
+    "$py" - "$lab" "$tools" "$d" <<'PY'
+import json, sys
+lab, tools, d = sys.argv[1], sys.argv[2], sys.argv[3]
+truth = json.load(open(f"{d}/truth.json"))
+fit = json.load(open(f"{d}/fit.json"))
+sc = json.load(open(f"{d}/score.json"))
+ev = json.load(open(f"{d}/eval.json"))
+o, c = sc["original"], sc["corrected"]
+p, r = ev["position_error_mm"], ev["orientation_error_deg"]
+print(f"| `{lab}` | `{tools}` | {fit['model']} "
+      f"| {o['position_mm']:.3f} → {c['position_mm']:.3f} | {o['axis_raw_deg']:.3f} → {c['axis_raw_deg']:.4f} "
+      f"| {p['original']:.3f} → {p['corrected']:.3f} ({p['improvement_pct']:.0f} %) "
+      f"| {r['original']:.3f} → {r['corrected']:.3f} ({r['improvement_pct']:.0f} %) "
+      f"| {truth['noise_floor_mm']:.3f} / {truth['noise_floor_axis_deg']:.3f} |")
+PY
+done

@@ -1,25 +1,30 @@
 //! 5DOF sensors end to end (issue 9 §2): `simulate-log` of the orientation-dependent field of
 //! `orientation-S.toml` with a 5DOF sensor on the calibration object (its reported roll drifts
 //! arbitrarily) → `fit --em-tool 0A:5dof --model bernstein:4+axis:1` → `correct` → scored against
-//! the simulator's truth on position and coil axis.
+//! the simulator's truth on position and coil axis; and the same on the other lab
+//! (`other_lab.py --orient 1 --five-dof`, its own field and 5DOF formula, `--model auto`).
 //!
-//! What is asserted, two seeds:
+//! What is asserted, two seeds of ours:
 //! - the fit says `F_B`'s roll is not observable (`--json` and the calibration's `sensors`);
 //! - the corrected position is as good as a 6DOF sensor's on the same field and trajectories
 //!   (`orientation-S.toml`, same model), within 0.02 mm;
 //! - the correction leaves the reported roll alone: each corrected rotation is the reported one
 //!   turned about an axis perpendicular to the reported axis;
-//! - the corrected axis error is below the raw one (both scored with the best constant axis
-//!   direction in the true sensor frame, the 5DOF form of the scoring's sensor-side alignment).
+//! - the corrected axis error is within 0.01° of the 6DOF sensor's corrected axis error on the
+//!   same field and trajectories (same model).
 //!
-//! Not asserted, printed: issue 9 asks for the axis error within the noise floor (the raw axis
-//! error of the distortion-free twin `5dof-S-none.toml`) + 0.01°. It is not met here (floor +
-//! 0.18° on seed 5, where the 6DOF sensor reaches 0.067°): emcal-sim applies its orientation error
-//! in the sensor's own frame (`R·exp(r(p, a))`), so the error of a 5DOF sensor's axis depends on
-//! its true roll, which the device does not report and the correction cannot know. A coil is
-//! symmetric about its axis, so a real 5DOF sensor's axis error is a function of position and axis
-//! alone, which the model fits (in the axis frame, `calib/README.md`). The same logs fitted as
-//! 6DOF are still refused (`tests/fit_errors.rs`).
+//! Printed, not asserted: issue 9 asks for the axis error within the noise floor (the raw axis
+//! error of the distortion-free twin `5dof-S-none.toml`, the measurement noise alone, scored the
+//! same way) + 0.01°. At the time of writing: floor + 0.0116° on seed 5, + 0.0293° on seed 7,
+//! where the 6DOF sensor with the same model reaches 0.0366° and 0.0501° (floor 0.025°): what is
+//! left is the model's (`bernstein:4+axis:1`), not the 5DOF handling's.
+//!
+//! Both simulators make a 5DOF coil's measured axis a function of its true position and axis
+//! only (a coil senses no roll): emcal-sim applies its rotation error in the tracker's frame for
+//! 5DOF sensors, the other lab deflects the axis by `r × a`. The fit takes a 5DOF sample's axis
+//! error in the tracker's frame and fills the unobserved rotation about the axis by one fit of the
+//! observed part (`emcal_math::registration::five_dof::fill_unobserved_rotation`). The same logs
+//! fitted as 6DOF are still refused (`tests/fit_errors.rs`).
 
 use std::collections::HashMap;
 use std::path::Path;
@@ -32,6 +37,8 @@ use crate::fit_common::{Simulated, emcal_json, emcal_ok, num, poses, score_topic
 
 /// The 5DOF sensor's handle (the simulator's first handle).
 const EM: u8 = 0x0A;
+/// The other lab's first EM handle.
+const LAB_EM: u8 = 0x0B;
 /// The model of both fits.
 const MODEL: &str = "bernstein:4+axis:1";
 
@@ -71,8 +78,13 @@ fn fit_and_correct(sim: &Simulated, em_tool: &str) -> (serde_json::Value, serde_
 /// sensor-side rotation (`method.md`; `emcal_math::score_against_truth`), which takes out a
 /// registration's `F_B` axis error as it takes out a 6DOF `F_B` rotation error.
 fn mean_axis_error_deg(log: &Path, topic: &str, alignment: &Pose) -> f64 {
-    let truth: HashMap<u64, Pose> = poses(log, TRUTH_AURORA, EM).into_iter().collect();
-    let pairs: Vec<(Vector3<f64>, &Pose)> = poses(log, topic, EM)
+    mean_axis_error_deg_of(log, topic, alignment, EM)
+}
+
+/// [`mean_axis_error_deg`] of the tool `handle`.
+fn mean_axis_error_deg_of(log: &Path, topic: &str, alignment: &Pose, handle: u8) -> f64 {
+    let truth: HashMap<u64, Pose> = poses(log, TRUTH_AURORA, handle).into_iter().collect();
+    let pairs: Vec<(Vector3<f64>, &Pose)> = poses(log, topic, handle)
         .iter()
         .filter_map(|(t, p)| {
             let got = alignment.rotation * (p.rotation * Vector3::z());
@@ -95,8 +107,13 @@ fn mean_axis_error_deg(log: &Path, topic: &str, alignment: &Pose) -> f64 {
 /// The largest roll (radians) of a corrected rotation against the raw one of the same frame: the
 /// twist about the raw axis of `R_corrected · R_rawᵀ`.
 fn largest_roll_change(log: &Path) -> f64 {
-    let raw: HashMap<u64, Pose> = poses(log, AURORA_FRAMES, EM).into_iter().collect();
-    let corrected = poses(log, AURORA_CORRECTED, EM);
+    largest_roll_change_of(log, EM)
+}
+
+/// [`largest_roll_change`] of the tool `handle`.
+fn largest_roll_change_of(log: &Path, handle: u8) -> f64 {
+    let raw: HashMap<u64, Pose> = poses(log, AURORA_FRAMES, handle).into_iter().collect();
+    let corrected = poses(log, AURORA_CORRECTED, handle);
     assert!(corrected.len() > 100);
     corrected
         .iter()
@@ -168,6 +185,10 @@ fn five_dof_sensor_is_calibrated(seed: u64) {
         num(&fit["cv_position_error_mm"], "cv")
     );
     assert!(axis_after < axis_before, "{axis_after} vs {axis_before}");
+    assert!(
+        axis_after < six_axis + 0.01,
+        "5DOF axis {axis_after:.4} deg vs the 6DOF sensor's {six_axis:.4} deg"
+    );
     assert!(p5 < p6 + 0.02, "5DOF {p5:.4} mm vs 6DOF {p6:.4} mm");
     assert!(roll < 1e-9, "the correction turned the roll by {roll} rad");
 }
@@ -180,4 +201,79 @@ fn five_dof_sensor_seed_5() {
 #[test]
 fn five_dof_sensor_seed_7() {
     five_dof_sensor_is_calibrated(7);
+}
+
+/// The other lab, seed 7 (`--orient 1 --five-dof`: its own field, its own 5DOF axis deflection):
+/// `fit --em-tool 0B:5dof --model auto` → `correct`, scored as ours. The floor is the lab's
+/// `noise_floor_axis_deg` (the mean axis angle its measurement noise alone gives) and
+/// `noise_floor_mm`. Asserted: the correction takes off more than 40 % of the raw axis and
+/// position errors and leaves the roll alone. Printed against the issue's floor + 0.01° and the
+/// 6DOF figures: not met at the time of writing, axis 0.170 → 0.070° (floor 0.038°, + 0.032°),
+/// position 0.717 → 0.314 mm (floor 0.128 mm; the lab's 6DOF sensor without the orientation term
+/// reaches 0.141 mm, README).
+#[test]
+fn five_dof_sensor_other_lab_seed_7() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let d = dir.path().to_str().expect("utf-8 path");
+    let out = std::process::Command::new(crate::util::python())
+        .arg(crate::util::python_script("other_lab.py"))
+        .args([
+            "simulate",
+            d,
+            "--seed",
+            "7",
+            "--orient",
+            "1.0",
+            "--five-dof",
+        ])
+        .output()
+        .expect("run other_lab.py");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let truth: serde_json::Value =
+        serde_json::from_slice(&out.stdout).expect("other_lab truth JSON");
+    let f = |name: &str| dir.path().join(name).to_str().expect("utf-8").to_owned();
+    let fit = emcal_json(&[
+        "fit",
+        "--json",
+        "--out",
+        &f("calib.json"),
+        &f("calibration.mcap"),
+        "--registration",
+        &f("registration.mcap"),
+        "--em-tool",
+        "0B:5dof",
+    ]);
+    assert_eq!(fit["f_b_roll_observable"], false, "{fit}");
+    emcal_ok(&[
+        "correct",
+        &f("validation.mcap"),
+        "--calib",
+        &f("calib.json"),
+        "--out",
+        &f("corrected.mcap"),
+    ]);
+    let log = dir.path().join("corrected.mcap");
+    let corrected = score_topic(&log, AURORA_CORRECTED, LAB_EM);
+    let raw = score_topic(&log, AURORA_FRAMES, LAB_EM);
+    let after = mean_axis_error_deg_of(&log, AURORA_CORRECTED, &corrected.alignment, LAB_EM);
+    let before = mean_axis_error_deg_of(&log, AURORA_FRAMES, &corrected.alignment, LAB_EM);
+    let floor_deg = num(&truth["noise_floor_axis_deg"], "noise_floor_axis_deg");
+    let floor_mm = num(&truth["noise_floor_mm"], "noise_floor_mm");
+    let p = corrected.mean_position_error_mm;
+    eprintln!(
+        "other lab seed 7, {}: axis {before:.4} -> {after:.4} deg (floor {floor_deg:.4}, floor + \
+         {:.4}); position {:.4} -> {p:.4} mm (floor {floor_mm:.4}, floor + {:.4})",
+        fit["model"],
+        after - floor_deg,
+        raw.mean_position_error_mm,
+        p - floor_mm
+    );
+    assert!(after < 0.6 * before, "axis {before} -> {after} deg");
+    let p_raw = raw.mean_position_error_mm;
+    assert!(p < 0.6 * p_raw, "position {p_raw} -> {p} mm");
+    assert!(largest_roll_change_of(&log, LAB_EM) < 1e-9);
 }

@@ -12,9 +12,13 @@
 //! - `emcal eval --em-tool 0B` evaluates the second sensor through its own `F_B` and corrects it.
 //!
 //! Printed, not asserted: issue 9 asks for sensor 0A's corrected position to be as good as the
-//! 6DOF sensor's after its sweep of twice the duration. Not met at the time of writing: 0.274 mm
-//! against 0.188 mm (the 5DOF sensor of `tests/five_dof.rs`, alone on a 60 s sweep, reaches the
-//! 6DOF figure).
+//! 6DOF sensor's after its sweep of twice the duration. Not met at the time of writing: 0.195 mm
+//! against 0.152 mm (0.274 mm before the simulator's 5DOF axis error became a function of
+//! position and axis alone and the fit filled the unobserved rotation; the 5DOF sensor of
+//! `tests/five_dof.rs`, alone on a 60 s sweep, reaches the 6DOF figure). A lead, measured: the
+//! further sensors' `F_B` offsets from 0A's are 0.20-0.22 mm off the scenario's (printed), as
+//! large as the gap, so their samples disagree with 0A's by that much; `F_B` of a further sensor
+//! is the mean of its raw (distorted) frames through `F_A`.
 
 use serde_json::Value;
 

@@ -309,10 +309,11 @@ impl Corrector {
     /// Corrects a 5DOF sensor's pose (issue 9): the device measures its position and coil axis
     /// `a = R·ẑ`, not its roll about that axis. The position is corrected as by
     /// [`Corrector::correct`]; the rotation becomes `S · R`, with `S` the smallest rotation taking
-    /// the measured axis to the corrected one (`(C·exp(−r̂))·ẑ`, with `C` the axis frame of `R`,
-    /// [`crate::registration::five_dof::axis_frame`], in which a 5DOF sensor's rotation errors
-    /// are fitted: the reported roll is arbitrary), so the reported roll is left as it was (`S`
-    /// turns about an axis perpendicular to `a`). Uncorrected poses come back unchanged.
+    /// the measured axis to the corrected one, `exp(−r̂)·a` (the model's rotation error applied in
+    /// the tracker's frame, the frame in which a 5DOF sensor's errors are fitted,
+    /// [`crate::registration::five_dof::axis_error_sample`]: `r̂` reads the position and the axis
+    /// alone, not the arbitrary reported roll), so the reported roll is left as it was (`S` turns
+    /// about an axis perpendicular to `a`). Uncorrected poses come back unchanged.
     /// Allocation-free.
     pub fn correct_5dof(&self, pose: &Pose) -> (Pose, Outcome) {
         let (corrected, outcome) = self.correct(pose);
@@ -320,9 +321,8 @@ impl Corrector {
             return (corrected, outcome);
         }
         let measured = pose.rotation * Vector3::z();
-        // exp(−r̂) = Rᵀ·(R·exp(−r̂)), applied in the axis frame.
-        let frame = crate::registration::five_dof::axis_frame(&pose.rotation);
-        let target = (frame * (pose.rotation.inverse() * corrected.rotation)) * Vector3::z();
+        // exp(−r̂) = Rᵀ·(R·exp(−r̂)), applied in the tracker's frame.
+        let target = (pose.rotation.inverse() * corrected.rotation) * measured;
         let swing = UnitQuaternion::rotation_between(&measured, &target)
             .unwrap_or_else(UnitQuaternion::identity);
         (
@@ -751,18 +751,14 @@ mod tests {
         for (i, smp) in s.iter().take(40).enumerate() {
             let q = with_axis(&smp.a, 0.37 * i as f64);
             let raw = pose(q, smp.p.coords);
-            // The 6DOF correction of the same pose in its axis frame (the roll taken out).
-            let framed = pose(crate::registration::five_dof::axis_frame(&q), smp.p.coords);
             let (six, o6) = c.correct(&raw);
-            let (framed_six, _) = c.correct(&framed);
             let (five, o5) = c.correct_5dof(&raw);
             assert_eq!((o5, o6), (Outcome::Corrected, Outcome::Corrected));
             assert_eq!(five.translation, six.translation);
-            // The axis is the 6DOF correction's axis in the axis frame, whatever the roll.
-            let (a5, a6) = (
-                five.rotation * Vector3::z(),
-                framed_six.rotation * Vector3::z(),
-            );
+            // The axis is the model's rotation error undone in the tracker's frame, whatever the
+            // roll: exp(−r̂)·a with exp(−r̂) = Rᵀ·(the 6DOF correction's rotation).
+            let undo = q.inverse() * six.rotation;
+            let (a5, a6) = (five.rotation * Vector3::z(), undo * (q * Vector3::z()));
             assert!((a5 - a6).norm() < 1e-12, "{a5} vs {a6}");
             let (rolled, _) = c.correct_5dof(&pose(with_axis(&smp.a, 2.0), smp.p.coords));
             assert!((rolled.rotation * Vector3::z() - a5).norm() < 1e-12);

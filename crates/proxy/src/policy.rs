@@ -191,7 +191,6 @@ where
 mod tests {
     use super::*;
     use emcal_math::field::{ErrorSample, FitOptions, ModelSpec, fit_model};
-    use emcal_math::registration::five_dof::axis_frame;
     use emcal_math::{Pose, SafetyBound};
     use nalgebra::{Point3, Translation3, UnitQuaternion, Vector3};
 
@@ -229,11 +228,7 @@ mod tests {
             let raw = Pose::from_parts(Translation3::new(3.0 * k - 40.0, 20.0 - k, -210.0), rot);
             let (q0, t0) = pose_to_ndi(&raw);
             let (mut q5, mut t5) = (q0, t0);
-            // The 6DOF correction of the same pose in its axis frame (the roll taken out: a 5DOF
-            // sensor's rotation errors are in that frame).
-            let framed = Pose::from_parts(raw.translation, axis_frame(&raw.rotation));
             let (mut q6, mut t6) = (q0, t0);
-            let (mut qf, mut tf) = pose_to_ndi(&framed);
             assert_eq!(
                 correct_tool(&c, &selection, 0x0B, &mut q5, &mut t5),
                 ToolOutcome::Corrected
@@ -242,18 +237,16 @@ mod tests {
                 correct_tool(&c, &selection, 0x0A, &mut q6, &mut t6),
                 ToolOutcome::Corrected
             );
-            assert_eq!(
-                correct_tool(&c, &selection, 0x0A, &mut qf, &mut tf),
-                ToolOutcome::Corrected
-            );
-            // Position as 6DOF; the axis as 6DOF in the axis frame; the rest as reported.
+            // Position as 6DOF; the axis turned by the 6DOF correction's rotation taken in the
+            // tracker's frame (a 5DOF sensor's errors are in that frame); the rest as reported.
             assert_eq!(t5, t6);
             let (p5, p6) = (
                 pose_from_ndi(q5, t5).unwrap(),
-                pose_from_ndi(qf, tf).unwrap(),
+                pose_from_ndi(q6, t6).unwrap(),
             );
             let axis = |p: &Pose| p.rotation * Vector3::z();
-            assert!((axis(&p5) - axis(&p6)).norm() < 1e-12);
+            let undo = raw.rotation.inverse() * p6.rotation;
+            assert!((axis(&p5) - undo * axis(&raw)).norm() < 1e-6);
             let swing = p5.rotation * raw.rotation.inverse();
             if let Some(s) = swing.axis() {
                 assert!(

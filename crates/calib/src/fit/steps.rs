@@ -190,6 +190,7 @@ impl<'a> Inputs<'a> {
         );
         let mut samples: Vec<ErrorSample> = Vec::new();
         let mut rotations: Vec<UnitQuaternion<f64>> = Vec::new();
+        let mut five: Vec<bool> = Vec::new();
         for (sessions, kind, f_b) in sensors {
             let pairs = pair_at_latency(sessions, latency_ms, REFERENCE_GAP);
             let var = truth_variances(sessions, &pairs, latency_ms, REFERENCE_GAP, &self.noise);
@@ -199,8 +200,14 @@ impl<'a> Inputs<'a> {
                 if sample.is_finite() {
                     samples.push(sample);
                     rotations.push(pair.em.rotation);
+                    five.push(kind == SensorKind::FiveDof);
                 }
             }
+        }
+        // A 5DOF sample's rotation about its axis is not observed: filled by one fit of what is.
+        if let Err(e) = five_dof::fill_unobserved_rotation(&mut samples, &five, five_dof::FILL_SPEC)
+        {
+            tracing::warn!("5DOF samples' unobserved rotation left at zero: {e}");
         }
         let mean = samples.iter().map(|s| s.w).sum::<f64>() / samples.len().max(1) as f64;
         if mean > 0.0 {

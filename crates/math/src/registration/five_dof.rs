@@ -21,12 +21,14 @@
 //!    taking `ẑ` to `b`. The truth `F_A⁻¹·F_OT·F_B` of a frame then has the right position and axis
 //!    and a roll of no meaning; error samples compare axes only ([`axis_error_sample`]).
 
-use nalgebra::{Matrix3, SMatrix, SVector, UnitQuaternion, Vector3};
+use nalgebra::{DMatrix, DVector, Matrix3, SMatrix, SVector, UnitQuaternion, Vector3};
 
 use super::{
     PosePair, Registration, RegistrationOptions, SensorKind, check_motion, checked_start, finish,
     refine, relative_motions, solve_normal_6,
 };
+use crate::field::axis::{AxisModelSpec, design_row};
+use crate::field::bernstein::fit_box;
 use crate::field::{ErrorSample, error_of};
 use crate::{Error, Pose, Result};
 
@@ -71,18 +73,132 @@ pub fn measured_rotation(
     }
 }
 
-/// The error sample of a 5DOF frame: `e` as [`error_of`]; `r` the rotation vector, in the measured
-/// axis's frame `C` ([`axis_frame`], not the reported rotation, whose roll is arbitrary), of the
-/// smallest rotation between the axes, so that `C·exp(−r)·ẑ` is the true axis and `|r|` the axis
-/// error. A correction of such samples reads the same frame ([`crate::correction::Corrector::correct_5dof`]).
+/// The error sample of a 5DOF frame: `e` as [`error_of`]; `r` the rotation vector, in the
+/// tracker's frame, of the smallest rotation taking the true axis to the measured one, so that
+/// `exp(−r)·a_m` is the true axis, `|r|` the axis error, and `r` a function of the pose's position
+/// and axis alone (not of the reported roll, which is arbitrary). `r` is perpendicular to the
+/// measured axis: its component along it, a rotation about the axis, is not observed
+/// ([`fill_unobserved_rotation`] fills it). A correction of such samples applies `exp(−r̂)` in
+/// the same frame ([`crate::correction::Corrector::correct_5dof`]).
 pub fn axis_error_sample(measured: &Pose, truth: &Pose) -> ErrorSample {
-    let c = axis_frame(&measured.rotation);
-    let (a_m, a_t) = (c * Vector3::z(), truth.rotation * Vector3::z());
-    let s = UnitQuaternion::rotation_between(&a_m, &a_t).unwrap_or_else(UnitQuaternion::identity);
-    error_of(
-        &Pose::from_parts(measured.translation, c),
-        &Pose::from_parts(truth.translation, s * c),
-    )
+    let (a_m, a_t) = (
+        measured.rotation * Vector3::z(),
+        truth.rotation * Vector3::z(),
+    );
+    let r = UnitQuaternion::rotation_between(&a_t, &a_m)
+        .map(|q| q.scaled_axis())
+        .unwrap_or_else(Vector3::zeros);
+    ErrorSample {
+        r,
+        ..error_of(measured, truth)
+    }
+}
+
+/// The spec whose least-squares fit fills 5DOF samples' unobserved rotation components
+/// ([`fill_unobserved_rotation`]): position degree 4, axis terms of degree 1.
+pub const FILL_SPEC: AxisModelSpec = AxisModelSpec {
+    degree: 4,
+    axis_degree: 1,
+};
+
+/// Relative ridge of the fill's system (to its mean diagonal). The component along the axes is
+/// seen only through how the axes vary (a ±35° cone sees it weakly), so without a ridge the noise
+/// of the observed components is amplified into it. On `tests/data/scenarios/5dof-5.toml`
+/// (`emcal eval`'s corrected axis error, `bernstein:4+axis:1`): 0.155° at 1e-6, 0.043° at 1e-3,
+/// 0.041° at 1e-2 and 1e-1, 0.049° at 1, 0.061° at 10, 0.068° with no fill at all.
+const FILL_RIDGE: f64 = 1e-2;
+
+/// A 5DOF sample observes only the part of its rotation error perpendicular to its axis `a`
+/// ([`axis_error_sample`] sets the part along `a` to zero); a model fitted to such samples would
+/// fit that zero too, which is not a smooth function of the axis (`r − (r·a)a`), and the model's
+/// error on it leaks into the axis. This fills the unobserved part: one weighted least-squares fit
+/// of the model `spec` (`f(p) + Σ a_k g_k(p)`, rotation outputs only) to what every sample observes
+/// (for `five_dof[i]` the projection of the rotation on the plane perpendicular to `a`, for the
+/// others all of it), then each 5DOF sample's rotation becomes its observed part plus the fit's
+/// component along its axis. Every later fit then sees a smooth target whose observed part is the
+/// data. Samples with `five_dof[i]` false are left alone; `five_dof` shorter than `samples` counts
+/// the rest as 6DOF.
+pub fn fill_unobserved_rotation(
+    samples: &mut [ErrorSample],
+    five_dof: &[bool],
+    spec: AxisModelSpec,
+) -> Result<()> {
+    let is_five = |i: usize| five_dof.get(i).copied().unwrap_or(false);
+    if !(0..samples.len()).any(is_five) {
+        return Ok(());
+    }
+    spec.validate()?;
+    let bounds = fit_box(samples)?;
+    let m = spec.parameter_count();
+    let n = 3 * m;
+    let mut gram = DMatrix::<f64>::zeros(n, n);
+    let mut rhs = DVector::<f64>::zeros(n);
+    let mut phi = vec![0.0; m];
+    let mut rows = DMatrix::<f64>::zeros(FILL_BLOCK, n);
+    let mut ys = DVector::<f64>::zeros(FILL_BLOCK);
+    let mut used = 0;
+    let mut flush = |rows: &DMatrix<f64>, ys: &DVector<f64>, k: usize| {
+        let (r, y) = (rows.rows(0, k), ys.rows(0, k));
+        gram += r.transpose() * r;
+        rhs += r.transpose() * y;
+    };
+    for (i, s) in samples.iter().enumerate() {
+        design_row(&spec, &bounds, &s.p, &s.a).for_each(|j, v| phi[j] = v);
+        let sw = s.w.max(0.0).sqrt();
+        let directions = if is_five(i) {
+            let u = s.a.cross(&least_aligned(&s.a)).normalize();
+            [Some(u), Some(s.a.cross(&u)), None]
+        } else {
+            [Some(Vector3::x()), Some(Vector3::y()), Some(Vector3::z())]
+        };
+        for u in directions.into_iter().flatten() {
+            for (j, &v) in phi.iter().enumerate() {
+                for c in 0..3 {
+                    rows[(used, 3 * j + c)] = sw * v * u[c];
+                }
+            }
+            ys[used] = sw * u.dot(&s.r);
+            used += 1;
+            if used == FILL_BLOCK {
+                flush(&rows, &ys, used);
+                used = 0;
+            }
+        }
+    }
+    flush(&rows, &ys, used);
+    let ridge = FILL_RIDGE * gram.trace() / n as f64;
+    for k in 0..n {
+        gram[(k, k)] += ridge;
+    }
+    let coef = gram.cholesky().ok_or(Error::Degenerate {
+        what: "the fill of the 5DOF samples' unobserved rotation",
+    })?;
+    let coef = coef.solve(&rhs);
+    if coef.iter().any(|v| !v.is_finite()) {
+        return Err(Error::NonFinite {
+            what: "the fill of the 5DOF samples' unobserved rotation",
+        });
+    }
+    for (i, s) in samples.iter_mut().enumerate() {
+        if !is_five(i) {
+            continue;
+        }
+        let mut fit = Vector3::zeros();
+        design_row(&spec, &bounds, &s.p, &s.a).for_each(|j, v| {
+            fit += v * Vector3::new(coef[3 * j], coef[3 * j + 1], coef[3 * j + 2]);
+        });
+        s.r = (s.r - s.r.dot(&s.a) * s.a) + fit.dot(&s.a) * s.a;
+    }
+    Ok(())
+}
+
+/// Rows of the fill's design matrix summed at a time.
+const FILL_BLOCK: usize = 256;
+
+/// The coordinate axis least aligned with `a` (a direction never parallel to it).
+fn least_aligned(a: &Vector3<f64>) -> Vector3<f64> {
+    let i = a.iamin();
+    Vector3::ith(i, 1.0)
 }
 
 /// The registration of a 5DOF sensor (module docs), called by [`super::register`] after its input
@@ -377,12 +493,81 @@ mod tests {
             let s = axis_error_sample(&measured, &truth);
             let want = axis_deg(&measured, &truth);
             assert!((s.r.norm().to_degrees() - want).abs() < 1e-9);
-            let c = axis_frame(&measured.rotation);
-            let back = c * UnitQuaternion::from_scaled_axis(-s.r) * Vector3::z();
+            let a_m = measured.rotation * Vector3::z();
+            let back = UnitQuaternion::from_scaled_axis(-s.r) * a_m;
             assert!((back - truth.rotation * Vector3::z()).norm() < 1e-12);
+            assert!(s.r.dot(&a_m).abs() < 1e-15, "r has a part along the axis");
             assert!((s.e - Vector3::new(0.5, 0.0, 1.0)).norm() < 1e-12);
             let f = *first.get_or_insert(s);
             assert!((f.r - s.r).norm() < 1e-12, "r depends on the roll");
         }
+    }
+
+    /// Samples of a rotation-error field linear in the axis, `ρ(p, a) = ρ₀(p) + N·a`, seen by a
+    /// 5DOF sensor (only the part perpendicular to `a`): after the fill, an axis model fitted to
+    /// them gives back the perpendicular part to a small fraction of what it reaches without it.
+    #[test]
+    fn filling_the_unobserved_rotation_makes_the_axis_fit_exact() {
+        use crate::field::{ErrorField, FitOptions, ModelSpec, fit_model};
+        let rho = |p: &Vector3<f64>, a: &Vector3<f64>| {
+            let r0 = Vector3::new(0.008 + 4e-5 * p.x, -0.006 + 3e-5 * p.y, 0.004 - 2e-5 * p.z);
+            let n = Matrix3::new(
+                0.003, -0.002, 0.001, 0.002, 0.004, -0.003, -0.001, 0.002, 0.003,
+            );
+            r0 + n * a
+        };
+        let make = |k: usize| {
+            // Deterministic scatter (a Weyl sequence per coordinate).
+            let u = |m: usize| {
+                (k as f64 * [0.618_034, 0.414_214, 0.732_051, 0.236_068, 0.162_278][m % 5]
+                    + 0.1 * m as f64)
+                    .fract()
+            };
+            let p = Vector3::new(
+                160.0 * u(0) - 80.0,
+                160.0 * u(1) - 80.0,
+                160.0 * u(2) - 330.0,
+            );
+            let tilt = UnitQuaternion::from_euler_angles(1.2 * u(3) - 0.6, 1.2 * u(4) - 0.6, 0.0);
+            let a = tilt * Vector3::z();
+            let r = rho(&p, &a);
+            ErrorSample {
+                a,
+                ..ErrorSample::new(p.into(), Vector3::zeros(), r - r.dot(&a) * a)
+            }
+        };
+        let observed: Vec<ErrorSample> = (0..3000).map(make).collect();
+        let mut filled = observed.clone();
+        fill_unobserved_rotation(&mut filled, &[true; 3000], FILL_SPEC).unwrap();
+        for (o, f) in observed.iter().zip(&filled) {
+            let perp = f.r - f.r.dot(&f.a) * f.a;
+            assert!((perp - o.r).norm() < 1e-15, "the observed part changed");
+        }
+        let spec: ModelSpec = "bernstein:4+axis:1".parse().unwrap();
+        let opts = FitOptions::default();
+        let err = |samples: &[ErrorSample]| {
+            let model = fit_model(&spec, samples, &opts).unwrap();
+            let total: f64 = observed
+                .iter()
+                .map(|s| {
+                    let o = model.eval_unbounded_axis(&s.p, &s.a);
+                    let r = Vector3::new(o[3], o[4], o[5]);
+                    ((r - s.r) - (r - s.r).dot(&s.a) * s.a).norm()
+                })
+                .sum();
+            total / observed.len() as f64
+        };
+        let (with, without) = (err(&filled), err(&observed));
+        let size = observed.iter().map(|s| s.r.norm()).sum::<f64>() / 3000.0;
+        eprintln!("axis fit error: filled {with}, not filled {without}, size {size}");
+        assert!(with < 0.01 * size, "filled: {with} of {size}");
+        assert!(
+            without > 10.0 * with,
+            "not filled: {without}, filled {with}"
+        );
+        // 6DOF samples are left alone.
+        let mut six = observed.clone();
+        fill_unobserved_rotation(&mut six, &[], FILL_SPEC).unwrap();
+        assert_eq!(six, observed);
     }
 }
