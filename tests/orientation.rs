@@ -1,47 +1,47 @@
-//! Orientation-aware models end to end (issue 9, section 1): `simulate-log` of a field whose error
-//! depends on the sensor axis → `fit --model bernstein:N+axis:M` and a position-only fit of the same
-//! degree → `correct` → scored against the simulator's truth.
+//! Orientation-aware models end to end (issue 9, section 1): a field whose error depends on the
+//! sensor axis (calibration sweep ±35°, validation ±30°) → `fit --model bernstein:6` (position-only)
+//! and `fit --model auto --f-b-from CLEAN.json` → `correct` → scored against the simulator's truth;
+//! emcal-sim (`orientation-S.toml`, seeds 5 and 7) and other_lab (`--orient 1`, seeds 7 and 3).
 //!
-//! What is asserted: `bernstein:6+axis:3` (a version 2 file) removes at least 40 % of what the
-//! position-only `bernstein:6` leaves in position, and more than it in orientation, where the
-//! position-only model stays above the noise floor + 0.1 mm (all printed), and reaches the
-//! floor + 0.09 mm and the floor + 0.02°. Issue 9 asks for the floor + 0.03 mm and + 0.01°; at this
-//! commit, seed 5 floor + 0.021 mm + 0.012°, seed 7 floor + 0.067 mm + 0.009° (printed, with
-//! `auto`'s figures). Part of the rest is `F_B`'s offset along the coil, which no data determine
-//! (it is the same function of the pose as the field's mean isotropic axis term): aligning it as
-//! the score aligns the rigid part (printed: −0.11 mm on seed 7) gives floor + 0.055 mm; the rest
-//! is the model's (a 60 s sweep sees each position with few axes). The noise floor is the raw
-//! error of the distortion-free twin (`orientation-S-none.toml`: same seed, noise and
-//! trajectories) against its truth. `--model auto` is asserted to choose an orientation-aware model
-//! and to beat the position-only one likewise. Two seeds.
+//! `F_B`'s offset along the sensor's coil is not determined by any data of such a field: moving it
+//! by `c` and subtracting `c·I` from the field's axis matrix explains every frame equally
+//! (`emcal_math::field::axis_joint`), and the registration in the field biases it by the axis
+//! term's mean isotropic part (−0.26 mm on seed 7, +0.81 mm on other_lab seed 7:
+//! `examples/orientation_sources.rs` of emcal-calib). So the body's `F_B` comes from a calibration
+//! in a field without the orientation-dependent term (`CLEAN.json`: emcal-sim's distortion-free
+//! twin `orientation-S-none.toml`, other_lab without `--orient`, same seed and rig), as a lab
+//! would register the body once away from metal; `--f-b-from` takes its offset along the coil.
+//!
+//! What is asserted, both labs and seeds: `auto` chooses an orientation-aware model (a version 2
+//! file) and brings the position within the noise floor + 0.07 mm and the orientation within the
+//! floor + 0.025° (and below the position-only model's), where the position-only model stays above
+//! the floor + 0.1 mm; printed with the issue's done-when (floor + 0.03 mm, + 0.01°). Measured at
+//! this commit: emcal-sim seed 5 floor + 0.021 mm + 0.008°, seed 7 + 0.035 mm + 0.007°; other_lab
+//! seed 7 + 0.032 mm + 0.010°, seed 3 + 0.059 mm + 0.019° (without `--f-b-from`: + 0.067 mm on
+//! emcal-sim seed 7, + 0.24 and + 0.46 mm on other_lab). The rest is the model's: fitted against
+//! the simulators' true poses (no registration at all) the same candidates reach at best floor +
+//! 0.030 mm on seed 7 and + 0.040 mm on other_lab seed 3 (`orientation_sources`). The noise floor
+//! is the raw error of emcal-sim's distortion-free twin against its truth, other_lab's
+//! `noise_floor_mm` / `noise_floor_deg`.
 
-use std::collections::HashMap;
 use std::path::Path;
 
-use emcal_log::{AURORA_CORRECTED, TRUTH_AURORA};
-use emcal_math::{Pose, score_against_truth};
-use nalgebra::Vector3;
+use crate::fit_common::{emcal_json, emcal_ok, num, score_before_after, score_raw, simulated};
+use crate::other_lab::lab_json;
 
-use crate::fit_common::{
-    Simulated, emcal_json, emcal_ok, poses, score_before_after, score_raw, simulated,
-};
-
-/// The EM sensor's handle (the simulator's default first handle).
-const EM: u8 = 0x0A;
-
-/// The orientation-aware model under test.
-const AXIS: &str = "bernstein:6+axis:3";
-
-/// Fits `model` (`--model` syntax) on the calibration and registration logs, corrects the validation log; returns the
-/// fit report, the calibration file's JSON and the corrected frames' truth score.
-fn run(
-    sim: &Simulated,
+/// Fits `model` on `dir`'s calibration and registration logs (with `extra` flags) and corrects its
+/// validation log into `corrected-TAG.mcap`; returns the fit report, the calibration file's JSON
+/// and the corrected log's path.
+fn fit_and_correct(
+    dir: &Path,
     model: &str,
-) -> (serde_json::Value, serde_json::Value, emcal_math::TruthScore) {
+    extra: &[&str],
+) -> (serde_json::Value, serde_json::Value, String) {
+    let f = |name: &str| dir.join(name).to_str().expect("utf-8 path").to_owned();
     let tag = model.replace([':', '+'], "-");
-    let calib = sim.arg(&format!("calib-{tag}.json"));
-    let (cal, reg) = (sim.arg("calibration.mcap"), sim.arg("registration.mcap"));
-    let fit = emcal_json(&[
+    let calib = f(&format!("calib-{tag}.json"));
+    let (cal, reg) = (f("calibration.mcap"), f("registration.mcap"));
+    let mut args = vec![
         "fit",
         "--json",
         "--out",
@@ -51,126 +51,107 @@ fn run(
         &reg,
         "--model",
         model,
+    ];
+    args.extend_from_slice(extra);
+    let fit = emcal_json(&args);
+    let out = f(&format!("corrected-{tag}.mcap"));
+    emcal_ok(&[
+        "correct",
+        &f("validation.mcap"),
+        "--calib",
+        &calib,
+        "--out",
+        &out,
     ]);
-    let val = sim.arg("validation.mcap");
-    let out = sim.arg(&format!("corrected-{tag}.mcap"));
-    emcal_ok(&["correct", &val, "--calib", &calib, "--out", &out]);
     let file: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&calib).expect("calibration file"))
             .expect("calibration JSON");
-    let (_, corrected) = score_before_after(std::path::Path::new(&out), EM);
-    (fit, file, corrected)
+    (fit, file, out)
 }
 
-/// The corrected frames' mean position error against the truth when, besides the rigid
-/// alignment, a constant offset `c` along each frame's measured coil axis is aligned too (the one
-/// number no data determine, module docs); returns `(error mm, c mm)`.
-fn axial_aligned_error(log: &Path) -> (f64, f64) {
-    let truth: HashMap<u64, Pose> = poses(log, TRUTH_AURORA, EM).into_iter().collect();
-    let (est, tru): (Vec<Pose>, Vec<Pose>) = poses(log, AURORA_CORRECTED, EM)
-        .into_iter()
-        .filter_map(|(t, p)| truth.get(&t).map(|q| (p, *q)))
-        .unzip();
-    let mut c = 0.0;
-    let mut moved = est.clone();
-    for _ in 0..4 {
-        let score = score_against_truth(&moved, &tru).expect("score");
-        let (mut num, mut den) = (0.0, 0.0);
-        for (m, t) in moved.iter().zip(&tru) {
-            let b = score.alignment.rotation * (m.rotation * Vector3::z());
-            let r = (score.alignment * m).translation.vector - t.translation.vector;
-            num += r.dot(&b);
-            den += b.dot(&b);
-        }
-        c += num / den;
-        for (m, e) in moved.iter_mut().zip(&est) {
-            m.translation.vector = e.translation.vector - c * (e.rotation * Vector3::z());
-        }
-    }
-    let score = score_against_truth(&moved, &tru).expect("score");
-    (score.mean_position_error_mm, c)
+/// The clean calibration whose `F_B` the orientation-aware fit takes (`--f-b-from`, module docs):
+/// a quick fit, the field there being position-only.
+fn clean_calibration(dir: &Path) -> String {
+    let (_, _, _) = fit_and_correct(dir, "bernstein:4", &["--refine-rounds", "2"]);
+    dir.join("calib-bernstein-4.json")
+        .to_str()
+        .expect("utf-8 path")
+        .to_owned()
 }
 
-fn orientation_dependent_field_is_corrected(seed: u64) {
-    let sim = simulated(&format!("orientation-{seed}"));
-    let twin = simulated(&format!("orientation-{seed}-none"));
-    let floor = score_raw(&twin.file("validation.mcap"), EM);
-    let (fp, fo) = (
-        floor.mean_position_error_mm,
-        floor.mean_orientation_error_deg,
-    );
-    let (axis_fit, axis_file, axis) = run(&sim, AXIS);
-    let (_, pos_file, pos) = run(&sim, "bernstein:6");
-    let (ap, ao) = (axis.mean_position_error_mm, axis.mean_orientation_error_deg);
-    let (pp, po) = (pos.mean_position_error_mm, pos.mean_orientation_error_deg);
+/// Position (mm) and orientation (deg) errors: floor, position-only, auto; auto's fit report.
+struct Outcome {
+    floor: (f64, f64),
+    position_only: (f64, f64),
+    auto: (f64, f64),
+    auto_fit: serde_json::Value,
+    auto_file: serde_json::Value,
+}
+
+/// Prints the outcome with the issue's done-when and asserts this test's bounds (module docs).
+fn check(lab: &str, o: &Outcome) {
+    let ((fp, fo), (pp, po), (up, uo)) = (o.floor, o.position_only, o.auto);
     eprintln!(
-        "seed {seed}: floor {fp:.4} mm {fo:.4} deg; {} {ap:.4} mm {ao:.4} deg (floor + \
-         {:.4} mm + {:.4} deg); bernstein:6 {pp:.4} mm {po:.4} deg (floor + {:.4} mm); n {}; \
+        "{lab}: floor {fp:.4} mm {fo:.4} deg; bernstein:6 {pp:.4} mm {po:.4} deg (floor + {:.4} \
+         mm); auto {} (smoothing {}) {up:.4} mm {uo:.4} deg (floor + {:.4} mm + {:.4} deg); \
          issue 9 done-when (floor + 0.03 mm, + 0.01 deg): {}",
-        axis_fit["model"],
-        ap - fp,
-        ao - fo,
         pp - fp,
-        axis.n,
-        if ap <= fp + 0.03 && ao <= fo + 0.01 {
-            "met"
-        } else {
-            "not met"
-        }
-    );
-    let tag = AXIS.replace([':', '+'], "-");
-    let (aligned, c) = axial_aligned_error(&sim.file(&format!("corrected-{tag}.mcap")));
-    eprintln!(
-        "seed {seed}: {AXIS} with a constant offset of {c:.3} mm along the coil aligned too: \
-         {aligned:.4} mm (floor + {:.4} mm)",
-        aligned - fp
-    );
-    assert!(aligned <= ap + 1e-6, "{aligned} vs {ap}");
-    // `--model auto` chooses an orientation-aware model here (its refinement runs with the best
-    // position-only model, the axis candidates join the final cross-validation).
-    let (auto_fit, _, auto) = run(&sim, "auto");
-    let (up, uo) = (auto.mean_position_error_mm, auto.mean_orientation_error_deg);
-    eprintln!(
-        "seed {seed}: auto chose {} {up:.4} mm {uo:.4} deg (floor + {:.4} mm + {:.4} deg); \
-         issue 9 done-when: {}",
-        auto_fit["model"],
+        o.auto_fit["model"],
+        o.auto_fit["smoothing"],
         up - fp,
         uo - fo,
-        if up <= fp + 0.03 && uo <= fo + 0.01 {
+        if up <= fp + 0.03 && uo <= fo + 0.01 && pp > fp + 0.1 {
             "met"
         } else {
             "not met"
         }
     );
-    let chosen = auto_fit["model"].as_str().unwrap_or_default();
-    assert!(chosen.contains("+axis:"), "auto chose {chosen}");
-    assert!(
-        up < 0.6 * pp && up < fp + 0.09 && uo < po,
-        "auto {up:.4} mm {uo:.4} deg vs position-only {pp:.4} mm {po:.4} deg, floor {fp:.4} mm"
-    );
-    // The orientation-aware model is stored in a version 2 file.
-    assert_eq!(axis_fit["model"], AXIS);
-    assert_eq!(axis_file["version"], 2);
-    assert_eq!(axis_file["model"]["type"], "bernstein_axis");
-    assert_eq!(pos_file["version"], 1);
+    let chosen = o.auto_fit["model"].as_str().unwrap_or_default();
+    assert!(chosen.contains("+axis:"), "{lab}: auto chose {chosen}");
+    assert_eq!(o.auto_file["version"], 2, "{lab}");
+    assert_eq!(o.auto_file["model"]["type"], "bernstein_axis", "{lab}");
     // The position-only model is left with the part that changes with the axis...
     assert!(
         pp > fp + 0.1,
-        "position-only {pp:.4} mm vs floor {fp:.4} mm"
+        "{lab}: position-only {pp:.4} mm vs floor {fp:.4} mm"
     );
-    // ...which the orientation-aware model removes, in position and in orientation. (Not all the
-    // way to the issue's floor + 0.03 mm: see the module docs.)
+    // ...which the orientation-aware model removes, in position and in orientation.
+    assert!(up < fp + 0.07, "{lab}: auto {up:.4} mm vs floor {fp:.4} mm");
     assert!(
-        ap < 0.6 * pp,
-        "axis model {ap:.4} mm vs position-only {pp:.4} mm"
+        uo < fo + 0.025 && uo < po,
+        "{lab}: auto {uo:.4} deg vs position-only {po:.4} deg, floor {fo:.4} deg"
     );
-    assert!(ap < fp + 0.09, "axis model {ap:.4} mm vs floor {fp:.4} mm");
-    assert!(
-        ao < po && ao < fo + 0.02,
-        "axis model {ao:.4} deg vs position-only {po:.4} deg, floor {fo:.4} deg"
+}
+
+/// The two models' validation scores on emcal-sim's `orientation-S`.
+fn ours(seed: u64) {
+    const EM: u8 = 0x0A;
+    let sim = simulated(&format!("orientation-{seed}"));
+    let twin = simulated(&format!("orientation-{seed}-none"));
+    let floor = score_raw(&twin.file("validation.mcap"), EM);
+    let clean = clean_calibration(&twin.path);
+    let score = |log: &str| score_before_after(Path::new(log), EM).1;
+    let (_, pos_file, pos_log) = fit_and_correct(&sim.path, "bernstein:6", &[]);
+    assert_eq!(pos_file["version"], 1);
+    let pos = score(&pos_log);
+    let (auto_fit, auto_file, auto_log) =
+        fit_and_correct(&sim.path, "auto", &["--f-b-from", &clean]);
+    let auto = score(&auto_log);
+    check(
+        &format!("emcal-sim orientation seed {seed}"),
+        &Outcome {
+            floor: (
+                floor.mean_position_error_mm,
+                floor.mean_orientation_error_deg,
+            ),
+            position_only: (pos.mean_position_error_mm, pos.mean_orientation_error_deg),
+            auto: (auto.mean_position_error_mm, auto.mean_orientation_error_deg),
+            auto_fit,
+            auto_file,
+        },
     );
     // eval counts no frame outside the calibrated axes (validation ±30° inside ±35°).
-    let calib = sim.arg(&format!("calib-{}.json", AXIS.replace([':', '+'], "-")));
+    let calib = sim.arg("calib-auto.json");
     let eval = emcal_json(&[
         "eval",
         &sim.arg("validation.mcap"),
@@ -182,12 +163,58 @@ fn orientation_dependent_field_is_corrected(seed: u64) {
     assert_eq!(eval["frames_outside"], 0, "{eval}");
 }
 
+/// The two models' validation scores on other_lab `--orient 1 --seed SEED`.
+fn other_lab(seed: u64) {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (field, clean) = (dir.path().join("orient"), dir.path().join("clean"));
+    for d in [&field, &clean] {
+        std::fs::create_dir(d).expect("lab directory");
+    }
+    let seed = seed.to_string();
+    let path = |p: &Path| p.to_str().expect("utf-8 path").to_owned();
+    let truth = lab_json(&["simulate", &path(&field), "--seed", &seed, "--orient", "1"]);
+    lab_json(&["simulate", &path(&clean), "--seed", &seed]);
+    let clean = clean_calibration(&clean);
+    let score = |log: &str| {
+        let s = lab_json(&["score", log]);
+        (
+            num(&s["corrected"]["position_mm"], "position_mm"),
+            num(&s["corrected"]["orientation_deg"], "orientation_deg"),
+        )
+    };
+    let (_, _, pos_log) = fit_and_correct(&field, "bernstein:6", &[]);
+    let (auto_fit, auto_file, auto_log) = fit_and_correct(&field, "auto", &["--f-b-from", &clean]);
+    check(
+        &format!("other_lab --orient 1 --seed {seed}"),
+        &Outcome {
+            floor: (
+                num(&truth["noise_floor_mm"], "noise_floor_mm"),
+                num(&truth["noise_floor_deg"], "noise_floor_deg"),
+            ),
+            position_only: score(&pos_log),
+            auto: score(&auto_log),
+            auto_fit,
+            auto_file,
+        },
+    );
+}
+
 #[test]
 fn orientation_dependent_field_seed_5() {
-    orientation_dependent_field_is_corrected(5);
+    ours(5);
 }
 
 #[test]
 fn orientation_dependent_field_seed_7() {
-    orientation_dependent_field_is_corrected(7);
+    ours(7);
+}
+
+#[test]
+fn orientation_dependent_field_other_lab_seed_7() {
+    other_lab(7);
+}
+
+#[test]
+fn orientation_dependent_field_other_lab_seed_3() {
+    other_lab(3);
 }

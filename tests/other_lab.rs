@@ -14,7 +14,8 @@ use std::process::Command;
 use crate::fit_common::{emcal_json, emcal_ok, num};
 use crate::util::{python, python_script};
 
-fn lab_json(args: &[&str]) -> serde_json::Value {
+/// Runs other_lab.py with `args`; its JSON output.
+pub fn lab_json(args: &[&str]) -> serde_json::Value {
     let out = Command::new(python())
         .arg(python_script("other_lab.py"))
         .args(args)

@@ -61,6 +61,12 @@ pub struct FitArgs {
     /// cross-validation among 0, 0.03, 0.3 and 3 (`--json` key `smoothing`).
     #[arg(long, value_name = "X", value_parser = parse_smoothing)]
     pub smoothing: Option<f64>,
+    /// A calibration file of the same calibration body made where the field has no
+    /// orientation-dependent error (e.g. metal removed): an orientation-aware model takes `F_B`'s
+    /// offset along the sensor's coil from its registration, which the data of a field whose error
+    /// depends on the sensor axis cannot determine (calib/README.md).
+    #[arg(long, value_name = "CALIB.json")]
+    pub f_b_from: Option<PathBuf>,
 }
 
 fn parse_smoothing(s: &str) -> Result<f64, String> {
@@ -120,6 +126,16 @@ pub fn run(args: FitArgs) -> anyhow::Result<ExitCode> {
         refine_on: args.refine_on.into(),
         timing: args.timing,
         smoothing: args.smoothing,
+        f_b_prior: match &args.f_b_from {
+            Some(path) => Some(
+                emcal_calib::calibfile::load(path)?
+                    .registration
+                    .f_b
+                    .to_pose()
+                    .map_err(|e| anyhow::anyhow!("{}: F_B: {e}", path.display()))?,
+            ),
+            None => None,
+        },
     };
     let outcome = console::fit_logs(&args.logs, &args.registration, &options)?;
     console::save_fit(&outcome, &args.out, args.report.as_deref())?;

@@ -93,6 +93,7 @@ fn fit_and_save(
         refine_on: RefineOn::All,
         timing: emcal_calib::clock::Timing::Device,
         smoothing: None,
+        f_b_prior: None,
     };
     let outcome = crate::console::fit_logs(
         &[calibration_log.to_path_buf()],

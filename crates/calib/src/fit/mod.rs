@@ -188,7 +188,8 @@ pub fn fit_with_progress(
     progress("cross-validating the error models");
     let first = steps::cross_validate(&state.samples, &first_candidates)?;
     steps::refine(&inputs, options, &mut state, &first.best, progress)?;
-    steps::joint_registration(&inputs, &mut state, &first.best);
+    let prior = options.f_b_prior.as_ref();
+    steps::joint_registration(&inputs, &mut state, &first.best, prior);
     // The held-out residuals always: the expected error (fit/expected.rs) is fitted on them.
     let choose = |samples: &[field::ErrorSample], progress: &mut dyn FnMut(&str)| {
         steps::choose_model(samples, &candidates, true, options.smoothing, progress)
@@ -197,7 +198,7 @@ pub fn fit_with_progress(
     if chosen.spec.uses_axis() && !first.best.uses_axis() {
         // An axis model chosen after a position-only refinement: its joint rounds, and the
         // choice again on the samples they re-measured.
-        steps::joint_registration(&inputs, &mut state, &chosen.spec);
+        steps::joint_registration(&inputs, &mut state, &chosen.spec, prior);
         chosen = choose(&state.samples, progress)?;
     }
     state.final_residual();

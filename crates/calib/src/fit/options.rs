@@ -75,6 +75,11 @@ pub struct FitOptions {
     /// The Bernstein smoothness weight (`FitOptions::smoothing` of emcal-math), or `None`: chosen
     /// by cross-validation among `emcal_math::field::SMOOTHING_CANDIDATES`.
     pub smoothing: Option<f64>,
+    /// `F_B` of an earlier registration of the same body in a field without orientation-dependent
+    /// errors (`--f-b-from`), or `None`. An orientation-aware model takes `F_B`'s offset along the
+    /// coil from it: no data of a field whose error depends on the sensor axis determine that
+    /// offset (`emcal_math::field::axis_joint`), and the registration in such a field biases it.
+    pub f_b_prior: Option<emcal_math::Pose>,
 }
 
 impl Default for FitOptions {
@@ -88,6 +93,7 @@ impl Default for FitOptions {
             refine_on: RefineOn::All,
             timing: Timing::Device,
             smoothing: None,
+            f_b_prior: None,
         }
     }
 }

@@ -497,8 +497,16 @@ pub const JOINT_ROUNDS: usize = 3;
 /// with the registration's errors it could otherwise imitate (`emcal_math::field::axis_joint`:
 /// `F_B`'s translation across the coil, `F_A`'s rotation), the registration corrected by what that
 /// fit found, the samples re-measured; [`JOINT_ROUNDS`] rounds (the truth is not linear in `F_A`'s
-/// rotation). A round whose fit fails leaves the state as it is.
-pub fn joint_registration(inputs: &Inputs<'_>, state: &mut State, spec: &ModelSpec) {
+/// rotation). A round whose fit fails leaves the state as it is. Then, with `prior` (the `F_B` of
+/// a registration in a field without orientation-dependent error, [`FitOptions::f_b_prior`]),
+/// `F_B`'s offset along the coil, which the joint fit cannot determine, is taken from it
+/// ([`take_offset_along_coil`]).
+pub fn joint_registration(
+    inputs: &Inputs<'_>,
+    state: &mut State,
+    spec: &ModelSpec,
+    prior: Option<&emcal_math::Pose>,
+) {
     let ModelSpec::BernsteinAxis {
         degree,
         axis_degree,
@@ -547,8 +555,40 @@ pub fn joint_registration(inputs: &Inputs<'_>, state: &mut State, spec: &ModelSp
             "joint axis and registration fit"
         );
     }
+    if let Some(prior) = prior {
+        match take_offset_along_coil(&mut state.reg.f_b, prior) {
+            Some(moved) => tracing::info!(
+                f_b_moved_mm = moved,
+                "F_B's offset along the coil taken from --f-b-from"
+            ),
+            None => tracing::warn!(
+                "--f-b-from: its F_B's coil axis differs from this registration's by more than \
+                 {PRIOR_AXIS_TOLERANCE_DEG} deg (another sensor or body?); not used"
+            ),
+        }
+    }
     state.samples = inputs.cal_samples(&state.reg, &state.more_regs, state.latency_ms);
     state.reg_input = inputs.reg_pairs(state.latency_ms);
+}
+
+/// The largest angle (degrees) between the coil axes of `F_B` and of an `--f-b-from` prior for the
+/// prior to be used: a registration determines `F_B`'s rotation to a fraction of a degree, so a
+/// larger difference means another sensor or body.
+pub const PRIOR_AXIS_TOLERANCE_DEG: f64 = 3.0;
+
+/// Moves `f_b`'s translation along its coil axis (`R_B·ẑ`, body frame) to the prior's offset along
+/// that axis, keeping its rotation and its translation across the coil (which the data
+/// determine); returns how far it moved (mm, signed), or `None` when the two coil axes differ by
+/// more than [`PRIOR_AXIS_TOLERANCE_DEG`].
+pub fn take_offset_along_coil(f_b: &mut emcal_math::Pose, prior: &emcal_math::Pose) -> Option<f64> {
+    let axis = f_b.rotation * Vector3::z();
+    let prior_axis = prior.rotation * Vector3::z();
+    if axis.angle(&prior_axis).to_degrees() > PRIOR_AXIS_TOLERANCE_DEG {
+        return None;
+    }
+    let moved = axis.dot(&(prior.translation.vector - f_b.translation.vector));
+    f_b.translation = Translation3::from(f_b.translation.vector + moved * axis);
+    Some(moved)
 }
 
 /// The latency re-estimated on the corrected frames, in a narrow range around the current one
@@ -646,7 +686,8 @@ pub fn choose_model(
 }
 
 /// The smoothing of a Bernstein model: `fixed`, or chosen by cross-validation among
-/// [`field::SMOOTHING_CANDIDATES`] (then `best` is its score); `None` for other kinds.
+/// [`field::SMOOTHING_CANDIDATES`] (an orientation-aware one among
+/// [`field::AXIS_SMOOTHING_CANDIDATES`]; then `best` is its score); `None` for a KD-tree.
 fn smoothing_of(
     spec: &ModelSpec,
     samples: &[ErrorSample],
@@ -654,20 +695,17 @@ fn smoothing_of(
     best: CvScore,
 ) -> Result<(FieldOptions, CvScore, Option<f64>)> {
     let defaults = FieldOptions::default();
-    let ModelSpec::Bernstein { degree } = spec else {
-        return Ok((defaults, best, None));
+    // An orientation-aware model's smoothing is chosen likewise, never 0 (AXIS_SMOOTHING_CANDIDATES).
+    let candidates: &[f64] = match spec {
+        ModelSpec::Bernstein { .. } => &field::SMOOTHING_CANDIDATES,
+        ModelSpec::BernsteinAxis { .. } => &field::AXIS_SMOOTHING_CANDIDATES,
+        ModelSpec::KdTree(_) => return Ok((defaults, best, None)),
     };
     if let Some(l) = fixed {
         return Ok((defaults.with_smoothing(l), best, Some(l)));
     }
-    let c = field::choose_smoothing(
-        samples,
-        *degree,
-        CV_FOLDS,
-        &defaults,
-        &field::SMOOTHING_CANDIDATES,
-    )
-    .map_err(Error::CrossValidation)?;
+    let c = field::choose_smoothing_of(samples, *spec, CV_FOLDS, &defaults, candidates)
+        .map_err(Error::CrossValidation)?;
     tracing::info!(smoothing = c.smoothing, scores = ?c.scores, "smoothing chosen by cross-validation");
     Ok((
         defaults.with_smoothing(c.smoothing),
@@ -755,6 +793,33 @@ mod tests {
                 }
             })
             .collect()
+    }
+
+    #[test]
+    fn the_offset_along_the_coil_comes_from_the_prior() {
+        let rotation = UnitQuaternion::from_euler_angles(0.4, -0.9, 1.3);
+        let axis = rotation * Vector3::z();
+        let across = rotation * Vector3::x();
+        let t = Vector3::new(30.0, -12.0, 55.0);
+        let f_b = emcal_math::Pose::from_parts(Translation3::from(t), rotation);
+        // A prior 0.5° off in rotation, 0.7 mm further along the coil and 0.2 mm across it.
+        let tilt = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), 0.5f64.to_radians());
+        let prior = emcal_math::Pose::from_parts(
+            Translation3::from(t + 0.7 * axis + 0.2 * across),
+            tilt * rotation,
+        );
+        let mut moved = f_b;
+        let d = take_offset_along_coil(&mut moved, &prior).unwrap();
+        assert!((d - 0.7).abs() < 1e-9, "{d}");
+        let v = moved.translation.vector - t;
+        assert!((v - 0.7 * axis).norm() < 1e-9, "{v}");
+        assert_eq!(moved.rotation, rotation);
+        // Another sensor's F_B (coil axis 10° away) is not used.
+        let far = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), 10f64.to_radians());
+        let other = emcal_math::Pose::from_parts(prior.translation, far * rotation);
+        let mut kept = f_b;
+        assert!(take_offset_along_coil(&mut kept, &other).is_none());
+        assert_eq!(kept, f_b);
     }
 
     #[test]

@@ -24,6 +24,15 @@ use crate::{Error, Result};
 /// of order `sin θ`; below this it is within the ridge's reach and the fit says nothing.
 pub const MIN_AXIS_SPREAD_DEG: f64 = 10.0;
 
+/// The smoothness weights tried for an orientation-aware model (`FitOptions::smoothing` units):
+/// those of [`super::SMOOTHING_CANDIDATES`] without 0. Unpenalised, the axis terms are held only
+/// by what the sweep's axes vary at each position, and the fit extrapolates wildly to the
+/// (position, axis) pairs a validation path visits and the sweep did not: against the simulator's
+/// truth `bernstein:3+axis:2` validates at 2.2 to 4.1 mm unpenalised, 0.14 to 0.15 mm at 0.03
+/// (orientation seeds 5 and 7, `examples/orientation_sources.rs` of emcal-calib), while the
+/// held-out blocks of a cross-validation lie on the sweep's own path and do not show it.
+pub const AXIS_SMOOTHING_CANDIDATES: [f64; 3] = [0.03, 0.3, 3.0];
+
 /// The orientation-aware candidates of `auto`: `bernstein:3+axis:1`, `bernstein:4+axis:2`,
 /// `bernstein:6+axis:2`, when the samples' axes spread over at least [`MIN_AXIS_SPREAD_DEG`];
 /// none otherwise.

@@ -343,6 +343,18 @@ pub fn choose_smoothing(
     smoothings: &[f64],
 ) -> Result<SmoothingChoice> {
     let spec = ModelSpec::Bernstein { degree };
+    choose_smoothing_of(samples, spec, folds, options, smoothings)
+}
+
+/// [`choose_smoothing`] for any candidate whose fit reads `FitOptions::smoothing` (a Bernstein or
+/// orientation-aware Bernstein spec).
+pub fn choose_smoothing_of(
+    samples: &[ErrorSample],
+    spec: ModelSpec,
+    folds: usize,
+    options: &FitOptions,
+    smoothings: &[f64],
+) -> Result<SmoothingChoice> {
     let mut scored = Vec::new();
     let mut first_error = None;
     for &smoothing in smoothings {

@@ -37,12 +37,13 @@ use nalgebra::{Point3, Vector3};
 use serde::{Deserialize, Serialize};
 
 pub use axis::{AxisBernsteinModel, AxisCone, AxisModelSpec, MAX_AXIS_DEGREE, sensor_axis};
-pub use axis_cv::{MIN_AXIS_SPREAD_DEG, axis_candidates};
+pub use axis_cv::{AXIS_SMOOTHING_CANDIDATES, MIN_AXIS_SPREAD_DEG, axis_candidates};
 pub use axis_joint::{RegistrationOffsets, fit_with_registration};
 pub use bernstein::BernsteinModel;
 pub use cv::{
-    CvReport, CvScore, SMOOTHING_CANDIDATES, SmoothingChoice, choose_smoothing, cross_validate,
-    cross_validate_with, default_candidates, fold_blocks, fold_ranges,
+    CvReport, CvScore, SMOOTHING_CANDIDATES, SmoothingChoice, choose_smoothing,
+    choose_smoothing_of, cross_validate, cross_validate_with, default_candidates, fold_blocks,
+    fold_ranges,
 };
 pub use expected::{ExpectedError, ExpectedErrorModel};
 pub use kdtree::{KdTreeModel, KdTreeOptions};
