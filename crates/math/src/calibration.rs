@@ -39,6 +39,10 @@ pub const VERSION: u32 = 1;
 /// (`"type": "bernstein_axis"`, which stores the cone of fitted sensor axes, `calib/README.md`).
 /// Version 1 files never hold such a model.
 pub const VERSION_2: u32 = 2;
+/// The file format version of calibrations with a 5DOF sensor in `sensors`: their rotation errors
+/// are taken in the tracker's frame (`calib/README.md`). Version 2 files with a 5DOF sensor took
+/// them in the sensor axis's frame, which corrects differently: they are refused (refit them).
+pub const VERSION_3: u32 = 3;
 
 /// A calibration: everything the proxy, `correct` and `eval` need, plus the figures of the fit.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -267,10 +271,12 @@ pub struct ValidationSummary {
 }
 
 impl Calibration {
-    /// The file version this calibration needs: [`VERSION_2`] for an orientation-aware model,
-    /// else [`VERSION`].
+    /// The file version this calibration needs: [`VERSION_3`] with a 5DOF sensor, [`VERSION_2`]
+    /// for an orientation-aware model or a sensors list, else [`VERSION`].
     pub fn required_version(&self) -> u32 {
-        if self.model.axes().is_some() || !self.sensors.is_empty() {
+        if self.sensors.iter().any(|s| s.kind == SensorKind::FiveDof) {
+            VERSION_3
+        } else if self.model.axes().is_some() || !self.sensors.is_empty() {
             VERSION_2
         } else {
             VERSION
@@ -428,18 +434,18 @@ impl Calibration {
         }
         match map.get("version") {
             Some(v)
-                if (u64::from(VERSION)..=u64::from(VERSION_2))
+                if (u64::from(VERSION)..=u64::from(VERSION_3))
                     .contains(&v.as_u64().unwrap_or(0)) => {}
             Some(v) => {
                 return Err(Error::CalibrationVersion {
                     found: v.to_string(),
-                    supported: VERSION_2,
+                    supported: VERSION_3,
                 });
             }
             None => {
                 return Err(Error::CalibrationVersion {
                     found: "missing".into(),
-                    supported: VERSION_2,
+                    supported: VERSION_3,
                 });
             }
         }
@@ -462,6 +468,14 @@ impl Calibration {
             }
         })?;
         calibration.validate()?;
+        if calibration.version == VERSION_2 && calibration.required_version() == VERSION_3 {
+            return Err(Error::CalibrationInvalid {
+                message: "a version 2 file with a 5DOF sensor took its rotation errors in the \
+                          sensor axis's frame; since version 3 they are in the tracker's frame and \
+                          correct differently: refit it with this emcal"
+                    .into(),
+            });
+        }
         if calibration.version != calibration.required_version() {
             return Err(Error::CalibrationInvalid {
                 message: format!(
@@ -761,7 +775,7 @@ mod tests {
     #[test]
     fn refuses_unknown_version_and_wrong_format() {
         for (version, shown) in [
-            (json!(3), "3"),
+            (json!(4), "4"),
             (json!(0), "0"),
             (json!("1"), "\"1\""),
             (json!(1.5), "1.5"),
@@ -804,7 +818,7 @@ mod tests {
     }
 
     #[test]
-    fn sensor_lists_are_version_2_files_and_are_checked() {
+    fn sensor_lists_are_version_2_files_version_3_with_a_5dof_sensor_and_are_checked() {
         let plain = example("bernstein:2");
         assert_eq!(plain.sensor_kind("0A"), Some(SensorKind::SixDof));
         assert_eq!(plain.sensor_kind("0B"), None);
@@ -830,10 +844,26 @@ mod tests {
                 residual,
             },
         ];
-        assert_eq!(c.required_version(), VERSION_2);
+        assert_eq!(c.required_version(), VERSION_3);
         let text = c.to_json();
         let v: Value = serde_json::from_str(&text).unwrap();
-        assert_eq!(v["version"], 2);
+        assert_eq!(v["version"], 3);
+        // A version 2 file with a 5DOF sensor (its rotation errors in the axis frame) is refused.
+        let mut v2 = v.clone();
+        v2["version"] = json!(2);
+        let err = Calibration::from_json(&text_of(&v2))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("refit"), "{err}");
+        // 6DOF sensors only: version 2.
+        let mut six = c.clone();
+        six.sensors[0].kind = SensorKind::SixDof;
+        six.sensors[0].f_b_roll_observable = true;
+        assert_eq!(six.required_version(), VERSION_2);
+        assert_eq!(
+            Calibration::from_json(&six.to_json()).unwrap().sensors,
+            six.sensors
+        );
         assert_eq!(v["sensors"][0]["kind"], "5dof");
         assert_eq!(v["sensors"][1]["kind"], "6dof");
         assert_eq!(v["sensors"][0]["f_b_roll_observable"], false);
