@@ -369,28 +369,6 @@ impl NormalEquations {
         (&self.gram, &self.rhs)
     }
 
-    /// `self − other` (the training system of a fold: total minus the fold's block).
-    #[allow(dead_code)] // the cross-validation folds subtract moments now (cv.rs)
-    pub(crate) fn minus(&self, other: &NormalEquations) -> NormalEquations {
-        NormalEquations {
-            degree: self.degree,
-            gram: &self.gram - &other.gram,
-            rhs: &self.rhs - &other.rhs,
-            n: self.n.saturating_sub(other.n),
-        }
-    }
-
-    /// `self + other`.
-    #[allow(dead_code)] // the cross-validation folds subtract moments now (cv.rs)
-    pub(crate) fn plus(&self, other: &NormalEquations) -> NormalEquations {
-        NormalEquations {
-            degree: self.degree,
-            gram: &self.gram + &other.gram,
-            rhs: &self.rhs + &other.rhs,
-            n: self.n + other.n,
-        }
-    }
-
     /// Solves the regularised system for the coefficients of a model on `bounds`.
     pub(crate) fn solve(&self, bounds: &Aabb, options: &FitOptions) -> Result<BernsteinModel> {
         if self.n == 0 {
