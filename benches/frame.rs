@@ -204,6 +204,7 @@ fn bench_rewrite(c: &mut Criterion) {
     for (name, format, bytes) in [
         ("bx-1tool", RewriteFormat::Bx, bx_reply(1)),
         ("bx-4tools", RewriteFormat::Bx, bx_reply(4)),
+        ("bx-8tools", RewriteFormat::Bx, bx_reply(8)),
         ("tx-1tool", RewriteFormat::Tx, tx_reply(1)),
         ("tx-4tools", RewriteFormat::Tx, tx_reply(4)),
     ] {

@@ -6,6 +6,7 @@ Usage (from the repository root):
 
     $(bash .ci/python-env) benches/proxy_latency.py [--frames-max 5000] [--frames-40hz 600]
         [--rounds 3] [--rates max,40] [--emcal target/release/emcal] [--json results.json]
+        [--emcal-before OLD_EMCAL]
 
 For each rate (`max`: `emcal sim --rate max` and the client polls back to back; `40`: the
 simulator paced at 40 Hz and the client sends one BX every 25 ms) and each configuration
@@ -14,6 +15,8 @@ simulator paced at 40 Hz and the client sends one BX every 25 ms) and each confi
 - `naive`:       ndicapi -> benches/peers/naive_passthrough.py (a select-loop byte copier) -> emcal sim
 - `proxy`:       ndicapi -> emcal proxy (no calibration: transparent logger) -> emcal sim
 - `proxy+calib`: ndicapi -> emcal proxy --calib (every ok tool corrected) -> emcal sim
+- with `--emcal-before OLD`, also `proxy@old` and `proxy+calib@old`: the same through OLD's proxy
+  (the simulator, the calibration and the client stay the same), for a before/after in one run
 
 the same ndicapi client (probe, INIT, COMM 115200, PHSR/PINIT/PENA, TSTART) times each
 `ndiCommand("BX:0801")` with a monotonic clock, client-side, over N frames after a warm-up, and
@@ -282,8 +285,10 @@ def quantile(sorted_values, p):
     return sorted_values[k]
 
 
-def run_one(emcal, workdir, config, rate, frames, calib, scenario):
+def run_one(emcal, workdir, config, rate, frames, calib, scenario, before=None):
     rate_max = rate == "max"
+    proxy_emcal = before if config.endswith("@old") else emcal
+    config = config.removesuffix("@old")
     period = 0.0 if rate_max else 1.0 / float(rate)
     sim, device = start_sim(emcal, workdir, rate_max, scenario)
     proxy = None
@@ -295,7 +300,7 @@ def run_one(emcal, workdir, config, rate, frames, calib, scenario):
             proxy.wait_ready(link)
         elif config != "direct":
             mcap = Path(workdir) / f"{config.replace('+', '_')}.mcap"
-            proxy, link = start_proxy(emcal, workdir, device,
+            proxy, link = start_proxy(proxy_emcal, workdir, device,
                                       calib if config == "proxy+calib" else None, mcap)
         times, errors, handles = time_bx(link, frames, period, warmup=min(100, frames // 10))
     finally:
@@ -322,34 +327,38 @@ def main():
     ap.add_argument("--rates", default="max,40", help="comma-separated: max and/or 40")
     ap.add_argument("--emcal", help="emcal binary (default: build and use target/release/emcal)")
     ap.add_argument("--no-build", action="store_true", help="do not run cargo build first")
+    ap.add_argument("--emcal-before", help="also run the proxy of this (older) emcal binary, "
+                    "interleaved: configurations proxy@old and proxy+calib@old")
     ap.add_argument("--scenario", help="scenario for emcal sim (default: the built-in one)")
     ap.add_argument("--json", help="also write the results to this file")
     ap.add_argument("--commit", help="the commit to report (default: the repository's HEAD)")
     args = ap.parse_args()
 
     emcal = emcal_binary(args.emcal, build=not args.no_build)
+    before = str(Path(args.emcal_before).resolve()) if args.emcal_before else None
+    configs = CONFIGS + (("proxy@old", "proxy+calib@old") if before else ())
     rates = [r.strip() for r in args.rates.split(",") if r.strip()]
     for r in rates:
         if r != "max" and not (r.replace(".", "", 1).isdigit() and float(r) > 0):
             raise SystemExit(f"bad rate {r!r}: max or a positive number of Hz")
     commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True,
                             text=True).stdout.strip() or "?"
-    results = {"emcal": emcal, "commit": args.commit or commit, "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    results = {"emcal": emcal, "emcal_before": before, "commit": args.commit or commit, "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
                "loadavg_start": os.getloadavg(), "cpus": os.cpu_count(), "rates": {}}
     failed = False
     with tempfile.TemporaryDirectory(prefix="emcal-latency-") as workdir:
         calib = make_calibration(emcal, workdir)
         for rate in rates:
             frames = args.frames_max if rate == "max" else args.frames_40hz
-            pooled = {c: [] for c in CONFIGS}
-            per_run = {c: [] for c in CONFIGS}
+            pooled = {c: [] for c in configs}
+            per_run = {c: [] for c in configs}
             for rnd in range(args.rounds):
-                k = rnd % len(CONFIGS)
-                order = CONFIGS[k:] + CONFIGS[:k]
+                k = rnd % len(configs)
+                order = configs[k:] + configs[:k]
                 for config in order:
                     log(f"rate {rate}, round {rnd + 1}/{args.rounds}: {config} ({frames} BX)")
                     times, errors, handles, summary = run_one(
-                        emcal, workdir, config, rate, frames, calib, args.scenario)
+                        emcal, workdir, config, rate, frames, calib, args.scenario, before)
                     pooled[config] += times
                     s = sorted(times)
                     per_run[config].append({
@@ -365,14 +374,14 @@ def main():
                         failed = True
                         log(f"  proxy: {summary}")
             table = {}
-            for config in CONFIGS:
+            for config in configs:
                 s = sorted(pooled[config])
                 table[config] = {"n": len(s), "p50_us": us(quantile(s, 0.5)),
                                  "p99_us": us(quantile(s, 0.99)),
                                  "max_us": us(s[-1] if s else None), "runs": per_run[config]}
             d = table["direct"]
             naive = table["naive"]
-            for config in ("naive", "proxy", "proxy+calib"):
+            for config in [c for c in configs if c != "direct"]:
                 t = table[config]
                 if d["n"] and t["n"]:
                     t["added_p50_us"] = t["p50_us"] - d["p50_us"]
@@ -392,7 +401,7 @@ def main():
           f"{results['loadavg_end'][0]:.1f} at end")
     for rate, table in results["rates"].items():
         print(f"\nrate {rate}{' Hz' if rate != 'max' else ''}:")
-        print(f"  {'config':<12} {'n':>6} {'p50':>7} {'p99':>7} {'max':>7} {'+p50':>6} {'+p99':>6}"
+        print(f"  {'config':<16} {'n':>6} {'p50':>7} {'p99':>7} {'max':>7} {'+p50':>6} {'+p99':>6}"
               f" {'-naive':>6}   proxy's own added p50/p99/max (µs), log records dropped")
         for config, t in table.items():
             own = ""
@@ -401,7 +410,7 @@ def main():
                 if s and "added_us" in s:
                     a = s["added_us"]
                     own += f" [{f(a['p50'])}/{f(a['p99'])}/{f(a['max'])}, {s.get('log_dropped')}]"
-            print(f"  {config:<12} {t['n']:>6} {f(t['p50_us']):>7} {f(t['p99_us']):>7} "
+            print(f"  {config:<16} {t['n']:>6} {f(t['p50_us']):>7} {f(t['p99_us']):>7} "
                   f"{f(t['max_us']):>7} {f(t.get('added_p50_us')):>6} "
                   f"{f(t.get('added_p99_us')):>6} {f(t.get('vs_naive_p50_us')):>6}  {own}")
     if args.json:

@@ -108,6 +108,14 @@ impl DevicePort {
         if revents.intersects(nix::poll::PollFlags::POLLNVAL) {
             return Ok(DeviceRead::Gone);
         }
+        self.read_ready(buf)
+    }
+
+    /// [`DevicePort::read`] for a caller whose own `poll` just reported the port readable (or hung
+    /// up, or in error): the read alone, without a second readiness probe.
+    pub fn read_ready(&mut self, buf: &mut [u8]) -> io::Result<DeviceRead> {
+        // SAFETY: as in `fd`.
+        let fd = unsafe { BorrowedFd::borrow_raw(self.raw()) };
         match nix::unistd::read(fd, buf) {
             Ok(0) => Ok(DeviceRead::Gone),
             Ok(n) => Ok(DeviceRead::Data(n)),

@@ -1,4 +1,9 @@
 //! [`BackgroundWriter`]: a logger thread behind a bounded queue that never blocks its caller.
+//!
+//! The queue is drained by the logger on its own timer (every [`BackgroundOptions::poll_interval`]),
+//! not on every record: a `try_*` call is a copy into the preallocated queue and makes no system
+//! call, so the proxy's per-frame path does not wake a second thread (`futex`) for each record it
+//! logs. The caller wakes the logger early only when the queue is a quarter full, and at the end.
 
 use std::collections::BTreeMap;
 use std::io::{Seek, Write};
@@ -7,7 +12,7 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use crossbeam_channel::{Receiver, RecvTimeoutError, Sender, TrySendError};
+use crossbeam_channel::{Receiver, Sender, TryRecvError, TrySendError};
 
 use crate::schema::{Event, FrameRecord, FrameTopic, SerialDirection};
 use crate::writer::LogWriter;
@@ -21,7 +26,8 @@ pub const SERIAL_CHUNK: usize = 256;
 pub struct BackgroundOptions {
     /// Records the queue holds (preallocated; each is about 1.7 kB).
     pub capacity: usize,
-    /// How often the idle logger thread wakes to close an old chunk.
+    /// How often the logger thread wakes to drain the queue and close an old chunk (the callers
+    /// wake it earlier only when the queue is a quarter full).
     pub poll_interval: Duration,
     /// Called once, on the logger thread, the moment a write error stops it (disk full, an
     /// unwritable file), so that the owner can warn at once rather than at the end.
@@ -122,6 +128,8 @@ pub struct BackgroundWriter {
     control: Option<Sender<Control>>,
     shared: Arc<Shared>,
     thread: Option<JoinHandle<Result<()>>>,
+    /// Queue length at which a caller wakes the logger before its timer (a quarter of capacity).
+    wake_at: usize,
 }
 
 impl std::fmt::Debug for BackgroundWriter {
@@ -170,13 +178,26 @@ impl BackgroundWriter {
             control: Some(control),
             shared,
             thread: Some(thread),
+            wake_at: (capacity / 4).max(1),
         })
+    }
+
+    /// Wakes the logger thread before its timer (no system call unless it is asleep).
+    fn wake(&self) {
+        if let Some(t) = &self.thread {
+            t.thread().unpark();
+        }
     }
 
     fn push(&self, item: Item) -> bool {
         let sent = match &self.items {
             Some(tx) => match tx.try_send(item) {
-                Ok(()) => true,
+                Ok(()) => {
+                    if tx.len() >= self.wake_at {
+                        self.wake();
+                    }
+                    true
+                }
                 Err(TrySendError::Full(_) | TrySendError::Disconnected(_)) => false,
             },
             None => false,
@@ -220,9 +241,12 @@ impl BackgroundWriter {
     /// Queues a metadata record (allocates; not for the per-frame path). `false` if its small
     /// queue was full or the logger stopped.
     pub fn try_metadata(&self, name: &str, map: BTreeMap<String, String>) -> bool {
-        self.control
+        let sent = self
+            .control
             .as_ref()
-            .is_some_and(|tx| tx.try_send(Control::Metadata(name.to_owned(), map)).is_ok())
+            .is_some_and(|tx| tx.try_send(Control::Metadata(name.to_owned(), map)).is_ok());
+        self.wake();
+        sent
     }
 
     /// Queues an attachment (allocates; not for the per-frame path). `false` if its small queue
@@ -234,7 +258,7 @@ impl BackgroundWriter {
         media_type: &str,
         data: Vec<u8>,
     ) -> bool {
-        self.control.as_ref().is_some_and(|tx| {
+        let sent = self.control.as_ref().is_some_and(|tx| {
             tx.try_send(Control::Attachment {
                 log_time,
                 name: name.to_owned(),
@@ -242,7 +266,9 @@ impl BackgroundWriter {
                 data,
             })
             .is_ok()
-        })
+        });
+        self.wake();
+        sent
     }
 
     /// Counters so far.
@@ -270,6 +296,7 @@ impl BackgroundWriter {
     fn stop(&mut self) -> Result<()> {
         self.items = None;
         self.control = None;
+        self.wake();
         match self.thread.take() {
             Some(handle) => handle
                 .join()
@@ -345,27 +372,37 @@ fn run<W: Write + Seek>(
         while let Ok(c) = control.try_recv() {
             write_control(&mut writer, c)?;
         }
-        match items.recv_timeout(poll) {
-            Ok(item) => {
-                last_log_time = last_log_time.max(item.log_time());
-                match write_item(&mut writer, &item) {
-                    Ok(()) => {
-                        shared.written.fetch_add(1, Ordering::Relaxed);
+        // Everything queued since the last wake; the callers never wait for this thread.
+        let open = loop {
+            match items.try_recv() {
+                Ok(item) => {
+                    last_log_time = last_log_time.max(item.log_time());
+                    match write_item(&mut writer, &item) {
+                        Ok(()) => {
+                            shared.written.fetch_add(1, Ordering::Relaxed);
+                        }
+                        // A record that breaks the contract is refused, the log goes on.
+                        Err(Error::InvalidRecord { .. } | Error::TooManyTools { .. }) => {
+                            shared.rejected.fetch_add(1, Ordering::Relaxed);
+                        }
+                        Err(e) => return Err(e),
                     }
-                    // A record that breaks the contract is refused, the log goes on.
-                    Err(Error::InvalidRecord { .. } | Error::TooManyTools { .. }) => {
-                        shared.rejected.fetch_add(1, Ordering::Relaxed);
+                    if items.len() <= capacity / 2 {
+                        report_drops(&mut writer, shared, &mut reported, last_log_time)?;
                     }
-                    Err(e) => return Err(e),
                 }
+                Err(TryRecvError::Empty) => break true,
+                Err(TryRecvError::Disconnected) => break false,
             }
-            Err(RecvTimeoutError::Timeout) => {}
-            Err(RecvTimeoutError::Disconnected) => break,
+        };
+        if !open {
+            break;
         }
-        if items.len() <= capacity / 2 {
-            report_drops(&mut writer, shared, &mut reported, last_log_time)?;
-        }
+        report_drops(&mut writer, shared, &mut reported, last_log_time)?;
         writer.maybe_flush(Instant::now())?;
+        // Woken early by a caller (a quarter-full queue, a control record, the end) or by the
+        // timer.
+        std::thread::park_timeout(poll);
     }
     while let Ok(c) = control.try_recv() {
         write_control(&mut writer, c)?;

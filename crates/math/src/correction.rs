@@ -89,6 +89,29 @@ pub fn bound_scale(bound: &SafetyBound, pred: &[f64; 6]) -> f64 {
     of(e, bound.position_mm).min(of(r, bound.orientation_deg))
 }
 
+/// Rotation vectors shorter than this (rad) take [`rotation_of`]'s series.
+const SERIES_MAX_ANGLE: f64 = 0.1;
+
+/// `UnitQuaternion::from_scaled_axis(v)`: `[cos(θ/2), sin(θ/2)·v/θ]`, `θ = |v|`. A correction's
+/// rotation is small (under the safety bound, a few degrees), where the half angle's cosine and
+/// `sin(θ/2)/θ` come from their series to f64 precision (the first term left out is below 1e-19 of
+/// the result for `θ < SERIES_MAX_ANGLE`) instead of two libm calls and a square root; larger
+/// angles take nalgebra's path. Allocation-free.
+#[inline]
+fn rotation_of(v: Vector3<f64>) -> UnitQuaternion<f64> {
+    let t2 = v.norm_squared();
+    if t2 < SERIES_MAX_ANGLE * SERIES_MAX_ANGLE {
+        // h = θ/2: cos h and sin(h)/(2h) by Horner in h².
+        let h2 = 0.25 * t2;
+        let c = 1.0 - h2 / 2.0 * (1.0 - h2 / 12.0 * (1.0 - h2 / 30.0 * (1.0 - h2 / 56.0)));
+        let s = 0.5 * (1.0 - h2 / 6.0 * (1.0 - h2 / 20.0 * (1.0 - h2 / 42.0 * (1.0 - h2 / 72.0))));
+        UnitQuaternion::new_unchecked(Quaternion::new(c, s * v.x, s * v.y, s * v.z))
+    } else {
+        // Large, infinite or NaN: nalgebra's path (NaN never reaches here from a correction).
+        UnitQuaternion::from_scaled_axis(v)
+    }
+}
+
 /// The largest correction the proxy applies (magnitudes of `ê` in mm and of `r̂` in degrees).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -271,7 +294,7 @@ impl Corrector {
         match self.prediction(&p, &pose.rotation) {
             Ok((pred, outcome)) => {
                 let t = pose.translation.vector - Vector3::new(pred[0], pred[1], pred[2]);
-                let dr = UnitQuaternion::from_scaled_axis(-Vector3::new(pred[3], pred[4], pred[5]));
+                let dr = rotation_of(-Vector3::new(pred[3], pred[4], pred[5]));
                 (
                     Pose::from_parts(Translation3::from(t), pose.rotation * dr),
                     outcome,
@@ -293,7 +316,7 @@ impl Corrector {
         let unit = UnitQuaternion::new_unchecked(raw / norm);
         match self.prediction(&Point3::new(t[0], t[1], t[2]), &unit) {
             Ok((pred, outcome)) => {
-                let dr = UnitQuaternion::from_scaled_axis(-Vector3::new(pred[3], pred[4], pred[5]));
+                let dr = rotation_of(-Vector3::new(pred[3], pred[4], pred[5]));
                 let c = unit * dr;
                 let cq = same_hemisphere([c.w, c.i, c.j, c.k], q);
                 (
@@ -386,6 +409,27 @@ mod tests {
 
     fn pose(q: UnitQuaternion<f64>, t: Vector3<f64>) -> Pose {
         Pose::from_parts(Translation3::from(t), q)
+    }
+
+    #[test]
+    fn small_rotations_match_nalgebra() {
+        for &(x, y, z) in &[
+            (0.0, 0.0, 0.0),
+            (1e-9, -2e-9, 0.0),
+            (1e-4, 3e-4, -2e-4),
+            (0.01, -0.02, 0.005),
+            (0.05, 0.06, -0.05),
+            (0.0999, 0.0, 0.0),
+            (0.1, 0.0, 0.0),
+            (0.5, -0.3, 0.2),
+        ] {
+            let v = Vector3::new(x, y, z);
+            let (a, b) = (rotation_of(v), UnitQuaternion::from_scaled_axis(v));
+            for (p, q) in a.coords.iter().zip(b.coords.iter()) {
+                assert!((p - q).abs() <= 4.0 * f64::EPSILON, "{v:?}: {a:?} vs {b:?}");
+            }
+            assert!((a.norm() - 1.0).abs() <= 4.0 * f64::EPSILON);
+        }
     }
 
     #[test]

@@ -1,6 +1,13 @@
 //! The loop of `emcal proxy`: [`IoLoop`] polls the pty master, the device port and the slave
 //! watch and runs one method per step of a turn; [`ProxyIo`] is the relay's view of the ports and
 //! the log.
+//!
+//! Per exchange the loop makes the system calls the data needs and no others: it reads only the
+//! descriptors `poll` reported ready, once each (a descriptor with more to read is reported again
+//! at once), so a command costs `poll`, its read and the write to the device, and a reply `poll`,
+//! its read and the write to the client; the log is a copy into the logger's queue (no wake-up of
+//! its thread, `emcal_log::BackgroundWriter`). Without traffic the loop sleeps until the next
+//! timer or [`POLL_SLICE`].
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -16,8 +23,9 @@ use crate::io::serial::{DevicePort, DeviceRead};
 use crate::io::slave::SlaveWatch;
 use emcal_proxy::relay::{Relay, RelayIo};
 
-/// One `poll` waits at most this long (bounds the reaction to a stop request).
-const POLL_SLICE: Duration = Duration::from_millis(20);
+/// One `poll` waits at most this long (bounds the reaction to a stop request; the relay's and the
+/// break detector's timers and the device's reopening wake it earlier).
+const POLL_SLICE: Duration = Duration::from_millis(100);
 /// A write to the client gives up (drops the rest, as a line would) after this.
 const CLIENT_WRITE_TIMEOUT: Duration = Duration::from_secs(2);
 
@@ -41,6 +49,18 @@ pub(super) struct IoLoop<'a> {
     last_try: Instant,
     /// The device port failed during this turn.
     failure: Option<std::io::Error>,
+    /// What the last `poll` reported: the pty master, the device port, the slave watch readable.
+    ready: Ready,
+}
+
+/// The descriptors the last `poll` reported ready (read, hung up or in error).
+#[derive(Clone, Copy, Debug, Default)]
+struct Ready {
+    master: bool,
+    device: bool,
+    /// The device's fd is no longer valid (`POLLNVAL`).
+    device_invalid: bool,
+    watch: bool,
 }
 
 impl<'a> IoLoop<'a> {
@@ -68,6 +88,7 @@ impl<'a> IoLoop<'a> {
             gone_since: Instant::now(),
             last_try: Instant::now(),
             failure: None,
+            ready: Ready::default(),
         }
     }
 
@@ -98,7 +119,8 @@ impl<'a> IoLoop<'a> {
     fn wait(&mut self) -> anyhow::Result<()> {
         let now = Instant::now();
         let mut wait = POLL_SLICE;
-        for d in [self.breaks.deadline(), self.relay.deadline()]
+        let reopen = self.dev.is_none().then(|| self.last_try + REOPEN_INTERVAL);
+        for d in [self.breaks.deadline(), self.relay.deadline(), reopen]
             .into_iter()
             .flatten()
         {
@@ -115,7 +137,16 @@ impl<'a> IoLoop<'a> {
             ),
             PollFd::new(self.watch.map_or(master, SlaveWatch::fd), PollFlags::POLLIN),
         ];
-        match poll(&mut fds, PollTimeout::from(ms)) {
+        let result = poll(&mut fds, PollTimeout::from(ms));
+        let readable = PollFlags::POLLIN | PollFlags::POLLHUP | PollFlags::POLLERR;
+        let revents = |i: usize| fds[i].revents().unwrap_or(PollFlags::empty());
+        self.ready = Ready {
+            master: revents(0).intersects(readable),
+            device: self.dev.is_some() && revents(1).intersects(readable),
+            device_invalid: self.dev.is_some() && revents(1).contains(PollFlags::POLLNVAL),
+            watch: self.watch.is_some() && revents(2).intersects(readable),
+        };
+        match result {
             Ok(_) | Err(nix::errno::Errno::EINTR) => Ok(()),
             Err(e) => Err(anyhow::Error::from(e).context("poll")),
         }
@@ -124,7 +155,9 @@ impl<'a> IoLoop<'a> {
     /// Client opens and closes of the pty slave, in order (a close and the next open may come in
     /// one batch).
     fn client_events(&mut self) {
-        let Some(w) = self.watch else { return };
+        let Some(w) = self.watch.filter(|_| self.ready.watch) else {
+            return;
+        };
         let (relay, log, openers) = (&mut *self.relay, self.log, &mut self.openers);
         w.read_events(|opened| {
             if opened {
@@ -188,36 +221,39 @@ impl<'a> IoLoop<'a> {
         }
     }
 
-    /// Client bytes and line-control packets (breaks) from the pty master.
+    /// Client bytes or a line-control packet (breaks) from the pty master, when `poll` reported it
+    /// readable: one packet per turn (more are reported readable again at once).
     fn client_bytes(&mut self) -> anyhow::Result<()> {
-        loop {
-            let packet = self
-                .pty
-                .read_packet(&mut self.client_buf)
-                .context("read from the pty master")?;
-            match packet {
-                Packet::Empty => return Ok(()),
-                Packet::Control(ctrl) => {
-                    let baud = self.pty.client_line().ok().and_then(|l| l.baud);
-                    self.breaks.on_control(ctrl, baud, Instant::now());
-                }
-                Packet::Data(bytes) => {
-                    self.breaks.on_data();
-                    let Some(d) = self.dev.as_mut().filter(|_| self.failure.is_none()) else {
-                        // No device: the bytes go nowhere, as on an unplugged line.
-                        if let Some(l) = self.log {
-                            l.try_serial(SerialDirection::FromClient, wall_ns(), bytes);
-                        }
-                        continue;
-                    };
-                    let baud = self.pty.client_line().ok().and_then(|l| l.baud);
-                    let mut io = ProxyIo::new(d, Some(self.pty), self.log, self.session);
-                    if let Err(e) = self.relay.on_client_bytes(bytes, baud, &mut io) {
-                        self.failure = Some(e);
+        if !self.ready.master {
+            return Ok(());
+        }
+        let packet = self
+            .pty
+            .read_packet(&mut self.client_buf)
+            .context("read from the pty master")?;
+        match packet {
+            Packet::Empty => {}
+            Packet::Control(ctrl) => {
+                let baud = self.pty.client_line().ok().and_then(|l| l.baud);
+                self.breaks.on_control(ctrl, baud, Instant::now());
+            }
+            Packet::Data(bytes) => {
+                self.breaks.on_data();
+                let Some(d) = self.dev.as_mut().filter(|_| self.failure.is_none()) else {
+                    // No device: the bytes go nowhere, as on an unplugged line.
+                    if let Some(l) = self.log {
+                        l.try_serial(SerialDirection::FromClient, wall_ns(), bytes);
                     }
+                    return Ok(());
+                };
+                let baud = self.pty.client_line().ok().and_then(|l| l.baud);
+                let mut io = ProxyIo::new(d, Some(self.pty), self.log, self.session);
+                if let Err(e) = self.relay.on_client_bytes(bytes, baud, &mut io) {
+                    self.failure = Some(e);
                 }
             }
         }
+        Ok(())
     }
 
     /// The pty, when a client has it open (or opens are not watched). Reply bytes that come while
@@ -227,26 +263,31 @@ impl<'a> IoLoop<'a> {
         (self.watch.is_none() || self.openers > 0).then_some(self.pty)
     }
 
-    /// Device bytes, until the port has nothing more or fails.
+    /// Device bytes, when `poll` reported the port readable: one read per turn (the rest, if any,
+    /// is reported readable again at once).
     fn device_bytes(&mut self) {
+        if self.ready.device_invalid && self.failure.is_none() {
+            self.failure = Some(std::io::Error::other("the port went away"));
+        }
+        if !self.ready.device || self.failure.is_some() {
+            return;
+        }
         let client = self.open_client();
-        while self.failure.is_none() {
-            let Some(d) = self.dev.as_mut() else { return };
-            match d.read(&mut self.device_buf) {
-                Ok(DeviceRead::Data(n)) => {
-                    let read_at = Instant::now();
-                    let bytes = self.device_buf.get(..n).unwrap_or(&[]);
-                    let mut io = ProxyIo::new(d, client, self.log, self.session);
-                    if let Err(e) = self.relay.on_device_bytes(bytes, read_at, &mut io) {
-                        self.failure = Some(e);
-                    }
+        let Some(d) = self.dev.as_mut() else { return };
+        match d.read_ready(&mut self.device_buf) {
+            Ok(DeviceRead::Data(n)) => {
+                let read_at = Instant::now();
+                let bytes = self.device_buf.get(..n).unwrap_or(&[]);
+                let mut io = ProxyIo::new(d, client, self.log, self.session);
+                if let Err(e) = self.relay.on_device_bytes(bytes, read_at, &mut io) {
+                    self.failure = Some(e);
                 }
-                Ok(DeviceRead::Empty) => return,
-                Ok(DeviceRead::Gone) => {
-                    self.failure = Some(std::io::Error::other("the port went away"));
-                }
-                Err(e) => self.failure = Some(e),
             }
+            Ok(DeviceRead::Empty) => {}
+            Ok(DeviceRead::Gone) => {
+                self.failure = Some(std::io::Error::other("the port went away"));
+            }
+            Err(e) => self.failure = Some(e),
         }
     }
 

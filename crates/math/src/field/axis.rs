@@ -398,16 +398,8 @@ impl AxisBernsteinModel {
 
     /// The formula at any position and axis, inside the box and cone or not. Allocation-free.
     pub fn eval_unbounded(&self, p: &Point3<f64>, a: &Vector3<f64>) -> [f64; 6] {
-        let b = design_row(&self.spec, &self.bounds, p, a);
-        let mut out = [0.0; 6];
-        b.for_each(|i, w| {
-            if let Some(c) = self.coef.get(i) {
-                for o in 0..6 {
-                    out[o] += w * c[o];
-                }
-            }
-        });
-        out
+        let s = &self.spec;
+        super::bernstein::eval_with_axis(s.degree, s.axis_degree, &self.bounds, &self.coef, p, a)
     }
 
     /// The predicted `[e_x, e_y, e_z, r_x, r_y, r_z]` at measured position `p` and axis `a`, or

@@ -34,7 +34,7 @@
 //! polynomial along that axis.
 
 use faer::{Mat, Side};
-use nalgebra::Point3;
+use nalgebra::{Point3, Vector3};
 use serde::{Deserialize, Serialize};
 
 use super::{Aabb, ErrorField, ErrorSample, FitOptions, MAX_DEGREE, ModelSpec};
@@ -83,6 +83,109 @@ pub(crate) fn basis<const K: usize>(n: usize, u: f64, out: &mut [f64; K]) {
     for k in 0..=n {
         out[k] = BINOMIAL[n][k] * vp[n - k] * up[k];
     }
+}
+
+/// `Σ_{j,k,l} b[0][j]·b[1][k]·b[2][l]·c_{jkl}` over the `n1³` sextuples of `coef` (index
+/// `(j·n1 + k)·n1 + l`, `1 ≤ n1 ≤ MAX_BASIS`; a shorter `coef` contributes only its whole lines,
+/// which the models' constructors rule out): the evaluation of a tensor-product Bernstein field
+/// once the per-axis basis values `b` are known.
+///
+/// One axis at a time: the `z` sums of every line of the net, then the `y` sums, then the `x` sum
+/// (`6·(n1³ + n1² + n1)` multiply-adds), each a short chain of adds that the processor overlaps,
+/// with every loop bound a compile-time constant (one instance per degree: no bounds checks, fully
+/// unrolled). The six outputs are independent lanes of the same arithmetic, so the AVX instance
+/// (taken when the processor has AVX; multiplies and adds only, never fused) gives the same bits
+/// as the baseline one.
+#[inline]
+pub(crate) fn tensor_sum(n1: usize, b: &[[f64; MAX_BASIS]; 3], coef: &[[f64; 6]]) -> [f64; 6] {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx") {
+        // SAFETY: the processor has AVX (checked just above), the only requirement of
+        // `tensor_sum_avx`.
+        return unsafe { tensor_sum_avx(n1, b, coef) };
+    }
+    tensor_sum_any(n1, b, coef)
+}
+
+/// [`tensor_sum`] compiled for AVX.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+fn tensor_sum_avx(n1: usize, b: &[[f64; MAX_BASIS]; 3], coef: &[[f64; 6]]) -> [f64; 6] {
+    tensor_sum_any(n1, b, coef)
+}
+
+/// [`tensor_sum`] for any `n1`, by its fixed-size instance.
+#[inline(always)]
+fn tensor_sum_any(n1: usize, b: &[[f64; MAX_BASIS]; 3], coef: &[[f64; 6]]) -> [f64; 6] {
+    match n1 {
+        1 => tensor_sum_fixed::<1>(b, coef),
+        2 => tensor_sum_fixed::<2>(b, coef),
+        3 => tensor_sum_fixed::<3>(b, coef),
+        4 => tensor_sum_fixed::<4>(b, coef),
+        5 => tensor_sum_fixed::<5>(b, coef),
+        6 => tensor_sum_fixed::<6>(b, coef),
+        7 => tensor_sum_fixed::<7>(b, coef),
+        8 => tensor_sum_fixed::<8>(b, coef),
+        _ => tensor_sum_fixed::<MAX_BASIS>(b, coef),
+    }
+}
+
+/// `out[o] += w · x[o]` for the six outputs.
+#[inline(always)]
+fn add_scaled(out: &mut [f64; 6], w: f64, x: &[f64; 6]) {
+    for (o, v) in out.iter_mut().zip(x) {
+        *o += w * v;
+    }
+}
+
+/// [`tensor_sum`] with `n1 = N1` known at compile time.
+#[inline(always)]
+fn tensor_sum_fixed<const N1: usize>(b: &[[f64; MAX_BASIS]; 3], coef: &[[f64; 6]]) -> [f64; 6] {
+    let (lines, _) = coef.as_chunks::<N1>();
+    let (planes, _) = lines.as_chunks::<N1>();
+    let (Some(bx), Some(by), Some(bz)) = (b[0].get(..N1), b[1].get(..N1), b[2].get(..N1)) else {
+        return [0.0; 6];
+    };
+    let mut out = [0.0; 6];
+    for (plane, &wx) in planes.iter().zip(bx) {
+        let mut sx = [0.0; 6];
+        for (line, &wy) in plane.iter().zip(by) {
+            let mut sy = [0.0; 6];
+            for (c, &wz) in line.iter().zip(bz) {
+                add_scaled(&mut sy, wz, c);
+            }
+            add_scaled(&mut sx, wy, &sy);
+        }
+        add_scaled(&mut out, wx, &sx);
+    }
+    out
+}
+
+/// The orientation-aware field `f(p) + Σ_k a_k g_k(p)` of [`super::axis`] from its coefficients
+/// (`(N+1)³` of `f`, then `(M+1)³` of each `g_k`, `k = x, y, z`) at `p` (box `bounds`) and axis
+/// `a`: [`tensor_sum`] of each part. Allocation-free.
+pub(crate) fn eval_with_axis(
+    degree: u32,
+    axis_degree: u32,
+    bounds: &Aabb,
+    coef: &[[f64; 6]],
+    p: &Point3<f64>,
+    a: &Vector3<f64>,
+) -> [f64; 6] {
+    let (n, m) = (degree as usize, axis_degree as usize);
+    let mut bn = [[0.0; MAX_BASIS]; 3];
+    let mut bm = [[0.0; MAX_BASIS]; 3];
+    for (i, (bni, bmi)) in bn.iter_mut().zip(bm.iter_mut()).enumerate() {
+        let u = (p[i] - bounds.min[i]) / (bounds.max[i] - bounds.min[i]);
+        basis(n, u, bni);
+        basis(m, u, bmi);
+    }
+    let (f, g) = coef.split_at((n + 1).pow(3).min(coef.len()));
+    let mut out = tensor_sum(n + 1, &bn, f);
+    for (ak, gk) in [a.x, a.y, a.z].iter().zip(g.chunks_exact((m + 1).pow(3))) {
+        add_scaled(&mut out, *ak, &tensor_sum(m + 1, &bm, gk));
+    }
+    out
 }
 
 /// A Bernstein polynomial field: degree, box, and `(N+1)³` coefficient sextuples.
@@ -260,27 +363,13 @@ impl ErrorField for BernsteinModel {
 
     fn eval_unbounded(&self, p: &Point3<f64>) -> [f64; 6] {
         let n = self.degree as usize;
-        let n1 = n + 1;
         let mut b = [[0.0; MAX_BASIS]; 3];
         for (i, bi) in b.iter_mut().enumerate() {
             let u = (p[i] - self.bounds.min[i]) / (self.bounds.max[i] - self.bounds.min[i]);
             basis(n, u, bi);
         }
-        let mut out = [0.0; 6];
-        // `coef` has exactly n1³ entries (checked at construction); chunks keep indexing proven.
-        for (j, plane) in self.coef.chunks_exact(n1 * n1).enumerate() {
-            let bj = b[0][j];
-            for (k, line) in plane.chunks_exact(n1).enumerate() {
-                let bjk = bj * b[1][k];
-                for (l, c) in line.iter().enumerate() {
-                    let w = bjk * b[2][l];
-                    for o in 0..6 {
-                        out[o] += w * c[o];
-                    }
-                }
-            }
-        }
-        out
+        // `coef` has exactly (n+1)³ entries (checked at construction).
+        tensor_sum(n + 1, &b, &self.coef)
     }
 
     fn spec(&self) -> ModelSpec {
@@ -563,6 +652,84 @@ mod tests {
             .zip(b.coefficients().iter().flatten())
         {
             assert!((x - y).abs() < 1e-9, "{x} vs {y}");
+        }
+    }
+
+    /// The direct sum over the basis, coefficient by coefficient (the evaluation before
+    /// [`tensor_sum`]).
+    fn direct_sum(n1: usize, b: &[[f64; MAX_BASIS]; 3], coef: &[[f64; 6]]) -> [f64; 6] {
+        let mut out = [0.0; 6];
+        for (i, c) in coef.iter().enumerate() {
+            let w = b[0][i / (n1 * n1)] * b[1][(i / n1) % n1] * b[2][i % n1];
+            for o in 0..6 {
+                out[o] += w * c[o];
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn tensor_sum_is_the_direct_sum_and_the_same_bits_on_every_path() {
+        for n in 1..=8usize {
+            let n1 = n + 1;
+            let coef: Vec<[f64; 6]> = (0..n1.pow(3))
+                .map(|i| std::array::from_fn(|o| ((i * 7 + o * 13) as f64 * 0.37).sin() * 3.0))
+                .collect();
+            for u in [[0.0, 0.5, 1.0], [0.13, 0.77, 0.31], [0.999, 0.001, 0.62]] {
+                let mut b = [[0.0; MAX_BASIS]; 3];
+                for (bi, ui) in b.iter_mut().zip(u) {
+                    basis(n, ui, bi);
+                }
+                let (fast, plain, direct) = (
+                    tensor_sum(n1, &b, &coef),
+                    tensor_sum_any(n1, &b, &coef),
+                    direct_sum(n1, &b, &coef),
+                );
+                for o in 0..6 {
+                    assert_eq!(fast[o].to_bits(), plain[o].to_bits(), "degree {n}");
+                    assert!(
+                        (fast[o] - direct[o]).abs() < 1e-13,
+                        "degree {n} output {o}: {} vs {}",
+                        fast[o],
+                        direct[o]
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn axis_evaluation_is_the_sum_over_its_design_row() {
+        use crate::field::axis::{AxisModelSpec, design_row};
+        let bounds = Aabb {
+            min: [-100.0, -80.0, -300.0],
+            max: [100.0, 80.0, -100.0],
+        };
+        for (degree, axis_degree) in [(4u32, 2u32), (3, 0), (8, 4), (1, 1)] {
+            let spec = AxisModelSpec {
+                degree,
+                axis_degree,
+            };
+            let coef: Vec<[f64; 6]> = (0..spec.parameter_count())
+                .map(|i| std::array::from_fn(|o| ((i * 5 + o * 11) as f64 * 0.29).cos()))
+                .collect();
+            let p = Point3::new(12.0, -33.0, -170.0);
+            let a = Vector3::new(0.3, -0.2, 0.9).normalize();
+            let fast = eval_with_axis(degree, axis_degree, &bounds, &coef, &p, &a);
+            let mut direct = [0.0; 6];
+            design_row(&spec, &bounds, &p, &a).for_each(|i, w| {
+                for o in 0..6 {
+                    direct[o] += w * coef[i][o];
+                }
+            });
+            for o in 0..6 {
+                assert!(
+                    (fast[o] - direct[o]).abs() < 1e-12,
+                    "{spec} output {o}: {} vs {}",
+                    fast[o],
+                    direct[o]
+                );
+            }
         }
     }
 
