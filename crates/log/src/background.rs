@@ -3,7 +3,8 @@
 //! The queue is drained by the logger on its own timer (every [`BackgroundOptions::poll_interval`]),
 //! not on every record: a `try_*` call is a copy into the preallocated queue and makes no system
 //! call, so the proxy's per-frame path does not wake a second thread (`futex`) for each record it
-//! logs. The caller wakes the logger early only when the queue is a quarter full, and at the end.
+//! logs. The caller wakes the logger early only when the queue is an eighth full, and at the end;
+//! a logger that found that much keeps draining without sleeping.
 
 use std::collections::BTreeMap;
 use std::io::{Seek, Write};
@@ -27,7 +28,7 @@ pub struct BackgroundOptions {
     /// Records the queue holds (preallocated; each is about 1.7 kB).
     pub capacity: usize,
     /// How often the logger thread wakes to drain the queue and close an old chunk (the callers
-    /// wake it earlier only when the queue is a quarter full).
+    /// wake it earlier only when the queue is an eighth full).
     pub poll_interval: Duration,
     /// Called once, on the logger thread, the moment a write error stops it (disk full, an
     /// unwritable file), so that the owner can warn at once rather than at the end.
@@ -128,7 +129,7 @@ pub struct BackgroundWriter {
     control: Option<Sender<Control>>,
     shared: Arc<Shared>,
     thread: Option<JoinHandle<Result<()>>>,
-    /// Queue length at which a caller wakes the logger before its timer (a quarter of capacity).
+    /// Queue length at which a caller wakes the logger before its timer (an eighth of capacity).
     wake_at: usize,
 }
 
@@ -178,7 +179,7 @@ impl BackgroundWriter {
             control: Some(control),
             shared,
             thread: Some(thread),
-            wake_at: (capacity / 4).max(1),
+            wake_at: (capacity / 8).max(1),
         })
     }
 
@@ -373,9 +374,11 @@ fn run<W: Write + Seek>(
             write_control(&mut writer, c)?;
         }
         // Everything queued since the last wake; the callers never wait for this thread.
+        let mut drained = 0usize;
         let open = loop {
             match items.try_recv() {
                 Ok(item) => {
+                    drained += 1;
                     last_log_time = last_log_time.max(item.log_time());
                     match write_item(&mut writer, &item) {
                         Ok(()) => {
@@ -400,9 +403,11 @@ fn run<W: Write + Seek>(
         }
         report_drops(&mut writer, shared, &mut reported, last_log_time)?;
         writer.maybe_flush(Instant::now())?;
-        // Woken early by a caller (a quarter-full queue, a control record, the end) or by the
-        // timer.
-        std::thread::park_timeout(poll);
+        // A busy queue is drained again at once; otherwise sleep until the timer or a caller's
+        // wake (an eighth-full queue, a control record, the end).
+        if drained < (capacity / 8).max(1) {
+            std::thread::park_timeout(poll);
+        }
     }
     while let Ok(c) = control.try_recv() {
         write_control(&mut writer, c)?;
