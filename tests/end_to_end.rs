@@ -340,12 +340,13 @@ fn correct_replaces_not_duplicates_and_keeps_everything_else() {
 }
 
 /// A handle the calibration does not name is corrected as 5DOF when its indicator value is 0
-/// (issue 9: a 5DOF needle calibrated by a 6DOF sensor's field): its position is corrected and its
-/// reported roll kept, i.e. the corrected rotation is the smallest rotation from the measured axis
-/// to the corrected one applied to the reported rotation; the calibration's own 6DOF sensor takes
+/// (issue 9: a 5DOF needle in the field a 6DOF sensor calibrated): its position is corrected, and
+/// its rotation kept as reported, roll and axis, since the calibration's rotation errors were
+/// fitted in the 6DOF sensor's own frame and do not carry over to another tool's axis (turning
+/// the axis by them made it worse here: 0.257° → 0.315°). The calibration's own 6DOF sensor takes
 /// the whole correction.
 #[test]
-fn unnamed_5dof_handles_keep_their_roll_and_are_corrected_by_position() {
+fn unnamed_5dof_handles_keep_their_rotation_and_are_corrected_by_position() {
     let sim = simulated("mixed-tools");
     let run = pipeline(&sim, &["--em-tool", "0A"]);
     assert!(run.corrected.mean_position_error_mm < 0.5 * run.raw.mean_position_error_mm);
@@ -359,16 +360,12 @@ fn unnamed_5dof_handles_keep_their_roll_and_are_corrected_by_position() {
                 continue;
             }
             assert_eq!(a.rms, Some(0.0), "the simulator's 5DOF sensors report 0");
-            let p = emcal_math::pose::pose_from_ndi(a.q.unwrap(), a.t.unwrap()).unwrap();
-            let q = emcal_math::pose::pose_from_ndi(b.q.unwrap(), b.t.unwrap()).unwrap();
-            let (za, zb) = (
-                p.rotation * nalgebra::Vector3::z(),
-                q.rotation * nalgebra::Vector3::z(),
+            assert_eq!(
+                a.q, b.q,
+                "{:02X}: the rotation passes as reported",
+                a.handle
             );
-            let swing = nalgebra::UnitQuaternion::rotation_between(&za, &zb)
-                .unwrap_or_else(nalgebra::UnitQuaternion::identity);
-            let roll_kept = (swing * p.rotation).angle_to(&q.rotation);
-            assert!(roll_kept < 1e-6, "{:02X}: {roll_kept} rad", a.handle);
+            assert_ne!(a.t, b.t, "{:02X}: position not corrected", a.handle);
             moved += 1;
         }
     }

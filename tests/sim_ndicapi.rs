@@ -159,15 +159,17 @@ fn ndicapi_reads_exactly_what_the_device_sent() {
                         d[i]
                     );
                 }
-                let expected_r = quat(tq) * UnitQuaternion::from_scaled_axis(r);
+                let err = UnitQuaternion::from_scaled_axis(r);
                 let bound = 6.0 * 3f64.sqrt() * sigma_r + 4.0 * rounding_q;
                 let angle = if handle <= 0x0B {
-                    // 6DOF: the whole orientation.
-                    expected_r.angle_to(&quat(q))
+                    // 6DOF: the whole orientation, the error in the sensor's frame.
+                    (quat(tq) * err).angle_to(&quat(q))
                 } else {
-                    // 5DOF (the dual port): only the coil axis is measured; the roll is arbitrary.
+                    // 5DOF (the dual port): only the coil axis is measured, its error in the
+                    // tracker's frame (a function of position and true axis); the roll is
+                    // arbitrary.
                     let z = Vector3::z();
-                    (expected_r * z).angle(&(quat(q) * z))
+                    ((err * quat(tq)) * z).angle(&(quat(q) * z))
                 };
                 assert!(
                     angle <= bound,

@@ -127,14 +127,19 @@ pub fn f_b_of(calibration: &Calibration, em_tool: u8) -> Result<Pose> {
 /// Which tools to correct (`tools`; empty: every ok tool) and the sensor kinds `calibration` knows
 /// (the one [`Selection`] of the proxy and `emcal correct`): its 5DOF sensors are corrected by
 /// position and axis, their reported roll kept; its 6DOF ones by the whole pose; any other handle
-/// by its indicator value ([`Selection::is_five_dof`]).
+/// by its indicator value ([`Selection::kind`]), with its axis corrected only when every sensor
+/// the calibration names is 5DOF (then its rotation errors are in the tracker's frame).
 pub fn selection(calibration: Option<&Calibration>, tools: Vec<u8>) -> Selection {
     use emcal_math::registration::SensorKind;
     let selection = Selection::new(tools);
     match calibration {
-        Some(c) => selection
-            .with_five_dof(sensor_handles(c, SensorKind::FiveDof))
-            .with_six_dof(sensor_handles(c, SensorKind::SixDof)),
+        Some(c) => {
+            let six = sensor_handles(c, SensorKind::SixDof);
+            selection
+                .with_axis_for_unnamed(six.is_empty())
+                .with_five_dof(sensor_handles(c, SensorKind::FiveDof))
+                .with_six_dof(six)
+        }
         None => selection,
     }
 }

@@ -354,6 +354,20 @@ impl Corrector {
         )
     }
 
+    /// Corrects the position alone ([`Corrector::correct`]'s), the rotation kept as measured: for a
+    /// 5DOF sensor whose axis the model's rotation errors cannot be applied to (they were fitted
+    /// in another sensor's frame). Uncorrected poses come back unchanged. Allocation-free.
+    pub fn correct_position(&self, pose: &Pose) -> (Pose, Outcome) {
+        let (corrected, outcome) = self.correct(pose);
+        if !outcome.moves_pose() {
+            return (corrected, outcome);
+        }
+        (
+            Pose::from_parts(corrected.translation, pose.rotation),
+            outcome,
+        )
+    }
+
     /// [`Corrector::correct_ndi`] for single-precision poses (BX replies). Computed in `f64`.
     pub fn correct_ndi_f32(&self, q: [f32; 4], t: [f32; 3]) -> ([f32; 4], [f32; 3], Outcome) {
         let (cq, ct, outcome) = self.correct_ndi(q.map(f64::from), t.map(f64::from));

@@ -30,34 +30,61 @@ pub struct CorrectStats {
     pub tapered: u64,
 }
 
-/// Which tools to correct, and which of them are 5DOF sensors.
+/// Which tools to correct, and how each is corrected ([`Selection::kind`]).
 ///
 /// A handle the calibration names has the kind the calibration gives it. Any other handle is taken
 /// for a 5DOF sensor when its indicator value is exactly 0 (the NDI protocol: a 5DOF sensor always
 /// reports 0; a 6DOF sensor reports the RMS error of its fit, which is not), so a 5DOF needle that
 /// was not on the calibration body keeps its reported roll instead of taking a rotation correction
-/// that means nothing for it.
+/// that means nothing for it. Its axis is corrected only when the calibration's rotation errors
+/// are in the tracker's frame (every sensor it names is 5DOF); a 6DOF sensor's are in that sensor's
+/// own frame and do not carry over to another tool's axis, so then its position alone is.
 #[derive(Clone, Debug, Default)]
 pub struct Selection {
     tools: Vec<u8>,
     five_dof: Vec<u8>,
     six_dof: Vec<u8>,
+    axis_for_unnamed: bool,
+}
+
+/// How one tool's pose is corrected.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ToolKind {
+    /// The whole pose ([`Corrector::correct`]).
+    SixDof,
+    /// Position and axis, the reported roll kept ([`Corrector::correct_5dof`]).
+    FiveDof,
+    /// A 5DOF sensor whose axis the calibration's rotation errors do not apply to: position
+    /// alone ([`Corrector::correct_position`]).
+    FiveDofPosition,
 }
 
 impl Selection {
-    /// Every tool (empty list) or only these; all 6DOF.
+    /// Every tool (empty list) or only these; no handle named (kinds by indicator value).
     pub fn new(tools: Vec<u8>) -> Self {
         Selection {
             tools,
-            five_dof: Vec::new(),
-            six_dof: Vec::new(),
+            ..Selection::default()
         }
     }
 
-    /// The same selection with these handles corrected as 5DOF sensors (position and axis only,
-    /// the reported roll kept: [`Corrector::correct_5dof`]).
+    /// The same selection with these handles named 5DOF sensors (position and axis corrected, the
+    /// reported roll kept: [`Corrector::correct_5dof`]).
     pub fn with_five_dof(mut self, handles: Vec<u8>) -> Self {
         self.five_dof = handles;
+        self
+    }
+
+    /// The same selection with these handles named 6DOF sensors (whatever their indicator).
+    pub fn with_six_dof(mut self, handles: Vec<u8>) -> Self {
+        self.six_dof = handles;
+        self
+    }
+
+    /// The same selection with the axis of unnamed 5DOF sensors corrected (`true`: the
+    /// calibration's rotation errors are in the tracker's frame) or not (their position alone).
+    pub fn with_axis_for_unnamed(mut self, axis: bool) -> Self {
+        self.axis_for_unnamed = axis;
         self
     }
 
@@ -66,21 +93,17 @@ impl Selection {
         self.tools.is_empty() || self.tools.contains(&handle)
     }
 
-    /// The same selection with these handles known to be 6DOF sensors (whatever their indicator).
-    pub fn with_six_dof(mut self, handles: Vec<u8>) -> Self {
-        self.six_dof = handles;
-        self
-    }
-
-    /// Whether `handle`, reporting `indicator`, is a 5DOF sensor: named so by the calibration, or
-    /// not named by it and reporting an indicator of exactly 0.
-    pub fn is_five_dof(&self, handle: u8, indicator: f64) -> bool {
+    /// How `handle`, reporting `indicator`, is corrected: as the calibration names it, else as a
+    /// 5DOF sensor when its indicator is exactly 0, else as a 6DOF one.
+    pub fn kind(&self, handle: u8, indicator: f64) -> ToolKind {
         if self.five_dof.contains(&handle) {
-            true
-        } else if self.six_dof.contains(&handle) {
-            false
+            ToolKind::FiveDof
+        } else if self.six_dof.contains(&handle) || indicator != 0.0 {
+            ToolKind::SixDof
+        } else if self.axis_for_unnamed {
+            ToolKind::FiveDof
         } else {
-            indicator == 0.0
+            ToolKind::FiveDofPosition
         }
     }
 }
@@ -131,9 +154,8 @@ impl ToolOutcome {
 
 /// The one computation that corrects a pose (quaternion scalar first, mm), for the wire and the
 /// log alike: `q`, `t` are replaced only when the outcome is [`ToolOutcome::Corrected`] (the
-/// quaternion kept in the hemisphere of the measured one). A 5DOF tool ([`Selection::is_five_dof`]
-/// of its handle and `indicator`) has its position and axis corrected and its reported roll kept.
-/// The tool is assumed ok.
+/// quaternion kept in the hemisphere of the measured one), the way [`Selection::kind`] says for
+/// its handle and `indicator` (a 5DOF tool's reported roll is always kept). The tool is assumed ok.
 pub fn correct_tool(
     corrector: &Corrector,
     selection: &Selection,
@@ -149,15 +171,19 @@ pub fn correct_tool(
         // A pose the device marked ok but that is not a rigid transform: pass it raw.
         return ToolOutcome::Raw(Reason::NotOk);
     };
-    let (corrected, outcome) = if selection.is_five_dof(handle, indicator) {
-        corrector.correct_5dof(&pose)
-    } else {
-        corrector.correct(&pose)
+    let kind = selection.kind(handle, indicator);
+    let (corrected, outcome) = match kind {
+        ToolKind::SixDof => corrector.correct(&pose),
+        ToolKind::FiveDof => corrector.correct_5dof(&pose),
+        ToolKind::FiveDofPosition => corrector.correct_position(&pose),
     };
     match outcome {
         Outcome::Corrected | Outcome::Tapered => {
             let (nq, nt) = pose_to_ndi(&corrected);
-            *q = same_hemisphere(nq, *q);
+            // Position alone: the reported quaternion as it came, to the bit.
+            if kind != ToolKind::FiveDofPosition {
+                *q = same_hemisphere(nq, *q);
+            }
             *t = nt;
             if outcome == Outcome::Tapered {
                 ToolOutcome::Tapered
@@ -289,27 +315,33 @@ mod tests {
             .with_five_dof(vec![0x0B])
             .with_six_dof(vec![0x0A]);
         // Named: the calibration's kind, whatever the indicator.
-        assert!(s.is_five_dof(0x0B, 0.02));
-        assert!(!s.is_five_dof(0x0A, 0.0));
-        // Not named: the NDI rule (5DOF sensors report an indicator of 0).
-        assert!(s.is_five_dof(0x0C, 0.0));
-        assert!(!s.is_five_dof(0x0C, 0.0001));
-        // And correct_tool follows it: an unnamed handle with indicator 0 keeps its roll exactly
-        // as the named 5DOF handle does; with an indicator it is corrected as 6DOF.
+        assert_eq!(s.kind(0x0B, 0.02), ToolKind::FiveDof);
+        assert_eq!(s.kind(0x0A, 0.0), ToolKind::SixDof);
+        // Not named: the NDI rule (5DOF sensors report an indicator of 0); its axis only when the
+        // calibration's rotation errors are in the tracker's frame.
+        assert_eq!(s.kind(0x0C, 0.0), ToolKind::FiveDofPosition);
+        assert_eq!(s.kind(0x0C, 0.0001), ToolKind::SixDof);
+        let tracker_frame = s.clone().with_axis_for_unnamed(true);
+        assert_eq!(tracker_frame.kind(0x0C, 0.0), ToolKind::FiveDof);
+        // And correct_tool follows it.
         let c = axis_corrector();
         let rot = UnitQuaternion::from_euler_angles(0.2, -0.1, 1.3);
         let raw = Pose::from_parts(Translation3::new(-10.0, 5.0, -220.0), rot);
         let (q0, t0) = pose_to_ndi(&raw);
-        let run = |handle: u8, indicator: f64| {
+        let run = |s: &Selection, handle: u8, indicator: f64| {
             let (mut q, mut t) = (q0, t0);
             assert_eq!(
-                correct_tool(&c, &s, handle, indicator, &mut q, &mut t),
+                correct_tool(&c, s, handle, indicator, &mut q, &mut t),
                 ToolOutcome::Corrected
             );
             (q, t)
         };
-        assert_eq!(run(0x0C, 0.0), run(0x0B, 0.0));
-        assert_eq!(run(0x0C, 0.05), run(0x0A, 0.05));
-        assert_ne!(run(0x0C, 0.0).0, run(0x0C, 0.05).0);
+        let (named5, named6) = (run(&s, 0x0B, 0.0), run(&s, 0x0A, 0.05));
+        assert_eq!(run(&tracker_frame, 0x0C, 0.0), named5);
+        assert_eq!(run(&s, 0x0C, 0.05), named6);
+        // Position alone: the corrected position, the measured rotation.
+        let (q, t) = run(&s, 0x0C, 0.0);
+        assert_eq!(t, named6.1);
+        assert_eq!(q, q0);
     }
 }
