@@ -360,3 +360,97 @@ fn soak_20000_replies_with_eight_tools() {
         assert_offline_correction_agrees(dir.path(), &log_path, &calib, &log);
     }
 }
+
+/// Issue 9, 5DOF through the proxy: with a calibration naming `0A` 6DOF and `0B` 5DOF (version
+/// 3), ndicapi reads `0B` with its reported roll: its rotation is the raw one turned by the
+/// smallest rotation from the raw axis to the corrected axis (to the wire's rounding), and the
+/// axis did move. `0C`, not named and reporting indicator 0, is a 5DOF sensor whose axis the
+/// 6DOF sensor's rotation errors do not apply to: ndicapi reads its raw rotation (position
+/// corrected).
+#[test]
+fn ndicapi_reads_5dof_tools_with_their_reported_roll() {
+    use emcal_math::calibration::{Calibration, SensorRecord};
+    use emcal_math::registration::SensorKind;
+    use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+
+    let dir = tempfile::tempdir().expect("tempdir");
+    let plain = write_calibration(dir.path(), Some(SIM_SERIAL));
+    let mut c = Calibration::from_json(&std::fs::read_to_string(&plain).expect("read"))
+        .expect("calibration");
+    let (f_b, residual) = (c.registration.f_b, c.registration.residual);
+    c.sensors = vec![
+        SensorRecord {
+            em_tool: "0A".into(),
+            kind: SensorKind::SixDof,
+            f_b,
+            f_b_roll_observable: true,
+            residual,
+        },
+        SensorRecord {
+            em_tool: "0B".into(),
+            kind: SensorKind::FiveDof,
+            f_b,
+            f_b_roll_observable: false,
+            residual,
+        },
+    ];
+    let calib = dir.path().join("calib-5dof.json");
+    std::fs::write(&calib, c.to_json()).expect("write");
+    let (sim, device) = start_sim(dir.path(), Some(SCENARIO), &[]);
+    let calib_arg = calib.to_str().expect("utf-8");
+    let (proxy, link, log_path) = start_proxy(dir.path(), &device, &["--calib", calib_arg]);
+    let report = run_python("ndicapi_client.py", &link, &["60"]);
+    let (status, stderr) = proxy.terminate(Duration::from_secs(10));
+    assert!(status.success(), "proxy: {stderr}");
+    sim.stop_ok();
+    let log = read_log(&log_path);
+    compare_ndicapi(&report, &log.corrected, &log.raw);
+    let unit =
+        |q: [f64; 4]| UnitQuaternion::from_quaternion(Quaternion::new(q[0], q[1], q[2], q[3]));
+    let (mut named, mut unnamed, mut turned) = (0, 0, 0);
+    let replies = report["replies"].as_array().expect("replies");
+    for (k, reply) in replies.iter().enumerate() {
+        // The wire's rounding of a quaternion component: TX 1e-4, BX float32.
+        let tol = if reply["cmd"] == "TX" { 4e-4 } else { 1e-5 };
+        for tool in reply["tools"].as_array().expect("tools") {
+            let handle = u8::try_from(tool["handle"].as_u64().expect("handle")).expect("u8");
+            let Some(tr) = tool["transform"].as_array() else {
+                continue;
+            };
+            let v: Vec<f64> = tr.iter().map(|x| x.as_f64().expect("number")).collect();
+            let read = unit([v[0], v[1], v[2], v[3]]);
+            let Some((raw_q, _, _)) = logged_pose(&log.raw[k].1, handle) else {
+                continue;
+            };
+            let raw = unit(raw_q);
+            let z = Vector3::z();
+            match handle {
+                0x0B => {
+                    let swing = UnitQuaternion::rotation_between(&(raw * z), &(read * z))
+                        .unwrap_or_else(UnitQuaternion::identity);
+                    let roll = (swing * raw).angle_to(&read);
+                    assert!(roll <= tol, "reply {k} 0B: roll changed by {roll} rad");
+                    if (raw * z).angle(&(read * z)) > 1e-4 {
+                        turned += 1;
+                    }
+                    named += 1;
+                }
+                0x0C => {
+                    let angle = raw.angle_to(&read);
+                    assert!(
+                        angle <= tol,
+                        "reply {k} 0C: rotation changed by {angle} rad"
+                    );
+                    unnamed += 1;
+                }
+                _ => {}
+            }
+        }
+    }
+    eprintln!("5DOF through the proxy: 0B {named} ({turned} axes turned), 0C {unnamed}");
+    assert!(named >= 40 && unnamed >= 40, "0B {named}, 0C {unnamed}");
+    assert!(
+        turned * 2 >= named,
+        "the correction turned only {turned} of {named} axes"
+    );
+}
