@@ -109,6 +109,23 @@ fn compare_ndicapi(
     (compared, moved)
 }
 
+/// ndicapi reading 60 BX and 60 TX through `emcal proxy --calib CALIB` in front of the simulator
+/// (`SCENARIO`): the client's report, the proxy's log and its path, and the simulator's stderr.
+fn ndicapi_60_through_proxy(
+    dir: &Path,
+    calib: &Path,
+) -> (Value, ProxyLog, std::path::PathBuf, String) {
+    let (sim, device) = start_sim(dir, Some(SCENARIO), &[]);
+    let calib_arg = calib.to_str().expect("utf-8");
+    let (proxy, link, log_path) = start_proxy(dir, &device, &["--calib", calib_arg]);
+    let report = run_python("ndicapi_client.py", &link, &["60"]);
+    let (status, stderr) = proxy.terminate(Duration::from_secs(10));
+    assert!(status.success(), "proxy: {stderr}");
+    let sim_err = sim.stop_ok();
+    let log = read_log(&log_path);
+    (report, log, log_path, sim_err)
+}
+
 /// `emcal correct` of the proxy's raw log gives exactly the proxy's `/aurora/corrected`.
 fn assert_offline_correction_agrees(dir: &Path, log_path: &Path, calib: &Path, log: &ProxyLog) {
     let out_path = dir.join("offline.mcap");
@@ -141,14 +158,7 @@ fn assert_offline_correction_agrees(dir: &Path, log_path: &Path, calib: &Path, l
 fn ndicapi_through_the_proxy_reads_the_logged_correction() {
     let dir = tempfile::tempdir().expect("tempdir");
     let calib = write_calibration(dir.path(), Some(SIM_SERIAL));
-    let (sim, device) = start_sim(dir.path(), Some(SCENARIO), &[]);
-    let calib_arg = calib.to_str().expect("utf-8");
-    let (proxy, link, log_path) = start_proxy(dir.path(), &device, &["--calib", calib_arg]);
-    let report = run_python("ndicapi_client.py", &link, &["60"]);
-    let (status, stderr) = proxy.terminate(Duration::from_secs(10));
-    assert!(status.success(), "proxy: {stderr}");
-    let sim_err = sim.stop_ok();
-    let log = read_log(&log_path);
+    let (report, log, log_path, sim_err) = ndicapi_60_through_proxy(dir.path(), &calib);
     assert_eq!(log.raw.len(), 120, "60 BX + 60 TX");
     assert_eq!(log.corrected.len(), log.raw.len());
     let (compared, moved) = compare_ndicapi(&report, &log.corrected, &log.raw);
@@ -396,14 +406,7 @@ fn ndicapi_reads_5dof_tools_with_their_reported_roll() {
     ];
     let calib = dir.path().join("calib-5dof.json");
     std::fs::write(&calib, c.to_json()).expect("write");
-    let (sim, device) = start_sim(dir.path(), Some(SCENARIO), &[]);
-    let calib_arg = calib.to_str().expect("utf-8");
-    let (proxy, link, log_path) = start_proxy(dir.path(), &device, &["--calib", calib_arg]);
-    let report = run_python("ndicapi_client.py", &link, &["60"]);
-    let (status, stderr) = proxy.terminate(Duration::from_secs(10));
-    assert!(status.success(), "proxy: {stderr}");
-    sim.stop_ok();
-    let log = read_log(&log_path);
+    let (report, log, _, _) = ndicapi_60_through_proxy(dir.path(), &calib);
     compare_ndicapi(&report, &log.corrected, &log.raw);
     let unit =
         |q: [f64; 4]| UnitQuaternion::from_quaternion(Quaternion::new(q[0], q[1], q[2], q[3]));

@@ -42,7 +42,7 @@
 
 use crate::codec::bx::{HEADER_LEN, START, STATUS_DISABLED, STATUS_MISSING, STATUS_VALID};
 use crate::codec::tx::{
-    ERR_WIDTH, POSE_TEXT_LEN, Q_SCALE, parse_fixed, parse_pose_text, write_pose_text,
+    ERR_WIDTH, POSE_TEXT_LEN, Q_SCALE, Q_WIDTH, parse_fixed, parse_pose_text, write_pose_text,
 };
 use crate::crc::{Crc16, crc16};
 use crate::error::{Error, Result};
@@ -675,7 +675,13 @@ impl PoseRewriter {
                     if let Some((mut q, mut t, e)) = parsed
                         && corrector(handle, e, &mut q, &mut t)
                     {
+                        let q_in = parsed.map(|(q, _, _)| q);
                         write_pose_text(&mut fields, q, t);
+                        if q_in == Some(q) {
+                            // The rotation passed as reported: its characters as they came (the
+                            // writer would renormalise the 4-decimal quaternion).
+                            fields[..4 * Q_WIDTH].copy_from_slice(&raw[..4 * Q_WIDTH]);
+                        }
                         self.changed |= fields != raw;
                         self.flag_tool = self.status_flags != 0;
                     }

@@ -517,3 +517,26 @@ proptest! {
         }
     }
 }
+
+/// A TX pose whose position alone the callback changes keeps its quaternion characters as they
+/// came, even when the 4-decimal quaternion is not of unit norm (the writer would renormalise it).
+#[test]
+fn tx_position_only_correction_keeps_the_quaternion_text() {
+    let input: &[u8] =
+        b"010A+05000+05000+05000+05003+001050-002025-015000+012300000003100001235\n0000";
+    // Then the CRC of everything before it, as four hex digits, and CR.
+    let mut body = input.to_vec();
+    body.extend_from_slice(format!("{:04X}\r", crate::crc::crc16(input)).as_bytes());
+    TxReply::decode(&body).expect("a valid reply");
+    let (out, complete) = run(RewriteFormat::Tx, &body, &[7], |_, _, _, t| {
+        t[0] += 1.0;
+        true
+    });
+    assert!(complete);
+    let r = TxReply::decode(&out).expect("CRC right");
+    let TxData::Valid { t, .. } = r.handles[0].data else {
+        panic!("{r:?}")
+    };
+    assert_eq!(t[0], 11.5);
+    assert_eq!(&out[4..28], &body[4..28], "the quaternion text as it came");
+}
