@@ -39,7 +39,7 @@ fuzz_target!(|data: &[u8]| {
         _ => RewriteFormat::Passthrough,
     };
     let chunk = usize::from(ctl >> 2) + 1;
-    assert_eq!(run(format, input, chunk, |_, _, _| false), input);
+    assert_eq!(run(format, input, chunk, |_, _, _, _| false), input);
     let shifted = run(format, input, chunk, |_, _, q, t| {
         t[0] += 1.25;
         t[2] -= 1e6;
