@@ -17,6 +17,19 @@ if [[ -z "${EMCAL:-}" ]]; then
 fi
 work="$(mktemp -d)"
 trap 'rm -rf "$work"' EXIT
+
+# One lab's pipeline under the tag TAG: fit (FIT_FLAGS) → correct → the lab's score → eval
+# (EVAL_FLAGS), into DIR/{fit,score,eval}-TAG.json.
+run() { # DIR TAG FIT_FLAGS EVAL_FLAGS
+    local d="$1" tag="$2"
+    # shellcheck disable=SC2086
+    "$EMCAL" fit "$d/calibration.mcap" --registration "$d/registration.mcap" $3 \
+        --out "$d/calib-$tag.json" --json >"$d/fit-$tag.json" 2>/dev/null
+    "$EMCAL" correct "$d/validation.mcap" --calib "$d/calib-$tag.json" --out "$d/corr-$tag.mcap" >/dev/null 2>&1
+    "$py" tests/python/other_lab.py score "$d/corr-$tag.mcap" >"$d/score-$tag.json"
+    # shellcheck disable=SC2086
+    "$EMCAL" eval "$d/validation.mcap" --calib "$d/calib-$tag.json" $4 --json >"$d/eval-$tag.json"
+}
 labs=(
     "--seed 7"
     "--seed 3 --latency-ms 150 --ref-hz 20 --scale 6"
@@ -32,11 +45,7 @@ for lab in "${labs[@]}"; do
     # shellcheck disable=SC2086
     "$py" tests/python/other_lab.py simulate "$d" $lab >/dev/null
     for on in all registration; do
-        "$EMCAL" fit "$d/calibration.mcap" --registration "$d/registration.mcap" --refine-on "$on" \
-            --out "$d/calib-$on.json" --json >"$d/fit-$on.json" 2>/dev/null
-        "$EMCAL" correct "$d/validation.mcap" --calib "$d/calib-$on.json" --out "$d/corr-$on.mcap" >/dev/null 2>&1
-        "$py" tests/python/other_lab.py score "$d/corr-$on.mcap" >"$d/score-$on.json"
-        "$EMCAL" eval "$d/validation.mcap" --calib "$d/calib-$on.json" --json >"$d/eval-$on.json"
+        run "$d" "$on" "--refine-on $on" ""
         "$py" - "$lab" "$on" "$d" <<'PY'
 import json, sys
 lab, on, d = sys.argv[1], sys.argv[2], sys.argv[3]
@@ -74,19 +83,14 @@ for entry in "${labs5[@]}"; do
     mkdir -p "$d"
     # shellcheck disable=SC2086
     "$py" tests/python/other_lab.py simulate "$d" $lab >/dev/null
-    # shellcheck disable=SC2086
-    "$EMCAL" fit "$d/calibration.mcap" --registration "$d/registration.mcap" $tools \
-        --out "$d/calib.json" --json >"$d/fit.json" 2>/dev/null
-    "$EMCAL" correct "$d/validation.mcap" --calib "$d/calib.json" --out "$d/corr.mcap" >/dev/null 2>&1
-    "$py" tests/python/other_lab.py score "$d/corr.mcap" >"$d/score.json"
-    "$EMCAL" eval "$d/validation.mcap" --calib "$d/calib.json" --em-tool 0B --json >"$d/eval.json"
+    run "$d" 5dof "$tools" "--em-tool 0B"
     "$py" - "$lab" "$tools" "$d" <<'PY'
 import json, sys
 lab, tools, d = sys.argv[1], sys.argv[2], sys.argv[3]
 truth = json.load(open(f"{d}/truth.json"))
-fit = json.load(open(f"{d}/fit.json"))
-sc = json.load(open(f"{d}/score.json"))
-ev = json.load(open(f"{d}/eval.json"))
+fit = json.load(open(f"{d}/fit-5dof.json"))
+sc = json.load(open(f"{d}/score-5dof.json"))
+ev = json.load(open(f"{d}/eval-5dof.json"))
 o, c = sc["original"], sc["corrected"]
 p, r = ev["position_error_mm"], ev["orientation_error_deg"]
 print(f"| `{lab}` | `{tools}` | {fit['model']} "

@@ -277,3 +277,66 @@ fn five_dof_sensor_other_lab_seed_7() {
     assert!(p < 0.6 * p_raw, "position {p_raw} -> {p} mm");
     assert!(largest_roll_change_of(&log, LAB_EM) < 1e-9);
 }
+
+/// A calibration whose every sensor is 5DOF (`mixed-5dof.toml`: `--em-tool 0A:5dof`, a
+/// position-only model) has its rotation errors in the tracker's frame, so 5DOF handles it does not
+/// name (0B, 0C of a dual-5DOF tool, told 5DOF by their indicator value 0) get their axis corrected
+/// as well as their position, their reported roll kept (`Selection::kind`,
+/// `ToolKind::FiveDof`). With a 6DOF calibration sensor the same handles keep their rotation
+/// (`end_to_end::unnamed_5dof_handles_keep_their_rotation_and_are_corrected_by_position`).
+#[test]
+fn unnamed_5dof_handles_get_their_axis_corrected_by_a_5dof_calibration() {
+    let sim = simulated("mixed-5dof");
+    let calib = sim.arg("calib.json");
+    emcal_json(&[
+        "fit",
+        "--json",
+        "--out",
+        &calib,
+        &sim.arg("calibration.mcap"),
+        "--registration",
+        &sim.arg("registration.mcap"),
+        "--em-tool",
+        "0A:5dof",
+        "--model",
+        "bernstein:4",
+    ]);
+    let log = sim.file("corrected.mcap");
+    emcal_ok(&[
+        "correct",
+        &sim.arg("validation.mcap"),
+        "--calib",
+        &calib,
+        "--out",
+        &sim.arg("corrected.mcap"),
+    ]);
+    let raw_frames = emcal_log::read_frames(&log, AURORA_FRAMES).expect("raw");
+    for (_, frame) in &raw_frames.frames {
+        for tool in frame.tools.iter().filter(|t| t.handle != EM) {
+            assert_eq!(tool.rms, Some(0.0), "the simulator's 5DOF sensors report 0");
+        }
+    }
+    for handle in [0x0B, 0x0C] {
+        let corrected = score_topic(&log, AURORA_CORRECTED, handle);
+        let raw = score_topic(&log, AURORA_FRAMES, handle);
+        let axis_after =
+            mean_axis_error_deg_of(&log, AURORA_CORRECTED, &corrected.alignment, handle);
+        let axis_before = mean_axis_error_deg_of(&log, AURORA_FRAMES, &corrected.alignment, handle);
+        let roll = largest_roll_change_of(&log, handle);
+        eprintln!(
+            "{handle:02X}: position {:.4} -> {:.4} mm, axis {axis_before:.4} -> {axis_after:.4} deg, \
+             largest roll change {roll:.2e} rad",
+            raw.mean_position_error_mm, corrected.mean_position_error_mm
+        );
+        assert!(
+            corrected.mean_position_error_mm < 0.5 * raw.mean_position_error_mm,
+            "{handle:02X}: position not corrected"
+        );
+        // Position alone (`ToolKind::FiveDofPosition`) would leave the axis as it was.
+        assert!(
+            axis_after < 0.6 * axis_before,
+            "{handle:02X}: axis {axis_before:.4} -> {axis_after:.4} deg"
+        );
+        assert!(roll < 1e-9, "{handle:02X}: the roll turned by {roll} rad");
+    }
+}
