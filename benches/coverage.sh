@@ -12,6 +12,11 @@
 #                                           bash .ci/python-env makes it, or set EMCAL_PYTHON)
 #        EMCAL=target/debug/emcal bash benches/coverage.sh     (another binary)
 #        SCENARIOS="bump ripple" SEEDS="7" bash benches/coverage.sh     (a subset)
+#        SOURCES=1 bash benches/coverage.sh    (and where the misses come from, docs/expected-error.md:
+#            95th percentiles of the held-out residuals the bound is fitted on, overall and in the
+#            box's outer tenth / inside it, of the chosen model's in-sample residuals (the fit's
+#            debug line of crates/calib/src/fit/expected.rs) and of the validation's corrected
+#            errors (`emcal eval`))
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
@@ -53,7 +58,7 @@ row() { # name dir [pairing flags...]
     local name="$1" dir="$2"
     shift 2
     local pairing=("$@")
-    if ! "$EMCAL" fit "$dir/calibration.mcap" --registration "$dir/registration.mcap" \
+    if ! RUST_LOG=emcal_calib::fit::expected=debug "$EMCAL" fit "$dir/calibration.mcap" --registration "$dir/registration.mcap" \
         "${pairing[@]}" --out "$dir/calib.json" --json >"$dir/fit.json" 2>"$dir/fit.err"; then
         echo "| $name | fit refused: $(tail -1 "$dir/fit.err" | cut -c1-90) | | | | | |"
         return
@@ -62,7 +67,7 @@ row() { # name dir [pairing flags...]
     # eval and check pair the first sensor named.
     "$EMCAL" eval "$2/validation.mcap" --calib "$2/calib.json" "${pairing[@]:0:2}" --json >"$2/eval.json"
     python3 - "$1" "$2" <<'PY'
-import json, sys
+import json, os, sys
 name, d = sys.argv[1], sys.argv[2]
 fit = json.load(open(f"{d}/fit.json"))
 c = json.load(open(f"{d}/eval.json")).get("expected_error_coverage")
@@ -81,12 +86,30 @@ verdict = "yes" if ok(c["position"]) and ok(c["orientation"]) else "**no**"
 if name.startswith("distortion-event"):
     low = c["position"] < 0.90 or c["orientation"] < 0.90
     verdict = "fails, as it should (negative control)" if low else "**holds on a changed field**"
-print(f'| {name} | {model} | {c["frames"]} | {c["position"]:.3f} | {c["orientation"]:.3f} | {w} | {verdict} |')
+sources = ""
+if os.environ.get("SOURCES"):
+    import re
+    line = [l for l in open(f"{d}/fit.err") if "where its residuals come from" in l][-1]
+    kv = dict(re.findall(r"(\w+)=([0-9.eENa+-]+)", re.sub(r"\x1b\[[0-9;]*m", "", line)))
+    e = json.load(open(f"{d}/eval.json"))
+    two = lambda a, b: f"{float(kv[a]):.3f} / {float(kv[b]):.3f}"
+    p95 = lambda k: e[k]["percentiles"]["corrected"]["p95"]
+    sources = (f' {kv["outer"]} / {kv["samples"]} | {two("held_out_p95_mm", "held_out_p95_deg")} |'
+               f' {two("held_out_outer_p95_mm", "held_out_inner_p95_mm")} |'
+               f' {two("held_out_outer_p95_deg", "held_out_inner_p95_deg")} |'
+               f' {two("in_sample_p95_mm", "in_sample_p95_deg")} |'
+               f' {p95("position_error_mm"):.3f} / {p95("orientation_error_deg"):.3f} |')
+print(f'| {name} | {model} | {c["frames"]} | {c["position"]:.3f} | {c["orientation"]:.3f} | {w} | {verdict} |{sources}')
 PY
 }
 
-echo "| lab | model | frames | position coverage | orientation coverage | worst octant (pos / rot, frames) | in 90-98 % |"
-echo "|---|---|---|---|---|---|---|"
+if [[ -n "${SOURCES:-}" ]]; then
+    echo "| lab | model | frames | position coverage | orientation coverage | worst octant (pos / rot, frames) | in 90-98 % | outer / samples | held-out p95 (mm / deg) | held-out p95 mm (outer / inner) | held-out p95 deg (outer / inner) | in-sample p95 (mm / deg) | validation p95 (mm / deg) |"
+    echo "|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+else
+    echo "| lab | model | frames | position coverage | orientation coverage | worst octant (pos / rot, frames) | in 90-98 % |"
+    echo "|---|---|---|---|---|---|---|"
+fi
 for s in $scenarios; do
     for seed in $seeds; do
         d="$work/$s-$seed"

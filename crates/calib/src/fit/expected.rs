@@ -3,7 +3,7 @@
 //! folds) over the model's box ([`emcal_math::field::expected`]).
 
 use emcal_math::field::expected::DEFAULT_COVERAGE;
-use emcal_math::field::{ErrorField as _, ErrorSample, ExpectedErrorModel};
+use emcal_math::field::{ErrorField as _, ErrorSample, ExpectedErrorModel, residual_after};
 use nalgebra::Point3;
 
 use super::steps::ChosenModel;
@@ -13,6 +13,9 @@ use super::steps::ChosenModel;
 pub(super) fn model(samples: &[ErrorSample], chosen: &ChosenModel) -> Option<ExpectedErrorModel> {
     let positions: Vec<Point3<f64>> = samples.iter().map(|s| s.p).collect();
     let (pos, rot) = &chosen.held_out;
+    if tracing::enabled!(tracing::Level::DEBUG) {
+        log_sources(samples, chosen);
+    }
     match ExpectedErrorModel::fit(
         chosen.model.bounds(),
         &positions,
@@ -26,4 +29,57 @@ pub(super) fn model(samples: &[ErrorSample], chosen: &ChosenModel) -> Option<Exp
             None
         }
     }
+}
+
+/// The 95th percentile of the finite values (NaN when there are none).
+fn p95(v: impl Iterator<Item = f64>) -> f64 {
+    let mut v: Vec<f64> = v.filter(|x| x.is_finite()).collect();
+    v.sort_by(f64::total_cmp);
+    match v.len() {
+        0 => f64::NAN,
+        n => v[(0.95 * (n - 1) as f64).round() as usize],
+    }
+}
+
+/// What the bound is made of, for diagnosing its coverage (`RUST_LOG=emcal_calib=debug`,
+/// docs/expected-error.md): the 95th percentiles of the held-out residuals, of the chosen model's
+/// in-sample residuals, and of the held-out ones of the samples in the box's outer tenth (on some
+/// axis within 10 % of the half-width of a face) and inside it.
+fn log_sources(samples: &[ErrorSample], chosen: &ChosenModel) {
+    let (pos, rot) = &chosen.held_out;
+    let b = chosen.model.bounds();
+    let outer: Vec<bool> = samples
+        .iter()
+        .map(|s| {
+            (0..3).any(|k| {
+                let half = 0.5 * (b.max[k] - b.min[k]);
+                let centre = 0.5 * (b.max[k] + b.min[k]);
+                half > 0.0 && (s.p[k] - centre).abs() > 0.9 * half
+            })
+        })
+        .collect();
+    let in_sample: Vec<(f64, f64)> = samples
+        .iter()
+        .map(|s| residual_after(s, &chosen.model.eval_unbounded_axis(&s.p, &s.a)))
+        .collect();
+    let part = |v: &[f64], want: bool| {
+        p95(v
+            .iter()
+            .zip(&outer)
+            .filter(move |(_, o)| **o == want)
+            .map(|(x, _)| *x))
+    };
+    tracing::debug!(
+        samples = samples.len(),
+        outer = outer.iter().filter(|o| **o).count(),
+        held_out_p95_mm = p95(pos.iter().copied()),
+        held_out_p95_deg = p95(rot.iter().copied()),
+        in_sample_p95_mm = p95(in_sample.iter().map(|r| r.0)),
+        in_sample_p95_deg = p95(in_sample.iter().map(|r| r.1)),
+        held_out_outer_p95_mm = part(pos, true),
+        held_out_inner_p95_mm = part(pos, false),
+        held_out_outer_p95_deg = part(rot, true),
+        held_out_inner_p95_deg = part(rot, false),
+        "expected error: where its residuals come from"
+    );
 }
