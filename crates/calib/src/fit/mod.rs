@@ -10,8 +10,9 @@
 //!    re-estimate latency and registration on the corrected frames of every log (or of the
 //!    registration logs only, [`RefineOn::Registration`]), re-measure the errors; for an
 //!    orientation-aware model, then rounds of the field fitted jointly with the registration's
-//!    errors it could imitate (`F_B`'s translation across the coil, `F_A`'s rotation;
-//!    `emcal_math::field::axis_joint`), the registration corrected by what they find;
+//!    errors it could imitate (every sensor's `F_B` translation, the first one's across its coil
+//!    only, a 5DOF sensor's coil axis, `F_A`'s rotation; `emcal_math::field::axis_joint`), the
+//!    registration corrected by what they find;
 //! 6. the model: the one asked for (orientation-aware `bernstein:N+axis:M` included), or the best
 //!    of 5-fold time-block cross-validation (orientation-aware candidates beside the position-only
 //!    ones when the axes spread);
@@ -201,7 +202,7 @@ pub fn fit_with_progress(
         steps::joint_registration(&inputs, &mut state, &chosen.spec, prior);
         chosen = choose(&state.samples, progress)?;
     }
-    state.final_residual();
+    state.final_residual(&inputs);
     let bound = SafetyBound::from_samples(&state.samples);
     let calibration = seal::calibration(&inputs, &state, &chosen, bound)?;
     let estimated = latency.estimate.is_some();

@@ -4,7 +4,7 @@
 use emcal_math::correction::{Corrector, SafetyBound};
 use emcal_math::field::{
     self, CvReport, CvScore, ErrorField as _, ErrorSample, FitOptions as FieldOptions, Model,
-    ModelSpec, RobustOptions, fit_model,
+    ModelSpec, RobustOptions, SampleSensor, SensorOffsets, fit_model,
 };
 use emcal_math::registration::{
     self, PosePair, Registration, RegistrationOptions, SensorKind, five_dof,
@@ -172,16 +172,19 @@ impl<'a> Inputs<'a> {
         more: &[Registration],
         latency_ms: f64,
     ) -> Vec<ErrorSample> {
-        self.cal_samples_rotations(reg, more, latency_ms).0
+        self.cal_samples_sensors(reg, more, latency_ms).0
     }
 
-    /// [`Inputs::cal_samples`] and each sample's measured rotation.
-    fn cal_samples_rotations(
+    /// [`Inputs::cal_samples`] and each sample's sensor (0 the first, `k` the `k`-th of `more`)
+    /// with its rotation in the tracker's frame for a joint fit (`field::SampleSensor`): a 6DOF
+    /// sensor's measured one, a 5DOF sensor's truth's (its measured roll is arbitrary; the truth's
+    /// is `F_B`'s convention).
+    fn cal_samples_sensors(
         &self,
         reg: &Registration,
         more: &[Registration],
         latency_ms: f64,
-    ) -> (Vec<ErrorSample>, Vec<UnitQuaternion<f64>>) {
+    ) -> (Vec<ErrorSample>, Vec<SampleSensor>) {
         let sensors = std::iter::once((&self.cal_sessions, self.pairing.em_kind, &reg.f_b)).chain(
             self.more
                 .iter()
@@ -189,9 +192,9 @@ impl<'a> Inputs<'a> {
                 .map(|(s, r)| (&s.cal_sessions, s.pairing.em_kind, &r.f_b)),
         );
         let mut samples: Vec<ErrorSample> = Vec::new();
-        let mut rotations: Vec<UnitQuaternion<f64>> = Vec::new();
+        let mut at: Vec<SampleSensor> = Vec::new();
         let mut five: Vec<bool> = Vec::new();
-        for (sessions, kind, f_b) in sensors {
+        for (sensor, (sessions, kind, f_b)) in sensors.enumerate() {
             let pairs = pair_at_latency(sessions, latency_ms, REFERENCE_GAP);
             let var = truth_variances(sessions, &pairs, latency_ms, REFERENCE_GAP, &self.noise);
             for ((_, _, pair), w) in pairs.iter().zip(normalised_weights(&var)) {
@@ -199,7 +202,11 @@ impl<'a> Inputs<'a> {
                 let sample = sample_of(kind, &pair.em, &truth).with_weight(w);
                 if sample.is_finite() {
                     samples.push(sample);
-                    rotations.push(pair.em.rotation);
+                    let rotation = match kind {
+                        SensorKind::SixDof => pair.em.rotation,
+                        SensorKind::FiveDof => truth.rotation,
+                    };
+                    at.push(SampleSensor { sensor, rotation });
                     five.push(kind == SensorKind::FiveDof);
                 }
             }
@@ -215,7 +222,7 @@ impl<'a> Inputs<'a> {
                 s.w /= mean;
             }
         }
-        (samples, rotations)
+        (samples, at)
     }
 
     /// The registration frames' pose pairs at `latency_ms`.
@@ -356,10 +363,15 @@ impl State {
         })
     }
 
-    /// Table 1: the final registration's residual on the raw registration frames.
-    pub fn final_residual(&mut self) {
+    /// Table 1: the final registration's residual on the raw registration frames, and each
+    /// further sensor's on its own (its `F_B` may have moved since its registration).
+    pub fn final_residual(&mut self, inputs: &Inputs<'_>) {
         self.reg.residual =
             registration::residual_stats(&self.reg.f_a, &self.reg.f_b, &self.reg_input);
+        for (s, r) in inputs.more.iter().zip(&mut self.more_regs) {
+            let pairs = pose_pairs(&s.reg_sessions, self.latency_ms);
+            r.residual = registration::residual_stats(&r.f_a, &r.f_b, &pairs);
+        }
     }
 }
 
@@ -502,12 +514,15 @@ pub const JOINT_ROUNDS: usize = 3;
 
 /// Step 5b, for an orientation-aware `spec` (nothing for others): the axis field fitted jointly
 /// with the registration's errors it could otherwise imitate (`emcal_math::field::axis_joint`:
-/// `F_B`'s translation across the coil, `F_A`'s rotation), the registration corrected by what that
-/// fit found, the samples re-measured; [`JOINT_ROUNDS`] rounds (the truth is not linear in `F_A`'s
-/// rotation). A round whose fit fails leaves the state as it is. Then, with `prior` (the `F_B` of
-/// a registration in a field without orientation-dependent error, [`FitOptions::f_b_prior`]),
-/// `F_B`'s offset along the coil, which the joint fit cannot determine, is taken from it
-/// ([`take_offset_along_coil`]).
+/// every sensor's `F_B` translation, the first one's across its coil only; a 5DOF sensor's coil
+/// axis in the body; a further 6DOF sensor's `F_B` rotation; with a 6DOF sensor, `F_A`'s rotation),
+/// the registration corrected by what that fit found, the samples re-measured; [`JOINT_ROUNDS`]
+/// rounds (the truth is not linear in the rotations). A round whose fit fails leaves the state as
+/// it is. Then, with `prior` (the `F_B` of a registration in a field without orientation-dependent
+/// error, [`FitOptions::f_b_prior`]), the first sensor's offset along its coil, which the joint fit
+/// cannot determine, is taken from it ([`take_offset_along_coil`]), and every further sensor moves
+/// as far along its own coil (that one offset is common to the body's sensors: the joint fit
+/// determines theirs relative to the first one's).
 pub fn joint_registration(
     inputs: &Inputs<'_>,
     state: &mut State,
@@ -525,19 +540,17 @@ pub fn joint_registration(
         degree,
         axis_degree,
     };
-    if !inputs.more.is_empty() || inputs.pairing.em_kind != SensorKind::SixDof {
-        // The joint fit is written for one 6DOF sensor (its F_B across the coil, the F_A it
-        // shares): with 5DOF or several sensors the axis model is fitted on the registration as is.
-        tracing::info!("joint axis and registration fit skipped: not a single 6DOF sensor");
-        return;
-    }
+    let kinds: Vec<SensorKind> = std::iter::once(inputs.pairing.em_kind)
+        .chain(inputs.more.iter().map(|s| s.pairing.em_kind))
+        .collect();
     for round in 1..=JOINT_ROUNDS {
-        let (samples, rotations) =
-            inputs.cal_samples_rotations(&state.reg, &state.more_regs, state.latency_ms);
+        let (samples, at) =
+            inputs.cal_samples_sensors(&state.reg, &state.more_regs, state.latency_ms);
         let offsets = match field::fit_with_registration(
             axis_spec,
             &samples,
-            &rotations,
+            &at,
+            &kinds,
             &FieldOptions::default(),
         ) {
             Ok((_, o)) => o,
@@ -546,28 +559,38 @@ pub fn joint_registration(
                 return;
             }
         };
-        let [ux, uy] = offsets.f_b_translation_mm;
-        let f_b = &mut state.reg.f_b;
-        let shift = f_b.rotation * Vector3::new(ux, uy, 0.0);
-        f_b.translation = Translation3::from(f_b.translation.vector + shift);
+        let regs = std::iter::once(&mut state.reg).chain(state.more_regs.iter_mut());
+        let mut moved = Vec::with_capacity(kinds.len());
+        for ((reg, off), &kind) in regs.zip(&offsets.sensors).zip(&kinds) {
+            moved.push(apply_sensor_offsets(&mut reg.f_b, off, kind));
+        }
         let eps = Vector3::from(offsets.f_a_rotation_rad);
         state.reg.f_a *= emcal_math::Pose::from_parts(
             Translation3::identity(),
             UnitQuaternion::from_scaled_axis(-eps),
         );
+        for r in &mut state.more_regs {
+            r.f_a = state.reg.f_a;
+        }
         tracing::info!(
             round,
-            f_b_moved_mm = shift.norm(),
+            f_b_moved_mm = ?moved,
             f_a_turned_deg = eps.norm().to_degrees(),
             "joint axis and registration fit"
         );
     }
     if let Some(prior) = prior {
         match take_offset_along_coil(&mut state.reg.f_b, prior) {
-            Some(moved) => tracing::info!(
-                f_b_moved_mm = moved,
-                "F_B's offset along the coil taken from --f-b-from"
-            ),
+            Some(moved) => {
+                for r in &mut state.more_regs {
+                    let axis = r.f_b.rotation * Vector3::z();
+                    r.f_b.translation = Translation3::from(r.f_b.translation.vector + moved * axis);
+                }
+                tracing::info!(
+                    f_b_moved_mm = moved,
+                    "F_B's offset along the coil taken from --f-b-from"
+                );
+            }
             None => tracing::warn!(
                 "--f-b-from: its F_B's coil axis differs from this registration's by more than \
                  {PRIOR_AXIS_TOLERANCE_DEG} deg (another sensor or body?); not used"
@@ -576,6 +599,19 @@ pub fn joint_registration(
     }
     state.samples = inputs.cal_samples(&state.reg, &state.more_regs, state.latency_ms);
     state.reg_input = inputs.reg_pairs(state.latency_ms);
+}
+
+/// Corrects a sensor's `F_B` by a joint fit's offsets (`field::SensorOffsets`: its translation
+/// moves by `R_B·u`, its rotation turns by `exp(β)` on its right; a 5DOF sensor's roll then back to
+/// the convention, `five_dof::axis_convention`); returns how far it moved (mm).
+fn apply_sensor_offsets(f_b: &mut emcal_math::Pose, off: &SensorOffsets, kind: SensorKind) -> f64 {
+    let shift = f_b.rotation * Vector3::from(off.f_b_translation_mm);
+    f_b.translation = Translation3::from(f_b.translation.vector + shift);
+    f_b.rotation *= UnitQuaternion::from_scaled_axis(Vector3::from(off.f_b_rotation_rad));
+    if kind == SensorKind::FiveDof {
+        *f_b = five_dof::axis_convention(f_b);
+    }
+    shift.norm()
 }
 
 /// The largest angle (degrees) between the coil axes of `F_B` and of an `--f-b-from` prior for the

@@ -38,7 +38,7 @@ use serde::{Deserialize, Serialize};
 
 pub use axis::{AxisBernsteinModel, AxisCone, AxisModelSpec, MAX_AXIS_DEGREE, sensor_axis};
 pub use axis_cv::{AXIS_SMOOTHING_CANDIDATES, MIN_AXIS_SPREAD_DEG, axis_candidates};
-pub use axis_joint::{RegistrationOffsets, fit_with_registration};
+pub use axis_joint::{RegistrationOffsets, SampleSensor, SensorOffsets, fit_with_registration};
 pub use bernstein::BernsteinModel;
 pub use cv::{
     CvReport, CvScore, SMOOTHING_CANDIDATES, SmoothingChoice, choose_smoothing,
