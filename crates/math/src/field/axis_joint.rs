@@ -496,7 +496,7 @@ mod tests {
         ];
         let (s, sensors) = body_of_three(6000, 31, &delta, &beta);
         let opts = FitOptions::default();
-        let spec: AxisModelSpec = "bernstein:4+axis:1".parse().unwrap();
+        let spec: AxisModelSpec = "bernstein:4+axis:2".parse().unwrap();
         let kinds = [SensorKind::FiveDof; 3];
         let (model, off) = fit_with_registration(spec, &s, &sensors, &kinds, &opts).unwrap();
         // The first sensor's offset along its coil stays (module docs): every sensor's `u` is
