@@ -1,24 +1,28 @@
 //! Several sensors on one calibration body (issue 9 §3): `simulate-log` of `multi-5.toml` (three
 //! 5DOF sensors 60° apart, handles 0A, 0B, 0C, a 30 s calibration sweep, the field of
 //! `orientation-5.toml`) → `fit --em-tool 0A:5dof --em-tool 0B:5dof --em-tool 0C:5dof --model
-//! bernstein:4+axis:1` → `correct` → scored against the simulator's truth, beside the 6DOF sensor
-//! of `orientation-5.toml` (same field and seed, a 60 s sweep, the same model).
+//! bernstein:4+axis:2` (what `auto` picks for both) → `correct` → scored against the simulator's
+//! truth, beside the 6DOF sensor of `orientation-5.toml` (same field and seed, a 60 s sweep, the
+//! same model).
 //!
 //! What is asserted:
 //! - the calibration file holds one `F_B` per sensor, each 5DOF with its roll not observable; the
-//!   sensors' axes in the body are 60° apart and their offsets from each other those of the
-//!   scenario (within 1° and 1 mm);
-//! - sensor 0A's validation frames are corrected (position error below a fifth of the raw one);
+//!   sensors' axes in the body are 60° apart (within 1°) and their offsets from each other those
+//!   of the scenario within 0.2 mm (0.027 and 0.102 mm at the time of writing; 0.217 and 0.201 mm
+//!   when a further sensor's `F_B` was the mean of its frames through `F_A`, before the joint fit
+//!   of the axis field with every sensor's `F_B`, `emcal_math::field::axis_joint`);
+//! - sensor 0A's validation frames are corrected (position error below a fifth of the raw one),
+//!   and as well as the 6DOF sensor's after its sweep of twice the duration, within 0.03 mm
+//!   (issue 9: "as good as a 6DOF sweep of twice the duration"): 0.1346 against 0.1156 mm at the
+//!   time of writing;
 //! - `emcal eval --em-tool 0B` evaluates the second sensor through its own `F_B` and corrects it.
 //!
-//! Printed, not asserted: issue 9 asks for sensor 0A's corrected position to be as good as the
-//! 6DOF sensor's after its sweep of twice the duration. Not met at the time of writing: 0.195 mm
-//! against 0.152 mm (0.274 mm before the simulator's 5DOF axis error became a function of
-//! position and axis alone and the fit filled the unobserved rotation; the 5DOF sensor of
-//! `tests/five_dof.rs`, alone on a 60 s sweep, reaches the 6DOF figure). A lead, measured: the
-//! further sensors' `F_B` offsets from 0A's are 0.20-0.22 mm off the scenario's (printed), as
-//! large as the gap, so their samples disagree with 0A's by that much; `F_B` of a further sensor
-//! is the mean of its raw (distorted) frames through `F_A`.
+//! What is left: the 0.019 mm between the two. The further sensors' offsets are now within
+//! 0.03-0.1 mm of the scenario's (the part along the first sensor's coil is one offset common to
+//! the body that no data determine, module docs of `axis_joint`, and does not change the
+//! correction); with `bernstein:4+axis:1` the same fit gave 0.1671 against 0.1176 mm (0.1611 before
+//! the joint fit), so what is left is the model's reach over 30 s of three narrow cones of axes,
+//! not the registration.
 
 use serde_json::Value;
 
@@ -26,7 +30,7 @@ use emcal_log::AURORA_CORRECTED;
 
 use crate::fit_common::{emcal_json, emcal_ok, num, score_before_after, score_topic, simulated};
 
-const MODEL: &str = "bernstein:4+axis:1";
+const MODEL: &str = "bernstein:4+axis:2";
 
 /// A `{"q", "t"}` pose of a JSON file as a pose.
 fn pose_of(v: &Value) -> emcal_math::Pose {
@@ -83,7 +87,7 @@ fn three_five_dof_sensors_on_one_body_calibrate_as_a_sweep_twice_as_long() {
         );
         assert!((angle - 60.0).abs() < 1.0, "sensor {k}: {angle}°");
         assert!(
-            (offset - want).norm() < 1.0,
+            (offset - want).norm() < 0.2,
             "sensor {k}: {offset} vs {want}"
         );
     }
@@ -141,6 +145,10 @@ fn three_five_dof_sensors_on_one_body_calibrate_as_a_sweep_twice_as_long() {
     );
     let p_raw = raw.mean_position_error_mm;
     assert!(pm < 0.2 * p_raw, "sensor 0A: {p_raw:.4} -> {pm:.4} mm");
+    assert!(
+        pm < ps + 0.03,
+        "sensor 0A after 30 s: {pm:.4} mm; the 6DOF sensor after 60 s: {ps:.4} mm"
+    );
     let (b0, b1) = (
         num(&eval_b["position_error_mm"]["original"], "0B before"),
         num(&eval_b["position_error_mm"]["corrected"], "0B after"),

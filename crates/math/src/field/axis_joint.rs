@@ -441,7 +441,8 @@ mod tests {
         delta: &[Vector3<f64>; 3],
         beta: &[Vector3<f64>; 3],
     ) -> (Vec<ErrorSample>, Vec<SampleSensor>) {
-        let turn = |axis: Unit<Vector3<f64>>| UnitQuaternion::from_axis_angle(&axis, 60f64.to_radians());
+        let turn =
+            |axis: Unit<Vector3<f64>>| UnitQuaternion::from_axis_angle(&axis, 60f64.to_radians());
         let mounts = [
             UnitQuaternion::identity(),
             turn(Vector3::x_axis()),
@@ -454,10 +455,8 @@ mod tests {
             let axis = axis_near(&mut rng, &Vector3::z(), 35.0);
             let tilt = UnitQuaternion::rotation_between(&Vector3::z(), &axis)
                 .unwrap_or_else(UnitQuaternion::identity);
-            let roll = UnitQuaternion::from_axis_angle(
-                &Vector3::z_axis(),
-                rng.random_range(-0.9..0.9),
-            );
+            let roll =
+                UnitQuaternion::from_axis_angle(&Vector3::z_axis(), rng.random_range(-0.9..0.9));
             let q = tilt * roll * mounts[k];
             let r = q.to_rotation_matrix();
             let a = q * Vector3::z();
@@ -507,7 +506,11 @@ mod tests {
             let want = -delta[k] + c * Vector3::z();
             assert!((u - want).norm() < 0.01, "sensor {k}: {u} vs {want}");
             let b = Vector3::from(off.sensors[k].f_b_rotation_rad);
-            assert!((b + beta[k]).norm() < 1e-4, "sensor {k}: {b} vs {}", -beta[k]);
+            assert!(
+                (b + beta[k]).norm() < 1e-4,
+                "sensor {k}: {b} vs {}",
+                -beta[k]
+            );
         }
         assert_eq!(off.f_a_rotation_rad, [0.0; 3]);
         // The model is the true field's less that common offset's axis term `c·a`.
