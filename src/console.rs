@@ -62,7 +62,7 @@ pub fn fit_logs(
     let cal_logs = load_logs(logs, "calibration")?;
     let reg_logs = load_logs(registration, "registration")?;
     let pb = spinner("fitting");
-    let outcome = emcal_calib::fit_with_progress(&cal_logs, &reg_logs, options, &mut |step| {
+    let outcome = emcal_calib::fit_with_progress(cal_logs, reg_logs, options, &mut |step| {
         pb.set_message(step.to_string());
     });
     pb.finish_and_clear();

@@ -129,8 +129,9 @@ pub fn check_log(
     pairing: &Pairing,
     limits: Option<Limits>,
 ) -> Result<CheckReport> {
-    let timed = crate::clock::retime(std::slice::from_ref(log), Timing::Device);
-    let log = timed.logs.first().unwrap_or(log);
+    let mut timed = [log.clone()];
+    crate::clock::retime(&mut timed, Timing::Device);
+    let [log] = &timed;
     let session = crate::tracks::session(log, pairing)?;
     check(calibration, corrector, &[session], limits)
 }

@@ -9,7 +9,7 @@ use std::str::FromStr;
 use emcal_math::clock::{ClockFit, ClockSummary, fit_clock};
 use serde::Serialize;
 
-use crate::logs::{FrameObs, LogData};
+use crate::logs::{LogData, TopicFrames};
 
 /// Which time a frame is given.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
@@ -65,43 +65,27 @@ pub struct LogDelays {
     pub reference: DelaySeries,
 }
 
-/// Logs with their frames re-timed.
+/// What re-timing found: each device's clock and each log's arrival delays.
 #[derive(Clone, Debug, Default)]
 pub struct Retimed {
-    /// The logs, `log_time` replaced by the device-clock time where there was one.
-    pub logs: Vec<LogData>,
     /// Per-device summaries (`None` under [`Timing::Host`]).
     pub clocks: Option<DeviceClocks>,
     /// Per-log arrival delays.
     pub delays: Vec<LogDelays>,
 }
 
-/// Re-times the frames of `logs` as `timing` says. Under [`Timing::Device`] a topic without a frame
-/// number on every frame keeps its host arrival times, with a warning.
-pub fn retime(logs: &[LogData], timing: Timing) -> Retimed {
+/// Re-times the frames of `logs` in place as `timing` says: under [`Timing::Device`] each frame's
+/// time becomes its device clock's, except on a topic without a frame number on every frame, which
+/// keeps its host arrival times, with a warning; under [`Timing::Host`] nothing changes.
+pub fn retime(logs: &mut [LogData], timing: Timing) -> Retimed {
     if timing == Timing::Host {
-        return Retimed {
-            logs: logs.to_vec(),
-            clocks: None,
-            delays: Vec::new(),
-        };
+        return Retimed::default();
     }
     let mut out = Retimed::default();
     let (mut em_parts, mut ref_parts) = (Vec::new(), Vec::new());
     for log in logs {
-        let mut log = log.clone();
-        let em = retime_topic(
-            &mut log.em,
-            &log.em_frame_numbers,
-            &log.path,
-            "/aurora/frames",
-        );
-        let reference = retime_topic(
-            &mut log.reference,
-            &log.reference_frame_numbers,
-            &log.path,
-            "/reference/frames",
-        );
+        let em = retime_topic(&mut log.em, &log.path, "/aurora/frames");
+        let reference = retime_topic(&mut log.reference, &log.path, "/reference/frames");
         out.delays.push(LogDelays {
             path: log.path.display().to_string(),
             em: em.1,
@@ -109,7 +93,6 @@ pub fn retime(logs: &[LogData], timing: Timing) -> Retimed {
         });
         em_parts.extend(em.0);
         ref_parts.extend(reference.0);
-        out.logs.push(log);
     }
     out.clocks = Some(DeviceClocks {
         em: ClockSummary::merge(&em_parts),
@@ -119,20 +102,16 @@ pub fn retime(logs: &[LogData], timing: Timing) -> Retimed {
 }
 
 fn retime_topic(
-    frames: &mut [FrameObs],
-    numbers: &[Option<u32>],
+    frames: &mut TopicFrames,
     path: &std::path::Path,
     topic: &str,
 ) -> (Option<ClockSummary>, DelaySeries) {
-    let input: Option<Vec<(u32, i64)>> = if numbers.len() == frames.len() {
-        frames
-            .iter()
-            .zip(numbers)
-            .map(|(f, n)| Some(((*n)?, i64::try_from(f.log_time).ok()?)))
-            .collect()
-    } else {
-        None
-    };
+    let input: Option<Vec<(u32, i64)>> = frames
+        .log_times()
+        .iter()
+        .zip(frames.frame_numbers())
+        .map(|(&t, n)| Some(((*n)?, i64::try_from(t).ok()?)))
+        .collect();
     let Some(fit) = input.as_deref().and_then(fit_clock) else {
         if !frames.is_empty() {
             tracing::warn!(
@@ -148,13 +127,14 @@ fn retime_topic(
         delay_ms,
         summary,
     } = fit;
-    let first = frames.first().map_or(0, |f| f.log_time);
-    let t_s = frames
+    let times = frames.log_times_mut();
+    let first = times.first().copied().unwrap_or(0);
+    let t_s = times
         .iter()
-        .map(|f| f.log_time.saturating_sub(first) as f64 * 1e-9)
+        .map(|&t| t.saturating_sub(first) as f64 * 1e-9)
         .collect();
-    for (f, t) in frames.iter_mut().zip(&times_ns) {
-        f.log_time = u64::try_from(*t).unwrap_or(0);
+    for (f, t) in times.iter_mut().zip(&times_ns) {
+        *f = u64::try_from(*t).unwrap_or(0);
     }
     (Some(summary), DelaySeries { t_s, delay_ms })
 }
@@ -165,21 +145,22 @@ mod tests {
     use crate::logs::ToolObs;
 
     fn log(numbers: Vec<Option<u32>>, arrivals: &[u64]) -> LogData {
-        let frame = |t: u64| FrameObs {
-            log_time: t,
-            tools: vec![ToolObs {
-                handle: 10,
-                ok: true,
-                flagged: false,
-                q: [1.0, 0.0, 0.0, 0.0],
-                t: [0.0; 3],
-            }],
+        let tool = ToolObs {
+            handle: 10,
+            ok: true,
+            flagged: false,
+            q: [1.0, 0.0, 0.0, 0.0],
+            t: [0.0; 3],
         };
+        let (mut em, mut reference) = (TopicFrames::default(), TopicFrames::default());
+        for (&t, n) in arrivals.iter().zip(numbers) {
+            em.push(t, n, [tool]);
+            reference.push(t, None, [tool]);
+        }
         LogData {
             path: "a.mcap".into(),
-            em: arrivals.iter().map(|&t| frame(t)).collect(),
-            reference: arrivals.iter().map(|&t| frame(t)).collect(),
-            em_frame_numbers: numbers,
+            em,
+            reference,
             ..Default::default()
         }
     }
@@ -191,18 +172,20 @@ mod tests {
         arrivals[50] += 5_000_000;
         let numbers = (0..100).map(|k| Some(700 + k)).collect();
         let l = log(numbers, &arrivals);
-        let r = retime(std::slice::from_ref(&l), Timing::Device);
-        assert_eq!(r.logs[0].em[50].log_time, 1_000_000_000 + 50 * 25_000_000);
+        let mut timed = [l.clone()];
+        let r = retime(&mut timed, Timing::Device);
+        assert_eq!(timed[0].em.log_times()[50], 1_000_000_000 + 50 * 25_000_000);
         let em = r.clocks.unwrap().em.unwrap();
         assert_eq!((em.late_frames, em.segments), (1, 1));
         assert!((em.rate_hz - 40.0).abs() < 1e-9);
         // The reference has no frame numbers: host arrival times, no summary.
         assert!(r.clocks.unwrap().reference.is_none());
-        assert_eq!(r.logs[0].reference[50].log_time, arrivals[50]);
+        assert_eq!(timed[0].reference.log_times()[50], arrivals[50]);
         assert!((r.delays[0].em.delay_ms[50] - 5.0).abs() < 1e-9);
-        let h = retime(&[l], Timing::Host);
+        let mut host = [l];
+        let h = retime(&mut host, Timing::Host);
         assert!(h.clocks.is_none());
-        assert_eq!(h.logs[0].em[50].log_time, arrivals[50]);
+        assert_eq!(host[0].em.log_times()[50], arrivals[50]);
         assert_eq!("host".parse::<Timing>(), Ok(Timing::Host));
         assert!("wall".parse::<Timing>().is_err());
     }

@@ -282,8 +282,9 @@ pub fn evaluate_log_timed(
     pairing: &Pairing,
     timing: Timing,
 ) -> Result<EvalReport> {
-    let timed = crate::clock::retime(std::slice::from_ref(log), timing);
-    let log = timed.logs.first().unwrap_or(log);
+    let mut timed = [log.clone()];
+    crate::clock::retime(&mut timed, timing);
+    let [log] = &timed;
     let session = crate::tracks::session(log, pairing)?;
     let ev = evaluate_sensor_frames(
         calibration,

@@ -81,7 +81,7 @@ pub fn parse_em_tool(s: &str) -> std::result::Result<(u8, Option<SensorKind>), S
 /// `ok` must be at least half of all messages, and must name the same tool in at least half of all
 /// messages. Otherwise refuse, listing every handle with its `ok` count.
 pub fn auto_handle<'a>(
-    frames: impl Iterator<Item = &'a FrameObs> + Clone,
+    frames: impl Iterator<Item = FrameObs<'a>>,
     topic: &str,
     flag: &str,
 ) -> Result<u8> {
@@ -167,7 +167,7 @@ pub fn resolve_pairing(logs: &[&LogData], choice: &PairingChoice) -> Result<Pair
             ("--ref-base", pairing.ref_base, &log.reference),
         ] {
             if let Some(h) = handle
-                && !frames.iter().any(|f| f.tool(h).is_some_and(|t| t.ok))
+                && !frames.ever_ok(h)
             {
                 return Err(Error::ToolNeverOk {
                     path: log.path.clone(),
@@ -194,7 +194,7 @@ pub fn more_sensors(
             return Err(Error::SameEmHandle { handle });
         }
         for log in logs {
-            if !log.em.iter().any(|f| f.tool(handle).is_some_and(|t| t.ok)) {
+            if !log.em.ever_ok(handle) {
                 return Err(Error::ToolNeverOk {
                     path: log.path.clone(),
                     handle,
@@ -235,21 +235,22 @@ pub fn pairing_for(calibration: &Calibration, choice: &PairingChoice) -> Result<
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::logs::test_obs::{frame, tool};
+    use crate::logs::test_obs::{frames as topic, tool};
 
     #[test]
     fn auto_pairing_takes_the_single_ok_tool() {
         // 10 frames: tool 0A ok alone in 6, with 0B in 2, nothing in 2.
         let mut frames = Vec::new();
         for i in 0..6 {
-            frames.push(frame(i, vec![tool(10, true), tool(11, false)]));
+            frames.push((i, vec![tool(10, true), tool(11, false)]));
         }
         for i in 6..8 {
-            frames.push(frame(i, vec![tool(10, true), tool(11, true)]));
+            frames.push((i, vec![tool(10, true), tool(11, true)]));
         }
         for i in 8..10 {
-            frames.push(frame(i, vec![tool(10, false), tool(11, false)]));
+            frames.push((i, vec![tool(10, false), tool(11, false)]));
         }
+        let frames = topic(frames);
         assert_eq!(
             auto_handle(frames.iter(), "/aurora/frames", "--em-tool").unwrap(),
             10
@@ -258,30 +259,38 @@ mod tests {
 
     #[test]
     fn auto_pairing_refuses_two_bodies_and_lists_counts() {
-        let frames: Vec<FrameObs> = (0..10)
-            .map(|i| frame(i, vec![tool(1, true), tool(2, i < 7)]))
-            .collect();
+        let frames = topic(
+            (0..10)
+                .map(|i| (i, vec![tool(1, true), tool(2, i < 7)]))
+                .collect(),
+        );
         let err = auto_handle(frames.iter(), "/reference/frames", "--ref-tool").unwrap_err();
         let msg = err.to_string();
         assert!(msg.contains("01 ok in 10"), "{msg}");
         assert!(msg.contains("02 ok in 7"), "{msg}");
         assert!(msg.contains("--ref-tool"), "{msg}");
         // Exactly one ok per message, but split 5/5 over two tools: ambiguous, refused.
-        let frames: Vec<FrameObs> = (0..10)
-            .map(|i| frame(i, vec![tool(1, i % 2 == 0), tool(2, i % 2 == 1)]))
-            .collect();
+        let frames = topic(
+            (0..10)
+                .map(|i| (i, vec![tool(1, i % 2 == 0), tool(2, i % 2 == 1)]))
+                .collect(),
+        );
         assert!(auto_handle(frames.iter(), "t", "f").is_err());
         // 6/4: the tool alone in 6 of 10 is taken.
-        let frames: Vec<FrameObs> = (0..10)
-            .map(|i| frame(i, vec![tool(1, i < 6), tool(2, i >= 6)]))
-            .collect();
+        let frames = topic(
+            (0..10)
+                .map(|i| (i, vec![tool(1, i < 6), tool(2, i >= 6)]))
+                .collect(),
+        );
         assert_eq!(auto_handle(frames.iter(), "t", "f").unwrap(), 1);
         // 4 of 10: refused.
-        let frames: Vec<FrameObs> = (0..10)
-            .map(|i| frame(i, vec![tool(1, i < 4), tool(2, i >= 6)]))
-            .collect();
+        let frames = topic(
+            (0..10)
+                .map(|i| (i, vec![tool(1, i < 4), tool(2, i >= 6)]))
+                .collect(),
+        );
         assert!(auto_handle(frames.iter(), "t", "f").is_err());
-        assert!(auto_handle([].iter(), "t", "f").is_err());
+        assert!(auto_handle(topic(Vec::new()).iter(), "t", "f").is_err());
     }
 
     #[test]
@@ -301,8 +310,8 @@ mod tests {
     fn pairing_checks_tools_exist() {
         let log = LogData {
             path: "a.mcap".into(),
-            em: vec![frame(1, vec![tool(10, true)])],
-            reference: vec![frame(1, vec![tool(1, true)])],
+            em: topic(vec![(1, vec![tool(10, true)])]),
+            reference: topic(vec![(1, vec![tool(1, true)])]),
             ..Default::default()
         };
         let p = resolve_pairing(&[&log], &PairingChoice::default()).unwrap();

@@ -40,7 +40,7 @@ fn obs_pose(t: &ToolObs) -> Option<Pose> {
 pub fn em_track(log: &LogData, handle: u8) -> (Vec<Stamped>, TrackStats) {
     let mut stats = TrackStats::default();
     let mut track = Vec::with_capacity(log.em.len());
-    for f in &log.em {
+    for f in log.em.iter() {
         let Some(tool) = f.tool(handle).filter(|t| t.ok) else {
             continue;
         };
@@ -65,7 +65,7 @@ pub fn em_track(log: &LogData, handle: u8) -> (Vec<Stamped>, TrackStats) {
 pub fn reference_track(log: &LogData, tool: u8, base: Option<u8>) -> (Vec<Stamped>, TrackStats) {
     let mut stats = TrackStats::default();
     let mut track = Vec::with_capacity(log.reference.len());
-    for f in &log.reference {
+    for f in log.reference.iter() {
         let Some(t) = f.tool(tool).filter(|t| t.ok) else {
             continue;
         };
@@ -167,7 +167,7 @@ pub fn corrected_sessions_as(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::logs::test_obs::{frame, tool};
+    use crate::logs::test_obs::{frames, tool};
     use nalgebra::{Translation3, UnitQuaternion, Vector3};
 
     #[test]
@@ -178,13 +178,13 @@ mod tests {
         flagged.flagged = true;
         let log = LogData {
             path: "x.mcap".into(),
-            em: vec![
-                frame(30, vec![tool(10, true)]),
-                frame(10, vec![tool(10, true)]),
-                frame(20, vec![flagged]),
-                frame(25, vec![bad]),
-                frame(40, vec![tool(10, false)]),
-            ],
+            em: frames(vec![
+                (30, vec![tool(10, true)]),
+                (10, vec![tool(10, true)]),
+                (20, vec![flagged]),
+                (25, vec![bad]),
+                (40, vec![tool(10, false)]),
+            ]),
             ..Default::default()
         };
         let (track, stats) = em_track(&log, 10);
@@ -223,10 +223,10 @@ mod tests {
             }
         };
         let log = LogData {
-            reference: vec![
-                frame(1, vec![obs(1, &base), obs(2, &body)]),
-                frame(2, vec![obs(2, &body)]),
-            ],
+            reference: frames(vec![
+                (1, vec![obs(1, &base), obs(2, &body)]),
+                (2, vec![obs(2, &body)]),
+            ]),
             ..Default::default()
         };
         let (track, stats) = reference_track(&log, 2, Some(1));

@@ -40,7 +40,7 @@ fn simulate_fit_evaluate_correct() {
         plots: true,
         ..FitOptions::default()
     };
-    let outcome = fit(&[cal], &[reg], &options).unwrap();
+    let outcome = fit(vec![cal], vec![reg], &options).unwrap();
     let report = &outcome.report;
     assert_eq!(report.model, "bernstein:1");
     assert!(report.latency_estimated);

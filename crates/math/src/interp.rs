@@ -17,7 +17,7 @@
 //! # Uncertainty
 //! [`Interpolated`] carries the velocity and acceleration at `t` and an estimate of the
 //! interpolation error (the magnitude of the cubic's last Newton term, which bounds the error of the
-//! quadratic and so over-states the cubic's). [`truth_variances`] turns them into a per-frame
+//! quadratic and so over-states the cubic's). [`pair_with_variances`] turns them into a per-frame
 //! variance of the truth, `σ² + |v|²σ_t² + ε²`, for weighted fits.
 
 use nalgebra::{UnitQuaternion, Vector3, Vector6};
@@ -304,27 +304,40 @@ pub fn pair_at_latency(
     latency_ms: f64,
     gap: impl Into<GapLimit>,
 ) -> Vec<(usize, usize, PosePair)> {
-    let gap = gap.into();
-    let tau_ns = (latency_ms * 1e6).round() as i64;
-    let mut out = Vec::new();
-    for (s, session) in sessions.iter().enumerate() {
-        for (i, em) in session.em.iter().enumerate() {
-            let Some(t_ref) = em.t_ns.checked_sub(tau_ns) else {
-                continue;
-            };
-            if let Some(reference) = interpolate(&session.reference, t_ref, gap) {
-                out.push((
-                    s,
-                    i,
-                    PosePair {
-                        em: em.pose,
-                        reference,
-                    },
-                ));
-            }
-        }
-    }
+    let mut out = Vec::with_capacity(em_frames(sessions));
+    out.extend(
+        paired(sessions, latency_ms, gap.into()).map(|(s, i, em, k)| {
+            (
+                s,
+                i,
+                PosePair {
+                    em: em.pose,
+                    reference: k.pose,
+                },
+            )
+        }),
+    );
     out
+}
+
+fn em_frames(sessions: &[Session]) -> usize {
+    sessions.iter().map(|s| s.em.len()).sum()
+}
+
+// Every EM frame whose reference time can be interpolated, with the interpolation: (session, EM
+// frame index, EM frame, reference at its time).
+fn paired(
+    sessions: &[Session],
+    latency_ms: f64,
+    gap: GapLimit,
+) -> impl Iterator<Item = (usize, usize, &Stamped, Interpolated)> + '_ {
+    let tau_ns = (latency_ms * 1e6).round() as i64;
+    sessions.iter().enumerate().flat_map(move |(s, session)| {
+        session.em.iter().enumerate().filter_map(move |(i, em)| {
+            let t_ref = em.t_ns.checked_sub(tau_ns)?;
+            interpolate_kinematics(&session.reference, t_ref, gap).map(|k| (s, i, em, k))
+        })
+    })
 }
 
 /// The position noise of a track, mm (per axis), from its third differences over evenly spaced
@@ -352,7 +365,7 @@ pub fn track_noise_mm(track: &[Stamped]) -> Option<f64> {
     Some(*q / 0.3186 / 20f64.sqrt())
 }
 
-/// What makes up the uncertainty of a frame's truth (see [`truth_variances`]).
+/// What makes up the uncertainty of a frame's truth (see [`pair_with_variances`]).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct TruthNoise {
     /// The combined position noise of the EM and reference frames, mm (`σ`).
@@ -382,35 +395,30 @@ impl TruthNoise {
     }
 }
 
-/// The variance of each pair's truth, mm²: `σ² + |v|²σ_t² + ε²` with the reference's velocity `v`
-/// and interpolation error estimate `ε` at the frame's reference time (issue 8). A pair whose
-/// reference cannot be interpolated (it was not paired under `gap`) reads `σ²`.
-pub fn truth_variances(
+/// [`pair_at_latency`] with the variance of each pair's truth, mm²: `σ² + |v|²σ_t² + ε²` with the
+/// reference's velocity `v` and interpolation error estimate `ε` at the frame's reference time
+/// (issue 8), from the same interpolation as the pair's reference pose.
+///
+/// Returns `(session index, EM frame index in that session, pair, variance)`.
+pub fn pair_with_variances(
     sessions: &[Session],
-    pairs: &[(usize, usize, PosePair)],
     latency_ms: f64,
     gap: impl Into<GapLimit>,
     noise: &TruthNoise,
-) -> Vec<f64> {
-    let gap = gap.into();
-    let tau_ns = (latency_ms * 1e6).round() as i64;
+) -> Vec<(usize, usize, PosePair, f64)> {
     let s2 = noise.sigma_mm * noise.sigma_mm;
-    pairs
-        .iter()
-        .map(|&(s, i, _)| {
-            let k = sessions.get(s).and_then(|session| {
-                let t = session.em.get(i)?.t_ns.checked_sub(tau_ns)?;
-                interpolate_kinematics(&session.reference, t, gap)
-            });
-            match k {
-                Some(k) => {
-                    let vt = k.velocity.norm() * noise.sigma_t_s;
-                    s2 + vt * vt + k.error_mm * k.error_mm
-                }
-                None => s2,
-            }
-        })
-        .collect()
+    let mut out = Vec::with_capacity(em_frames(sessions));
+    out.extend(
+        paired(sessions, latency_ms, gap.into()).map(|(s, i, em, k)| {
+            let vt = k.velocity.norm() * noise.sigma_t_s;
+            let pair = PosePair {
+                em: em.pose,
+                reference: k.pose,
+            };
+            (s, i, pair, s2 + vt * vt + k.error_mm * k.error_mm)
+        }),
+    );
+    out
 }
 
 /// Weights `1 / variance`, normalised to mean 1 (non-finite or non-positive variances weigh as
@@ -651,8 +659,11 @@ mod tests {
         assert!((sigma - 0.05).abs() < 0.02, "sigma {sigma}");
         let sessions = [Session::new(em, reference)];
         let noise = TruthNoise::estimate(&sessions, 1e-4);
-        let pairs = pair_at_latency(&sessions, 0.0, GapLimit::DEFAULT);
-        let var = truth_variances(&sessions, &pairs, 0.0, GapLimit::DEFAULT, &noise);
+        let pairs = pair_with_variances(&sessions, 0.0, GapLimit::DEFAULT, &noise);
+        let plain = pair_at_latency(&sessions, 0.0, GapLimit::DEFAULT);
+        assert_eq!(plain.len(), pairs.len());
+        assert!(plain.iter().zip(&pairs).all(|(a, b)| a.2 == b.2));
+        let var: Vec<f64> = pairs.iter().map(|p| p.3).collect();
         let w = normalised_weights(&var);
         let mean = w.iter().sum::<f64>() / w.len() as f64;
         assert!((mean - 1.0).abs() < 1e-12);

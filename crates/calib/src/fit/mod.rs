@@ -143,10 +143,10 @@ pub struct FitOutcome {
 }
 
 /// Runs the whole fit on loaded logs (`registration` empty: the calibration logs serve for the
-/// registration too).
+/// registration too). The logs are taken, to be re-timed in place ([`crate::clock::retime`]).
 pub fn fit(
-    calibration: &[LogData],
-    registration: &[LogData],
+    calibration: Vec<LogData>,
+    registration: Vec<LogData>,
     options: &FitOptions,
 ) -> Result<FitOutcome> {
     fit_with_progress(calibration, registration, options, &mut |_| {})
@@ -154,19 +154,14 @@ pub fn fit(
 
 /// [`fit`], telling `progress` what it is doing before each step that may take a while.
 pub fn fit_with_progress(
-    calibration: &[LogData],
-    registration: &[LogData],
+    mut calibration: Vec<LogData>,
+    mut registration: Vec<LogData>,
     options: &FitOptions,
     progress: &mut dyn FnMut(&str),
 ) -> Result<FitOutcome> {
-    let cal_timed = crate::clock::retime(calibration, options.timing);
-    let reg_timed = crate::clock::retime(registration, options.timing);
-    let inputs = Inputs::new(
-        &cal_timed.logs,
-        &reg_timed.logs,
-        &options.pairing,
-        options.timing,
-    )?;
+    let cal_timed = crate::clock::retime(&mut calibration, options.timing);
+    let reg_timed = crate::clock::retime(&mut registration, options.timing);
+    let inputs = Inputs::new(calibration, registration, &options.pairing, options.timing)?;
     let latency = steps::initial_latency(&inputs, options.latency_ms, progress)?;
     progress("registering");
     let mut state = State::first(&inputs, latency.latency_ms)?;
@@ -233,7 +228,7 @@ pub fn fit_with_progress(
 }
 
 fn summary(
-    inputs: &Inputs<'_>,
+    inputs: &Inputs,
     options: &FitOptions,
     state: &State,
     chosen: &ChosenModel,

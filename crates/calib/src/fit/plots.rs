@@ -70,7 +70,7 @@ pub struct FitPlots {
 }
 
 pub(super) fn plots(
-    inputs: &Inputs<'_>,
+    inputs: &Inputs,
     state: &State,
     chosen: &ChosenModel,
     estimate: Option<&LatencyEstimate>,

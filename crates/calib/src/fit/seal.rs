@@ -14,7 +14,7 @@ use crate::logs::LogData;
 use crate::{Error, Result};
 
 /// The serial number found in the logs (the first one; a different one in another log is a warning).
-fn device_serial<'a>(logs: impl Iterator<Item = &'a LogData>) -> Option<String> {
+pub(super) fn device_serial<'a>(logs: impl Iterator<Item = &'a LogData>) -> Option<String> {
     let mut found: Option<String> = None;
     for log in logs {
         if let Some(s) = &log.serial {
@@ -33,7 +33,7 @@ fn device_serial<'a>(logs: impl Iterator<Item = &'a LogData>) -> Option<String> 
 
 /// The calibration body's sensors as the file lists them: none for one 6DOF sensor (the file as it
 /// always was), else each with its kind and `F_B`.
-pub(super) fn sensors(inputs: &Inputs<'_>, state: &State) -> Vec<SensorRecord> {
+pub(super) fn sensors(inputs: &Inputs, state: &State) -> Vec<SensorRecord> {
     if inputs.pairing.em_kind == SensorKind::SixDof && inputs.more.is_empty() {
         return Vec::new();
     }
@@ -65,7 +65,7 @@ pub(super) fn sensors(inputs: &Inputs<'_>, state: &State) -> Vec<SensorRecord> {
 
 /// Assembles the calibration file's content and seals it.
 pub(super) fn calibration(
-    inputs: &Inputs<'_>,
+    inputs: &Inputs,
     state: &State,
     chosen: &ChosenModel,
     bound: SafetyBound,
@@ -97,7 +97,7 @@ pub(super) fn calibration(
         latency_ms: state.latency_ms,
         pairing: inputs.pairing.to_record(),
         device: DeviceInfo {
-            serial: device_serial(inputs.calibration.iter().chain(inputs.registration)),
+            serial: inputs.serial.clone(),
         },
         safety_bound: bound,
         fit_summary: FitSummary::from_samples(&state.samples, &chosen.model),

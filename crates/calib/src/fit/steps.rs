@@ -13,32 +13,33 @@ use nalgebra::{Translation3, UnitQuaternion, Vector3};
 
 use emcal_math::{
     LatencyEstimate, LatencyOptions, Session, TruthNoise, estimate_latency, estimate_latency_near,
-    normalised_weights, pair_at_latency, truth_variances,
+    normalised_weights, pair_at_latency, pair_with_variances,
 };
 
 use super::options::{FitOptions, ORIENTATION_WEIGHT_MM_PER_RAD, REFINE_LATENCY_SPAN_MS, RefineOn};
 use crate::clock::Timing;
 use crate::handle::Handle;
+use std::path::PathBuf;
+
 use crate::logs::LogData;
 use crate::pairing::{Pairing, PairingChoice, resolve_pairing};
 use crate::tracks::{REFERENCE_GAP, corrected_sessions_as, sessions};
 use crate::{CV_FOLDS, Error, MIN_FIT_SAMPLES, Result};
 
-/// The logs of a fit as sessions under one pairing.
+/// The logs of a fit as sessions under one pairing (the logs' frames are dropped once their
+/// sessions are built).
 #[derive(Debug)]
-pub struct Inputs<'a> {
-    /// The calibration logs.
-    pub calibration: &'a [LogData],
-    /// The registration logs (empty: the calibration logs serve).
-    pub registration: &'a [LogData],
+pub struct Inputs {
+    /// The calibration logs' paths.
+    pub calibration: Vec<PathBuf>,
+    /// The registration logs' paths (empty: the calibration logs serve).
+    pub registration: Vec<PathBuf>,
+    /// The EM system's serial number over the logs ([`LogData::serial`]: the first one found).
+    pub serial: Option<String>,
     /// The pairing, over all logs.
     pub pairing: Pairing,
-    /// The calibration logs' sessions.
-    pub cal_sessions: Vec<Session>,
-    /// The registration logs' sessions (the calibration logs' without registration logs).
-    pub reg_sessions: Vec<Session>,
-    /// Every session: registration then calibration.
-    pub all_sessions: Vec<Session>,
+    /// The sessions of the first sensor.
+    pub sessions: SessionSets,
     /// What the truth of a calibration frame is uncertain by (its weight in the fit).
     pub noise: TruthNoise,
     /// Further EM sensors of the calibration body (`--em-tool` repeated), each registered against
@@ -51,27 +52,56 @@ pub struct Inputs<'a> {
 pub struct Sensor {
     /// Its pairing (the first sensor's reference bodies).
     pub pairing: Pairing,
-    /// Its calibration logs' sessions.
-    pub cal_sessions: Vec<Session>,
-    /// Its registration logs' sessions (the calibration logs' without registration logs).
-    pub reg_sessions: Vec<Session>,
-    /// Every session of it: registration then calibration.
-    pub all_sessions: Vec<Session>,
+    /// Its sessions.
+    pub sessions: SessionSets,
 }
 
-/// The calibration, registration and all sessions of a pairing (module docs of `fit`).
-fn session_sets(
-    calibration: &[LogData],
-    registration: &[LogData],
-    pairing: &Pairing,
-) -> Result<(Vec<Session>, Vec<Session>, Vec<Session>)> {
-    let cal_sessions = sessions(calibration, pairing)?;
-    if registration.is_empty() {
-        return Ok((cal_sessions.clone(), cal_sessions.clone(), cal_sessions));
+/// The sessions of one sensor over the logs of a fit (module docs of `fit`), each stored once:
+/// the registration logs' then the calibration logs', the two sets being slices of the whole
+/// (without registration logs the calibration logs' sessions are both).
+#[derive(Debug)]
+pub struct SessionSets {
+    all: Vec<Session>,
+    // The calibration sessions are `all[cal_start..]`, the registration sessions `all[..reg_end]`.
+    cal_start: usize,
+    reg_end: usize,
+}
+
+impl SessionSets {
+    /// The sessions of a pairing over these logs.
+    fn new(calibration: &[LogData], registration: &[LogData], pairing: &Pairing) -> Result<Self> {
+        let cal = sessions(calibration, pairing)?;
+        if registration.is_empty() {
+            return Ok(SessionSets {
+                cal_start: 0,
+                reg_end: cal.len(),
+                all: cal,
+            });
+        }
+        let mut all = sessions(registration, pairing)?;
+        let reg_end = all.len();
+        all.extend(cal);
+        Ok(SessionSets {
+            all,
+            cal_start: reg_end,
+            reg_end,
+        })
     }
-    let reg_sessions = sessions(registration, pairing)?;
-    let all_sessions = reg_sessions.iter().chain(&cal_sessions).cloned().collect();
-    Ok((cal_sessions, reg_sessions, all_sessions))
+
+    /// The calibration logs' sessions.
+    pub fn calibration(&self) -> &[Session] {
+        self.all.get(self.cal_start..).unwrap_or(&[])
+    }
+
+    /// The registration logs' sessions (the calibration logs' without registration logs).
+    pub fn registration(&self) -> &[Session] {
+        self.all.get(..self.reg_end).unwrap_or(&[])
+    }
+
+    /// Every session: registration then calibration.
+    pub fn all(&self) -> &[Session] {
+        &self.all
+    }
 }
 
 /// The residual timing error of a frame timed by its device's clock (s): the clock line's own
@@ -80,21 +110,22 @@ pub const DEVICE_TIMING_SIGMA_S: f64 = 0.2e-3;
 /// The timing error of a frame timed by its host arrival (s): a nominal USB-serial jitter.
 pub const HOST_TIMING_SIGMA_S: f64 = 2e-3;
 
-fn names(logs: &[LogData]) -> String {
-    logs.iter()
-        .map(|l| l.path.display().to_string())
+fn names(paths: &[PathBuf]) -> String {
+    paths
+        .iter()
+        .map(|p| p.display().to_string())
         .collect::<Vec<_>>()
         .join(", ")
 }
 
-impl<'a> Inputs<'a> {
-    /// Pairs the tools over every log and builds the sessions.
+impl Inputs {
+    /// Pairs the tools over every log and builds the sessions; the logs are dropped after.
     pub fn new(
-        calibration: &'a [LogData],
-        registration: &'a [LogData],
+        calibration: Vec<LogData>,
+        registration: Vec<LogData>,
         choice: &PairingChoice,
         timing: Timing,
-    ) -> Result<Inputs<'a>> {
+    ) -> Result<Inputs> {
         let all: Vec<&LogData> = calibration.iter().chain(registration.iter()).collect();
         let pairing = resolve_pairing(&all, choice)?;
         tracing::info!(
@@ -103,37 +134,34 @@ impl<'a> Inputs<'a> {
             ref_base = ?pairing.ref_base.map(|h| Handle(h).to_string()),
             "pairing"
         );
-        let (cal_sessions, reg_sessions, all_sessions) =
-            session_sets(calibration, registration, &pairing)?;
+        let sessions = SessionSets::new(&calibration, &registration, &pairing)?;
         let mut more = Vec::new();
         for p in crate::pairing::more_sensors(&all, &pairing, choice)? {
-            let (cal_sessions, reg_sessions, all_sessions) =
-                session_sets(calibration, registration, &p)?;
+            let sessions = SessionSets::new(&calibration, &registration, &p)?;
             tracing::info!(em_tool = %Handle(p.em_tool), kind = %p.em_kind, "further sensor");
             more.push(Sensor {
                 pairing: p,
-                cal_sessions,
-                reg_sessions,
-                all_sessions,
+                sessions,
             });
         }
         let sigma_t_s = match timing {
             Timing::Device => DEVICE_TIMING_SIGMA_S,
             Timing::Host => HOST_TIMING_SIGMA_S,
         };
-        let noise = TruthNoise::estimate(&cal_sessions, sigma_t_s);
+        let noise = TruthNoise::estimate(sessions.calibration(), sigma_t_s);
         tracing::info!(
             sigma_mm = noise.sigma_mm,
             sigma_t_ms = noise.sigma_t_s * 1e3,
             "truth noise"
         );
+        let serial = super::seal::device_serial(calibration.iter().chain(&registration));
+        let path = |l: &LogData| l.path.clone();
         Ok(Inputs {
-            calibration,
-            registration,
+            calibration: calibration.iter().map(path).collect(),
+            registration: registration.iter().map(path).collect(),
+            serial,
             pairing,
-            cal_sessions,
-            reg_sessions,
-            all_sessions,
+            sessions,
             noise,
             more,
         })
@@ -142,15 +170,15 @@ impl<'a> Inputs<'a> {
     /// The registration logs' names (the calibration logs' without registration logs).
     fn registration_names(&self) -> String {
         if self.registration.is_empty() {
-            names(self.calibration)
+            names(&self.calibration)
         } else {
-            names(self.registration)
+            names(&self.registration)
         }
     }
 
     /// Every log's name: registration then calibration.
     fn all_names(&self) -> String {
-        let (r, c) = (names(self.registration), names(self.calibration));
+        let (r, c) = (names(&self.registration), names(&self.calibration));
         if r.is_empty() { c } else { format!("{r}, {c}") }
     }
 
@@ -158,14 +186,14 @@ impl<'a> Inputs<'a> {
     pub fn paths(&self) -> Vec<String> {
         self.calibration
             .iter()
-            .chain(self.registration)
-            .map(|l| l.path.display().to_string())
+            .chain(&self.registration)
+            .map(|p| p.display().to_string())
             .collect()
     }
 
     /// The error samples of the calibration frames through `reg` at `latency_ms` (and of each
     /// further sensor's through `reg`'s `F_A` and its own `F_B` in `more`, in order), each weighted
-    /// by the inverse variance of its truth (`emcal_math::truth_variances`, mean weight 1).
+    /// by the inverse variance of its truth (`emcal_math::pair_with_variances`, mean weight 1).
     fn cal_samples(
         &self,
         reg: &Registration,
@@ -182,19 +210,23 @@ impl<'a> Inputs<'a> {
         more: &[Registration],
         latency_ms: f64,
     ) -> (Vec<ErrorSample>, Vec<UnitQuaternion<f64>>) {
-        let sensors = std::iter::once((&self.cal_sessions, self.pairing.em_kind, &reg.f_b)).chain(
-            self.more
-                .iter()
-                .zip(more)
-                .map(|(s, r)| (&s.cal_sessions, s.pairing.em_kind, &r.f_b)),
-        );
+        let sensors =
+            std::iter::once((self.sessions.calibration(), self.pairing.em_kind, &reg.f_b)).chain(
+                self.more
+                    .iter()
+                    .zip(more)
+                    .map(|(s, r)| (s.sessions.calibration(), s.pairing.em_kind, &r.f_b)),
+            );
         let mut samples: Vec<ErrorSample> = Vec::new();
         let mut rotations: Vec<UnitQuaternion<f64>> = Vec::new();
         let mut five: Vec<bool> = Vec::new();
         for (sessions, kind, f_b) in sensors {
-            let pairs = pair_at_latency(sessions, latency_ms, REFERENCE_GAP);
-            let var = truth_variances(sessions, &pairs, latency_ms, REFERENCE_GAP, &self.noise);
-            for ((_, _, pair), w) in pairs.iter().zip(normalised_weights(&var)) {
+            let pairs = pair_with_variances(sessions, latency_ms, REFERENCE_GAP, &self.noise);
+            let var: Vec<f64> = pairs.iter().map(|p| p.3).collect();
+            samples.reserve(pairs.len());
+            rotations.reserve(pairs.len());
+            five.reserve(pairs.len());
+            for ((_, _, pair, _), w) in pairs.iter().zip(normalised_weights(&var)) {
                 let truth = registration::truth_pose(&reg.f_a, f_b, &pair.reference);
                 let sample = sample_of(kind, &pair.em, &truth).with_weight(w);
                 if sample.is_finite() {
@@ -220,7 +252,7 @@ impl<'a> Inputs<'a> {
 
     /// The registration frames' pose pairs at `latency_ms`.
     fn reg_pairs(&self, latency_ms: f64) -> Vec<PosePair> {
-        pose_pairs(&self.reg_sessions, latency_ms)
+        pose_pairs(self.sessions.registration(), latency_ms)
     }
 }
 
@@ -277,7 +309,7 @@ pub struct Latency {
 
 /// Step 2: one latency over every session (or the fixed one).
 pub fn initial_latency(
-    inputs: &Inputs<'_>,
+    inputs: &Inputs,
     fixed_ms: Option<f64>,
     progress: &mut dyn FnMut(&str),
 ) -> Result<Latency> {
@@ -289,7 +321,7 @@ pub fn initial_latency(
         None => {
             progress("estimating the latency");
             let est = estimate_latency(
-                &inputs.all_sessions,
+                inputs.sessions.all(),
                 &latency_options(inputs.pairing.em_kind),
             )
             .map_err(|source| Error::Latency {
@@ -331,7 +363,7 @@ pub struct State {
 
 impl State {
     /// Steps 3 and 4: the registration on the raw registration frames, and the error samples.
-    pub fn first(inputs: &Inputs<'_>, latency_ms: f64) -> Result<State> {
+    pub fn first(inputs: &Inputs, latency_ms: f64) -> Result<State> {
         let reg_input = inputs.reg_pairs(latency_ms);
         let reg = registration::register(&reg_input, &registration_options(inputs.pairing.em_kind))
             .map_err(|source| Error::Registration {
@@ -367,7 +399,7 @@ impl State {
 /// registration frames, or (`corrected`: a corrector and the refinement's choice of logs) on their
 /// corrected frames.
 fn register_more(
-    inputs: &Inputs<'_>,
+    inputs: &Inputs,
     f_a: &emcal_math::Pose,
     latency_ms: f64,
     corrected: Option<(&Corrector, RefineOn)>,
@@ -376,13 +408,15 @@ fn register_more(
     for s in &inputs.more {
         let kind = s.pairing.em_kind;
         let pairs = match corrected {
-            None => pose_pairs(&s.reg_sessions, latency_ms),
-            Some((c, RefineOn::All)) => {
-                pose_pairs(&corrected_sessions_as(&s.all_sessions, c, kind), latency_ms)
-            }
-            Some((c, RefineOn::Registration)) => {
-                pose_pairs(&corrected_sessions_as(&s.reg_sessions, c, kind), latency_ms)
-            }
+            None => pose_pairs(s.sessions.registration(), latency_ms),
+            Some((c, RefineOn::All)) => pose_pairs(
+                &corrected_sessions_as(s.sessions.all(), c, kind),
+                latency_ms,
+            ),
+            Some((c, RefineOn::Registration)) => pose_pairs(
+                &corrected_sessions_as(s.sessions.registration(), c, kind),
+                latency_ms,
+            ),
         };
         let reg = registration::register_f_b(&pairs, f_a, &registration_options(kind)).map_err(
             |source| Error::Registration {
@@ -411,7 +445,7 @@ pub fn cross_validate(samples: &[ErrorSample], candidates: &[ModelSpec]) -> Resu
 /// (narrow range) and the registration on the corrected frames, re-measure the errors of the raw
 /// frames through the new registration, refit; a few rounds converge.
 pub fn refine(
-    inputs: &Inputs<'_>,
+    inputs: &Inputs,
     options: &FitOptions,
     state: &mut State,
     spec: &ModelSpec,
@@ -438,7 +472,7 @@ pub const LATENCY_STILL_MS: f64 = 0.01;
 /// `latency_still`: the last re-estimate moved less than [`LATENCY_STILL_MS`] (then this round
 /// keeps the latency; set here for the next round).
 fn refine_round(
-    inputs: &Inputs<'_>,
+    inputs: &Inputs,
     options: &FitOptions,
     state: &mut State,
     spec: &ModelSpec,
@@ -451,7 +485,7 @@ fn refine_round(
     let kind = inputs.pairing.em_kind;
     if options.latency_ms.is_none() && !*latency_still {
         let before = state.latency_ms;
-        refine_latency(&inputs.all_sessions, &corrector, kind, state, round);
+        refine_latency(inputs.sessions.all(), &corrector, kind, state, round);
         *latency_still = (state.latency_ms - before).abs() < LATENCY_STILL_MS;
     }
     // The registration of a round uses every corrected frame by default: with a separate
@@ -460,8 +494,10 @@ fn refine_round(
     // many orientations at each position tell the two apart (alternating least squares on
     // the joint problem). The first registration stays on the registration logs.
     let corrected_reg = match options.refine_on {
-        RefineOn::All => corrected_sessions_as(&inputs.all_sessions, &corrector, kind),
-        RefineOn::Registration => corrected_sessions_as(&inputs.reg_sessions, &corrector, kind),
+        RefineOn::All => corrected_sessions_as(inputs.sessions.all(), &corrector, kind),
+        RefineOn::Registration => {
+            corrected_sessions_as(inputs.sessions.registration(), &corrector, kind)
+        }
     };
     let pairs = pose_pairs(&corrected_reg, state.latency_ms);
     match registration::register(&pairs, &registration_options(kind)) {
@@ -509,7 +545,7 @@ pub const JOINT_ROUNDS: usize = 3;
 /// `F_B`'s offset along the coil, which the joint fit cannot determine, is taken from it
 /// ([`take_offset_along_coil`]).
 pub fn joint_registration(
-    inputs: &Inputs<'_>,
+    inputs: &Inputs,
     state: &mut State,
     spec: &ModelSpec,
     prior: Option<&emcal_math::Pose>,
