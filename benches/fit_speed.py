@@ -5,7 +5,7 @@ Usage (from the repository root):
 
     $(bash .ci/python-env) benches/fit_speed.py [--emcal target/release/emcal] [--no-build]
         [--seed 1] [--rounds 3] [--scenario FILE] [--calibration-s S] [--only-emcal]
-        [--json out.json]
+        [--emcal-before OLD] [--json out.json]
 
 Writes one session with `emcal simulate-log` (registration + calibration logs), then runs, in
 alternating order per round, each a fresh process timed by wall clock with its peak RSS
@@ -15,7 +15,8 @@ alternating order per round, each a fresh process timed by wall clock with its p
   same with `--no-latency`.
 `--calibration-s S` replaces the scenario's `[calibration]` table by a sweep of S seconds (40 EM
 frames a second: `--calibration-s 2500` is the 100 000-frame row of docs/performance.md);
-`--only-emcal` leaves the numpy peer out (and its ratios).
+`--only-emcal` leaves the numpy peer out (and its ratios); `--emcal-before OLD` adds the two emcal
+commands run with another binary (`@before`), interleaved in the same rounds on the same logs.
 Prints the median per command and the ratios emcal / numpy. Nothing is asserted: this is a
 measurement; docs/performance.md quotes its output with the commit and the machine.
 """
@@ -69,6 +70,7 @@ def main():
     ap.add_argument("--calibration-s", type=float,
                     help="replace the [calibration] table by a sweep of this many seconds")
     ap.add_argument("--only-emcal", action="store_true", help="leave the numpy peer out")
+    ap.add_argument("--emcal-before", help="another emcal binary to run beside (@before)")
     ap.add_argument("--json")
     args = ap.parse_args()
     emcal = args.emcal or str(ROOT / "target" / "release" / "emcal")
@@ -94,6 +96,9 @@ def main():
             "numpy deg 4, no latency": [sys.executable, str(PEER), cal, "--registration", reg,
                                         "--no-latency"],
         }
+        if args.emcal_before:
+            for n in [n for n in commands if n.startswith("emcal")]:
+                commands[f"{n} @before"] = [args.emcal_before] + commands[n][1:]
         if args.only_emcal:
             commands = {n: c for n, c in commands.items() if n.startswith("emcal")}
         names = list(commands)
