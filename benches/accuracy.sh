@@ -7,19 +7,32 @@
 #
 # Usage: bash benches/accuracy.sh [SCENARIO.toml ...]   (default: calib/scenarios/*.toml)
 #        SEEDS="1 2 3" bash benches/accuracy.sh
+#        MODELS="auto bernstein:4" bash benches/accuracy.sh   (one row per model, same logs; with
+#        more than one, auto's rows read "auto → CHOSEN"; default: auto alone)
+#        EMCAL=target/debug/emcal bash benches/accuracy.sh    (another binary, no build)
+#        ACCURACY_DIR=/tmp/acc bash benches/accuracy.sh       (keep the logs, fits and evals there)
 # The README's accuracy table is this script's output.
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
-cargo build --release --quiet
-emcal="$root/target/release/emcal"
+if [[ -z "${EMCAL:-}" ]]; then
+    cargo build --release --quiet
+    EMCAL="$root/target/release/emcal"
+fi
+emcal="$EMCAL"
 seeds="${SEEDS:-1 2}"
+read -r -a models <<<"${MODELS:-auto}"
 scenarios=("$@")
 if [[ ${#scenarios[@]} -eq 0 ]]; then
     scenarios=(calib/scenarios/*.toml)
 fi
-work="$(mktemp -d)"
-trap 'rm -rf "$work"' EXIT
+if [[ -n "${ACCURACY_DIR:-}" ]]; then
+    work="$ACCURACY_DIR"
+    mkdir -p "$work"
+else
+    work="$(mktemp -d)"
+    trap 'rm -rf "$work"' EXIT
+fi
 echo "| scenario | seed | latency true / est. (ms) | registration residual x/y/z (mm) | model | position (mm) before → after | orientation (°) before → after | frames (outside box) |"
 echo "|---|---|---|---|---|---|---|---|"
 for scn in "${scenarios[@]}"; do
@@ -37,29 +50,33 @@ for scn in "${scenarios[@]}"; do
             multi-sensor) fit_pairing=(--em-tool 0A:5dof --em-tool 0B:5dof --em-tool 0C:5dof) ;;
             *) fit_pairing=() ;;
         esac
-        pairing=()
-        [[ ${#fit_pairing[@]} -gt 0 ]] && pairing=(--em-tool 0A)
-        if ! "$emcal" fit "$d/calibration.mcap" --registration "$d/registration.mcap" \
-            "${fit_pairing[@]}" --out "$d/calib.json" --json >"$d/fit.json" 2>"$d/fit.err"; then
-            grep -q -- "--em-tool" "$d/fit.err" || { cat "$d/fit.err" >&2; exit 1; }
-            [[ ${#fit_pairing[@]} -eq 0 ]] || { cat "$d/fit.err" >&2; exit 1; }
-            pairing=(--em-tool 0A)
-            "$emcal" fit "$d/calibration.mcap" --registration "$d/registration.mcap" \
-                "${pairing[@]}" --out "$d/calib.json" --json >"$d/fit.json"
-        fi
-        "$emcal" eval "$d/validation.mcap" --calib "$d/calib.json" "${pairing[@]}" --json >"$d/eval.json"
-        python3 - "$name" "$seed" "$d" <<'PY'
+        for model in "${models[@]}"; do
+            tag="${model//[:+]/-}"
+            pairing=()
+            [[ ${#fit_pairing[@]} -gt 0 ]] && pairing=(--em-tool 0A)
+            if ! "$emcal" fit "$d/calibration.mcap" --registration "$d/registration.mcap" \
+                "${fit_pairing[@]}" --model "$model" --out "$d/calib-$tag.json" --json >"$d/fit-$tag.json" 2>"$d/fit-$tag.err"; then
+                grep -q -- "--em-tool" "$d/fit-$tag.err" || { cat "$d/fit-$tag.err" >&2; exit 1; }
+                [[ ${#fit_pairing[@]} -eq 0 ]] || { cat "$d/fit-$tag.err" >&2; exit 1; }
+                pairing=(--em-tool 0A)
+                "$emcal" fit "$d/calibration.mcap" --registration "$d/registration.mcap" \
+                    "${pairing[@]}" --model "$model" --out "$d/calib-$tag.json" --json >"$d/fit-$tag.json"
+            fi
+            "$emcal" eval "$d/validation.mcap" --calib "$d/calib-$tag.json" "${pairing[@]}" --json >"$d/eval-$tag.json"
+            python3 - "$name" "$seed" "$d" "$tag" "$model" "${#models[@]}" <<'PY'
 import json, sys
-name, seed, d = sys.argv[1], sys.argv[2], sys.argv[3]
+name, seed, d, tag, model, n_models = sys.argv[1:7]
 truth = json.load(open(f"{d}/truth.json"))
-fit = json.load(open(f"{d}/fit.json"))
-ev = json.load(open(f"{d}/eval.json"))
+fit = json.load(open(f"{d}/fit-{tag}.json"))
+ev = json.load(open(f"{d}/eval-{tag}.json"))
+chosen = f"auto → {fit['model']}" if model == "auto" and int(n_models) > 1 else fit["model"]
 p, o = ev["position_error_mm"], ev["orientation_error_deg"]
 res = "/".join(f"{v:.3f}" for v in fit["registration_residual_mm"])
-print(f"| {name} | {seed} | {truth['latency_ms']:.2f} / {fit['latency_ms']:.2f} | {res} | {fit['model']} "
+print(f"| {name} | {seed} | {truth['latency_ms']:.2f} / {fit['latency_ms']:.2f} | {res} | {chosen} "
       f"| {p['original']:.3f} → {p['corrected']:.3f} ({p['improvement_pct']:.0f} %) "
       f"| {o['original']:.3f} → {o['corrected']:.3f} ({o['improvement_pct']:.0f} %) "
       f"| {ev['frames']} ({ev['frames_outside']}) |")
 PY
+        done
     done
 done

@@ -5,7 +5,10 @@
 //! same time-block folds and by the same held-out residual ([`residual_after`]) as every other
 //! candidate, so the selection rule of [`super::cv`] (the fewest parameters within 1 % of the best
 //! combined score) decides between them: an axis model has more parameters than the position-only
-//! model of its degree, so data without orientation dependence keep a position-only model.
+//! model of its degree, and it must beat the best position-only candidate by more than one
+//! standard error of their paired held-out difference, in neither output worse by more (module
+//! docs of [`super::cv`], "Selection rule"), so data without orientation dependence keep a
+//! position-only model.
 //!
 //! As for the Bernstein candidates, the weighted normal equations of each fold are accumulated
 //! once ([`AxisNormalEquations`]) and the training system of fold `f` is `total − fold f`, so `k`
@@ -16,7 +19,8 @@
 use std::ops::Range;
 
 use super::axis::{AxisBernsteinModel, AxisCone, AxisModelSpec, AxisNormalEquations};
-use super::{Aabb, ErrorSample, FitOptions, ModelSpec, residual_after};
+use super::cv::Scored;
+use super::{Aabb, ErrorSample, FitOptions, ModelSpec};
 use crate::{Error, Result};
 
 /// The narrowest cone of fitted axes (half-angle, degrees) for which `auto` tries axis models: the
@@ -51,15 +55,15 @@ pub fn axis_candidates(samples: &[ErrorSample]) -> Vec<ModelSpec> {
         .collect()
 }
 
-/// Sums of held-out residuals (position mm, orientation deg) of one orientation-aware candidate
-/// over `folds`, and its parameter count (module docs).
+/// The held-out residuals of one orientation-aware candidate over `folds`, per block, and its
+/// parameter count (module docs).
 pub(crate) fn score_axis(
     spec: AxisModelSpec,
     samples: &[ErrorSample],
     folds: &[Vec<Range<usize>>],
     bbox: &Aabb,
     options: &FitOptions,
-) -> Result<(f64, f64, usize)> {
+) -> Result<Scored> {
     spec.validate()?;
     if let Some(i) = samples.iter().position(|s| !super::axis::is_axis_sample(s)) {
         return Err(Error::NonFiniteSample { index: i });
@@ -82,15 +86,14 @@ pub(crate) fn score_axis(
     for s in &systems {
         total = total.plus(s);
     }
-    let (mut sp, mut so) = (0.0, 0.0);
+    let mut scored = Scored {
+        blocks: Vec::new(),
+        parameters: spec.parameter_count(),
+    };
     for (fold, sys) in folds.iter().zip(&systems) {
         let coef = total.minus(sys).solve(options)?;
         let model = AxisBernsteinModel::from_parts(spec, *bbox, cone, coef)?;
-        for s in held_out(fold) {
-            let (p, o) = residual_after(s, &model.eval_unbounded(&s.p, &s.a));
-            sp += p;
-            so += o;
-        }
+        scored.add_fold(samples, fold, |s| model.eval_unbounded(&s.p, &s.a));
     }
-    Ok((sp, so, spec.parameter_count()))
+    Ok(scored)
 }

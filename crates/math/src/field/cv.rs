@@ -40,6 +40,21 @@
 //! Among the candidates within [`SELECTION_TOLERANCE`] of the smallest `S`, the one with the fewest
 //! fitted parameters wins (the simplest model that is as good as the best: it extrapolates least
 //! wildly between samples); ties go to the smaller `S`.
+//!
+//! An orientation-aware candidate chosen so must in addition beat the position-only candidate the
+//! same rule chooses among the position-only ones alone, by more than the spread of their
+//! difference (the one-standard-error rule, [`AXIS_STANDARD_ERRORS`]), else that one is chosen. On
+//! every held-out block (both fitted without it) the paired difference of the block's mean
+//! residuals is taken, in position `Δp_b / P*`, in orientation `Δo_b / O*` and combined
+//! `(Δp_b / P* + Δo_b / O*) / 2`; over the blocks, the combined difference's mean plus one standard
+//! error must be below 0, and neither output's mean may exceed one standard error of its own
+//! ([`clearly_better`]). The held-out blocks lie on the sweep's own path, where the axis terms
+//! interpolate between the (position, axis) pairs the sweep visited; a validation path visits
+//! others, where they extrapolate. A field without orientation dependence gains nothing there and
+//! can lose much (`dynamic` seed 1: `bernstein:4+axis:2` 7 % better than `bernstein:4` in
+//! held-out position, 0.207 mm and 0.060° against 0.104 mm and 0.032° on the validation sweep
+//! against the simulator's truth, `tests/orientation.rs`), so an axis model is kept only where the
+//! data clearly say so.
 
 use std::ops::Range;
 
@@ -54,6 +69,10 @@ use crate::{Error, Result};
 
 /// Candidates whose combined score is within this fraction of the best count as equally good.
 pub const SELECTION_TOLERANCE: f64 = 0.01;
+
+/// How many standard errors of the paired held-out difference an orientation-aware candidate must
+/// beat the position-only choice by (module docs, "Selection rule"): the one-standard-error rule.
+pub const AXIS_STANDARD_ERRORS: f64 = 1.0;
 
 /// The default number of folds.
 pub const DEFAULT_FOLDS: usize = 5;
@@ -238,6 +257,7 @@ impl Shared<'_> {
             (acc.0 + p, acc.1 + o)
         });
         let mut scores = Vec::new();
+        let mut blocks = Vec::new();
         let mut first_error = None;
         for spec in specs {
             let result = match spec {
@@ -263,18 +283,22 @@ impl Shared<'_> {
                 ),
             };
             match result {
-                Ok((p, o, parameters)) => scores.push(CvScore {
-                    spec: *spec,
-                    position_mm: p / n,
-                    orientation_deg: o / n,
-                    parameters,
-                }),
+                Ok(scored) => {
+                    let (p, o) = scored.totals();
+                    scores.push(CvScore {
+                        spec: *spec,
+                        position_mm: p / n,
+                        orientation_deg: o / n,
+                        parameters: scored.parameters,
+                    });
+                    blocks.push(scored.blocks);
+                }
                 Err(e) => {
                     first_error.get_or_insert(e);
                 }
             }
         }
-        let best = choose(&scores).ok_or_else(|| {
+        let best = choose(&scores, &blocks).ok_or_else(|| {
             first_error.unwrap_or(Error::BadOption {
                 what: "cross-validation candidates",
                 value: 0.0,
@@ -323,17 +347,45 @@ impl FoldMoments {
     }
 }
 
-/// The samples of one fold's blocks.
-fn held_out<'a>(
-    samples: &'a [ErrorSample],
-    fold: &'a [Range<usize>],
-) -> impl Iterator<Item = &'a ErrorSample> {
-    fold.iter()
-        .flat_map(|r| samples.get(r.clone()).unwrap_or(&[]).iter())
+/// One candidate's held-out residuals: per held-out block (folds in order, each fold's blocks in
+/// order, as [`fold_blocks`] lists them) the sums of the residual magnitudes (position mm,
+/// orientation deg) and the block's sample count; and the candidate's parameter count.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub(crate) struct Scored {
+    /// `(Σ position, Σ orientation, samples)` of each held-out block.
+    pub blocks: Vec<(f64, f64, usize)>,
+    /// Fitted parameters per output.
+    pub parameters: usize,
 }
 
-/// Sums of held-out residuals (position mm, orientation deg) and the parameter count of Bernstein
-/// `degree`, each fold's training system from the moments: `total − fold`.
+impl Scored {
+    /// Adds every held-out block of `fold` scored by `eval` (the model's six outputs at a sample).
+    pub(crate) fn add_fold(
+        &mut self,
+        samples: &[ErrorSample],
+        fold: &[Range<usize>],
+        eval: impl Fn(&ErrorSample) -> [f64; 6],
+    ) {
+        for r in fold {
+            let block = samples.get(r.clone()).unwrap_or(&[]);
+            let (sp, so) = block.iter().fold((0.0, 0.0), |acc, s| {
+                let (p, o) = residual_after(s, &eval(s));
+                (acc.0 + p, acc.1 + o)
+            });
+            self.blocks.push((sp, so, block.len()));
+        }
+    }
+
+    /// The sums over every block (position, orientation).
+    fn totals(&self) -> (f64, f64) {
+        self.blocks
+            .iter()
+            .fold((0.0, 0.0), |acc, b| (acc.0 + b.0, acc.1 + b.1))
+    }
+}
+
+/// The held-out residuals of Bernstein `degree`, each fold's training system from the moments:
+/// `total − fold`.
 fn score_bernstein(
     degree: u32,
     moments: &FoldMoments,
@@ -341,21 +393,20 @@ fn score_bernstein(
     folds: &[Vec<Range<usize>>],
     bbox: &super::Aabb,
     options: &FitOptions,
-) -> Result<(f64, f64, usize)> {
-    let (mut sp, mut so) = (0.0, 0.0);
+) -> Result<Scored> {
+    let mut scored = Scored {
+        blocks: Vec::new(),
+        parameters: (degree as usize + 1).pow(3),
+    };
     for (fold, m) in folds.iter().zip(&moments.folds) {
         let model = moments
             .total
             .minus(m)?
             .normal_equations(degree)?
             .solve(bbox, options)?;
-        for s in held_out(samples, fold) {
-            let (p, o) = residual_after(s, &model.eval_unbounded(&s.p));
-            sp += p;
-            so += o;
-        }
+        scored.add_fold(samples, fold, |s| model.eval_unbounded(&s.p));
     }
-    Ok((sp, so, (degree as usize + 1).pow(3)))
+    Ok(scored)
 }
 
 /// The fold of every one of `n` samples (`usize::MAX` for a sample in no fold).
@@ -375,8 +426,9 @@ fn score_kdtree(
     options: &KdTreeOptions,
     samples: &[ErrorSample],
     folds: &[Vec<Range<usize>>],
-) -> Result<(f64, f64, usize)> {
-    let (mut sp, mut so, mut params) = (0.0, 0.0, 0usize);
+) -> Result<Scored> {
+    let mut scored = Scored::default();
+    let mut params = 0usize;
     let in_fold = fold_membership(samples.len(), folds);
     for (f, fold) in folds.iter().enumerate() {
         let train: Vec<ErrorSample> = samples
@@ -387,13 +439,10 @@ fn score_kdtree(
             .collect();
         let model = KdTreeModel::fit(options, &train)?;
         params += 4 * model.leaf_count();
-        for s in held_out(samples, fold) {
-            let (p, o) = residual_after(s, &model.eval_unbounded(&s.p));
-            sp += p;
-            so += o;
-        }
+        scored.add_fold(samples, fold, |s| model.eval_unbounded(&s.p));
     }
-    Ok((sp, so, params / folds.len().max(1)))
+    scored.parameters = params / folds.len().max(1);
+    Ok(scored)
 }
 
 /// The smoothness weights [`choose_smoothing`] tries by default (`FitOptions::smoothing` units).
@@ -481,13 +530,74 @@ pub fn choose_smoothing_of(
     }
 }
 
-/// The selection rule of the module docs.
-fn choose(scores: &[CvScore]) -> Option<ModelSpec> {
-    let triples: Vec<(f64, f64, usize)> = scores
+/// The selection rule of the module docs: `scores` and each one's held-out blocks
+/// ([`Scored::blocks`], same order).
+fn choose(scores: &[CvScore], blocks: &[Vec<(f64, f64, usize)>]) -> Option<ModelSpec> {
+    let triple = |s: &CvScore| (s.position_mm, s.orientation_deg, s.parameters);
+    let all: Vec<(f64, f64, usize)> = scores.iter().map(triple).collect();
+    let chosen = scores.get(choose_index(&all)?)?;
+    let (i, position): (Vec<usize>, Vec<(f64, f64, usize)>) = scores
         .iter()
-        .map(|s| (s.position_mm, s.orientation_deg, s.parameters))
+        .enumerate()
+        .filter(|(_, s)| !s.spec.uses_axis())
+        .map(|(i, s)| (i, triple(s)))
+        .unzip();
+    let Some(j) = choose_index(&position).and_then(|k| i.get(k).copied()) else {
+        return Some(chosen.spec);
+    };
+    if !chosen.spec.uses_axis() {
+        return Some(chosen.spec);
+    }
+    let a = scores.iter().position(|s| s.spec == chosen.spec)?;
+    let scale = (
+        all.iter().map(|s| s.0).fold(f64::INFINITY, f64::min),
+        all.iter().map(|s| s.1).fold(f64::INFINITY, f64::min),
+    );
+    let kept = match (blocks.get(a), blocks.get(j)) {
+        (Some(axis), Some(plain)) => clearly_better(axis, plain, scale),
+        _ => true,
+    };
+    scores.get(if kept { a } else { j }).map(|s| s.spec)
+}
+
+/// Whether candidate `a` beats candidate `b` on paired held-out blocks (module docs, "Selection
+/// rule"): its combined score lower by more than [`AXIS_STANDARD_ERRORS`] standard errors of the
+/// blocks' paired difference, and neither output worse by more than as many of its own. `scale`:
+/// the position and orientation minima the combined score divides by.
+pub(crate) fn clearly_better(
+    a: &[(f64, f64, usize)],
+    b: &[(f64, f64, usize)],
+    scale: (f64, f64),
+) -> bool {
+    let (sp, so) = (scale.0.max(1e-12), scale.1.max(1e-12));
+    let d: Vec<(f64, f64)> = a
+        .iter()
+        .zip(b)
+        .filter(|(x, y)| x.2 > 0 && x.2 == y.2)
+        .map(|(x, y)| {
+            let n = x.2 as f64;
+            ((x.0 - y.0) / n / sp, (x.1 - y.1) / n / so)
+        })
         .collect();
-    choose_index(&triples).and_then(|i| scores.get(i).map(|s| s.spec))
+    let k = AXIS_STANDARD_ERRORS;
+    let (mp, ep) = mean_and_standard_error(d.iter().map(|x| x.0));
+    let (mo, eo) = mean_and_standard_error(d.iter().map(|x| x.1));
+    let (mc, ec) = mean_and_standard_error(d.iter().map(|x| 0.5 * (x.0 + x.1)));
+    mc + k * ec < 0.0 && mp <= k * ep && mo <= k * eo
+}
+
+/// The mean of `v` and its standard error (`s/√n`; 0 for fewer than two values, NaN mean for none).
+fn mean_and_standard_error(v: impl Iterator<Item = f64> + Clone) -> (f64, f64) {
+    let n = v.clone().count();
+    if n == 0 {
+        return (f64::NAN, 0.0);
+    }
+    let mean = v.clone().sum::<f64>() / n as f64;
+    if n < 2 {
+        return (mean, 0.0);
+    }
+    let var = v.map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
+    (mean, (var / n as f64).sqrt())
 }
 
 /// The selection rule of the module docs on `(position_mm, orientation_deg, parameters)` triples:
@@ -619,6 +729,41 @@ mod tests {
         let c = choose_smoothing(&s, 6, 5, &FitOptions::default(), &SMOOTHING_CANDIDATES).unwrap();
         let (chosen, all) = (c.smoothing, c.scores);
         assert!(chosen < 3.0, "{all:?}");
+    }
+
+    /// Blocks of 40 samples whose mean residuals are `p[b]`, `o[b]`.
+    fn blocks(p: &[f64], o: &[f64]) -> Vec<(f64, f64, usize)> {
+        p.iter()
+            .zip(o)
+            .map(|(p, o)| (40.0 * p, 40.0 * o, 40))
+            .collect()
+    }
+
+    #[test]
+    fn an_axis_candidate_must_beat_the_position_only_one_by_a_standard_error() {
+        let base_p: Vec<f64> = (0..50)
+            .map(|b| 0.12 + 0.03 * ((b * 37 % 11) as f64 / 10.0))
+            .collect();
+        let base_o: Vec<f64> = (0..50)
+            .map(|b| 0.04 + 0.01 * ((b * 13 % 7) as f64 / 6.0))
+            .collect();
+        let plain = blocks(&base_p, &base_o);
+        let scale = (0.12, 0.04);
+        // 10 % better in position on every block, orientation the same: clearly better.
+        let p: Vec<f64> = base_p.iter().map(|v| 0.9 * v).collect();
+        assert!(clearly_better(&blocks(&p, &base_o), &plain, scale));
+        // 2 % better on average, but ±20 % from block to block: within the spread, not kept.
+        let p: Vec<f64> = (0..50)
+            .map(|b| base_p[b] * (0.98 + if b % 2 == 0 { 0.2 } else { -0.2 }))
+            .collect();
+        assert!(!clearly_better(&blocks(&p, &base_o), &plain, scale));
+        // 10 % better in position, 5 % worse in orientation on every block: the combined score is
+        // better, but one output is clearly worse.
+        let p: Vec<f64> = base_p.iter().map(|v| 0.9 * v).collect();
+        let o: Vec<f64> = base_o.iter().map(|v| 1.05 * v).collect();
+        assert!(!clearly_better(&blocks(&p, &o), &plain, scale));
+        // The same candidate is never clearly better than itself.
+        assert!(!clearly_better(&plain, &plain, scale));
     }
 
     #[test]
