@@ -218,3 +218,33 @@ fn orientation_dependent_field_other_lab_seed_7() {
 fn orientation_dependent_field_other_lab_seed_3() {
     other_lab(3);
 }
+
+/// The fit's parallel parts (rayon: the latency scan, the cross-validation's folds, candidates
+/// and smoothings, the robust factors, the held-out fits) reduce in a fixed order, so `auto` on
+/// an orientation-dependent field (axis candidates, an axis model chosen, its joint rounds) writes
+/// the same calibration file, byte for byte, on one thread and on two.
+#[test]
+fn the_calibration_does_not_depend_on_the_thread_count() {
+    let sim = simulated("orientation-5");
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut files = Vec::new();
+    for threads in ["1", "2"] {
+        let calib = dir.path().join(format!("threads-{threads}.json"));
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_emcal"))
+            .env("RAYON_NUM_THREADS", threads)
+            .args(["fit", "--out", calib.to_str().expect("utf-8 path")])
+            .args([sim.arg("calibration.mcap"), "--registration".into()])
+            .arg(sim.arg("registration.mcap"))
+            .output()
+            .expect("spawn emcal");
+        assert!(
+            out.status.success(),
+            "fit on {threads} thread(s): {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        files.push(std::fs::read(&calib).expect("calibration file"));
+    }
+    let text = String::from_utf8_lossy(&files[0]);
+    assert!(text.contains("bernstein_axis"), "not an axis model: {text}");
+    assert!(files[0] == files[1], "the calibrations differ");
+}

@@ -34,6 +34,8 @@
 //! close (the fit's refinement rounds, where the corrected frames move the answer by hundredths of
 //! a millisecond): no coarse scan, no first pass.
 
+use rayon::prelude::*;
+
 use crate::interp::{
     DEFAULT_MAX_GAP_NS, DEFAULT_MAX_GAP_PERIODS, GapLimit, Session, interpolate, pair_at_latency,
 };
@@ -443,18 +445,20 @@ pub fn estimate_latency(sessions: &[Session], options: &LatencyOptions) -> Resul
     let coarse_opts = coarse_options(options);
     let coarse_frames = frame_subsample(sessions, options.coarse_pairs);
     let steps = ((options.max_ms - options.min_ms) / options.step_ms).floor() as usize;
+    // The candidates are independent: registered at once (rayon), taken in latency order.
+    let scanned: Vec<Option<(f64, Registration)>> = (0..=steps)
+        .into_par_iter()
+        .map(|i| {
+            let tau = options.min_ms + i as f64 * options.step_ms;
+            let pairs = pairs_of(sessions, &coarse_frames, tau, options.gap());
+            let reg = register(&pairs, &coarse_opts).ok()?;
+            reg.residual.rms_mm.is_finite().then_some((tau, reg))
+        })
+        .collect();
     let mut curve = Vec::with_capacity(steps + 1);
     let mut best: Option<(f64, f64, Registration)> = None;
-    for i in 0..=steps {
-        let tau = options.min_ms + i as f64 * options.step_ms;
-        let pairs = pairs_of(sessions, &coarse_frames, tau, options.gap());
-        let Ok(reg) = register(&pairs, &coarse_opts) else {
-            continue;
-        };
+    for (tau, reg) in scanned.into_iter().flatten() {
         let r = reg.residual.rms_mm;
-        if !r.is_finite() {
-            continue;
-        }
         curve.push((tau, r));
         if best.as_ref().is_none_or(|b| r < b.1) {
             best = Some((tau, r, reg));

@@ -734,31 +734,45 @@ pub fn held_out_residuals(
     folds: usize,
     options: &FieldOptions,
 ) -> Result<(Vec<f64>, Vec<f64>)> {
+    use rayon::prelude::*;
+    // The folds' fits at once (rayon); each writes only its own held-out samples, so the result
+    // does not depend on the number of threads.
+    let per_fold: Vec<Result<Vec<(usize, (f64, f64))>>> = field::fold_blocks(samples.len(), folds)
+        .par_iter()
+        .map(|fold| {
+            let mut held = vec![false; samples.len()];
+            for range in fold {
+                for h in held.get_mut(range.clone()).unwrap_or(&mut []) {
+                    *h = true;
+                }
+            }
+            let train: Vec<ErrorSample> = samples
+                .iter()
+                .zip(&held)
+                .filter(|&(_, &h)| !h)
+                .map(|(s, _)| *s)
+                .collect();
+            let model = fit_model(spec, &train, options)
+                .map_err(|e| Error::model_fit(spec, " for the held-out errors", e))?;
+            Ok(samples
+                .iter()
+                .enumerate()
+                .zip(&held)
+                .filter(|&(_, &h)| h)
+                .map(|((i, s), _)| {
+                    let r = field::residual_after(s, &model.eval_unbounded_axis(&s.p, &s.a));
+                    (i, r)
+                })
+                .collect())
+        })
+        .collect();
     let mut pos = vec![f64::NAN; samples.len()];
     let mut rot = vec![f64::NAN; samples.len()];
-    for fold in field::fold_blocks(samples.len(), folds) {
-        let mut held = vec![false; samples.len()];
-        for range in &fold {
-            for h in held.get_mut(range.clone()).unwrap_or(&mut []) {
-                *h = true;
+    for fold in per_fold {
+        for (i, (p, r)) in fold? {
+            if let (Some(pi), Some(ri)) = (pos.get_mut(i), rot.get_mut(i)) {
+                (*pi, *ri) = (p, r);
             }
-        }
-        let train: Vec<ErrorSample> = samples
-            .iter()
-            .zip(&held)
-            .filter(|&(_, &h)| !h)
-            .map(|(s, _)| *s)
-            .collect();
-        let model = fit_model(spec, &train, options)
-            .map_err(|e| Error::model_fit(spec, " for the held-out errors", e))?;
-        let slots = pos.iter_mut().zip(rot.iter_mut());
-        for ((s, _), (p, r)) in samples
-            .iter()
-            .zip(&held)
-            .zip(slots)
-            .filter(|((_, h), _)| **h)
-        {
-            (*p, *r) = field::residual_after(s, &model.eval_unbounded_axis(&s.p, &s.a));
         }
     }
     Ok((pos, rot))

@@ -11,11 +11,13 @@
 //! as in [`super::bernstein`]. The spec is `bernstein:N+axis:M` ([`AxisModelSpec`]).
 //!
 //! The model is still linear in its `(N+1)³ + 3·(M+1)³` coefficients, so the fit is the one of
-//! [`super::bernstein`]: normal equations accumulated in blocks, one Cholesky factorisation for all
-//! six outputs, the relative smoothness penalty applied to the net of `f` (third differences) and
-//! of each `g_k` (first differences, [`AXIS_PENALTY_ORDER`]) separately (each block's weight
-//! relative to its own share of `trace(AᵀA)`), and the tiny ridge. The fit inside the pipeline
-//! also corrects the registration the samples were measured through ([`super::axis_joint`]).
+//! [`super::bernstein`]: normal equations gathered from weighted moments (`moments.rs`: products
+//! of the bases of `f` and `g_k`, times `a_k` or `a_k a_l`, are moments of higher degree), one
+//! Cholesky factorisation for all six outputs, the relative smoothness penalty applied to the net
+//! of `f` (third differences) and of each `g_k` (first differences, [`AXIS_PENALTY_ORDER`])
+//! separately (each block's weight relative to its own share of `trace(AᵀA)`), and the tiny ridge.
+//! The fit inside the pipeline also corrects the registration the samples were measured through
+//! ([`super::axis_joint`]).
 //!
 //! # Orientation range
 //! Extrapolation in orientation is refused like extrapolation in space: the model stores the cone
@@ -23,17 +25,17 @@
 //! fitted axis from it), and [`AxisBernsteinModel::eval`] is `None` for a position outside the box
 //! or an axis outside the cone.
 
-use faer::linalg::matmul::matmul;
-use faer::{Accum, Mat, MatRef, Par, Side};
+use faer::{Mat, Side};
 use nalgebra::{Point3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::str::FromStr;
 
 use super::bernstein::{
-    BLOCK_ROWS, MAX_BASIS, PENALTY_ORDER, add_penalty_at, basis, check_box_and_coefficients,
-    difference_gram, fit_box, join_outputs, split_outputs,
+    MAX_BASIS, PENALTY_ORDER, add_penalty_at, basis, check_box_and_coefficients, difference_gram,
+    fit_box, join_outputs, split_outputs,
 };
+use super::moments::{AxisReach, BernsteinMoments};
 use super::{Aabb, ErrorSample, FitOptions, MAX_DEGREE, ModelSpec};
 use crate::{Error, Result};
 
@@ -342,7 +344,10 @@ impl AxisBernsteinModel {
                 need: 1,
                 got: 0,
             })?;
-        let coef = AxisNormalEquations::accumulate(spec, &bounds, samples.iter()).solve(options)?;
+        let reach = Some(AxisReach::of(spec));
+        let coef = BernsteinMoments::accumulate_with_axes(spec.degree, reach, &bounds, samples)?
+            .axis_normal_equations(spec)?
+            .solve(options)?;
         Self::from_parts(spec, bounds, cone, coef)
     }
 
@@ -442,13 +447,17 @@ pub(crate) struct AxisNormalEquations {
 }
 
 impl AxisNormalEquations {
-    /// Sums the normal equations of `samples` in blocks of [`BLOCK_ROWS`] rows, each row and its
-    /// outputs scaled by `√w`.
+    /// Sums the normal equations of `samples` densely, in blocks of `BLOCK_ROWS` rows, each row
+    /// and its outputs scaled by `√w`: the reference the moments (`moments.rs`) are tested against.
+    #[cfg(test)]
     pub(crate) fn accumulate<'a>(
         spec: AxisModelSpec,
         bounds: &Aabb,
         samples: impl Iterator<Item = &'a ErrorSample>,
     ) -> Self {
+        use super::bernstein::BLOCK_ROWS;
+        use faer::linalg::matmul::matmul;
+        use faer::{Accum, MatRef, Par};
         let m = spec.parameter_count();
         let mut gram = Mat::<f64>::zeros(m, m);
         let mut rhs = Mat::<f64>::zeros(m, 6);
@@ -486,24 +495,15 @@ impl AxisNormalEquations {
         AxisNormalEquations { spec, gram, rhs, n }
     }
 
-    /// `self − other`.
-    pub(crate) fn minus(&self, other: &AxisNormalEquations) -> AxisNormalEquations {
-        AxisNormalEquations {
-            spec: self.spec,
-            gram: &self.gram - &other.gram,
-            rhs: &self.rhs - &other.rhs,
-            n: self.n.saturating_sub(other.n),
-        }
+    /// `AᵀWA` and `AᵀWY`.
+    #[cfg(test)]
+    pub(crate) fn parts(&self) -> (&Mat<f64>, &Mat<f64>) {
+        (&self.gram, &self.rhs)
     }
 
-    /// `self + other`.
-    pub(crate) fn plus(&self, other: &AxisNormalEquations) -> AxisNormalEquations {
-        AxisNormalEquations {
-            spec: self.spec,
-            gram: &self.gram + &other.gram,
-            rhs: &self.rhs + &other.rhs,
-            n: self.n + other.n,
-        }
+    /// `AᵀWY`.
+    pub(crate) fn rhs(&self) -> &Mat<f64> {
+        &self.rhs
     }
 
     /// A system from its sums (`gram` `m × m`, `rhs` `m × 6`, `n` samples).

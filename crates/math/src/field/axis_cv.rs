@@ -7,15 +7,17 @@
 //! combined score) decides between them: an axis model has more parameters than the position-only
 //! model of its degree, so data without orientation dependence keep a position-only model.
 //!
-//! As for the Bernstein candidates, the weighted normal equations of each fold are accumulated
-//! once ([`AxisNormalEquations`]) and the training system of fold `f` is `total − fold f`, so `k`
-//! folds cost one pass over the data and `k` factorisations. Held-out samples are evaluated with
+//! As for the Bernstein candidates, the weighted moments of each fold are accumulated once, in the
+//! same pass as theirs (`moments.rs`: with the axis terms of every axis candidate), and the
+//! training system of fold `f` is `total − fold f`, so `k` folds cost one pass over the data and
+//! `k` factorisations. Held-out samples are evaluated with
 //! [`AxisBernsteinModel::eval_unbounded`] on the box of all samples (a held-out axis may lie
 //! outside a fold's cone, as a held-out position may lie outside a KD-tree fold's cells).
 
 use std::ops::Range;
 
-use super::axis::{AxisBernsteinModel, AxisCone, AxisModelSpec, AxisNormalEquations};
+use super::axis::{AxisBernsteinModel, AxisCone, AxisModelSpec};
+use super::cv::{FoldMoments, held_out, sum_over_folds};
 use super::{Aabb, ErrorSample, FitOptions, ModelSpec, residual_after};
 use crate::{Error, Result};
 
@@ -52,9 +54,11 @@ pub fn axis_candidates(samples: &[ErrorSample]) -> Vec<ModelSpec> {
 }
 
 /// Sums of held-out residuals (position mm, orientation deg) of one orientation-aware candidate
-/// over `folds`, and its parameter count (module docs).
+/// over `folds`, and its parameter count (module docs); each fold's training system from the
+/// moments (`moments`, accumulated with the axis terms of `spec`): `total − fold`.
 pub(crate) fn score_axis(
     spec: AxisModelSpec,
+    moments: &FoldMoments,
     samples: &[ErrorSample],
     folds: &[Vec<Range<usize>>],
     bbox: &Aabb,
@@ -69,28 +73,20 @@ pub(crate) fn score_axis(
         need: 1,
         got: 0,
     })?;
-    let held_out = |fold: &[Range<usize>]| {
-        fold.iter()
-            .flat_map(|r| samples.get(r.clone()).unwrap_or(&[]).iter())
-            .collect::<Vec<_>>()
-    };
-    let systems: Vec<AxisNormalEquations> = folds
-        .iter()
-        .map(|f| AxisNormalEquations::accumulate(spec, bbox, held_out(f).into_iter()))
-        .collect();
-    let mut total = AxisNormalEquations::accumulate(spec, bbox, [].into_iter());
-    for s in &systems {
-        total = total.plus(s);
-    }
-    let (mut sp, mut so) = (0.0, 0.0);
-    for (fold, sys) in folds.iter().zip(&systems) {
-        let coef = total.minus(sys).solve(options)?;
+    let (sp, so, _) = sum_over_folds(folds, |f, fold| {
+        let own = moments.folds.get(f).ok_or(Error::InvalidModel {
+            reason: "a fold without moments".into(),
+        })?;
+        let coef = moments
+            .total
+            .minus(own)?
+            .axis_normal_equations(spec)?
+            .solve(options)?;
         let model = AxisBernsteinModel::from_parts(spec, *bbox, cone, coef)?;
-        for s in held_out(fold) {
-            let (p, o) = residual_after(s, &model.eval_unbounded(&s.p, &s.a));
-            sp += p;
-            so += o;
-        }
-    }
+        let residuals = held_out(samples, fold)
+            .map(|s| residual_after(s, &model.eval_unbounded(&s.p, &s.a)))
+            .collect();
+        Ok(((), residuals))
+    })?;
     Ok((sp, so, spec.parameter_count()))
 }

@@ -17,17 +17,18 @@
 //! output `k`, so no data tell `F_B`'s offset along the coil from the field's mean isotropic axis
 //! term (the registration keeps it). `ε` is observable: its `r_x`, `r_y` parts are not axis terms.
 //!
-//! The solve eliminates the model: with `H` the regularised Gram matrix of [`AxisNormalEquations`]
-//! (the same penalty and ridge as a plain fit) and `B` the columns of the offsets, the offsets
+//! The solve eliminates the model: with `H` the regularised Gram matrix of a plain fit (the same
+//! penalty and ridge; its normal equations and the offsets' products `AᵀWB` from weighted moments,
+//! `moments.rs`) and `B` the columns of the offsets, the offsets
 //! solve the Schur complement `(BᵀWB − BᵀWA·H⁻¹·AᵀWB)·x = BᵀWy − BᵀWA·H⁻¹·AᵀWy`, a 2×2 and a
 //! 3×3 system, and the coefficients are `H⁻¹·AᵀW(y − B·x)`: one factorisation.
 
-use faer::linalg::matmul::matmul;
-use faer::{Accum, Mat, MatRef, Par};
+use faer::Mat;
 use nalgebra::UnitQuaternion;
 
-use super::axis::{AxisBernsteinModel, AxisCone, AxisModelSpec, AxisNormalEquations, design_row};
-use super::bernstein::{BLOCK_ROWS, fit_box};
+use super::axis::{AxisBernsteinModel, AxisCone, AxisModelSpec};
+use super::bernstein::fit_box;
+use super::moments::{AxisReach, BernsteinMoments, axis_design_products};
 use super::{ErrorSample, FitOptions};
 use crate::{Error, Result};
 
@@ -44,13 +45,16 @@ pub struct RegistrationOffsets {
 
 /// Columns of the right-hand side per row: 6 outputs, `R[o][0..2]` for each position output
 /// (the `u` columns), `R[0..3][o]` for each rotation output (the `ε` columns).
-const Z_COLS: usize = 6 + 3 * 2 + 3 * 3;
+const Z_COLS: usize = 6 + OFFSET_COLS;
+
+/// The offset columns per row: `u_x`, `u_y` of each position output, `ε` of each rotation output.
+const OFFSET_COLS: usize = 3 * 2 + 3 * 3;
 
 /// The offset columns of one sample with measured rotation `q`, after its six outputs.
-fn offset_columns(q: &UnitQuaternion<f64>) -> [f64; Z_COLS - 6] {
+fn offset_columns(q: &UnitQuaternion<f64>) -> [f64; OFFSET_COLS] {
     let r = q.to_rotation_matrix();
     let r = r.matrix();
-    let mut z = [0.0; Z_COLS - 6];
+    let mut z = [0.0; OFFSET_COLS];
     for o in 0..3 {
         z[2 * o] = r[(o, 0)];
         z[2 * o + 1] = r[(o, 1)];
@@ -89,42 +93,45 @@ pub fn fit_with_registration(
         got: 0,
     })?;
     let m = spec.parameter_count();
-    let mut gram = Mat::<f64>::zeros(m, m);
-    let mut atz = Mat::<f64>::zeros(m, Z_COLS);
-    let mut ztz = Mat::<f64>::zeros(Z_COLS, Z_COLS);
-    let mut a = vec![0.0; BLOCK_ROWS * m];
-    let mut z = vec![0.0; BLOCK_ROWS * Z_COLS];
-    let mut flush = |rows: usize, a: &[f64], z: &[f64]| {
-        if rows > 0 {
-            let ab = MatRef::from_row_major_slice(&a[..rows * m], rows, m);
-            let zb = MatRef::from_row_major_slice(&z[..rows * Z_COLS], rows, Z_COLS);
-            matmul(gram.as_mut(), Accum::Add, ab.transpose(), ab, 1.0, Par::Seq);
-            matmul(atz.as_mut(), Accum::Add, ab.transpose(), zb, 1.0, Par::Seq);
-            matmul(ztz.as_mut(), Accum::Add, zb.transpose(), zb, 1.0, Par::Seq);
-        }
+    // AᵀWA and AᵀWy from the moments (moments.rs), AᵀW·offsets likewise; ZᵀWZ (21 × 21) directly.
+    let reach = Some(AxisReach::of(spec));
+    let system = BernsteinMoments::accumulate_with_axes(spec.degree, reach, &bounds, samples)?
+        .axis_normal_equations(spec)?;
+    let rotation_of = |i: usize| {
+        rotations
+            .get(i)
+            .copied()
+            .unwrap_or_else(UnitQuaternion::identity)
     };
-    let mut rows = 0;
+    let offsets =
+        axis_design_products::<OFFSET_COLS, { 3 * OFFSET_COLS }>(spec, &bounds, samples, |i| {
+            offset_columns(&rotation_of(i))
+        });
+    let outputs = system.rhs();
+    let atz = Mat::<f64>::from_fn(m, Z_COLS, |i, j| {
+        if j < 6 {
+            outputs[(i, j)]
+        } else {
+            offsets[(i, j - 6)]
+        }
+    });
+    let mut ztz = Mat::<f64>::zeros(Z_COLS, Z_COLS);
     for (s, q) in samples.iter().zip(rotations) {
-        let sw = s.w.sqrt();
-        if let (Some(arow), Some(zrow)) = (
-            a.get_mut(rows * m..(rows + 1) * m),
-            z.get_mut(rows * Z_COLS..(rows + 1) * Z_COLS),
-        ) {
-            design_row(&spec, &bounds, &s.p, &s.a).for_each(|i, v| arow[i] = sw * v);
-            let offsets = offset_columns(q);
-            for (zo, v) in zrow.iter_mut().zip(s.outputs().into_iter().chain(offsets)) {
-                *zo = sw * v;
+        let mut z = [0.0; Z_COLS];
+        z[..6].copy_from_slice(&s.outputs());
+        z[6..].copy_from_slice(&offset_columns(q));
+        for (k, zk) in z.iter().enumerate() {
+            let wz = s.w * zk;
+            for (l, zl) in z.iter().enumerate().skip(k) {
+                ztz[(k, l)] += wz * zl;
             }
         }
-        rows += 1;
-        if rows == BLOCK_ROWS {
-            flush(rows, &a, &z);
-            rows = 0;
+    }
+    for k in 0..Z_COLS {
+        for l in 0..k {
+            ztz[(k, l)] = ztz[(l, k)];
         }
     }
-    flush(rows, &a, &z);
-    let rhs = Mat::<f64>::from_fn(m, 6, |i, j| atz[(i, j)]);
-    let system = AxisNormalEquations::from_sums(spec, gram, rhs, samples.len());
     let llt = system.regularised(options)?;
     // X = H⁻¹·AᵀWZ: the plain solution (columns 0..6) and the offsets' responses.
     let x = faer::linalg::solvers::Solve::solve(&llt, atz.as_ref());

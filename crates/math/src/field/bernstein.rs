@@ -47,6 +47,7 @@ pub const MIN_AXIS_WIDTH_MM: f64 = 1.0;
 pub(crate) const PENALTY_ORDER: usize = 3;
 
 /// Rows of the design matrix built at a time while accumulating the normal equations.
+#[cfg(test)]
 pub(crate) const BLOCK_ROWS: usize = 512;
 
 pub(crate) const MAX_BASIS: usize = MAX_DEGREE as usize + 1;

@@ -43,10 +43,11 @@
 
 use std::ops::Range;
 
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::bernstein::fit_box;
-use super::moments::BernsteinMoments;
+use super::moments::{AxisReach, BernsteinMoments};
 use super::{
     ErrorField, ErrorSample, FitOptions, KdTreeModel, KdTreeOptions, ModelSpec, residual_after,
 };
@@ -200,12 +201,24 @@ fn cross_validate_each(
     let max_degree = specs
         .iter()
         .filter_map(|s| match s {
-            ModelSpec::Bernstein { degree } => Some(*degree),
-            _ => None,
+            ModelSpec::Bernstein { degree } | ModelSpec::BernsteinAxis { degree, .. } => {
+                Some(*degree)
+            }
+            ModelSpec::KdTree(_) => None,
         })
         .max();
+    let reach = AxisReach::of_all(specs.iter().filter_map(|s| match *s {
+        ModelSpec::BernsteinAxis {
+            degree,
+            axis_degree,
+        } => Some(super::AxisModelSpec {
+            degree,
+            axis_degree,
+        }),
+        _ => None,
+    }));
     let moments = match max_degree {
-        Some(d) => Some(FoldMoments::accumulate(d, samples, &ranges, &bbox)?),
+        Some(d) => Some(FoldMoments::accumulate(d, reach, samples, &ranges, &bbox)?),
         None => None,
     };
     let shared = Shared {
@@ -215,7 +228,7 @@ fn cross_validate_each(
         moments: moments.as_ref(),
     };
     Ok(options
-        .iter()
+        .par_iter()
         .map(|o| shared.report(specs, folds, o))
         .collect())
 }
@@ -237,31 +250,40 @@ impl Shared<'_> {
             let (p, o) = residual_after(s, &[0.0; 6]);
             (acc.0 + p, acc.1 + o)
         });
-        let mut scores = Vec::new();
-        let mut first_error = None;
-        for spec in specs {
-            let result = match spec {
+        let no_moments = || Error::InvalidModel {
+            reason: "no Bernstein moments for a Bernstein candidate".into(),
+        };
+        // Every candidate at once (rayon); the report takes them in the order given.
+        let results: Vec<Result<(f64, f64, usize)>> = specs
+            .par_iter()
+            .map(|spec| match spec {
                 ModelSpec::Bernstein { degree } => match self.moments {
                     Some(m) => score_bernstein(*degree, m, samples, ranges, bbox, options),
-                    None => Err(Error::InvalidModel {
-                        reason: "no Bernstein moments for a Bernstein candidate".into(),
-                    }),
+                    None => Err(no_moments()),
                 },
                 ModelSpec::KdTree(o) => score_kdtree(o, samples, ranges),
                 ModelSpec::BernsteinAxis {
                     degree,
                     axis_degree,
-                } => super::axis_cv::score_axis(
-                    super::AxisModelSpec {
-                        degree: *degree,
-                        axis_degree: *axis_degree,
-                    },
-                    samples,
-                    ranges,
-                    bbox,
-                    options,
-                ),
-            };
+                } => match self.moments {
+                    Some(m) => super::axis_cv::score_axis(
+                        super::AxisModelSpec {
+                            degree: *degree,
+                            axis_degree: *axis_degree,
+                        },
+                        m,
+                        samples,
+                        ranges,
+                        bbox,
+                        options,
+                    ),
+                    None => Err(no_moments()),
+                },
+            })
+            .collect();
+        let mut scores = Vec::new();
+        let mut first_error = None;
+        for (spec, result) in specs.iter().zip(results) {
             match result {
                 Ok((p, o, parameters)) => scores.push(CvScore {
                     spec: *spec,
@@ -291,45 +313,75 @@ impl Shared<'_> {
     }
 }
 
-/// Every fold's weighted Bernstein moments and their total, at one degree (`moments.rs`).
-struct FoldMoments {
-    folds: Vec<BernsteinMoments>,
-    total: BernsteinMoments,
+/// Every fold's weighted Bernstein moments (with the axis candidates' axis terms) and their total,
+/// at one degree (`moments.rs`).
+pub(crate) struct FoldMoments {
+    pub(crate) folds: Vec<BernsteinMoments>,
+    pub(crate) total: BernsteinMoments,
 }
 
 impl FoldMoments {
-    /// One pass over the samples: `(2N+1)³ + 6(N+1)³` multiply-adds each.
+    /// One pass over the samples: `(2N+1)³ + 6(N+1)³` multiply-adds each, and those of the axis
+    /// terms within `axes`. The folds are summed at once (rayon), each block by block in time
+    /// order and the total in fold order, so the sums do not depend on the number of threads.
     fn accumulate(
         degree: u32,
+        axes: Option<AxisReach>,
         samples: &[ErrorSample],
         folds: &[Vec<Range<usize>>],
         bbox: &super::Aabb,
     ) -> Result<FoldMoments> {
-        let mut total = BernsteinMoments::accumulate(degree, bbox, &[])?;
-        let mut out = Vec::with_capacity(folds.len());
-        for fold in folds {
-            let mut m = BernsteinMoments::accumulate(degree, bbox, &[])?;
-            for r in fold {
-                m = m.plus(&BernsteinMoments::accumulate(
-                    degree,
-                    bbox,
-                    samples.get(r.clone()).unwrap_or(&[]),
-                )?)?;
-            }
-            total = total.plus(&m)?;
-            out.push(m);
-        }
+        let zero = || BernsteinMoments::accumulate_with_axes(degree, axes, bbox, &[]);
+        let out = folds
+            .par_iter()
+            .map(|fold| {
+                fold.iter().try_fold(zero()?, |m, r| {
+                    let block = samples.get(r.clone()).unwrap_or(&[]);
+                    m.plus(&BernsteinMoments::accumulate_with_axes(
+                        degree, axes, bbox, block,
+                    )?)
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let total = out.iter().try_fold(zero()?, |t, m| t.plus(m))?;
         Ok(FoldMoments { folds: out, total })
     }
 }
 
 /// The samples of one fold's blocks.
-fn held_out<'a>(
+pub(crate) fn held_out<'a>(
     samples: &'a [ErrorSample],
     fold: &'a [Range<usize>],
 ) -> impl Iterator<Item = &'a ErrorSample> {
     fold.iter()
         .flat_map(|r| samples.get(r.clone()).unwrap_or(&[]).iter())
+}
+
+/// Sums of the held-out residuals (position mm, orientation deg) over `folds`, with what each
+/// fold's `score` returned beside its residuals (in held-out order). The folds run at once
+/// (rayon); the sums are taken afterwards in fold and sample order, the order of a single thread,
+/// so they are the same numbers on any number of threads. The first fold's error (in fold order)
+/// is returned.
+pub(crate) fn sum_over_folds<T: Send>(
+    folds: &[Vec<Range<usize>>],
+    score: impl Fn(usize, &[Range<usize>]) -> Result<(T, Vec<(f64, f64)>)> + Sync,
+) -> Result<(f64, f64, Vec<T>)> {
+    let per_fold: Vec<Result<(T, Vec<(f64, f64)>)>> = folds
+        .par_iter()
+        .enumerate()
+        .map(|(f, fold)| score(f, fold))
+        .collect();
+    let (mut sp, mut so) = (0.0, 0.0);
+    let mut extra = Vec::with_capacity(per_fold.len());
+    for r in per_fold {
+        let (t, residuals) = r?;
+        for (p, o) in residuals {
+            sp += p;
+            so += o;
+        }
+        extra.push(t);
+    }
+    Ok((sp, so, extra))
 }
 
 /// Sums of held-out residuals (position mm, orientation deg) and the parameter count of Bernstein
@@ -342,19 +394,20 @@ fn score_bernstein(
     bbox: &super::Aabb,
     options: &FitOptions,
 ) -> Result<(f64, f64, usize)> {
-    let (mut sp, mut so) = (0.0, 0.0);
-    for (fold, m) in folds.iter().zip(&moments.folds) {
+    let (sp, so, _) = sum_over_folds(folds, |f, fold| {
+        let own = moments.folds.get(f).ok_or(Error::InvalidModel {
+            reason: "a fold without moments".into(),
+        })?;
         let model = moments
             .total
-            .minus(m)?
+            .minus(own)?
             .normal_equations(degree)?
             .solve(bbox, options)?;
-        for s in held_out(samples, fold) {
-            let (p, o) = residual_after(s, &model.eval_unbounded(&s.p));
-            sp += p;
-            so += o;
-        }
-    }
+        let residuals = held_out(samples, fold)
+            .map(|s| residual_after(s, &model.eval_unbounded(&s.p)))
+            .collect();
+        Ok(((), residuals))
+    })?;
     Ok((sp, so, (degree as usize + 1).pow(3)))
 }
 
@@ -376,9 +429,8 @@ fn score_kdtree(
     samples: &[ErrorSample],
     folds: &[Vec<Range<usize>>],
 ) -> Result<(f64, f64, usize)> {
-    let (mut sp, mut so, mut params) = (0.0, 0.0, 0usize);
     let in_fold = fold_membership(samples.len(), folds);
-    for (f, fold) in folds.iter().enumerate() {
+    let (sp, so, leaves) = sum_over_folds(folds, |f, fold| {
         let train: Vec<ErrorSample> = samples
             .iter()
             .zip(&in_fold)
@@ -386,13 +438,12 @@ fn score_kdtree(
             .map(|(s, _)| *s)
             .collect();
         let model = KdTreeModel::fit(options, &train)?;
-        params += 4 * model.leaf_count();
-        for s in held_out(samples, fold) {
-            let (p, o) = residual_after(s, &model.eval_unbounded(&s.p));
-            sp += p;
-            so += o;
-        }
-    }
+        let residuals = held_out(samples, fold)
+            .map(|s| residual_after(s, &model.eval_unbounded(&s.p)))
+            .collect();
+        Ok((model.leaf_count(), residuals))
+    })?;
+    let params: usize = leaves.iter().map(|l| 4 * l).sum();
     Ok((sp, so, params / folds.len().max(1)))
 }
 

@@ -15,6 +15,7 @@
 //! minus the fold's own moments.
 
 use super::FitOptions;
+use super::axis::{AxisModelSpec, AxisNormalEquations, MAX_AXIS_DEGREE};
 use super::bernstein::{BINOMIAL, BernsteinModel, MAX_WIDE_BASIS, NormalEquations, basis};
 use super::{Aabb, ErrorSample, MAX_DEGREE};
 use crate::{Error, Result};
@@ -75,7 +76,198 @@ fn reduce_cube(cube: &[f64], c: usize, r: usize, width: usize, e: &[f64]) -> Vec
     cur
 }
 
-/// Weighted moments of a set of samples on a box, for Bernstein degrees up to `max_degree`.
+/// The reach of [`BernsteinMoments`] for orientation-aware models `bernstein:N+axis:M`
+/// (`axis.rs`): the largest axis degree `M` and the largest `N + M` served.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) struct AxisReach {
+    /// The largest axis degree `M` served.
+    pub(crate) axis_degree: u32,
+    /// The largest `N + M` served (the degree of the `f`–`g_k` cross moments).
+    pub(crate) cross_degree: u32,
+}
+
+impl AxisReach {
+    /// The reach of one spec.
+    pub(crate) fn of(spec: AxisModelSpec) -> AxisReach {
+        AxisReach {
+            axis_degree: spec.axis_degree,
+            cross_degree: spec.degree + spec.axis_degree,
+        }
+    }
+
+    /// The reach of every spec of `specs` together (`None` for none).
+    pub(crate) fn of_all(specs: impl IntoIterator<Item = AxisModelSpec>) -> Option<AxisReach> {
+        specs
+            .into_iter()
+            .map(AxisReach::of)
+            .reduce(|a, b| AxisReach {
+                axis_degree: a.axis_degree.max(b.axis_degree),
+                cross_degree: a.cross_degree.max(b.cross_degree),
+            })
+    }
+}
+
+/// The moments of the axis terms `a_k g_k(p)` of an orientation-aware model (module docs).
+#[derive(Clone, Debug, PartialEq)]
+struct AxisMoments {
+    /// The largest axis degree `M` served.
+    axis_degree: usize,
+    /// The degree `C` of `cross`: the largest `N + M` served.
+    cross_degree: usize,
+    /// `Σ w a_k B_{C,a} B_{C,b} B_{C,c}`, `(C+1)³ × 3`.
+    cross: Vec<f64>,
+    /// `Σ w a_k a_l B_{2M,a} B_{2M,b} B_{2M,c}`, `(2M+1)³ × 6` (`kl` = xx, xy, xz, yy, yz, zz).
+    gram: Vec<f64>,
+    /// `Σ w a_k y_o B_{M,j} B_{M,k} B_{M,l}`, `(M+1)³ × 18` (index `6k + o`).
+    rhs: Vec<f64>,
+}
+
+/// The index of the axis product `a_k a_l` in [`AxisMoments::gram`]'s width.
+fn pair_index(k: usize, l: usize) -> usize {
+    let (k, l) = (k.min(l), k.max(l));
+    [[0, 1, 2], [1, 3, 4], [2, 4, 5]][k][l]
+}
+
+/// `cube[((a·d1 + b)·d1 + c)·W + o] += b[0][a]·b[1][b]·b[2][c]·y[o]` over a cube of side `d1`.
+#[inline]
+fn add_outer<const W: usize>(
+    cube: &mut [f64],
+    d1: usize,
+    b: &[[f64; MAX_MOMENT_BASIS]; 3],
+    y: &[f64; W],
+) {
+    for (a, plane) in cube.chunks_exact_mut(d1 * d1 * W).enumerate() {
+        let ba = b[0][a];
+        for (bb, line) in plane.chunks_exact_mut(d1 * W).enumerate() {
+            let bab = ba * b[1][bb];
+            for (cell, bc) in line.chunks_exact_mut(W).zip(&b[2][..d1]) {
+                let f = bab * bc;
+                for (c, yo) in cell.iter_mut().zip(y) {
+                    *c += f * yo;
+                }
+            }
+        }
+    }
+}
+
+/// The per-axis basis values of degree `n` at the normalised position of `p` in `bounds`.
+fn basis_at(n: usize, bounds: &Aabb, p: &nalgebra::Point3<f64>) -> [[f64; MAX_MOMENT_BASIS]; 3] {
+    let mut b = [[0.0; MAX_MOMENT_BASIS]; 3];
+    for (i, bi) in b.iter_mut().enumerate() {
+        basis(
+            n,
+            (p[i] - bounds.min[i]) / (bounds.max[i] - bounds.min[i]),
+            bi,
+        );
+    }
+    b
+}
+
+impl AxisMoments {
+    fn zeros(reach: AxisReach) -> AxisMoments {
+        let (m, c) = (reach.axis_degree as usize, reach.cross_degree as usize);
+        AxisMoments {
+            axis_degree: m,
+            cross_degree: c,
+            cross: vec![0.0; (c + 1).pow(3) * 3],
+            gram: vec![0.0; (2 * m + 1).pow(3) * 6],
+            rhs: vec![0.0; (m + 1).pow(3) * 18],
+        }
+    }
+
+    /// Adds one sample: `(C+1)³·3 + (2M+1)³·6 + (M+1)³·18` multiply-adds.
+    fn add(&mut self, bounds: &Aabb, s: &ErrorSample) {
+        let (m, c) = (self.axis_degree, self.cross_degree);
+        let a = [s.a.x, s.a.y, s.a.z];
+        let wa = a.map(|ak| s.w * ak);
+        add_outer(&mut self.cross, c + 1, &basis_at(c, bounds, &s.p), &wa);
+        let waa = [
+            wa[0] * a[0],
+            wa[0] * a[1],
+            wa[0] * a[2],
+            wa[1] * a[1],
+            wa[1] * a[2],
+            wa[2] * a[2],
+        ];
+        add_outer(
+            &mut self.gram,
+            2 * m + 1,
+            &basis_at(2 * m, bounds, &s.p),
+            &waa,
+        );
+        let y = s.outputs();
+        let way: [f64; 18] = std::array::from_fn(|i| wa[i / 6] * y[i % 6]);
+        add_outer(&mut self.rhs, m + 1, &basis_at(m, bounds, &s.p), &way);
+    }
+
+    fn combine(&self, other: &AxisMoments, sign: f64) -> Option<AxisMoments> {
+        if (self.axis_degree, self.cross_degree) != (other.axis_degree, other.cross_degree) {
+            return None;
+        }
+        let add = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x + sign * y).collect();
+        Some(AxisMoments {
+            axis_degree: self.axis_degree,
+            cross_degree: self.cross_degree,
+            cross: add(&self.cross, &other.cross),
+            gram: add(&self.gram, &other.gram),
+            rhs: add(&self.rhs, &other.rhs),
+        })
+    }
+}
+
+/// `cube` (side `big + 1`, width `width`) reduced to side `n + 1` by degree elevation (itself when
+/// `n == big`).
+fn at_degree(cube: &[f64], big: usize, n: usize, width: usize) -> Vec<f64> {
+    if n == big {
+        cube.to_vec()
+    } else {
+        reduce_cube(cube, big + 1, n + 1, width, &elevation(n, big))
+    }
+}
+
+/// `ratio[i][j] = C(p,i) C(q,j) / C(p+q,i+j)`, row-major `(p+1) × (q+1)`.
+fn product_ratios(p: usize, q: usize) -> Vec<f64> {
+    let q1 = q + 1;
+    let mut ratio = vec![0.0; (p + 1) * q1];
+    for i in 0..=p {
+        for j in 0..=q {
+            ratio[i * q1 + j] = binomial(p, i) * binomial(q, j) / binomial(p + q, i + j);
+        }
+    }
+    ratio
+}
+
+/// Writes the Gram block of the degree-`p` basis (rows from `row0`) against the degree-`q` basis
+/// (columns from `col0`), and its transpose when `mirror`, gathered from `cube` (side `p + q + 1`,
+/// width `width`, component `comp`): `B_{p,i} B_{q,j} = C(p,i) C(q,j) / C(p+q,i+j) · B_{p+q,i+j}`.
+#[allow(clippy::too_many_arguments)]
+fn gather_block(
+    gram: &mut faer::Mat<f64>,
+    (row0, col0): (usize, usize),
+    (p, q): (usize, usize),
+    cube: &[f64],
+    width: usize,
+    comp: usize,
+    mirror: bool,
+) {
+    let (p1, q1, g1) = (p + 1, q + 1, p + q + 1);
+    let ratio = product_ratios(p, q);
+    for r in 0..p1 * p1 * p1 {
+        let (i, j, k) = (r / (p1 * p1), (r / p1) % p1, r % p1);
+        for c in 0..q1 * q1 * q1 {
+            let (a, b, d) = (c / (q1 * q1), (c / q1) % q1, c % q1);
+            let f = ratio[i * q1 + a] * ratio[j * q1 + b] * ratio[k * q1 + d];
+            let v = f * cube[(((i + a) * g1 + (j + b)) * g1 + (k + d)) * width + comp];
+            gram[(row0 + r, col0 + c)] = v;
+            if mirror {
+                gram[(col0 + c, row0 + r)] = v;
+            }
+        }
+    }
+}
+
+/// Weighted moments of a set of samples on a box, for Bernstein degrees up to `max_degree` and,
+/// when asked for, the axis terms of orientation-aware models within an [`AxisReach`].
 #[derive(Clone, Debug, PartialEq)]
 pub struct BernsteinMoments {
     max_degree: usize,
@@ -84,6 +276,8 @@ pub struct BernsteinMoments {
     gram: Vec<f64>,
     /// `Σ w y_o B_{N,j} B_{N,k} B_{N,l}`, `(N+1)³ × 6`.
     rhs: Vec<f64>,
+    /// The axis terms' moments (orientation-aware models only).
+    axis: Option<AxisMoments>,
     /// Samples summed.
     count: usize,
 }
@@ -92,16 +286,37 @@ impl BernsteinMoments {
     /// Sums the moments of `samples` (weights `w`) normalised over `bounds`, for degrees up to
     /// `max_degree` (1..=8).
     pub fn accumulate(max_degree: u32, bounds: &Aabb, samples: &[ErrorSample]) -> Result<Self> {
+        Self::accumulate_with_axes(max_degree, None, bounds, samples)
+    }
+
+    /// [`Self::accumulate`], and with `axes` the moments of the axis terms within that reach
+    /// (module docs), for the orientation-aware models `bernstein:N+axis:M` with `N ≤ max_degree`,
+    /// `M ≤ axes.axis_degree`, `N + M ≤ axes.cross_degree` (each sample's axis `a`).
+    pub(crate) fn accumulate_with_axes(
+        max_degree: u32,
+        axes: Option<AxisReach>,
+        bounds: &Aabb,
+        samples: &[ErrorSample],
+    ) -> Result<Self> {
         if !(1..=MAX_DEGREE).contains(&max_degree) {
             return Err(Error::BadModelSpec {
                 input: format!("bernstein:{max_degree}"),
                 reason: "degree is not in 1..=8".into(),
             });
         }
+        if let Some(r) = axes
+            && (r.axis_degree > MAX_AXIS_DEGREE || r.cross_degree > 2 * MAX_DEGREE)
+        {
+            return Err(Error::BadModelSpec {
+                input: format!("axis:{} (cross degree {})", r.axis_degree, r.cross_degree),
+                reason: format!("axis degrees up to {MAX_AXIS_DEGREE} are served"),
+            });
+        }
         let n = max_degree as usize;
         let (n1, g1) = (n + 1, 2 * n + 1);
         let mut gram = vec![0.0; g1 * g1 * g1];
         let mut rhs = vec![0.0; n1 * n1 * n1 * 6];
+        let mut axis = axes.map(AxisMoments::zeros);
         let mut wide = [[0.0; MAX_MOMENT_BASIS]; 3];
         let mut narrow = [[0.0; MAX_MOMENT_BASIS]; 3];
         for s in samples {
@@ -121,17 +336,9 @@ impl BernsteinMoments {
                 }
             }
             let y = s.outputs().map(|v| v * w);
-            for (j, plane) in rhs.chunks_exact_mut(n1 * n1 * 6).enumerate() {
-                let bj = narrow[0][j];
-                for (k, line) in plane.chunks_exact_mut(n1 * 6).enumerate() {
-                    let bjk = bj * narrow[1][k];
-                    for (cell, bl) in line.chunks_exact_mut(6).zip(&narrow[2][..n1]) {
-                        let f = bjk * bl;
-                        for (c, yo) in cell.iter_mut().zip(&y) {
-                            *c += f * yo;
-                        }
-                    }
-                }
+            add_outer(&mut rhs, n1, &narrow, &y);
+            if let Some(axis) = axis.as_mut() {
+                axis.add(bounds, s);
             }
         }
         Ok(BernsteinMoments {
@@ -139,6 +346,7 @@ impl BernsteinMoments {
             bounds: *bounds,
             gram,
             rhs,
+            axis,
             count: samples.len(),
         })
     }
@@ -153,22 +361,28 @@ impl BernsteinMoments {
         self.count
     }
 
-    /// `self − other` (same degree and box; the training moments of a fold).
+    /// `self − other` (same degree, reach and box; the training moments of a fold).
     pub fn minus(&self, other: &BernsteinMoments) -> Result<BernsteinMoments> {
         self.combine(other, -1.0)
     }
 
-    /// `self + other` (same degree and box).
+    /// `self + other` (same degree, reach and box).
     pub fn plus(&self, other: &BernsteinMoments) -> Result<BernsteinMoments> {
         self.combine(other, 1.0)
     }
 
     fn combine(&self, other: &BernsteinMoments, sign: f64) -> Result<BernsteinMoments> {
+        let mismatch = || Error::InvalidModel {
+            reason: "moments of different degrees or boxes cannot be combined".into(),
+        };
         if self.max_degree != other.max_degree || self.bounds != other.bounds {
-            return Err(Error::InvalidModel {
-                reason: "moments of different degrees or boxes cannot be combined".into(),
-            });
+            return Err(mismatch());
         }
+        let axis = match (&self.axis, &other.axis) {
+            (None, None) => None,
+            (Some(a), Some(b)) => Some(a.combine(b, sign).ok_or_else(mismatch)?),
+            _ => return Err(mismatch()),
+        };
         let add = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x + sign * y).collect();
         let count = if sign > 0.0 {
             self.count + other.count
@@ -180,6 +394,7 @@ impl BernsteinMoments {
             bounds: self.bounds,
             gram: add(&self.gram, &other.gram),
             rhs: add(&self.rhs, &other.rhs),
+            axis,
             count,
         })
     }
@@ -190,47 +405,109 @@ impl BernsteinMoments {
         self.normal_equations(degree)?.solve(&self.bounds, options)
     }
 
-    /// The normal equations `AᵀWA`, `AᵀWY` of degree `degree ≤ max_degree`.
-    pub(crate) fn normal_equations(&self, degree: u32) -> Result<NormalEquations> {
+    /// Checks `1 ≤ degree ≤ max_degree`.
+    fn check_degree(&self, degree: u32, input: impl FnOnce() -> String) -> Result<usize> {
         let n = degree as usize;
         if n == 0 || n > self.max_degree {
             return Err(Error::BadModelSpec {
-                input: format!("bernstein:{degree}"),
+                input: input(),
                 reason: format!("moments serve degrees 1..={}", self.max_degree),
             });
         }
+        Ok(n)
+    }
+
+    /// The normal equations `AᵀWA`, `AᵀWY` of degree `degree ≤ max_degree`.
+    pub(crate) fn normal_equations(&self, degree: u32) -> Result<NormalEquations> {
+        let n = self.check_degree(degree, || format!("bernstein:{degree}"))?;
         let big = self.max_degree;
-        let (n1, g1) = (n + 1, 2 * n + 1);
-        let moments = if n == big {
-            self.gram.clone()
-        } else {
-            reduce_cube(&self.gram, 2 * big + 1, g1, 1, &elevation(2 * n, 2 * big))
-        };
-        let rhs = if n == big {
-            self.rhs.clone()
-        } else {
-            reduce_cube(&self.rhs, big + 1, n1, 6, &elevation(n, big))
-        };
-        // ratio[i][j] = C(n,i) C(n,j) / C(2n,i+j).
-        let mut ratio = vec![0.0; n1 * n1];
-        for i in 0..n1 {
-            for j in 0..n1 {
-                ratio[i * n1 + j] = binomial(n, i) * binomial(n, j) / binomial(2 * n, i + j);
-            }
-        }
-        let m = n1 * n1 * n1;
+        let moments = at_degree(&self.gram, 2 * big, 2 * n, 1);
+        let rhs = at_degree(&self.rhs, big, n, 6);
+        let m = (n + 1).pow(3);
         let mut gram = faer::Mat::<f64>::zeros(m, m);
-        for r in 0..m {
-            let (i, j, k) = (r / (n1 * n1), (r / n1) % n1, r % n1);
-            for c in 0..m {
-                let (a, b, d) = (c / (n1 * n1), (c / n1) % n1, c % n1);
-                let f = ratio[i * n1 + a] * ratio[j * n1 + b] * ratio[k * n1 + d];
-                gram[(r, c)] = f * moments[((i + a) * g1 + (j + b)) * g1 + (k + d)];
-            }
-        }
+        gather_block(&mut gram, (0, 0), (n, n), &moments, 1, 0, false);
         let rhs = faer::Mat::<f64>::from_fn(m, 6, |r, o| rhs[r * 6 + o]);
         Ok(NormalEquations::from_parts(degree, gram, rhs, self.count))
     }
+
+    /// The normal equations of the orientation-aware model `spec` (`axis.rs`: the basis of `f`,
+    /// then `a_x`, `a_y`, `a_z` times that of `g`), gathered from the moments; refused when
+    /// `spec` is beyond the degree or the [`AxisReach`] the moments were accumulated for.
+    pub(crate) fn axis_normal_equations(&self, spec: AxisModelSpec) -> Result<AxisNormalEquations> {
+        let n = self.check_degree(spec.degree, || spec.to_string())?;
+        let axis = self
+            .axis
+            .as_ref()
+            .filter(|a| {
+                spec.axis_degree as usize <= a.axis_degree
+                    && (spec.degree + spec.axis_degree) as usize <= a.cross_degree
+            })
+            .ok_or_else(|| Error::BadModelSpec {
+                input: spec.to_string(),
+                reason: "the moments were not accumulated for these axis terms".into(),
+            })?;
+        let m = spec.axis_degree as usize;
+        let big = self.max_degree;
+        let (pn, pm) = ((n + 1).pow(3), (m + 1).pow(3));
+        let size = spec.parameter_count();
+        let mut gram = faer::Mat::<f64>::zeros(size, size);
+        let ff = at_degree(&self.gram, 2 * big, 2 * n, 1);
+        gather_block(&mut gram, (0, 0), (n, n), &ff, 1, 0, false);
+        let cross = at_degree(&axis.cross, axis.cross_degree, n + m, 3);
+        let gg = at_degree(&axis.gram, 2 * axis.axis_degree, 2 * m, 6);
+        for k in 0..3 {
+            let gk = pn + k * pm;
+            gather_block(&mut gram, (0, gk), (n, m), &cross, 3, k, true);
+            for l in k..3 {
+                let at = (gk, pn + l * pm);
+                gather_block(&mut gram, at, (m, m), &gg, 6, pair_index(k, l), l != k);
+            }
+        }
+        let rf = at_degree(&self.rhs, big, n, 6);
+        let rg = at_degree(&axis.rhs, axis.axis_degree, m, 18);
+        let rhs = faer::Mat::<f64>::from_fn(size, 6, |r, o| {
+            if r < pn {
+                rf[r * 6 + o]
+            } else {
+                let (k, j) = ((r - pn) / pm, (r - pn) % pm);
+                rg[j * 18 + k * 6 + o]
+            }
+        });
+        Ok(AxisNormalEquations::from_sums(spec, gram, rhs, self.count))
+    }
+}
+
+/// `AᵀW·Z` for the orientation-aware design `A` of `spec` on `bounds` (`axis.rs`'s coefficient
+/// order) and `W` columns `Z` per sample (`columns(i)` for sample `i`), from moments:
+/// `Σ w z B_{N,·}³` for the rows of `f` and `Σ w a_k z B_{M,·}³` for those of `g_k`, i.e.
+/// `(N+1)³·W + (M+1)³·3W` multiply-adds per sample instead of a dense row's `m·W`.
+pub(crate) fn axis_design_products<const W: usize, const W3: usize>(
+    spec: AxisModelSpec,
+    bounds: &Aabb,
+    samples: &[ErrorSample],
+    columns: impl Fn(usize) -> [f64; W],
+) -> faer::Mat<f64> {
+    debug_assert_eq!(W3, 3 * W);
+    let (n, m) = (spec.degree as usize, spec.axis_degree as usize);
+    let (n1, m1) = (n + 1, m + 1);
+    let mut f = vec![0.0; n1 * n1 * n1 * W];
+    let mut g = vec![0.0; m1 * m1 * m1 * W3];
+    for (i, s) in samples.iter().enumerate() {
+        let wz = columns(i).map(|z| s.w * z);
+        add_outer(&mut f, n1, &basis_at(n, bounds, &s.p), &wz);
+        let a = [s.a.x, s.a.y, s.a.z];
+        let waz: [f64; W3] = std::array::from_fn(|c| a[c / W] * wz[c % W]);
+        add_outer(&mut g, m1, &basis_at(m, bounds, &s.p), &waz);
+    }
+    let (pn, pm) = (n1.pow(3), m1.pow(3));
+    faer::Mat::<f64>::from_fn(spec.parameter_count(), W, |r, c| {
+        if r < pn {
+            f[r * W + c]
+        } else {
+            let (k, j) = ((r - pn) / pm, (r - pn) % pm);
+            g[j * W3 + k * W + c]
+        }
+    })
 }
 
 #[cfg(test)]
@@ -354,6 +631,125 @@ mod tests {
         assert!(max_rel_diff(a.parts().0, b.parts().0) < 1e-11);
         assert!(max_rel_diff(a.parts().1, b.parts().1) < 1e-11);
         assert_eq!(head.plus(&tail).expect("plus").count(), 400);
+    }
+
+    /// Orientation-aware samples with weights 1..3.
+    fn axis_samples(n: usize, seed: u64) -> Vec<ErrorSample> {
+        use crate::field::test_fields::{axis_samples, oriented};
+        let mut s = axis_samples(n, seed, 40.0, 0.05, oriented);
+        for (i, x) in s.iter_mut().enumerate() {
+            x.w = (1 + i % 3) as f64;
+        }
+        s
+    }
+
+    #[test]
+    fn axis_moments_give_the_dense_axis_normal_equations() {
+        let s = axis_samples(600, 31);
+        let bounds = fit_box(&s).expect("box");
+        let specs: Vec<AxisModelSpec> = [(1, 0), (2, 1), (3, 1), (4, 2), (6, 2), (3, 4)]
+            .into_iter()
+            .map(|(degree, axis_degree)| AxisModelSpec {
+                degree,
+                axis_degree,
+            })
+            .collect();
+        // Each spec from moments of its own degrees, and all from one pass at their joint reach
+        // (degree elevation).
+        let reach = AxisReach::of_all(specs.iter().copied());
+        let shared = BernsteinMoments::accumulate_with_axes(6, reach, &bounds, &s).expect("all");
+        for spec in specs {
+            let own = AxisReach::of(spec);
+            let alone = BernsteinMoments::accumulate_with_axes(spec.degree, Some(own), &bounds, &s)
+                .expect("own");
+            let dense = AxisNormalEquations::accumulate(spec, &bounds, s.iter());
+            let (g, r) = dense.parts();
+            for moments in [&alone, &shared] {
+                let from_moments = moments.axis_normal_equations(spec).expect("normal");
+                let (gm, rm) = from_moments.parts();
+                assert!(max_rel_diff(g, gm) < 1e-11, "gram, {spec}");
+                assert!(max_rel_diff(r, rm) < 1e-11, "rhs, {spec}");
+            }
+        }
+        // Beyond the reach: refused.
+        let narrow = BernsteinMoments::accumulate_with_axes(
+            4,
+            Some(AxisReach {
+                axis_degree: 1,
+                cross_degree: 5,
+            }),
+            &bounds,
+            &s,
+        )
+        .expect("narrow");
+        for (degree, axis_degree) in [(4, 2), (5, 1), (3, 3)] {
+            let spec = AxisModelSpec {
+                degree,
+                axis_degree,
+            };
+            assert!(narrow.axis_normal_equations(spec).is_err(), "{spec}");
+        }
+        assert!(
+            narrow
+                .axis_normal_equations(AxisModelSpec {
+                    degree: 4,
+                    axis_degree: 1
+                })
+                .is_ok()
+        );
+        let plain = BernsteinMoments::accumulate(4, &bounds, &s).expect("plain");
+        assert!(
+            plain
+                .axis_normal_equations(AxisModelSpec {
+                    degree: 2,
+                    axis_degree: 0
+                })
+                .is_err()
+        );
+        assert!(plain.minus(&narrow).is_err());
+    }
+
+    #[test]
+    fn axis_design_products_are_the_dense_ones() {
+        use crate::field::axis::design_row;
+        let s = axis_samples(300, 33);
+        let bounds = fit_box(&s).expect("box");
+        let spec = AxisModelSpec {
+            degree: 3,
+            axis_degree: 2,
+        };
+        let columns = |i: usize| [1.0, (i as f64 * 0.1).sin(), -0.5 * i as f64 / 300.0];
+        let fast = axis_design_products::<3, 9>(spec, &bounds, &s, columns);
+        let size = spec.parameter_count();
+        let mut dense = faer::Mat::<f64>::zeros(size, 3);
+        for (i, x) in s.iter().enumerate() {
+            let z = columns(i);
+            design_row(&spec, &bounds, &x.p, &x.a).for_each(|r, v| {
+                for (c, zc) in z.iter().enumerate() {
+                    dense[(r, c)] += x.w * v * zc;
+                }
+            });
+        }
+        assert!(max_rel_diff(&dense, &fast) < 1e-12);
+    }
+
+    #[test]
+    fn axis_fold_moments_subtract_like_the_data() {
+        let s = axis_samples(500, 32);
+        let bounds = fit_box(&s).expect("box");
+        let spec = AxisModelSpec {
+            degree: 3,
+            axis_degree: 2,
+        };
+        let reach = Some(AxisReach::of(spec));
+        let acc = |x: &[ErrorSample]| {
+            BernsteinMoments::accumulate_with_axes(4, reach, &bounds, x).expect("moments")
+        };
+        let train = acc(&s).minus(&acc(&s[..170])).expect("minus");
+        let a = train.axis_normal_equations(spec).expect("a");
+        let b = acc(&s[170..]).axis_normal_equations(spec).expect("b");
+        assert!(max_rel_diff(a.parts().0, b.parts().0) < 1e-11);
+        assert!(max_rel_diff(a.parts().1, b.parts().1) < 1e-11);
     }
 
     #[test]

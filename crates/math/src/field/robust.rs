@@ -8,6 +8,8 @@
 //! `d = √((d_pos² + d_ori²) / 2)`. A [`Loss`] turns `d` into a factor that multiplies the sample's
 //! own weight (its truth's inverse variance) in the next round.
 
+use rayon::prelude::*;
+
 use super::{
     ErrorField as _, ErrorSample, FitOptions, Model, ModelSpec, fit_model, residual_after,
 };
@@ -78,8 +80,9 @@ fn median(v: &mut [f64]) -> f64 {
 
 /// The robust factors of `samples` under `model` (one per sample, in `(0, 1]`).
 pub fn robust_factors(model: &Model, samples: &[ErrorSample], robust: &RobustOptions) -> Vec<f64> {
+    // Every sample at once (rayon; in order, so the same numbers on any number of threads).
     let res: Vec<(f64, f64)> = samples
-        .iter()
+        .par_iter()
         .map(|s| residual_after(s, &model.eval_clamped(&s.p)))
         .collect();
     let (mut pos, mut ori): (Vec<f64>, Vec<f64>) = res.iter().copied().unzip();
