@@ -737,7 +737,9 @@ pub fn held_out_residuals(
     use rayon::prelude::*;
     // The folds' fits at once (rayon); each writes only its own held-out samples, so the result
     // does not depend on the number of threads.
-    let per_fold: Vec<Result<Vec<(usize, (f64, f64))>>> = field::fold_blocks(samples.len(), folds)
+    // Per fold: (sample index, (position, orientation residual)) of its held-out samples.
+    type Residuals = Vec<(usize, (f64, f64))>;
+    let per_fold: Vec<Result<Residuals>> = field::fold_blocks(samples.len(), folds)
         .par_iter()
         .map(|fold| {
             let mut held = vec![false; samples.len()];

@@ -357,6 +357,9 @@ pub(crate) fn held_out<'a>(
         .flat_map(|r| samples.get(r.clone()).unwrap_or(&[]).iter())
 }
 
+/// What one fold of [`sum_over_folds`] returns: its extra and its held-out residuals.
+pub(crate) type FoldScore<T> = (T, Vec<(f64, f64)>);
+
 /// Sums of the held-out residuals (position mm, orientation deg) over `folds`, with what each
 /// fold's `score` returned beside its residuals (in held-out order). The folds run at once
 /// (rayon); the sums are taken afterwards in fold and sample order, the order of a single thread,
@@ -364,9 +367,9 @@ pub(crate) fn held_out<'a>(
 /// is returned.
 pub(crate) fn sum_over_folds<T: Send>(
     folds: &[Vec<Range<usize>>],
-    score: impl Fn(usize, &[Range<usize>]) -> Result<(T, Vec<(f64, f64)>)> + Sync,
+    score: impl Fn(usize, &[Range<usize>]) -> Result<FoldScore<T>> + Sync,
 ) -> Result<(f64, f64, Vec<T>)> {
-    let per_fold: Vec<Result<(T, Vec<(f64, f64)>)>> = folds
+    let per_fold: Vec<Result<FoldScore<T>>> = folds
         .par_iter()
         .enumerate()
         .map(|(f, fold)| score(f, fold))
