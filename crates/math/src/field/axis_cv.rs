@@ -74,12 +74,8 @@ pub(crate) fn score_axis(
         got: 0,
     })?;
     let (sp, so, _) = sum_over_folds(folds, |f, fold| {
-        let own = moments.folds.get(f).ok_or(Error::InvalidModel {
-            reason: "a fold without moments".into(),
-        })?;
         let coef = moments
-            .total
-            .minus(own)?
+            .training(f)?
             .axis_normal_equations(spec)?
             .solve(options)?;
         let model = AxisBernsteinModel::from_parts(spec, *bbox, cone, coef)?;

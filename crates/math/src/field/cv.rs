@@ -316,8 +316,8 @@ impl Shared<'_> {
 /// Every fold's weighted Bernstein moments (with the axis candidates' axis terms) and their total,
 /// at one degree (`moments.rs`).
 pub(crate) struct FoldMoments {
-    pub(crate) folds: Vec<BernsteinMoments>,
-    pub(crate) total: BernsteinMoments,
+    folds: Vec<BernsteinMoments>,
+    total: BernsteinMoments,
 }
 
 impl FoldMoments {
@@ -345,6 +345,14 @@ impl FoldMoments {
             .collect::<Result<Vec<_>>>()?;
         let total = out.iter().try_fold(zero()?, |t, m| t.plus(m))?;
         Ok(FoldMoments { folds: out, total })
+    }
+
+    /// The training moments of fold `f`: `total − fold f`.
+    pub(crate) fn training(&self, f: usize) -> Result<BernsteinMoments> {
+        let own = self.folds.get(f).ok_or(Error::InvalidModel {
+            reason: "a fold without moments".into(),
+        })?;
+        self.total.minus(own)
     }
 }
 
@@ -398,12 +406,8 @@ fn score_bernstein(
     options: &FitOptions,
 ) -> Result<(f64, f64, usize)> {
     let (sp, so, _) = sum_over_folds(folds, |f, fold| {
-        let own = moments.folds.get(f).ok_or(Error::InvalidModel {
-            reason: "a fold without moments".into(),
-        })?;
         let model = moments
-            .total
-            .minus(own)?
+            .training(f)?
             .normal_equations(degree)?
             .solve(bbox, options)?;
         let residuals = held_out(samples, fold)
