@@ -10,16 +10,17 @@
 //! docs of [`super::cv`], "Selection rule"), so data without orientation dependence keep a
 //! position-only model.
 //!
-//! As for the Bernstein candidates, the weighted normal equations of each fold are accumulated
-//! once ([`AxisNormalEquations`]) and the training system of fold `f` is `total − fold f`, so `k`
-//! folds cost one pass over the data and `k` factorisations. Held-out samples are evaluated with
+//! As for the Bernstein candidates, the weighted moments of each fold are accumulated once, in the
+//! same pass as theirs (`moments.rs`: with the axis terms of every axis candidate), and the
+//! training system of fold `f` is `total − fold f`, so `k` folds cost one pass over the data and
+//! `k` factorisations. Held-out samples are evaluated with
 //! [`AxisBernsteinModel::eval_unbounded`] on the box of all samples (a held-out axis may lie
 //! outside a fold's cone, as a held-out position may lie outside a KD-tree fold's cells).
 
 use std::ops::Range;
 
-use super::axis::{AxisBernsteinModel, AxisCone, AxisModelSpec, AxisNormalEquations};
-use super::cv::Scored;
+use super::axis::{AxisBernsteinModel, AxisCone, AxisModelSpec};
+use super::cv::{FoldMoments, Scored, block_sums, score_folds};
 use super::{Aabb, ErrorSample, FitOptions, ModelSpec};
 use crate::{Error, Result};
 
@@ -56,9 +57,11 @@ pub fn axis_candidates(samples: &[ErrorSample]) -> Vec<ModelSpec> {
 }
 
 /// The held-out residuals of one orientation-aware candidate over `folds`, per block, and its
-/// parameter count (module docs).
+/// parameter count (module docs); each fold's training system from the moments (`moments`,
+/// accumulated with the axis terms of `spec`): `total − fold`.
 pub(crate) fn score_axis(
     spec: AxisModelSpec,
+    moments: &FoldMoments,
     samples: &[ErrorSample],
     folds: &[Vec<Range<usize>>],
     bbox: &Aabb,
@@ -73,27 +76,19 @@ pub(crate) fn score_axis(
         need: 1,
         got: 0,
     })?;
-    let held_out = |fold: &[Range<usize>]| {
-        fold.iter()
-            .flat_map(|r| samples.get(r.clone()).unwrap_or(&[]).iter())
-            .collect::<Vec<_>>()
-    };
-    let systems: Vec<AxisNormalEquations> = folds
-        .iter()
-        .map(|f| AxisNormalEquations::accumulate(spec, bbox, held_out(f).into_iter()))
-        .collect();
-    let mut total = AxisNormalEquations::accumulate(spec, bbox, [].into_iter());
-    for s in &systems {
-        total = total.plus(s);
-    }
-    let mut scored = Scored {
-        blocks: Vec::new(),
-        parameters: spec.parameter_count(),
-    };
-    for (fold, sys) in folds.iter().zip(&systems) {
-        let coef = total.minus(sys).solve(options)?;
+    let (blocks, _) = score_folds(folds, |f, fold| {
+        let coef = moments
+            .training(f)?
+            .axis_normal_equations(spec)?
+            .solve(options)?;
         let model = AxisBernsteinModel::from_parts(spec, *bbox, cone, coef)?;
-        scored.add_fold(samples, fold, |s| model.eval_unbounded(&s.p, &s.a));
-    }
-    Ok(scored)
+        Ok((
+            (),
+            block_sums(samples, fold, |s| model.eval_unbounded(&s.p, &s.a)),
+        ))
+    })?;
+    Ok(Scored {
+        blocks,
+        parameters: spec.parameter_count(),
+    })
 }

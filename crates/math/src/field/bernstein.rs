@@ -46,7 +46,8 @@ pub const MIN_AXIS_WIDTH_MM: f64 = 1.0;
 /// Order of the differences of the coefficient net that the smoothness penalty takes (module docs).
 pub(crate) const PENALTY_ORDER: usize = 3;
 
-/// Rows of the design matrix built at a time while accumulating the normal equations.
+/// Rows of the design matrix built at a time while accumulating dense normal equations (the
+/// reference fits of the tests and the joint fit of `axis_joint.rs`).
 pub(crate) const BLOCK_ROWS: usize = 512;
 
 pub(crate) const MAX_BASIS: usize = MAX_DEGREE as usize + 1;

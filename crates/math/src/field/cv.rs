@@ -58,10 +58,11 @@
 
 use std::ops::Range;
 
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::bernstein::fit_box;
-use super::moments::BernsteinMoments;
+use super::moments::{AxisReach, BernsteinMoments};
 use super::{
     ErrorField, ErrorSample, FitOptions, KdTreeModel, KdTreeOptions, ModelSpec, residual_after,
 };
@@ -219,12 +220,24 @@ fn cross_validate_each(
     let max_degree = specs
         .iter()
         .filter_map(|s| match s {
-            ModelSpec::Bernstein { degree } => Some(*degree),
-            _ => None,
+            ModelSpec::Bernstein { degree } | ModelSpec::BernsteinAxis { degree, .. } => {
+                Some(*degree)
+            }
+            ModelSpec::KdTree(_) => None,
         })
         .max();
+    let reach = AxisReach::of_all(specs.iter().filter_map(|s| match *s {
+        ModelSpec::BernsteinAxis {
+            degree,
+            axis_degree,
+        } => Some(super::AxisModelSpec {
+            degree,
+            axis_degree,
+        }),
+        _ => None,
+    }));
     let moments = match max_degree {
-        Some(d) => Some(FoldMoments::accumulate(d, samples, &ranges, &bbox)?),
+        Some(d) => Some(FoldMoments::accumulate(d, reach, samples, &ranges, &bbox)?),
         None => None,
     };
     let shared = Shared {
@@ -234,7 +247,7 @@ fn cross_validate_each(
         moments: moments.as_ref(),
     };
     Ok(options
-        .iter()
+        .par_iter()
         .map(|o| shared.report(specs, folds, o))
         .collect())
 }
@@ -256,32 +269,41 @@ impl Shared<'_> {
             let (p, o) = residual_after(s, &[0.0; 6]);
             (acc.0 + p, acc.1 + o)
         });
-        let mut scores = Vec::new();
-        let mut blocks = Vec::new();
-        let mut first_error = None;
-        for spec in specs {
-            let result = match spec {
+        let no_moments = || Error::InvalidModel {
+            reason: "no Bernstein moments for a Bernstein candidate".into(),
+        };
+        // Every candidate at once (rayon); the report takes them in the order given.
+        let results: Vec<Result<Scored>> = specs
+            .par_iter()
+            .map(|spec| match spec {
                 ModelSpec::Bernstein { degree } => match self.moments {
                     Some(m) => score_bernstein(*degree, m, samples, ranges, bbox, options),
-                    None => Err(Error::InvalidModel {
-                        reason: "no Bernstein moments for a Bernstein candidate".into(),
-                    }),
+                    None => Err(no_moments()),
                 },
                 ModelSpec::KdTree(o) => score_kdtree(o, samples, ranges),
                 ModelSpec::BernsteinAxis {
                     degree,
                     axis_degree,
-                } => super::axis_cv::score_axis(
-                    super::AxisModelSpec {
-                        degree: *degree,
-                        axis_degree: *axis_degree,
-                    },
-                    samples,
-                    ranges,
-                    bbox,
-                    options,
-                ),
-            };
+                } => match self.moments {
+                    Some(m) => super::axis_cv::score_axis(
+                        super::AxisModelSpec {
+                            degree: *degree,
+                            axis_degree: *axis_degree,
+                        },
+                        m,
+                        samples,
+                        ranges,
+                        bbox,
+                        options,
+                    ),
+                    None => Err(no_moments()),
+                },
+            })
+            .collect();
+        let mut scores = Vec::new();
+        let mut blocks = Vec::new();
+        let mut first_error = None;
+        for (spec, result) in specs.iter().zip(results) {
             match result {
                 Ok(scored) => {
                     let (p, o) = scored.totals();
@@ -315,35 +337,46 @@ impl Shared<'_> {
     }
 }
 
-/// Every fold's weighted Bernstein moments and their total, at one degree (`moments.rs`).
-struct FoldMoments {
+/// Every fold's weighted Bernstein moments (with the axis candidates' axis terms) and their total,
+/// at one degree (`moments.rs`).
+pub(crate) struct FoldMoments {
     folds: Vec<BernsteinMoments>,
     total: BernsteinMoments,
 }
 
 impl FoldMoments {
-    /// One pass over the samples: `(2N+1)³ + 6(N+1)³` multiply-adds each.
+    /// One pass over the samples: `(2N+1)³ + 6(N+1)³` multiply-adds each, and those of the axis
+    /// terms within `axes`. The folds are summed at once (rayon), each block by block in time
+    /// order and the total in fold order, so the sums do not depend on the number of threads.
     fn accumulate(
         degree: u32,
+        axes: Option<AxisReach>,
         samples: &[ErrorSample],
         folds: &[Vec<Range<usize>>],
         bbox: &super::Aabb,
     ) -> Result<FoldMoments> {
-        let mut total = BernsteinMoments::accumulate(degree, bbox, &[])?;
-        let mut out = Vec::with_capacity(folds.len());
-        for fold in folds {
-            let mut m = BernsteinMoments::accumulate(degree, bbox, &[])?;
-            for r in fold {
-                m = m.plus(&BernsteinMoments::accumulate(
-                    degree,
-                    bbox,
-                    samples.get(r.clone()).unwrap_or(&[]),
-                )?)?;
-            }
-            total = total.plus(&m)?;
-            out.push(m);
-        }
+        let zero = || BernsteinMoments::accumulate_with_axes(degree, axes, bbox, &[]);
+        let out = folds
+            .par_iter()
+            .map(|fold| {
+                fold.iter().try_fold(zero()?, |m, r| {
+                    let block = samples.get(r.clone()).unwrap_or(&[]);
+                    m.plus(&BernsteinMoments::accumulate_with_axes(
+                        degree, axes, bbox, block,
+                    )?)
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let total = out.iter().try_fold(zero()?, |t, m| t.plus(m))?;
         Ok(FoldMoments { folds: out, total })
+    }
+
+    /// The training moments of fold `f`: `total − fold f`.
+    pub(crate) fn training(&self, f: usize) -> Result<BernsteinMoments> {
+        let own = self.folds.get(f).ok_or(Error::InvalidModel {
+            reason: "a fold without moments".into(),
+        })?;
+        self.total.minus(own)
     }
 }
 
@@ -359,23 +392,6 @@ pub(crate) struct Scored {
 }
 
 impl Scored {
-    /// Adds every held-out block of `fold` scored by `eval` (the model's six outputs at a sample).
-    pub(crate) fn add_fold(
-        &mut self,
-        samples: &[ErrorSample],
-        fold: &[Range<usize>],
-        eval: impl Fn(&ErrorSample) -> [f64; 6],
-    ) {
-        for r in fold {
-            let block = samples.get(r.clone()).unwrap_or(&[]);
-            let (sp, so) = block.iter().fold((0.0, 0.0), |acc, s| {
-                let (p, o) = residual_after(s, &eval(s));
-                (acc.0 + p, acc.1 + o)
-            });
-            self.blocks.push((sp, so, block.len()));
-        }
-    }
-
     /// The sums over every block (position, orientation).
     fn totals(&self) -> (f64, f64) {
         self.blocks
@@ -384,8 +400,54 @@ impl Scored {
     }
 }
 
-/// The held-out residuals of Bernstein `degree`, each fold's training system from the moments:
-/// `total − fold`.
+/// The sums of the residual magnitudes (position mm, orientation deg) and the sample count of each
+/// held-out block of `fold`, in order, scored by `eval` (the model's six outputs at a sample).
+pub(crate) fn block_sums(
+    samples: &[ErrorSample],
+    fold: &[Range<usize>],
+    eval: impl Fn(&ErrorSample) -> [f64; 6],
+) -> Vec<(f64, f64, usize)> {
+    fold.iter()
+        .map(|r| {
+            let block = samples.get(r.clone()).unwrap_or(&[]);
+            let (sp, so) = block.iter().fold((0.0, 0.0), |acc, s| {
+                let (p, o) = residual_after(s, &eval(s));
+                (acc.0 + p, acc.1 + o)
+            });
+            (sp, so, block.len())
+        })
+        .collect()
+}
+
+/// What one fold of [`score_folds`] returns: its extra and its held-out blocks' sums
+/// ([`block_sums`]).
+pub(crate) type FoldScore<T> = (T, Vec<(f64, f64, usize)>);
+
+/// The held-out blocks of every fold (folds in order, each fold's blocks in order, as
+/// [`fold_blocks`] lists them), with what each fold's `score` returned beside them. The folds run
+/// at once (rayon); each block's sums are taken in sample order within its fold, so the results are
+/// the same numbers on any number of threads. The first fold's error (in fold order) is returned.
+pub(crate) fn score_folds<T: Send>(
+    folds: &[Vec<Range<usize>>],
+    score: impl Fn(usize, &[Range<usize>]) -> Result<FoldScore<T>> + Sync,
+) -> Result<(Vec<(f64, f64, usize)>, Vec<T>)> {
+    let per_fold: Vec<Result<FoldScore<T>>> = folds
+        .par_iter()
+        .enumerate()
+        .map(|(f, fold)| score(f, fold))
+        .collect();
+    let mut blocks = Vec::new();
+    let mut extra = Vec::with_capacity(per_fold.len());
+    for r in per_fold {
+        let (t, b) = r?;
+        blocks.extend(b);
+        extra.push(t);
+    }
+    Ok((blocks, extra))
+}
+
+/// The held-out residuals of Bernstein `degree` ([`Scored`]), each fold's training system from the
+/// moments: `total − fold`.
 fn score_bernstein(
     degree: u32,
     moments: &FoldMoments,
@@ -394,19 +456,20 @@ fn score_bernstein(
     bbox: &super::Aabb,
     options: &FitOptions,
 ) -> Result<Scored> {
-    let mut scored = Scored {
-        blocks: Vec::new(),
-        parameters: (degree as usize + 1).pow(3),
-    };
-    for (fold, m) in folds.iter().zip(&moments.folds) {
+    let (blocks, _) = score_folds(folds, |f, fold| {
         let model = moments
-            .total
-            .minus(m)?
+            .training(f)?
             .normal_equations(degree)?
             .solve(bbox, options)?;
-        scored.add_fold(samples, fold, |s| model.eval_unbounded(&s.p));
-    }
-    Ok(scored)
+        Ok((
+            (),
+            block_sums(samples, fold, |s| model.eval_unbounded(&s.p)),
+        ))
+    })?;
+    Ok(Scored {
+        blocks,
+        parameters: (degree as usize + 1).pow(3),
+    })
 }
 
 /// The fold of every one of `n` samples (`usize::MAX` for a sample in no fold).
@@ -427,10 +490,8 @@ fn score_kdtree(
     samples: &[ErrorSample],
     folds: &[Vec<Range<usize>>],
 ) -> Result<Scored> {
-    let mut scored = Scored::default();
-    let mut params = 0usize;
     let in_fold = fold_membership(samples.len(), folds);
-    for (f, fold) in folds.iter().enumerate() {
+    let (blocks, leaves) = score_folds(folds, |f, fold| {
         let train: Vec<ErrorSample> = samples
             .iter()
             .zip(&in_fold)
@@ -438,11 +499,16 @@ fn score_kdtree(
             .map(|(s, _)| *s)
             .collect();
         let model = KdTreeModel::fit(options, &train)?;
-        params += 4 * model.leaf_count();
-        scored.add_fold(samples, fold, |s| model.eval_unbounded(&s.p));
-    }
-    scored.parameters = params / folds.len().max(1);
-    Ok(scored)
+        Ok((
+            model.leaf_count(),
+            block_sums(samples, fold, |s| model.eval_unbounded(&s.p)),
+        ))
+    })?;
+    let params: usize = leaves.iter().map(|l| 4 * l).sum();
+    Ok(Scored {
+        blocks,
+        parameters: params / folds.len().max(1),
+    })
 }
 
 /// The smoothness weights [`choose_smoothing`] tries by default (`FitOptions::smoothing` units).
