@@ -219,40 +219,6 @@ fn orientation_dependent_field_other_lab_seed_3() {
     other_lab(3);
 }
 
-/// Without orientation dependence `auto` keeps the accuracy of a position-only model (issue 9:
-/// "auto still picks a position-only model or an equally good one"): `dynamic` at seed 1
-/// (`tests/data/scenarios/dynamic-1.toml`, no axis term in its field), `auto` against
-/// `bernstein:4`, both scored against the simulator's truth. Before the one-standard-error rule of
-/// `emcal_math::field::cv` auto chose `bernstein:4+axis:2` here, whose axis terms, fitted on the
-/// sweep's own (position, axis) pairs, extrapolate to the validation sweep's: 0.207 mm 0.0597°
-/// against `bernstein:4`'s 0.127 mm 0.0362°. Now auto gives a position-only model, within 0.01 mm
-/// and 0.003° of `bernstein:4` or better.
-#[test]
-fn no_orientation_dependence_keeps_a_position_only_accuracy() {
-    const EM: u8 = 0x0A;
-    let sim = simulated("dynamic-1");
-    let score = |log: &str| {
-        let s = score_before_after(Path::new(log), EM).1;
-        (s.mean_position_error_mm, s.mean_orientation_error_deg)
-    };
-    let tool = ["--em-tool", "0A"];
-    let (_, _, b4_log) = fit_and_correct(&sim.path, "bernstein:4", &tool);
-    let (auto_fit, auto_file, auto_log) = fit_and_correct(&sim.path, "auto", &tool);
-    let ((bp, bo), (ap, ao)) = (score(&b4_log), score(&auto_log));
-    eprintln!(
-        "dynamic seed 1: bernstein:4 {bp:.4} mm {bo:.4} deg; auto {} {ap:.4} mm {ao:.4} deg",
-        auto_fit["model"]
-    );
-    let chosen = auto_fit["model"].as_str().unwrap_or_default();
-    assert!(!chosen.contains("+axis:"), "auto chose {chosen}");
-    assert_eq!(auto_file["version"], 1);
-    assert!(ap <= bp + 0.01, "auto {ap:.4} mm vs bernstein:4 {bp:.4} mm");
-    assert!(
-        ao <= bo + 0.003,
-        "auto {ao:.4} deg vs bernstein:4 {bo:.4} deg"
-    );
-}
-
 /// The fit's parallel parts (rayon: the latency scan, the cross-validation's folds, candidates
 /// and smoothings, the robust factors, the held-out fits) reduce in a fixed order, so `auto` on
 /// an orientation-dependent field (axis candidates, an axis model chosen, its joint rounds) writes

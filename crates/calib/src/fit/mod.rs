@@ -15,8 +15,7 @@
 //!    registration corrected by what they find;
 //! 6. the model: the one asked for (orientation-aware `bernstein:N+axis:M` included), or the best
 //!    of 5-fold time-block cross-validation (orientation-aware candidates beside the position-only
-//!    ones when the axes spread, chosen only when clearly better than the best position-only one:
-//!    by more than a standard error of their paired held-out difference);
+//!    ones when the axes spread);
 //! 7. the safety bound and the calibration file.
 //!
 //! The options are in `options`, the steps in `steps`, the report's extra numbers (slices,
@@ -194,11 +193,7 @@ pub fn fit_with_progress(
     let mut chosen = choose(&state.samples, progress)?;
     if chosen.spec.uses_axis() && !first.best.uses_axis() {
         // An axis model chosen after a position-only refinement: its joint rounds, and the
-        // choice again on the samples they re-measured. That choice may be a position-only model
-        // (the axis one no longer clearly better, `emcal_math::field::cv`'s selection rule); it
-        // keeps the joint rounds' registration, which a position-only refinement does not reach
-        // (`dynamic` seed 1, `bernstein:4` against the truth: 0.127 mm 0.036° through the
-        // refinement's registration, 0.104 mm 0.032° through the joint rounds').
+        // choice again on the samples they re-measured.
         steps::joint_registration(&inputs, &mut state, &chosen.spec, prior);
         chosen = choose(&state.samples, progress)?;
     }

@@ -5,10 +5,7 @@
 //! same time-block folds and by the same held-out residual ([`residual_after`]) as every other
 //! candidate, so the selection rule of [`super::cv`] (the fewest parameters within 1 % of the best
 //! combined score) decides between them: an axis model has more parameters than the position-only
-//! model of its degree, and it must beat the best position-only candidate by more than one
-//! standard error of their paired held-out difference, in neither output worse by more (module
-//! docs of [`super::cv`], "Selection rule"), so data without orientation dependence keep a
-//! position-only model.
+//! model of its degree, so data without orientation dependence keep a position-only model.
 //!
 //! As for the Bernstein candidates, the weighted moments of each fold are accumulated once, in the
 //! same pass as theirs (`moments.rs`: with the axis terms of every axis candidate), and the

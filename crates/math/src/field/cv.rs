@@ -40,21 +40,6 @@
 //! Among the candidates within [`SELECTION_TOLERANCE`] of the smallest `S`, the one with the fewest
 //! fitted parameters wins (the simplest model that is as good as the best: it extrapolates least
 //! wildly between samples); ties go to the smaller `S`.
-//!
-//! An orientation-aware candidate chosen so must in addition beat the position-only candidate the
-//! same rule chooses among the position-only ones alone, by more than the spread of their
-//! difference (the one-standard-error rule, [`AXIS_STANDARD_ERRORS`]), else that one is chosen. On
-//! every held-out block (both fitted without it) the paired difference of the block's mean
-//! residuals is taken, in position `Δp_b / P*`, in orientation `Δo_b / O*` and combined
-//! `(Δp_b / P* + Δo_b / O*) / 2`; over the blocks, the combined difference's mean plus one standard
-//! error must be below 0, and neither output's mean may exceed one standard error of its own
-//! ([`clearly_better`]). The held-out blocks lie on the sweep's own path, where the axis terms
-//! interpolate between the (position, axis) pairs the sweep visited; a validation path visits
-//! others, where they extrapolate. A field without orientation dependence gains nothing there and
-//! can lose much (`dynamic` seed 1: `bernstein:4+axis:2` 7 % better than `bernstein:4` in
-//! held-out position, 0.207 mm and 0.060° against 0.104 mm and 0.032° on the validation sweep
-//! against the simulator's truth, `tests/orientation.rs`), so an axis model is kept only where the
-//! data clearly say so.
 
 use std::ops::Range;
 
@@ -70,10 +55,6 @@ use crate::{Error, Result};
 
 /// Candidates whose combined score is within this fraction of the best count as equally good.
 pub const SELECTION_TOLERANCE: f64 = 0.01;
-
-/// How many standard errors of the paired held-out difference an orientation-aware candidate must
-/// beat the position-only choice by (module docs, "Selection rule"): the one-standard-error rule.
-pub const AXIS_STANDARD_ERRORS: f64 = 1.0;
 
 /// The default number of folds.
 pub const DEFAULT_FOLDS: usize = 5;
@@ -301,7 +282,6 @@ impl Shared<'_> {
             })
             .collect();
         let mut scores = Vec::new();
-        let mut blocks = Vec::new();
         let mut first_error = None;
         for (spec, result) in specs.iter().zip(results) {
             match result {
@@ -313,14 +293,13 @@ impl Shared<'_> {
                         orientation_deg: o / n,
                         parameters: scored.parameters,
                     });
-                    blocks.push(scored.blocks);
                 }
                 Err(e) => {
                     first_error.get_or_insert(e);
                 }
             }
         }
-        let best = choose(&scores, &blocks).ok_or_else(|| {
+        let best = choose(&scores).ok_or_else(|| {
             first_error.unwrap_or(Error::BadOption {
                 what: "cross-validation candidates",
                 value: 0.0,
@@ -386,7 +365,7 @@ impl FoldMoments {
 #[derive(Clone, Debug, Default, PartialEq)]
 pub(crate) struct Scored {
     /// `(Σ position, Σ orientation, samples)` of each held-out block.
-    pub blocks: Vec<(f64, f64, usize)>,
+    pub blocks: Vec<BlockSums>,
     /// Fitted parameters per output.
     pub parameters: usize,
 }
@@ -406,7 +385,7 @@ pub(crate) fn block_sums(
     samples: &[ErrorSample],
     fold: &[Range<usize>],
     eval: impl Fn(&ErrorSample) -> [f64; 6],
-) -> Vec<(f64, f64, usize)> {
+) -> Vec<BlockSums> {
     fold.iter()
         .map(|r| {
             let block = samples.get(r.clone()).unwrap_or(&[]);
@@ -419,9 +398,11 @@ pub(crate) fn block_sums(
         .collect()
 }
 
-/// What one fold of [`score_folds`] returns: its extra and its held-out blocks' sums
-/// ([`block_sums`]).
-pub(crate) type FoldScore<T> = (T, Vec<(f64, f64, usize)>);
+/// One held-out block's `(Σ position mm, Σ orientation deg, samples)` ([`block_sums`]).
+pub(crate) type BlockSums = (f64, f64, usize);
+
+/// What one fold of [`score_folds`] returns: its extra and its held-out blocks' sums.
+pub(crate) type FoldScore<T> = (T, Vec<BlockSums>);
 
 /// The held-out blocks of every fold (folds in order, each fold's blocks in order, as
 /// [`fold_blocks`] lists them), with what each fold's `score` returned beside them. The folds run
@@ -430,7 +411,7 @@ pub(crate) type FoldScore<T> = (T, Vec<(f64, f64, usize)>);
 pub(crate) fn score_folds<T: Send>(
     folds: &[Vec<Range<usize>>],
     score: impl Fn(usize, &[Range<usize>]) -> Result<FoldScore<T>> + Sync,
-) -> Result<(Vec<(f64, f64, usize)>, Vec<T>)> {
+) -> Result<(Vec<BlockSums>, Vec<T>)> {
     let per_fold: Vec<Result<FoldScore<T>>> = folds
         .par_iter()
         .enumerate()
@@ -596,74 +577,11 @@ pub fn choose_smoothing_of(
     }
 }
 
-/// The selection rule of the module docs: `scores` and each one's held-out blocks
-/// ([`Scored::blocks`], same order).
-fn choose(scores: &[CvScore], blocks: &[Vec<(f64, f64, usize)>]) -> Option<ModelSpec> {
+/// The selection rule of the module docs.
+fn choose(scores: &[CvScore]) -> Option<ModelSpec> {
     let triple = |s: &CvScore| (s.position_mm, s.orientation_deg, s.parameters);
     let all: Vec<(f64, f64, usize)> = scores.iter().map(triple).collect();
-    let chosen = scores.get(choose_index(&all)?)?;
-    let (i, position): (Vec<usize>, Vec<(f64, f64, usize)>) = scores
-        .iter()
-        .enumerate()
-        .filter(|(_, s)| !s.spec.uses_axis())
-        .map(|(i, s)| (i, triple(s)))
-        .unzip();
-    let Some(j) = choose_index(&position).and_then(|k| i.get(k).copied()) else {
-        return Some(chosen.spec);
-    };
-    if !chosen.spec.uses_axis() {
-        return Some(chosen.spec);
-    }
-    let a = scores.iter().position(|s| s.spec == chosen.spec)?;
-    let scale = (
-        all.iter().map(|s| s.0).fold(f64::INFINITY, f64::min),
-        all.iter().map(|s| s.1).fold(f64::INFINITY, f64::min),
-    );
-    let kept = match (blocks.get(a), blocks.get(j)) {
-        (Some(axis), Some(plain)) => clearly_better(axis, plain, scale),
-        _ => true,
-    };
-    scores.get(if kept { a } else { j }).map(|s| s.spec)
-}
-
-/// Whether candidate `a` beats candidate `b` on paired held-out blocks (module docs, "Selection
-/// rule"): its combined score lower by more than [`AXIS_STANDARD_ERRORS`] standard errors of the
-/// blocks' paired difference, and neither output worse by more than as many of its own. `scale`:
-/// the position and orientation minima the combined score divides by.
-pub(crate) fn clearly_better(
-    a: &[(f64, f64, usize)],
-    b: &[(f64, f64, usize)],
-    scale: (f64, f64),
-) -> bool {
-    let (sp, so) = (scale.0.max(1e-12), scale.1.max(1e-12));
-    let d: Vec<(f64, f64)> = a
-        .iter()
-        .zip(b)
-        .filter(|(x, y)| x.2 > 0 && x.2 == y.2)
-        .map(|(x, y)| {
-            let n = x.2 as f64;
-            ((x.0 - y.0) / n / sp, (x.1 - y.1) / n / so)
-        })
-        .collect();
-    let k = AXIS_STANDARD_ERRORS;
-    let (mp, ep) = mean_and_standard_error(d.iter().map(|x| x.0));
-    let (mo, eo) = mean_and_standard_error(d.iter().map(|x| x.1));
-    let (mc, ec) = mean_and_standard_error(d.iter().map(|x| 0.5 * (x.0 + x.1)));
-    mc + k * ec < 0.0 && mp <= k * ep && mo <= k * eo
-}
-
-/// The mean of `v` and its standard error (`s/√n`; 0 for fewer than two values, NaN mean for none).
-fn mean_and_standard_error(v: impl Iterator<Item = f64> + Clone) -> (f64, f64) {
-    let n = v.clone().count();
-    if n == 0 {
-        return (f64::NAN, 0.0);
-    }
-    let mean = v.clone().sum::<f64>() / n as f64;
-    if n < 2 {
-        return (mean, 0.0);
-    }
-    let var = v.map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
-    (mean, (var / n as f64).sqrt())
+    scores.get(choose_index(&all)?).map(|s| s.spec)
 }
 
 /// The selection rule of the module docs on `(position_mm, orientation_deg, parameters)` triples:
@@ -795,41 +713,6 @@ mod tests {
         let c = choose_smoothing(&s, 6, 5, &FitOptions::default(), &SMOOTHING_CANDIDATES).unwrap();
         let (chosen, all) = (c.smoothing, c.scores);
         assert!(chosen < 3.0, "{all:?}");
-    }
-
-    /// Blocks of 40 samples whose mean residuals are `p[b]`, `o[b]`.
-    fn blocks(p: &[f64], o: &[f64]) -> Vec<(f64, f64, usize)> {
-        p.iter()
-            .zip(o)
-            .map(|(p, o)| (40.0 * p, 40.0 * o, 40))
-            .collect()
-    }
-
-    #[test]
-    fn an_axis_candidate_must_beat_the_position_only_one_by_a_standard_error() {
-        let base_p: Vec<f64> = (0..50)
-            .map(|b| 0.12 + 0.03 * ((b * 37 % 11) as f64 / 10.0))
-            .collect();
-        let base_o: Vec<f64> = (0..50)
-            .map(|b| 0.04 + 0.01 * ((b * 13 % 7) as f64 / 6.0))
-            .collect();
-        let plain = blocks(&base_p, &base_o);
-        let scale = (0.12, 0.04);
-        // 10 % better in position on every block, orientation the same: clearly better.
-        let p: Vec<f64> = base_p.iter().map(|v| 0.9 * v).collect();
-        assert!(clearly_better(&blocks(&p, &base_o), &plain, scale));
-        // 2 % better on average, but ±20 % from block to block: within the spread, not kept.
-        let p: Vec<f64> = (0..50)
-            .map(|b| base_p[b] * (0.98 + if b % 2 == 0 { 0.2 } else { -0.2 }))
-            .collect();
-        assert!(!clearly_better(&blocks(&p, &base_o), &plain, scale));
-        // 10 % better in position, 5 % worse in orientation on every block: the combined score is
-        // better, but one output is clearly worse.
-        let p: Vec<f64> = base_p.iter().map(|v| 0.9 * v).collect();
-        let o: Vec<f64> = base_o.iter().map(|v| 1.05 * v).collect();
-        assert!(!clearly_better(&blocks(&p, &o), &plain, scale));
-        // The same candidate is never clearly better than itself.
-        assert!(!clearly_better(&plain, &plain, scale));
     }
 
     #[test]
