@@ -42,9 +42,13 @@ const LAB_EM: u8 = 0x0B;
 /// The model of both fits.
 const MODEL: &str = "bernstein:4+axis:1";
 
-/// Fits the calibration and registration logs with `em_tool` and corrects the validation log
-/// into `corrected.mcap`; returns the fit report and the calibration file.
-fn fit_and_correct(sim: &Simulated, em_tool: &str) -> (serde_json::Value, serde_json::Value) {
+/// Fits the calibration and registration logs with `em_tool` and `model` and corrects the
+/// validation log into `corrected.mcap`; returns the fit report and the calibration file.
+fn fit_and_correct(
+    sim: &Simulated,
+    em_tool: &str,
+    model: &str,
+) -> (serde_json::Value, serde_json::Value) {
     let calib = sim.arg("calib.json");
     let fit = emcal_json(&[
         "fit",
@@ -57,7 +61,7 @@ fn fit_and_correct(sim: &Simulated, em_tool: &str) -> (serde_json::Value, serde_
         "--em-tool",
         em_tool,
         "--model",
-        MODEL,
+        model,
     ]);
     emcal_ok(&[
         "correct",
@@ -133,7 +137,7 @@ fn five_dof_sensor_is_calibrated(seed: u64) {
     let twin = simulated(&format!("5dof-{seed}-none"));
     let six = simulated(&format!("orientation-{seed}"));
 
-    let (fit, file) = fit_and_correct(&sim, "0A:5dof");
+    let (fit, file) = fit_and_correct(&sim, "0A:5dof", MODEL);
     assert_eq!(fit["f_b_roll_observable"], false, "{fit}");
     assert_eq!(fit["sensors"][0]["kind"], "5dof", "{fit}");
     assert_eq!(file["version"], 3, "a 5DOF sensor makes a version 3 file");
@@ -149,7 +153,7 @@ fn five_dof_sensor_is_calibrated(seed: u64) {
     let floor = score_topic(&twin_log, AURORA_FRAMES, EM);
     let axis_floor = mean_axis_error_deg(&twin_log, AURORA_FRAMES, &floor.alignment);
 
-    let (six_fit, _) = fit_and_correct(&six, "0A");
+    let (six_fit, _) = fit_and_correct(&six, "0A", MODEL);
     assert!(six_fit.get("sensors").is_none(), "{six_fit}");
     let six_log = six.file("corrected.mcap");
     let six_score = score_topic(&six_log, AURORA_CORRECTED, EM);
@@ -287,29 +291,8 @@ fn five_dof_sensor_other_lab_seed_7() {
 #[test]
 fn unnamed_5dof_handles_get_their_axis_corrected_by_a_5dof_calibration() {
     let sim = simulated("mixed-5dof");
-    let calib = sim.arg("calib.json");
-    emcal_json(&[
-        "fit",
-        "--json",
-        "--out",
-        &calib,
-        &sim.arg("calibration.mcap"),
-        "--registration",
-        &sim.arg("registration.mcap"),
-        "--em-tool",
-        "0A:5dof",
-        "--model",
-        "bernstein:4",
-    ]);
+    fit_and_correct(&sim, "0A:5dof", "bernstein:4");
     let log = sim.file("corrected.mcap");
-    emcal_ok(&[
-        "correct",
-        &sim.arg("validation.mcap"),
-        "--calib",
-        &calib,
-        "--out",
-        &sim.arg("corrected.mcap"),
-    ]);
     let raw_frames = emcal_log::read_frames(&log, AURORA_FRAMES).expect("raw");
     for (_, frame) in &raw_frames.frames {
         for tool in frame.tools.iter().filter(|t| t.handle != EM) {
