@@ -4,25 +4,16 @@
 //! of its box before the validation session.
 
 use std::path::Path;
-use std::process::Command;
 
 use crate::fit_common::{emcal_json, emcal_ok};
-use crate::util::{python, python_script};
+use crate::util::other_lab_json;
 
 /// Simulates the other lab into `dir` (`other_lab.py simulate`, with `extra` arguments).
 pub(crate) fn lab(dir: &Path, extra: &[&str]) -> String {
     let d = dir.to_str().expect("utf-8").to_owned();
-    let out = Command::new(python())
-        .arg(python_script("other_lab.py"))
-        .args(["simulate", &d])
-        .args(extra)
-        .output()
-        .expect("run other_lab.py");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let mut args = vec!["simulate", d.as_str()];
+    args.extend_from_slice(extra);
+    other_lab_json(&args);
     d
 }
 

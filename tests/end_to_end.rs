@@ -13,7 +13,8 @@
 use emcal_log::{AURORA_CORRECTED, AURORA_FRAMES, FOXGLOVE_CORRECTED, Reason, ToolStatus};
 
 use crate::fit_common::{
-    Simulated, emcal_json, emcal_ok, num, score_before_after, score_raw, simulated,
+    Simulated, emcal_json, emcal_ok, fit_and_correct_in, num, score_before_after, score_raw,
+    simulated,
 };
 
 /// The EM sensor's handle in every scenario (the simulator's default first handle).
@@ -213,29 +214,14 @@ fn bump_auto_pairing_refuses_two_reference_bodies() {
 /// margin they are moved partially (`"tapered": true`, no reason) or not at all.
 fn frames_outside_the_box_are_never_moved_and_all_flagged() {
     let sim = simulated("outside");
-    let calib = sim.arg("calib.json");
-    let fit = emcal_json(&[
-        "fit",
-        &sim.arg("calibration.mcap"),
-        "--registration",
-        &sim.arg("registration.mcap"),
-        "--out",
-        &calib,
-        "--model",
-        "bernstein:3",
-        "--json",
-    ]);
+    let fit = fit_and_correct_in(
+        &sim.path,
+        "calib.json",
+        "corrected.mcap",
+        &["--model", "bernstein:3"],
+    );
     let bmin: Vec<f64> = (0..3).map(|i| num(&fit["box"]["min"][i], "box")).collect();
     let bmax: Vec<f64> = (0..3).map(|i| num(&fit["box"]["max"][i], "box")).collect();
-    let out = sim.arg("corrected.mcap");
-    emcal_ok(&[
-        "correct",
-        &sim.arg("validation.mcap"),
-        "--calib",
-        &calib,
-        "--out",
-        &out,
-    ]);
     let raw = emcal_log::read_frames(sim.file("corrected.mcap"), AURORA_FRAMES).unwrap();
     let cor = emcal_log::read_frames(sim.file("corrected.mcap"), AURORA_CORRECTED).unwrap();
     assert_eq!(raw.frames.len(), cor.frames.len());
@@ -285,7 +271,7 @@ fn frames_outside_the_box_are_never_moved_and_all_flagged() {
         "eval",
         &sim.arg("validation.mcap"),
         "--calib",
-        &calib,
+        &sim.arg("calib.json"),
         "--json",
     ]);
     assert!(eval["frames_outside"].as_u64().unwrap() > 50, "{eval}");

@@ -69,6 +69,40 @@ pub fn emcal_json(args: &[&str]) -> serde_json::Value {
     serde_json::from_str(&stdout).unwrap_or_else(|e| panic!("bad JSON ({e}): {stdout}"))
 }
 
+/// Fits the session in `dir` (`calibration.mcap`, `registration.mcap`) into `dir/calib` with
+/// `flags` and corrects its `validation.mcap` into `dir/corrected`; returns the fit report
+/// (`fit --json`).
+pub fn fit_and_correct_in(
+    dir: &Path,
+    calib: &str,
+    corrected: &str,
+    flags: &[&str],
+) -> serde_json::Value {
+    let f = |name: &str| dir.join(name).to_str().expect("utf-8 path").to_owned();
+    let (calib, cal, reg) = (f(calib), f("calibration.mcap"), f("registration.mcap"));
+    let mut args = vec![
+        "fit",
+        &cal,
+        "--registration",
+        &reg,
+        "--out",
+        &calib,
+        "--json",
+    ];
+    args.extend_from_slice(flags);
+    let fit = emcal_json(&args);
+    let (validation, corrected) = (f("validation.mcap"), f(corrected));
+    emcal_ok(&[
+        "correct",
+        &validation,
+        "--calib",
+        &calib,
+        "--out",
+        &corrected,
+    ]);
+    fit
+}
+
 /// A simulated scenario's output directory (kept for the whole test run).
 #[derive(Debug)]
 pub struct Simulated {

@@ -33,7 +33,9 @@ use emcal_log::{AURORA_CORRECTED, AURORA_FRAMES, TRUTH_AURORA};
 use emcal_math::Pose;
 use nalgebra::Vector3;
 
-use crate::fit_common::{Simulated, emcal_json, emcal_ok, num, poses, score_topic, simulated};
+use crate::fit_common::{
+    Simulated, emcal_json, fit_and_correct_in, num, poses, score_topic, simulated,
+};
 
 /// The 5DOF sensor's handle (the simulator's first handle).
 const EM: u8 = 0x0A;
@@ -50,27 +52,8 @@ fn fit_and_correct(
     model: &str,
 ) -> (serde_json::Value, serde_json::Value) {
     let calib = sim.arg("calib.json");
-    let fit = emcal_json(&[
-        "fit",
-        "--json",
-        "--out",
-        &calib,
-        &sim.arg("calibration.mcap"),
-        "--registration",
-        &sim.arg("registration.mcap"),
-        "--em-tool",
-        em_tool,
-        "--model",
-        model,
-    ]);
-    emcal_ok(&[
-        "correct",
-        &sim.arg("validation.mcap"),
-        "--calib",
-        &calib,
-        "--out",
-        &sim.arg("corrected.mcap"),
-    ]);
+    let flags = ["--em-tool", em_tool, "--model", model];
+    let fit = fit_and_correct_in(&sim.path, "calib.json", "corrected.mcap", &flags);
     let file = serde_json::from_str(&std::fs::read_to_string(&calib).expect("calibration file"))
         .expect("calibration JSON");
     (fit, file)
@@ -219,47 +202,22 @@ fn five_dof_sensor_seed_7() {
 fn five_dof_sensor_other_lab_seed_7() {
     let dir = tempfile::tempdir().expect("tempdir");
     let d = dir.path().to_str().expect("utf-8 path");
-    let out = std::process::Command::new(crate::util::python())
-        .arg(crate::util::python_script("other_lab.py"))
-        .args([
-            "simulate",
-            d,
-            "--seed",
-            "7",
-            "--orient",
-            "1.0",
-            "--five-dof",
-        ])
-        .output()
-        .expect("run other_lab.py");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    let truth = crate::util::other_lab_json(&[
+        "simulate",
+        d,
+        "--seed",
+        "7",
+        "--orient",
+        "1.0",
+        "--five-dof",
+    ]);
+    let fit = fit_and_correct_in(
+        dir.path(),
+        "calib.json",
+        "corrected.mcap",
+        &["--em-tool", "0B:5dof"],
     );
-    let truth: serde_json::Value =
-        serde_json::from_slice(&out.stdout).expect("other_lab truth JSON");
-    let f = |name: &str| dir.path().join(name).to_str().expect("utf-8").to_owned();
-    let fit = emcal_json(&[
-        "fit",
-        "--json",
-        "--out",
-        &f("calib.json"),
-        &f("calibration.mcap"),
-        "--registration",
-        &f("registration.mcap"),
-        "--em-tool",
-        "0B:5dof",
-    ]);
     assert_eq!(fit["f_b_roll_observable"], false, "{fit}");
-    emcal_ok(&[
-        "correct",
-        &f("validation.mcap"),
-        "--calib",
-        &f("calib.json"),
-        "--out",
-        &f("corrected.mcap"),
-    ]);
     let log = dir.path().join("corrected.mcap");
     let corrected = score_topic(&log, AURORA_CORRECTED, LAB_EM);
     let raw = score_topic(&log, AURORA_FRAMES, LAB_EM);

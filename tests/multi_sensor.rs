@@ -28,7 +28,9 @@ use serde_json::Value;
 
 use emcal_log::AURORA_CORRECTED;
 
-use crate::fit_common::{emcal_json, emcal_ok, num, score_before_after, score_topic, simulated};
+use crate::fit_common::{
+    emcal_json, fit_and_correct_in, num, score_before_after, score_topic, simulated,
+};
 
 const MODEL: &str = "bernstein:4+axis:2";
 
@@ -44,23 +46,21 @@ fn three_five_dof_sensors_on_one_body_calibrate_as_a_sweep_twice_as_long() {
     let sim = simulated("multi-5");
     let six = simulated("orientation-5");
     let calib = sim.arg("calib-multi.json");
-    let fit = emcal_json(&[
-        "fit",
-        "--json",
-        "--out",
-        &calib,
-        &sim.arg("calibration.mcap"),
-        "--registration",
-        &sim.arg("registration.mcap"),
+    let tools = [
         "--em-tool",
         "0A:5dof",
         "--em-tool",
         "0B:5dof",
         "--em-tool",
         "0C:5dof",
-        "--model",
-        MODEL,
-    ]);
+    ];
+    let flags = [&tools[..], &["--model", MODEL]].concat();
+    let fit = fit_and_correct_in(
+        &sim.path,
+        "calib-multi.json",
+        "corrected-multi.mcap",
+        &flags,
+    );
     let file: Value =
         serde_json::from_str(&std::fs::read_to_string(&calib).expect("calibration file"))
             .expect("calibration JSON");
@@ -92,37 +92,15 @@ fn three_five_dof_sensors_on_one_body_calibrate_as_a_sweep_twice_as_long() {
         );
     }
     let out = sim.arg("corrected-multi.mcap");
-    emcal_ok(&[
-        "correct",
-        &sim.arg("validation.mcap"),
-        "--calib",
-        &calib,
-        "--out",
-        &out,
-    ]);
     let (raw, multi) = score_before_after(std::path::Path::new(&out), 0x0A);
 
-    let six_calib = six.arg("calib-six-for-multi.json");
-    emcal_json(&[
-        "fit",
-        "--json",
-        "--out",
-        &six_calib,
-        &six.arg("calibration.mcap"),
-        "--registration",
-        &six.arg("registration.mcap"),
-        "--model",
-        MODEL,
-    ]);
+    fit_and_correct_in(
+        &six.path,
+        "calib-six-for-multi.json",
+        "corrected-six-for-multi.mcap",
+        &["--model", MODEL],
+    );
     let six_out = six.arg("corrected-six-for-multi.mcap");
-    emcal_ok(&[
-        "correct",
-        &six.arg("validation.mcap"),
-        "--calib",
-        &six_calib,
-        "--out",
-        &six_out,
-    ]);
     let single = score_topic(std::path::Path::new(&six_out), AURORA_CORRECTED, 0x0A);
     let (pm, ps) = (multi.mean_position_error_mm, single.mean_position_error_mm);
     let eval_b = emcal_json(&[

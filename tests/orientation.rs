@@ -27,7 +27,7 @@
 use std::path::Path;
 
 use crate::fit_common::{emcal_json, emcal_ok, num, score_before_after, score_raw, simulated};
-use crate::other_lab::lab_json;
+use crate::util::other_lab_json;
 
 /// Fits `model` on `dir`'s calibration and registration logs (with `extra` flags) and corrects its
 /// validation log into `corrected-TAG.mcap`; returns the fit report, the calibration file's JSON
@@ -172,11 +172,11 @@ fn other_lab(seed: u64) {
     }
     let seed = seed.to_string();
     let path = |p: &Path| p.to_str().expect("utf-8 path").to_owned();
-    let truth = lab_json(&["simulate", &path(&field), "--seed", &seed, "--orient", "1"]);
-    lab_json(&["simulate", &path(&clean), "--seed", &seed]);
+    let truth = other_lab_json(&["simulate", &path(&field), "--seed", &seed, "--orient", "1"]);
+    other_lab_json(&["simulate", &path(&clean), "--seed", &seed]);
     let clean = clean_calibration(&clean);
     let score = |log: &str| {
-        let s = lab_json(&["score", log]);
+        let s = other_lab_json(&["score", log]);
         (
             num(&s["corrected"]["position_mm"], "position_mm"),
             num(&s["corrected"]["orientation_deg"], "orientation_deg"),

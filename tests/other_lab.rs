@@ -9,52 +9,18 @@
 //! noise floor + 0.05 mm and + 0.02°, and `emcal eval` (against the lab's reference) agreeing.
 
 use std::path::Path;
-use std::process::Command;
 
-use crate::fit_common::{emcal_json, emcal_ok, num};
-use crate::util::{python, python_script};
-
-/// Runs other_lab.py with `args`; its JSON output.
-pub fn lab_json(args: &[&str]) -> serde_json::Value {
-    let out = Command::new(python())
-        .arg(python_script("other_lab.py"))
-        .args(args)
-        .output()
-        .expect("run other_lab.py");
-    assert!(
-        out.status.success(),
-        "other_lab.py {args:?} failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    serde_json::from_str(stdout.trim())
-        .unwrap_or_else(|e| panic!("other_lab.py {args:?}: {e}: {stdout}"))
-}
+use crate::fit_common::{emcal_json, fit_and_correct_in, num};
+use crate::util::other_lab_json;
 
 fn run_lab(dir: &Path, lab: &[&str]) {
     let d = dir.to_str().expect("utf-8 path");
     let mut args = vec!["simulate", d];
     args.extend_from_slice(lab);
-    let truth = lab_json(&args);
+    let truth = other_lab_json(&args);
     let f = |name: &str| dir.join(name).to_str().expect("utf-8").to_owned();
-    let fit = emcal_json(&[
-        "fit",
-        &f("calibration.mcap"),
-        "--registration",
-        &f("registration.mcap"),
-        "--out",
-        &f("calib.json"),
-        "--json",
-    ]);
-    emcal_ok(&[
-        "correct",
-        &f("validation.mcap"),
-        "--calib",
-        &f("calib.json"),
-        "--out",
-        &f("corrected.mcap"),
-    ]);
-    let score = lab_json(&["score", &f("corrected.mcap")]);
+    let fit = fit_and_correct_in(dir, "calib.json", "corrected.mcap", &[]);
+    let score = other_lab_json(&["score", &f("corrected.mcap")]);
     let eval = emcal_json(&[
         "eval",
         &f("validation.mcap"),
@@ -150,7 +116,7 @@ fn other_lab_late_aurora_slow_reference_strong_field() {
 fn other_lab_five_dof_sensors_on_one_body_in_an_orientation_field() {
     let dir = tempfile::tempdir().expect("tempdir");
     let d = dir.path().to_str().expect("utf-8 path");
-    let truth = lab_json(&[
+    let truth = other_lab_json(&[
         "simulate",
         d,
         "--seed",

@@ -11,8 +11,8 @@
 
 use std::path::Path;
 
-use crate::fit_common::{emcal_json, emcal_ok, num, root, score_before_after, score_raw};
-use crate::util::{python, python_script};
+use crate::fit_common::{emcal_ok, fit_and_correct_in, num, root, score_before_after, score_raw};
+use crate::util::other_lab_json;
 
 const EM: u8 = 0x0A;
 
@@ -43,25 +43,7 @@ fn run(dir: &Path, scenario: &str, seed: u64, fit_extra: &[&str]) -> Outcome {
         "--seed",
         &seed,
     ]);
-    let mut args = vec![
-        "fit".to_owned(),
-        f("calibration.mcap"),
-        "--registration".to_owned(),
-        f("registration.mcap"),
-        "--out".to_owned(),
-        f("calib.json"),
-        "--json".to_owned(),
-    ];
-    args.extend(fit_extra.iter().map(|s| s.to_string()));
-    let fit = emcal_json(&args.iter().map(String::as_str).collect::<Vec<_>>());
-    emcal_ok(&[
-        "correct",
-        &f("validation.mcap"),
-        "--calib",
-        &f("calib.json"),
-        "--out",
-        &f("corrected.mcap"),
-    ]);
+    let fit = fit_and_correct_in(dir, "calib.json", "corrected.mcap", fit_extra);
     let (_, corrected) = score_before_after(&dir.join("corrected.mcap"), EM);
     let raw_own = score_raw(&dir.join("corrected.mcap"), EM);
     Outcome {
@@ -170,41 +152,13 @@ fn timing_fast_moves_stay_at_the_noise_floor() {
 /// Returns `(fit --json, the lab's score of the corrected validation log, its truth.json)`.
 fn other_lab(dir: &Path, flags: &[&str]) -> [serde_json::Value; 3] {
     std::fs::create_dir_all(dir).expect("mkdir");
-    let f = |name: &str| dir.join(name).display().to_string();
-    let lab = |args: &[String]| -> serde_json::Value {
-        let out = std::process::Command::new(python())
-            .arg(python_script("other_lab.py"))
-            .args(args)
-            .output()
-            .expect("run other_lab.py");
-        assert!(
-            out.status.success(),
-            "other_lab.py {args:?}: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        serde_json::from_slice(&out.stdout).expect("other_lab.py JSON")
-    };
-    let mut args = vec!["simulate".to_owned(), f("")];
-    args.extend(flags.iter().map(|s| s.to_string()));
-    let truth = lab(&args);
-    let fit = emcal_json(&[
-        "fit",
-        &f("calibration.mcap"),
-        "--registration",
-        &f("registration.mcap"),
-        "--out",
-        &f("calib.json"),
-        "--json",
-    ]);
-    emcal_ok(&[
-        "correct",
-        &f("validation.mcap"),
-        "--calib",
-        &f("calib.json"),
-        "--out",
-        &f("corrected.mcap"),
-    ]);
-    let score = lab(&["score".to_owned(), f("corrected.mcap")]);
+    let d = dir.to_str().expect("utf-8 path");
+    let mut args = vec!["simulate", d];
+    args.extend_from_slice(flags);
+    let truth = other_lab_json(&args);
+    let fit = fit_and_correct_in(dir, "calib.json", "corrected.mcap", &[]);
+    let corrected = dir.join("corrected.mcap");
+    let score = other_lab_json(&["score", corrected.to_str().expect("utf-8 path")]);
     [fit, score, truth]
 }
 

@@ -65,6 +65,25 @@ pub fn python_script(name: &str) -> PathBuf {
         .join(name)
 }
 
+/// Runs the other lab (`tests/python/other_lab.py`, written apart from emcal-sim) with `args`
+/// and parses what it prints (`simulate`: its truth.json; `score`: the score). Fails the test, with
+/// the script's stderr, when it fails.
+pub fn other_lab_json(args: &[&str]) -> serde_json::Value {
+    let out = Command::new(python())
+        .arg(python_script("other_lab.py"))
+        .args(args)
+        .output()
+        .expect("run other_lab.py");
+    assert!(
+        out.status.success(),
+        "other_lab.py {args:?} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    serde_json::from_str(stdout.trim())
+        .unwrap_or_else(|e| panic!("other_lab.py {args:?}: {e}: {stdout}"))
+}
+
 /// Runs `cmd` to completion with a deadline; kills it (and fails the test) if it overruns.
 pub fn run_with_timeout(cmd: Command, timeout: Duration) -> Output {
     let (mut child, what) = spawn_piped(cmd);
