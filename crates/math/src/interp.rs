@@ -320,6 +320,32 @@ pub fn pair_at_latency(
     out
 }
 
+/// [`pair_at_latency`]'s pairs alone, in its order, without its indices (one vector of pairs, not
+/// a vector of indexed pairs and its copy: at 120 000 frames 13 MB instead of 29 MB at once).
+pub fn pose_pairs_at_latency(
+    sessions: &[Session],
+    latency_ms: f64,
+    gap: impl Into<GapLimit>,
+) -> Vec<PosePair> {
+    let mut out = Vec::with_capacity(em_frames(sessions));
+    out.extend(
+        paired(sessions, latency_ms, gap.into()).map(|(_, _, em, k)| PosePair {
+            em: em.pose,
+            reference: k.pose,
+        }),
+    );
+    out
+}
+
+/// How many pairs [`pair_at_latency`] makes, without making them.
+pub fn count_pairs_at_latency(
+    sessions: &[Session],
+    latency_ms: f64,
+    gap: impl Into<GapLimit>,
+) -> usize {
+    paired(sessions, latency_ms, gap.into()).count()
+}
+
 fn em_frames(sessions: &[Session]) -> usize {
     sessions.iter().map(|s| s.em.len()).sum()
 }
@@ -625,6 +651,18 @@ mod tests {
         let pairs = pair_at_latency(&sessions, 400.0, 2 * s);
         let first = pairs.first().unwrap();
         assert!((first.2.reference.translation.x - 0.1).abs() < 1e-9);
+        // The pairs alone and their count are the indexed pairs', at any latency.
+        for latency_ms in [0.0, 400.0, 900.0] {
+            let indexed: Vec<PosePair> = pair_at_latency(&sessions, latency_ms, 2 * s)
+                .into_iter()
+                .map(|p| p.2)
+                .collect();
+            assert_eq!(pose_pairs_at_latency(&sessions, latency_ms, 2 * s), indexed);
+            assert_eq!(
+                count_pairs_at_latency(&sessions, latency_ms, 2 * s),
+                indexed.len()
+            );
+        }
     }
 
     #[test]

@@ -37,7 +37,8 @@
 use rayon::prelude::*;
 
 use crate::interp::{
-    DEFAULT_MAX_GAP_NS, DEFAULT_MAX_GAP_PERIODS, GapLimit, Session, interpolate, pair_at_latency,
+    DEFAULT_MAX_GAP_NS, DEFAULT_MAX_GAP_PERIODS, GapLimit, Session, count_pairs_at_latency,
+    interpolate, pose_pairs_at_latency,
 };
 use crate::registration::{
     PosePair, Registration, RegistrationOptions, combined_residuals, median_residuals,
@@ -285,10 +286,7 @@ pub fn register_at_latency(
     gap: impl Into<GapLimit>,
     options: &RegistrationOptions,
 ) -> Result<Registration> {
-    let pairs: Vec<PosePair> = pair_at_latency(sessions, latency_ms, gap)
-        .into_iter()
-        .map(|p| p.2)
-        .collect();
+    let pairs = pose_pairs_at_latency(sessions, latency_ms, gap);
     register(&pairs, options)
 }
 
@@ -466,10 +464,7 @@ pub fn estimate_latency(sessions: &[Session], options: &LatencyOptions) -> Resul
     }
     let Some((coarse_best, _, coarse_reg)) = best else {
         let centre = 0.5 * (options.min_ms + options.max_ms);
-        let pairs: Vec<PosePair> = pair_at_latency(sessions, centre, options.gap())
-            .into_iter()
-            .map(|p| p.2)
-            .collect();
+        let pairs = pose_pairs_at_latency(sessions, centre, options.gap());
         if !pairs.is_empty() {
             register(&pairs, &options.registration)?;
         }
@@ -604,7 +599,7 @@ fn final_pass(
         &huber_reg.f_b,
         &options.registration,
     )?;
-    let paired = pair_at_latency(sessions, latency_ms, options.gap()).len();
+    let paired = count_pairs_at_latency(sessions, latency_ms, options.gap());
     Ok(LatencyEstimate {
         latency_ms,
         residual_mm,
@@ -993,7 +988,8 @@ mod tests {
                 .map(|(i, _)| i)
                 .collect();
         assert!(inside.len() > 15);
-        let pairs = pair_at_latency(std::slice::from_ref(&s), 0.0, DEFAULT_MAX_GAP_NS);
+        let pairs =
+            crate::interp::pair_at_latency(std::slice::from_ref(&s), 0.0, DEFAULT_MAX_GAP_NS);
         assert!(pairs.iter().all(|p| !inside.contains(&p.1)));
         assert!(pairs.len() + inside.len() + 8 >= s.em.len());
         let mid = (t0 + t1) / 2;

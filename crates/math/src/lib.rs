@@ -62,7 +62,8 @@ pub use field::{
 pub use horn::{horn, horn_rotation};
 pub use interp::{
     DEFAULT_MAX_GAP_NS, DEFAULT_MAX_GAP_PERIODS, GapLimit, Interpolated, Session, TruthNoise,
-    interpolate, interpolate_kinematics, normalised_weights, pair_at_latency, pair_with_variances,
+    count_pairs_at_latency, interpolate, interpolate_kinematics, normalised_weights,
+    pair_at_latency, pair_with_variances, pose_pairs_at_latency,
 };
 pub use latency::{
     LatencyEstimate, LatencyOptions, estimate_latency, estimate_latency_near, register_at_latency,

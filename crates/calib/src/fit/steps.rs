@@ -13,7 +13,7 @@ use nalgebra::{Translation3, UnitQuaternion, Vector3};
 
 use emcal_math::{
     LatencyEstimate, LatencyOptions, Session, TruthNoise, estimate_latency, estimate_latency_near,
-    normalised_weights, pair_at_latency, pair_with_variances,
+    normalised_weights, pair_with_variances, pose_pairs_at_latency,
 };
 
 use super::options::{FitOptions, ORIENTATION_WEIGHT_MM_PER_RAD, REFINE_LATENCY_SPAN_MS, RefineOn};
@@ -101,6 +101,12 @@ impl SessionSets {
     /// Every session: registration then calibration.
     pub fn all(&self) -> &[Session] {
         &self.all
+    }
+
+    /// The registration logs' part of sessions made one for one from [`SessionSets::all`] (the
+    /// corrected frames of `tracks::corrected_sessions_as`).
+    fn registration_of<'a>(&self, made_from_all: &'a [Session]) -> &'a [Session] {
+        made_from_all.get(..self.reg_end).unwrap_or(&[])
     }
 }
 
@@ -282,10 +288,7 @@ fn latency_options(kind: SensorKind) -> LatencyOptions {
 }
 
 fn pose_pairs(sessions: &[Session], latency_ms: f64) -> Vec<PosePair> {
-    pair_at_latency(sessions, latency_ms, REFERENCE_GAP)
-        .into_iter()
-        .map(|p| p.2)
-        .collect()
+    pose_pairs_at_latency(sessions, latency_ms, REFERENCE_GAP)
 }
 
 /// Position (mm) and orientation (degrees) error magnitudes of samples before correction.
@@ -455,7 +458,10 @@ pub fn cross_validate(samples: &[ErrorSample], candidates: &[ModelSpec]) -> Resu
 /// bias (through `F_B`, a function of the sensor's orientation) is not a function of position that
 /// any field could absorb. So: fit the field (`spec`), correct the frames, re-estimate the latency
 /// (narrow range) and the registration on the corrected frames, re-measure the errors of the raw
-/// frames through the new registration, refit; a few rounds converge.
+/// frames through the new registration, refit; a few rounds converge. The rounds stop early when
+/// nothing moves any more: the latency is still ([`LATENCY_STILL_MS`], or fixed by the caller) and
+/// the round moved every sensor's `F_B` translation by less than [`RefineMove::still`] (its
+/// statistical noise).
 pub fn refine(
     inputs: &Inputs,
     options: &FitOptions,
@@ -466,7 +472,18 @@ pub fn refine(
     let mut latency_still = false;
     for round in 1..=options.refine_rounds {
         progress(&format!("refining registration and field (round {round})"));
-        if !refine_round(inputs, options, state, spec, round, &mut latency_still)? {
+        let Some(moved) = refine_round(inputs, options, state, spec, round, &mut latency_still)?
+        else {
+            break;
+        };
+        let latency_settled = options.latency_ms.is_some() || latency_still;
+        if latency_settled && moved.still() {
+            tracing::info!(
+                round,
+                f_b_moved_mm = moved.moved_mm,
+                noise_mm = moved.noise_mm,
+                "refinement settled: the later rounds would not move"
+            );
             break;
         }
         if round == options.refine_rounds || state.samples.len() < MIN_FIT_SAMPLES {
@@ -476,11 +493,47 @@ pub fn refine(
     Ok(())
 }
 
+/// How far a refinement round moved the registration, against the registration's noise.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RefineMove {
+    /// The largest move of a sensor's `F_B` translation in the round (mm).
+    pub moved_mm: f64,
+    /// The smallest of the sensors' registration noise: the position residual's RMS over the
+    /// square root of the pairs registered (mm), the standard error of a mean of that many
+    /// residuals, which a translation fitted to them cannot beat.
+    pub noise_mm: f64,
+}
+
+impl RefineMove {
+    /// The move, of one registration against its predecessor's `F_B`.
+    fn of(previous: &emcal_math::Pose, r: &Registration) -> RefineMove {
+        let n = r.residual.n.max(1) as f64;
+        RefineMove {
+            moved_mm: (r.f_b.translation.vector - previous.translation.vector).norm(),
+            noise_mm: r.residual.rms_mm / n.sqrt(),
+        }
+    }
+
+    /// Both moves together: the larger move against the smaller noise.
+    fn and(self, other: RefineMove) -> RefineMove {
+        RefineMove {
+            moved_mm: self.moved_mm.max(other.moved_mm),
+            noise_mm: self.noise_mm.min(other.noise_mm),
+        }
+    }
+
+    /// The round moved less than the noise (a non-finite figure never counts as still).
+    pub fn still(&self) -> bool {
+        self.moved_mm.is_finite() && self.noise_mm.is_finite() && self.moved_mm < self.noise_mm
+    }
+}
+
 /// A latency re-estimate that moved by less than this (ms, a tenth of the latency search's 0.1 ms
 /// tolerance) is final: the later rounds keep it (refinement rounds stop what no longer moves).
 pub const LATENCY_STILL_MS: f64 = 0.01;
 
-/// One round; `false` when its registration failed (the state keeps the previous one).
+/// One round: how far it moved the registration, `None` when its registration failed (the state
+/// keeps the previous one).
 /// `latency_still`: the last re-estimate moved less than [`LATENCY_STILL_MS`] (then this round
 /// keeps the latency; set here for the next round).
 fn refine_round(
@@ -490,14 +543,19 @@ fn refine_round(
     spec: &ModelSpec,
     round: usize,
     latency_still: &mut bool,
-) -> Result<bool> {
+) -> Result<Option<RefineMove>> {
     let model = fit_model(spec, &state.samples, &FieldOptions::default())
         .map_err(|e| Error::model_fit(spec, "", e))?;
     let corrector = Corrector::new(model, SafetyBound::from_samples(&state.samples));
     let kind = inputs.pairing.em_kind;
-    if options.latency_ms.is_none() && !*latency_still {
+    let latency_now = options.latency_ms.is_none() && !*latency_still;
+    // Every session's frames corrected once per round, for the latency re-estimate and the
+    // registration both (the registration logs' part of them when the round registers on those).
+    let corrected_all = (latency_now || options.refine_on == RefineOn::All)
+        .then(|| corrected_sessions_as(inputs.sessions.all(), &corrector, kind));
+    if let Some(corrected) = corrected_all.as_deref().filter(|_| latency_now) {
         let before = state.latency_ms;
-        refine_latency(inputs.sessions.all(), &corrector, kind, state, round);
+        refine_latency(corrected, kind, state, round);
         *latency_still = (state.latency_ms - before).abs() < LATENCY_STILL_MS;
     }
     // The registration of a round uses every corrected frame by default: with a separate
@@ -505,20 +563,30 @@ fn refine_round(
     // field has absorbed part of the registration's error, while the calibration frames'
     // many orientations at each position tell the two apart (alternating least squares on
     // the joint problem). The first registration stays on the registration logs.
-    let corrected_reg = match options.refine_on {
-        RefineOn::All => corrected_sessions_as(inputs.sessions.all(), &corrector, kind),
-        RefineOn::Registration => {
-            corrected_sessions_as(inputs.sessions.registration(), &corrector, kind)
-        }
+    // The corrected frames and their pairs are dropped before the samples are re-measured (at
+    // 100 000 frames they are about 35 MB of the fit's peak memory, docs/performance.md).
+    let registered = {
+        let only_reg;
+        let corrected_reg: &[Session] = match (options.refine_on, corrected_all.as_deref()) {
+            (RefineOn::All, Some(all)) => all,
+            (RefineOn::Registration, Some(all)) => inputs.sessions.registration_of(all),
+            (_, None) => {
+                only_reg = corrected_sessions_as(inputs.sessions.registration(), &corrector, kind);
+                &only_reg
+            }
+        };
+        let pairs = pose_pairs(corrected_reg, state.latency_ms);
+        registration::register(&pairs, &registration_options(kind))
     };
-    let pairs = pose_pairs(&corrected_reg, state.latency_ms);
-    match registration::register(&pairs, &registration_options(kind)) {
+    drop(corrected_all);
+    let mut moved;
+    match registered {
         Ok(r) => {
-            let moved = (r.f_b.translation.vector - state.reg.f_b.translation.vector).norm();
+            moved = RefineMove::of(&state.reg.f_b, &r);
             tracing::info!(
                 round,
                 latency_ms = state.latency_ms,
-                f_b_moved_mm = moved,
+                f_b_moved_mm = moved.moved_mm,
                 "refined"
             );
             match register_more(
@@ -527,10 +595,15 @@ fn refine_round(
                 state.latency_ms,
                 Some((&corrector, options.refine_on)),
             ) {
-                Ok(more) => state.more_regs = more,
+                Ok(more) => {
+                    for (old, new) in state.more_regs.iter().zip(&more) {
+                        moved = moved.and(RefineMove::of(&old.f_b, new));
+                    }
+                    state.more_regs = more;
+                }
                 Err(e) => {
                     tracing::warn!("further sensors on corrected frames (round {round}): {e}");
-                    return Ok(false);
+                    return Ok(None);
                 }
             }
             state.reg = r;
@@ -538,11 +611,13 @@ fn refine_round(
         }
         Err(e) => {
             tracing::warn!("registration on corrected frames (round {round}) failed: {e}");
-            return Ok(false);
+            return Ok(None);
         }
     }
+    // The previous samples are freed before the new ones are built (no two sets at once).
+    drop(std::mem::take(&mut state.samples));
     state.samples = inputs.cal_samples(&state.reg, &state.more_regs, state.latency_ms);
-    Ok(true)
+    Ok(Some(moved))
 }
 
 /// Rounds of [`joint_registration`].
@@ -670,24 +745,17 @@ pub fn take_offset_along_coil(f_b: &mut emcal_math::Pose, prior: &emcal_math::Po
     Some(moved)
 }
 
-/// The latency re-estimated on the corrected frames, in a narrow range around the current one
+/// The latency re-estimated on the `corrected` frames, in a narrow range around the current one
 /// (`emcal_math::estimate_latency_near`: the final pass of the search, started at the current
 /// latency, without a coarse scan).
-fn refine_latency(
-    sessions: &[Session],
-    corrector: &Corrector,
-    kind: SensorKind,
-    state: &mut State,
-    round: usize,
-) {
-    let corrected = corrected_sessions_as(sessions, corrector, kind);
+fn refine_latency(corrected: &[Session], kind: SensorKind, state: &mut State, round: usize) {
     let opts = latency_options(kind)
         .with_range_ms(
             state.latency_ms - REFINE_LATENCY_SPAN_MS,
             state.latency_ms + REFINE_LATENCY_SPAN_MS,
         )
         .with_step_ms(1.0);
-    match estimate_latency_near(&corrected, state.latency_ms, &opts) {
+    match estimate_latency_near(corrected, state.latency_ms, &opts) {
         Ok(est) => {
             state.latency_ms = est.latency_ms;
             // The report keeps round 0's wide scan of the raw frames and shows the last round's
@@ -888,6 +956,22 @@ mod tests {
                 }
             })
             .collect()
+    }
+
+    #[test]
+    fn a_round_is_still_when_every_sensor_moved_less_than_the_noise() {
+        let m = |moved_mm, noise_mm| RefineMove { moved_mm, noise_mm };
+        assert!(m(0.003, 0.006).still());
+        assert!(!m(0.27, 0.006).still());
+        assert!(!m(0.006, 0.006).still());
+        assert!(!m(f64::NAN, 0.006).still());
+        assert!(!m(0.0, f64::NAN).still());
+        // Several sensors: the largest move against the smallest noise.
+        let both = m(0.003, 0.006).and(m(0.004, 0.02));
+        assert_eq!(both, m(0.004, 0.006));
+        assert!(both.still());
+        assert!(!m(0.003, 0.006).and(m(0.01, 0.02)).still());
+        assert!(!m(0.003, 0.02).and(m(0.004, 0.0035)).still());
     }
 
     #[test]
