@@ -28,6 +28,14 @@ pub enum Error {
         #[source]
         source: Box<Error>,
     },
+    /// The sensors' sample counts of a several-sensor fit do not add up to its samples.
+    #[error("the sensors' sample counts {lengths:?} do not add up to the {samples} samples")]
+    SensorLengths {
+        /// The counts, sensor by sensor.
+        lengths: Vec<usize>,
+        /// The samples.
+        samples: usize,
+    },
     /// A log has no message on a topic the pipeline needs.
     #[error("the log has no messages on {topic}")]
     NoMessages {

@@ -187,15 +187,33 @@ pub fn fit_with_progress(
     let prior = options.f_b_prior.as_ref();
     steps::joint_registration(&inputs, &mut state, &first.best, prior);
     // The held-out residuals always: the expected error (fit/expected.rs) is fitted on them.
-    let choose = |samples: &[field::ErrorSample], progress: &mut dyn FnMut(&str)| {
-        steps::choose_model(samples, &candidates, true, options.smoothing, progress)
+    // Several sensors: their samples of the same second held out together (steps::HeldOut).
+    let held_out = |state: &steps::State| {
+        if inputs.more.is_empty() {
+            steps::HeldOut::Folds
+        } else {
+            steps::HeldOut::BySensor(inputs.sensor_lengths(
+                &state.reg,
+                &state.more_regs,
+                state.latency_ms,
+            ))
+        }
     };
-    let mut chosen = choose(&state.samples, progress)?;
+    let choose = |state: &steps::State, progress: &mut dyn FnMut(&str)| {
+        steps::choose_model(
+            &state.samples,
+            &candidates,
+            held_out(state),
+            options.smoothing,
+            progress,
+        )
+    };
+    let mut chosen = choose(&state, progress)?;
     if chosen.spec.uses_axis() && !first.best.uses_axis() {
         // An axis model chosen after a position-only refinement: its joint rounds, and the
         // choice again on the samples they re-measured.
         steps::joint_registration(&inputs, &mut state, &chosen.spec, prior);
-        chosen = choose(&state.samples, progress)?;
+        chosen = choose(&state, progress)?;
     }
     state.final_residual(&inputs);
     let bound = SafetyBound::from_samples(&state.samples);

@@ -19,6 +19,7 @@ use emcal_math::{
 use super::options::{FitOptions, ORIENTATION_WEIGHT_MM_PER_RAD, REFINE_LATENCY_SPAN_MS, RefineOn};
 use crate::clock::Timing;
 use crate::handle::Handle;
+use std::ops::Range;
 use std::path::PathBuf;
 
 use crate::logs::LogData;
@@ -194,6 +195,23 @@ impl Inputs {
     /// The error samples of the calibration frames through `reg` at `latency_ms` (and of each
     /// further sensor's through `reg`'s `F_A` and its own `F_B` in `more`, in order), each weighted
     /// by the inverse variance of its truth (`emcal_math::pair_with_variances`, mean weight 1).
+    /// How many of [`Inputs::cal_samples`] each sensor gave, in order (one entry for one sensor).
+    pub fn sensor_lengths(
+        &self,
+        reg: &Registration,
+        more: &[Registration],
+        latency_ms: f64,
+    ) -> Vec<usize> {
+        let (_, at) = self.cal_samples_sensors(reg, more, latency_ms);
+        let mut lengths = vec![0; 1 + self.more.len()];
+        for s in &at {
+            if let Some(n) = lengths.get_mut(s.sensor) {
+                *n += 1;
+            }
+        }
+        lengths
+    }
+
     fn cal_samples(
         &self,
         reg: &Registration,
@@ -718,17 +736,26 @@ pub struct ChosenModel {
     pub best: CvScore,
     /// It, fitted on every sample.
     pub model: Model,
-    /// Held-out residual magnitudes (position mm, orientation degrees), when asked for.
+    /// Held-out residual magnitudes (position mm, orientation degrees) ([`HeldOut`]).
     pub held_out: (Vec<f64>, Vec<f64>),
     /// The Bernstein smoothness weight it was fitted with (`None` for other kinds).
     pub smoothing: Option<f64>,
+}
+
+/// The folds of the chosen model's held-out residuals in [`choose_model`].
+#[derive(Clone, Debug, PartialEq)]
+pub enum HeldOut {
+    /// [`held_out_residuals`]: the cross-validation's folds.
+    Folds,
+    /// [`held_out_residuals_by_sensor`]: samples of several sensors, these many of each in order.
+    BySensor(Vec<usize>),
 }
 
 /// Step 6: the final choice among all candidates, on the final samples.
 pub fn choose_model(
     samples: &[ErrorSample],
     candidates: &[ModelSpec],
-    held_out: bool,
+    held_out: HeldOut,
     smoothing: Option<f64>,
     progress: &mut dyn FnMut(&str),
 ) -> Result<ChosenModel> {
@@ -749,10 +776,11 @@ pub fn choose_model(
     .map_err(|e| Error::model_fit(&spec, " (robust reweighting)", e))?;
     let (options, best, smoothing) = smoothing_of(&spec, &samples, smoothing, best)?;
     let model = fit_model(&spec, &samples, &options).map_err(|e| Error::model_fit(&spec, "", e))?;
-    let held_out = if held_out {
-        held_out_residuals(&spec, &samples, CV_FOLDS, &options)?
-    } else {
-        (Vec::new(), Vec::new())
+    let held_out = match held_out {
+        HeldOut::Folds => held_out_residuals(&spec, &samples, CV_FOLDS, &options)?,
+        HeldOut::BySensor(lengths) => {
+            held_out_residuals_by_sensor(&spec, &samples, &lengths, CV_FOLDS, &options)?
+        }
     };
     Ok(ChosenModel {
         cv,
@@ -806,12 +834,64 @@ pub fn held_out_residuals(
     folds: usize,
     options: &FieldOptions,
 ) -> Result<(Vec<f64>, Vec<f64>)> {
+    held_out_residuals_in(
+        spec,
+        samples,
+        &field::fold_blocks(samples.len(), folds),
+        options,
+    )
+}
+
+/// The folds of [`held_out_residuals_by_sensor`]: each sensor's samples (`lengths`, in order,
+/// concatenated) cut into the cross-validation's blocks ([`field::fold_blocks`]), block `b` of
+/// every sensor in fold `b mod k`.
+pub fn sensor_fold_blocks(lengths: &[usize], folds: usize) -> Vec<Vec<Range<usize>>> {
+    let mut out: Vec<Vec<Range<usize>>> = vec![Vec::new(); folds.max(1)];
+    let mut start = 0;
+    for &n in lengths {
+        for (fold, blocks) in out.iter_mut().zip(field::fold_blocks(n, folds)) {
+            fold.extend(blocks.into_iter().map(|r| r.start + start..r.end + start));
+        }
+        start += n;
+    }
+    out
+}
+
+/// [`held_out_residuals`] of the samples of several sensors on one body, concatenated sensor by
+/// sensor (`lengths`, each over the same calibration session): the blocks are cut in each
+/// sensor's samples ([`sensor_fold_blocks`]), so the sensors' samples of the same second (the
+/// body's same pose) are held out together. Blocks over the concatenation held out one sensor's
+/// second with the other sensors' samples of that second in the training data, near in position
+/// and time. (Frames a sensor lost shift its blocks against the others' by as many samples.)
+pub fn held_out_residuals_by_sensor(
+    spec: &ModelSpec,
+    samples: &[ErrorSample],
+    lengths: &[usize],
+    folds: usize,
+    options: &FieldOptions,
+) -> Result<(Vec<f64>, Vec<f64>)> {
+    if lengths.iter().sum::<usize>() != samples.len() {
+        return Err(Error::SensorLengths {
+            lengths: lengths.to_vec(),
+            samples: samples.len(),
+        });
+    }
+    held_out_residuals_in(spec, samples, &sensor_fold_blocks(lengths, folds), options)
+}
+
+/// [`held_out_residuals`] under the given folds (ranges of sample indices held out together).
+fn held_out_residuals_in(
+    spec: &ModelSpec,
+    samples: &[ErrorSample],
+    fold_list: &[Vec<Range<usize>>],
+    options: &FieldOptions,
+) -> Result<(Vec<f64>, Vec<f64>)> {
     use rayon::prelude::*;
     // The folds' fits at once (rayon); each writes only its own held-out samples, so the result
     // does not depend on the number of threads.
     // Per fold: (sample index, (position, orientation residual)) of its held-out samples.
     type Residuals = Vec<(usize, (f64, f64))>;
-    let per_fold: Vec<Result<Residuals>> = field::fold_blocks(samples.len(), folds)
+    let per_fold: Vec<Result<Residuals>> = fold_list
         .par_iter()
         .map(|fold| {
             let mut held = vec![false; samples.len()];
@@ -888,6 +968,43 @@ mod tests {
                 }
             })
             .collect()
+    }
+
+    #[test]
+    fn several_sensors_samples_of_the_same_second_are_held_out_together() {
+        // Three sensors of 1199, 1199 and 1190 samples over one session, concatenated.
+        let lengths = [1199, 1199, 1190];
+        let folds = sensor_fold_blocks(&lengths, CV_FOLDS);
+        assert_eq!(folds.len(), CV_FOLDS);
+        let n: usize = lengths.iter().sum();
+        let mut fold_of = vec![usize::MAX; n];
+        for (f, ranges) in folds.iter().enumerate() {
+            for r in ranges {
+                for i in r.clone() {
+                    assert_eq!(fold_of[i], usize::MAX, "sample {i} in two folds");
+                    fold_of[i] = f;
+                }
+            }
+        }
+        assert!(
+            fold_of.iter().all(|f| *f < CV_FOLDS),
+            "every sample in a fold"
+        );
+        // The same moment of every sensor (the middles of the 25ths of each one's samples: its
+        // blocks, 5 folds x 5 of about 48 samples) is in one fold.
+        for b in 0..25 {
+            let at = |sensor: usize| {
+                let start: usize = lengths[..sensor].iter().sum();
+                fold_of[start + (2 * b + 1) * lengths[sensor] / 50]
+            };
+            assert_eq!(at(0), at(1), "block {b}");
+            assert_eq!(at(0), at(2), "block {b}");
+        }
+        // Blocks over the concatenation do not do that: sensor 1's first second is in another
+        // fold than sensor 0's.
+        let plain = field::fold_blocks(n, CV_FOLDS);
+        let plain_fold = |i: usize| plain.iter().position(|f| f.iter().any(|r| r.contains(&i)));
+        assert_ne!(plain_fold(20), plain_fold(1199 + 20));
     }
 
     #[test]
