@@ -1,6 +1,6 @@
 //! Step 7 (beyond the paper): the expected error of the calibration file, fitted on the chosen
-//! model's held-out residuals ([`super::steps::held_out_residuals`], the cross-validation's own
-//! folds) over the model's box ([`emcal_math::field::expected`]).
+//! model's held-out residuals ([`super::steps::bound_residuals`]: the cross-validation's folds,
+//! with shorter blocks where the samples are a robot grid) over the model's box ([`emcal_math::field::expected`]).
 
 use emcal_math::field::expected::DEFAULT_COVERAGE;
 use emcal_math::field::{ErrorField as _, ErrorSample, ExpectedErrorModel, residual_after};

@@ -718,7 +718,8 @@ pub struct ChosenModel {
     pub best: CvScore,
     /// It, fitted on every sample.
     pub model: Model,
-    /// Held-out residual magnitudes (position mm, orientation degrees), when asked for.
+    /// Held-out residual magnitudes (position mm, orientation degrees), when asked for: those the
+    /// expected error is fitted on ([`bound_residuals`]).
     pub held_out: (Vec<f64>, Vec<f64>),
     /// The Bernstein smoothness weight it was fitted with (`None` for other kinds).
     pub smoothing: Option<f64>,
@@ -750,7 +751,7 @@ pub fn choose_model(
     let (options, best, smoothing) = smoothing_of(&spec, &samples, smoothing, best)?;
     let model = fit_model(&spec, &samples, &options).map_err(|e| Error::model_fit(&spec, "", e))?;
     let held_out = if held_out {
-        held_out_residuals(&spec, &samples, CV_FOLDS, &options)?
+        bound_residuals(&spec, &samples, CV_FOLDS, &options)?
     } else {
         (Vec::new(), Vec::new())
     };
@@ -799,11 +800,46 @@ fn smoothing_of(
 /// evaluated on the model's formula, as [`field::cross_validate`] scores them, so the report's
 /// histogram shows the distribution whose mean is the chosen candidate's CV figure. (A Bernstein
 /// fold model here takes its training data's box where the cross-validation keeps the whole data's
-/// box; with interleaved folds the two boxes differ by a fraction of a millimetre.)
+/// box; with interleaved folds the two boxes differ by a fraction of a millimetre.) The fit itself
+/// uses [`bound_residuals`], which are these on a sweep.
+#[cfg(test)]
 pub fn held_out_residuals(
     spec: &ModelSpec,
     samples: &[ErrorSample],
     folds: usize,
+    options: &FieldOptions,
+) -> Result<(Vec<f64>, Vec<f64>)> {
+    held_out_residuals_in(
+        spec,
+        samples,
+        &field::fold_blocks(samples.len(), folds),
+        options,
+    )
+}
+
+/// The residuals the expected error is fitted on: the held-out residual magnitudes under folds whose
+/// held-out blocks are sized by the samples' spacing ([`field::bound_block_samples`]): the
+/// cross-validation's one-second blocks on a sweep, shorter ones on a robot grid, where a
+/// one-second block is a whole grid point and its residual an extrapolation no new path needs.
+pub fn bound_residuals(
+    spec: &ModelSpec,
+    samples: &[ErrorSample],
+    folds: usize,
+    options: &FieldOptions,
+) -> Result<(Vec<f64>, Vec<f64>)> {
+    let positions: Vec<_> = samples.iter().map(|s| s.p).collect();
+    let block = field::bound_block_samples(&positions, folds).map_err(Error::CrossValidation)?;
+    tracing::debug!(block, "expected error: held-out block length (samples)");
+    let fold_blocks = field::fold_blocks_of(samples.len(), folds, block);
+    held_out_residuals_in(spec, samples, &fold_blocks, options)
+}
+
+/// The held-out residual magnitudes of `spec` under the given folds (index ranges into
+/// `samples`), in sample order (`held_out_residuals`, [`bound_residuals`]).
+fn held_out_residuals_in(
+    spec: &ModelSpec,
+    samples: &[ErrorSample],
+    fold_blocks: &[Vec<std::ops::Range<usize>>],
     options: &FieldOptions,
 ) -> Result<(Vec<f64>, Vec<f64>)> {
     use rayon::prelude::*;
@@ -811,7 +847,7 @@ pub fn held_out_residuals(
     // does not depend on the number of threads.
     // Per fold: (sample index, (position, orientation residual)) of its held-out samples.
     type Residuals = Vec<(usize, (f64, f64))>;
-    let per_fold: Vec<Result<Residuals>> = field::fold_blocks(samples.len(), folds)
+    let per_fold: Vec<Result<Residuals>> = fold_blocks
         .par_iter()
         .map(|fold| {
             let mut held = vec![false; samples.len()];

@@ -124,18 +124,7 @@ pub fn fold_ranges(n: usize, k: usize) -> Vec<Range<usize>> {
 /// `[b·n/B, (b+1)·n/B)` with `m = max(1, n / (k·BLOCK_SAMPLES))`, block `b` in fold `b mod k`.
 /// Every sample is in exactly one fold; each fold's blocks are in time order.
 pub fn fold_blocks(n: usize, k: usize) -> Vec<Vec<Range<usize>>> {
-    let k = k.max(1);
-    let blocks = k * (n / (k * BLOCK_SAMPLES)).max(1);
-    let mut folds: Vec<Vec<Range<usize>>> = vec![Vec::new(); k];
-    for b in 0..blocks {
-        let r = b * n / blocks..(b + 1) * n / blocks;
-        if let Some(f) = folds.get_mut(b % k)
-            && !r.is_empty()
-        {
-            f.push(r);
-        }
-    }
-    folds
+    super::spacing::fold_blocks_of(n, k, BLOCK_SAMPLES)
 }
 
 /// [`cross_validate_with`] with default [`FitOptions`].

@@ -29,6 +29,7 @@ pub mod expected;
 pub mod kdtree;
 pub mod moments;
 pub mod robust;
+pub mod spacing;
 
 use std::fmt;
 use std::str::FromStr;
@@ -48,6 +49,7 @@ pub use cv::{
 pub use expected::{ExpectedError, ExpectedErrorModel};
 pub use kdtree::{KdTreeModel, KdTreeOptions};
 pub use robust::{Loss, RobustOptions, fit_robust, robust_samples};
+pub use spacing::{bound_block_samples, fold_blocks_of};
 
 use crate::{Error, Pose, Result};
 
