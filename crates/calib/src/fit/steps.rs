@@ -804,7 +804,8 @@ pub struct ChosenModel {
     pub best: CvScore,
     /// It, fitted on every sample.
     pub model: Model,
-    /// Held-out residual magnitudes (position mm, orientation degrees) ([`HeldOut`]).
+    /// Held-out residual magnitudes (position mm, orientation degrees): those the expected error
+    /// is fitted on ([`HeldOut`]).
     pub held_out: (Vec<f64>, Vec<f64>),
     /// The Bernstein smoothness weight it was fitted with (`None` for other kinds).
     pub smoothing: Option<f64>,
@@ -813,7 +814,7 @@ pub struct ChosenModel {
 /// The folds of the chosen model's held-out residuals in [`choose_model`].
 #[derive(Clone, Debug, PartialEq)]
 pub enum HeldOut {
-    /// [`held_out_residuals`]: the cross-validation's folds.
+    /// [`bound_residuals`]: folds with blocks sized by the samples' spacing.
     Folds,
     /// [`held_out_residuals_by_sensor`]: samples of several sensors, these many of each in order.
     BySensor(Vec<usize>),
@@ -845,7 +846,7 @@ pub fn choose_model(
     let (options, best, smoothing) = smoothing_of(&spec, &samples, smoothing, best)?;
     let model = fit_model(&spec, &samples, &options).map_err(|e| Error::model_fit(&spec, "", e))?;
     let held_out = match held_out {
-        HeldOut::Folds => held_out_residuals(&spec, &samples, CV_FOLDS, &options)?,
+        HeldOut::Folds => bound_residuals(&spec, &samples, CV_FOLDS, &options)?,
         HeldOut::BySensor(lengths) => {
             held_out_residuals_by_sensor(&spec, &samples, &lengths, CV_FOLDS, &options)?
         }
@@ -895,7 +896,9 @@ fn smoothing_of(
 /// evaluated on the model's formula, as [`field::cross_validate`] scores them, so the report's
 /// histogram shows the distribution whose mean is the chosen candidate's CV figure. (A Bernstein
 /// fold model here takes its training data's box where the cross-validation keeps the whole data's
-/// box; with interleaved folds the two boxes differ by a fraction of a millimetre.)
+/// box; with interleaved folds the two boxes differ by a fraction of a millimetre.) The fit itself
+/// uses [`bound_residuals`], which are these on a sweep.
+#[cfg(test)]
 pub fn held_out_residuals(
     spec: &ModelSpec,
     samples: &[ErrorSample],
@@ -911,13 +914,13 @@ pub fn held_out_residuals(
 }
 
 /// The folds of [`held_out_residuals_by_sensor`]: each sensor's samples (`lengths`, in order,
-/// concatenated) cut into the cross-validation's blocks ([`field::fold_blocks`]), block `b` of
-/// every sensor in fold `b mod k`.
-pub fn sensor_fold_blocks(lengths: &[usize], folds: usize) -> Vec<Vec<Range<usize>>> {
+/// concatenated) cut into blocks of about `block` samples ([`field::fold_blocks_of`]), block `b`
+/// of every sensor in fold `b mod k`.
+pub fn sensor_fold_blocks(lengths: &[usize], folds: usize, block: usize) -> Vec<Vec<Range<usize>>> {
     let mut out: Vec<Vec<Range<usize>>> = vec![Vec::new(); folds.max(1)];
     let mut start = 0;
     for &n in lengths {
-        for (fold, blocks) in out.iter_mut().zip(field::fold_blocks(n, folds)) {
+        for (fold, blocks) in out.iter_mut().zip(field::fold_blocks_of(n, folds, block)) {
             fold.extend(blocks.into_iter().map(|r| r.start + start..r.end + start));
         }
         start += n;
@@ -925,8 +928,8 @@ pub fn sensor_fold_blocks(lengths: &[usize], folds: usize) -> Vec<Vec<Range<usiz
     out
 }
 
-/// [`held_out_residuals`] of the samples of several sensors on one body, concatenated sensor by
-/// sensor (`lengths`, each over the same calibration session): the blocks are cut in each
+/// [`bound_residuals`] of the samples of several sensors on one body, concatenated sensor by
+/// sensor (`lengths`, each over the same calibration session): the blocks (sized as there) are cut in each
 /// sensor's samples ([`sensor_fold_blocks`]), so the sensors' samples of the same second (the
 /// body's same pose) are held out together. Blocks over the concatenation held out one sensor's
 /// second with the other sensors' samples of that second in the training data, near in position
@@ -944,14 +947,39 @@ pub fn held_out_residuals_by_sensor(
             samples: samples.len(),
         });
     }
-    held_out_residuals_in(spec, samples, &sensor_fold_blocks(lengths, folds), options)
+    let positions: Vec<_> = samples.iter().map(|s| s.p).collect();
+    let block = field::bound_block_samples(&positions, folds).map_err(Error::CrossValidation)?;
+    held_out_residuals_in(
+        spec,
+        samples,
+        &sensor_fold_blocks(lengths, folds, block),
+        options,
+    )
 }
 
-/// [`held_out_residuals`] under the given folds (ranges of sample indices held out together).
+/// The residuals the expected error is fitted on: the held-out residual magnitudes under folds whose
+/// held-out blocks are sized by the samples' spacing ([`field::bound_block_samples`]): the
+/// cross-validation's one-second blocks on a sweep, shorter ones on a robot grid, where a
+/// one-second block is a whole grid point and its residual an extrapolation no new path needs.
+pub fn bound_residuals(
+    spec: &ModelSpec,
+    samples: &[ErrorSample],
+    folds: usize,
+    options: &FieldOptions,
+) -> Result<(Vec<f64>, Vec<f64>)> {
+    let positions: Vec<_> = samples.iter().map(|s| s.p).collect();
+    let block = field::bound_block_samples(&positions, folds).map_err(Error::CrossValidation)?;
+    tracing::debug!(block, "expected error: held-out block length (samples)");
+    let fold_blocks = field::fold_blocks_of(samples.len(), folds, block);
+    held_out_residuals_in(spec, samples, &fold_blocks, options)
+}
+
+/// The held-out residual magnitudes of `spec` under the given folds (index ranges into
+/// `samples`), in sample order (`held_out_residuals`, [`bound_residuals`]).
 fn held_out_residuals_in(
     spec: &ModelSpec,
     samples: &[ErrorSample],
-    fold_list: &[Vec<Range<usize>>],
+    fold_blocks: &[Vec<std::ops::Range<usize>>],
     options: &FieldOptions,
 ) -> Result<(Vec<f64>, Vec<f64>)> {
     use rayon::prelude::*;
@@ -959,7 +987,7 @@ fn held_out_residuals_in(
     // does not depend on the number of threads.
     // Per fold: (sample index, (position, orientation residual)) of its held-out samples.
     type Residuals = Vec<(usize, (f64, f64))>;
-    let per_fold: Vec<Result<Residuals>> = fold_list
+    let per_fold: Vec<Result<Residuals>> = fold_blocks
         .par_iter()
         .map(|fold| {
             let mut held = vec![false; samples.len()];
@@ -1058,7 +1086,7 @@ mod tests {
     fn several_sensors_samples_of_the_same_second_are_held_out_together() {
         // Three sensors of 1199, 1199 and 1190 samples over one session, concatenated.
         let lengths = [1199, 1199, 1190];
-        let folds = sensor_fold_blocks(&lengths, CV_FOLDS);
+        let folds = sensor_fold_blocks(&lengths, CV_FOLDS, field::cv::BLOCK_SAMPLES);
         assert_eq!(folds.len(), CV_FOLDS);
         let n: usize = lengths.iter().sum();
         let mut fold_of = vec![usize::MAX; n];
