@@ -3,9 +3,11 @@
 //! Reflected polynomial 0x8005 (0xA001), init 0, no final XOR. Commands and ASCII replies carry it as
 //! 4 upper-case hex digits, binary replies as a little-endian `u16`.
 
-use crc::{CRC_16_ARC, Crc};
+use crc::{CRC_16_ARC, Crc, Table};
 
-static ARC: Crc<u16> = Crc::<u16>::new(&CRC_16_ARC);
+/// Slice-by-16 tables: the whole-reply checks (the reply framer's and the decoders') read 16 bytes
+/// per step.
+static ARC: Crc<u16, Table<16>> = Crc::<u16, Table<16>>::new(&CRC_16_ARC);
 
 /// CRC-16/ARC of `data`.
 ///
@@ -51,6 +53,28 @@ pub const fn with_crc<const N: usize>(text: &[u8]) -> [u8; N] {
     out
 }
 
+/// The CRC-16/ARC register after feeding byte `i` to a zero register, for [`Crc16`]'s byte-at-a-time
+/// update (reflected polynomial 0xA001).
+const BYTE_TABLE: [u16; 256] = {
+    let mut t = [0u16; 256];
+    let mut i = 0;
+    while i < 256 {
+        let mut c = i as u16;
+        let mut k = 0;
+        while k < 8 {
+            c = if c & 1 != 0 {
+                (c >> 1) ^ 0xA001
+            } else {
+                c >> 1
+            };
+            k += 1;
+        }
+        t[i] = c;
+        i += 1;
+    }
+    t
+};
+
 /// A running CRC-16/ARC: feed data in pieces, read the value at any time. `Copy`, no allocation.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct Crc16 {
@@ -64,17 +88,20 @@ impl Crc16 {
     }
 
     /// Feed `data`.
+    #[inline]
     pub fn update(&mut self, data: &[u8]) {
-        // The register of a reflected CRC with no final XOR equals its output; the crate re-reflects
-        // a custom initial value, so hand it the reflected register.
-        let mut digest = ARC.digest_with_initial(self.value.reverse_bits());
-        digest.update(data);
-        self.value = digest.finalize();
+        for &b in data {
+            self.update_byte(b);
+        }
     }
 
-    /// Feed one byte.
+    /// Feed one byte: one lookup in [`BYTE_TABLE`] (the register of a reflected CRC with no
+    /// final XOR is its output). The pose rewriter feeds every byte of a held reply twice (as it
+    /// came and as rewritten), so this is on the proxy's per-reply path.
+    #[inline]
     pub fn update_byte(&mut self, byte: u8) {
-        self.update(&[byte]);
+        let index = (self.value ^ u16::from(byte)) & 0xFF;
+        self.value = (self.value >> 8) ^ BYTE_TABLE[usize::from(index)];
     }
 
     /// The CRC of everything fed so far (the state is kept).
@@ -158,6 +185,16 @@ mod tests {
             let mut c = Crc16::new();
             c.update(&data[..split]);
             c.update(&data[split..]);
+            prop_assert_eq!(c.value(), bitwise(&data));
+        }
+
+        /// The byte-at-a-time update (the rewriter's) equals the bitwise form for any split.
+        #[test]
+        fn bytewise_matches_bitwise(data in proptest::collection::vec(any::<u8>(), 0..200)) {
+            let mut c = Crc16::new();
+            for &b in &data {
+                c.update_byte(b);
+            }
             prop_assert_eq!(c.value(), bitwise(&data));
         }
 

@@ -162,6 +162,69 @@ fn tensor_sum_fixed<const N1: usize>(b: &[[f64; MAX_BASIS]; 3], coef: &[[f64; 6]
     out
 }
 
+/// [`basis`] with `n = N1 − 1` known at compile time, into `out[..N1]`: the same products in the
+/// same order (so the same bits), without bounds checks.
+#[inline(always)]
+fn basis_fixed<const N1: usize>(u: f64, out: &mut [f64; MAX_BASIS]) {
+    let mut up = [1.0; N1];
+    let mut vp = [1.0; N1];
+    for k in 1..N1 {
+        up[k] = up[k - 1] * u;
+        vp[k] = vp[k - 1] * (1.0 - u);
+    }
+    let row = &BINOMIAL[N1 - 1];
+    for k in 0..N1 {
+        out[k] = row[k] * vp[N1 - 1 - k] * up[k];
+    }
+}
+
+/// The tensor-product Bernstein field of `n1 − 1`'th degree at normalised coordinates `u`:
+/// [`basis`] of each axis, then [`tensor_sum`], in one fixed-size instance per degree (compiled
+/// for AVX when the processor has it, like [`tensor_sum`]; the same bits as the two calls).
+#[inline]
+pub(crate) fn eval_tensor(n1: usize, u: [f64; 3], coef: &[[f64; 6]]) -> [f64; 6] {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx") {
+        // SAFETY: the processor has AVX (checked just above), the only requirement of
+        // `eval_tensor_avx`.
+        return unsafe { eval_tensor_avx(n1, u, coef) };
+    }
+    eval_tensor_any(n1, u, coef)
+}
+
+/// [`eval_tensor`] compiled for AVX.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+fn eval_tensor_avx(n1: usize, u: [f64; 3], coef: &[[f64; 6]]) -> [f64; 6] {
+    eval_tensor_any(n1, u, coef)
+}
+
+/// [`eval_tensor`] for any `n1`, by its fixed-size instance.
+#[inline(always)]
+fn eval_tensor_any(n1: usize, u: [f64; 3], coef: &[[f64; 6]]) -> [f64; 6] {
+    match n1 {
+        1 => eval_tensor_fixed::<1>(u, coef),
+        2 => eval_tensor_fixed::<2>(u, coef),
+        3 => eval_tensor_fixed::<3>(u, coef),
+        4 => eval_tensor_fixed::<4>(u, coef),
+        5 => eval_tensor_fixed::<5>(u, coef),
+        6 => eval_tensor_fixed::<6>(u, coef),
+        7 => eval_tensor_fixed::<7>(u, coef),
+        8 => eval_tensor_fixed::<8>(u, coef),
+        _ => eval_tensor_fixed::<MAX_BASIS>(u, coef),
+    }
+}
+
+/// [`eval_tensor`] with `n1 = N1` known at compile time.
+#[inline(always)]
+fn eval_tensor_fixed<const N1: usize>(u: [f64; 3], coef: &[[f64; 6]]) -> [f64; 6] {
+    let mut b = [[0.0; MAX_BASIS]; 3];
+    for (bi, ui) in b.iter_mut().zip(u) {
+        basis_fixed::<N1>(ui, bi);
+    }
+    tensor_sum_fixed::<N1>(&b, coef)
+}
+
 /// The orientation-aware field `f(p) + Σ_k a_k g_k(p)` of [`super::axis`] from its coefficients
 /// (`(N+1)³` of `f`, then `(M+1)³` of each `g_k`, `k = x, y, z`) at `p` (box `bounds`) and axis
 /// `a`: [`tensor_sum`] of each part. Allocation-free.
@@ -363,14 +426,12 @@ impl ErrorField for BernsteinModel {
     }
 
     fn eval_unbounded(&self, p: &Point3<f64>) -> [f64; 6] {
-        let n = self.degree as usize;
-        let mut b = [[0.0; MAX_BASIS]; 3];
-        for (i, bi) in b.iter_mut().enumerate() {
-            let u = (p[i] - self.bounds.min[i]) / (self.bounds.max[i] - self.bounds.min[i]);
-            basis(n, u, bi);
+        let mut u = [0.0; 3];
+        for (i, ui) in u.iter_mut().enumerate() {
+            *ui = (p[i] - self.bounds.min[i]) / (self.bounds.max[i] - self.bounds.min[i]);
         }
         // `coef` has exactly (n+1)³ entries (checked at construction).
-        tensor_sum(n + 1, &b, &self.coef)
+        eval_tensor(self.degree as usize + 1, u, &self.coef)
     }
 
     fn spec(&self) -> ModelSpec {
@@ -674,6 +735,41 @@ mod tests {
                         fast[o],
                         direct[o]
                     );
+                }
+            }
+        }
+    }
+
+    /// The per-degree evaluation ([`eval_tensor`], the model's) gives the bits of the generic
+    /// basis followed by [`tensor_sum`] (the evaluation before it, kept here as the reference), on
+    /// the AVX and the baseline instance, at random points inside and outside the unit cube.
+    #[test]
+    fn eval_tensor_is_basis_then_tensor_sum_bit_for_bit() {
+        let mut x = 0.5f64;
+        let mut next = || {
+            x = (x * 3.7 + 0.123).fract();
+            x * 1.4 - 0.2
+        };
+        for n in 1..=8usize {
+            let n1 = n + 1;
+            let coef: Vec<[f64; 6]> = (0..n1.pow(3))
+                .map(|i| std::array::from_fn(|o| ((i * 5 + o * 11) as f64 * 0.29).cos() * 2.0))
+                .collect();
+            for _ in 0..50 {
+                let u = [next(), next(), next()];
+                let mut b = [[0.0; MAX_BASIS]; 3];
+                for (bi, ui) in b.iter_mut().zip(u) {
+                    basis(n, ui, bi);
+                }
+                let reference = tensor_sum(n1, &b, &coef);
+                for fast in [eval_tensor(n1, u, &coef), eval_tensor_any(n1, u, &coef)] {
+                    for o in 0..6 {
+                        assert_eq!(
+                            fast[o].to_bits(),
+                            reference[o].to_bits(),
+                            "degree {n} at {u:?}"
+                        );
+                    }
                 }
             }
         }
