@@ -195,9 +195,12 @@ impl Out<'_> {
             self.n += 1;
         }
     }
+    /// As many of `bytes` as fit, in one copy (the same bytes as [`Out::put`] of each).
     fn put_all(&mut self, bytes: &[u8]) {
-        for &b in bytes {
-            self.put(b);
+        let k = bytes.len().min(self.buf.len().saturating_sub(self.n));
+        if let (Some(dst), Some(src)) = (self.buf.get_mut(self.n..self.n + k), bytes.get(..k)) {
+            dst.copy_from_slice(src);
+            self.n += k;
         }
     }
 }
@@ -346,14 +349,94 @@ impl PoseRewriter {
             self.raw_len = 0;
             self.pending_len = 0;
         }
-        for &b in input {
+        let mut rest = input;
+        while let Some(&b) = rest.first() {
             if self.state == State::Passthrough {
-                o.put(b);
+                o.put_all(rest);
+                break;
+            }
+            let run = self.bx_run_len(rest);
+            if run > 1 {
+                let (bytes, tail) = rest.split_at(run);
+                self.held_run(bytes);
+                rest = tail;
             } else {
                 self.held_byte(b, &mut o, corrector);
+                rest = rest.get(1..).unwrap_or_default();
             }
         }
         Ok(o.n)
+    }
+
+    /// How many of the next bytes of `rest` can be taken in one run by [`Self::held_run`]: inside
+    /// a BX body, bytes that only advance a counter (the rest of a pose being held, of the 8 bytes
+    /// after it or of a missing tool, of the body's tail), never the byte that ends the run's state
+    /// (it goes through [`Self::byte`], which makes every transition), never the last byte of the
+    /// body, never more than `raw` has room for. 0 or 1: take the next byte alone.
+    fn bx_run_len(&self, rest: &[u8]) -> usize {
+        let State::BxBody { n, pos, parse } = self.state else {
+            return 0;
+        };
+        let in_state = match parse {
+            BxBody::Pose { got, .. } => (BX_POSE_LEN + BX_INDICATOR_LEN).saturating_sub(got + 1),
+            // The port status of a corrected tool may take the status flags: byte by byte.
+            BxBody::Skip { n: k, .. } if !self.flag_tool => k.saturating_sub(1),
+            BxBody::Tail => usize::MAX,
+            _ => 0,
+        };
+        let room = self.raw.len().saturating_sub(self.raw_len);
+        in_state
+            .min(n.saturating_sub(pos + 1))
+            .min(room)
+            .min(rest.len())
+    }
+
+    /// A run of [`Self::bx_run_len`] bytes of a BX body: held as they came and (but for a pose's,
+    /// which go out when it completes) as rewritten, unchanged, with both CRCs fed; the state's
+    /// counters advanced. The same bytes and state as [`Self::held_byte`] of each byte.
+    fn held_run(&mut self, bytes: &[u8]) {
+        let k = bytes.len();
+        let State::BxBody { n, pos, parse } = self.state else {
+            return;
+        };
+        let (Some(raw), Some(cooked)) = (
+            self.raw.get_mut(self.raw_len..self.raw_len + k),
+            self.cooked.get_mut(self.cooked_len..self.cooked_len + k),
+        ) else {
+            return;
+        };
+        raw.copy_from_slice(bytes);
+        self.raw_len += k;
+        self.crc_in.update(bytes);
+        let parse = match parse {
+            BxBody::Pose { left, handle, got } => {
+                if let Some(held) = self.pose.get_mut(got..got + k) {
+                    held.copy_from_slice(bytes);
+                }
+                BxBody::Pose {
+                    left,
+                    handle,
+                    got: got + k,
+                }
+            }
+            BxBody::Skip { left, n: skip } => {
+                cooked.copy_from_slice(bytes);
+                self.cooked_len += k;
+                self.crc_out.update(bytes);
+                BxBody::Skip { left, n: skip - k }
+            }
+            other => {
+                cooked.copy_from_slice(bytes);
+                self.cooked_len += k;
+                self.crc_out.update(bytes);
+                other
+            }
+        };
+        self.state = State::BxBody {
+            n,
+            pos: pos + k,
+            parse,
+        };
     }
 
     /// One byte of a held reply: kept as it came and as rewritten; when the reply ends (or turns

@@ -540,3 +540,68 @@ fn tx_position_only_correction_keeps_the_quaternion_text() {
     assert_eq!(t[0], 11.5);
     assert_eq!(&out[4..28], &body[4..28], "the quaternion text as it came");
 }
+
+/// Runs `input` through a fresh rewriter (status flags `bits`) in one push, or one byte per push
+/// (`bytewise`: every byte takes [`PoseRewriter::held_byte`], the reference the runs of a BX body
+/// must equal), then flushes; the bytes out and what the rewriter said of the reply.
+fn run_pushes<F>(
+    format: RewriteFormat,
+    input: &[u8],
+    bits: u32,
+    bytewise: bool,
+    mut corrector: F,
+) -> (Vec<u8>, [bool; 3])
+where
+    F: FnMut(u8, f64, &mut [f64; 4], &mut [f64; 3]) -> bool,
+{
+    let mut rw = PoseRewriter::new();
+    rw.set_status_flags(bits);
+    rw.start(format);
+    let mut out = Vec::new();
+    let mut buf = vec![0u8; input.len() + MAX_HELD];
+    let pieces: Vec<&[u8]> = if bytewise {
+        input.chunks(1).collect()
+    } else {
+        vec![input]
+    };
+    for piece in pieces {
+        let n = rw.push(piece, &mut buf, &mut corrector).unwrap();
+        out.extend_from_slice(&buf[..n]);
+    }
+    let said = [rw.is_complete(), rw.crc_ok(), rw.changed()];
+    let n = rw.flush(&mut buf).unwrap();
+    out.extend_from_slice(&buf[..n]);
+    (out, said)
+}
+
+proptest! {
+    /// A BX body taken in runs (one push of the whole reply) gives the same bytes, the same
+    /// callback calls and the same verdict as the byte-at-a-time state machine, for valid,
+    /// corrupted, truncated and over-long replies, with and without status flags.
+    #[test]
+    fn runs_equal_the_bytewise_path(
+        r in bx_reply(),
+        edits in proptest::collection::vec((any::<usize>(), any::<u8>()), 0..3),
+        cut in any::<usize>(),
+        extra in proptest::collection::vec(any::<u8>(), 0..8),
+        bits in prop_oneof![Just(0u32), Just(0x80u32), any::<u32>()],
+    ) {
+        let whole = r.to_bytes().unwrap();
+        let mut input = mutate(whole.clone(), &edits);
+        input.truncate(1 + cut % input.len().max(1));
+        input.extend_from_slice(&extra);
+        for bytes in [&whole, &input] {
+            let mut calls = [Vec::new(), Vec::new()];
+            let mut outs = Vec::new();
+            for (bytewise, seen) in [false, true].into_iter().zip(calls.iter_mut()) {
+                let fix = |h: u8, ind: f64, q: &mut [f64; 4], t: &mut [f64; 3]| {
+                    seen.push((h, ind.to_bits(), q.map(f64::to_bits), t.map(f64::to_bits)));
+                    shift(h, ind, q, t)
+                };
+                outs.push(run_pushes(RewriteFormat::Bx, bytes, bits, bytewise, fix));
+            }
+            prop_assert_eq!(&outs[0], &outs[1]);
+            prop_assert_eq!(&calls[0], &calls[1]);
+        }
+    }
+}
