@@ -87,11 +87,19 @@ impl Crc16 {
         Self { value: 0 }
     }
 
-    /// Feed `data`.
+    /// Feed `data` (from 16 bytes on by the slice-by-16 tables of [`crc16`]).
     #[inline]
     pub fn update(&mut self, data: &[u8]) {
-        for &b in data {
-            self.update_byte(b);
+        if data.len() < 16 {
+            for &b in data {
+                self.update_byte(b);
+            }
+        } else {
+            // Slice-by-16 from the running value: the crate reflects a custom initial value of a
+            // reflected algorithm, so the register goes in reflected to come out as it is.
+            let mut d = ARC.digest_with_initial(self.value.reverse_bits());
+            d.update(data);
+            self.value = d.finalize();
         }
     }
 

@@ -112,6 +112,8 @@ pub struct PoseRewriter {
     /// Held pose and indicator bytes (BX floats or TX text).
     pose: [u8; POSE_TEXT_LEN + ERR_WIDTH],
     crc_bytes: [u8; 2],
+    /// The body's CRC as it came and as rewritten: TX running (byte by byte through the delay
+    /// lines), BX taken of the held body in one pass each when its last CRC byte arrives.
     crc_in: Crc16,
     crc_out: Crc16,
     /// TX: the last (up to) 4 input and output bytes, not yet in `crc_in` / `crc_out`.
@@ -392,8 +394,7 @@ impl PoseRewriter {
     }
 
     /// A run of [`Self::bx_run_len`] bytes of a BX body: held as they came and (but for a pose's,
-    /// which go out when it completes) as rewritten, unchanged, with both CRCs fed; the state's
-    /// counters advanced. The same bytes and state as [`Self::held_byte`] of each byte.
+    /// which go out when it completes) as rewritten, unchanged; the state's counters advanced. The same bytes and state as [`Self::held_byte`] of each byte.
     fn held_run(&mut self, bytes: &[u8]) {
         let k = bytes.len();
         let State::BxBody { n, pos, parse } = self.state else {
@@ -407,7 +408,6 @@ impl PoseRewriter {
         };
         raw.copy_from_slice(bytes);
         self.raw_len += k;
-        self.crc_in.update(bytes);
         let parse = match parse {
             BxBody::Pose { left, handle, got } => {
                 if let Some(held) = self.pose.get_mut(got..got + k) {
@@ -422,13 +422,11 @@ impl PoseRewriter {
             BxBody::Skip { left, n: skip } => {
                 cooked.copy_from_slice(bytes);
                 self.cooked_len += k;
-                self.crc_out.update(bytes);
                 BxBody::Skip { left, n: skip - k }
             }
             other => {
                 cooked.copy_from_slice(bytes);
                 self.cooked_len += k;
-                self.crc_out.update(bytes);
                 other
             }
         };
@@ -458,6 +456,17 @@ impl PoseRewriter {
         // The rewritten bytes go straight into `cooked` (taken out for the call: an empty boxed
         // slice in its place allocates nothing). It never outgrows `raw`.
         let mut cooked = std::mem::take(&mut self.cooked);
+        if self.state == (State::BxCrc { got: 1 }) {
+            // A BX body's CRCs as it came and as rewritten: one pass each over the held body
+            // (header, body, then the two CRC bytes, this one the last).
+            let body_end = self.raw_len.saturating_sub(2);
+            self.crc_in = Crc16::new();
+            self.crc_in
+                .update(self.raw.get(HEADER_LEN..body_end).unwrap_or_default());
+            self.crc_out = Crc16::new();
+            self.crc_out
+                .update(cooked.get(HEADER_LEN..self.cooked_len).unwrap_or_default());
+        }
         let mut s = Out {
             buf: cooked.get_mut(self.cooked_len..).unwrap_or_default(),
             n: 0,
@@ -508,7 +517,6 @@ impl PoseRewriter {
                 };
             }
             State::BxBody { n, pos, parse } => {
-                self.crc_in.update_byte(b);
                 let parse = self.bx_body(b, parse, o, corrector);
                 let pos = pos + 1;
                 if pos == n {
@@ -539,8 +547,8 @@ impl PoseRewriter {
         }
     }
 
+    /// A BX body's bytes out (their CRC is taken of the held reply when it ends: [`Self::held_byte`]).
     fn bx_emit(&mut self, bytes: &[u8], o: &mut Out<'_>) {
-        self.crc_out.update(bytes);
         o.put_all(bytes);
     }
 
