@@ -353,7 +353,7 @@ impl PoseRewriter {
         }
         let mut rest = input;
         while let Some(&b) = rest.first() {
-            if self.state == State::Passthrough {
+            if matches!(self.state, State::Passthrough) {
                 o.put_all(rest);
                 break;
             }
@@ -456,7 +456,7 @@ impl PoseRewriter {
         // The rewritten bytes go straight into `cooked` (taken out for the call: an empty boxed
         // slice in its place allocates nothing). It never outgrows `raw`.
         let mut cooked = std::mem::take(&mut self.cooked);
-        if self.state == (State::BxCrc { got: 1 }) {
+        if matches!(self.state, State::BxCrc { got: 1 }) {
             // A BX body's CRCs as it came and as rewritten: one pass each over the held body
             // (header, body, then the two CRC bytes, this one the last).
             let body_end = self.raw_len.saturating_sub(2);
@@ -474,7 +474,7 @@ impl PoseRewriter {
         self.byte(b, &mut s, corrector);
         self.cooked_len += s.n;
         self.cooked = cooked;
-        if self.state == State::Passthrough {
+        if matches!(self.state, State::Passthrough) {
             let rewritten = self.complete && self.crc_ok && self.cooked_len == self.raw_len;
             if rewritten {
                 o.put_all(&self.cooked[..self.cooked_len]);

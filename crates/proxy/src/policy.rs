@@ -216,22 +216,38 @@ pub fn correct_record(
 
 /// The corrected record of `raw`: a tool that is not ok passes raw ([`Reason::NotOk`]); each ok
 /// tool takes the outcome and pose `ok_tool` gives for it, in order. Every outcome is counted.
-pub fn mark_record<F>(raw: &FrameRecord, stats: &mut CorrectStats, mut ok_tool: F) -> FrameRecord
+pub fn mark_record<F>(raw: &FrameRecord, stats: &mut CorrectStats, ok_tool: F) -> FrameRecord
 where
     F: FnMut(&ToolSample) -> (ToolOutcome, [f64; 4], [f64; 3]),
 {
-    let mut out = *raw;
+    let mut out = FrameRecord::new(raw.log_time);
+    mark_record_into(raw, &mut out, stats, ok_tool);
+    out
+}
+
+/// [`mark_record`] into `out` (its tools replaced; only `raw`'s tools are written, not a whole
+/// record: the proxy reuses one per reply).
+pub fn mark_record_into<F>(
+    raw: &FrameRecord,
+    out: &mut FrameRecord,
+    stats: &mut CorrectStats,
+    mut ok_tool: F,
+) where
+    F: FnMut(&ToolSample) -> (ToolOutcome, [f64; 4], [f64; 3]),
+{
+    out.log_time = raw.log_time;
+    out.clear();
     stats.frames += 1;
-    for tool in out.tools_mut() {
+    for tool in raw.tools() {
         let (outcome, q, t) = if tool.status == ToolStatus::Ok {
             ok_tool(tool)
         } else {
             (ToolOutcome::Raw(Reason::NotOk), tool.q, tool.t)
         };
-        *tool = outcome.apply(*tool, q, t);
+        // `out` has room for every tool of `raw` (both hold MAX_TOOLS).
+        let _ = out.push(outcome.apply(*tool, q, t));
         outcome.count(stats);
     }
-    out
 }
 
 #[cfg(test)]

@@ -10,7 +10,7 @@ use emcal_log::{FrameRecord, MAX_TOOLS, Reason, ToolSample};
 use emcal_ndi::codec::bx::{BxHandle, HandleData};
 use emcal_ndi::codec::tx::{TxData, TxHandle};
 
-use crate::policy::{CorrectStats, ToolOutcome, mark_record};
+use crate::policy::{CorrectStats, ToolOutcome, mark_record_into};
 
 /// The log sample of one BX handle (floats widened to f64).
 pub fn bx_tool(h: &BxHandle) -> ToolSample {
@@ -66,6 +66,23 @@ impl RecordBuilder {
             record: FrameRecord::new(log_time),
             dropped: 0,
         }
+    }
+
+    /// Empties it for the next reply at `log_time` (writes no tool: the proxy reuses one).
+    pub fn reset(&mut self, log_time: u64) {
+        self.record.log_time = log_time;
+        self.record.clear();
+        self.dropped = 0;
+    }
+
+    /// The record so far.
+    pub fn record(&self) -> &FrameRecord {
+        &self.record
+    }
+
+    /// How many tools did not fit so far.
+    pub fn dropped(&self) -> usize {
+        self.dropped
     }
 
     /// Adds the next tool (counted as dropped when the record is full).
@@ -145,15 +162,20 @@ impl Fixes {
         }
     }
 
-    /// The corrected record of `raw` (decoded from the same reply): its ok tools take the
-    /// callback's outcomes in order, the others pass raw; every outcome is counted. An ok tool the
-    /// callback did not see (the two disagree only on a reply the rewriter could not follow) is
-    /// logged raw as not ok.
-    pub fn corrected(&self, raw: &FrameRecord, stats: &mut CorrectStats) -> FrameRecord {
+    /// The corrected record of `raw` (decoded from the same reply), into `out`: its ok tools
+    /// take the callback's outcomes in order, the others pass raw; every outcome is counted. An ok
+    /// tool the callback did not see (the two disagree only on a reply the rewriter could not
+    /// follow) is logged raw as not ok.
+    pub fn corrected_into(
+        &self,
+        raw: &FrameRecord,
+        out: &mut FrameRecord,
+        stats: &mut CorrectStats,
+    ) {
         let mut next = self.items.iter().take(self.len);
-        mark_record(raw, stats, |tool| match next.next() {
+        mark_record_into(raw, out, stats, |tool| match next.next() {
             Some(f) if f.handle == tool.handle => (f.outcome, f.q, f.t),
             _ => (ToolOutcome::Raw(Reason::NotOk), tool.q, tool.t),
-        })
+        });
     }
 }

@@ -251,6 +251,10 @@ pub struct Relay {
     rewriter: PoseRewriter,
     /// The correction callback's results for the reply in flight.
     fixes: Fixes,
+    /// The raw and corrected records of the reply just decoded, reused (never a whole record
+    /// written or copied per reply).
+    raw_record: RecordBuilder,
+    corrected_record: FrameRecord,
     out: Vec<u8>,
     device_baud: u32,
     restore: Option<Restore>,
@@ -288,6 +292,8 @@ impl Relay {
             framer: ReplyFramer::new(),
             rewriter: PoseRewriter::new(),
             fixes: Fixes::default(),
+            raw_record: RecordBuilder::new(0),
+            corrected_record: FrameRecord::new(0),
             out: vec![0; CHUNK + MAX_HELD],
             device_baud,
             restore: None,
@@ -620,7 +626,8 @@ impl Relay {
         io: &mut I,
     ) {
         let frame = self.framer.frame();
-        let mut raw = RecordBuilder::new(log_time);
+        let raw = &mut self.raw_record;
+        raw.reset(log_time);
         let decoded = match (pending, kind) {
             (Pending::Bx, ReplyKind::Binary) => bx::visit(frame, |h| raw.push(bx_tool(&h))).is_ok(),
             (Pending::Tx, ReplyKind::Ascii) => tx::visit(frame, |h| raw.push(tx_tool(&h))).is_ok(),
@@ -632,29 +639,36 @@ impl Relay {
             }
             return;
         }
-        let (raw, dropped) = raw.finish();
+        let raw = self.raw_record.record();
         self.stats.frames += 1;
-        self.stats.dropped_tools += dropped as u64;
+        self.stats.dropped_tools += self.raw_record.dropped() as u64;
         if self.corrector.is_some() {
-            let mut corrected = self.fixes.corrected(&raw, &mut self.stats.correction);
+            let corrected = &mut self.corrected_record;
+            self.fixes
+                .corrected_into(raw, corrected, &mut self.stats.correction);
             if let Some(m) = &self.options.expected {
-                crate::expected::annotate(&raw, &mut corrected, m);
+                crate::expected::annotate(raw, corrected, m);
             }
-            io.frame(&raw, Some(&corrected));
-            self.watch(&corrected, log_time, io);
+            io.frame(raw, Some(corrected));
+            watch(&mut self.monitor, corrected, log_time, io);
         } else {
-            io.frame(&raw, None);
-            self.watch(&raw, log_time, io);
+            io.frame(raw, None);
+            watch(&mut self.monitor, raw, log_time, io);
         }
     }
+}
 
-    /// Feeds the monitor one frame; an alarm raised or cleared is an event.
-    fn watch<I: RelayIo>(&mut self, frame: &FrameRecord, log_time: u64, io: &mut I) {
-        if let Some(m) = self.monitor.as_mut()
-            && let Some(change) = m.feed(frame)
-        {
-            io.event(log_time, change.event(m.options().spec));
-        }
+/// Feeds the monitor one frame; an alarm raised or cleared is an event.
+fn watch<I: RelayIo>(
+    monitor: &mut Option<Monitor>,
+    frame: &FrameRecord,
+    log_time: u64,
+    io: &mut I,
+) {
+    if let Some(m) = monitor.as_mut()
+        && let Some(change) = m.feed(frame)
+    {
+        io.event(log_time, change.event(m.options().spec));
     }
 }
 

@@ -164,13 +164,21 @@ impl ToolSample {
     }
 }
 
-/// One device reply (BX or TX): up to [`MAX_TOOLS`] tools, fixed size and `Copy`.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// One device reply (BX or TX): up to [`MAX_TOOLS`] tools, fixed size and `Copy`. Two records are
+/// equal when their times and their tools are (the slots past [`FrameRecord::len`] are not part of
+/// the record: a record reused after [`FrameRecord::clear`] keeps old tools there).
+#[derive(Debug, Clone, Copy)]
 pub struct FrameRecord {
     /// Host wall-clock ns (Unix epoch) at the arrival of the reply's last byte.
     pub log_time: u64,
     len: u8,
     tools: [ToolSample; MAX_TOOLS],
+}
+
+impl PartialEq for FrameRecord {
+    fn eq(&self, other: &Self) -> bool {
+        self.log_time == other.log_time && self.tools() == other.tools()
+    }
 }
 
 impl FrameRecord {
@@ -229,5 +237,25 @@ impl FrameRecord {
     /// Whether the frame holds no tool.
     pub fn is_empty(&self) -> bool {
         self.len == 0
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn equality_ignores_slots_past_the_length() {
+        let a = ToolSample::ok(10, [1.0, 0.0, 0.0, 0.0], [1.0, 2.0, 3.0], 0.1, 0x31, 7);
+        let b = ToolSample::missing(11, 0x31, 8);
+        let fresh = FrameRecord::from_tools(5, &[a]).unwrap();
+        let mut reused = FrameRecord::from_tools(5, &[b, b]).unwrap();
+        reused.clear();
+        reused.push(a).unwrap();
+        assert_eq!(reused, fresh);
+        reused.push(b).unwrap();
+        assert_ne!(reused, fresh);
+        let later = FrameRecord::from_tools(6, &[a]).unwrap();
+        assert_ne!(later, fresh);
     }
 }
