@@ -16,7 +16,7 @@
 //! never changes. The outgoing CRC is `crc_in ⊕ CRC(body_in) ⊕ CRC(body_out)`: CRC-16/ARC with init 0
 //! and no final XOR is linear over messages of equal length.
 //!
-//! One file of about 700 lines: the hold, the BX and the TX state machines share the output cursor,
+//! One file of about 850 lines: the hold, the BX and the TX state machines share the output cursor,
 //! the CRC bookkeeping and the status-flag rule; split by format each would need them exported.
 //!
 //! Anything that is not a well-formed reply (an ASCII `ERROR` to BX, a bad header CRC, an implausible
@@ -394,7 +394,8 @@ impl PoseRewriter {
     }
 
     /// A run of [`Self::bx_run_len`] bytes of a BX body: held as they came and (but for a pose's,
-    /// which go out when it completes) as rewritten, unchanged; the state's counters advanced. The same bytes and state as [`Self::held_byte`] of each byte.
+    /// which go out when it completes) as rewritten, unchanged; the state's counters advanced.
+    /// The same bytes and state as [`Self::held_byte`] of each byte.
     fn held_run(&mut self, bytes: &[u8]) {
         let k = bytes.len();
         let State::BxBody { n, pos, parse } = self.state else {
