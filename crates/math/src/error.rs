@@ -1,7 +1,7 @@
 //! The error type of emcal-math.
 
 /// Everything that can go wrong in emcal-math. Variants carry the numbers that explain the failure.
-#[derive(Debug, thiserror::Error)]
+#[derive(Clone, Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum Error {
     /// A number that must be finite was NaN or infinite.

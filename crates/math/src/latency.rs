@@ -532,6 +532,28 @@ pub fn estimate_latency_near(
     final_pass(sessions, &frames, latency_ms, &start, options)
 }
 
+/// [`estimate_latency_near`] started from a known registration (`start`, e.g. the previous
+/// refinement round's, near the solution at `latency_ms`) instead of the coarse subsample's
+/// closed-form one: the final pass's robust registration at `latency_ms` refines `start`.
+///
+/// Errors: as [`estimate_latency_near`].
+pub fn estimate_latency_near_from(
+    sessions: &[Session],
+    latency_ms: f64,
+    start: &Registration,
+    options: &LatencyOptions,
+) -> Result<LatencyEstimate> {
+    options.validate()?;
+    if !(options.min_ms..=options.max_ms).contains(&latency_ms) {
+        return Err(Error::BadOption {
+            what: "latency_ms (outside the range)",
+            value: latency_ms,
+        });
+    }
+    let frames = frame_subsample(sessions, options.refine_pairs);
+    final_pass(sessions, &frames, latency_ms, start, options)
+}
+
 /// The registration options of the coarse scan: the closed-form steps of the paper only, with two
 /// anchors and a few iterations of \[14\].
 fn coarse_options(options: &LatencyOptions) -> RegistrationOptions {

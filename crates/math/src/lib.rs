@@ -66,7 +66,8 @@ pub use interp::{
     pair_at_latency, pair_with_variances, pose_pairs_at_latency,
 };
 pub use latency::{
-    LatencyEstimate, LatencyOptions, estimate_latency, estimate_latency_near, register_at_latency,
+    LatencyEstimate, LatencyOptions, estimate_latency, estimate_latency_near,
+    estimate_latency_near_from, register_at_latency,
 };
 pub use pose::{Pose, PoseJson, Stamped};
 pub use registration::{

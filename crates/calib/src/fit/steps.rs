@@ -12,8 +12,8 @@ use emcal_math::registration::{
 use nalgebra::{Translation3, UnitQuaternion, Vector3};
 
 use emcal_math::{
-    LatencyEstimate, LatencyOptions, Session, TruthNoise, estimate_latency, estimate_latency_near,
-    normalised_weights, pair_with_variances, pose_pairs_at_latency,
+    LatencyEstimate, LatencyOptions, Session, TruthNoise, estimate_latency,
+    estimate_latency_near_from, normalised_weights, pair_with_variances, pose_pairs_at_latency,
 };
 
 use super::options::{FitOptions, ORIENTATION_WEIGHT_MM_PER_RAD, REFINE_LATENCY_SPAN_MS, RefineOn};
@@ -594,7 +594,15 @@ fn refine_round(
             }
         };
         let pairs = pose_pairs(corrected_reg, state.latency_ms);
-        registration::register(&pairs, &registration_options(kind))
+        // Warm start: the previous round's F_A, F_B start the robust refinement (the round moves
+        // them by a fraction of a millimetre; the closed-form steps from scratch found the same
+        // minimum in more iterations).
+        registration::refine_registration(
+            &pairs,
+            &state.reg.f_a,
+            &state.reg.f_b,
+            &registration_options(kind),
+        )
     };
     drop(corrected_all);
     let mut moved;
@@ -605,6 +613,8 @@ fn refine_round(
                 round,
                 latency_ms = state.latency_ms,
                 f_b_moved_mm = moved.moved_mm,
+                iterations = r.refine_iterations,
+                robust_rounds = r.robust_rounds,
                 "refined"
             );
             match register_more(
@@ -763,17 +773,35 @@ pub fn take_offset_along_coil(f_b: &mut emcal_math::Pose, prior: &emcal_math::Po
     Some(moved)
 }
 
+/// Half-width (ms) of the latency re-estimate of the refinement rounds after the first: five times
+/// the latency search's 0.1 ms tolerance. After the first round the latency moves by hundredths of
+/// a millisecond (0.03 then 0.007 ms on the default simulated lab); an estimate at the edge of this
+/// range is searched again over [`REFINE_LATENCY_SPAN_MS`].
+pub const LATER_ROUND_LATENCY_SPAN_MS: f64 = 0.5;
+
 /// The latency re-estimated on the `corrected` frames, in a narrow range around the current one
-/// (`emcal_math::estimate_latency_near`: the final pass of the search, started at the current
-/// latency, without a coarse scan).
+/// (`emcal_math::estimate_latency_near_from`: the final pass of the search, started at the current
+/// latency from the current registration, without a coarse scan): ±[`REFINE_LATENCY_SPAN_MS`] in
+/// the first round, ±[`LATER_ROUND_LATENCY_SPAN_MS`] in later ones (the wider range again when the
+/// estimate falls on its edge).
 fn refine_latency(corrected: &[Session], kind: SensorKind, state: &mut State, round: usize) {
-    let opts = latency_options(kind)
-        .with_range_ms(
-            state.latency_ms - REFINE_LATENCY_SPAN_MS,
-            state.latency_ms + REFINE_LATENCY_SPAN_MS,
-        )
-        .with_step_ms(1.0);
-    match estimate_latency_near(corrected, state.latency_ms, &opts) {
+    let search = |span: f64| {
+        let opts = latency_options(kind)
+            .with_range_ms(state.latency_ms - span, state.latency_ms + span)
+            .with_step_ms(1.0);
+        let est = estimate_latency_near_from(corrected, state.latency_ms, &state.reg, &opts);
+        (est, opts.tolerance_ms)
+    };
+    let est = if round > 1 {
+        let span = LATER_ROUND_LATENCY_SPAN_MS;
+        match search(span) {
+            (Ok(e), tol) if (e.latency_ms - state.latency_ms).abs() < span - 2.0 * tol => Ok(e),
+            _ => search(REFINE_LATENCY_SPAN_MS).0,
+        }
+    } else {
+        search(REFINE_LATENCY_SPAN_MS).0
+    };
+    match est {
         Ok(est) => {
             state.latency_ms = est.latency_ms;
             // The report keeps round 0's wide scan of the raw frames and shows the last round's

@@ -242,7 +242,26 @@ impl Shared<'_> {
         let no_moments = || Error::InvalidModel {
             reason: "no Bernstein moments for a Bernstein candidate".into(),
         };
-        // Every candidate at once (rayon); the report takes them in the order given.
+        // The KD-tree candidates together (one tree built per fold for all of them).
+        let kd_options: Vec<KdTreeOptions> = specs
+            .iter()
+            .filter_map(|s| match s {
+                ModelSpec::KdTree(o) => Some(*o),
+                _ => None,
+            })
+            .collect();
+        let kd_scores = score_kdtrees(&kd_options, samples, ranges);
+        let kd_score = |o: &KdTreeOptions| match &kd_scores {
+            Ok(scored) => kd_options
+                .iter()
+                .position(|k| k == o)
+                .and_then(|i| scored.get(i).cloned())
+                .ok_or_else(|| Error::InvalidModel {
+                    reason: "a KD-tree candidate without its score".into(),
+                }),
+            Err(e) => Err(e.clone()),
+        };
+        // Every other candidate at once (rayon); the report takes them in the order given.
         let results: Vec<Result<Scored>> = specs
             .par_iter()
             .map(|spec| match spec {
@@ -250,7 +269,7 @@ impl Shared<'_> {
                     Some(m) => score_bernstein(*degree, m, samples, ranges, bbox, options),
                     None => Err(no_moments()),
                 },
-                ModelSpec::KdTree(o) => score_kdtree(o, samples, ranges),
+                ModelSpec::KdTree(o) => kd_score(o),
                 ModelSpec::BernsteinAxis {
                     degree,
                     axis_degree,
@@ -455,30 +474,52 @@ pub(crate) fn fold_membership(n: usize, folds: &[Vec<Range<usize>>]) -> Vec<usiz
     in_fold
 }
 
-fn score_kdtree(
-    options: &KdTreeOptions,
+/// The held-out residuals of every KD-tree candidate of `options` ([`Scored`], in order): per fold
+/// one training copy and one build for all of them ([`KdTreeModel::fit_nested`]).
+fn score_kdtrees(
+    options: &[KdTreeOptions],
     samples: &[ErrorSample],
     folds: &[Vec<Range<usize>>],
-) -> Result<Scored> {
+) -> Result<Vec<Scored>> {
+    if options.is_empty() {
+        return Ok(Vec::new());
+    }
     let in_fold = fold_membership(samples.len(), folds);
-    let (blocks, leaves) = score_folds(folds, |f, fold| {
+    let (_, per_fold) = score_folds(folds, |f, fold| {
         let train: Vec<ErrorSample> = samples
             .iter()
             .zip(&in_fold)
             .filter(|&(_, &g)| g != f)
             .map(|(s, _)| *s)
             .collect();
-        let model = KdTreeModel::fit(options, &train)?;
-        Ok((
-            model.leaf_count(),
-            block_sums(samples, fold, |s| model.eval_unbounded(&s.p)),
-        ))
+        let models = KdTreeModel::fit_nested(options, &train)?;
+        let each: Vec<(usize, Vec<BlockSums>)> = models
+            .iter()
+            .map(|m| {
+                (
+                    m.leaf_count(),
+                    block_sums(samples, fold, |s| m.eval_unbounded(&s.p)),
+                )
+            })
+            .collect();
+        Ok((each, Vec::new()))
     })?;
-    let params: usize = leaves.iter().map(|l| 4 * l).sum();
-    Ok(Scored {
-        blocks,
-        parameters: params / folds.len().max(1),
-    })
+    Ok((0..options.len())
+        .map(|c| {
+            let mut blocks = Vec::new();
+            let mut params = 0;
+            for fold in &per_fold {
+                if let Some((leaves, b)) = fold.get(c) {
+                    params += 4 * leaves;
+                    blocks.extend(b.iter().copied());
+                }
+            }
+            Scored {
+                blocks,
+                parameters: params / folds.len().max(1),
+            }
+        })
+        .collect())
 }
 
 /// The smoothness weights [`choose_smoothing`] tries by default (`FitOptions::smoothing` units).

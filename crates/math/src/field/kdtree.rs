@@ -261,41 +261,39 @@ impl KdTreeModel {
 
     /// Fits a tree to `samples` (module docs).
     pub fn fit(options: &KdTreeOptions, samples: &[ErrorSample]) -> Result<Self> {
-        options.validate().map_err(|reason| Error::BadModelSpec {
-            input: ModelSpec::KdTree(*options).to_string(),
-            reason,
-        })?;
-        if samples.len() < 4 {
-            return Err(Error::TooFewSamples {
-                what: "kdtree fit",
-                need: 4,
-                got: samples.len(),
-            });
-        }
-        // The same box as a Bernstein fit: the data's, narrow axes widened to 1 mm.
-        let bounds = super::bernstein::fit_box(samples)?;
-        let points: Vec<[f64; 3]> = samples.iter().map(|s| [s.p.x, s.p.y, s.p.z]).collect();
-        let neighbours = if options.fit_points > 2 * options.min_points {
-            // Some leaves may fall short of fit_points: index the samples for borrowing.
-            Some(
-                ImmutableKdTree::<f64, 3>::new_from_slice(&points).map_err(|e| {
-                    Error::InvalidModel {
-                        reason: format!("kdtree neighbour index: {e:?}"),
-                    }
-                })?,
-            )
-        } else {
-            None
-        };
-        let mut builder = Builder {
-            samples,
-            options,
-            neighbours,
-            nodes: Vec::new(),
-        };
-        let mut idx: Vec<u32> = (0..samples.len() as u32).collect();
-        builder.build(&mut idx, 0)?;
+        let (bounds, builder) = Builder::grown(options, samples)?;
         KdTreeModel::from_nodes(bounds, *options, builder.nodes)
+    }
+
+    /// The trees of several [`KdTreeOptions`] on the same samples, in order, each equal to
+    /// [`KdTreeModel::fit`]'s. Options that differ only in `min_points` (and borrow no
+    /// neighbours: `fit_points ≤ 2·min_points`) share one build: the tree of the smallest
+    /// `min_points` holds every larger one's as its top (the splits do not depend on
+    /// `min_points`, only whether a cell splits), which is cut out of it by the cells' sample
+    /// counts. Other options are fitted one by one. The cross-validation's KD-tree candidates use
+    /// it (one build per fold instead of one per candidate and fold).
+    pub fn fit_nested(options: &[KdTreeOptions], samples: &[ErrorSample]) -> Result<Vec<Self>> {
+        let shares = |o: &KdTreeOptions, base: &KdTreeOptions| {
+            o.fit_points <= 2 * o.min_points && *o == base.with_min_points(o.min_points)
+        };
+        let Some(base) = options.iter().min_by_key(|o| o.min_points) else {
+            return Ok(Vec::new());
+        };
+        if options.len() < 2 || !options.iter().all(|o| shares(o, base)) {
+            return options
+                .iter()
+                .map(|o| KdTreeModel::fit(o, samples))
+                .collect();
+        }
+        let (bounds, builder) = Builder::grown(base, samples)?;
+        options
+            .iter()
+            .map(|o| {
+                let mut nodes = Vec::new();
+                prune(&builder.nodes, &builder.cells, o.min_points, 0, &mut nodes);
+                KdTreeModel::from_nodes(bounds, *o, nodes)
+            })
+            .collect()
     }
 
     /// The nodes, root first.
@@ -352,14 +350,88 @@ struct Builder<'a> {
     options: &'a KdTreeOptions,
     neighbours: Option<ImmutableKdTree<f64, 3>>,
     nodes: Vec<KdNode>,
+    /// Per node (same index): its cell's own linear fit and sample count, kept for
+    /// [`KdTreeModel::fit_nested`], which turns split nodes back into leaves.
+    cells: Vec<(KdLeaf, usize)>,
 }
 
-impl Builder<'_> {
+/// Copies the subtree at `node` of a tree built with a smaller `min_points` into `out` (in the
+/// builder's pre-order, so the indices are those a direct build gives), cutting it where a cell
+/// with `min_points` would not split: fewer than `2·min_points` samples, or a child with fewer
+/// than `min_points` (the other stopping rules do not depend on `min_points`).
+fn prune(
+    nodes: &[KdNode],
+    cells: &[(KdLeaf, usize)],
+    min_points: usize,
+    node: usize,
+    out: &mut Vec<KdNode>,
+) {
+    let (Some(n), Some(&(leaf, count))) = (nodes.get(node), cells.get(node)) else {
+        return;
+    };
+    let at = out.len();
+    out.push(KdNode::Leaf(leaf));
+    let KdNode::Split(s) = n else { return };
+    let count_of = |c: u32| cells.get(c as usize).map_or(0, |c| c.1);
+    if count < 2 * min_points || count_of(s.left) < min_points || count_of(s.right) < min_points {
+        return;
+    }
+    let left = out.len() as u32;
+    prune(nodes, cells, min_points, s.left as usize, out);
+    let right = out.len() as u32;
+    prune(nodes, cells, min_points, s.right as usize, out);
+    if let Some(slot) = out.get_mut(at) {
+        *slot = KdNode::Split(KdSplit { left, right, ..*s });
+    }
+}
+
+impl<'a> Builder<'a> {
+    /// The checks, the box (a Bernstein fit's: the data's, narrow axes widened to 1 mm) and the
+    /// grown tree of [`KdTreeModel::fit`].
+    fn grown(options: &'a KdTreeOptions, samples: &'a [ErrorSample]) -> Result<(Aabb, Self)> {
+        options.validate().map_err(|reason| Error::BadModelSpec {
+            input: ModelSpec::KdTree(*options).to_string(),
+            reason,
+        })?;
+        if samples.len() < 4 {
+            return Err(Error::TooFewSamples {
+                what: "kdtree fit",
+                need: 4,
+                got: samples.len(),
+            });
+        }
+        let bounds = super::bernstein::fit_box(samples)?;
+        let points: Vec<[f64; 3]> = samples.iter().map(|s| [s.p.x, s.p.y, s.p.z]).collect();
+        let neighbours = if options.fit_points > 2 * options.min_points {
+            // Some leaves may fall short of fit_points: index the samples for borrowing.
+            Some(
+                ImmutableKdTree::<f64, 3>::new_from_slice(&points).map_err(|e| {
+                    Error::InvalidModel {
+                        reason: format!("kdtree neighbour index: {e:?}"),
+                    }
+                })?,
+            )
+        } else {
+            None
+        };
+        let mut builder = Builder {
+            samples,
+            options,
+            neighbours,
+            nodes: Vec::new(),
+            cells: Vec::new(),
+        };
+        let mut idx: Vec<u32> = (0..samples.len() as u32).collect();
+        builder.build(&mut idx, 0)?;
+        Ok((bounds, builder))
+    }
+
     /// Builds the subtree of the samples `idx` and returns its node index.
     fn build(&mut self, idx: &mut [u32], depth: u32) -> Result<u32> {
         let node = self.nodes.len();
         let (leaf, rms) = self.fit_leaf(idx)?;
         self.nodes.push(KdNode::Leaf(leaf));
+        self.cells.push((leaf, idx.len()));
         let o = self.options;
         if idx.len() < 2 * o.min_points || depth >= o.max_depth || rms <= o.residual_mm {
             return Ok(node as u32);
@@ -651,6 +723,34 @@ mod tests {
         let m = KdTreeModel::fit(&KdTreeOptions::default(), &s).unwrap();
         assert!(m.eval(&Point3::new(0.0, 0.0, -200.3)).is_some());
         assert!(m.eval(&Point3::new(0.0, 0.0, -201.0)).is_none());
+    }
+
+    #[test]
+    fn nested_trees_equal_their_own_fits() {
+        let s = samples(3000, 18, 0.02, smooth);
+        let base = KdTreeOptions::default().with_residual_mm(0.0);
+        let sizes = [384, 16, 48, 128];
+        let opts: Vec<KdTreeOptions> = sizes.iter().map(|&m| base.with_min_points(m)).collect();
+        let nested = KdTreeModel::fit_nested(&opts, &s).unwrap();
+        assert_eq!(nested.len(), opts.len());
+        for (o, m) in opts.iter().zip(&nested) {
+            assert_eq!(
+                *m,
+                KdTreeModel::fit(o, &s).unwrap(),
+                "min_points {}",
+                o.min_points
+            );
+        }
+        // Distinct trees, so the cut is exercised.
+        assert!(nested[1].leaf_count() > nested[2].leaf_count());
+        assert!(nested[2].leaf_count() > nested[0].leaf_count());
+        // Options that borrow neighbours or differ otherwise are fitted one by one.
+        let mixed = [base.with_min_points(4), base.with_min_size_mm(30.0)];
+        let each = KdTreeModel::fit_nested(&mixed, &s).unwrap();
+        for (o, m) in mixed.iter().zip(&each) {
+            assert_eq!(*m, KdTreeModel::fit(o, &s).unwrap());
+        }
+        assert!(KdTreeModel::fit_nested(&[], &s).unwrap().is_empty());
     }
 
     #[test]
