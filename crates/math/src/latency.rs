@@ -515,6 +515,18 @@ pub fn estimate_latency_near(
     latency_ms: f64,
     options: &LatencyOptions,
 ) -> Result<LatencyEstimate> {
+    check_near(latency_ms, options)?;
+    let coarse_frames = frame_subsample(sessions, options.coarse_pairs);
+    let pairs = pairs_of(sessions, &coarse_frames, latency_ms, options.gap());
+    if pairs.is_empty() {
+        return Err(no_overlap(options));
+    }
+    let start = register(&pairs, &coarse_options(options))?;
+    estimate_latency_near_from(sessions, latency_ms, &start, options)
+}
+
+/// The options' checks of [`estimate_latency_near`]: valid, and `latency_ms` within their range.
+fn check_near(latency_ms: f64, options: &LatencyOptions) -> Result<()> {
     options.validate()?;
     if !(options.min_ms..=options.max_ms).contains(&latency_ms) {
         return Err(Error::BadOption {
@@ -522,14 +534,7 @@ pub fn estimate_latency_near(
             value: latency_ms,
         });
     }
-    let coarse_frames = frame_subsample(sessions, options.coarse_pairs);
-    let pairs = pairs_of(sessions, &coarse_frames, latency_ms, options.gap());
-    if pairs.is_empty() {
-        return Err(no_overlap(options));
-    }
-    let start = register(&pairs, &coarse_options(options))?;
-    let frames = frame_subsample(sessions, options.refine_pairs);
-    final_pass(sessions, &frames, latency_ms, &start, options)
+    Ok(())
 }
 
 /// [`estimate_latency_near`] started from a known registration (`start`, e.g. the previous
@@ -543,13 +548,7 @@ pub fn estimate_latency_near_from(
     start: &Registration,
     options: &LatencyOptions,
 ) -> Result<LatencyEstimate> {
-    options.validate()?;
-    if !(options.min_ms..=options.max_ms).contains(&latency_ms) {
-        return Err(Error::BadOption {
-            what: "latency_ms (outside the range)",
-            value: latency_ms,
-        });
-    }
+    check_near(latency_ms, options)?;
     let frames = frame_subsample(sessions, options.refine_pairs);
     final_pass(sessions, &frames, latency_ms, start, options)
 }
