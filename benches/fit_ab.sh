@@ -6,15 +6,21 @@
 #
 # Usage (from the repository root):
 #   benches/fit_ab.sh OLD_EMCAL NEW_EMCAL [SCENARIO.toml|""] [SEED]
+#   benches/fit_ab.sh OLD_EMCAL NEW_EMCAL "other_lab:--seed 3 --latency-ms 150" (other_lab.py's lab)
 # Needs the test Python (`bash .ci/python-env`: numpy, mcap).
 set -euo pipefail
 old=$1 new=$2 scenario=${3:-} seed=${4:-1}
 py=${EMCAL_PYTHON:-$(bash "$(dirname "$0")/../.ci/python-env")}
 d=$(mktemp -d -t emcal-fit-ab-XXXXXX)
 trap 'rm -rf "$d"' EXIT
-sim=("$old" simulate-log --out "$d" --seed "$seed")
-[[ -n "$scenario" ]] && sim+=(--scenario "$scenario")
-"${sim[@]}" >/dev/null
+if [[ $scenario == other_lab:* ]]; then
+    # shellcheck disable=SC2086
+    "$py" "$(dirname "$0")/../tests/python/other_lab.py" simulate "$d" ${scenario#other_lab:} >/dev/null
+else
+    sim=("$old" simulate-log --out "$d" --seed "$seed")
+    [[ -n "$scenario" ]] && sim+=(--scenario "$scenario")
+    "${sim[@]}" >/dev/null
+fi
 for which in old new; do
     bin=$old
     [[ $which == new ]] && bin=$new
