@@ -26,7 +26,9 @@
 
 use std::path::Path;
 
-use crate::fit_common::{emcal_json, emcal_ok, num, score_before_after, score_raw, simulated};
+use crate::fit_common::{
+    emcal_json, emcal_ok, num, score_before_after, score_corrected, score_raw, simulated,
+};
 use crate::util::other_lab_json;
 
 /// Fits `model` on `dir`'s calibration and registration logs (with `extra` flags) and corrects its
@@ -217,6 +219,48 @@ fn orientation_dependent_field_other_lab_seed_7() {
 #[test]
 fn orientation_dependent_field_other_lab_seed_3() {
     other_lab(3);
+}
+
+/// `calib/scenarios/dynamic.toml` seed 1: no orientation dependence in its field, but a periodic
+/// registration session after which the position-only refinement rounds have not settled `F_B`, so
+/// an axis model's joint rounds make the registration better and the time-block cross-validation
+/// then prefers the axis model by 3 % while it extrapolates worse to the validation path (against
+/// the truth 0.177 mm / 0.058° where `bernstein:4` reaches about 0.1 mm / 0.03°). `auto` must be
+/// no worse than `bernstein:4` against the simulator's truth: the axis-sector folds of
+/// `emcal_math::field::confirm_axis_choice` send it back to the position-only model, now through
+/// the joint rounds' registration.
+#[test]
+fn auto_is_no_worse_than_position_only_where_the_field_has_no_orientation_dependence() {
+    const EM: u8 = 0x0A;
+    let dir = tempfile::tempdir().expect("tempdir");
+    let scenario = crate::fit_common::root().join("calib/scenarios/dynamic.toml");
+    emcal_ok(&[
+        "simulate-log",
+        "--out",
+        dir.path().to_str().expect("utf-8 path"),
+        "--scenario",
+        scenario.to_str().expect("utf-8 path"),
+        "--seed",
+        "1",
+    ]);
+    let tool = ["--em-tool", "0A"];
+    let (_, pos_file, pos_log) = fit_and_correct(dir.path(), "bernstein:4", &tool);
+    let (auto_fit, _, auto_log) = fit_and_correct(dir.path(), "auto", &tool);
+    let pos = score_corrected(Path::new(&pos_log), EM);
+    let auto = score_corrected(Path::new(&auto_log), EM);
+    let (pp, po) = (pos.mean_position_error_mm, pos.mean_orientation_error_deg);
+    let (up, uo) = (auto.mean_position_error_mm, auto.mean_orientation_error_deg);
+    eprintln!(
+        "dynamic seed 1 against the truth: bernstein:4 {pp:.4} mm {po:.4} deg; auto {} {up:.4} mm \
+         {uo:.4} deg",
+        auto_fit["model"]
+    );
+    assert_eq!(pos_file["version"], 1);
+    assert!(
+        up <= pp + 0.01 && uo <= po + 0.003,
+        "auto {} {up:.4} mm {uo:.4} deg vs bernstein:4 {pp:.4} mm {po:.4} deg",
+        auto_fit["model"]
+    );
 }
 
 /// The fit's parallel parts (rayon: the latency scan, the cross-validation's folds, candidates

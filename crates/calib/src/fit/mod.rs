@@ -199,22 +199,26 @@ pub fn fit_with_progress(
             ))
         }
     };
-    let choose = |state: &steps::State, progress: &mut dyn FnMut(&str)| {
-        steps::choose_model(
-            &state.samples,
-            &candidates,
-            held_out(state),
-            options.smoothing,
-            progress,
-        )
-    };
-    let mut chosen = choose(&state, progress)?;
-    if chosen.spec.uses_axis() && !first.best.uses_axis() {
-        // An axis model chosen after a position-only refinement: its joint rounds, and the
-        // choice again on the samples they re-measured.
-        steps::joint_registration(&inputs, &mut state, &chosen.spec, prior);
-        chosen = choose(&state, progress)?;
+    // The time-block cross-validation of every candidate. When it prefers an axis model after a
+    // position-only refinement, that model's joint rounds run first, and every candidate is then
+    // scored again on the samples they re-measured: the position-only ones too, through the joint
+    // registration (on dynamic.toml seed 1 the position-only rounds still moved `F_B` 0.2 mm in
+    // their third round; the joint rounds then moved it 0.43 mm). The choice itself
+    // (steps::choose_model) keeps an axis model only where it also wins on axis-sector folds.
+    progress("cross-validating the error models");
+    let mut time_blocks = steps::cross_validate(&state.samples, &candidates)?;
+    if time_blocks.best.uses_axis() && !first.best.uses_axis() {
+        steps::joint_registration(&inputs, &mut state, &time_blocks.best, prior);
+        time_blocks = steps::cross_validate(&state.samples, &candidates)?;
     }
+    let chosen = steps::choose_model(
+        &state.samples,
+        &candidates,
+        Some(time_blocks),
+        held_out(&state),
+        options.smoothing,
+        progress,
+    )?;
     state.final_residual(&inputs);
     let bound = SafetyBound::from_samples(&state.samples);
     let calibration = seal::calibration(&inputs, &state, &chosen, bound)?;

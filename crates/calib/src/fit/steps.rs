@@ -821,15 +821,40 @@ pub enum HeldOut {
 }
 
 /// Step 6: the final choice among all candidates, on the final samples.
+/// `time_blocks`: the time-block cross-validation of `candidates` on these `samples` when the
+/// caller has it (else it is run here).
 pub fn choose_model(
     samples: &[ErrorSample],
     candidates: &[ModelSpec],
+    time_blocks: Option<CvReport>,
     held_out: HeldOut,
     smoothing: Option<f64>,
     progress: &mut dyn FnMut(&str),
 ) -> Result<ChosenModel> {
-    progress("cross-validating the error models");
-    let cv = cross_validate(samples, candidates)?;
+    let mut cv = match time_blocks {
+        Some(cv) => cv,
+        None => {
+            progress("cross-validating the error models");
+            cross_validate(samples, candidates)?
+        }
+    };
+    // An axis model chosen on time blocks must also beat the simpler model on folds that leave
+    // out sectors of axes (field::confirm_axis_choice): the extrapolation a validation path needs.
+    let groups = match &held_out {
+        HeldOut::Folds => vec![samples.len()],
+        HeldOut::BySensor(lengths) => lengths.clone(),
+    };
+    let choice =
+        field::confirm_axis_choice(samples, &cv, &groups, CV_FOLDS, &FieldOptions::default());
+    if let Some(sectors) = &choice.sectors {
+        tracing::info!(
+            time_blocks = %cv.best,
+            chosen = %choice.spec,
+            scores = ?sectors.scores,
+            "axis model checked on axis-sector folds"
+        );
+    }
+    cv.best = choice.spec;
     let spec = cv.best;
     let best = cv.best_score().copied().ok_or_else(|| Error::NoScore {
         spec: spec.to_string(),

@@ -182,10 +182,49 @@ fn cross_validate_each(
     if let Some(i) = samples.iter().position(|s| !s.is_finite()) {
         return Err(Error::NonFiniteSample { index: i });
     }
+    let ranges = fold_blocks(samples.len(), folds);
+    cross_validate_ranges(samples, specs, &ranges, options)
+}
+
+/// [`cross_validate_with`] on folds given as lists of sample ranges (every sample in at most one
+/// fold; each fold's ranges in time order), such as [`super::axis_cv::axis_sector_folds`]; the
+/// report's `folds` is their number.
+pub fn cross_validate_on_folds(
+    samples: &[ErrorSample],
+    specs: &[ModelSpec],
+    folds: &[Vec<Range<usize>>],
+    options: &FitOptions,
+) -> Result<CvReport> {
+    if folds.len() < 2 {
+        return Err(Error::BadOption {
+            what: "cross-validation folds",
+            value: folds.len() as f64,
+        });
+    }
+    if let Some(i) = samples.iter().position(|s| !s.is_finite()) {
+        return Err(Error::NonFiniteSample { index: i });
+    }
+    cross_validate_ranges(samples, specs, folds, std::slice::from_ref(options))?
+        .into_iter()
+        .next()
+        .unwrap_or(Err(Error::BadOption {
+            what: "cross-validation options",
+            value: 0.0,
+        }))
+}
+
+/// The shared part of [`cross_validate_each`] and [`cross_validate_on_folds`] on the folds
+/// `ranges`.
+fn cross_validate_ranges(
+    samples: &[ErrorSample],
+    specs: &[ModelSpec],
+    ranges: &[Vec<Range<usize>>],
+    options: &[FitOptions],
+) -> Result<Vec<Result<CvReport>>> {
     for s in specs {
         s.validate()?;
     }
-    let ranges = fold_blocks(samples.len(), folds);
+    let folds = ranges.len();
     let bbox = fit_box(samples)?;
     let max_degree = specs
         .iter()
@@ -207,12 +246,12 @@ fn cross_validate_each(
         _ => None,
     }));
     let moments = match max_degree {
-        Some(d) => Some(FoldMoments::accumulate(d, reach, samples, &ranges, &bbox)?),
+        Some(d) => Some(FoldMoments::accumulate(d, reach, samples, ranges, &bbox)?),
         None => None,
     };
     let shared = Shared {
         samples,
-        ranges: &ranges,
+        ranges,
         bbox: &bbox,
         moments: moments.as_ref(),
     };
@@ -566,8 +605,8 @@ pub fn choose_smoothing_of(
     }
 }
 
-/// The selection rule of the module docs.
-fn choose(scores: &[CvScore]) -> Option<ModelSpec> {
+/// The candidate the selection rule of the module docs picks among `scores` (`None` for none).
+pub(crate) fn choose(scores: &[CvScore]) -> Option<ModelSpec> {
     let triple = |s: &CvScore| (s.position_mm, s.orientation_deg, s.parameters);
     let all: Vec<(f64, f64, usize)> = scores.iter().map(triple).collect();
     scores.get(choose_index(&all)?).map(|s| s.spec)

@@ -38,13 +38,16 @@ use nalgebra::{Point3, Vector3};
 use serde::{Deserialize, Serialize};
 
 pub use axis::{AxisBernsteinModel, AxisCone, AxisModelSpec, MAX_AXIS_DEGREE, sensor_axis};
-pub use axis_cv::{AXIS_SMOOTHING_CANDIDATES, MIN_AXIS_SPREAD_DEG, axis_candidates};
+pub use axis_cv::{
+    AXIS_SMOOTHING_CANDIDATES, AxisChoice, MIN_AXIS_SPREAD_DEG, axis_candidates, axis_sector_folds,
+    confirm_axis_choice,
+};
 pub use axis_joint::{RegistrationOffsets, SampleSensor, SensorOffsets, fit_with_registration};
 pub use bernstein::BernsteinModel;
 pub use cv::{
     CvReport, CvScore, SMOOTHING_CANDIDATES, SmoothingChoice, choose_smoothing,
-    choose_smoothing_of, cross_validate, cross_validate_with, default_candidates, fold_blocks,
-    fold_ranges,
+    choose_smoothing_of, cross_validate, cross_validate_on_folds, cross_validate_with,
+    default_candidates, fold_blocks, fold_ranges,
 };
 pub use expected::{ExpectedError, ExpectedErrorModel};
 pub use kdtree::{KdTreeModel, KdTreeOptions};
