@@ -231,7 +231,20 @@ fn orientation_dependent_field_other_lab_seed_3() {
 /// the joint rounds' registration.
 #[test]
 fn auto_is_no_worse_than_position_only_where_the_field_has_no_orientation_dependence() {
+    dynamic(1);
+}
+
+/// Seed 2 of the same: `auto` chose `bernstein:4+axis:2` before too.
+#[test]
+fn auto_is_no_worse_than_position_only_on_dynamic_seed_2() {
+    dynamic(2);
+}
+
+/// [`auto_is_no_worse_than_position_only_where_the_field_has_no_orientation_dependence`] on
+/// `dynamic.toml` with `seed`.
+fn dynamic(seed: u32) {
     const EM: u8 = 0x0A;
+    let seed = seed.to_string();
     let dir = tempfile::tempdir().expect("tempdir");
     let scenario = crate::fit_common::root().join("calib/scenarios/dynamic.toml");
     emcal_ok(&[
@@ -241,7 +254,7 @@ fn auto_is_no_worse_than_position_only_where_the_field_has_no_orientation_depend
         "--scenario",
         scenario.to_str().expect("utf-8 path"),
         "--seed",
-        "1",
+        &seed,
     ]);
     let tool = ["--em-tool", "0A"];
     let (_, pos_file, pos_log) = fit_and_correct(dir.path(), "bernstein:4", &tool);
@@ -251,14 +264,14 @@ fn auto_is_no_worse_than_position_only_where_the_field_has_no_orientation_depend
     let (pp, po) = (pos.mean_position_error_mm, pos.mean_orientation_error_deg);
     let (up, uo) = (auto.mean_position_error_mm, auto.mean_orientation_error_deg);
     eprintln!(
-        "dynamic seed 1 against the truth: bernstein:4 {pp:.4} mm {po:.4} deg; auto {} {up:.4} mm \
-         {uo:.4} deg",
+        "dynamic seed {seed} against the truth: bernstein:4 {pp:.4} mm {po:.4} deg; auto {} \
+         {up:.4} mm {uo:.4} deg",
         auto_fit["model"]
     );
     assert_eq!(pos_file["version"], 1);
     assert!(
         up <= pp + 0.01 && uo <= po + 0.003,
-        "auto {} {up:.4} mm {uo:.4} deg vs bernstein:4 {pp:.4} mm {po:.4} deg",
+        "seed {seed}: auto {} {up:.4} mm {uo:.4} deg vs bernstein:4 {pp:.4} mm {po:.4} deg",
         auto_fit["model"]
     );
 }

@@ -211,7 +211,8 @@ pub fn fit_with_progress(
         steps::joint_registration(&inputs, &mut state, &time_blocks.best, prior);
         time_blocks = steps::cross_validate(&state.samples, &candidates)?;
     }
-    let chosen = steps::choose_model(
+    let axis_rounds = time_blocks.best.uses_axis() && !first.best.uses_axis();
+    let mut chosen = steps::choose_model(
         &state.samples,
         &candidates,
         Some(time_blocks),
@@ -219,6 +220,20 @@ pub fn fit_with_progress(
         options.smoothing,
         progress,
     )?;
+    if axis_rounds && !chosen.spec.uses_axis() {
+        // The axis model's joint rounds set `F_B` across the coil; the position-only model that
+        // replaced it determines the offset along the coil too: its refinement rounds again,
+        // from that registration, and the choice among the position-only candidates.
+        steps::refine(&inputs, options, &mut state, &chosen.spec, progress)?;
+        chosen = steps::choose_model(
+            &state.samples,
+            &first_candidates,
+            None,
+            held_out(&state),
+            options.smoothing,
+            progress,
+        )?;
+    }
     state.final_residual(&inputs);
     let bound = SafetyBound::from_samples(&state.samples);
     let calibration = seal::calibration(&inputs, &state, &chosen, bound)?;
