@@ -220,10 +220,12 @@ pub fn fit_with_progress(
         options.smoothing,
         progress,
     )?;
-    if axis_rounds && !chosen.spec.uses_axis() {
+    if axis_rounds && !chosen.spec.uses_axis() && options.refine_on == RefineOn::All {
         // The axis model's joint rounds set `F_B` across the coil; the position-only model that
         // replaced it determines the offset along the coil too: its refinement rounds again,
-        // from that registration, and the choice among the position-only candidates.
+        // from that registration, and the choice among the position-only candidates. (Rounds
+        // that register on the registration logs alone would throw the joint registration away
+        // for that of a few poses: with `--refine-on registration` the joint one stays.)
         steps::refine(&inputs, options, &mut state, &chosen.spec, progress)?;
         chosen = steps::choose_model(
             &state.samples,
