@@ -15,7 +15,8 @@
 //!    registration corrected by what they find;
 //! 6. the model: the one asked for (orientation-aware `bernstein:N+axis:M` included), or the best
 //!    of 5-fold time-block cross-validation (orientation-aware candidates beside the position-only
-//!    ones when the axes spread);
+//!    ones when the axes spread; an orientation-aware choice is kept only where it also wins on
+//!    folds that leave out sectors of axes, `emcal_math::field::confirm_axis_choice`);
 //! 7. the safety bound and the calibration file.
 //!
 //! The options are in `options`, the steps in `steps`, the report's extra numbers (slices,
