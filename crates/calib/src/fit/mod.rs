@@ -15,7 +15,8 @@
 //!    registration corrected by what they find;
 //! 6. the model: the one asked for (orientation-aware `bernstein:N+axis:M` included), or the best
 //!    of 5-fold time-block cross-validation (orientation-aware candidates beside the position-only
-//!    ones when the axes spread);
+//!    ones when the axes spread; an orientation-aware choice is kept only where it also wins on
+//!    folds that leave out sectors of axes, `emcal_math::field::confirm_axis_choice`);
 //! 7. the safety bound and the calibration file.
 //!
 //! The options are in `options`, the steps in `steps`, the report's extra numbers (slices,
@@ -199,21 +200,42 @@ pub fn fit_with_progress(
             ))
         }
     };
-    let choose = |state: &steps::State, progress: &mut dyn FnMut(&str)| {
-        steps::choose_model(
+    // The time-block cross-validation of every candidate. When it prefers an axis model after a
+    // position-only refinement, that model's joint rounds run first, and every candidate is then
+    // scored again on the samples they re-measured: the position-only ones too, through the joint
+    // registration (on dynamic.toml seed 1 the position-only rounds still moved `F_B` 0.2 mm in
+    // their third round; the joint rounds then moved it 0.43 mm). The choice itself
+    // (steps::choose_model) keeps an axis model only where it also wins on axis-sector folds.
+    progress("cross-validating the error models");
+    let mut time_blocks = steps::cross_validate(&state.samples, &candidates)?;
+    if time_blocks.best.uses_axis() && !first.best.uses_axis() {
+        steps::joint_registration(&inputs, &mut state, &time_blocks.best, prior);
+        time_blocks = steps::cross_validate(&state.samples, &candidates)?;
+    }
+    let axis_rounds = time_blocks.best.uses_axis() && !first.best.uses_axis();
+    let mut chosen = steps::choose_model(
+        &state.samples,
+        &candidates,
+        Some(time_blocks),
+        held_out(&state),
+        options.smoothing,
+        progress,
+    )?;
+    if axis_rounds && !chosen.spec.uses_axis() && options.refine_on == RefineOn::All {
+        // The axis model's joint rounds set `F_B` across the coil; the position-only model that
+        // replaced it determines the offset along the coil too: its refinement rounds again,
+        // from that registration, and the choice among the position-only candidates. (Rounds
+        // that register on the registration logs alone would throw the joint registration away
+        // for that of a few poses: with `--refine-on registration` the joint one stays.)
+        steps::refine(&inputs, options, &mut state, &chosen.spec, progress)?;
+        chosen = steps::choose_model(
             &state.samples,
-            &candidates,
-            held_out(state),
+            &first_candidates,
+            None,
+            held_out(&state),
             options.smoothing,
             progress,
-        )
-    };
-    let mut chosen = choose(&state, progress)?;
-    if chosen.spec.uses_axis() && !first.best.uses_axis() {
-        // An axis model chosen after a position-only refinement: its joint rounds, and the
-        // choice again on the samples they re-measured.
-        steps::joint_registration(&inputs, &mut state, &chosen.spec, prior);
-        chosen = choose(&state, progress)?;
+        )?;
     }
     state.final_residual(&inputs);
     let bound = SafetyBound::from_samples(&state.samples);
