@@ -157,6 +157,7 @@ fn calibration_with_expected(dir: &Path) -> (std::path::PathBuf, Calibration) {
         bounds: *emcal_math::ErrorField::bounds(&c.model),
         position_mm: x(0.2, 0.5),
         orientation_deg: x(0.05, 0.05),
+        leverage: None,
     });
     std::fs::write(&path, c.try_to_json().expect("valid")).expect("write the calibration");
     (path, c)

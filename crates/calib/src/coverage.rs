@@ -1,10 +1,11 @@
 //! How well a calibration's expected error ([`emcal_math::field::expected`]) is calibrated on a
 //! validation log: the fraction of the corrected frames whose actual error lies under the bound at
-//! their measured position, overall and per octant of the bound's box (named as `emcal check`
+//! their measured position (and sensor axis, [`ExpectedErrorModel::eval_pose`]), overall and per octant of the bound's box (named as `emcal check`
 //! names them: `"x+ y- z+"`, by the side of the box's centre on each axis). Near the bound's
 //! coverage (0.95) when it is true; the `emcal eval --json` key `"expected_error_coverage"`.
 
 use emcal_math::field::ExpectedErrorModel;
+use nalgebra::{Point3, Vector3};
 use serde::Serialize;
 
 use crate::eval::Evaluation;
@@ -83,8 +84,11 @@ pub fn coverage(ev: &Evaluation, model: &ExpectedErrorModel) -> Option<ExpectedC
         .iter()
         .zip(&ev.corrected)
         .zip(ev.position_after.iter().zip(&ev.orientation_after));
-    for ((p, _), (e, r)) in frames.filter(|((_, c), _)| **c) {
-        let x = model.eval_at(*p);
+    for (i, ((p, _), (e, r))) in frames.enumerate().filter(|(_, ((_, c), _))| **c) {
+        // At the frame's sensor axis (an orientation-aware model's leverage); without one the
+        // axis does not matter.
+        let a = ev.axes.get(i).copied().unwrap_or([0.0, 0.0, 1.0]);
+        let x = model.eval_pose(&Point3::from(*p), &Vector3::from(a));
         let (inp, inr) = (*e <= x.position_mm, *r <= x.orientation_deg);
         all.add(inp, inr);
         let octant = (0..3).fold(0, |o, k| o | (usize::from(p[k] >= centre[k]) << k));
@@ -117,6 +121,7 @@ mod tests {
             },
             position_mm: [1.0; 8],
             orientation_deg: [0.5; 8],
+            leverage: None,
         };
         let ev = Evaluation {
             // Two in x+ y+ z+ (one over in position), one in x- y- z- under both, one not corrected.

@@ -41,6 +41,9 @@ pub struct Evaluation {
     pub corrected: Vec<bool>,
     /// Per frame: the measured EM position (mm), for per-region figures (`emcal check`).
     pub positions: Vec<[f64; 3]>,
+    /// Per frame: the measured sensor axis (`R · ẑ`, `emcal_math::field::sensor_axis`), where
+    /// the expected error of an orientation-aware model is evaluated.
+    pub axes: Vec<[f64; 3]>,
 }
 
 /// Percentiles of one error distribution.
@@ -236,6 +239,8 @@ pub fn evaluate_sensor_frames(
             .push(orientation_error_deg(kind, &after, &truth));
         ev.corrected.push(outcome == Outcome::Corrected);
         ev.positions.push(pair.em.translation.vector.into());
+        ev.axes
+            .push(emcal_math::field::sensor_axis(&pair.em.rotation).into());
     }
     if ev.position_before.is_empty() {
         return Err(Error::NothingToEvaluate {
@@ -385,6 +390,7 @@ mod tests {
             frames_outside_orientations: 0,
             corrected: vec![true, false],
             positions: vec![[0.0; 3]; 2],
+            axes: vec![[0.0, 0.0, 1.0]; 2],
         };
         let v = serde_json::to_value(ev.report()).unwrap();
         let keys: Vec<&str> = v.as_object().unwrap().keys().map(String::as_str).collect();

@@ -43,6 +43,10 @@ pub const VERSION_2: u32 = 2;
 /// are taken in the tracker's frame (`calib/README.md`). Version 2 files with a 5DOF sensor took
 /// them in the sensor axis's frame, which corrects differently: they are refused (refit them).
 pub const VERSION_3: u32 = 3;
+/// The file format version of calibrations whose expected error holds the model's leverage
+/// (`"expected_error": {"leverage": ...}`, [`crate::field::Leverage`]: the bound widens by
+/// `√(1 + h)` at a pose). Older versions never hold one; they still load and bound as before.
+pub const VERSION_4: u32 = 4;
 
 /// A calibration: everything the proxy, `correct` and `eval` need, plus the figures of the fit.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -271,10 +275,13 @@ pub struct ValidationSummary {
 }
 
 impl Calibration {
-    /// The file version this calibration needs: [`VERSION_3`] with a 5DOF sensor, [`VERSION_2`]
-    /// for an orientation-aware model or a sensors list, else [`VERSION`].
+    /// The file version this calibration needs: [`VERSION_4`] with an expected error that holds
+    /// a leverage, [`VERSION_3`] with a 5DOF sensor, [`VERSION_2`] for an orientation-aware model
+    /// or a sensors list, else [`VERSION`].
     pub fn required_version(&self) -> u32 {
-        if self.sensors.iter().any(|s| s.kind == SensorKind::FiveDof) {
+        if (self.expected_error.as_ref()).is_some_and(|m| m.leverage.is_some()) {
+            VERSION_4
+        } else if self.sensors.iter().any(|s| s.kind == SensorKind::FiveDof) {
             VERSION_3
         } else if self.model.axes().is_some() || !self.sensors.is_empty() {
             VERSION_2
@@ -434,18 +441,18 @@ impl Calibration {
         }
         match map.get("version") {
             Some(v)
-                if (u64::from(VERSION)..=u64::from(VERSION_3))
+                if (u64::from(VERSION)..=u64::from(VERSION_4))
                     .contains(&v.as_u64().unwrap_or(0)) => {}
             Some(v) => {
                 return Err(Error::CalibrationVersion {
                     found: v.to_string(),
-                    supported: VERSION_3,
+                    supported: VERSION_4,
                 });
             }
             None => {
                 return Err(Error::CalibrationVersion {
                     found: "missing".into(),
-                    supported: VERSION_3,
+                    supported: VERSION_4,
                 });
             }
         }

@@ -1,5 +1,5 @@
 //! The expected error on `/aurora/corrected`: each corrected tool of a corrected record gains the
-//! calibration's 95 % bound at its measured position ([`ExpectedErrorModel`]). The proxy and
+//! calibration's 95 % bound at its measured position (and axis) ([`ExpectedErrorModel`]). The proxy and
 //! offline `emcal correct` both call [`annotate`] on the record [`crate::policy::mark_record`]
 //! built, so the two agree bit for bit. Allocation-free.
 
@@ -12,7 +12,9 @@ use emcal_math::field::ExpectedErrorModel;
 pub fn annotate(raw: &FrameRecord, corrected: &mut FrameRecord, model: &ExpectedErrorModel) {
     for (tool, measured) in corrected.tools_mut().iter_mut().zip(raw.tools()) {
         if tool.corrected == Some(true) && tool.handle == measured.handle {
-            let x = model.eval_at(measured.t);
+            // At the measured position and sensor axis (`R · ẑ`: an orientation-aware model's
+            // leverage widens the bound where the calibration had no such pose).
+            let x = model.eval_pose_at(measured.t, measured.q);
             tool.expected_error = Some(ExpectedError {
                 pos_mm: x.position_mm,
                 rot_deg: x.orientation_deg,
@@ -38,6 +40,7 @@ mod tests {
             // 0.2 mm at x = 0, 0.6 mm at x = 100; 0.1 degrees everywhere.
             position_mm: [0.2, 0.6, 0.2, 0.6, 0.2, 0.6, 0.2, 0.6],
             orientation_deg: [0.1; 8],
+            leverage: None,
         };
         let q = [1.0, 0.0, 0.0, 0.0];
         let mut raw = FrameRecord::new(5);

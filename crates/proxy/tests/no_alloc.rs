@@ -160,6 +160,7 @@ fn assert_relay_does_not_allocate(
         bounds,
         position_mm: [0.2; 8],
         orientation_deg: [0.05; 8],
+        leverage: None,
     };
     // With the distortion monitor (and its flag) on the path too.
     let threshold = emcal_proxy::monitor::Threshold {

@@ -1,10 +1,12 @@
 //! Step 7 (beyond the paper): the expected error of the calibration file, fitted on the chosen
 //! model's held-out residuals ([`super::steps::bound_residuals`]: the cross-validation's folds,
-//! with shorter blocks where the samples are a robot grid) over the model's box ([`emcal_math::field::expected`]).
+//! with shorter blocks where the samples are a robot grid) over the model's box
+//! ([`emcal_math::field::expected`]), with an orientation-aware model's leverage
+//! ([`emcal_math::field::Leverage`]: the bound widens by `√(1 + h)` where the fit is less sure).
 
 use emcal_math::field::expected::DEFAULT_COVERAGE;
 use emcal_math::field::{ErrorField as _, ErrorSample, ExpectedErrorModel, residual_after};
-use nalgebra::Point3;
+use nalgebra::{Point3, Vector3};
 
 use super::steps::ChosenModel;
 
@@ -12,16 +14,19 @@ use super::steps::ChosenModel;
 /// (too few held-out residuals): the calibration is then written without it.
 pub(super) fn model(samples: &[ErrorSample], chosen: &ChosenModel) -> Option<ExpectedErrorModel> {
     let positions: Vec<Point3<f64>> = samples.iter().map(|s| s.p).collect();
+    let axes: Vec<Vector3<f64>> = samples.iter().map(|s| s.a).collect();
     let (pos, rot) = &chosen.held_out;
     if tracing::enabled!(tracing::Level::DEBUG) {
         log_sources(samples, chosen);
     }
-    match ExpectedErrorModel::fit(
+    match ExpectedErrorModel::fit_with_leverage(
         chosen.model.bounds(),
         &positions,
+        &axes,
         pos,
         rot,
         DEFAULT_COVERAGE,
+        chosen.leverage.clone(),
     ) {
         Ok(m) => Some(m),
         Err(e) => {

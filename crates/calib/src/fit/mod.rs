@@ -190,7 +190,7 @@ pub fn fit_with_progress(
     // Several sensors: their samples of the same second held out together (steps::HeldOut).
     let held_out = |state: &steps::State| {
         if inputs.more.is_empty() {
-            steps::HeldOut::Folds
+            steps::HeldOut::BySensor(vec![state.samples.len()])
         } else {
             steps::HeldOut::BySensor(inputs.sensor_lengths(
                 &state.reg,

@@ -807,6 +807,9 @@ pub struct ChosenModel {
     /// Held-out residual magnitudes (position mm, orientation degrees): those the expected error
     /// is fitted on ([`HeldOut`]).
     pub held_out: (Vec<f64>, Vec<f64>),
+    /// An orientation-aware model's leverage (`field::Leverage`), which the expected error
+    /// scales by; `None` for other kinds.
+    pub leverage: Option<field::Leverage>,
     /// The Bernstein smoothness weight it was fitted with (`None` for other kinds).
     pub smoothing: Option<f64>,
 }
@@ -814,9 +817,8 @@ pub struct ChosenModel {
 /// The folds of the chosen model's held-out residuals in [`choose_model`].
 #[derive(Clone, Debug, PartialEq)]
 pub enum HeldOut {
-    /// [`bound_residuals`]: folds with blocks sized by the samples' spacing.
-    Folds,
-    /// [`held_out_residuals_by_sensor`]: samples of several sensors, these many of each in order.
+    /// [`bound_residuals`] of samples of one or several sensors, these many of each in order
+    /// (one sensor: `BySensor(vec![samples.len()])`).
     BySensor(Vec<usize>),
 }
 
@@ -845,11 +847,26 @@ pub fn choose_model(
     .map_err(|e| Error::model_fit(&spec, " (robust reweighting)", e))?;
     let (options, best, smoothing) = smoothing_of(&spec, &samples, smoothing, best)?;
     let model = fit_model(&spec, &samples, &options).map_err(|e| Error::model_fit(&spec, "", e))?;
-    let held_out = match held_out {
-        HeldOut::Folds => bound_residuals(&spec, &samples, CV_FOLDS, &options)?,
-        HeldOut::BySensor(lengths) => {
-            held_out_residuals_by_sensor(&spec, &samples, &lengths, CV_FOLDS, &options)?
-        }
+    let HeldOut::BySensor(lengths) = held_out;
+    let held_out = bound_residuals(&spec, &samples, &lengths, CV_FOLDS, &options)?;
+    // An orientation-aware model's leverage at each pose (the bound's √(1 + h), field::leverage),
+    // of the same samples and options as its fit.
+    let leverage = match spec {
+        ModelSpec::BernsteinAxis {
+            degree,
+            axis_degree,
+        } => Some(
+            field::Leverage::of_fit(
+                field::AxisModelSpec {
+                    degree,
+                    axis_degree,
+                },
+                &samples,
+                &options,
+            )
+            .map_err(|e| Error::model_fit(&spec, " (its leverage)", e))?,
+        ),
+        _ => None,
     };
     Ok(ChosenModel {
         cv,
@@ -857,6 +874,7 @@ pub fn choose_model(
         best,
         model,
         held_out,
+        leverage,
         smoothing,
     })
 }
@@ -913,7 +931,7 @@ pub fn held_out_residuals(
     )
 }
 
-/// The folds of [`held_out_residuals_by_sensor`]: each sensor's samples (`lengths`, in order,
+/// The folds of [`bound_residuals`]: each sensor's samples (`lengths`, in order,
 /// concatenated) cut into blocks of about `block` samples ([`field::fold_blocks_of`]), block `b`
 /// of every sensor in fold `b mod k`.
 pub fn sensor_fold_blocks(lengths: &[usize], folds: usize, block: usize) -> Vec<Vec<Range<usize>>> {
@@ -928,13 +946,19 @@ pub fn sensor_fold_blocks(lengths: &[usize], folds: usize, block: usize) -> Vec<
     out
 }
 
-/// [`bound_residuals`] of the samples of several sensors on one body, concatenated sensor by
-/// sensor (`lengths`, each over the same calibration session): the blocks (sized as there) are cut in each
-/// sensor's samples ([`sensor_fold_blocks`]), so the sensors' samples of the same second (the
-/// body's same pose) are held out together. Blocks over the concatenation held out one sensor's
-/// second with the other sensors' samples of that second in the training data, near in position
-/// and time. (Frames a sensor lost shift its blocks against the others' by as many samples.)
-pub fn held_out_residuals_by_sensor(
+/// The residuals the expected error is fitted on: the held-out residual magnitudes under folds whose
+/// held-out blocks are sized by the samples' spacing ([`field::bound_block_samples`]): the
+/// cross-validation's one-second blocks on a sweep, shorter ones on a robot grid, where a
+/// one-second block is a whole grid point and its residual an extrapolation no new path needs.
+///
+/// The samples are those of one or several sensors on one body, concatenated sensor by sensor
+/// (`lengths`, each over the same calibration session; one sensor is `[samples.len()]`): the
+/// blocks are cut in each sensor's samples ([`sensor_fold_blocks`]), so the sensors' samples of
+/// the same second (the body's same pose) are held out together. Blocks over the concatenation
+/// held out one sensor's second with the other sensors' samples of that second in the training
+/// data, near in position and time. (Frames a sensor lost shift its blocks against the others' by
+/// as many samples.)
+pub fn bound_residuals(
     spec: &ModelSpec,
     samples: &[ErrorSample],
     lengths: &[usize],
@@ -949,29 +973,13 @@ pub fn held_out_residuals_by_sensor(
     }
     let positions: Vec<_> = samples.iter().map(|s| s.p).collect();
     let block = field::bound_block_samples(&positions, folds).map_err(Error::CrossValidation)?;
+    tracing::debug!(block, "expected error: held-out block length (samples)");
     held_out_residuals_in(
         spec,
         samples,
         &sensor_fold_blocks(lengths, folds, block),
         options,
     )
-}
-
-/// The residuals the expected error is fitted on: the held-out residual magnitudes under folds whose
-/// held-out blocks are sized by the samples' spacing ([`field::bound_block_samples`]): the
-/// cross-validation's one-second blocks on a sweep, shorter ones on a robot grid, where a
-/// one-second block is a whole grid point and its residual an extrapolation no new path needs.
-pub fn bound_residuals(
-    spec: &ModelSpec,
-    samples: &[ErrorSample],
-    folds: usize,
-    options: &FieldOptions,
-) -> Result<(Vec<f64>, Vec<f64>)> {
-    let positions: Vec<_> = samples.iter().map(|s| s.p).collect();
-    let block = field::bound_block_samples(&positions, folds).map_err(Error::CrossValidation)?;
-    tracing::debug!(block, "expected error: held-out block length (samples)");
-    let fold_blocks = field::fold_blocks_of(samples.len(), folds, block);
-    held_out_residuals_in(spec, samples, &fold_blocks, options)
 }
 
 /// The held-out residual magnitudes of `spec` under the given folds (index ranges into
@@ -1117,6 +1125,15 @@ mod tests {
         let plain = field::fold_blocks(n, CV_FOLDS);
         let plain_fold = |i: usize| plain.iter().position(|f| f.iter().any(|r| r.contains(&i)));
         assert_ne!(plain_fold(20), plain_fold(1199 + 20));
+        // One sensor: the plain folds of its samples, block for block (bound_residuals of
+        // `[n]` is the one-sensor bound).
+        for (n, block) in [(2399, 40), (2990, 20), (1199, 10), (7, 40)] {
+            assert_eq!(
+                sensor_fold_blocks(&[n], CV_FOLDS, block),
+                field::fold_blocks_of(n, CV_FOLDS, block),
+                "{n} samples in blocks of {block}"
+            );
+        }
     }
 
     #[test]

@@ -11,11 +11,19 @@
 //! divided by that scale then has about the same distribution everywhere, and the scale times the
 //! chosen quantile of that ratio is the bound. The same for position (mm) and orientation
 //! (degrees). [`ExpectedErrorModel::eval`] is eight products per output and allocates nothing.
+//!
+//! With an orientation-aware model the bound also knows the model's variance at each pose
+//! ([`Leverage`]: `h(x)`, how much of a prediction's variance comes from the fit): the held-out
+//! residuals are divided by `√(1 + h)` at their samples before the scale and quantile are fitted
+//! ([`ExpectedErrorModel::fit_with_leverage`]), and the bound at a pose is the corners' value times
+//! `√(1 + h(x))` ([`ExpectedErrorModel::eval_pose`]): a prediction interval, wider at a position
+//! and axis the calibration path did not combine. Without a leverage (position-only models, files
+//! written before it) `h = 0` and the bound is the corners' alone.
 
-use nalgebra::{Point3, SMatrix, SVector};
+use nalgebra::{Point3, Quaternion, SMatrix, SVector, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
-use super::Aabb;
+use super::{Aabb, Leverage};
 use crate::{Error, Result};
 
 /// The coverage the bound is made for, unless asked otherwise.
@@ -29,7 +37,7 @@ pub const MIN_RESIDUALS: usize = 40;
 const FLOOR: f64 = 0.25;
 
 /// A 95 % (or other) bound of the remaining error over the calibrated box (module docs).
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ExpectedErrorModel {
     /// The fraction of frames the bound is meant to cover (`0.95`).
@@ -42,6 +50,10 @@ pub struct ExpectedErrorModel {
     pub position_mm: [f64; 8],
     /// The orientation bound at the corners (degrees), in the same order.
     pub orientation_deg: [f64; 8],
+    /// The chosen model's leverage (orientation-aware models; module docs): the corners are then
+    /// the bound at `h = 0`, scaled by `√(1 + h(x))` at a pose. Absent, the bound is the corners'.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub leverage: Option<Leverage>,
 }
 
 /// The bound at one position: position (mm) and orientation (degrees).
@@ -178,7 +190,47 @@ impl ExpectedErrorModel {
             bounds: *bounds,
             position_mm: fit_corners(&weights, &pos, coverage)?,
             orientation_deg: fit_corners(&weights, &rot, coverage)?,
+            leverage: None,
         })
+    }
+
+    /// [`ExpectedErrorModel::fit`] with the model's leverage (module docs): each residual, at
+    /// `positions[i]` with sensor axis `axes[i]`, divided by `√(1 + h)` there, and the leverage
+    /// kept for [`ExpectedErrorModel::eval_pose`]. `None` is [`ExpectedErrorModel::fit`].
+    pub fn fit_with_leverage(
+        bounds: &Aabb,
+        positions: &[Point3<f64>],
+        axes: &[Vector3<f64>],
+        position_mm: &[f64],
+        orientation_deg: &[f64],
+        coverage: f64,
+        leverage: Option<Leverage>,
+    ) -> Result<ExpectedErrorModel> {
+        let Some(leverage) = leverage else {
+            return Self::fit(bounds, positions, position_mm, orientation_deg, coverage);
+        };
+        if axes.len() != positions.len() {
+            return Err(Error::LengthMismatch {
+                what: "expected-error axes",
+                left: positions.len(),
+                right: axes.len(),
+            });
+        }
+        let inflation: Vec<f64> = positions
+            .iter()
+            .zip(axes)
+            .map(|(p, a)| (1.0 + leverage.at(p, a)).sqrt())
+            .collect();
+        let scaled = |v: &[f64]| -> Vec<f64> { v.iter().zip(&inflation).map(|(x, f)| x / f).collect() };
+        let mut out = Self::fit(
+            bounds,
+            positions,
+            &scaled(position_mm),
+            &scaled(orientation_deg),
+            coverage,
+        )?;
+        out.leverage = Some(leverage);
+        Ok(out)
     }
 
     /// The bound at the measured position `p` (clamped onto the box). No allocation.
@@ -195,6 +247,30 @@ impl ExpectedErrorModel {
         self.eval(&Point3::from(p))
     }
 
+    /// The bound at the measured position `p` and sensor axis `a` (`R · ẑ`): [`Self::eval`]
+    /// times `√(1 + h(p, a))` with the leverage, [`Self::eval`] without. No allocation.
+    pub fn eval_pose(&self, p: &Point3<f64>, a: &Vector3<f64>) -> ExpectedError {
+        let x = self.eval(p);
+        match &self.leverage {
+            Some(l) => {
+                let f = (1.0 + l.at(p, a).max(0.0)).sqrt();
+                ExpectedError {
+                    position_mm: x.position_mm * f,
+                    orientation_deg: x.orientation_deg * f,
+                }
+            }
+            None => x,
+        }
+    }
+
+    /// [`ExpectedErrorModel::eval_pose`] at `[x, y, z]` (mm) and the unit quaternion
+    /// `[w, x, y, z]` of the measured rotation, as log records hold poses. No allocation.
+    pub fn eval_pose_at(&self, t: [f64; 3], q: [f64; 4]) -> ExpectedError {
+        let [w, i, j, k] = q;
+        let r = UnitQuaternion::from_quaternion(Quaternion::new(w, i, j, k));
+        self.eval_pose(&Point3::from(t), &super::sensor_axis(&r))
+    }
+
     /// Whether the model is usable: coverage in (0, 1), a valid box, finite positive corners.
     pub fn validate(&self) -> Result<()> {
         let corners_ok = self
@@ -202,6 +278,9 @@ impl ExpectedErrorModel {
             .iter()
             .chain(&self.orientation_deg)
             .all(|c| c.is_finite() && *c > 0.0);
+        if let Some(l) = &self.leverage {
+            l.validate()?;
+        }
         if self.coverage > 0.0 && self.coverage < 1.0 && self.bounds.is_valid() && corners_ok {
             Ok(())
         } else {

@@ -27,6 +27,7 @@ pub mod bernstein;
 pub mod cv;
 pub mod expected;
 pub mod kdtree;
+pub mod leverage;
 pub mod moments;
 pub mod robust;
 pub mod spacing;
@@ -48,6 +49,7 @@ pub use cv::{
 };
 pub use expected::{ExpectedError, ExpectedErrorModel};
 pub use kdtree::{KdTreeModel, KdTreeOptions};
+pub use leverage::Leverage;
 pub use robust::{Loss, RobustOptions, fit_robust, robust_samples};
 pub use spacing::{bound_block_samples, fold_blocks_of};
 
