@@ -2,7 +2,7 @@
 //! cross-validation residuals, its 95 % bound holds for 90-98 % of the validation frames
 //! (`emcal eval --json`, key `expected_error_coverage`) on the scenario families of calib/scenarios
 //! where benches/coverage.sh measures it in range (default, jitter, fast-moves, ripple, dynamic, a
-//! robot grid: bump) and
+//! robot grid: bump; with an orientation-aware model: 5dof, orientation) and
 //! on the other lab, two seeds each (tests/python/other_lab.py, written apart); it fails, as it
 //! should, on a field changed after the calibration (distortion-event); and through the proxy every
 //! corrected tool on `/aurora/corrected` carries it, equal to `emcal correct`'s.
@@ -106,6 +106,33 @@ fn expected_error_holds_for_90_to_98_percent_on_fast_moves_ripple_and_dynamic() 
         let dir = tempfile::tempdir().expect("tempdir");
         let eval = family_eval(dir.path(), family, Some(seed), pairing);
         assert_calibrated(&format!("{family} (seed {seed})"), &eval);
+    }
+}
+
+#[test]
+fn expected_error_holds_for_90_to_98_percent_with_an_orientation_aware_model() {
+    // bernstein:4+axis:2 families whose validation poses combine position and axis in ways the
+    // calibration path did not: without the model's leverage in the bound (emcal_math::field::
+    // leverage, at fbf063d and before) 5dof seed 1 was covered 0.880 / 0.806 and orientation
+    // seed 2 0.883 / 0.909 (benches/coverage.sh).
+    for (family, seed, pairing) in [
+        ("5dof", "1", &["--em-tool", "0A:5dof"][..]),
+        ("orientation", "2", &[][..]),
+    ] {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let eval = family_eval(dir.path(), family, Some(seed), pairing);
+        assert_calibrated(&format!("{family} (seed {seed})"), &eval);
+        let calib = std::fs::read_to_string(dir.path().join(family).join("calib.json"))
+            .expect("read the calibration");
+        let calib: Value = serde_json::from_str(&calib).expect("json");
+        assert_eq!(
+            calib["version"], 4,
+            "{family}: a leverage makes a version 4 file"
+        );
+        assert!(
+            calib["expected_error"]["leverage"]["factor"].is_array(),
+            "{family}"
+        );
     }
 }
 

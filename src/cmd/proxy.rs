@@ -249,7 +249,11 @@ pub fn run(args: ProxyArgs) -> anyhow::Result<ExitCode> {
             args.tools.clone(),
         ))
         .with_monitor(monitor, args.flag_distortion)
-        .with_expected(calibration.as_ref().and_then(|(c, _)| c.expected_error.clone()));
+        .with_expected(
+            calibration
+                .as_ref()
+                .and_then(|(c, _)| c.expected_error.clone()),
+        );
     let mut state = Session {
         calib_serial,
         force_device: args.force_device,

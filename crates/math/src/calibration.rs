@@ -782,7 +782,7 @@ mod tests {
     #[test]
     fn refuses_unknown_version_and_wrong_format() {
         for (version, shown) in [
-            (json!(4), "4"),
+            (json!(5), "5"),
             (json!(0), "0"),
             (json!("1"), "\"1\""),
             (json!(1.5), "1.5"),
@@ -897,6 +897,64 @@ mod tests {
         refused(&|b| b.sensors[1].em_tool = "0b".into());
         refused(&|b| b.sensors.swap(0, 1));
         refused(&|b| b.sensors[1].f_b.q = [0.0, 0.0, 0.0, 0.0]);
+    }
+
+    #[test]
+    fn an_expected_error_with_a_leverage_is_a_version_4_file_and_older_files_bound_as_before() {
+        use crate::field::test_fields::{axis_samples, oriented};
+        use crate::field::{AxisModelSpec, ErrorField as _, ExpectedErrorModel, Leverage};
+        let s = axis_samples(800, 42, 30.0, 0.01, oriented);
+        let mut c = axis_example();
+        let bounds = *c.model.bounds();
+        let positions: Vec<_> = s.iter().map(|x| x.p).collect();
+        let axes: Vec<_> = s.iter().map(|x| x.a).collect();
+        let res: Vec<f64> = (0..s.len()).map(|i| 0.1 + 0.01 * (i % 7) as f64).collect();
+        // Without a leverage (as every file before version 4): version 2, the corners' bound.
+        c.expected_error =
+            Some(ExpectedErrorModel::fit(&bounds, &positions, &res, &res, 0.95).unwrap());
+        assert_eq!(c.required_version(), VERSION_2);
+        let back = Calibration::from_json(&c.to_json()).unwrap();
+        let old = back.expected_error.unwrap();
+        assert!(old.leverage.is_none());
+        assert!(!c.to_json().contains("leverage"));
+        assert_eq!(old.eval_pose(&s[0].p, &s[0].a), old.eval(&s[0].p));
+        // With one: version 4, read back equal, wider at an axis the samples never had.
+        let spec = AxisModelSpec {
+            degree: 2,
+            axis_degree: 1,
+        };
+        let leverage = Leverage::of_fit(spec, &s, &FitOptions::default()).unwrap();
+        let with = ExpectedErrorModel::fit_with_leverage(
+            &bounds,
+            &positions,
+            &axes,
+            &res,
+            &res,
+            0.95,
+            Some(leverage),
+        )
+        .unwrap();
+        c.expected_error = Some(with);
+        assert_eq!(c.required_version(), VERSION_4);
+        let text = c.to_json();
+        let v: Value = serde_json::from_str(&text).unwrap();
+        assert_eq!(v["version"], 4);
+        let back = Calibration::from_json(&text).unwrap();
+        assert_eq!(back.expected_error, c.expected_error);
+        let m = back.expected_error.unwrap();
+        let (near, away) = (
+            m.eval_pose(&s[0].p, &s[0].a),
+            m.eval_pose(&s[0].p, &-s[0].a),
+        );
+        assert!(
+            away.position_mm > 1.5 * near.position_mm,
+            "{near:?} {away:?}"
+        );
+        // A leverage in a file of an older version is refused.
+        let mut v2 = v.clone();
+        v2["version"] = json!(2);
+        v2["sha256"] = json!(checksum_without(v2.as_object().unwrap()));
+        assert!(Calibration::from_json(&text_of(&v2)).is_err());
     }
 
     #[test]

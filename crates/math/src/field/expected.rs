@@ -221,7 +221,8 @@ impl ExpectedErrorModel {
             .zip(axes)
             .map(|(p, a)| (1.0 + leverage.at(p, a)).sqrt())
             .collect();
-        let scaled = |v: &[f64]| -> Vec<f64> { v.iter().zip(&inflation).map(|(x, f)| x / f).collect() };
+        let scaled =
+            |v: &[f64]| -> Vec<f64> { v.iter().zip(&inflation).map(|(x, f)| x / f).collect() };
         let mut out = Self::fit(
             bounds,
             positions,
