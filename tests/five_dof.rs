@@ -123,7 +123,12 @@ fn five_dof_sensor_is_calibrated(seed: u64) {
     let (fit, file) = fit_and_correct(&sim, "0A:5dof", MODEL);
     assert_eq!(fit["f_b_roll_observable"], false, "{fit}");
     assert_eq!(fit["sensors"][0]["kind"], "5dof", "{fit}");
-    assert_eq!(file["version"], 3, "a 5DOF sensor makes a version 3 file");
+    // A 5DOF sensor makes a version 3 file; the axis model's leverage in its expected error, 4.
+    assert!(file["expected_error"]["leverage"].is_object(), "{file}");
+    assert_eq!(
+        file["version"], 4,
+        "a 5DOF sensor with an axis model's leverage"
+    );
     assert_eq!(file["sensors"][0]["em_tool"], "0A");
     assert_eq!(file["sensors"][0]["kind"], "5dof");
     assert_eq!(file["sensors"][0]["f_b_roll_observable"], false);

@@ -108,7 +108,8 @@ fn check(lab: &str, o: &Outcome) {
     );
     let chosen = o.auto_fit["model"].as_str().unwrap_or_default();
     assert!(chosen.contains("+axis:"), "{lab}: auto chose {chosen}");
-    assert_eq!(o.auto_file["version"], 2, "{lab}");
+    // Version 2 for the axis model, 4 with its leverage in the expected error.
+    assert_eq!(o.auto_file["version"], 4, "{lab}");
     assert_eq!(o.auto_file["model"]["type"], "bernstein_axis", "{lab}");
     // The position-only model is left with the part that changes with the axis...
     assert!(
