@@ -43,6 +43,10 @@ pub const VERSION_2: u32 = 2;
 /// are taken in the tracker's frame (`calib/README.md`). Version 2 files with a 5DOF sensor took
 /// them in the sensor axis's frame, which corrects differently: they are refused (refit them).
 pub const VERSION_3: u32 = 3;
+/// The file format version of calibrations whose expected error holds the model's leverage
+/// (`"expected_error": {"leverage": ...}`, [`crate::field::Leverage`]: the bound widens by
+/// `√(1 + h)` at a pose). Older versions never hold one; they still load and bound as before.
+pub const VERSION_4: u32 = 4;
 
 /// A calibration: everything the proxy, `correct` and `eval` need, plus the figures of the fit.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -271,10 +275,13 @@ pub struct ValidationSummary {
 }
 
 impl Calibration {
-    /// The file version this calibration needs: [`VERSION_3`] with a 5DOF sensor, [`VERSION_2`]
-    /// for an orientation-aware model or a sensors list, else [`VERSION`].
+    /// The file version this calibration needs: [`VERSION_4`] with an expected error that holds
+    /// a leverage, [`VERSION_3`] with a 5DOF sensor, [`VERSION_2`] for an orientation-aware model
+    /// or a sensors list, else [`VERSION`].
     pub fn required_version(&self) -> u32 {
-        if self.sensors.iter().any(|s| s.kind == SensorKind::FiveDof) {
+        if (self.expected_error.as_ref()).is_some_and(|m| m.leverage.is_some()) {
+            VERSION_4
+        } else if self.sensors.iter().any(|s| s.kind == SensorKind::FiveDof) {
             VERSION_3
         } else if self.model.axes().is_some() || !self.sensors.is_empty() {
             VERSION_2
@@ -434,18 +441,18 @@ impl Calibration {
         }
         match map.get("version") {
             Some(v)
-                if (u64::from(VERSION)..=u64::from(VERSION_3))
+                if (u64::from(VERSION)..=u64::from(VERSION_4))
                     .contains(&v.as_u64().unwrap_or(0)) => {}
             Some(v) => {
                 return Err(Error::CalibrationVersion {
                     found: v.to_string(),
-                    supported: VERSION_3,
+                    supported: VERSION_4,
                 });
             }
             None => {
                 return Err(Error::CalibrationVersion {
                     found: "missing".into(),
-                    supported: VERSION_3,
+                    supported: VERSION_4,
                 });
             }
         }
@@ -775,7 +782,7 @@ mod tests {
     #[test]
     fn refuses_unknown_version_and_wrong_format() {
         for (version, shown) in [
-            (json!(4), "4"),
+            (json!(5), "5"),
             (json!(0), "0"),
             (json!("1"), "\"1\""),
             (json!(1.5), "1.5"),
@@ -890,6 +897,64 @@ mod tests {
         refused(&|b| b.sensors[1].em_tool = "0b".into());
         refused(&|b| b.sensors.swap(0, 1));
         refused(&|b| b.sensors[1].f_b.q = [0.0, 0.0, 0.0, 0.0]);
+    }
+
+    #[test]
+    fn an_expected_error_with_a_leverage_is_a_version_4_file_and_older_files_bound_as_before() {
+        use crate::field::test_fields::{axis_samples, oriented};
+        use crate::field::{AxisModelSpec, ErrorField as _, ExpectedErrorModel, Leverage};
+        let s = axis_samples(800, 42, 30.0, 0.01, oriented);
+        let mut c = axis_example();
+        let bounds = *c.model.bounds();
+        let positions: Vec<_> = s.iter().map(|x| x.p).collect();
+        let axes: Vec<_> = s.iter().map(|x| x.a).collect();
+        let res: Vec<f64> = (0..s.len()).map(|i| 0.1 + 0.01 * (i % 7) as f64).collect();
+        // Without a leverage (as every file before version 4): version 2, the corners' bound.
+        c.expected_error =
+            Some(ExpectedErrorModel::fit(&bounds, &positions, &res, &res, 0.95).unwrap());
+        assert_eq!(c.required_version(), VERSION_2);
+        let back = Calibration::from_json(&c.to_json()).unwrap();
+        let old = back.expected_error.unwrap();
+        assert!(old.leverage.is_none());
+        assert!(!c.to_json().contains("leverage"));
+        assert_eq!(old.eval_pose(&s[0].p, &s[0].a), old.eval(&s[0].p));
+        // With one: version 4, read back equal, wider at an axis the samples never had.
+        let spec = AxisModelSpec {
+            degree: 2,
+            axis_degree: 1,
+        };
+        let leverage = Leverage::of_fit(spec, &s, &FitOptions::default()).unwrap();
+        let with = ExpectedErrorModel::fit_with_leverage(
+            &bounds,
+            &positions,
+            &axes,
+            &res,
+            &res,
+            0.95,
+            Some(leverage),
+        )
+        .unwrap();
+        c.expected_error = Some(with);
+        assert_eq!(c.required_version(), VERSION_4);
+        let text = c.to_json();
+        let v: Value = serde_json::from_str(&text).unwrap();
+        assert_eq!(v["version"], 4);
+        let back = Calibration::from_json(&text).unwrap();
+        assert_eq!(back.expected_error, c.expected_error);
+        let m = back.expected_error.unwrap();
+        let (near, away) = (
+            m.eval_pose(&s[0].p, &s[0].a),
+            m.eval_pose(&s[0].p, &-s[0].a),
+        );
+        assert!(
+            away.position_mm > 1.5 * near.position_mm,
+            "{near:?} {away:?}"
+        );
+        // A leverage in a file of an older version is refused.
+        let mut v2 = v.clone();
+        v2["version"] = json!(2);
+        v2["sha256"] = json!(checksum_without(v2.as_object().unwrap()));
+        assert!(Calibration::from_json(&text_of(&v2)).is_err());
     }
 
     #[test]
