@@ -870,12 +870,9 @@ pub fn choose_model(
     };
     // An axis model chosen on time blocks must also beat the simpler model on folds that leave
     // out sectors of axes (field::confirm_axis_choice): the extrapolation a validation path needs.
-    let groups = match &held_out {
-        HeldOut::Folds => vec![samples.len()],
-        HeldOut::BySensor(lengths) => lengths.clone(),
-    };
+    let HeldOut::BySensor(lengths) = held_out;
     let choice =
-        field::confirm_axis_choice(samples, &cv, &groups, CV_FOLDS, &FieldOptions::default());
+        field::confirm_axis_choice(samples, &cv, &lengths, CV_FOLDS, &FieldOptions::default());
     if let Some(sectors) = &choice.sectors {
         tracing::info!(
             time_blocks = %cv.best,
@@ -900,7 +897,6 @@ pub fn choose_model(
     .map_err(|e| Error::model_fit(&spec, " (robust reweighting)", e))?;
     let (options, best, smoothing) = smoothing_of(&spec, &samples, smoothing, best)?;
     let model = fit_model(&spec, &samples, &options).map_err(|e| Error::model_fit(&spec, "", e))?;
-    let HeldOut::BySensor(lengths) = held_out;
     let held_out = bound_residuals(&spec, &samples, &lengths, CV_FOLDS, &options)?;
     // An orientation-aware model's leverage at each pose (the bound's √(1 + h), field::leverage),
     // of the same samples and options as its fit.
