@@ -8,6 +8,8 @@
 //!   from the client, then the reply from the device in one read; the wire rewrite with the shipped
 //!   calibration, the decode and both log records, into a `RelayIo` that discards (`bx-8`: four
 //!   dual-5DOF ports, 8 handles).
+//! - `frame/expected/*`: the expected-error bound the relay sets on each corrected tool of the
+//!   log record (after the reply's bytes went to the client).
 //! - `fit/*`: the offline calibration steps.
 //!
 //! Run: `cargo bench --bench frame` (full), `cargo test --benches` (smoke: each once).
@@ -17,7 +19,10 @@ use std::time::Instant;
 
 use criterion::{BatchSize, Criterion, Throughput, criterion_group, criterion_main};
 use emcal_math::field::moments::BernsteinMoments;
-use emcal_math::field::{Aabb, ErrorSample, FitOptions, ModelSpec, fit_model};
+use emcal_math::field::{
+    Aabb, AxisModelSpec, ErrorSample, ExpectedErrorModel, FitOptions, Leverage, ModelSpec,
+    fit_model,
+};
 use emcal_math::{
     Corrector, Pose, PosePair, RegistrationOptions, SafetyBound, horn, pose::pose_from_ndi,
     register,
@@ -286,8 +291,11 @@ fn bench_relay(c: &mut Criterion) {
                     .expect("reply");
             })
         });
+        // Only when the benchmark ran (a filter on the command line may skip it).
         assert_eq!(io.corrected_frames, io.frames, "{name}: every reply logged");
-        assert!(relay.stats().correction.corrected > 0, "{name}: corrected");
+        if io.frames > 0 {
+            assert!(relay.stats().correction.corrected > 0, "{name}: corrected");
+        }
     }
     g.finish();
 }
@@ -362,9 +370,57 @@ fn bench_fit(c: &mut Criterion) {
     g.finish();
 }
 
+/// The expected-error bound the relay sets on each corrected tool after the reply went on to the
+/// client (`emcal_proxy::expected::annotate` → `ExpectedErrorModel::eval_pose_at`): a
+/// position-only model's trilinear corners, and an orientation-aware model's corners widened by
+/// its leverage `√(1 + h)` (one forward solve with the packed Cholesky factor).
+fn bench_expected(c: &mut Criterion) {
+    let mut g = c.benchmark_group("frame/expected");
+    g.throughput(Throughput::Elements(1));
+    let s = axis_samples(3000, 7);
+    let bounds = Aabb {
+        min: [-100.0, -100.0, -350.0],
+        max: [100.0, 100.0, -150.0],
+    };
+    let positions: Vec<Point3<f64>> = s.iter().map(|x| x.p).collect();
+    let axes: Vec<Vector3<f64>> = s.iter().map(|x| x.a).collect();
+    let pos_mm: Vec<f64> = (0..s.len())
+        .map(|i| 0.1 + 0.001 * (i % 97) as f64)
+        .collect();
+    let rot_deg: Vec<f64> = pos_mm.iter().map(|p| 0.3 * p).collect();
+    let spec = AxisModelSpec {
+        degree: 4,
+        axis_degree: 2,
+    };
+    let leverage = Leverage::of_fit(spec, &s, &FitOptions::default()).expect("leverage");
+    let mut rng = ChaCha8Rng::seed_from_u64(13);
+    let poses: Vec<([f64; 4], [f64; 3])> = (0..256)
+        .map(|_| emcal_math::pose::pose_to_ndi(&random_pose(&mut rng)))
+        .collect();
+    for (name, leverage) in [
+        ("position-only", None),
+        ("bernstein-deg4-axis2", Some(leverage)),
+    ] {
+        let model = ExpectedErrorModel::fit_with_leverage(
+            &bounds, &positions, &axes, &pos_mm, &rot_deg, 0.95, leverage,
+        )
+        .expect("expected-error model");
+        let mut i = 0usize;
+        g.bench_function(name, |b| {
+            b.iter(|| {
+                i = (i + 1) % poses.len();
+                let (q, t) = poses[i];
+                black_box(model.eval_pose_at(black_box(t), black_box(q)))
+            })
+        });
+    }
+    g.finish();
+}
+
 criterion_group!(
     benches,
     bench_correct,
+    bench_expected,
     bench_rewrite,
     bench_decode,
     bench_relay,

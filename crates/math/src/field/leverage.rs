@@ -50,6 +50,32 @@ struct LeverageFile {
     factor: Vec<f64>,
 }
 
+/// `Σ a_i b_i` over the shorter length in eight independent partial sums (so the forward
+/// substitution is not bound by one chain of dependent additions), summed pairwise at the end.
+/// Deterministic: the same inputs give the same bits on every call.
+fn dot_lanes(a: &[f64], b: &[f64]) -> f64 {
+    let mut acc = [0.0f64; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f64 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for k in 0..8 {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    let quads = [
+        acc[0] + acc[4],
+        acc[1] + acc[5],
+        acc[2] + acc[6],
+        acc[3] + acc[7],
+    ];
+    (quads[0] + quads[2]) + (quads[1] + quads[3]) + tail
+}
+
 impl TryFrom<LeverageFile> for Leverage {
     type Error = Error;
 
@@ -136,7 +162,7 @@ impl Leverage {
             let Some(row) = self.factor.get(start..start + i + 1) else {
                 return f64::NAN;
             };
-            let s: f64 = row[..i].iter().zip(&z[..i]).map(|(l, zj)| l * zj).sum();
+            let s = dot_lanes(&row[..i], &z[..i]);
             let zi = (z[i] - s) / row[i];
             z[i] = zi;
             h += zi * zi;
@@ -177,6 +203,22 @@ impl Leverage {
 mod tests {
     use super::*;
     use crate::field::test_fields::{axis_samples, oriented};
+
+    #[test]
+    fn eight_lane_dot_equals_the_plain_sum() {
+        for n in 0..40 {
+            let a: Vec<f64> = (0..n).map(|i| (i as f64 * 0.37).sin() + 1.5).collect();
+            let b: Vec<f64> = (0..n).map(|i| (i as f64 * 0.11).cos() - 0.2).collect();
+            let plain: f64 = a.iter().zip(&b).map(|(x, y)| x * y).sum();
+            let lanes = dot_lanes(&a, &b);
+            assert!(
+                (lanes - plain).abs() <= 1e-12 * (1.0 + plain.abs()),
+                "{n}: {lanes} {plain}"
+            );
+        }
+        // The shorter length counts.
+        assert_eq!(dot_lanes(&[1.0, 2.0, 3.0], &[4.0, 5.0]), 14.0);
+    }
 
     #[test]
     fn the_mean_leverage_at_the_samples_is_the_effective_parameter_count_over_n() {
