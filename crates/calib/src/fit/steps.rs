@@ -19,7 +19,6 @@ use emcal_math::{
 use super::options::{FitOptions, ORIENTATION_WEIGHT_MM_PER_RAD, REFINE_LATENCY_SPAN_MS, RefineOn};
 use crate::clock::Timing;
 use crate::handle::Handle;
-use std::ops::Range;
 use std::path::PathBuf;
 
 use crate::logs::LogData;
@@ -980,21 +979,6 @@ pub fn held_out_residuals(
     )
 }
 
-/// The folds of [`bound_residuals`]: each sensor's samples (`lengths`, in order,
-/// concatenated) cut into blocks of about `block` samples ([`field::fold_blocks_of`]), block `b`
-/// of every sensor in fold `b mod k`.
-pub fn sensor_fold_blocks(lengths: &[usize], folds: usize, block: usize) -> Vec<Vec<Range<usize>>> {
-    let mut out: Vec<Vec<Range<usize>>> = vec![Vec::new(); folds.max(1)];
-    let mut start = 0;
-    for &n in lengths {
-        for (fold, blocks) in out.iter_mut().zip(field::fold_blocks_of(n, folds, block)) {
-            fold.extend(blocks.into_iter().map(|r| r.start + start..r.end + start));
-        }
-        start += n;
-    }
-    out
-}
-
 /// The residuals the expected error is fitted on: the held-out residual magnitudes under folds whose
 /// held-out blocks are sized by the samples' spacing ([`field::bound_block_samples`]): the
 /// cross-validation's one-second blocks on a sweep, shorter ones on a robot grid, where a
@@ -1002,7 +986,7 @@ pub fn sensor_fold_blocks(lengths: &[usize], folds: usize, block: usize) -> Vec<
 ///
 /// The samples are those of one or several sensors on one body, concatenated sensor by sensor
 /// (`lengths`, each over the same calibration session; one sensor is `[samples.len()]`): the
-/// blocks are cut in each sensor's samples ([`sensor_fold_blocks`]), so the sensors' samples of
+/// blocks are cut in each sensor's samples ([`field::sensor_fold_blocks`]), so the sensors' samples of
 /// the same second (the body's same pose) are held out together. Blocks over the concatenation
 /// held out one sensor's second with the other sensors' samples of that second in the training
 /// data, near in position and time. (Frames a sensor lost shift its blocks against the others' by
@@ -1021,12 +1005,18 @@ pub fn bound_residuals(
         });
     }
     let positions: Vec<_> = samples.iter().map(|s| s.p).collect();
-    let block = field::bound_block_samples(&positions, folds).map_err(Error::CrossValidation)?;
-    tracing::debug!(block, "expected error: held-out block length (samples)");
+    let choice =
+        field::bound_block_samples(&positions, lengths, folds).map_err(Error::CrossValidation)?;
+    tracing::debug!(
+        block = choice.block,
+        use_distance_mm = choice.use_distance,
+        hold_out_distances_mm = ?choice.tried,
+        "expected error: held-out block length (samples)"
+    );
     held_out_residuals_in(
         spec,
         samples,
-        &sensor_fold_blocks(lengths, folds, block),
+        &field::sensor_fold_blocks(lengths, folds, choice.block),
         options,
     )
 }
@@ -1143,7 +1133,7 @@ mod tests {
     fn several_sensors_samples_of_the_same_second_are_held_out_together() {
         // Three sensors of 1199, 1199 and 1190 samples over one session, concatenated.
         let lengths = [1199, 1199, 1190];
-        let folds = sensor_fold_blocks(&lengths, CV_FOLDS, field::cv::BLOCK_SAMPLES);
+        let folds = field::sensor_fold_blocks(&lengths, CV_FOLDS, field::cv::BLOCK_SAMPLES);
         assert_eq!(folds.len(), CV_FOLDS);
         let n: usize = lengths.iter().sum();
         let mut fold_of = vec![usize::MAX; n];
@@ -1178,7 +1168,7 @@ mod tests {
         // `[n]` is the one-sensor bound).
         for (n, block) in [(2399, 40), (2990, 20), (1199, 10), (7, 40)] {
             assert_eq!(
-                sensor_fold_blocks(&[n], CV_FOLDS, block),
+                field::sensor_fold_blocks(&[n], CV_FOLDS, block),
                 field::fold_blocks_of(n, CV_FOLDS, block),
                 "{n} samples in blocks of {block}"
             );

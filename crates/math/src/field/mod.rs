@@ -54,7 +54,7 @@ pub use expected::{ExpectedError, ExpectedErrorModel};
 pub use kdtree::{KdTreeModel, KdTreeOptions};
 pub use leverage::Leverage;
 pub use robust::{Loss, RobustOptions, fit_robust, robust_samples};
-pub use spacing::{bound_block_samples, fold_blocks_of};
+pub use spacing::{BlockChoice, bound_block_samples, fold_blocks_of, sensor_fold_blocks};
 
 use crate::{Error, Pose, Result};
 

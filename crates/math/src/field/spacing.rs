@@ -12,7 +12,9 @@
 //! samples' box to the nearest sample, and the *hold-out distance* of a block length, the median
 //! distance from each held-out sample to its fold's nearest training sample. It returns the longest
 //! block of [`super::BLOCK_SAMPLES`], `/2`, `/4`, ... 1 whose hold-out distance is at most the use
-//! distance, so a held-out residual is no more of an extrapolation than a new path's frame.
+//! distance, so a held-out residual is no more of an extrapolation than a new path's frame. The
+//! hold-out distance is measured on the folds the bound holds out ([`sensor_fold_blocks`]: with
+//! several sensors on one body, their samples of the same time together).
 
 use std::num::NonZeroUsize;
 use std::ops::Range;
@@ -44,10 +46,28 @@ pub fn fold_blocks_of(n: usize, k: usize, block: usize) -> Vec<Vec<Range<usize>>
     folds
 }
 
-/// The block length (samples) of the expected error's folds over samples at `positions` (in time
-/// order) with `k` folds (module docs). Errors when there are fewer than `2k` positions or one is
-/// not finite.
-pub fn bound_block_samples(positions: &[Point3<f64>], k: usize) -> Result<usize> {
+/// The block [`bound_block_samples`] chose, and the distances it chose it by (mm).
+#[derive(Clone, Debug, PartialEq)]
+pub struct BlockChoice {
+    /// The block length (samples).
+    pub block: usize,
+    /// The use distance: the median distance from a probe point to the nearest sample.
+    pub use_distance: f64,
+    /// `(block length, hold-out distance)` of each candidate measured, longest first.
+    pub tried: Vec<(usize, f64)>,
+}
+
+/// The block length (samples) of the expected error's folds over samples at `positions` with `k`
+/// folds (module docs): the samples of one or several sensors, `lengths` of each in order and
+/// each in time order, held out in the folds the bound uses ([`sensor_fold_blocks`]), so the
+/// hold-out distance is measured on those folds (over the concatenation, a held-out sample of one
+/// sensor could find the other sensors' samples of the same second in its training data). Errors
+/// when there are fewer than `2k` positions, one is not finite, or `lengths` do not add up.
+pub fn bound_block_samples(
+    positions: &[Point3<f64>],
+    lengths: &[usize],
+    k: usize,
+) -> Result<BlockChoice> {
     let n = positions.len();
     if n < 2 * k.max(1) {
         return Err(Error::TooFewSamples {
@@ -61,16 +81,46 @@ pub fn bound_block_samples(positions: &[Point3<f64>], k: usize) -> Result<usize>
             reason: format!("the expected error's folds: position {p:?} is not finite"),
         });
     }
+    if lengths.iter().sum::<usize>() != n {
+        return Err(Error::LengthMismatch {
+            what: "the expected error's folds (samples of each sensor)",
+            left: n,
+            right: lengths.iter().sum(),
+        });
+    }
     let points: Vec<[f64; 3]> = positions.iter().map(|p| [p.x, p.y, p.z]).collect();
     let target = use_distance(&points)?;
     let mut block = BLOCK_SAMPLES;
-    while block > 1 {
-        if hold_out_distance(&points, &fold_blocks_of(n, k, block))? <= target {
+    let mut tried = Vec::new();
+    loop {
+        let d = hold_out_distance(&points, &sensor_fold_blocks(lengths, k, block))?;
+        tried.push((block, d));
+        if d <= target || block <= 1 {
             break;
         }
         block /= 2;
     }
-    Ok(block)
+    Ok(BlockChoice {
+        block,
+        use_distance: target,
+        tried,
+    })
+}
+
+/// The `k` folds of samples of several sensors concatenated (`lengths` of each, in order): each
+/// sensor's samples cut into blocks of about `block` samples ([`fold_blocks_of`]), block `b` of
+/// every sensor in fold `b mod k`, so the sensors' samples of the same time are held out
+/// together. One sensor (`[n]`) is [`fold_blocks_of`]`(n, k, block)`.
+pub fn sensor_fold_blocks(lengths: &[usize], k: usize, block: usize) -> Vec<Vec<Range<usize>>> {
+    let mut out: Vec<Vec<Range<usize>>> = vec![Vec::new(); k.max(1)];
+    let mut start = 0;
+    for &n in lengths {
+        for (fold, blocks) in out.iter_mut().zip(fold_blocks_of(n, k, block)) {
+            fold.extend(blocks.into_iter().map(|r| r.start + start..r.end + start));
+        }
+        start += n;
+    }
+    out
 }
 
 fn tree(points: &[[f64; 3]]) -> Result<ImmutableKdTree<f64, 3>> {
@@ -220,15 +270,45 @@ mod tests {
         // grid): one-second blocks hold out whole points (a hold-out distance of 18.7 mm against
         // a use distance of 16.0 mm), half-second ones do not (9.1 mm).
         let g = grid(5, 50.0, 14, 10);
-        assert_eq!(bound_block_samples(&g, 5).unwrap(), BLOCK_SAMPLES / 2);
-        assert_eq!(bound_block_samples(&sweep(3000), 5).unwrap(), BLOCK_SAMPLES);
+        let choice = bound_block_samples(&g, &[g.len()], 5).unwrap();
+        assert_eq!(choice.block, BLOCK_SAMPLES / 2, "{choice:?}");
+        assert_eq!(choice.tried.len(), 2);
+        let s = sweep(3000);
+        assert_eq!(
+            bound_block_samples(&s, &[3000], 5).unwrap().block,
+            BLOCK_SAMPLES
+        );
+    }
+
+    #[test]
+    fn several_sensors_are_measured_on_the_folds_that_hold_their_same_times_out_together() {
+        // Two sensors at the same places at the same times (a dual sensor on one robot grid):
+        // 2990 samples each, not a multiple of 5 x 40, so blocks over the concatenation fall out
+        // of step between the sensors and a held-out sample finds its twin in the training data
+        // (a hold-out distance near 0: one-second blocks kept). On the sensors' own folds the
+        // twins are held out together and the grid gets the one sensor's block.
+        // bump.toml's grid with the frames a session loses at its end: 2990 of 3000 samples.
+        let g = grid(5, 50.0, 14, 10)[..2990].to_vec();
+        let n = g.len();
+        assert_ne!(n % (5 * BLOCK_SAMPLES), 0);
+        let both: Vec<Point3<f64>> = g.iter().chain(&g).copied().collect();
+        let single = bound_block_samples(&g, &[n], 5).unwrap().block;
+        let paired = bound_block_samples(&both, &[n, n], 5).unwrap();
+        assert_eq!(paired.block, single, "{paired:?}");
+        let points: Vec<[f64; 3]> = both.iter().map(|p| [p.x, p.y, p.z]).collect();
+        let concatenated = hold_out_distance(&points, &fold_blocks_of(2 * n, 5, BLOCK_SAMPLES));
+        assert!(
+            concatenated.unwrap() < 0.5 * paired.tried[0].1,
+            "{paired:?}"
+        );
+        assert!(bound_block_samples(&both, &[n, n + 1], 5).is_err());
     }
 
     #[test]
     fn bad_positions_are_refused() {
-        assert!(bound_block_samples(&sweep(5), 5).is_err());
+        assert!(bound_block_samples(&sweep(5), &[5], 5).is_err());
         let mut s = sweep(100);
         s[3].x = f64::NAN;
-        assert!(bound_block_samples(&s, 5).is_err());
+        assert!(bound_block_samples(&s, &[100], 5).is_err());
     }
 }
