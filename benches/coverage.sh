@@ -63,9 +63,18 @@ row() { # name dir [pairing flags...]
         echo "| $name | fit refused: $(tail -1 "$dir/fit.err" | cut -c1-90) | | | | | |"
         return
     fi
-    set -- "$name" "$dir"
-    # eval and check pair the first sensor named.
-    "$EMCAL" eval "$2/validation.mcap" --calib "$2/calib.json" "${pairing[@]:0:2}" --json >"$2/eval.json"
+    # eval pairs one sensor: each sensor of a several-sensor body gets its own row ("0B" after the
+    # name), since the bound must hold for every tool the calibration corrects, not the first only.
+    local i label
+    for ((i = 0; i < ${#pairing[@]} || i == 0; i += 2)); do
+        label="$name"
+        if ((${#pairing[@]} > 2)); then label="$name ${pairing[i + 1]%%:*}"; fi
+        "$EMCAL" eval "$dir/validation.mcap" --calib "$dir/calib.json" "${pairing[@]:i:2}" --json >"$dir/eval.json"
+        coverage_row "$label" "$dir"
+    done
+}
+
+coverage_row() { # label dir: one table row from the dir's fit.json, fit.err and eval.json
     python3 - "$1" "$2" <<'PY'
 import json, os, sys
 name, d = sys.argv[1], sys.argv[2]
