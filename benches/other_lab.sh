@@ -68,35 +68,50 @@ done
 # about 1 mm as the axis turns through ±35°) seen by 5DOF sensors (--five-dof: the axis and an
 # arbitrary roll), one sensor or three on one body (--sensors 3, handles 0B, 0C, 0D), all named as
 # 5DOF to the fit; auto model. The orientation column is the coil axis alone (`axis_raw_deg`).
+# Each lab also runs without --orient (its clean twin: same rig and F_B, no orientation term),
+# and the orientation field is fitted twice: as it is, and with `--f-b-from` the twin's
+# calibration, as tests/orientation.rs registers a 6DOF sensor in such a field (no data of it
+# determine F_B's offset along the coil, and the lab's truth is not where the field's mean
+# isotropic axis term puts it).
 echo
-echo "| lab | EM sensors | model | vs truth: position (mm) before → after | axis (°) before → after | eval 0B: position (mm) | eval 0B: axis (°) | noise floor (mm / axis °) |"
-echo "|---|---|---|---|---|---|---|---|"
+echo "| lab | EM sensors | F_B along the coil | model | vs truth: position (mm) before → after | axis (°) before → after | eval 0B: position (mm) | eval 0B: axis (°) | noise floor (mm / axis °) |"
+echo "|---|---|---|---|---|---|---|---|---|"
 labs5=(
-    "--seed 7 --orient 1.0 --five-dof|--em-tool 0B:5dof"
-    "--seed 5 --orient 1.0 --five-dof --sensors 3|--em-tool 0B:5dof --em-tool 0C:5dof --em-tool 0D:5dof"
+    "--seed 7 --five-dof|--em-tool 0B:5dof"
+    "--seed 5 --five-dof --sensors 3|--em-tool 0B:5dof --em-tool 0C:5dof --em-tool 0D:5dof"
 )
-for entry in "${labs5[@]}"; do
-    i=$((i + 1))
-    lab="${entry%%|*}"
-    tools="${entry#*|}"
-    d="$work/lab$i"
-    mkdir -p "$d"
-    # shellcheck disable=SC2086
-    "$py" tests/python/other_lab.py simulate "$d" $lab >/dev/null
-    run "$d" 5dof "$tools" "--em-tool 0B"
-    "$py" - "$lab" "$tools" "$d" <<'PY'
+row5() { # DIR TAG LAB TOOLS PRIOR
+    "$py" - "$1" "$2" "$3" "$4" "$5" <<'PY'
 import json, sys
-lab, tools, d = sys.argv[1], sys.argv[2], sys.argv[3]
+d, tag, lab, tools, prior = sys.argv[1:6]
 truth = json.load(open(f"{d}/truth.json"))
-fit = json.load(open(f"{d}/fit-5dof.json"))
-sc = json.load(open(f"{d}/score-5dof.json"))
-ev = json.load(open(f"{d}/eval-5dof.json"))
+fit = json.load(open(f"{d}/fit-{tag}.json"))
+sc = json.load(open(f"{d}/score-{tag}.json"))
+ev = json.load(open(f"{d}/eval-{tag}.json"))
 o, c = sc["original"], sc["corrected"]
 p, r = ev["position_error_mm"], ev["orientation_error_deg"]
-print(f"| `{lab}` | `{tools}` | {fit['model']} "
+print(f"| `{lab}` | `{tools}` | {prior} | {fit['model']} "
       f"| {o['position_mm']:.3f} → {c['position_mm']:.3f} | {o['axis_raw_deg']:.3f} → {c['axis_raw_deg']:.4f} "
       f"| {p['original']:.3f} → {p['corrected']:.3f} ({p['improvement_pct']:.0f} %) "
       f"| {r['original']:.3f} → {r['corrected']:.3f} ({r['improvement_pct']:.0f} %) "
       f"| {truth['noise_floor_mm']:.3f} / {truth['noise_floor_axis_deg']:.3f} |")
 PY
+}
+for entry in "${labs5[@]}"; do
+    i=$((i + 1))
+    lab="${entry%%|*}"
+    tools="${entry#*|}"
+    clean="$work/lab$i-clean"
+    d="$work/lab$i"
+    mkdir -p "$clean" "$d"
+    # shellcheck disable=SC2086
+    "$py" tests/python/other_lab.py simulate "$clean" $lab >/dev/null
+    # shellcheck disable=SC2086
+    "$py" tests/python/other_lab.py simulate "$d" $lab --orient 1.0 >/dev/null
+    run "$clean" 5dof "$tools" "--em-tool 0B"
+    row5 "$clean" 5dof "$lab" "$tools" "fitted"
+    run "$d" 5dof "$tools" "--em-tool 0B"
+    row5 "$d" 5dof "$lab --orient 1.0" "$tools" "fitted"
+    run "$d" prior "$tools --f-b-from $clean/calib-5dof.json" "--em-tool 0B"
+    row5 "$d" prior "$lab --orient 1.0" "$tools" "\`--f-b-from\` the twin"
 done

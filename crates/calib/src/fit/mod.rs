@@ -31,6 +31,7 @@ mod steps;
 use emcal_math::calibration::{self, Calibration};
 use emcal_math::correction::SafetyBound;
 use emcal_math::field::{self, Aabb, ErrorField as _};
+use emcal_math::registration::five_dof::FillSpec;
 use serde::Serialize;
 
 use crate::Result;
@@ -166,7 +167,12 @@ pub fn fit_with_progress(
     let inputs = Inputs::new(calibration, registration, &options.pairing, options.timing)?;
     let latency = steps::initial_latency(&inputs, options.latency_ms, progress)?;
     progress("registering");
-    let mut state = State::first(&inputs, latency.latency_ms)?;
+    // The first samples are for the first cross-validation: position-only candidates in auto.
+    let first_fill = match options.model {
+        ModelChoice::Spec(spec) => FillSpec::of(&spec),
+        ModelChoice::Auto => FillSpec::POSITION,
+    };
+    let mut state = State::first(&inputs, latency.latency_ms, first_fill)?;
     // Auto: the refinement rounds run with the best position-only model, which pins all of
     // `F_B`; orientation-aware candidates join only the final cross-validation. (Refined with an
     // axis model, a registration error of `F_B` along the coil is never corrected — no data tell
@@ -231,6 +237,20 @@ pub fn fit_with_progress(
         chosen = steps::choose_model(
             &state.samples,
             &first_candidates,
+            None,
+            held_out(&state),
+            options.smoothing,
+            progress,
+        )?;
+    }
+    // A 5DOF sensor's samples are filled for the family of the model fitted to them
+    // (five_dof::FillSpec::of): when the choice ended on samples filled for another family (an
+    // axis model's joint rounds, then a position-only choice without refinement rounds), the
+    // chosen model is fitted again on samples filled for it.
+    if state.fill_for(&inputs, &chosen.spec) {
+        chosen = steps::choose_model(
+            &state.samples,
+            &[chosen.spec],
             None,
             held_out(&state),
             options.smoothing,

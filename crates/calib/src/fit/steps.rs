@@ -6,9 +6,8 @@ use emcal_math::field::{
     self, CvReport, CvScore, ErrorField as _, ErrorSample, FitOptions as FieldOptions, Model,
     ModelSpec, RobustOptions, SampleSensor, SensorOffsets, fit_model,
 };
-use emcal_math::registration::{
-    self, PosePair, Registration, RegistrationOptions, SensorKind, five_dof,
-};
+use emcal_math::registration::five_dof::{self, FillSpec};
+use emcal_math::registration::{self, PosePair, Registration, RegistrationOptions, SensorKind};
 use nalgebra::{Translation3, UnitQuaternion, Vector3};
 
 use emcal_math::{
@@ -208,7 +207,7 @@ impl Inputs {
         more: &[Registration],
         latency_ms: f64,
     ) -> Vec<usize> {
-        let (_, at) = self.cal_samples_sensors(reg, more, latency_ms);
+        let (_, at) = self.cal_samples_sensors(reg, more, latency_ms, FillSpec::POSITION);
         let mut lengths = vec![0; 1 + self.more.len()];
         for s in &at {
             if let Some(n) = lengths.get_mut(s.sensor) {
@@ -218,13 +217,16 @@ impl Inputs {
         lengths
     }
 
+    /// `fill`: the fill of 5DOF samples' unobserved rotation (`five_dof::FillSpec::of` the model
+    /// they are for).
     fn cal_samples(
         &self,
         reg: &Registration,
         more: &[Registration],
         latency_ms: f64,
+        fill: FillSpec,
     ) -> Vec<ErrorSample> {
-        self.cal_samples_sensors(reg, more, latency_ms).0
+        self.cal_samples_sensors(reg, more, latency_ms, fill).0
     }
 
     /// [`Inputs::cal_samples`] and each sample's sensor (0 the first, `k` the `k`-th of `more`)
@@ -236,6 +238,7 @@ impl Inputs {
         reg: &Registration,
         more: &[Registration],
         latency_ms: f64,
+        fill: FillSpec,
     ) -> (Vec<ErrorSample>, Vec<SampleSensor>) {
         let sensors =
             std::iter::once((self.sessions.calibration(), self.pairing.em_kind, &reg.f_b)).chain(
@@ -268,8 +271,7 @@ impl Inputs {
             }
         }
         // A 5DOF sample's rotation about its axis is not observed: filled by one fit of what is.
-        if let Err(e) = five_dof::fill_unobserved_rotation(&mut samples, &five, five_dof::FILL_SPEC)
-        {
+        if let Err(e) = five_dof::fill_unobserved_rotation(&mut samples, &five, fill) {
             tracing::warn!("5DOF samples' unobserved rotation left at zero: {e}");
         }
         let mean = samples.iter().map(|s| s.w).sum::<f64>() / samples.len().max(1) as f64;
@@ -279,6 +281,13 @@ impl Inputs {
             }
         }
         (samples, at)
+    }
+
+    /// Whether a sensor of the body is 5DOF (its samples' rotation about the axis is filled).
+    pub fn has_five_dof(&self) -> bool {
+        std::iter::once(&self.pairing)
+            .chain(self.more.iter().map(|s| &s.pairing))
+            .any(|p| p.em_kind == SensorKind::FiveDof)
     }
 
     /// The registration frames' pose pairs at `latency_ms`.
@@ -387,11 +396,15 @@ pub struct State {
     pub samples: Vec<ErrorSample>,
     /// The further sensors' registrations (`Inputs::more`, in order), against `reg`'s `F_A`.
     pub more_regs: Vec<Registration>,
+    /// The fill of the samples' 5DOF unobserved rotation (`five_dof::FillSpec::of` the model
+    /// they were measured for).
+    pub fill: FillSpec,
 }
 
 impl State {
-    /// Steps 3 and 4: the registration on the raw registration frames, and the error samples.
-    pub fn first(inputs: &Inputs, latency_ms: f64) -> Result<State> {
+    /// Steps 3 and 4: the registration on the raw registration frames, and the error samples
+    /// (`fill`: for the models they are first cross-validated with).
+    pub fn first(inputs: &Inputs, latency_ms: f64, fill: FillSpec) -> Result<State> {
         let reg_input = inputs.reg_pairs(latency_ms);
         let reg = registration::register(&reg_input, &registration_options(inputs.pairing.em_kind))
             .map_err(|source| Error::Registration {
@@ -399,7 +412,7 @@ impl State {
                 source,
             })?;
         let more_regs = register_more(inputs, &reg.f_a, latency_ms, None)?;
-        let samples = inputs.cal_samples(&reg, &more_regs, latency_ms);
+        let samples = inputs.cal_samples(&reg, &more_regs, latency_ms, fill);
         if samples.len() < MIN_FIT_SAMPLES {
             return Err(Error::TooFewFrames {
                 found: samples.len(),
@@ -413,7 +426,22 @@ impl State {
             reg_input,
             samples,
             more_regs,
+            fill,
         })
+    }
+
+    /// The samples measured again through the current registration with the fill for `spec`,
+    /// when theirs is another (nothing without a 5DOF sensor: the fill leaves other samples
+    /// alone); whether they were.
+    pub fn fill_for(&mut self, inputs: &Inputs, spec: &ModelSpec) -> bool {
+        let fill = FillSpec::of(spec);
+        if fill == self.fill || !inputs.has_five_dof() {
+            return false;
+        }
+        drop(std::mem::take(&mut self.samples));
+        self.samples = inputs.cal_samples(&self.reg, &self.more_regs, self.latency_ms, fill);
+        self.fill = fill;
+        true
     }
 
     /// Table 1: the final registration's residual on the raw registration frames, and each
@@ -644,7 +672,8 @@ fn refine_round(
     }
     // The previous samples are freed before the new ones are built (no two sets at once).
     drop(std::mem::take(&mut state.samples));
-    state.samples = inputs.cal_samples(&state.reg, &state.more_regs, state.latency_ms);
+    state.fill = FillSpec::of(spec);
+    state.samples = inputs.cal_samples(&state.reg, &state.more_regs, state.latency_ms, state.fill);
     Ok(Some(moved))
 }
 
@@ -682,9 +711,10 @@ pub fn joint_registration(
     let kinds: Vec<SensorKind> = std::iter::once(inputs.pairing.em_kind)
         .chain(inputs.more.iter().map(|s| s.pairing.em_kind))
         .collect();
+    let fill = FillSpec::of(spec);
     for round in 1..=JOINT_ROUNDS {
         let (samples, at) =
-            inputs.cal_samples_sensors(&state.reg, &state.more_regs, state.latency_ms);
+            inputs.cal_samples_sensors(&state.reg, &state.more_regs, state.latency_ms, fill);
         let offsets = match field::fit_with_registration(
             axis_spec,
             &samples,
@@ -736,7 +766,8 @@ pub fn joint_registration(
             ),
         }
     }
-    state.samples = inputs.cal_samples(&state.reg, &state.more_regs, state.latency_ms);
+    state.fill = fill;
+    state.samples = inputs.cal_samples(&state.reg, &state.more_regs, state.latency_ms, fill);
     state.reg_input = inputs.reg_pairs(state.latency_ms);
 }
 

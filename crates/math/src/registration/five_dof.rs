@@ -29,7 +29,7 @@ use super::{
 };
 use crate::field::axis::{AxisModelSpec, design_row};
 use crate::field::bernstein::fit_box;
-use crate::field::{ErrorSample, error_of};
+use crate::field::{ErrorSample, ModelSpec, error_of};
 use crate::{Error, Pose, Result};
 
 /// The smallest rotation taking `ẑ` to `r·ẑ` (a half turn about `x` when `r·ẑ = −ẑ`): the frame of
@@ -94,12 +94,48 @@ pub fn axis_error_sample(measured: &Pose, truth: &Pose) -> ErrorSample {
     }
 }
 
-/// The spec whose least-squares fit fills 5DOF samples' unobserved rotation components
-/// ([`fill_unobserved_rotation`]): position degree 4, axis terms of degree 1.
-pub const FILL_SPEC: AxisModelSpec = AxisModelSpec {
-    degree: 4,
-    axis_degree: 1,
-};
+/// The model whose least-squares fit fills 5DOF samples' unobserved rotation components
+/// ([`fill_unobserved_rotation`]): Bernstein of position degree `degree` and, when `axis_degree`
+/// is set, axis terms of that degree (`f(p) + Σ a_k g_k(p)`); [`FillSpec::of`] the one for a model.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct FillSpec {
+    /// The position part's degree.
+    pub degree: u32,
+    /// The axis terms' degree; `None`: a position-only fill.
+    pub axis_degree: Option<u32>,
+}
+
+impl FillSpec {
+    /// The fill of a position-only model: position degree 4, no axis terms.
+    pub const POSITION: FillSpec = FillSpec {
+        degree: 4,
+        axis_degree: None,
+    };
+
+    /// The fill for samples a `model` is fitted to: the model's family. A position-only model
+    /// (Bernstein, KD-tree) gets [`FillSpec::POSITION`]: axis terms in the fill would add the
+    /// isotropic part `h(p)·a` of their matrix, a rotation about the axis that no 5DOF sample
+    /// observes, set by the ridge alone, and that arbitrary part becomes the target the model
+    /// fits (`benches/other_lab.sh`, `--seed 7 --five-dof`, no orientation term, `bernstein:6`:
+    /// the corrected axis 0.0610° with a `bernstein:4+axis:1` fill, 0.0404° with this one, the
+    /// floor 0.038°). An orientation-aware model gets axis terms of its own degree (at most
+    /// [`MAX_FILL_AXIS_DEGREE`]), so the filled component follows the same axis dependence as the
+    /// model (the same lab with `--orient 1` and `--f-b-from`, `bernstein:6+axis:2`: 0.0672° with
+    /// axis terms of degree 1, 0.0520° with degree 2).
+    pub fn of(model: &ModelSpec) -> FillSpec {
+        match *model {
+            ModelSpec::BernsteinAxis { axis_degree, .. } => FillSpec {
+                axis_degree: Some(axis_degree.min(MAX_FILL_AXIS_DEGREE)),
+                ..FillSpec::POSITION
+            },
+            ModelSpec::Bernstein { .. } | ModelSpec::KdTree(_) => FillSpec::POSITION,
+        }
+    }
+}
+
+/// The largest axis-term degree of a fill: its system has `3·(125 + 3·(M+1)³)` unknowns, 618 at
+/// degree 2, summed over three rows per sample.
+pub const MAX_FILL_AXIS_DEGREE: u32 = 2;
 
 /// Relative ridge of the fill's system (to its mean diagonal). The component along the axes is
 /// seen only through how the axes vary (a ±35° cone sees it weakly), so without a ridge the noise
@@ -112,7 +148,7 @@ const FILL_RIDGE: f64 = 1e-2;
 /// ([`axis_error_sample`] sets the part along `a` to zero); a model fitted to such samples would
 /// fit that zero too, which is not a smooth function of the axis (`r − (r·a)a`), and the model's
 /// error on it leaks into the axis. This fills the unobserved part: one weighted least-squares fit
-/// of the model `spec` (`f(p) + Σ a_k g_k(p)`, rotation outputs only) to what every sample observes
+/// of the model `fill` (`f(p)`, or `f(p) + Σ a_k g_k(p)`, rotation outputs only) to what every sample observes
 /// (for `five_dof[i]` the projection of the rotation on the plane perpendicular to `a`, for the
 /// others all of it), then each 5DOF sample's rotation becomes its observed part plus the fit's
 /// component along its axis. Every later fit then sees a smooth target whose observed part is the
@@ -121,19 +157,27 @@ const FILL_RIDGE: f64 = 1e-2;
 pub fn fill_unobserved_rotation(
     samples: &mut [ErrorSample],
     five_dof: &[bool],
-    spec: AxisModelSpec,
+    fill: FillSpec,
 ) -> Result<()> {
     let is_five = |i: usize| five_dof.get(i).copied().unwrap_or(false);
     if !(0..samples.len()).any(is_five) {
         return Ok(());
     }
+    let spec = AxisModelSpec {
+        degree: fill.degree,
+        axis_degree: fill.axis_degree.unwrap_or(0),
+    };
     spec.validate()?;
     let bounds = fit_box(samples)?;
-    let m = spec.parameter_count();
+    // The basis visits the position terms first: a position-only fill keeps those.
+    let m = match fill.axis_degree {
+        Some(_) => spec.parameter_count(),
+        None => (spec.degree as usize + 1).pow(3),
+    };
     let n = 3 * m;
     let mut gram = DMatrix::<f64>::zeros(n, n);
     let mut rhs = DVector::<f64>::zeros(n);
-    let mut phi = vec![0.0; m];
+    let mut phi = vec![0.0; spec.parameter_count()];
     let mut rows = DMatrix::<f64>::zeros(FILL_BLOCK, n);
     let mut ys = DVector::<f64>::zeros(FILL_BLOCK);
     let mut used = 0;
@@ -152,7 +196,7 @@ pub fn fill_unobserved_rotation(
             [Some(Vector3::x()), Some(Vector3::y()), Some(Vector3::z())]
         };
         for u in directions.into_iter().flatten() {
-            for (j, &v) in phi.iter().enumerate() {
+            for (j, &v) in phi.iter().take(m).enumerate() {
                 for c in 0..3 {
                     rows[(used, 3 * j + c)] = sw * v * u[c];
                 }
@@ -185,7 +229,9 @@ pub fn fill_unobserved_rotation(
         }
         let mut fit = Vector3::zeros();
         design_row(&spec, &bounds, &s.p, &s.a).for_each(|j, v| {
-            fit += v * Vector3::new(coef[3 * j], coef[3 * j + 1], coef[3 * j + 2]);
+            if j < m {
+                fit += v * Vector3::new(coef[3 * j], coef[3 * j + 1], coef[3 * j + 2]);
+            }
         });
         s.r = (s.r - s.r.dot(&s.a) * s.a) + fit.dot(&s.a) * s.a;
     }
@@ -503,6 +549,80 @@ mod tests {
         }
     }
 
+    /// Samples of a rotation-error field of the position alone, `ρ₀(p)`, seen by a 5DOF sensor
+    /// whose axis sweeps ±35°: a position-only model fitted after the fill for its family
+    /// ([`FillSpec::of`]: no axis terms) corrects the axis of other poses (new axes at the same
+    /// positions) to a fraction of what it reaches after a fill with axis terms, whose isotropic
+    /// part `h(p)·a` no sample observes (noise-free: 0.06 % against 5.7 % of the error's size).
+    #[test]
+    fn a_position_only_model_gets_a_position_only_fill() {
+        use crate::field::{ErrorField, FitOptions, ModelSpec, fit_model};
+        let rho = |p: &Vector3<f64>| {
+            Vector3::new(
+                0.008 + 4e-5 * p.x - 1e-7 * p.y * p.y,
+                -0.006 + 3e-5 * p.y + 2e-7 * p.x * p.z,
+                0.004 - 2e-5 * p.z,
+            )
+        };
+        let u = |k: usize, m: usize| {
+            (k as f64 * [0.618_034, 0.414_214, 0.732_051, 0.236_068, 0.162_278][m % 5]
+                + 0.1 * m as f64)
+                .fract()
+        };
+        let pose = |k: usize, tilt: [f64; 2]| {
+            let p = Vector3::new(
+                160.0 * u(k, 0) - 80.0,
+                160.0 * u(k, 1) - 80.0,
+                160.0 * u(k, 2) - 330.0,
+            );
+            let a = UnitQuaternion::from_euler_angles(tilt[0], tilt[1], 0.0) * Vector3::z();
+            (p, a)
+        };
+        let observed: Vec<ErrorSample> = (0..3000)
+            .map(|k| {
+                let (p, a) = pose(k, [1.2 * u(k, 3) - 0.6, 1.2 * u(k, 4) - 0.6]);
+                let r = rho(&p);
+                ErrorSample {
+                    a,
+                    ..ErrorSample::new(p.into(), Vector3::zeros(), r - r.dot(&a) * a)
+                }
+            })
+            .collect();
+        let spec: ModelSpec = "bernstein:4".parse().unwrap();
+        let err = |fill: FillSpec| {
+            let mut filled = observed.clone();
+            fill_unobserved_rotation(&mut filled, &[true; 3000], fill).unwrap();
+            let model = fit_model(&spec, &filled, &FitOptions::default()).unwrap();
+            // The same positions, the axes of another sweep.
+            let total: f64 = (0..3000)
+                .map(|k| {
+                    let (p, a) = pose(k, [1.2 * u(k, 4) - 0.6, 0.6 - 1.2 * u(k, 3)]);
+                    let o = model.eval_unbounded(&p.into());
+                    let d = Vector3::new(o[3], o[4], o[5]) - rho(&p);
+                    (d - d.dot(&a) * a).norm()
+                })
+                .sum();
+            total / 3000.0
+        };
+        let own = err(FillSpec::of(&spec));
+        let axis = err(FillSpec {
+            axis_degree: Some(1),
+            ..FillSpec::POSITION
+        });
+        let size = observed
+            .iter()
+            .map(|s| rho(&s.p.coords).norm())
+            .sum::<f64>()
+            / 3000.0;
+        eprintln!("other axes: position-only fill {own}, axis fill {axis}, size {size}");
+        assert_eq!(FillSpec::of(&spec), FillSpec::POSITION);
+        assert!(own < 0.02 * size, "position-only fill: {own} of {size}");
+        assert!(
+            axis > 3.0 * own,
+            "axis fill {axis}, position-only fill {own}"
+        );
+    }
+
     /// Samples of a rotation-error field linear in the axis, `ρ(p, a) = ρ₀(p) + N·a`, seen by a
     /// 5DOF sensor (only the part perpendicular to `a`): after the fill, an axis model fitted to
     /// them gives back the perpendicular part to a small fraction of what it reaches without it
@@ -539,13 +659,13 @@ mod tests {
             }
         };
         let observed: Vec<ErrorSample> = (0..3000).map(make).collect();
+        let spec: ModelSpec = "bernstein:4+axis:1".parse().unwrap();
         let mut filled = observed.clone();
-        fill_unobserved_rotation(&mut filled, &[true; 3000], FILL_SPEC).unwrap();
+        fill_unobserved_rotation(&mut filled, &[true; 3000], FillSpec::of(&spec)).unwrap();
         for (o, f) in observed.iter().zip(&filled) {
             let perp = f.r - f.r.dot(&f.a) * f.a;
             assert!((perp - o.r).norm() < 1e-15, "the observed part changed");
         }
-        let spec: ModelSpec = "bernstein:4+axis:1".parse().unwrap();
         let opts = FitOptions::default();
         let err = |samples: &[ErrorSample]| {
             let model = fit_model(&spec, samples, &opts).unwrap();
@@ -566,7 +686,7 @@ mod tests {
         assert!(without > 5.0 * with, "not filled: {without}, filled {with}");
         // 6DOF samples are left alone.
         let mut six = observed.clone();
-        fill_unobserved_rotation(&mut six, &[], FILL_SPEC).unwrap();
+        fill_unobserved_rotation(&mut six, &[], FillSpec::of(&spec)).unwrap();
         assert_eq!(six, observed);
     }
 }
