@@ -16,6 +16,11 @@
 //! never changes. The outgoing CRC is `crc_in ⊕ CRC(body_in) ⊕ CRC(body_out)`: CRC-16/ARC with init 0
 //! and no final XOR is linear over messages of equal length.
 //!
+//! A BX reply is copied into the hold as it comes (a copy per `push`, whatever the chunks) and its
+//! body parsed a field at a time over what is held: a valid tool's pose goes to the callback as
+//! soon as its 32 bytes are held, and the two CRCs are taken in one pass each when the reply is
+//! whole. A TX reply goes a character at a time (its fields are text of variable extent).
+//!
 //! One file of about 850 lines: the hold, the BX and the TX state machines share the output cursor,
 //! the CRC bookkeeping and the status-flag rule; split by format each would need them exported.
 //!
@@ -80,7 +85,7 @@ enum BxBody {
     Count,
     Handle { left: u8 },
     Status { left: u8, handle: u8 },
-    Pose { left: u8, handle: u8, got: usize },
+    Pose { left: u8, handle: u8 },
     Skip { left: u8, n: usize },
     Tail,
 }
@@ -98,9 +103,15 @@ enum TxBody {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum State {
     Passthrough,
-    BxHeader { got: usize },
-    BxBody { n: usize, pos: usize, parse: BxBody },
-    BxCrc { got: usize },
+    /// A BX header being held (`raw` holds its first bytes).
+    BxHeader,
+    /// A BX body of `n` bytes being held: the first `pos` parsed (and rewritten into `cooked`),
+    /// `parse` what comes at `pos`; its CRC follows.
+    BxBody {
+        n: usize,
+        pos: usize,
+        parse: BxBody,
+    },
     Tx(TxBody),
 }
 
@@ -108,12 +119,10 @@ enum State {
 #[derive(Clone)]
 pub struct PoseRewriter {
     state: State,
-    header: [u8; HEADER_LEN],
-    /// Held pose and indicator bytes (BX floats or TX text).
+    /// Held TX pose and indicator text.
     pose: [u8; POSE_TEXT_LEN + ERR_WIDTH],
-    crc_bytes: [u8; 2],
-    /// The body's CRC as it came and as rewritten: TX running (byte by byte through the delay
-    /// lines), BX taken of the held body in one pass each when its last CRC byte arrives.
+    /// A TX body's CRC as it came and as rewritten, running (byte by byte through the delay
+    /// lines); a BX body's are taken of the held body in one pass each when it is whole.
     crc_in: Crc16,
     crc_out: Crc16,
     /// TX: the last (up to) 4 input and output bytes, not yet in `crc_in` / `crc_out`.
@@ -212,9 +221,7 @@ impl PoseRewriter {
     pub fn new() -> Self {
         Self {
             state: State::Passthrough,
-            header: [0; HEADER_LEN],
             pose: [0; POSE_TEXT_LEN + ERR_WIDTH],
-            crc_bytes: [0; 2],
             crc_in: Crc16::new(),
             crc_out: Crc16::new(),
             ring_in: Ring::default(),
@@ -272,7 +279,7 @@ impl PoseRewriter {
         self.pending_len = self.raw_len;
         self.cooked_len = 0;
         self.state = match format {
-            RewriteFormat::Bx => State::BxHeader { got: 0 },
+            RewriteFormat::Bx => State::BxHeader,
             RewriteFormat::Tx => State::Tx(TxBody::Count { got: 0, value: 0 }),
             RewriteFormat::Passthrough => State::Passthrough,
         };
@@ -353,94 +360,293 @@ impl PoseRewriter {
         }
         let mut rest = input;
         while let Some(&b) = rest.first() {
-            if matches!(self.state, State::Passthrough) {
-                o.put_all(rest);
-                break;
-            }
-            let run = self.bx_run_len(rest);
-            if run > 1 {
-                let (bytes, tail) = rest.split_at(run);
-                self.held_run(bytes);
-                rest = tail;
-            } else {
-                self.held_byte(b, &mut o, corrector);
-                rest = rest.get(1..).unwrap_or_default();
+            match self.state {
+                State::Passthrough => {
+                    o.put_all(rest);
+                    break;
+                }
+                State::BxHeader | State::BxBody { .. } => {
+                    let k = self.bx_hold(rest, &mut o, corrector);
+                    rest = rest.get(k..).unwrap_or_default();
+                }
+                State::Tx(_) => {
+                    self.held_byte(b, &mut o, corrector);
+                    rest = rest.get(1..).unwrap_or_default();
+                }
             }
         }
         Ok(o.n)
     }
 
-    /// How many of the next bytes of `rest` can be taken in one run by [`Self::held_run`]: inside
-    /// a BX body, bytes that only advance a counter (the rest of a pose being held, of the 8 bytes
-    /// after it or of a missing tool, of the body's tail), never the byte that ends the run's state
-    /// (it goes through [`Self::byte`], which makes every transition), never the last byte of the
-    /// body, never more than `raw` has room for. 0 or 1: take the next byte alone.
-    fn bx_run_len(&self, rest: &[u8]) -> usize {
-        let State::BxBody { n, pos, parse } = self.state else {
+    /// Holds the next bytes of a BX reply (as many of `rest` as the reply still lacks: the header,
+    /// then the body and its CRC, whose length the header gives), parses and rewrites what is
+    /// newly held ([`Self::bx_parse`]) and, when the reply is whole or turns out not to be one,
+    /// lets it out ([`Self::bx_end`], [`Self::let_out`]). Returns how many bytes of `rest` it took.
+    fn bx_hold<F>(&mut self, rest: &[u8], o: &mut Out<'_>, corrector: &mut F) -> usize
+    where
+        F: FnMut(u8, f64, &mut [f64; 4], &mut [f64; 3]) -> bool,
+    {
+        let total = match self.state {
+            State::BxBody { n, .. } => HEADER_LEN + n + 2,
+            _ => HEADER_LEN,
+        };
+        let k = total.saturating_sub(self.raw_len).min(rest.len());
+        let (Some(dst), Some(src)) = (
+            self.raw.get_mut(self.raw_len..self.raw_len + k),
+            rest.get(..k),
+        ) else {
+            // Never (the hold has room for the longest reply): out as it came, the rest passes.
+            self.let_out(o);
             return 0;
         };
-        let in_state = match parse {
-            BxBody::Pose { got, .. } => (BX_POSE_LEN + BX_INDICATOR_LEN).saturating_sub(got + 1),
-            // The port status of a corrected tool may take the status flags: byte by byte.
-            BxBody::Skip { n: k, .. } if !self.flag_tool => k.saturating_sub(1),
-            BxBody::Tail => usize::MAX,
+        dst.copy_from_slice(src);
+        self.raw_len += k;
+        if matches!(self.state, State::BxHeader) {
+            self.bx_header(o);
+        } else {
+            self.bx_parse(corrector);
+            if self.raw_len == total {
+                self.bx_end(o);
+            }
+        }
+        k
+    }
+
+    /// The held bytes of a BX header so far: a wrong start, a bad header CRC or an implausible
+    /// length let them out as they came (the rest of the reply passes through); a whole right
+    /// header starts the body.
+    fn bx_header(&mut self, o: &mut Out<'_>) {
+        let h = &self.raw[..self.raw_len.min(HEADER_LEN)];
+        if h.iter().zip(START).any(|(&b, s)| b != s) {
+            self.let_out(o);
+            return;
+        }
+        let Some(h) = h.first_chunk::<HEADER_LEN>() else {
+            return;
+        };
+        let n = usize::from(u16::from_le_bytes([h[2], h[3]]));
+        let ok = crc16(&h[..4]) == u16::from_le_bytes([h[4], h[5]]);
+        if ok && (MIN_BODY..=MAX_BODY).contains(&n) {
+            let h = *h;
+            if let Some(c) = self.cooked.get_mut(..HEADER_LEN) {
+                c.copy_from_slice(&h);
+            }
+            self.cooked_len = HEADER_LEN;
+            self.state = State::BxBody {
+                n,
+                pos: 0,
+                parse: BxBody::Count,
+            };
+        } else {
+            self.let_out(o);
+        }
+    }
+
+    /// Everything held goes out as it came and the rest of the reply passes through (not a reply
+    /// the rewriter follows).
+    fn let_out(&mut self, o: &mut Out<'_>) {
+        o.put_all(&self.raw[..self.raw_len]);
+        self.raw_len = 0;
+        self.cooked_len = 0;
+        self.changed = false;
+        self.state = State::Passthrough;
+    }
+
+    /// Parses the BX body bytes held since the last call, a field at a time, writing each as
+    /// rewritten into `cooked` at its place: the count, handle and status bytes as they came, a
+    /// valid tool's pose once its 28 bytes and the 4 of its indicator are held (the callback's
+    /// pose, narrowed to f32, the indicator as it came), the 8 bytes after it or a missing tool's
+    /// as they came (the port status of a changed tool with the status flags), from an unknown
+    /// status, the end of the handle count or a pose the body cuts short on, the rest as it came.
+    fn bx_parse<F>(&mut self, corrector: &mut F)
+    where
+        F: FnMut(u8, f64, &mut [f64; 4], &mut [f64; 3]) -> bool,
+    {
+        let State::BxBody {
+            n,
+            mut pos,
+            mut parse,
+        } = self.state
+        else {
+            return;
+        };
+        let next_handle = |left: u8| {
+            if left <= 1 {
+                BxBody::Tail
+            } else {
+                BxBody::Handle { left: left - 1 }
+            }
+        };
+        // Both buffers taken out for the loop (an empty boxed slice in their place allocates
+        // nothing); `cooked` is as long as `raw`.
+        let raw = std::mem::take(&mut self.raw);
+        let mut cooked = std::mem::take(&mut self.cooked);
+        let body = raw
+            .get(HEADER_LEN..self.raw_len.min(HEADER_LEN + n))
+            .unwrap_or_default();
+        let out = cooked.get_mut(HEADER_LEN..).unwrap_or_default();
+        while let Some(&b) = body.get(pos) {
+            parse = match parse {
+                BxBody::Count | BxBody::Handle { .. } | BxBody::Status { .. } => {
+                    if let Some(c) = out.get_mut(pos) {
+                        *c = b;
+                    }
+                    pos += 1;
+                    match parse {
+                        BxBody::Count if b == 0 => BxBody::Tail,
+                        BxBody::Count => BxBody::Handle { left: b },
+                        BxBody::Handle { left } => {
+                            self.flag_tool = false;
+                            BxBody::Status { left, handle: b }
+                        }
+                        BxBody::Status { left, handle } => match b {
+                            STATUS_VALID => BxBody::Pose { left, handle },
+                            STATUS_MISSING => BxBody::Skip {
+                                left,
+                                n: BX_AFTER_POSE,
+                            },
+                            STATUS_DISABLED => next_handle(left),
+                            _ => BxBody::Tail,
+                        },
+                        other => other,
+                    }
+                }
+                BxBody::Pose { left, handle } => {
+                    const LEN: usize = BX_POSE_LEN + BX_INDICATOR_LEN;
+                    if n - pos < LEN {
+                        // The body ends inside the pose: it goes out as it came.
+                        BxBody::Tail
+                    } else if let (Some(held), Some(dst)) = (
+                        body.get(pos..pos + LEN)
+                            .and_then(|s| s.first_chunk::<LEN>()),
+                        out.get_mut(pos..pos + LEN),
+                    ) {
+                        let fixed = self.bx_pose(handle, held, dst, corrector);
+                        self.flag_tool = fixed && self.status_flags != 0;
+                        pos += LEN;
+                        BxBody::Skip {
+                            left,
+                            n: BX_AFTER_POSE,
+                        }
+                    } else {
+                        // Not all held yet.
+                        break;
+                    }
+                }
+                BxBody::Skip { left, n: k } => {
+                    let m = k.min(body.len() - pos);
+                    if let (Some(src), Some(dst)) =
+                        (body.get(pos..pos + m), out.get_mut(pos..pos + m))
+                    {
+                        dst.copy_from_slice(src);
+                        if self.flag_tool {
+                            // The port status follows the pose and its 4 indicator bytes: the
+                            // first 4 of the 8.
+                            for (i, (d, &s)) in dst.iter_mut().zip(src).enumerate() {
+                                let index = BX_AFTER_POSE - (k - i);
+                                if index < 4 {
+                                    *d = self.flagged(s, index, false);
+                                }
+                            }
+                        }
+                    }
+                    pos += m;
+                    if k == m {
+                        next_handle(left)
+                    } else {
+                        BxBody::Skip { left, n: k - m }
+                    }
+                }
+                BxBody::Tail => {
+                    if let (Some(src), Some(dst)) = (body.get(pos..), out.get_mut(pos..body.len()))
+                    {
+                        dst.copy_from_slice(src);
+                    }
+                    pos = body.len();
+                    BxBody::Tail
+                }
+            };
+        }
+        self.cooked_len = HEADER_LEN + pos;
+        self.raw = raw;
+        self.cooked = cooked;
+        self.state = State::BxBody { n, pos, parse };
+    }
+
+    /// A valid BX tool's held pose and indicator (`held`: 7 f32 and 1, little-endian) through the
+    /// callback into `dst`: the callback's pose narrowed to f32 if it changed it, else the bytes
+    /// as they came; the indicator as it came. Returns what the callback returned.
+    fn bx_pose<F>(
+        &mut self,
+        handle: u8,
+        held: &[u8; BX_POSE_LEN + BX_INDICATOR_LEN],
+        dst: &mut [u8],
+        corrector: &mut F,
+    ) -> bool
+    where
+        F: FnMut(u8, f64, &mut [f64; 4], &mut [f64; 3]) -> bool,
+    {
+        let f = |i: usize| {
+            f64::from(f32::from_le_bytes([
+                held[4 * i],
+                held[4 * i + 1],
+                held[4 * i + 2],
+                held[4 * i + 3],
+            ]))
+        };
+        let indicator = f(7);
+        let mut q = [f(0), f(1), f(2), f(3)];
+        let mut t = [f(4), f(5), f(6)];
+        let mut fields = *held;
+        let fixed = corrector(handle, indicator, &mut q, &mut t);
+        if fixed {
+            for (i, v) in q.iter().chain(&t).enumerate() {
+                // Narrowing to the wire's f32 is the point here.
+                #[allow(clippy::cast_possible_truncation)]
+                fields[4 * i..4 * i + 4].copy_from_slice(&(*v as f32).to_le_bytes());
+            }
+            self.changed |= fields != *held;
+        }
+        dst.copy_from_slice(&fields);
+        fixed
+    }
+
+    /// The whole BX reply is held (its body parsed): its CRC as it came decides. Right: the
+    /// rewritten reply goes out, its CRC `crc_in ⊕ CRC(body_in) ⊕ CRC(body_out)`, that is the
+    /// rewritten body's own (or, nothing changed, the bytes as they came, the same bytes); wrong:
+    /// the bytes as they came. One CRC pass over each body.
+    fn bx_end(&mut self, o: &mut Out<'_>) {
+        let total = self.raw_len;
+        let body_end = total.saturating_sub(2);
+        let body_in = self.raw.get(HEADER_LEN..body_end).unwrap_or_default();
+        let sent = match self.raw.get(body_end..total) {
+            Some(&[lo, hi]) => u16::from_le_bytes([lo, hi]),
             _ => 0,
         };
-        let room = self.raw.len().saturating_sub(self.raw_len);
-        in_state
-            .min(n.saturating_sub(pos + 1))
-            .min(room)
-            .min(rest.len())
+        let crc_in = crc16(body_in);
+        self.crc_ok = sent == crc_in;
+        self.complete = true;
+        if self.crc_ok && self.changed && self.cooked_len == body_end {
+            let crc_out = crc16(self.cooked.get(HEADER_LEN..body_end).unwrap_or_default());
+            let crc = sent ^ crc_in ^ crc_out;
+            if let Some(c) = self.cooked.get_mut(body_end..total) {
+                c.copy_from_slice(&crc.to_le_bytes());
+            }
+            o.put_all(self.cooked.get(..total).unwrap_or_default());
+        } else {
+            if !self.crc_ok {
+                self.changed = false;
+            }
+            o.put_all(&self.raw[..total]);
+        }
+        self.raw_len = 0;
+        self.cooked_len = 0;
+        self.state = State::Passthrough;
     }
 
-    /// A run of [`Self::bx_run_len`] bytes of a BX body: held as they came and (but for a pose's,
-    /// which go out when it completes) as rewritten, unchanged; the state's counters advanced.
-    /// The same bytes and state as [`Self::held_byte`] of each byte.
-    fn held_run(&mut self, bytes: &[u8]) {
-        let k = bytes.len();
-        let State::BxBody { n, pos, parse } = self.state else {
-            return;
-        };
-        let (Some(raw), Some(cooked)) = (
-            self.raw.get_mut(self.raw_len..self.raw_len + k),
-            self.cooked.get_mut(self.cooked_len..self.cooked_len + k),
-        ) else {
-            return;
-        };
-        raw.copy_from_slice(bytes);
-        self.raw_len += k;
-        let parse = match parse {
-            BxBody::Pose { left, handle, got } => {
-                if let Some(held) = self.pose.get_mut(got..got + k) {
-                    held.copy_from_slice(bytes);
-                }
-                BxBody::Pose {
-                    left,
-                    handle,
-                    got: got + k,
-                }
-            }
-            BxBody::Skip { left, n: skip } => {
-                cooked.copy_from_slice(bytes);
-                self.cooked_len += k;
-                BxBody::Skip { left, n: skip - k }
-            }
-            other => {
-                cooked.copy_from_slice(bytes);
-                self.cooked_len += k;
-                other
-            }
-        };
-        self.state = State::BxBody {
-            n,
-            pos: pos + k,
-            parse,
-        };
-    }
-
-    /// One byte of a held reply: kept as it came and as rewritten; when the reply ends (or turns
-    /// out not to be one), the rewritten bytes go out if its CRC is right, else the bytes as they
-    /// came.
+    /// One byte of a held TX reply: kept as it came and as rewritten; when the reply ends (or
+    /// turns out not to be one), the rewritten bytes go out if its CRC is right, else the bytes as
+    /// they came.
     fn held_byte<F>(&mut self, b: u8, o: &mut Out<'_>, corrector: &mut F)
     where
         F: FnMut(u8, f64, &mut [f64; 4], &mut [f64; 3]) -> bool,
@@ -457,22 +663,14 @@ impl PoseRewriter {
         // The rewritten bytes go straight into `cooked` (taken out for the call: an empty boxed
         // slice in its place allocates nothing). It never outgrows `raw`.
         let mut cooked = std::mem::take(&mut self.cooked);
-        if matches!(self.state, State::BxCrc { got: 1 }) {
-            // A BX body's CRCs as it came and as rewritten: one pass each over the held body
-            // (header, body, then the two CRC bytes, this one the last).
-            let body_end = self.raw_len.saturating_sub(2);
-            self.crc_in = Crc16::new();
-            self.crc_in
-                .update(self.raw.get(HEADER_LEN..body_end).unwrap_or_default());
-            self.crc_out = Crc16::new();
-            self.crc_out
-                .update(cooked.get(HEADER_LEN..self.cooked_len).unwrap_or_default());
-        }
         let mut s = Out {
             buf: cooked.get_mut(self.cooked_len..).unwrap_or_default(),
             n: 0,
         };
-        self.byte(b, &mut s, corrector);
+        match self.state {
+            State::Tx(parse) => self.tx_byte(b, parse, &mut s, corrector),
+            _ => s.put(b),
+        }
         self.cooked_len += s.n;
         self.cooked = cooked;
         if matches!(self.state, State::Passthrough) {
@@ -487,165 +685,6 @@ impl PoseRewriter {
             self.cooked_len = 0;
         }
     }
-
-    fn byte<F>(&mut self, b: u8, o: &mut Out<'_>, corrector: &mut F)
-    where
-        F: FnMut(u8, f64, &mut [f64; 4], &mut [f64; 3]) -> bool,
-    {
-        match self.state {
-            State::Passthrough => o.put(b),
-            State::BxHeader { got } => {
-                o.put(b);
-                self.header[got] = b;
-                let got = got + 1;
-                self.state = if got <= 2 && b != START[got - 1] {
-                    State::Passthrough
-                } else if got < HEADER_LEN {
-                    State::BxHeader { got }
-                } else {
-                    let h = self.header;
-                    let n = usize::from(u16::from_le_bytes([h[2], h[3]]));
-                    let ok = crc16(&h[..4]) == u16::from_le_bytes([h[4], h[5]]);
-                    if ok && (MIN_BODY..=MAX_BODY).contains(&n) {
-                        State::BxBody {
-                            n,
-                            pos: 0,
-                            parse: BxBody::Count,
-                        }
-                    } else {
-                        State::Passthrough
-                    }
-                };
-            }
-            State::BxBody { n, pos, parse } => {
-                let parse = self.bx_body(b, parse, o, corrector);
-                let pos = pos + 1;
-                if pos == n {
-                    if let BxBody::Pose { got, .. } = parse {
-                        // The body ended inside a pose: let it out unchanged.
-                        let held = self.pose;
-                        self.bx_emit(&held[..got], o);
-                    }
-                    self.state = State::BxCrc { got: 0 };
-                } else {
-                    self.state = State::BxBody { n, pos, parse };
-                }
-            }
-            State::BxCrc { got } => {
-                self.crc_bytes[got] = b;
-                if got == 0 {
-                    self.state = State::BxCrc { got: 1 };
-                } else {
-                    let sent = u16::from_le_bytes(self.crc_bytes);
-                    self.crc_ok = sent == self.crc_in.value();
-                    let crc = sent ^ self.crc_in.value() ^ self.crc_out.value();
-                    o.put_all(&crc.to_le_bytes());
-                    self.complete = true;
-                    self.state = State::Passthrough;
-                }
-            }
-            State::Tx(parse) => self.tx_byte(b, parse, o, corrector),
-        }
-    }
-
-    /// A BX body's bytes out (their CRC is taken of the held reply when it ends: [`Self::held_byte`]).
-    fn bx_emit(&mut self, bytes: &[u8], o: &mut Out<'_>) {
-        o.put_all(bytes);
-    }
-
-    fn bx_body<F>(&mut self, b: u8, parse: BxBody, o: &mut Out<'_>, corrector: &mut F) -> BxBody
-    where
-        F: FnMut(u8, f64, &mut [f64; 4], &mut [f64; 3]) -> bool,
-    {
-        let next_handle = |left: u8| {
-            if left <= 1 {
-                BxBody::Tail
-            } else {
-                BxBody::Handle { left: left - 1 }
-            }
-        };
-        let b = match parse {
-            // The port status follows the pose and its 4 indicator bytes.
-            BxBody::Skip { n: n @ 5..=8, .. } if self.flag_tool => self.flagged(b, 8 - n, false),
-            BxBody::Handle { .. } => {
-                self.flag_tool = false;
-                b
-            }
-            _ => b,
-        };
-        if !matches!(parse, BxBody::Pose { .. }) {
-            self.bx_emit(&[b], o);
-        }
-        match parse {
-            BxBody::Count => {
-                if b == 0 {
-                    BxBody::Tail
-                } else {
-                    BxBody::Handle { left: b }
-                }
-            }
-            BxBody::Handle { left } => BxBody::Status { left, handle: b },
-            BxBody::Status { left, handle } => match b {
-                STATUS_VALID => BxBody::Pose {
-                    left,
-                    handle,
-                    got: 0,
-                },
-                STATUS_MISSING => BxBody::Skip { left, n: 8 },
-                STATUS_DISABLED => next_handle(left),
-                _ => BxBody::Tail,
-            },
-            BxBody::Pose { left, handle, got } => {
-                self.pose[got] = b;
-                let got = got + 1;
-                if got < BX_POSE_LEN + BX_INDICATOR_LEN {
-                    return BxBody::Pose { left, handle, got };
-                }
-                let mut raw = [0u8; BX_POSE_LEN];
-                raw.copy_from_slice(&self.pose[..BX_POSE_LEN]);
-                let mut indicator = [0u8; BX_INDICATOR_LEN];
-                indicator.copy_from_slice(&self.pose[BX_POSE_LEN..BX_POSE_LEN + BX_INDICATOR_LEN]);
-                let indicator = f64::from(f32::from_le_bytes(indicator));
-                let f = |i: usize| {
-                    f64::from(f32::from_le_bytes([
-                        raw[4 * i],
-                        raw[4 * i + 1],
-                        raw[4 * i + 2],
-                        raw[4 * i + 3],
-                    ]))
-                };
-                let mut q = [f(0), f(1), f(2), f(3)];
-                let mut t = [f(4), f(5), f(6)];
-                let mut fields = raw;
-                let fixed = corrector(handle, indicator, &mut q, &mut t);
-                self.flag_tool = fixed && self.status_flags != 0;
-                if fixed {
-                    for (i, v) in q.iter().chain(&t).enumerate() {
-                        // Narrowing to the wire's f32 is the point here.
-                        #[allow(clippy::cast_possible_truncation)]
-                        fields[4 * i..4 * i + 4].copy_from_slice(&(*v as f32).to_le_bytes());
-                    }
-                    self.changed |= fields != raw;
-                }
-                self.bx_emit(&fields, o);
-                let held = self.pose;
-                self.bx_emit(&held[BX_POSE_LEN..BX_POSE_LEN + BX_INDICATOR_LEN], o);
-                BxBody::Skip {
-                    left,
-                    n: BX_AFTER_POSE,
-                }
-            }
-            BxBody::Skip { left, n } => {
-                if n <= 1 {
-                    next_handle(left)
-                } else {
-                    BxBody::Skip { left, n: n - 1 }
-                }
-            }
-            BxBody::Tail => BxBody::Tail,
-        }
-    }
-
     /// TX output goes through a 4-byte delay line so that the CRC (the last 4 characters before CR)
     /// can be fixed when the CR arrives.
     fn tx_emit(&mut self, b: u8, o: &mut Out<'_>) {

@@ -629,7 +629,14 @@ impl Relay {
         let raw = &mut self.raw_record;
         raw.reset(log_time);
         let decoded = match (pending, kind) {
-            (Pending::Bx, ReplyKind::Binary) => bx::visit(frame, |h| raw.push(bx_tool(&h))).is_ok(),
+            (Pending::Bx, ReplyKind::Binary) => {
+                // The framer checked its start, header CRC, length and body CRC (`crc_ok`): the
+                // body is decoded without checking them again.
+                let body = frame
+                    .get(bx::HEADER_LEN..frame.len().saturating_sub(2))
+                    .unwrap_or_default();
+                bx::visit_body(body, |h| raw.push(bx_tool(&h))).is_ok()
+            }
             (Pending::Tx, ReplyKind::Ascii) => tx::visit(frame, |h| raw.push(tx_tool(&h))).is_ok(),
             _ => false,
         };

@@ -542,8 +542,9 @@ fn tx_position_only_correction_keeps_the_quaternion_text() {
 }
 
 /// Runs `input` through a fresh rewriter (status flags `bits`) in one push, or one byte per push
-/// (`bytewise`: every byte takes [`PoseRewriter::held_byte`], the reference the runs of a BX body
-/// must equal), then flushes; the bytes out and what the rewriter said of the reply.
+/// (`bytewise`: a BX body's fields are then parsed as their last byte arrives, the reference the
+/// whole-reply push must equal), then flushes; the bytes out and what the rewriter said of the
+/// reply.
 fn run_pushes<F>(
     format: RewriteFormat,
     input: &[u8],
@@ -575,8 +576,8 @@ where
 }
 
 proptest! {
-    /// A BX body taken in runs (one push of the whole reply) gives the same bytes, the same
-    /// callback calls and the same verdict as the byte-at-a-time state machine, for valid,
+    /// A BX reply held in one push gives the same bytes, the same callback calls and the same
+    /// verdict as one byte per push, for valid,
     /// corrupted, truncated and over-long replies, with and without status flags.
     #[test]
     fn runs_equal_the_bytewise_path(
