@@ -150,7 +150,15 @@ fn tensor_sum_fixed<const N1: usize>(b: &[[f64; MAX_BASIS]; 3], coef: &[[f64; 6]
     let mut out = [0.0; 6];
     for (plane, &wx) in planes.iter().zip(bx) {
         let mut sx = [0.0; 6];
-        for (line, &wy) in plane.iter().zip(by) {
+        // The lines two at a time ([`line_pair_sums`]), then an odd one alone; `sx` takes them
+        // in their order.
+        let (pairs, odd) = plane.as_chunks::<2>();
+        for ([a, b], wy) in pairs.iter().zip(by.chunks_exact(2)) {
+            let (sa, sb) = line_pair_sums(a, b, bz);
+            add_scaled(&mut sx, wy[0], &sa);
+            add_scaled(&mut sx, wy[1], &sb);
+        }
+        if let (Some(line), Some(&wy)) = (odd.first(), by.last()) {
             let mut sy = [0.0; 6];
             for (c, &wz) in line.iter().zip(bz) {
                 add_scaled(&mut sy, wz, c);
@@ -160,6 +168,34 @@ fn tensor_sum_fixed<const N1: usize>(b: &[[f64; MAX_BASIS]; 3], coef: &[[f64; 6]
         add_scaled(&mut out, wx, &sx);
     }
     out
+}
+
+/// The `z` sums `Σ_l wz_l·c_l` of two lines of the net at once, each output's products added in
+/// `l` order from 0 (the same bits as one line at a time): outputs 0-3 of each line as a group of
+/// four, outputs 4-5 of both lines as a third, so that four-wide registers carry no idle lanes
+/// (a line alone needs a four-wide and a two-wide operation per coefficient, a pair three
+/// four-wide ones instead of four).
+#[inline(always)]
+fn line_pair_sums<const N1: usize>(
+    a: &[[f64; 6]; N1],
+    b: &[[f64; 6]; N1],
+    bz: &[f64],
+) -> ([f64; 6], [f64; 6]) {
+    let (mut sa, mut sb, mut rest) = ([0.0; 4], [0.0; 4], [0.0; 4]);
+    for ((ca, cb), &w) in a.iter().zip(b).zip(bz) {
+        for i in 0..4 {
+            sa[i] += w * ca[i];
+            sb[i] += w * cb[i];
+        }
+        let r = [ca[4], ca[5], cb[4], cb[5]];
+        for (s, v) in rest.iter_mut().zip(r) {
+            *s += w * v;
+        }
+    }
+    (
+        [sa[0], sa[1], sa[2], sa[3], rest[0], rest[1]],
+        [sb[0], sb[1], sb[2], sb[3], rest[2], rest[3]],
+    )
 }
 
 /// [`basis`] with `n = N1 − 1` known at compile time, into `out[..N1]`: the same products in the
@@ -710,6 +746,24 @@ mod tests {
         out
     }
 
+    /// The tensor sum one line of the net at a time (its form before [`line_pair_sums`]): the
+    /// reference its bits must equal.
+    fn line_by_line(n1: usize, b: &[[f64; MAX_BASIS]; 3], coef: &[[f64; 6]]) -> [f64; 6] {
+        let mut out = [0.0; 6];
+        for (j, plane) in coef.chunks_exact(n1 * n1).enumerate() {
+            let mut sx = [0.0; 6];
+            for (k, line) in plane.chunks_exact(n1).enumerate() {
+                let mut sy = [0.0; 6];
+                for (l, c) in line.iter().enumerate() {
+                    add_scaled(&mut sy, b[2][l], c);
+                }
+                add_scaled(&mut sx, b[1][k], &sy);
+            }
+            add_scaled(&mut out, b[0][j], &sx);
+        }
+        out
+    }
+
     #[test]
     fn tensor_sum_is_the_direct_sum_and_the_same_bits_on_every_path() {
         for n in 1..=8usize {
@@ -722,13 +776,15 @@ mod tests {
                 for (bi, ui) in b.iter_mut().zip(u) {
                     basis(n, ui, bi);
                 }
-                let (fast, plain, direct) = (
+                let (fast, plain, direct, lines) = (
                     tensor_sum(n1, &b, &coef),
                     tensor_sum_any(n1, &b, &coef),
                     direct_sum(n1, &b, &coef),
+                    line_by_line(n1, &b, &coef),
                 );
                 for o in 0..6 {
                     assert_eq!(fast[o].to_bits(), plain[o].to_bits(), "degree {n}");
+                    assert_eq!(fast[o].to_bits(), lines[o].to_bits(), "degree {n}");
                     assert!(
                         (fast[o] - direct[o]).abs() < 1e-13,
                         "degree {n} output {o}: {} vs {}",
