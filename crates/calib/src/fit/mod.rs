@@ -167,10 +167,11 @@ pub fn fit_with_progress(
     let inputs = Inputs::new(calibration, registration, &options.pairing, options.timing)?;
     let latency = steps::initial_latency(&inputs, options.latency_ms, progress)?;
     progress("registering");
-    // The first samples are for the first cross-validation: position-only candidates in auto.
+    // The samples' fill (five_dof::FillSpec::of) is the model's; in auto the axis models' fill
+    // serves the rounds and the choice, and a position-only choice is refitted on its own below.
     let first_fill = match options.model {
         ModelChoice::Spec(spec) => FillSpec::of(&spec),
-        ModelChoice::Auto => FillSpec::POSITION,
+        ModelChoice::Auto => FillSpec::AXIS,
     };
     let mut state = State::first(&inputs, latency.latency_ms, first_fill)?;
     // Auto: the refinement rounds run with the best position-only model, which pins all of
@@ -244,9 +245,9 @@ pub fn fit_with_progress(
         )?;
     }
     // A 5DOF sensor's samples are filled for the family of the model fitted to them
-    // (five_dof::FillSpec::of): when the choice ended on samples filled for another family (an
-    // axis model's joint rounds, then a position-only choice without refinement rounds), the
-    // chosen model is fitted again on samples filled for it.
+    // (five_dof::FillSpec::of): when the choice ended on samples filled for another family (in
+    // auto the rounds and the choice ran on the axis models' fill; then a position-only choice),
+    // the chosen model is fitted again on samples filled for it.
     if state.fill_for(&inputs, &chosen.spec) {
         chosen = steps::choose_model(
             &state.samples,

@@ -669,9 +669,9 @@ fn refine_round(
             return Ok(None);
         }
     }
-    // The previous samples are freed before the new ones are built (no two sets at once).
+    // The previous samples are freed before the new ones are built (no two sets at once), with
+    // the fill they had.
     drop(std::mem::take(&mut state.samples));
-    state.fill = FillSpec::of(spec);
     state.samples = inputs.cal_samples(&state.reg, &state.more_regs, state.latency_ms, state.fill);
     Ok(Some(moved))
 }

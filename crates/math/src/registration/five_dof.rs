@@ -112,30 +112,31 @@ impl FillSpec {
         axis_degree: None,
     };
 
-    /// The fill for samples a `model` is fitted to: the model's family. A position-only model
-    /// (Bernstein, KD-tree) gets [`FillSpec::POSITION`]: axis terms in the fill would add the
-    /// isotropic part `h(p)·a` of their matrix, a rotation about the axis that no 5DOF sample
-    /// observes, set by the ridge alone, and that arbitrary part becomes the target the model
-    /// fits (`benches/other_lab.sh`, `--seed 7 --five-dof`, no orientation term, `bernstein:6`:
-    /// the corrected axis 0.0610° with a `bernstein:4+axis:1` fill, 0.0404° with this one, the
-    /// floor 0.038°). An orientation-aware model gets axis terms of its own degree (at most
-    /// [`MAX_FILL_AXIS_DEGREE`]), so the filled component follows the same axis dependence as the
-    /// model (the same lab with `--orient 1` and `--f-b-from`, `bernstein:6+axis:2`: 0.0672° with
-    /// axis terms of degree 1, 0.0520° with degree 2).
+    /// The fill of an orientation-aware model: position degree 4, axis terms of degree 1.
+    pub const AXIS: FillSpec = FillSpec {
+        degree: 4,
+        axis_degree: Some(1),
+    };
+
+    /// The fill for samples a `model` is fitted to. A position-only model (Bernstein, KD-tree)
+    /// gets [`FillSpec::POSITION`]: axis terms in the fill would add the isotropic part `h(p)·a`
+    /// of their matrix, a rotation about the axis that no 5DOF sample observes, set by the ridge
+    /// alone, and that arbitrary part becomes the target the model fits (`benches/other_lab.sh`,
+    /// `--seed 7 --five-dof`, no orientation term, `bernstein:6`: the corrected axis 0.0610° with
+    /// the [`FillSpec::AXIS`] fill, 0.0404° with this one, the floor 0.038°). An
+    /// orientation-aware model gets [`FillSpec::AXIS`] whatever its own axis degree. Axis terms of
+    /// the model's degree (2) were measured (branch `w9-5dof`): the other lab's orientation field
+    /// with `--f-b-from` 0.0672° → 0.0520°, but `calib/scenarios/5dof.toml` 0.042 → 0.044°, and the
+    /// filled component, fitted as well as the observed one, no longer widened the expected-error
+    /// bound there: seed 1's orientation coverage 0.910 → 0.881 (`benches/coverage.sh`), below
+    /// issue 12's 90 %. The bound's residuals should measure the observed part alone first.
     pub fn of(model: &ModelSpec) -> FillSpec {
         match *model {
-            ModelSpec::BernsteinAxis { axis_degree, .. } => FillSpec {
-                axis_degree: Some(axis_degree.min(MAX_FILL_AXIS_DEGREE)),
-                ..FillSpec::POSITION
-            },
+            ModelSpec::BernsteinAxis { .. } => FillSpec::AXIS,
             ModelSpec::Bernstein { .. } | ModelSpec::KdTree(_) => FillSpec::POSITION,
         }
     }
 }
-
-/// The largest axis-term degree of a fill: its system has `3·(125 + 3·(M+1)³)` unknowns, 618 at
-/// degree 2, summed over three rows per sample.
-pub const MAX_FILL_AXIS_DEGREE: u32 = 2;
 
 /// Relative ridge of the fill's system (to its mean diagonal). The component along the axes is
 /// seen only through how the axes vary (a ±35° cone sees it weakly), so without a ridge the noise
