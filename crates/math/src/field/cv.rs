@@ -145,13 +145,31 @@ pub fn cross_validate_with(
     folds: usize,
     options: &FitOptions,
 ) -> Result<CvReport> {
-    cross_validate_each(samples, specs, folds, std::slice::from_ref(options))?
-        .into_iter()
-        .next()
-        .unwrap_or(Err(Error::BadOption {
-            what: "cross-validation options",
-            value: 0.0,
-        }))
+    only_report(cross_validate_each(
+        samples,
+        specs,
+        folds,
+        std::slice::from_ref(options),
+    )?)
+}
+
+/// The one report of a cross-validation run under one set of options.
+fn only_report(reports: Vec<Result<CvReport>>) -> Result<CvReport> {
+    reports.into_iter().next().unwrap_or(Err(Error::BadOption {
+        what: "cross-validation options",
+        value: 0.0,
+    }))
+}
+
+/// At least two folds.
+fn check_fold_count(folds: usize) -> Result<()> {
+    if folds < 2 {
+        return Err(Error::BadOption {
+            what: "cross-validation folds",
+            value: folds as f64,
+        });
+    }
+    Ok(())
 }
 
 /// [`cross_validate_with`] under each of `options` (one report each, in order), sharing the work
@@ -165,12 +183,7 @@ fn cross_validate_each(
     folds: usize,
     options: &[FitOptions],
 ) -> Result<Vec<Result<CvReport>>> {
-    if folds < 2 {
-        return Err(Error::BadOption {
-            what: "cross-validation folds",
-            value: folds as f64,
-        });
-    }
+    check_fold_count(folds)?;
     let need = 4 * folds;
     if samples.len() < need {
         return Err(Error::TooFewSamples {
@@ -195,22 +208,16 @@ pub fn cross_validate_on_folds(
     folds: &[Vec<Range<usize>>],
     options: &FitOptions,
 ) -> Result<CvReport> {
-    if folds.len() < 2 {
-        return Err(Error::BadOption {
-            what: "cross-validation folds",
-            value: folds.len() as f64,
-        });
-    }
+    check_fold_count(folds.len())?;
     if let Some(i) = samples.iter().position(|s| !s.is_finite()) {
         return Err(Error::NonFiniteSample { index: i });
     }
-    cross_validate_ranges(samples, specs, folds, std::slice::from_ref(options))?
-        .into_iter()
-        .next()
-        .unwrap_or(Err(Error::BadOption {
-            what: "cross-validation options",
-            value: 0.0,
-        }))
+    only_report(cross_validate_ranges(
+        samples,
+        specs,
+        folds,
+        std::slice::from_ref(options),
+    )?)
 }
 
 /// The shared part of [`cross_validate_each`] and [`cross_validate_on_folds`] on the folds
