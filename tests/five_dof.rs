@@ -254,9 +254,9 @@ fn other_lab_five_dof(dir: &Path, extra: &[&str], flags: &[&str]) -> (serde_json
 /// the first run's calibration, the same rig without the orientation term: no data of such a
 /// field determine `F_B`'s offset along the coil, `tests/orientation.rs`): the position within
 /// the floor + 0.05 mm (0.160 mm, the lab's 6DOF sensor on the same field 0.160 mm) and more
-/// than 40 % of the raw axis error taken off (0.226 → 0.067°, bench scorer; issue 9's floor +
-/// 0.01° is not met: axis terms of the model's degree in the fill reached 0.052° but narrowed
-/// the expected-error bound below 90 % on `5dof` seed 1, `FillSpec::of`). Without `--f-b-from`
+/// than 40 % of the raw axis error taken off (0.226 → 0.057°, bench scorer, with the fill of the
+/// model's own degrees, `FillSpec::of`; 0.067° with the `bernstein:4+axis:1` fill; issue 9's
+/// floor + 0.01° is not met). Without `--f-b-from`
 /// the same fit reaches 0.285 mm (`benches/other_lab.sh`), as a 6DOF sensor does without it
 /// (`tests/orientation.rs`): the offset along the coil, not the 5DOF handling.
 #[test]

@@ -225,7 +225,9 @@ impl FitSummary {
             frames: samples.len(),
             bounds: *model.bounds(),
             position_error_mm: ErrorStats::of(samples.iter().map(|s| s.e.norm())),
-            orientation_error_deg: ErrorStats::of(samples.iter().map(|s| s.r.norm().to_degrees())),
+            orientation_error_deg: ErrorStats::of(
+                samples.iter().map(|s| residual_after(s, &[0.0; 6]).1),
+            ),
             fitted_position_error_mm: ErrorStats::of(after.iter().map(|a| a.0)),
             fitted_orientation_error_deg: ErrorStats::of(after.iter().map(|a| a.1)),
         }

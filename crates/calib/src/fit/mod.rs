@@ -190,7 +190,7 @@ pub fn fit_with_progress(
         }
     };
     progress("cross-validating the error models");
-    let first = steps::cross_validate(&state.samples, &first_candidates)?;
+    let first = steps::cross_validate(state.filled(), &first_candidates)?;
     steps::refine(&inputs, options, &mut state, &first.best, progress)?;
     let prior = options.f_b_prior.as_ref();
     steps::joint_registration(&inputs, &mut state, &first.best, prior);
@@ -214,14 +214,14 @@ pub fn fit_with_progress(
     // their third round; the joint rounds then moved it 0.43 mm). The choice itself
     // (steps::choose_model) keeps an axis model only where it also wins on axis-sector folds.
     progress("cross-validating the error models");
-    let mut time_blocks = steps::cross_validate(&state.samples, &candidates)?;
+    let mut time_blocks = steps::cross_validate(state.filled(), &candidates)?;
     if time_blocks.best.uses_axis() && !first.best.uses_axis() {
         steps::joint_registration(&inputs, &mut state, &time_blocks.best, prior);
-        time_blocks = steps::cross_validate(&state.samples, &candidates)?;
+        time_blocks = steps::cross_validate(state.filled(), &candidates)?;
     }
     let axis_rounds = time_blocks.best.uses_axis() && !first.best.uses_axis();
     let mut chosen = steps::choose_model(
-        &state.samples,
+        state.filled(),
         &candidates,
         Some(time_blocks),
         held_out(&state),
@@ -236,7 +236,7 @@ pub fn fit_with_progress(
         // for that of a few poses: with `--refine-on registration` the joint one stays.)
         steps::refine(&inputs, options, &mut state, &chosen.spec, progress)?;
         chosen = steps::choose_model(
-            &state.samples,
+            state.filled(),
             &first_candidates,
             None,
             held_out(&state),
@@ -250,7 +250,7 @@ pub fn fit_with_progress(
     // the chosen model is fitted again on samples filled for it.
     if state.fill_for(&inputs, &chosen.spec) {
         chosen = steps::choose_model(
-            &state.samples,
+            state.filled(),
             &[chosen.spec],
             None,
             held_out(&state),

@@ -3,8 +3,8 @@
 
 use emcal_math::correction::{Corrector, SafetyBound};
 use emcal_math::field::{
-    self, CvReport, CvScore, ErrorField as _, ErrorSample, FitOptions as FieldOptions, Model,
-    ModelSpec, RobustOptions, SampleSensor, SensorOffsets, fit_model,
+    self, CvReport, CvScore, ErrorField as _, ErrorSample, Filled, FitOptions as FieldOptions,
+    Model, ModelSpec, RobustOptions, SampleSensor, SensorOffsets, fit_model,
 };
 use emcal_math::registration::five_dof::{self, FillSpec};
 use emcal_math::registration::{self, PosePair, Registration, RegistrationOptions, SensorKind};
@@ -248,13 +248,11 @@ impl Inputs {
             );
         let mut samples: Vec<ErrorSample> = Vec::new();
         let mut at: Vec<SampleSensor> = Vec::new();
-        let mut five: Vec<bool> = Vec::new();
         for (sensor, (sessions, kind, f_b)) in sensors.enumerate() {
             let pairs = pair_with_variances(sessions, latency_ms, REFERENCE_GAP, &self.noise);
             let var: Vec<f64> = pairs.iter().map(|p| p.3).collect();
             samples.reserve(pairs.len());
             at.reserve(pairs.len());
-            five.reserve(pairs.len());
             for ((_, _, pair, _), w) in pairs.iter().zip(normalised_weights(&var)) {
                 let truth = registration::truth_pose(&reg.f_a, f_b, &pair.reference);
                 let sample = sample_of(kind, &pair.em, &truth).with_weight(w);
@@ -265,12 +263,11 @@ impl Inputs {
                         SensorKind::FiveDof => truth.rotation,
                     };
                     at.push(SampleSensor { sensor, rotation });
-                    five.push(kind == SensorKind::FiveDof);
                 }
             }
         }
         // A 5DOF sample's rotation about its axis is not observed: filled by one fit of what is.
-        if let Err(e) = five_dof::fill_unobserved_rotation(&mut samples, &five, fill) {
+        if let Err(e) = five_dof::fill_unobserved_rotation(&mut samples, fill) {
             tracing::warn!("5DOF samples' unobserved rotation left at zero: {e}");
         }
         let mean = samples.iter().map(|s| s.w).sum::<f64>() / samples.len().max(1) as f64;
@@ -321,7 +318,7 @@ fn pose_pairs(sessions: &[Session], latency_ms: f64) -> Vec<PosePair> {
 pub fn magnitudes(samples: &[ErrorSample]) -> (Vec<f64>, Vec<f64>) {
     samples
         .iter()
-        .map(|s| (s.e.norm(), s.r.norm().to_degrees()))
+        .map(|s| field::residual_after(s, &[0.0; 6]))
         .unzip()
 }
 
@@ -398,6 +395,9 @@ pub struct State {
     /// The fill of the samples' 5DOF unobserved rotation (`five_dof::FillSpec::of` the model
     /// they were measured for).
     pub fill: FillSpec,
+    /// With a 5DOF sensor and samples filled for orientation-aware models: the same samples
+    /// filled for position-only ones ([`State::filled`]). `None` otherwise.
+    pub position_samples: Option<Vec<ErrorSample>>,
 }
 
 impl State {
@@ -411,22 +411,53 @@ impl State {
                 source,
             })?;
         let more_regs = register_more(inputs, &reg.f_a, latency_ms, None)?;
-        let samples = inputs.cal_samples(&reg, &more_regs, latency_ms, fill);
-        if samples.len() < MIN_FIT_SAMPLES {
-            return Err(Error::TooFewFrames {
-                found: samples.len(),
-                need: MIN_FIT_SAMPLES,
-            });
-        }
-        Ok(State {
+        let mut state = State {
             latency_ms,
             latency_near: Vec::new(),
             reg,
             reg_input,
-            samples,
+            samples: Vec::new(),
             more_regs,
             fill,
-        })
+            position_samples: None,
+        };
+        state.measure(inputs, fill);
+        if state.samples.len() < MIN_FIT_SAMPLES {
+            return Err(Error::TooFewFrames {
+                found: state.samples.len(),
+                need: MIN_FIT_SAMPLES,
+            });
+        }
+        Ok(state)
+    }
+
+    /// The samples measured (again) through the current registration and latency, filled with
+    /// `fill`, and with a 5DOF sensor and an orientation-aware `fill` also filled for
+    /// position-only models (`position_samples`). The previous samples are freed first.
+    pub fn measure(&mut self, inputs: &Inputs, fill: FillSpec) {
+        drop(std::mem::take(&mut self.samples));
+        self.position_samples = None;
+        self.samples = inputs.cal_samples(&self.reg, &self.more_regs, self.latency_ms, fill);
+        self.fill = fill;
+        if fill != FillSpec::POSITION && inputs.has_five_dof() {
+            self.position_samples = Some(inputs.cal_samples(
+                &self.reg,
+                &self.more_regs,
+                self.latency_ms,
+                FillSpec::POSITION,
+            ));
+        }
+    }
+
+    /// The samples as each family of model is fitted to them (`field::Filled`).
+    pub fn filled(&self) -> Filled<'_> {
+        match &self.position_samples {
+            Some(position) => Filled {
+                position,
+                axis: &self.samples,
+            },
+            None => Filled::one(&self.samples),
+        }
     }
 
     /// The samples measured again through the current registration with the fill for `spec`,
@@ -437,9 +468,7 @@ impl State {
         if fill == self.fill || !inputs.has_five_dof() {
             return false;
         }
-        drop(std::mem::take(&mut self.samples));
-        self.samples = inputs.cal_samples(&self.reg, &self.more_regs, self.latency_ms, fill);
-        self.fill = fill;
+        self.measure(inputs, fill);
         true
     }
 
@@ -494,8 +523,8 @@ fn register_more(
 }
 
 /// The cross-validation of candidates on samples.
-pub fn cross_validate(samples: &[ErrorSample], candidates: &[ModelSpec]) -> Result<CvReport> {
-    field::cross_validate_with(samples, candidates, CV_FOLDS, &FieldOptions::default())
+pub fn cross_validate(filled: Filled<'_>, candidates: &[ModelSpec]) -> Result<CvReport> {
+    field::cross_validate_filled(filled, candidates, CV_FOLDS, &FieldOptions::default())
         .map_err(Error::CrossValidation)
 }
 
@@ -669,10 +698,8 @@ fn refine_round(
             return Ok(None);
         }
     }
-    // The previous samples are freed before the new ones are built (no two sets at once), with
-    // the fill they had.
-    drop(std::mem::take(&mut state.samples));
-    state.samples = inputs.cal_samples(&state.reg, &state.more_regs, state.latency_ms, state.fill);
+    // Measured again with the fill they had.
+    state.measure(inputs, state.fill);
     Ok(Some(moved))
 }
 
@@ -765,8 +792,7 @@ pub fn joint_registration(
             ),
         }
     }
-    state.fill = fill;
-    state.samples = inputs.cal_samples(&state.reg, &state.more_regs, state.latency_ms, fill);
+    state.measure(inputs, fill);
     state.reg_input = inputs.reg_pairs(state.latency_ms);
 }
 
@@ -884,7 +910,7 @@ pub enum HeldOut {
 /// `time_blocks`: the time-block cross-validation of `candidates` on these `samples` when the
 /// caller has it (else it is run here).
 pub fn choose_model(
-    samples: &[ErrorSample],
+    filled: Filled<'_>,
     candidates: &[ModelSpec],
     time_blocks: Option<CvReport>,
     held_out: HeldOut,
@@ -895,14 +921,14 @@ pub fn choose_model(
         Some(cv) => cv,
         None => {
             progress("cross-validating the error models");
-            cross_validate(samples, candidates)?
+            cross_validate(filled, candidates)?
         }
     };
     // An axis model chosen on time blocks must also beat the simpler model on folds that leave
     // out sectors of axes (field::confirm_axis_choice): the extrapolation a validation path needs.
     let HeldOut::BySensor(lengths) = held_out;
     let choice =
-        field::confirm_axis_choice(samples, &cv, &lengths, CV_FOLDS, &FieldOptions::default());
+        field::confirm_axis_choice(filled, &cv, &lengths, CV_FOLDS, &FieldOptions::default());
     if let Some(sectors) = &choice.sectors {
         tracing::info!(
             time_blocks = %cv.best,
@@ -917,6 +943,7 @@ pub fn choose_model(
         spec: spec.to_string(),
     })?;
     progress(&format!("fitting {spec}"));
+    let samples = filled.of(&spec);
     // Robust reweighting (Huber, field::robust) on top of the truth weights, then the smoothing.
     let samples = field::robust_samples(
         &spec,
@@ -1139,6 +1166,7 @@ mod tests {
                     ),
                     a: Vector3::z(),
                     w: 1.0,
+                    axis_only: false,
                 }
             })
             .collect()

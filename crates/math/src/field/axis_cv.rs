@@ -20,7 +20,7 @@ use super::axis::{AxisBernsteinModel, AxisCone, AxisModelSpec};
 use nalgebra::Vector3;
 
 use super::cv::{FoldMoments, Scored, block_sums, score_folds};
-use super::{Aabb, CvReport, CvScore, ErrorSample, FitOptions, ModelSpec};
+use super::{Aabb, CvReport, CvScore, ErrorSample, Filled, FitOptions, ModelSpec};
 use crate::{Error, Result};
 
 /// The narrowest cone of fitted axes (half-angle, degrees) for which `auto` tries axis models: the
@@ -182,13 +182,14 @@ pub struct AxisChoice {
 
 /// An orientation-aware model chosen by the time-block cross-validation `report` is kept only if,
 /// scored beside the position-only candidate the rule picks among the position-only scores of
-/// `report` on `k` [`axis_sector_folds`] of `samples` (`groups` as there), it is chosen again by
+/// `report` on `k` [`axis_sector_folds`] of the samples (`groups` as there; each candidate on the
+/// samples filled for it, [`Filled`]), it is chosen again by
 /// the same selection rule and is no worse than that candidate in either output (within the
 /// rule's tolerance): an axis model must beat the simpler model where it has to carry its axis
 /// terms to axes it was not fitted on, as on a validation path. Otherwise that position-only
 /// candidate is used. A position-only choice is kept as it is.
 pub fn confirm_axis_choice(
-    samples: &[ErrorSample],
+    filled: Filled<'_>,
     report: &CvReport,
     groups: &[usize],
     k: usize,
@@ -210,11 +211,14 @@ pub fn confirm_axis_choice(
     let Some(simple) = super::cv::choose(&position) else {
         return keep;
     };
-    let folds = axis_sector_folds(samples, groups, k);
+    let folds = axis_sector_folds(filled.axis, groups, k);
     if folds.iter().any(Vec::is_empty) {
         return keep;
     }
-    match super::cross_validate_on_folds(samples, &[simple, report.best], &folds, options) {
+    let sectors = filled.by_family(&[simple, report.best], |samples, specs| {
+        super::cross_validate_on_folds(samples, specs, &folds, options)
+    });
+    match sectors {
         Ok(sectors) => {
             let spec = match sectors.scores.as_slice() {
                 [p, a] if a.spec == report.best && not_worse_in_either(a, p) => sectors.best,
@@ -352,7 +356,7 @@ mod tests {
             super::super::cross_validate(samples, &[simple, axis], 5).expect("time blocks");
         report.best = axis;
         confirm_axis_choice(
-            samples,
+            Filled::one(samples),
             &report,
             &[samples.len()],
             5,
@@ -382,7 +386,7 @@ mod tests {
             super::super::cross_validate(&samples, &[ModelSpec::Bernstein { degree: 2 }], 5)
                 .expect("cv");
         let c = confirm_axis_choice(
-            &samples,
+            Filled::one(&samples),
             &report,
             &[samples.len()],
             5,

@@ -153,6 +153,93 @@ pub fn cross_validate_with(
     )?)
 }
 
+/// One body's error samples as each family of model is fitted to them. A 5DOF sample's rotation
+/// about its axis is not observed; it is filled for the model the sample is fitted to
+/// (`registration::five_dof::FillSpec::of`): position-only models are fitted to `position`,
+/// orientation-aware ones to `axis`. The two are the same samples in the same order and differ
+/// only in that filled component, which no score measures ([`super::residual_after`]), so
+/// candidates of both families are scored alike; without 5DOF samples they are one slice.
+#[derive(Clone, Copy, Debug)]
+pub struct Filled<'a> {
+    /// The samples filled for position-only models.
+    pub position: &'a [ErrorSample],
+    /// The samples filled for orientation-aware models.
+    pub axis: &'a [ErrorSample],
+}
+
+impl<'a> Filled<'a> {
+    /// One set of samples for both families.
+    pub fn one(samples: &'a [ErrorSample]) -> Filled<'a> {
+        Filled {
+            position: samples,
+            axis: samples,
+        }
+    }
+
+    /// The samples a model of `spec` is fitted to.
+    pub fn of(&self, spec: &ModelSpec) -> &'a [ErrorSample] {
+        if spec.uses_axis() {
+            self.axis
+        } else {
+            self.position
+        }
+    }
+
+    /// `run` (a cross-validation) of `specs`, each family on its own samples; the scores in the
+    /// order of `specs` and the selection rule's choice among all of them. A family none of whose
+    /// candidates could be run is left out when the other's could.
+    pub fn by_family(
+        &self,
+        specs: &[ModelSpec],
+        run: impl Fn(&[ErrorSample], &[ModelSpec]) -> Result<CvReport>,
+    ) -> Result<CvReport> {
+        if std::ptr::eq(self.position, self.axis) {
+            return run(self.axis, specs);
+        }
+        let (axis, position): (Vec<ModelSpec>, Vec<ModelSpec>) =
+            specs.iter().partition(|s| s.uses_axis());
+        let runs = [(position, self.position), (axis, self.axis)]
+            .into_iter()
+            .filter(|(family, _)| !family.is_empty())
+            .map(|(family, samples)| run(samples, &family));
+        let mut merged: Option<CvReport> = None;
+        let mut first_error = None;
+        for report in runs {
+            match (report, merged.as_mut()) {
+                (Ok(r), Some(m)) => m.scores.extend(r.scores),
+                (Ok(r), None) => merged = Some(r),
+                (Err(e), _) => {
+                    first_error.get_or_insert(e);
+                }
+            }
+        }
+        let Some(mut report) = merged else {
+            return Err(first_error.unwrap_or(Error::BadOption {
+                what: "cross-validation candidates",
+                value: 0.0,
+            }));
+        };
+        report
+            .scores
+            .sort_by_key(|s| specs.iter().position(|t| *t == s.spec));
+        report.best = choose(&report.scores).unwrap_or(report.best);
+        Ok(report)
+    }
+}
+
+/// [`cross_validate_with`] of candidates of both families, each on the samples filled for it
+/// ([`Filled::by_family`]).
+pub fn cross_validate_filled(
+    filled: Filled<'_>,
+    specs: &[ModelSpec],
+    folds: usize,
+    options: &FitOptions,
+) -> Result<CvReport> {
+    filled.by_family(specs, |samples, family| {
+        cross_validate_with(samples, family, folds, options)
+    })
+}
+
 /// The one report of a cross-validation run under one set of options.
 fn only_report(reports: Vec<Result<CvReport>>) -> Result<CvReport> {
     reports.into_iter().next().unwrap_or(Err(Error::BadOption {
@@ -690,7 +777,53 @@ pub(crate) fn choose_index(scores: &[(f64, f64, usize)]) -> Option<usize> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::field::test_fields::{quadratic, samples, smooth};
+    use crate::field::test_fields::{axis_samples, quadratic, samples, smooth};
+
+    /// 5DOF samples of a position-only field, filled twice: for position-only models with the
+    /// field's own component along the axis, for axis models with another (here a wiggle). A
+    /// position-only candidate beside an axis candidate is scored on its own fill, exactly as
+    /// alone; scored on the axis models' fill it would fit the wiggle and lose orientation.
+    #[test]
+    fn each_family_is_scored_on_the_samples_filled_for_it() {
+        let position: Vec<ErrorSample> = axis_samples(1500, 3, 30.0, 0.02, |p, _| smooth(p))
+            .into_iter()
+            .map(|s| ErrorSample {
+                axis_only: true,
+                ..s
+            })
+            .collect();
+        let axis: Vec<ErrorSample> = position
+            .iter()
+            .enumerate()
+            .map(|(i, s)| ErrorSample {
+                r: s.r + 0.004 * (0.37 * i as f64).sin() * s.a,
+                ..*s
+            })
+            .collect();
+        let simple = ModelSpec::Bernstein { degree: 3 };
+        let aware = ModelSpec::BernsteinAxis {
+            degree: 2,
+            axis_degree: 1,
+        };
+        let options = FitOptions::default();
+        let filled = Filled {
+            position: &position,
+            axis: &axis,
+        };
+        let both = cross_validate_filled(filled, &[aware, simple], 5, &options).unwrap();
+        assert_eq!(
+            both.scores.iter().map(|s| s.spec).collect::<Vec<_>>(),
+            [aware, simple]
+        );
+        let alone = cross_validate_with(&position, &[simple], 5, &options).unwrap();
+        assert_eq!(both.scores[1], alone.scores[0]);
+        let on_axis_fill = cross_validate_with(&axis, &[simple], 5, &options).unwrap();
+        assert!(
+            on_axis_fill.scores[0].orientation_deg > 1.1 * alone.scores[0].orientation_deg,
+            "{on_axis_fill:?} against {alone:?}"
+        );
+        assert_eq!(both.best, choose(&both.scores).unwrap());
+    }
 
     #[test]
     fn folds_are_contiguous_and_cover_everything() {

@@ -650,6 +650,7 @@ mod tests {
                         r: Vector3::new(f[3], f[4], f[5]),
                         a: Vector3::z(),
                         w: 1.0,
+                        axis_only: false,
                     });
                 }
             }

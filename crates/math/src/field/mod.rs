@@ -46,9 +46,9 @@ pub use axis_cv::{
 pub use axis_joint::{RegistrationOffsets, SampleSensor, SensorOffsets, fit_with_registration};
 pub use bernstein::BernsteinModel;
 pub use cv::{
-    CvReport, CvScore, SMOOTHING_CANDIDATES, SmoothingChoice, choose_smoothing,
-    choose_smoothing_of, cross_validate, cross_validate_on_folds, cross_validate_with,
-    default_candidates, fold_blocks, fold_ranges,
+    CvReport, CvScore, Filled, SMOOTHING_CANDIDATES, SmoothingChoice, choose_smoothing,
+    choose_smoothing_of, cross_validate, cross_validate_filled, cross_validate_on_folds,
+    cross_validate_with, default_candidates, fold_blocks, fold_ranges,
 };
 pub use expected::{ExpectedError, ExpectedErrorModel};
 pub use kdtree::{KdTreeModel, KdTreeOptions};
@@ -75,6 +75,10 @@ pub struct ErrorSample {
     pub a: Vector3<f64>,
     /// The sample's weight in a fit (`1` unless the truth's uncertainty says otherwise; `> 0`).
     pub w: f64,
+    /// A 5DOF sensor's sample: only the rotation across the axis `a` is data (the component of
+    /// `r` along `a` is not observed and is filled, `registration::five_dof`), so its rotation
+    /// residual is the axis's ([`residual_after`]). `false`: all of `r` is data.
+    pub axis_only: bool,
 }
 
 impl ErrorSample {
@@ -87,6 +91,7 @@ impl ErrorSample {
             r,
             a: Vector3::z(),
             w: 1.0,
+            axis_only: false,
         }
     }
 
@@ -126,6 +131,7 @@ pub fn error_of(measured: &Pose, truth: &Pose) -> ErrorSample {
         r: r_err.scaled_axis(),
         a: measured.rotation * Vector3::z(),
         w: 1.0,
+        axis_only: false,
     }
 }
 
@@ -521,12 +527,23 @@ pub fn fit_model(spec: &ModelSpec, samples: &[ErrorSample], options: &FitOptions
 
 /// The residual of one sample after correction by predicted errors `pred`:
 /// position `|e − ê|` (mm) and orientation `|log(exp(r)·exp(−r̂))|` (degrees), since the corrected
-/// frame is `(p − ê, R·exp(−r̂))` and `R = R*·exp(r)`, `p = p* + e` (`method.md` [32-33]).
+/// frame is `(p − ê, R·exp(−r̂))` and `R = R*·exp(r)`, `p = p* + e` (`method.md` [32-33]). For a
+/// 5DOF sample ([`ErrorSample::axis_only`]) the orientation is the angle between the true axis
+/// `exp(−r)·a` and the corrected one `exp(−r̂)·a`, what `eval` measures: the unobserved rotation
+/// about the axis (filled, not data) is not scored. `pred` all zero gives the error before
+/// correction.
 pub fn residual_after(sample: &ErrorSample, pred: &[f64; 6]) -> (f64, f64) {
     let de = sample.e - Vector3::new(pred[0], pred[1], pred[2]);
     let r = nalgebra::UnitQuaternion::from_scaled_axis(sample.r);
     let rh = nalgebra::UnitQuaternion::from_scaled_axis(Vector3::new(pred[3], pred[4], pred[5]));
-    (de.norm(), (r * rh.inverse()).angle().to_degrees())
+    let angle = if sample.axis_only {
+        let truth = r.inverse() * sample.a;
+        let corrected = rh.inverse() * sample.a;
+        truth.angle(&corrected)
+    } else {
+        (r * rh.inverse()).angle()
+    };
+    (de.norm(), angle.to_degrees())
 }
 
 #[cfg(test)]
@@ -670,6 +687,38 @@ mod tests {
     use super::*;
     use approx::assert_relative_eq;
     use nalgebra::{Translation3, UnitQuaternion};
+
+    /// A 5DOF sample's rotation residual is the angle between the true and the corrected axis:
+    /// a prediction that differs from the sample only in its component along the axis (the part
+    /// no 5DOF sensor observes, 1.15°) leaves almost none (second order: 0.0023°), where the same
+    /// sample scored as 6DOF has that 1.15° as its residual; a prediction off across the axis by
+    /// 0.1° leaves 0.1°.
+    #[test]
+    fn a_five_dof_sample_is_scored_on_its_axis_alone() {
+        let a = Vector3::new(0.3, -0.2, 0.9).normalize();
+        let across = a.cross(&Vector3::x()).normalize();
+        let r = 0.004 * across + 0.003 * a;
+        let sample = ErrorSample {
+            a,
+            axis_only: true,
+            ..ErrorSample::new(Point3::new(1.0, 2.0, -200.0), Vector3::zeros(), r)
+        };
+        let about = r + 0.02 * a;
+        let pred = [0.0, 0.0, 0.0, about.x, about.y, about.z];
+        assert!(residual_after(&sample, &pred).1 < 0.003);
+        let six = ErrorSample {
+            axis_only: false,
+            ..sample
+        };
+        assert_relative_eq!(
+            residual_after(&six, &pred).1,
+            0.02f64.to_degrees(),
+            epsilon = 1e-6
+        );
+        let off = r + 0.1f64.to_radians() * across.cross(&a);
+        let pred = [0.0, 0.0, 0.0, off.x, off.y, off.z];
+        assert_relative_eq!(residual_after(&sample, &pred).1, 0.1, epsilon = 1e-4);
+    }
 
     #[test]
     fn error_of_matches_definition() {

@@ -90,6 +90,7 @@ pub fn axis_error_sample(measured: &Pose, truth: &Pose) -> ErrorSample {
         .unwrap_or_else(Vector3::zeros);
     ErrorSample {
         r,
+        axis_only: true,
         ..error_of(measured, truth)
     }
 }
@@ -112,7 +113,8 @@ impl FillSpec {
         axis_degree: None,
     };
 
-    /// The fill of an orientation-aware model: position degree 4, axis terms of degree 1.
+    /// The fill auto's first cross-validations and refinement rounds run on (their candidates'
+    /// degrees are not known yet): position degree 4, axis terms of degree 1.
     pub const AXIS: FillSpec = FillSpec {
         degree: 4,
         axis_degree: Some(1),
@@ -124,15 +126,24 @@ impl FillSpec {
     /// alone, and that arbitrary part becomes the target the model fits (`benches/other_lab.sh`,
     /// `--seed 7 --five-dof`, no orientation term, `bernstein:6`: the corrected axis 0.0610° with
     /// the [`FillSpec::AXIS`] fill, 0.0404° with this one, the floor 0.038°). An
-    /// orientation-aware model gets [`FillSpec::AXIS`] whatever its own axis degree. Axis terms of
-    /// the model's degree (2) were measured (branch `w9-5dof`): the other lab's orientation field
-    /// with `--f-b-from` 0.0672° → 0.0520°, but `calib/scenarios/5dof.toml` 0.042 → 0.044°, and the
-    /// filled component, fitted as well as the observed one, no longer widened the expected-error
-    /// bound there: seed 1's orientation coverage 0.910 → 0.881 (`benches/coverage.sh`), below
-    /// issue 12's 90 %. The bound's residuals should measure the observed part alone first.
+    /// orientation-aware model gets its own degrees: the fill is then that model's least-squares
+    /// fit of what the samples observe, and the model refitted to the filled samples keeps it (a
+    /// lower-degree fill is a target the model's axis terms partly fit instead of the data). The
+    /// filled part is not scored ([`crate::field::residual_after`] of a 5DOF sample is its axis
+    /// angle), and position-only candidates are scored on their own fill beside orientation-aware
+    /// ones ([`crate::field::Filled`]). Against [`FillSpec::AXIS`] for every axis model
+    /// (`benches/other_lab.sh`, `benches/accuracy.sh`): the other lab's `--seed 7 --five-dof
+    /// --orient 1.0` axis 0.0996° → 0.0829° (with `--f-b-from` 0.0672° → 0.0566°),
+    /// `multi-sensor` seed 1 0.065° → 0.059°, `5dof` 0.042° / 0.039° → 0.042° / 0.040°.
     pub fn of(model: &ModelSpec) -> FillSpec {
         match *model {
-            ModelSpec::BernsteinAxis { .. } => FillSpec::AXIS,
+            ModelSpec::BernsteinAxis {
+                degree,
+                axis_degree,
+            } => FillSpec {
+                degree,
+                axis_degree: Some(axis_degree),
+            },
             ModelSpec::Bernstein { .. } | ModelSpec::KdTree(_) => FillSpec::POSITION,
         }
     }
@@ -150,18 +161,12 @@ const FILL_RIDGE: f64 = 1e-2;
 /// fit that zero too, which is not a smooth function of the axis (`r − (r·a)a`), and the model's
 /// error on it leaks into the axis. This fills the unobserved part: one weighted least-squares fit
 /// of the model `fill` (`f(p)`, or `f(p) + Σ a_k g_k(p)`, rotation outputs only) to what every sample observes
-/// (for `five_dof[i]` the projection of the rotation on the plane perpendicular to `a`, for the
+/// (for an [`ErrorSample::axis_only`] sample the projection of the rotation on the plane perpendicular to `a`, for the
 /// others all of it), then each 5DOF sample's rotation becomes its observed part plus the fit's
 /// component along its axis. Every later fit then sees a smooth target whose observed part is the
-/// data. Samples with `five_dof[i]` false are left alone; `five_dof` shorter than `samples` counts
-/// the rest as 6DOF.
-pub fn fill_unobserved_rotation(
-    samples: &mut [ErrorSample],
-    five_dof: &[bool],
-    fill: FillSpec,
-) -> Result<()> {
-    let is_five = |i: usize| five_dof.get(i).copied().unwrap_or(false);
-    if !(0..samples.len()).any(is_five) {
+/// data. Samples not [`ErrorSample::axis_only`] (6DOF) are left alone.
+pub fn fill_unobserved_rotation(samples: &mut [ErrorSample], fill: FillSpec) -> Result<()> {
+    if !samples.iter().any(|s| s.axis_only) {
         return Ok(());
     }
     let spec = AxisModelSpec {
@@ -187,10 +192,10 @@ pub fn fill_unobserved_rotation(
         gram += r.transpose() * r;
         rhs += r.transpose() * y;
     };
-    for (i, s) in samples.iter().enumerate() {
+    for s in samples.iter() {
         design_row(&spec, &bounds, &s.p, &s.a).for_each(|j, v| phi[j] = v);
         let sw = s.w.max(0.0).sqrt();
-        let directions = if is_five(i) {
+        let directions = if s.axis_only {
             let u = s.a.cross(&least_aligned(&s.a)).normalize();
             [Some(u), Some(s.a.cross(&u)), None]
         } else {
@@ -224,10 +229,7 @@ pub fn fill_unobserved_rotation(
             what: "the fill of the 5DOF samples' unobserved rotation",
         });
     }
-    for (i, s) in samples.iter_mut().enumerate() {
-        if !is_five(i) {
-            continue;
-        }
+    for s in samples.iter_mut().filter(|s| s.axis_only) {
         let mut fit = Vector3::zeros();
         design_row(&spec, &bounds, &s.p, &s.a).for_each(|j, v| {
             if j < m {
@@ -585,6 +587,7 @@ mod tests {
                 let r = rho(&p);
                 ErrorSample {
                     a,
+                    axis_only: true,
                     ..ErrorSample::new(p.into(), Vector3::zeros(), r - r.dot(&a) * a)
                 }
             })
@@ -592,7 +595,7 @@ mod tests {
         let spec: ModelSpec = "bernstein:4".parse().unwrap();
         let err = |fill: FillSpec| {
             let mut filled = observed.clone();
-            fill_unobserved_rotation(&mut filled, &[true; 3000], fill).unwrap();
+            fill_unobserved_rotation(&mut filled, fill).unwrap();
             let model = fit_model(&spec, &filled, &FitOptions::default()).unwrap();
             // The same positions, the axes of another sweep.
             let total: f64 = (0..3000)
@@ -656,13 +659,14 @@ mod tests {
             let r = rho(&p, &a);
             ErrorSample {
                 a,
+                axis_only: true,
                 ..ErrorSample::new(p.into(), Vector3::zeros(), r - r.dot(&a) * a)
             }
         };
         let observed: Vec<ErrorSample> = (0..3000).map(make).collect();
         let spec: ModelSpec = "bernstein:4+axis:1".parse().unwrap();
         let mut filled = observed.clone();
-        fill_unobserved_rotation(&mut filled, &[true; 3000], FillSpec::of(&spec)).unwrap();
+        fill_unobserved_rotation(&mut filled, FillSpec::of(&spec)).unwrap();
         for (o, f) in observed.iter().zip(&filled) {
             let perp = f.r - f.r.dot(&f.a) * f.a;
             assert!((perp - o.r).norm() < 1e-15, "the observed part changed");
@@ -686,8 +690,15 @@ mod tests {
         assert!(with < 0.02 * size, "filled: {with} of {size}");
         assert!(without > 5.0 * with, "not filled: {without}, filled {with}");
         // 6DOF samples are left alone.
-        let mut six = observed.clone();
-        fill_unobserved_rotation(&mut six, &[], FillSpec::of(&spec)).unwrap();
-        assert_eq!(six, observed);
+        let six: Vec<ErrorSample> = observed
+            .iter()
+            .map(|s| ErrorSample {
+                axis_only: false,
+                ..*s
+            })
+            .collect();
+        let mut left = six.clone();
+        fill_unobserved_rotation(&mut left, FillSpec::of(&spec)).unwrap();
+        assert_eq!(left, six);
     }
 }

@@ -131,6 +131,7 @@ fn corrector() -> Corrector {
                     r: Vector3::new(0.001, 0.0, -0.002),
                     a: Vector3::z(),
                     w: 1.0,
+                    axis_only: false,
                 });
             }
         }
