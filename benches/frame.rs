@@ -65,6 +65,7 @@ fn samples(n: usize, seed: u64) -> Vec<ErrorSample> {
                 r: Vector3::new(f[3], f[4], f[5]),
                 a: Vector3::z(),
                 w: 1.0,
+                axis_only: false,
             }
         })
         .collect()
