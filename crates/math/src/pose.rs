@@ -32,6 +32,7 @@ pub const QUATERNION_NORM_TOLERANCE: f64 = 1e-2;
 ///
 /// Fails on non-finite numbers and on quaternions whose norm differs from 1 by more than
 /// [`QUATERNION_NORM_TOLERANCE`].
+#[inline]
 pub fn pose_from_ndi(q: [f64; 4], t: [f64; 3]) -> Result<Pose> {
     if q.iter().chain(t.iter()).any(|v| !v.is_finite()) {
         return Err(Error::NonFinite { what: "pose" });
@@ -59,6 +60,7 @@ pub fn pose_to_ndi(pose: &Pose) -> ([f64; 4], [f64; 3]) {
 
 /// Returns `q` or `−q` (the same rotation), whichever lies in the hemisphere of `reference`
 /// (non-negative dot product), both scalar first.
+#[inline]
 pub fn same_hemisphere(q: [f64; 4], reference: [f64; 4]) -> [f64; 4] {
     let dot: f64 = q.iter().zip(reference.iter()).map(|(a, b)| a * b).sum();
     if dot < 0.0 {

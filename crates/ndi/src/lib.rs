@@ -42,4 +42,4 @@ pub use reply::{
     FrameProblem, FramerOptions, RESET_REPLY, ReplyEvent, ReplyExpectation, ReplyFramer, ReplyKind,
     ascii_crc_ok,
 };
-pub use rewrite::{PoseRewriter, RewriteFormat};
+pub use rewrite::{PoseRewriter, RewriteFormat, ToolVisitor};

@@ -40,12 +40,18 @@
 //! let mut rw = PoseRewriter::new();
 //! rw.start(RewriteFormat::Bx);
 //! let mut out = [0u8; 256];
-//! let n = rw.push(&input, &mut out, &mut |_h, _ind, _q, t| { t[0] += 0.5; true }).unwrap();
+//! let mut shift = |_h: u8, _ind: f64, _q: &mut [f64; 4], t: &mut [f64; 3]| {
+//!     t[0] += 0.5;
+//!     true
+//! };
+//! let n = rw.push(&input, &mut out, &mut shift).unwrap();
 //! let fixed = BxReply::decode(&out[..n]).unwrap(); // CRC right
 //! assert!(matches!(fixed.handles[0].data, HandleData::Valid { t: [1.5, 2.0, 3.0], .. }));
 //! ```
 
-use crate::codec::bx::{HEADER_LEN, START, STATUS_DISABLED, STATUS_MISSING, STATUS_VALID};
+use crate::codec::bx::{
+    BxHandle, HEADER_LEN, HandleData, START, STATUS_DISABLED, STATUS_MISSING, STATUS_VALID,
+};
 use crate::codec::tx::{
     ERR_WIDTH, POSE_TEXT_LEN, Q_SCALE, Q_WIDTH, parse_fixed, parse_pose_text, write_pose_text,
 };
@@ -80,13 +86,57 @@ pub enum RewriteFormat {
     Passthrough,
 }
 
+/// What the rewriter hands the tools of a reply to, as it parses them: the one decode of a
+/// pose reply on the proxy's path (the wire's correction and the log's raw record both come from
+/// it). Any `FnMut(handle, indicator, q, t) -> bool` closure is one that only corrects.
+pub trait ToolVisitor {
+    /// A valid tool's pose (quaternion scalar first, mm) and indicator value (BX: the f32
+    /// widened; TX: on the 10⁻⁴ grid, as the codecs decode it), as soon as they are held: correct
+    /// the pose in place and return whether it changed. Not called while observing
+    /// ([`PoseRewriter::observe`]).
+    fn correct(&mut self, handle: u8, indicator: f64, q: &mut [f64; 4], t: &mut [f64; 3]) -> bool;
+
+    /// A BX handle as the device sent it (the pose before [`Self::correct`]), once all its bytes
+    /// are held, in reply order: what `codec::bx::visit_body` would give for it. Whether the
+    /// body decoded whole is known when the reply ends ([`PoseRewriter::bx_decoded`]). The default
+    /// does nothing.
+    fn bx_handle(&mut self, handle: &BxHandle) {
+        let _ = handle;
+    }
+}
+
+impl<F> ToolVisitor for F
+where
+    F: FnMut(u8, f64, &mut [f64; 4], &mut [f64; 3]) -> bool,
+{
+    fn correct(&mut self, handle: u8, indicator: f64, q: &mut [f64; 4], t: &mut [f64; 3]) -> bool {
+        self(handle, indicator, q, t)
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum BxBody {
     Count,
-    Handle { left: u8 },
-    Status { left: u8, handle: u8 },
-    Pose { left: u8, handle: u8 },
-    Skip { left: u8, n: usize },
+    Handle {
+        left: u8,
+    },
+    Status {
+        left: u8,
+        handle: u8,
+    },
+    Pose {
+        left: u8,
+        handle: u8,
+    },
+    /// The `n` bytes left of the port status and frame after a valid tool's pose, or a missing
+    /// tool's (`tool` holds it).
+    Skip {
+        left: u8,
+        n: usize,
+    },
+    /// Every handle parsed: the system status follows.
+    End,
+    /// The rest goes out as it came.
     Tail,
 }
 
@@ -146,6 +196,14 @@ pub struct PoseRewriter {
     flag_tool: bool,
     /// TX: characters of the current tool passed since its pose.
     tx_after: usize,
+    /// Observing ([`Self::observe`]): the bytes went out as they came; `raw` only parses them.
+    observe: bool,
+    /// The BX handle being parsed (its port status and frame filled in when held).
+    tool: BxHandle,
+    /// Where the BX body's system status starts, once every handle parsed cleanly.
+    handles_end: Option<usize>,
+    /// Whether the BX reply that ended decoded whole (see [`Self::bx_decoded`]).
+    bx_decoded: bool,
 }
 
 impl std::fmt::Debug for PoseRewriter {
@@ -237,6 +295,13 @@ impl PoseRewriter {
             status_flags: 0,
             flag_tool: false,
             tx_after: 0,
+            observe: false,
+            tool: BxHandle {
+                handle: 0,
+                data: HandleData::Disabled,
+            },
+            handles_end: None,
+            bx_decoded: false,
         }
     }
 
@@ -276,6 +341,27 @@ impl PoseRewriter {
     /// Get ready for the reply to the command just sent. Bytes still held from an unfinished previous
     /// reply are not lost: they go out unchanged, first, at the next `push` or `flush`.
     pub fn start(&mut self, format: RewriteFormat) {
+        self.begin(format, false);
+    }
+
+    /// Like [`Self::start`], but nothing is held or changed: the reply's bytes go out as they
+    /// come, and a BX reply is parsed as they pass for [`ToolVisitor::bx_handle`] (never
+    /// [`ToolVisitor::correct`]) and [`Self::bx_decoded`]; a TX reply passes through (the proxy
+    /// without a calibration, which logs what it forwards).
+    pub fn observe(&mut self, format: RewriteFormat) {
+        let format = match format {
+            RewriteFormat::Bx => RewriteFormat::Bx,
+            RewriteFormat::Tx | RewriteFormat::Passthrough => RewriteFormat::Passthrough,
+        };
+        self.begin(format, true);
+    }
+
+    fn begin(&mut self, format: RewriteFormat, observe: bool) {
+        // Observed bytes already went out: only held ones are pending.
+        self.raw_len = self.held();
+        self.observe = observe;
+        self.handles_end = None;
+        self.bx_decoded = false;
         self.pending_len = self.raw_len;
         self.cooked_len = 0;
         self.state = match format {
@@ -299,9 +385,9 @@ impl PoseRewriter {
         self.pending_len = 0;
     }
 
-    /// Bytes currently held back.
+    /// Bytes currently held back (none while observing).
     pub fn held(&self) -> usize {
-        self.raw_len
+        if self.observe { 0 } else { self.raw_len }
     }
 
     /// Whether the reply has ended (body CRC or final CR seen).
@@ -314,14 +400,24 @@ impl PoseRewriter {
         self.crc_ok
     }
 
+    /// Whether the BX reply that ended decoded whole as transforms, as `codec::bx::visit_body`
+    /// would (the handle count, every handle with a known status and all its bytes, the two
+    /// system status bytes, nothing more): then the handles [`ToolVisitor::bx_handle`] saw are
+    /// the reply's. Says nothing of its CRC ([`Self::crc_ok`]).
+    pub fn bx_decoded(&self) -> bool {
+        self.bx_decoded
+    }
+
     /// Whether an output byte of this reply differs from its input byte (so far: of the held
     /// rewrite; a reply that went out as it came changed nothing).
     pub fn changed(&self) -> bool {
         self.changed
     }
 
-    /// Emit every held byte unchanged (e.g. the reply was cut short) and pass everything through
-    /// from here on. Returns the bytes written; `out` needs [`held`](Self::held) bytes.
+    /// Emit every held byte unchanged (e.g. the reply was cut short, or its rest comes late) and
+    /// pass everything through from here on: the rest of a BX reply is still parsed as it passes,
+    /// as [`Self::observe`] does (nothing more corrected). Returns the bytes written; `out` needs
+    /// [`held`](Self::held) bytes.
     pub fn flush(&mut self, out: &mut [u8]) -> Result<usize> {
         let need = self.held();
         if out.len() < need {
@@ -331,19 +427,30 @@ impl PoseRewriter {
             });
         }
         let mut o = Out { buf: out, n: 0 };
-        o.put_all(&self.raw[..self.raw_len]);
-        self.discard();
+        o.put_all(self.raw.get(..need).unwrap_or_default());
+        if self.pending_len > 0 {
+            // A previous reply's bytes: none of this one's are held yet.
+            self.raw_len = 0;
+            self.pending_len = 0;
+        }
+        match self.state {
+            State::BxHeader | State::BxBody { .. } => {
+                self.observe = true;
+                self.changed = false;
+            }
+            State::Passthrough | State::Tx(_) => self.discard(),
+        }
         Ok(o.n)
     }
 
     /// Feed reply bytes; the bytes that may go out are written to `out` and their count returned.
     /// `out` must have room for `input.len() + held()` bytes ([`Error::OutputTooSmall`] otherwise,
-    /// with nothing consumed). `corrector(handle, indicator, q, t)` is called once per valid tool
-    /// with its indicator value (BX: the f32 widened; TX: on the 10⁻⁴ grid, as the codecs decode
-    /// it) and its pose (quaternion scalar first, mm), and returns whether it changed the pose.
+    /// with nothing consumed). `corrector` ([`ToolVisitor`], or a closure
+    /// `(handle, indicator, q, t) -> bool`) gets each valid tool's pose to correct, once, and each
+    /// BX handle as it came.
     pub fn push<F>(&mut self, input: &[u8], out: &mut [u8], corrector: &mut F) -> Result<usize>
     where
-        F: FnMut(u8, f64, &mut [f64; 4], &mut [f64; 3]) -> bool,
+        F: ToolVisitor,
     {
         let need = input.len() + self.held();
         if out.len() < need {
@@ -384,7 +491,7 @@ impl PoseRewriter {
     /// lets it out ([`Self::bx_end`], [`Self::let_out`]). Returns how many bytes of `rest` it took.
     fn bx_hold<F>(&mut self, rest: &[u8], o: &mut Out<'_>, corrector: &mut F) -> usize
     where
-        F: FnMut(u8, f64, &mut [f64; 4], &mut [f64; 3]) -> bool,
+        F: ToolVisitor,
     {
         let total = match self.state {
             State::BxBody { n, .. } => HEADER_LEN + n + 2,
@@ -401,6 +508,9 @@ impl PoseRewriter {
         };
         dst.copy_from_slice(src);
         self.raw_len += k;
+        if self.observe {
+            o.put_all(src);
+        }
         if matches!(self.state, State::BxHeader) {
             self.bx_header(o);
         } else {
@@ -445,7 +555,7 @@ impl PoseRewriter {
     /// Everything held goes out as it came and the rest of the reply passes through (not a reply
     /// the rewriter follows).
     fn let_out(&mut self, o: &mut Out<'_>) {
-        o.put_all(&self.raw[..self.raw_len]);
+        o.put_all(self.raw.get(..self.held()).unwrap_or_default());
         self.raw_len = 0;
         self.cooked_len = 0;
         self.changed = false;
@@ -460,7 +570,7 @@ impl PoseRewriter {
     /// status, the end of the handle count or a pose the body cuts short on, the rest as it came.
     fn bx_parse<F>(&mut self, corrector: &mut F)
     where
-        F: FnMut(u8, f64, &mut [f64; 4], &mut [f64; 3]) -> bool,
+        F: ToolVisitor,
     {
         let State::BxBody {
             n,
@@ -472,7 +582,7 @@ impl PoseRewriter {
         };
         let next_handle = |left: u8| {
             if left <= 1 {
-                BxBody::Tail
+                BxBody::End
             } else {
                 BxBody::Handle { left: left - 1 }
             }
@@ -493,7 +603,7 @@ impl PoseRewriter {
                     }
                     pos += 1;
                     match parse {
-                        BxBody::Count if b == 0 => BxBody::Tail,
+                        BxBody::Count if b == 0 => BxBody::End,
                         BxBody::Count => BxBody::Handle { left: b },
                         BxBody::Handle { left } => {
                             self.flag_tool = false;
@@ -501,11 +611,26 @@ impl PoseRewriter {
                         }
                         BxBody::Status { left, handle } => match b {
                             STATUS_VALID => BxBody::Pose { left, handle },
-                            STATUS_MISSING => BxBody::Skip {
-                                left,
-                                n: BX_AFTER_POSE,
-                            },
-                            STATUS_DISABLED => next_handle(left),
+                            STATUS_MISSING => {
+                                self.tool = BxHandle {
+                                    handle,
+                                    data: HandleData::Missing {
+                                        port_status: 0,
+                                        frame: 0,
+                                    },
+                                };
+                                BxBody::Skip {
+                                    left,
+                                    n: BX_AFTER_POSE,
+                                }
+                            }
+                            STATUS_DISABLED => {
+                                corrector.bx_handle(&BxHandle {
+                                    handle,
+                                    data: HandleData::Disabled,
+                                });
+                                next_handle(left)
+                            }
                             _ => BxBody::Tail,
                         },
                         other => other,
@@ -552,12 +677,26 @@ impl PoseRewriter {
                     }
                     pos += m;
                     if k == m {
+                        // The tool's port status and frame, as they came, end it.
+                        if let Some(&[a, b, c, d, e, f, g, h]) = body.get(pos - BX_AFTER_POSE..pos)
+                            && let HandleData::Valid {
+                                port_status, frame, ..
+                            }
+                            | HandleData::Missing { port_status, frame } = &mut self.tool.data
+                        {
+                            *port_status = u32::from_le_bytes([a, b, c, d]);
+                            *frame = u32::from_le_bytes([e, f, g, h]);
+                            corrector.bx_handle(&self.tool);
+                        }
                         next_handle(left)
                     } else {
                         BxBody::Skip { left, n: k - m }
                     }
                 }
-                BxBody::Tail => {
+                BxBody::End | BxBody::Tail => {
+                    if parse == BxBody::End {
+                        self.handles_end = Some(pos);
+                    }
                     if let (Some(src), Some(dst)) = (body.get(pos..), out.get_mut(pos..body.len()))
                     {
                         dst.copy_from_slice(src);
@@ -575,7 +714,8 @@ impl PoseRewriter {
 
     /// A valid BX tool's held pose and indicator (`held`: 7 f32 and 1, little-endian) through the
     /// callback into `dst`: the callback's pose narrowed to f32 if it changed it, else the bytes
-    /// as they came; the indicator as it came. Returns what the callback returned.
+    /// as they came; the indicator as it came. Returns what the callback returned (false,
+    /// uncalled, while observing). The tool as it came is kept in `tool` for its handle event.
     fn bx_pose<F>(
         &mut self,
         handle: u8,
@@ -584,21 +724,32 @@ impl PoseRewriter {
         corrector: &mut F,
     ) -> bool
     where
-        F: FnMut(u8, f64, &mut [f64; 4], &mut [f64; 3]) -> bool,
+        F: ToolVisitor,
     {
         let f = |i: usize| {
-            f64::from(f32::from_le_bytes([
+            f32::from_le_bytes([
                 held[4 * i],
                 held[4 * i + 1],
                 held[4 * i + 2],
                 held[4 * i + 3],
-            ]))
+            ])
         };
-        let indicator = f(7);
-        let mut q = [f(0), f(1), f(2), f(3)];
-        let mut t = [f(4), f(5), f(6)];
+        let (q32, t32, rms) = ([f(0), f(1), f(2), f(3)], [f(4), f(5), f(6)], f(7));
+        self.tool = BxHandle {
+            handle,
+            data: HandleData::Valid {
+                q: q32,
+                t: t32,
+                rms,
+                port_status: 0,
+                frame: 0,
+            },
+        };
+        let indicator = f64::from(rms);
+        let mut q = q32.map(f64::from);
+        let mut t = t32.map(f64::from);
         let mut fields = *held;
-        let fixed = corrector(handle, indicator, &mut q, &mut t);
+        let fixed = !self.observe && corrector.correct(handle, indicator, &mut q, &mut t);
         if fixed {
             for (i, v) in q.iter().chain(&t).enumerate() {
                 // Narrowing to the wire's f32 is the point here.
@@ -626,7 +777,11 @@ impl PoseRewriter {
         let crc_in = crc16(body_in);
         self.crc_ok = sent == crc_in;
         self.complete = true;
-        if self.crc_ok && self.changed && self.cooked_len == body_end {
+        self.bx_decoded = matches!(self.state, State::BxBody { n, .. }
+            if self.handles_end == Some(n.saturating_sub(2)));
+        if self.observe {
+            // Its bytes went out as they came.
+        } else if self.crc_ok && self.changed && self.cooked_len == body_end {
             let crc_out = crc16(self.cooked.get(HEADER_LEN..body_end).unwrap_or_default());
             let crc = sent ^ crc_in ^ crc_out;
             if let Some(c) = self.cooked.get_mut(body_end..total) {
@@ -649,7 +804,7 @@ impl PoseRewriter {
     /// they came.
     fn held_byte<F>(&mut self, b: u8, o: &mut Out<'_>, corrector: &mut F)
     where
-        F: FnMut(u8, f64, &mut [f64; 4], &mut [f64; 3]) -> bool,
+        F: ToolVisitor,
     {
         let Some(slot) = self.raw.get_mut(self.raw_len) else {
             // Longer than any reply the framer accepts: out as it came, the rest passes through.
@@ -696,7 +851,7 @@ impl PoseRewriter {
 
     fn tx_byte<F>(&mut self, b: u8, parse: TxBody, o: &mut Out<'_>, corrector: &mut F)
     where
-        F: FnMut(u8, f64, &mut [f64; 4], &mut [f64; 3]) -> bool,
+        F: ToolVisitor,
     {
         if b == b'\r' {
             self.tx_end(parse, o);
@@ -804,7 +959,7 @@ impl PoseRewriter {
                     // The indicator's characters go out with the pose.
                     self.tx_after = ERR_WIDTH;
                     if let Some((mut q, mut t, e)) = parsed
-                        && corrector(handle, e, &mut q, &mut t)
+                        && corrector.correct(handle, e, &mut q, &mut t)
                     {
                         let q_in = parsed.map(|(q, _, _)| q);
                         write_pose_text(&mut fields, q, t);

@@ -13,6 +13,7 @@ use emcal_ndi::codec::tx::{TxData, TxHandle};
 use crate::policy::{CorrectStats, ToolOutcome, mark_record_into};
 
 /// The log sample of one BX handle (floats widened to f64).
+#[inline]
 pub fn bx_tool(h: &BxHandle) -> ToolSample {
     match h.data {
         HandleData::Valid {
@@ -75,6 +76,11 @@ impl RecordBuilder {
         self.dropped = 0;
     }
 
+    /// Sets the record's log time (the proxy's, when the reply it was filled from ended).
+    pub fn set_log_time(&mut self, log_time: u64) {
+        self.record.log_time = log_time;
+    }
+
     /// The record so far.
     pub fn record(&self) -> &FrameRecord {
         &self.record
@@ -86,8 +92,10 @@ impl RecordBuilder {
     }
 
     /// Adds the next tool (counted as dropped when the record is full).
+    #[inline]
     pub fn push(&mut self, tool: ToolSample) {
-        if self.record.push(tool).is_err() {
+        // Full is checked first, so that the per-frame path builds no error to drop.
+        if self.record.len() >= MAX_TOOLS || self.record.push(tool).is_err() {
             self.dropped += 1;
         }
     }

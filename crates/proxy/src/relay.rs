@@ -14,9 +14,11 @@
 //!   goes out, with a wrong one the device's bytes go out byte-exact (counted, only in the serial
 //!   log). Every other byte goes out as it arrives. The rewriter's callback is the only place a pose is corrected ([`correct_tool`]); it leaves
 //!   each ok tool's outcome and corrected pose in a fixed per-reply buffer ([`Fixes`]). A
-//!   [`ReplyFramer`] fed the same bytes marks the end of each reply: a BX/TX frame with a right CRC
-//!   is decoded once (emcal_ndi's allocation-free `visit` decoders) into the raw record, and the
-//!   corrected record is the raw one with the callback's results ([`crate::records`]).
+//!   [`ReplyFramer`] fed the same bytes marks the end of each reply. A BX reply is decoded once,
+//!   by the rewriter as it holds it (or, without a calibration, observes it as it passes): its
+//!   handles fill the raw record as they are parsed; a TX frame with a right CRC is decoded by
+//!   emcal_ndi's allocation-free `tx::visit` into it. The corrected record is the raw one with
+//!   the callback's results ([`crate::records`]).
 //!   `COMM`'s `OKAY` switches the device port, a `RESETBE6F` (or the reply to `RESET`) puts it
 //!   back to 9600.
 //! - A client break (inferred by the loop) is answered locally with `RESETBE6F`; the device is brought
@@ -30,11 +32,13 @@ use std::time::{Duration, Instant};
 use emcal_log::{Event, FrameRecord, Port, SerialDirection};
 use emcal_math::correction::Corrector;
 use emcal_math::field::ExpectedErrorModel;
+use emcal_ndi::codec::bx::BxHandle;
 use emcal_ndi::codec::okay::{ErrorReply, OKAY_BYTES};
-use emcal_ndi::codec::{bx, tx};
+use emcal_ndi::codec::tx;
 use emcal_ndi::rewrite::MAX_HELD;
 use emcal_ndi::{
     CommandHead, PoseRewriter, ReplyEvent, ReplyExpectation, ReplyFramer, ReplyKind, RewriteFormat,
+    ToolVisitor,
 };
 
 pub use crate::latency::LatencyHistogram;
@@ -251,8 +255,8 @@ pub struct Relay {
     rewriter: PoseRewriter,
     /// The correction callback's results for the reply in flight.
     fixes: Fixes,
-    /// The raw and corrected records of the reply just decoded, reused (never a whole record
-    /// written or copied per reply).
+    /// The raw and corrected records of the reply in flight, reused (never a whole record
+    /// written or copied per reply): a BX reply's raw tools come from the rewriter's parse.
     raw_record: RecordBuilder,
     corrected_record: FrameRecord,
     out: Vec<u8>,
@@ -403,6 +407,7 @@ impl Relay {
         // the client before its next command, unchanged.
         self.rewriter.start(RewriteFormat::Passthrough);
         self.fixes.clear();
+        self.raw_record.reset(0);
     }
 
     /// Bytes the client wrote. `client_baud`: the baud the client set on its pty, if known.
@@ -482,12 +487,13 @@ impl Relay {
         self.stats.commands += 1;
         self.pending = pending;
         self.framer.expect(expectation);
-        // Without a calibration nothing is rewritten, so nothing is held.
-        self.rewriter.start(if self.corrector.is_some() {
-            format
+        // Without a calibration nothing is rewritten, so nothing is held: a BX reply is only
+        // parsed as it passes, for the log.
+        if self.corrector.is_some() {
+            self.rewriter.start(format);
         } else {
-            RewriteFormat::Passthrough
-        });
+            self.rewriter.observe(format);
+        }
         let alarm = self.monitor.as_ref().is_some_and(Monitor::alarm);
         let flags = if alarm && self.options.flag_distortion {
             PARTIALLY_OUT_OF_VOLUME
@@ -496,6 +502,7 @@ impl Relay {
         };
         self.rewriter.set_status_flags(flags);
         self.fixes.clear();
+        self.raw_record.reset(0);
         if pending == Pending::Reset {
             // The reply to RESET comes at 9600, whatever the rate was.
             self.switch_baud(DEFAULT_BAUD, io)?;
@@ -540,19 +547,17 @@ impl Relay {
                     corrector,
                     selection,
                     fixes,
+                    raw_record,
                     ..
                 } = self;
-                // The one place a pose is corrected: for the wire, and (via `fixes`) the log.
-                let mut fix = |handle: u8, indicator: f64, q: &mut [f64; 4], t: &mut [f64; 3]| {
-                    let Some(c) = corrector.as_ref() else {
-                        return false;
-                    };
-                    let outcome = correct_tool(c, selection, handle, indicator, q, t);
-                    fixes.push(handle, outcome, *q, *t);
-                    outcome.moves_pose()
+                let mut visit = Visit {
+                    corrector: corrector.as_ref(),
+                    selection,
+                    fixes,
+                    raw: raw_record,
                 };
                 rewriter
-                    .push(chunk, out, &mut fix)
+                    .push(chunk, out, &mut visit)
                     .map_err(|e| io::Error::other(format!("pose rewriter: {e}")))?
             };
             let written = self.out.get(..n).unwrap_or(&[]);
@@ -616,8 +621,9 @@ impl Relay {
         Ok(())
     }
 
-    /// A BX/TX reply with a right CRC: decoded once into the raw record; the corrected one takes
-    /// the rewriter callback's results. A reply that does not decode is not logged as a frame.
+    /// A BX/TX reply with a right CRC, into the log: its raw record (a BX reply's filled by the
+    /// rewriter's parse, a TX reply decoded here); the corrected one takes the rewriter callback's
+    /// results. A reply that does not decode is not logged as a frame.
     fn log_frame<I: RelayIo>(
         &mut self,
         pending: Pending,
@@ -627,17 +633,17 @@ impl Relay {
     ) {
         let frame = self.framer.frame();
         let raw = &mut self.raw_record;
-        raw.reset(log_time);
         let decoded = match (pending, kind) {
+            // The rewriter parsed it as it came (its tools are in the record); the framer checked
+            // its CRC (`crc_ok`).
             (Pending::Bx, ReplyKind::Binary) => {
-                // The framer checked its start, header CRC, length and body CRC (`crc_ok`): the
-                // body is decoded without checking them again.
-                let body = frame
-                    .get(bx::HEADER_LEN..frame.len().saturating_sub(2))
-                    .unwrap_or_default();
-                bx::visit_body(body, |h| raw.push(bx_tool(&h))).is_ok()
+                raw.set_log_time(log_time);
+                self.rewriter.bx_decoded()
             }
-            (Pending::Tx, ReplyKind::Ascii) => tx::visit(frame, |h| raw.push(tx_tool(&h))).is_ok(),
+            (Pending::Tx, ReplyKind::Ascii) => {
+                raw.reset(log_time);
+                tx::visit(frame, |h| raw.push(tx_tool(&h))).is_ok()
+            }
             _ => false,
         };
         if !decoded {
@@ -662,6 +668,31 @@ impl Relay {
             io.frame(raw, None);
             watch(&mut self.monitor, raw, log_time, io);
         }
+    }
+}
+
+/// The rewriter's callbacks for one chunk of device bytes: the one place a pose is corrected
+/// (for the wire, and via `fixes` the log) and where a BX reply's raw tools are logged from.
+struct Visit<'a> {
+    corrector: Option<&'a Corrector>,
+    selection: &'a Selection,
+    fixes: &'a mut Fixes,
+    raw: &'a mut RecordBuilder,
+}
+
+impl ToolVisitor for Visit<'_> {
+    fn correct(&mut self, handle: u8, indicator: f64, q: &mut [f64; 4], t: &mut [f64; 3]) -> bool {
+        let Some(c) = self.corrector else {
+            return false;
+        };
+        let outcome = correct_tool(c, self.selection, handle, indicator, q, t);
+        self.fixes.push(handle, outcome, *q, *t);
+        outcome.moves_pose()
+    }
+
+    #[inline]
+    fn bx_handle(&mut self, handle: &BxHandle) {
+        self.raw.push(bx_tool(handle));
     }
 }
 

@@ -201,6 +201,7 @@ impl FrameRecord {
     }
 
     /// Appends a tool; an error (and no change) when the record is full.
+    #[inline]
     pub fn push(&mut self, tool: ToolSample) -> crate::Result<()> {
         let slot = self
             .tools

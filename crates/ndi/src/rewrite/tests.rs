@@ -606,3 +606,89 @@ proptest! {
         }
     }
 }
+
+/// Records what the rewriter hands a [`ToolVisitor`]: the BX handles in order and how many
+/// poses it was asked to correct (shifting them when `shift` is set).
+#[derive(Default)]
+struct Seen {
+    handles: Vec<BxHandle>,
+    corrected: usize,
+    shift: bool,
+}
+
+impl ToolVisitor for Seen {
+    fn correct(&mut self, h: u8, ind: f64, q: &mut [f64; 4], t: &mut [f64; 3]) -> bool {
+        self.corrected += 1;
+        self.shift && shift(h, ind, q, t)
+    }
+    fn bx_handle(&mut self, handle: &BxHandle) {
+        self.handles.push(*handle);
+    }
+}
+
+/// The handles' wire bytes (NaN poses compare by their bits).
+fn handle_bytes(handles: &[BxHandle]) -> Vec<u8> {
+    let mut out = Vec::new();
+    let r = BxReply {
+        handles: handles.to_vec(),
+        system_status: 0,
+    };
+    r.encode_body(&mut out).unwrap();
+    out
+}
+
+proptest! {
+    /// The rewriter's parse is the BX decoder of the proxy's log: holding (with or without a
+    /// correction) or observing, cut anywhere, it hands over the handles `visit_body` decodes
+    /// from the same body (the poses as they came) and says the body decoded exactly when
+    /// `visit_body` does, for valid replies and for bodies edited anywhere (their CRC refitted).
+    /// Observing, the bytes go out as they come and nothing is corrected.
+    #[test]
+    fn the_handles_seen_are_the_decoders(
+        r in bx_reply(),
+        edits in proptest::collection::vec((any::<usize>(), any::<u8>()), 0..3),
+        cuts in proptest::collection::vec(0usize..400, 0..6),
+    ) {
+        let mut input = r.to_bytes().unwrap();
+        let n = input.len() - HEADER_LEN - 2;
+        for &(i, v) in &edits {
+            input[HEADER_LEN + i % n] = v;
+        }
+        let crc = crc16(&input[HEADER_LEN..HEADER_LEN + n]).to_le_bytes();
+        input[HEADER_LEN + n..].copy_from_slice(&crc);
+        let mut decoded = Vec::new();
+        let ok = crate::codec::bx::visit_body(&input[HEADER_LEN..HEADER_LEN + n], |h| {
+            decoded.push(h);
+        })
+        .is_ok();
+        let mut cuts: Vec<usize> = cuts.iter().map(|&c| c.min(input.len())).collect();
+        cuts.sort_unstable();
+        for (observe, shifting) in [(false, false), (false, true), (true, true)] {
+            let mut rw = PoseRewriter::new();
+            if observe {
+                rw.observe(RewriteFormat::Bx);
+            } else {
+                rw.start(RewriteFormat::Bx);
+            }
+            let mut seen = Seen { shift: shifting, ..Seen::default() };
+            let mut out = Vec::new();
+            let mut buf = vec![0u8; input.len() + MAX_HELD];
+            let mut last = 0;
+            for c in cuts.iter().copied().chain([input.len()]) {
+                let k = rw.push(&input[last..c], &mut buf, &mut seen).unwrap();
+                prop_assert!(!observe || k == c - last, "observing holds nothing");
+                out.extend_from_slice(&buf[..k]);
+                last = c;
+            }
+            prop_assert!(rw.is_complete() && rw.crc_ok());
+            prop_assert_eq!(rw.bx_decoded(), ok);
+            if ok {
+                prop_assert_eq!(handle_bytes(&seen.handles), handle_bytes(&decoded));
+            }
+            if observe {
+                prop_assert_eq!(&out, &input);
+                prop_assert_eq!(seen.corrected, 0);
+            }
+        }
+    }
+}

@@ -788,6 +788,13 @@ fn held_bytes_of_a_reply_cut_short_go_out_when_the_device_goes_quiet() {
     r.on_device_bytes(&reply[20..], Instant::now(), &mut io)
         .unwrap();
     assert_eq!(io.client, reply);
+    // And is logged: its raw record as decoded.
+    assert_eq!(io.frames.len(), 1, "logged");
+    let (raw, _) = crate::records::bx_record(
+        io.frames[0].0.log_time,
+        &BxReply::decode(&reply).unwrap().handles,
+    );
+    assert_eq!(io.frames[0].0, raw);
 }
 
 /// The client closes in the middle of a reply and a new one opens: the old reply's held bytes
