@@ -140,12 +140,42 @@ impl SafetyBound {
         }
     }
 
-    /// Whether a predicted error `[e; r]` (mm, rad) lies within the bound.
+    /// Whether a predicted error `[e; r]` (mm, rad) lies within the bound: `|e| ≤ position_mm`
+    /// and `|r|` in degrees `≤ orientation_deg`, exactly as those norms compare; their square roots
+    /// are taken only for a norm within a relative 10⁻⁹ of its bound ([`norm_within`]).
+    #[inline]
     pub fn allows(&self, pred: &[f64; 6]) -> bool {
-        let e = Vector3::new(pred[0], pred[1], pred[2]).norm();
-        let r = Vector3::new(pred[3], pred[4], pred[5]).norm().to_degrees();
-        e <= self.position_mm && r <= self.orientation_deg
+        let e2 = pred[0] * pred[0] + pred[1] * pred[1] + pred[2] * pred[2];
+        let r2 = pred[3] * pred[3] + pred[4] * pred[4] + pred[5] * pred[5];
+        norm_within(e2, self.position_mm, self.position_mm, |e| e)
+            && norm_within(
+                r2,
+                self.orientation_deg,
+                self.orientation_deg.to_radians(),
+                f64::to_degrees,
+            )
     }
+}
+
+/// Whether `unit(√n2) ≤ b`, with the bits of that comparison, for a squared norm `n2`: `b_own`
+/// is `b` in the norm's own unit (`unit` the conversion to `b`'s: the identity or
+/// `to_degrees`, monotone and within a few units in the last place of a multiplication by
+/// `b / b_own`). Far from the bound (`n2` beyond a relative 10⁻⁹ of `b_own²`, which rounding
+/// cannot cross) the squares decide; near it, or for a bound whose square is not a normal
+/// number (negative, NaN, tiny, overflowing), the square root is taken and compared.
+#[inline]
+fn norm_within(n2: f64, b: f64, b_own: f64, unit: impl Fn(f64) -> f64) -> bool {
+    const MARGIN: f64 = 1e-9;
+    let b2 = b_own * b_own;
+    if b_own >= 0.0 && b2.is_normal() {
+        if n2 < b2 * (1.0 - MARGIN) {
+            return true;
+        }
+        if n2 > b2 * (1.0 + MARGIN) {
+            return false;
+        }
+    }
+    unit(n2.sqrt()) <= b
 }
 
 /// The nearest-rank `pct` percentile of `v` (reordered); 0 when empty.
@@ -238,11 +268,12 @@ impl Corrector {
         p: &Point3<f64>,
         rotation: &UnitQuaternion<f64>,
     ) -> Result<([f64; 6], Outcome), Outcome> {
-        if !p.iter().all(|v| v.is_finite()) {
+        // Inside the box is finite (a NaN or infinite coordinate is never inside).
+        let inside = self.model.bounds().contains(p);
+        if !inside && !p.iter().all(|v| v.is_finite()) {
             return Err(Outcome::Invalid);
         }
         let taper = !self.edge_taper_mm.is_nan() && self.edge_taper_mm > 0.0;
-        let inside = self.model.bounds().contains(p);
         let edge = if inside || self.clamp_outside {
             1.0
         } else if taper {
@@ -846,6 +877,71 @@ mod tests {
         assert!((b.position_mm - (1.5 * q + 1.0)).abs() < 1e-12);
         assert!(b.allows(&[q, 0.0, 0.0, 0.0, 0.0, 0.0]));
         assert!(!b.allows(&[2.0 * q + 1.0, 0.0, 0.0, 0.0, 0.0, 0.0]));
+    }
+
+    /// `allows` by squared norms gives the bits of the square-root comparison it replaced, at
+    /// and around the bound (a few units in the last place either side), far from it, and for
+    /// bounds that are zero, tiny, huge, negative, infinite or NaN.
+    #[test]
+    fn allows_compares_as_the_norms_do() {
+        let reference = |b: &SafetyBound, p: &[f64; 6]| {
+            let e = Vector3::new(p[0], p[1], p[2]).norm();
+            let r = Vector3::new(p[3], p[4], p[5]).norm().to_degrees();
+            e <= b.position_mm && r <= b.orientation_deg
+        };
+        let mut checked = 0;
+        for bound in [
+            0.0,
+            1e-160,
+            1e-3,
+            0.7,
+            2.5,
+            3.3,
+            17.0,
+            1e160,
+            -1.0,
+            f64::INFINITY,
+            f64::NAN,
+        ] {
+            let b = SafetyBound {
+                position_mm: bound,
+                orientation_deg: bound,
+            };
+            let rad = bound.to_radians();
+            for dir in [
+                [1.0, 0.0, 0.0],
+                [0.6, 0.8, 0.0],
+                [0.3, -0.5, 0.812_403_840_463_596],
+            ] {
+                for k in -40i64..=40 {
+                    let f = 1.0 + k as f64 * f64::EPSILON / 4.0;
+                    for (m, other) in [(bound, 0.0), (rad, 0.0), (0.0, rad), (bound, rad)] {
+                        for scale in [f, 0.5 * f, 2.0 * f, 1.0e-3, 1e3] {
+                            let v = m * scale;
+                            let w = other * scale;
+                            let p = [
+                                v * dir[0],
+                                v * dir[1],
+                                v * dir[2],
+                                w * dir[2],
+                                w * dir[0],
+                                w * dir[1],
+                            ];
+                            assert_eq!(b.allows(&p), reference(&b, &p), "{bound} {p:?}");
+                            checked += 1;
+                        }
+                    }
+                }
+            }
+        }
+        for p in [[f64::NAN; 6], [f64::INFINITY; 6], [0.0; 6]] {
+            let b = SafetyBound {
+                position_mm: 3.0,
+                orientation_deg: 2.0,
+            };
+            assert_eq!(b.allows(&p), reference(&b, &p));
+        }
+        assert!(checked > 10_000);
     }
 
     #[test]

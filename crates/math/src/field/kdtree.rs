@@ -187,6 +187,41 @@ pub struct KdTreeModel {
     bounds: Aabb,
     options: KdTreeOptions,
     nodes: Vec<KdNode>,
+    /// The nodes as the descent reads them, same indices ([`Step`]), derived from `nodes`.
+    steps: Box<[Step]>,
+}
+
+/// One node of the tree for the descent (24 bytes, where a [`KdNode`] takes 248: the splits of
+/// a tree of a few hundred nodes stay in the first-level cache): a split's coordinate, axis and
+/// children, or a leaf (`axis` [`Step::LEAF`]), whose `left` is its own index in `nodes`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Step {
+    value: f64,
+    axis: u32,
+    left: u32,
+    right: u32,
+}
+
+impl Step {
+    /// The `axis` of a leaf.
+    const LEAF: u32 = u32::MAX;
+
+    fn of(i: usize, node: &KdNode) -> Step {
+        match node {
+            KdNode::Split(s) => Step {
+                value: s.value,
+                axis: u32::from(s.axis),
+                left: s.left,
+                right: s.right,
+            },
+            KdNode::Leaf(_) => Step {
+                value: 0.0,
+                axis: Step::LEAF,
+                left: u32::try_from(i).unwrap_or(u32::MAX),
+                right: 0,
+            },
+        }
+    }
 }
 
 #[derive(Serialize, Deserialize)]
@@ -252,10 +287,16 @@ impl KdTreeModel {
                 }
             }
         }
+        let steps = nodes
+            .iter()
+            .enumerate()
+            .map(|(i, n)| Step::of(i, n))
+            .collect();
         Ok(KdTreeModel {
             bounds,
             options,
             nodes,
+            steps,
         })
     }
 
@@ -323,19 +364,22 @@ impl ErrorField for KdTreeModel {
     fn eval_unbounded(&self, p: &Point3<f64>) -> [f64; 6] {
         let mut i = 0usize;
         // Children have larger indices than parents, so at most `len` steps.
-        for _ in 0..self.nodes.len() {
-            match self.nodes.get(i) {
-                Some(KdNode::Split(s)) => {
-                    let c = p.coords.get(s.axis as usize).copied().unwrap_or(f64::NAN);
-                    i = if c < s.value {
-                        s.left as usize
-                    } else {
-                        s.right as usize
-                    };
-                }
-                Some(KdNode::Leaf(l)) => return l.eval(p),
-                None => break,
+        for _ in 0..self.steps.len() {
+            let Some(s) = self.steps.get(i) else {
+                break;
+            };
+            if s.axis == Step::LEAF {
+                return match self.nodes.get(s.left as usize) {
+                    Some(KdNode::Leaf(l)) => l.eval(p),
+                    _ => [0.0; 6],
+                };
             }
+            let c = p.coords.get(s.axis as usize).copied().unwrap_or(f64::NAN);
+            i = if c < s.value {
+                s.left as usize
+            } else {
+                s.right as usize
+            };
         }
         [0.0; 6]
     }
@@ -606,6 +650,51 @@ mod tests {
             -2e-4 * p.x,
             1e-5 * a * p.y,
         ]
+    }
+
+    /// The descent over the compact steps reaches the leaf the nodes themselves lead to (the
+    /// descent they replaced, kept here as the reference): the same bits at points inside, on
+    /// the splits, outside the box and not finite.
+    #[test]
+    fn the_steps_descend_as_the_nodes_do() {
+        fn by_nodes(m: &KdTreeModel, p: &Point3<f64>) -> [f64; 6] {
+            let mut i = 0usize;
+            for _ in 0..m.nodes.len() {
+                match m.nodes.get(i) {
+                    Some(KdNode::Split(s)) => {
+                        let c = p.coords.get(s.axis as usize).copied().unwrap_or(f64::NAN);
+                        i = if c < s.value {
+                            s.left as usize
+                        } else {
+                            s.right as usize
+                        };
+                    }
+                    Some(KdNode::Leaf(l)) => return l.eval(p),
+                    None => break,
+                }
+            }
+            [0.0; 6]
+        }
+        let s = samples(3000, 5, 0.02, piecewise);
+        let m = KdTreeModel::fit(&KdTreeOptions::default(), &s).unwrap();
+        assert!(m.leaf_count() > 8);
+        let mut points: Vec<Point3<f64>> = s.iter().map(|s| s.p).collect();
+        for n in m.nodes() {
+            if let KdNode::Split(sp) = n {
+                let mut p = s[0].p;
+                p[sp.axis as usize] = sp.value;
+                points.push(p);
+            }
+        }
+        points.extend([
+            Point3::new(1e4, -1e4, 0.0),
+            Point3::new(f64::NAN, 0.0, -200.0),
+            Point3::new(0.0, f64::INFINITY, -200.0),
+        ]);
+        for p in &points {
+            let (a, b) = (m.eval_unbounded(p), by_nodes(&m, p));
+            assert_eq!(a.map(f64::to_bits), b.map(f64::to_bits), "{p:?}");
+        }
     }
 
     #[test]
