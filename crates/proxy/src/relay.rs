@@ -681,6 +681,7 @@ struct Visit<'a> {
 }
 
 impl ToolVisitor for Visit<'_> {
+    #[inline]
     fn correct(&mut self, handle: u8, indicator: f64, q: &mut [f64; 4], t: &mut [f64; 3]) -> bool {
         let Some(c) = self.corrector else {
             return false;
