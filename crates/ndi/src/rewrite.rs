@@ -678,15 +678,25 @@ impl PoseRewriter {
                     pos += m;
                     if k == m {
                         // The tool's port status and frame, as they came, end it.
+                        // (A new value, not `tool` patched in place and read back at once.)
                         if let Some(&[a, b, c, d, e, f, g, h]) = body.get(pos - BX_AFTER_POSE..pos)
-                            && let HandleData::Valid {
-                                port_status, frame, ..
-                            }
-                            | HandleData::Missing { port_status, frame } = &mut self.tool.data
                         {
-                            *port_status = u32::from_le_bytes([a, b, c, d]);
-                            *frame = u32::from_le_bytes([e, f, g, h]);
-                            corrector.bx_handle(&self.tool);
+                            let port_status = u32::from_le_bytes([a, b, c, d]);
+                            let frame = u32::from_le_bytes([e, f, g, h]);
+                            let data = match self.tool.data {
+                                HandleData::Valid { q, t, rms, .. } => HandleData::Valid {
+                                    q,
+                                    t,
+                                    rms,
+                                    port_status,
+                                    frame,
+                                },
+                                _ => HandleData::Missing { port_status, frame },
+                            };
+                            corrector.bx_handle(&BxHandle {
+                                handle: self.tool.handle,
+                                data,
+                            });
                         }
                         next_handle(left)
                     } else {
