@@ -142,7 +142,7 @@ impl SafetyBound {
 
     /// Whether a predicted error `[e; r]` (mm, rad) lies within the bound: `|e| ≤ position_mm`
     /// and `|r|` in degrees `≤ orientation_deg`, exactly as those norms compare; their square roots
-    /// are taken only for a norm within a relative 10⁻⁹ of its bound ([`norm_within`]).
+    /// are taken only for a norm within a relative 10⁻⁹ of its bound (`norm_within`).
     #[inline]
     pub fn allows(&self, pred: &[f64; 6]) -> bool {
         let e2 = pred[0] * pred[0] + pred[1] * pred[1] + pred[2] * pred[2];
