@@ -22,7 +22,7 @@
 
 use nalgebra::{UnitQuaternion, Vector3, Vector6};
 
-use crate::registration::PosePair;
+use crate::registration::{PosePair, rotation_log};
 use crate::{Pose, Stamped};
 
 /// The longest reference gap interpolated across by default: 0.5 s (`interfaces.md`, `emcal fit`).
@@ -207,14 +207,16 @@ fn interpolate_between(
             q = -q;
         }
         let rel = UnitQuaternion::new_unchecked(q);
-        let near_half_turn = std::f64::consts::PI - rel.angle() < 1e-9;
+        // (The angle only when the rotation passes a quarter turn, `w < |v|`: a half turn
+        // cannot be nearer.)
+        let near_half_turn = q.w < q.imag().norm() && std::f64::consts::PI - rel.angle() < 1e-9;
         if near_half_turn {
             if j == i {
                 return None;
             }
             continue;
         }
-        let v = rel.scaled_axis();
+        let v = rotation_log(&rel);
         let p = s.pose.translation.vector;
         let u = (s.t_ns - lo.t_ns) as f64 / d as f64;
         if let Some(slot) = nodes.get_mut(n) {

@@ -360,23 +360,47 @@ pub fn position_residual(f_a: &Pose, f_b: &Pose, pair: &PosePair) -> Vector3<f64
 
 /// Residual statistics \[30-31\] of a registration on some pairs. Empty input gives `n = 0` and zeros.
 pub fn residual_stats(f_a: &Pose, f_b: &Pose, pairs: &[PosePair]) -> ResidualStats {
-    let mut sum_abs = Vector3::zeros();
-    let mut sum_sq = 0.0;
-    let mut max: f64 = 0.0;
+    let f_a_inv = f_a.inverse();
+    let mut sums = StatSums::default();
     for pair in pairs {
-        let e = position_residual(f_a, f_b, pair);
-        sum_abs += e.abs();
-        sum_sq += e.norm_squared();
-        max = max.max(e.norm());
+        sums.add(
+            &(pair.em.translation.vector - (f_a_inv * pair.reference * f_b).translation.vector),
+        );
     }
-    let n = pairs.len();
-    let d = n.max(1) as f64;
-    ResidualStats {
-        mean_abs_mm: [sum_abs.x / d, sum_abs.y / d, sum_abs.z / d],
-        rms_mm: (sum_sq / d).sqrt(),
-        max_mm: max,
-        n,
+    sums.stats(pairs.len())
+}
+
+/// The running sums of [`ResidualStats`] over position residuals.
+#[derive(Default)]
+struct StatSums {
+    sum_abs: Vector3<f64>,
+    sum_sq: f64,
+    max: f64,
+}
+
+impl StatSums {
+    /// Adds one position residual.
+    fn add(&mut self, e: &Vector3<f64>) {
+        self.sum_abs += e.abs();
+        self.sum_sq += e.norm_squared();
+        self.max = self.max.max(e.norm());
     }
+
+    /// The statistics of `n` residuals added.
+    fn stats(&self, n: usize) -> ResidualStats {
+        let d = n.max(1) as f64;
+        ResidualStats {
+            mean_abs_mm: [self.sum_abs.x / d, self.sum_abs.y / d, self.sum_abs.z / d],
+            rms_mm: (self.sum_sq / d).sqrt(),
+            max_mm: self.max,
+            n,
+        }
+    }
+}
+
+/// The residual statistics of a registration not yet [`finish`]ed (which fills them).
+fn unfinished_stats(n: usize) -> ResidualStats {
+    StatSums::default().stats(n)
 }
 
 /// Registers the EM tracker to the reference: estimates `F_A` and `F_B` from pose pairs
@@ -396,7 +420,7 @@ pub fn register(pairs: &[PosePair], options: &RegistrationOptions) -> Result<Reg
     let mut reg = Registration {
         f_a,
         f_b,
-        residual: residual_stats(&f_a, &f_b, pairs),
+        residual: unfinished_stats(pairs.len()),
         orientation_residual_deg: 0.0,
         initial_iterations,
         refine_iterations: 0,
@@ -496,7 +520,7 @@ fn checked_start(
     Ok(Registration {
         f_a: *f_a,
         f_b: *f_b,
-        residual: residual_stats(f_a, f_b, pairs),
+        residual: unfinished_stats(pairs.len()),
         orientation_residual_deg: 0.0,
         initial_iterations: 0,
         refine_iterations: 0,
@@ -578,18 +602,23 @@ pub(crate) fn refine_huber(
             value: mm_per_rad.min(delta_mm),
         });
     }
-    let weights_of = |reg: &Registration| -> Vec<f64> {
-        combined_residuals(&reg.f_a, &reg.f_b, pairs, mm_per_rad, reg.sensor)
-            .into_iter()
-            .map(|d| if d <= delta_mm { 1.0 } else { delta_mm / d })
+    // The combined residuals at the current solution: the weights, and after the last round the
+    // cost (one evaluation per solution).
+    let residuals_of =
+        |reg: &Registration| combined_residuals(&reg.f_a, &reg.f_b, pairs, mm_per_rad, reg.sensor);
+    let weights_of = |d: &[f64]| -> Vec<f64> {
+        d.iter()
+            .map(|&d| if d <= delta_mm { 1.0 } else { delta_mm / d })
             .collect()
     };
-    let mut weights = weights_of(&reg);
+    let mut d = residuals_of(&reg);
+    let mut weights = weights_of(&d);
     for round in 0..rounds.max(1) {
         reg.robust_rounds += 1;
         reg.refine_iterations +=
             levenberg_marquardt(pairs, &mut reg, &weights, 1.0, 1.0 / mm_per_rad, options);
-        let new_weights = weights_of(&reg);
+        d = residuals_of(&reg);
+        let new_weights = weights_of(&d);
         let change = max_change(&new_weights, &weights);
         weights = new_weights;
         if round > 0 && change < 1e-4 {
@@ -597,11 +626,7 @@ pub(crate) fn refine_huber(
         }
     }
     let n = pairs.len().max(1) as f64;
-    let cost = combined_residuals(&reg.f_a, &reg.f_b, pairs, mm_per_rad, reg.sensor)
-        .into_iter()
-        .map(|d| huber_cost(d, delta_mm))
-        .sum::<f64>()
-        / n;
+    let cost = d.iter().map(|&d| huber_cost(d, delta_mm)).sum::<f64>() / n;
     reg.weights = weights;
     Ok((finish(pairs, reg), cost))
 }
@@ -611,17 +636,19 @@ fn finish(pairs: &[PosePair], mut reg: Registration) -> Registration {
     if reg.sensor == SensorKind::FiveDof {
         reg.f_b = five_dof::axis_convention(&reg.f_b);
     }
-    reg.residual = residual_stats(&reg.f_a, &reg.f_b, pairs);
+    let mut stats = StatSums::default();
     let mut sum_rot = 0.0;
     let mut sum_w = 0.0;
     let mut sum_wsq = 0.0;
     let f_a_inv = reg.f_a.inverse();
     for (pair, &w) in pairs.iter().zip(&reg.weights) {
         let (ep, er) = residuals_inv(&f_a_inv, &reg.f_b, pair, reg.sensor);
+        stats.add(&ep);
         sum_rot += er.norm();
         sum_w += w;
         sum_wsq += w * ep.norm_squared();
     }
+    reg.residual = stats.stats(pairs.len());
     reg.orientation_residual_deg = (sum_rot / pairs.len() as f64).to_degrees();
     reg.weighted_rms_mm = if sum_w > 0.0 {
         (sum_wsq / sum_w).sqrt()
@@ -922,16 +949,59 @@ fn residuals_inv(
     let truth = f_a_inv * pair.reference * f_b;
     let ep = pair.em.translation.vector - truth.translation.vector;
     let measured = five_dof::measured_rotation(sensor, &truth.rotation, &pair.em.rotation);
-    let er = (truth.rotation.inverse() * measured).scaled_axis();
+    let er = rotation_log(&(truth.rotation.inverse() * measured));
     (ep, er)
+}
+
+/// `|w|` above which [`rotation_log`] takes the series: then `x = |v|/|w| < 10⁻²`.
+const LOG_SERIES_MAX_RATIO: f64 = 1e-2;
+
+/// The rotation vector (`scaled_axis`, axis times angle in `[0, π]`) of a unit quaternion
+/// `q = (w, v)`: `sign(w)·v·2·atan(|v|/|w|)/|v|`. For the small rotations of residuals
+/// (`x = |v|/|w| < 10⁻²`, an angle below about 1.15°) `atan(x)/x` is its alternating series
+/// `1 − x²/3 + x⁴/5 − x⁶/7 + x⁸/9`, whose truncation error is below `x¹⁰/11 < 10⁻²¹` (relative),
+/// far under the rounding of an `f64`; larger rotations take `atan2`, as nalgebra's
+/// `scaled_axis` does.
+pub(crate) fn rotation_log(q: &UnitQuaternion<f64>) -> Vector3<f64> {
+    let w = q.w;
+    let v = if w >= 0.0 {
+        q.vector().into_owned()
+    } else {
+        -q.vector()
+    };
+    let aw = w.abs();
+    let s = v.norm();
+    if s == 0.0 {
+        return Vector3::zeros();
+    }
+    if s < LOG_SERIES_MAX_RATIO * aw {
+        let x = s / aw;
+        let x2 = x * x;
+        let series =
+            1.0 - x2 * (1.0 / 3.0 - x2 * (1.0 / 5.0 - x2 * (1.0 / 7.0 - x2 * (1.0 / 9.0))));
+        v * (2.0 * series / aw)
+    } else {
+        v * (2.0 * s.atan2(aw) / s)
+    }
+}
+
+/// The angle (radians) below which [`right_jacobian_inv`] takes [`right_jacobian_inv_series`].
+const JACOBIAN_SERIES_MAX_ANGLE: f64 = 0.05;
+
+/// `1/θ² − (1 + cos θ)/(2θ sin θ)` by its series `1/12 + θ²/720 + θ⁴/30240 + θ⁶/1209600`: below
+/// [`JACOBIAN_SERIES_MAX_ANGLE`] the first term left out, `θ⁸/47900160`, is under 10⁻¹⁷ of the
+/// value (less than an `f64`'s rounding; the closed form loses digits to cancellation there).
+fn right_jacobian_inv_series(theta: f64) -> f64 {
+    let t2 = theta * theta;
+    1.0 / 12.0 + t2 * (1.0 / 720.0 + t2 * (1.0 / 30240.0 + t2 * (1.0 / 1209600.0)))
 }
 
 /// Inverse of the right Jacobian of SO(3) at `phi`.
 fn right_jacobian_inv(phi: &Vector3<f64>) -> Matrix3<f64> {
     let theta = phi.norm();
     let s = skew(phi);
-    let coef = if theta < 1e-4 {
-        1.0 / 12.0 + theta * theta / 720.0
+    let coef = if theta < JACOBIAN_SERIES_MAX_ANGLE {
+        right_jacobian_inv_series(theta)
     } else {
         1.0 / (theta * theta) - (1.0 + theta.cos()) / (2.0 * theta * theta.sin())
     };
@@ -950,12 +1020,18 @@ fn median(values: &mut [f64]) -> f64 {
     if values.is_empty() {
         return 0.0;
     }
-    values.sort_by(f64::total_cmp);
+    // The order statistics by selection (those of a sort, in linear time).
     let n = values.len();
+    let (below, &mut upper, _) = values.select_nth_unstable_by(n / 2, f64::total_cmp);
     if n % 2 == 1 {
-        values[n / 2]
+        upper
     } else {
-        0.5 * (values[n / 2 - 1] + values[n / 2])
+        let lower = below
+            .iter()
+            .copied()
+            .max_by(f64::total_cmp)
+            .unwrap_or(upper);
+        0.5 * (lower + upper)
     }
 }
 
@@ -1053,6 +1129,50 @@ fn robust_weights(
     (weights, mp, mr)
 }
 
+/// The normal equations `JᵀWJ`, `JᵀWr` of the refinement by 3×3 blocks, for the parameters
+/// `[α, β, γ, δ]` (`R_A`, `p_A`, `R_B`, `p_B`): the blocks that are not zero by construction (the
+/// position residual does not depend on `R_B`, the orientation residual on neither translation).
+#[derive(Default)]
+struct NormalBlocks {
+    h00: Matrix3<f64>,
+    h03: Matrix3<f64>,
+    h06: Matrix3<f64>,
+    h09: Matrix3<f64>,
+    h33: Matrix3<f64>,
+    h39: Matrix3<f64>,
+    h66: Matrix3<f64>,
+    h99: Matrix3<f64>,
+    g: [Vector3<f64>; 4],
+}
+
+impl NormalBlocks {
+    /// The symmetric 12×12 matrix (the upper blocks, mirrored; the others zero) and the gradient.
+    fn fill(&self, h: &mut Mat12, g: &mut Vec12) {
+        let upper = [
+            (0, 0, &self.h00),
+            (0, 3, &self.h03),
+            (0, 6, &self.h06),
+            (0, 9, &self.h09),
+            (3, 3, &self.h33),
+            (3, 9, &self.h39),
+            (6, 6, &self.h66),
+            (9, 9, &self.h99),
+        ];
+        for (r0, c0, m) in upper {
+            h.fixed_view_mut::<3, 3>(r0, c0).copy_from(m);
+        }
+        // The lower triangle from the upper one (exactly symmetric).
+        for i in 0..12 {
+            for j in 0..i {
+                h[(i, j)] = h[(j, i)];
+            }
+        }
+        for (k, gk) in self.g.iter().enumerate() {
+            g.fixed_rows_mut::<3>(3 * k).copy_from(gk);
+        }
+    }
+}
+
 /// Levenberg-Marquardt on the weighted cost; returns the iterations run.
 fn levenberg_marquardt(
     pairs: &[PosePair],
@@ -1069,6 +1189,7 @@ fn levenberg_marquardt(
         iterations += 1;
         let mut h = Mat12::zeros();
         let mut g = Vec12::zeros();
+        let mut acc = NormalBlocks::default();
         let ra_t = reg
             .f_a
             .rotation
@@ -1091,47 +1212,35 @@ fn levenberg_marquardt(
             let measured = five_dof::measured_rotation(reg.sensor, &truth_rot, &pair.em.rotation);
             let rm_t = measured.to_rotation_matrix().into_inner().transpose();
             let e_rot = truth_rot.inverse() * measured;
-            let er = e_rot.scaled_axis();
+            let er = rotation_log(&e_rot);
             let jinv = right_jacobian_inv(&er);
             let e_t = e_rot.to_rotation_matrix().into_inner().transpose();
-            // Rows of the 6×12 Jacobian as plain arrays (cheap in unoptimised builds too).
-            let mut jac = [[0.0f64; 12]; 6];
-            let blocks: [(usize, usize, Matrix3<f64>); 5] = [
-                (0, 0, -skew(&u)),
-                (0, 3, ra_t),
-                (0, 9, -(ra_t * rot)),
-                (3, 0, jinv * rm_t),
-                (3, 6, -(jinv * e_t)),
-            ];
-            for (r0, c0, m) in blocks {
-                for i in 0..3 {
-                    for j in 0..3 {
-                        jac[r0 + i][c0 + j] = m[(i, j)];
-                    }
-                }
-            }
-            let res = [ep.x, ep.y, ep.z, er.x, er.y, er.z];
+            // The Jacobian's blocks that are not zero by construction: the position rows depend
+            // on `R_A` (α), `p_A` (β), `p_B` (δ), the orientation rows on `R_A` and `R_B` (γ).
+            let a0 = -skew(&u);
+            let a3 = ra_t;
+            let a9 = -(ra_t * rot);
+            let b0 = jinv * rm_t;
+            let b6 = -(jinv * e_t);
             let cp = wk / (sp * sp);
             let cr = wk / (sr * sr);
-            for (r, row) in jac.iter().enumerate() {
-                let c = if r < 3 { cp } else { cr };
-                for i in 0..12 {
-                    if row[i] == 0.0 {
-                        continue;
-                    }
-                    let ci = c * row[i];
-                    g[i] += ci * res[r];
-                    for j in i..12 {
-                        h[(i, j)] += ci * row[j];
-                    }
-                }
-            }
+            let (wp, wr) = (cp * ep, cr * er);
+            let (a0t, a3t, a9t) = (a0.transpose(), a3.transpose(), a9.transpose());
+            let (b0t, b6t) = (b0.transpose(), b6.transpose());
+            acc.g[0] += a0t * wp + b0t * wr;
+            acc.g[1] += a3t * wp;
+            acc.g[2] += b6t * wr;
+            acc.g[3] += a9t * wp;
+            acc.h00 += cp * (a0t * a0) + cr * (b0t * b0);
+            acc.h03 += cp * (a0t * a3);
+            acc.h06 += cr * (b0t * b6);
+            acc.h09 += cp * (a0t * a9);
+            acc.h33 += cp * (a3t * a3);
+            acc.h39 += cp * (a3t * a9);
+            acc.h66 += cr * (b6t * b6);
+            acc.h99 += cp * (a9t * a9);
         }
-        for i in 0..12 {
-            for j in 0..i {
-                h[(i, j)] = h[(j, i)];
-            }
-        }
+        acc.fill(&mut h, &mut g);
         if options.hold_f_a {
             // F_A's six parameters out of the step: zero gradient, identity rows and columns.
             for i in 0..6 {
@@ -1353,6 +1462,48 @@ mod tests {
         assert!((s.mean_abs_mm[2] - 2.0).abs() < 1e-9);
         assert!((s.rms_mm - 5f64.sqrt()).abs() < 1e-9);
         assert_eq!(s.n, 10);
+    }
+
+    /// The series branch of `rotation_log` (small angles) and its `atan2` branch agree with
+    /// nalgebra's `scaled_axis` to a few units in the last place, for either sign of `w`.
+    #[test]
+    fn rotation_log_equals_scaled_axis() {
+        assert_eq!(rotation_log(&UnitQuaternion::identity()), Vector3::zeros());
+        for k in 0..400 {
+            // Angles from 1e-9 rad to 3.1 rad, log-spaced, across the series' limit (~0.02 rad).
+            let angle = 1e-9 * (3.1e9f64).powf(k as f64 / 399.0);
+            let f = k as f64;
+            let axis = Vector3::new(
+                (0.7 * f).sin(),
+                (1.3 * f + 0.4).cos(),
+                (0.3 * f).sin() + 0.5,
+            );
+            let q = UnitQuaternion::from_scaled_axis(axis.normalize() * angle);
+            let flipped = UnitQuaternion::new_unchecked(-q.into_inner());
+            for q in [q, flipped] {
+                let expect = q.scaled_axis();
+                let got = rotation_log(&q);
+                assert!(
+                    (got - expect).norm() <= 4.0 * f64::EPSILON * expect.norm(),
+                    "angle {angle}: {got:?} vs {expect:?}"
+                );
+            }
+        }
+    }
+
+    /// The series of the Jacobian's coefficient agrees with the closed form where the closed
+    /// form is still accurate, up to the series' limit.
+    #[test]
+    fn right_jacobian_series_matches_closed_form() {
+        for k in 0..=100 {
+            let theta = 0.02 + 0.03 * k as f64 / 100.0;
+            let closed = 1.0 / (theta * theta) - (1.0 + theta.cos()) / (2.0 * theta * theta.sin());
+            let series = right_jacobian_inv_series(theta);
+            assert!(
+                (series - closed).abs() < 1e-11 * closed,
+                "theta {theta}: {series} vs {closed}"
+            );
+        }
     }
 
     #[test]
