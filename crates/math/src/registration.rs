@@ -541,12 +541,31 @@ pub(crate) fn combined_residuals(
     mm_per_rad: f64,
     sensor: SensorKind,
 ) -> Vec<f64> {
+    combined_of(&residual_squares(f_a, f_b, pairs, sensor), mm_per_rad)
+}
+
+/// [`combined_residuals`] from the pairs' [`residual_squares`].
+fn combined_of(squares: &[[f64; 2]], mm_per_rad: f64) -> Vec<f64> {
+    squares
+        .iter()
+        .map(|s| (s[0] + mm_per_rad * mm_per_rad * s[1]).sqrt())
+        .collect()
+}
+
+/// `[|e_p|², |e_r|²]` of every pair (position and orientation residuals of [`residuals_inv`]):
+/// one pass gives the robust weights or the combined residuals and the cost at the same solution.
+fn residual_squares(
+    f_a: &Pose,
+    f_b: &Pose,
+    pairs: &[PosePair],
+    sensor: SensorKind,
+) -> Vec<[f64; 2]> {
     let f_a_inv = f_a.inverse();
     pairs
         .iter()
         .map(|pair| {
             let (ep, er) = residuals_inv(&f_a_inv, f_b, pair, sensor);
-            (ep.norm_squared() + mm_per_rad * mm_per_rad * er.norm_squared()).sqrt()
+            [ep.norm_squared(), er.norm_squared()]
         })
         .collect()
 }
@@ -604,20 +623,23 @@ pub(crate) fn refine_huber(
     }
     // The combined residuals at the current solution: the weights, and after the last round the
     // cost (one evaluation per solution).
-    let residuals_of =
-        |reg: &Registration| combined_residuals(&reg.f_a, &reg.f_b, pairs, mm_per_rad, reg.sensor);
+    let squares_of = |reg: &Registration| residual_squares(&reg.f_a, &reg.f_b, pairs, reg.sensor);
     let weights_of = |d: &[f64]| -> Vec<f64> {
         d.iter()
             .map(|&d| if d <= delta_mm { 1.0 } else { delta_mm / d })
             .collect()
     };
-    let mut d = residuals_of(&reg);
+    let mut squares = squares_of(&reg);
+    let mut d = combined_of(&squares, mm_per_rad);
     let mut weights = weights_of(&d);
     for round in 0..rounds.max(1) {
         reg.robust_rounds += 1;
+        let (sp, sr) = (1.0, 1.0 / mm_per_rad);
+        let current = cost_of(&squares, &weights, sp, sr);
         reg.refine_iterations +=
-            levenberg_marquardt(pairs, &mut reg, &weights, 1.0, 1.0 / mm_per_rad, options);
-        d = residuals_of(&reg);
+            levenberg_marquardt(pairs, &mut reg, &weights, sp, sr, current, options);
+        squares = squares_of(&reg);
+        d = combined_of(&squares, mm_per_rad);
         let new_weights = weights_of(&d);
         let change = max_change(&new_weights, &weights);
         weights = new_weights;
@@ -1038,6 +1060,21 @@ fn median(values: &mut [f64]) -> f64 {
 type Mat12 = SMatrix<f64, 12, 12>;
 type Vec12 = SVector<f64, 12>;
 
+/// One pair's term `w (|e_p|²/σ_p² + |e_r|²/σ_r²)` of the cost, from `[|e_p|², |e_r|²]`.
+fn cost_term(wk: f64, squares: [f64; 2], sp: f64, sr: f64) -> f64 {
+    wk * (squares[0] / (sp * sp) + squares[1] / (sr * sr))
+}
+
+/// [`cost`] from the pairs' [`residual_squares`] at the solution.
+fn cost_of(squares: &[[f64; 2]], w: &[f64], sp: f64, sr: f64) -> f64 {
+    squares
+        .iter()
+        .zip(w)
+        .filter(|(_, wk)| **wk > 0.0)
+        .map(|(s, &wk)| cost_term(wk, *s, sp, sr))
+        .sum()
+}
+
 /// Weighted cost `Σ w (|e_p|²/σ_p² + |e_r|²/σ_r²)`.
 fn cost(
     reg: &Registration,
@@ -1055,7 +1092,7 @@ fn cost(
         .filter(|(_, wk)| **wk > 0.0)
         .map(|(pair, &wk)| {
             let (ep, er) = residuals_inv(&f_a_inv, f_b, pair, reg.sensor);
-            wk * (ep.norm_squared() / (sp * sp) + er.norm_squared() / (sr * sr))
+            cost_term(wk, [ep.norm_squared(), er.norm_squared()], sp, sr)
         })
         .sum()
 }
@@ -1085,7 +1122,7 @@ fn refine(pairs: &[PosePair], reg: &mut Registration, options: &RegistrationOpti
     let mut weights = vec![1.0; pairs.len()];
     for _ in 0..rounds {
         reg.robust_rounds += 1;
-        let (new_weights, mp, mr) = robust_weights(pairs, reg, options.robust);
+        let (new_weights, mp, mr, squares) = robust_weights(pairs, reg, options.robust);
         let sp = mp;
         let sr = match options.orientation_weight_mm_per_rad {
             Some(wmm) => sp / wmm,
@@ -1096,7 +1133,9 @@ fn refine(pairs: &[PosePair], reg: &mut Registration, options: &RegistrationOpti
         if reg.robust_rounds > 1 && change < 1e-3 {
             break;
         }
-        reg.refine_iterations += levenberg_marquardt(pairs, reg, &weights, sp, sr, options);
+        let current = cost_of(&squares, &weights, sp, sr);
+        reg.refine_iterations +=
+            levenberg_marquardt(pairs, reg, &weights, sp, sr, current, options);
     }
     // The reported weights belong to the final solution.
     reg.weights = robust_weights(pairs, reg, options.robust).0;
@@ -1105,20 +1144,14 @@ fn refine(pairs: &[PosePair], reg: &mut Registration, options: &RegistrationOpti
 /// Robust weights of every pair at the current solution, with the robust scales: the median
 /// position and orientation residual norms (floored so that noise-free data stays finite). A pair's
 /// normalised residual is `z = √(((|e_p|/m_p)² + (|e_r|/m_r)²)/2)`, so a typical good pair has
-/// `z ≈ 1`.
+/// `z ≈ 1`. Also the pairs' [`residual_squares`] (the cost at the solution follows from them).
 fn robust_weights(
     pairs: &[PosePair],
     reg: &Registration,
     loss: RobustLoss,
-) -> (Vec<f64>, f64, f64) {
-    let f_a_inv = reg.f_a.inverse();
-    let (np, nr): (Vec<f64>, Vec<f64>) = pairs
-        .iter()
-        .map(|pair| {
-            let (ep, er) = residuals_inv(&f_a_inv, &reg.f_b, pair, reg.sensor);
-            (ep.norm(), er.norm())
-        })
-        .unzip();
+) -> (Vec<f64>, f64, f64, Vec<[f64; 2]>) {
+    let squares = residual_squares(&reg.f_a, &reg.f_b, pairs, reg.sensor);
+    let (np, nr): (Vec<f64>, Vec<f64>) = squares.iter().map(|s| (s[0].sqrt(), s[1].sqrt())).unzip();
     let mp = median(&mut np.clone()).max(1e-9);
     let mr = median(&mut nr.clone()).max(1e-11);
     let weights = np
@@ -1126,7 +1159,7 @@ fn robust_weights(
         .zip(&nr)
         .map(|(&p, &r)| loss.weight((0.5 * ((p / mp).powi(2) + (r / mr).powi(2))).sqrt()))
         .collect();
-    (weights, mp, mr)
+    (weights, mp, mr, squares)
 }
 
 /// The normal equations `JᵀWJ`, `JᵀWr` of the refinement by 3×3 blocks, for the parameters
@@ -1173,17 +1206,18 @@ impl NormalBlocks {
     }
 }
 
-/// Levenberg-Marquardt on the weighted cost; returns the iterations run.
+/// Levenberg-Marquardt on the weighted cost from `current`, the cost at the start (the caller's
+/// residual pass gives it); returns the iterations run.
 fn levenberg_marquardt(
     pairs: &[PosePair],
     reg: &mut Registration,
     w: &[f64],
     sp: f64,
     sr: f64,
+    mut current: f64,
     options: &RegistrationOptions,
 ) -> usize {
     let mut mu = 1e-6;
-    let mut current = cost(reg, &reg.f_a, &reg.f_b, pairs, w, sp, sr);
     let mut iterations = 0;
     for _ in 0..options.lm_max_iter {
         iterations += 1;
