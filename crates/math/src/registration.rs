@@ -623,22 +623,25 @@ pub(crate) fn refine_huber(
     }
     // The combined residuals at the current solution: the weights, and after the last round the
     // cost (one evaluation per solution).
-    let squares_of = |reg: &Registration| residual_squares(&reg.f_a, &reg.f_b, pairs, reg.sensor);
     let weights_of = |d: &[f64]| -> Vec<f64> {
         d.iter()
             .map(|&d| if d <= delta_mm { 1.0 } else { delta_mm / d })
             .collect()
     };
-    let mut squares = squares_of(&reg);
+    let mut squares = residual_squares(&reg.f_a, &reg.f_b, pairs, reg.sensor);
     let mut d = combined_of(&squares, mm_per_rad);
     let mut weights = weights_of(&d);
     for round in 0..rounds.max(1) {
         reg.robust_rounds += 1;
-        let (sp, sr) = (1.0, 1.0 / mm_per_rad);
-        let current = cost_of(&squares, &weights, sp, sr);
-        reg.refine_iterations +=
-            levenberg_marquardt(pairs, &mut reg, &weights, sp, sr, current, options);
-        squares = squares_of(&reg);
+        reg.refine_iterations += levenberg_marquardt(
+            pairs,
+            &mut reg,
+            &weights,
+            1.0,
+            1.0 / mm_per_rad,
+            &mut squares,
+            options,
+        );
         d = combined_of(&squares, mm_per_rad);
         let new_weights = weights_of(&d);
         let change = max_change(&new_weights, &weights);
@@ -1075,26 +1078,26 @@ fn cost_of(squares: &[[f64; 2]], w: &[f64], sp: f64, sr: f64) -> f64 {
         .sum()
 }
 
-/// Weighted cost `Σ w (|e_p|²/σ_p² + |e_r|²/σ_r²)`.
-fn cost(
-    reg: &Registration,
+/// Weighted cost `Σ w (|e_p|²/σ_p² + |e_r|²/σ_r²)` at `f_a`, `f_b`, with every pair's
+/// [`residual_squares`] there left in `squares` (so that an accepted step's are not recomputed).
+#[allow(clippy::too_many_arguments)]
+fn cost_into(
+    sensor: SensorKind,
     f_a: &Pose,
     f_b: &Pose,
     pairs: &[PosePair],
     w: &[f64],
     sp: f64,
     sr: f64,
+    squares: &mut Vec<[f64; 2]>,
 ) -> f64 {
     let f_a_inv = f_a.inverse();
-    pairs
-        .iter()
-        .zip(w)
-        .filter(|(_, wk)| **wk > 0.0)
-        .map(|(pair, &wk)| {
-            let (ep, er) = residuals_inv(&f_a_inv, f_b, pair, reg.sensor);
-            cost_term(wk, [ep.norm_squared(), er.norm_squared()], sp, sr)
-        })
-        .sum()
+    squares.clear();
+    squares.extend(pairs.iter().map(|pair| {
+        let (ep, er) = residuals_inv(&f_a_inv, f_b, pair, sensor);
+        [ep.norm_squared(), er.norm_squared()]
+    }));
+    cost_of(squares, w, sp, sr)
 }
 
 /// Applies a 12-vector update `[α, β, γ, δ]`: `R_A ← R_A exp(α)`, `p_A += β`, `R_B ← R_B exp(γ)`,
@@ -1120,9 +1123,10 @@ fn refine(pairs: &[PosePair], reg: &mut Registration, options: &RegistrationOpti
         options.robust_rounds.max(1)
     };
     let mut weights = vec![1.0; pairs.len()];
+    let mut squares = residual_squares(&reg.f_a, &reg.f_b, pairs, reg.sensor);
     for _ in 0..rounds {
         reg.robust_rounds += 1;
-        let (new_weights, mp, mr, squares) = robust_weights(pairs, reg, options.robust);
+        let (new_weights, mp, mr) = robust_weights(&squares, options.robust);
         let sp = mp;
         let sr = match options.orientation_weight_mm_per_rad {
             Some(wmm) => sp / wmm,
@@ -1133,24 +1137,18 @@ fn refine(pairs: &[PosePair], reg: &mut Registration, options: &RegistrationOpti
         if reg.robust_rounds > 1 && change < 1e-3 {
             break;
         }
-        let current = cost_of(&squares, &weights, sp, sr);
         reg.refine_iterations +=
-            levenberg_marquardt(pairs, reg, &weights, sp, sr, current, options);
+            levenberg_marquardt(pairs, reg, &weights, sp, sr, &mut squares, options);
     }
     // The reported weights belong to the final solution.
-    reg.weights = robust_weights(pairs, reg, options.robust).0;
+    reg.weights = robust_weights(&squares, options.robust).0;
 }
 
 /// Robust weights of every pair at the current solution, with the robust scales: the median
 /// position and orientation residual norms (floored so that noise-free data stays finite). A pair's
 /// normalised residual is `z = √(((|e_p|/m_p)² + (|e_r|/m_r)²)/2)`, so a typical good pair has
-/// `z ≈ 1`. Also the pairs' [`residual_squares`] (the cost at the solution follows from them).
-fn robust_weights(
-    pairs: &[PosePair],
-    reg: &Registration,
-    loss: RobustLoss,
-) -> (Vec<f64>, f64, f64, Vec<[f64; 2]>) {
-    let squares = residual_squares(&reg.f_a, &reg.f_b, pairs, reg.sensor);
+/// `z ≈ 1`. From the pairs' [`residual_squares`] at the solution.
+fn robust_weights(squares: &[[f64; 2]], loss: RobustLoss) -> (Vec<f64>, f64, f64) {
     let (np, nr): (Vec<f64>, Vec<f64>) = squares.iter().map(|s| (s[0].sqrt(), s[1].sqrt())).unzip();
     let mp = median(&mut np.clone()).max(1e-9);
     let mr = median(&mut nr.clone()).max(1e-11);
@@ -1159,7 +1157,7 @@ fn robust_weights(
         .zip(&nr)
         .map(|(&p, &r)| loss.weight((0.5 * ((p / mp).powi(2) + (r / mr).powi(2))).sqrt()))
         .collect();
-    (weights, mp, mr, squares)
+    (weights, mp, mr)
 }
 
 /// The normal equations `JᵀWJ`, `JᵀWr` of the refinement by 3×3 blocks, for the parameters
@@ -1206,18 +1204,20 @@ impl NormalBlocks {
     }
 }
 
-/// Levenberg-Marquardt on the weighted cost from `current`, the cost at the start (the caller's
-/// residual pass gives it); returns the iterations run.
+/// Levenberg-Marquardt on the weighted cost, from the pairs' [`residual_squares`] at the start
+/// (the caller's residual pass), left at the solution; returns the iterations run.
 fn levenberg_marquardt(
     pairs: &[PosePair],
     reg: &mut Registration,
     w: &[f64],
     sp: f64,
     sr: f64,
-    mut current: f64,
+    squares: &mut Vec<[f64; 2]>,
     options: &RegistrationOptions,
 ) -> usize {
     let mut mu = 1e-6;
+    let mut current = cost_of(squares, w, sp, sr);
+    let mut trial = Vec::with_capacity(pairs.len());
     let mut iterations = 0;
     for _ in 0..options.lm_max_iter {
         iterations += 1;
@@ -1299,7 +1299,7 @@ fn levenberg_marquardt(
             };
             let step = -chol.solve(&g);
             let (a, b) = apply(&reg.f_a, &reg.f_b, &step);
-            let c = cost(reg, &a, &b, pairs, w, sp, sr);
+            let c = cost_into(reg.sensor, &a, &b, pairs, w, sp, sr, &mut trial);
             let rot_step = Vector3::new(step[0], step[1], step[2])
                 .norm()
                 .max(Vector3::new(step[6], step[7], step[8]).norm());
@@ -1312,6 +1312,7 @@ fn levenberg_marquardt(
                 reg.f_a = a;
                 reg.f_b = b;
                 current = c;
+                std::mem::swap(squares, &mut trial);
                 mu = (mu / 3.0).max(1e-12);
                 improved = gain > 1e-12 * current;
                 break;
