@@ -621,8 +621,9 @@ pub(crate) fn refine_huber(
             value: mm_per_rad.min(delta_mm),
         });
     }
-    // The combined residuals at the current solution: the weights, and after the last round the
-    // cost (one evaluation per solution).
+    // The combined residuals at the current solution (from the residual squares that the
+    // Levenberg-Marquardt call leaves at its solution): the weights, and after the last round the
+    // cost.
     let weights_of = |d: &[f64]| -> Vec<f64> {
         d.iter()
             .map(|&d| if d <= delta_mm { 1.0 } else { delta_mm / d })
