@@ -281,6 +281,22 @@ fn five_dof_sensor_other_lab_seed_7() {
     let clean = tempfile::tempdir().expect("tempdir");
     let (fit, f) = other_lab_five_dof(clean.path(), &[], &[]);
     check(&fit, f, false, Some(0.01), 0.03);
+    // The position-only choice was fitted during the choice on the samples filled for its family
+    // (`State::filled`), which then become the samples (`State::fill_for`): not chosen again
+    // alone, so the file keeps every candidate's cross-validation, the axis models' too.
+    let file: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(clean.path().join("calib.json")).expect("calibration file"),
+    )
+    .expect("calibration JSON");
+    let scores = file["cross_validation"]["scores"]
+        .as_array()
+        .expect("cross_validation.scores");
+    let spec = |s: &serde_json::Value| s["spec"].as_str().unwrap_or("").to_owned();
+    assert!(
+        scores.iter().any(|s| spec(s).contains("axis")),
+        "{scores:?}"
+    );
+    assert!(scores.iter().any(|s| spec(s) == fit["model"]), "{scores:?}");
 
     let field = tempfile::tempdir().expect("tempdir");
     let prior = clean.path().join("calib.json");

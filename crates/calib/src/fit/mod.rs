@@ -245,10 +245,10 @@ pub fn fit_with_progress(
         )?;
     }
     // A 5DOF sensor's samples are filled for the family of the model fitted to them
-    // (five_dof::FillSpec::of): when the choice ended on samples filled for another family (in
-    // auto the rounds and the choice ran on the axis models' fill; then a position-only choice),
-    // the chosen model is fitted again on samples filled for it.
-    if state.fill_for(&inputs, &chosen.spec) {
+    // (five_dof::FillSpec::of). In auto the rounds and the choice ran on the axis models' fill:
+    // a position-only choice was fitted on the position-only copy already (`State::filled`),
+    // which becomes the samples; an axis model whose own fill differs is fitted again on it.
+    if state.fill_for(&inputs, &chosen.spec) == steps::Refill::Measured {
         chosen = steps::choose_model(
             state.filled(),
             &[chosen.spec],

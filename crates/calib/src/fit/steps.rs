@@ -460,16 +460,28 @@ impl State {
         }
     }
 
-    /// The samples measured again through the current registration with the fill for `spec`,
-    /// when theirs is another (nothing without a 5DOF sensor: the fill leaves other samples
-    /// alone); whether they were.
-    pub fn fill_for(&mut self, inputs: &Inputs, spec: &ModelSpec) -> bool {
+    /// The samples filled for `spec`, when theirs are filled for another family (nothing
+    /// without a 5DOF sensor: the fill leaves other samples alone); what was done.
+    ///
+    /// A position-only `spec` takes the copy [`State::measure`] made for position-only models
+    /// (the same samples: no new measurement, and a model fitted on [`State::filled`] was
+    /// fitted on them); any other is measured again through the current registration.
+    pub fn fill_for(&mut self, inputs: &Inputs, spec: &ModelSpec) -> Refill {
         let fill = FillSpec::of(spec);
         if fill == self.fill || !inputs.has_five_dof() {
-            return false;
+            return Refill::Unchanged;
         }
-        self.measure(inputs, fill);
-        true
+        match self.position_samples.take() {
+            Some(position) if fill == FillSpec::POSITION => {
+                self.samples = position;
+                self.fill = fill;
+                Refill::PositionCopy
+            }
+            _ => {
+                self.measure(inputs, fill);
+                Refill::Measured
+            }
+        }
     }
 
     /// Table 1: the final registration's residual on the raw registration frames, and each
@@ -482,6 +494,18 @@ impl State {
             r.residual = registration::residual_stats(&r.f_a, &r.f_b, &pairs);
         }
     }
+}
+
+/// What [`State::fill_for`] did to the samples.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Refill {
+    /// Nothing: they were filled for the model's family already.
+    Unchanged,
+    /// The position-only copy became the samples: a model chosen on [`State::filled`] was
+    /// fitted on these very samples.
+    PositionCopy,
+    /// Measured again with the model's fill: a model fitted before was fitted on others.
+    Measured,
 }
 
 /// The further sensors' `F_B` against `f_a` (`registration::register_f_b`), on their raw
