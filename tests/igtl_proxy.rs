@@ -379,9 +379,16 @@ fn median(mut v: Vec<i64>) -> i64 {
 }
 
 /// A stalled client costs the reader and the serial client nothing. A p99 of one six-second run
-/// on a shared 2-core VM moves by milliseconds between identical runs (scheduling), so the runs
-/// with and without the stalled client are interleaved (three of each, order alternating) and
-/// their medians compared; every run must lose nothing.
+/// on a shared 2-core VM moves by milliseconds between identical runs (scheduling: 168 to
+/// 4006 µs for the serial client's p99 in three runs without a stalled client, in one CI run
+/// under the other tests' load), so the runs with and without the stalled client are interleaved
+/// (three of each, order alternating), their medians compared with a margin of `STALL_MARGIN_US`,
+/// and every run must lose nothing. A proxy whose loop waited for the stalled client (it never
+/// reads) would stop once that client's socket buffer is full, and the others would lose frames.
+/// How much a median p99 may move between the runs with and without a stalled client (µs):
+/// above the spread of identical runs under load ([`igtl_stalled_client_costs_the_others_nothing`]).
+const STALL_MARGIN_US: i64 = 5000;
+
 #[test]
 fn igtl_stalled_client_costs_the_others_nothing() {
     let mut base = Vec::new();
@@ -419,13 +426,13 @@ fn igtl_stalled_client_costs_the_others_nothing() {
         serial.0, serial.1, reader.0, reader.1, client.0, client.1
     );
     assert!(
-        serial.1 <= serial.0 + 1000,
+        serial.1 <= serial.0 + STALL_MARGIN_US,
         "serial p99 {} µs with the stalled client, {} µs without",
         serial.1,
         serial.0
     );
     assert!(
-        reader.1 <= reader.0 + 1000,
+        reader.1 <= reader.0 + STALL_MARGIN_US,
         "reader p99 delay {} µs with the stalled client, {} µs without",
         reader.1,
         reader.0
