@@ -72,8 +72,8 @@ pub struct LatencyOptions {
     /// Registration options. The coarse scan uses the closed-form steps only (at most 2 anchors
     /// and 8 iterations of \[14\]); each refinement pass starts from the robust registration (these
     /// options) at its starting latency; each evaluation of the objective minimises the Huber cost
-    /// from that start (at most 4 reweighting rounds of at most `lm_max_iter.min(10)` LM
-    /// iterations); the registration reported at the estimate uses these options again.
+    /// from that start (at most `lm_max_iter.min(40)` LM iterations, reweighted at each); the
+    /// registration reported at the estimate uses these options again.
     pub registration: RegistrationOptions,
 }
 
@@ -336,7 +336,7 @@ impl<'a> Pass<'a> {
         d.sort_by(f64::total_cmp);
         let median_d = d.get(d.len() / 2).copied()?;
         let delta_mm = (options.huber_k * median_d).max(1e-9);
-        let lm = options.registration.lm_max_iter.clamp(1, 10);
+        let lm = options.registration.lm_max_iter.clamp(1, 40);
         Some(Pass {
             sessions,
             frames,
@@ -369,7 +369,6 @@ impl<'a> Pass<'a> {
             &f_b,
             self.mm_per_rad,
             self.delta_mm,
-            4,
             &self.options,
         )
         .ok()

@@ -601,17 +601,17 @@ pub(crate) fn huber_cost(d: f64, delta: f64) -> f64 {
 
 /// Minimises the fixed-scale Huber cost `(1/N) Σ huber_cost(d_k, delta_mm)` of the combined residuals
 /// ([`combined_residuals`] with `mm_per_rad`) over `F_A`, `F_B`, from a start near the solution, by
-/// iteratively reweighted Levenberg-Marquardt (weights `min(1, delta/d_k)`, at most `rounds` rounds
-/// of at most `options.lm_max_iter` iterations). Unlike the refinement of [`register`], the scale is
-/// fixed, so the cost is one function of the data for every call: the latency search compares it
-/// across candidates. Returns the registration (with the Huber weights) and the cost at it.
+/// Levenberg-Marquardt reweighted at every linearisation ([`Weighting::Huber`]: weights
+/// `min(1, delta/d_k)`, at most `options.lm_max_iter` iterations). Unlike the refinement of
+/// [`register`], the scale is fixed, so the cost is one function of the data for every call: the
+/// latency search compares it across candidates. Returns the registration (with the Huber weights)
+/// and the cost at it.
 pub(crate) fn refine_huber(
     pairs: &[PosePair],
     f_a: &Pose,
     f_b: &Pose,
     mm_per_rad: f64,
     delta_mm: f64,
-    rounds: usize,
     options: &RegistrationOptions,
 ) -> Result<(Registration, f64)> {
     let mut reg = checked_start(pairs, f_a, f_b, options)?;
@@ -621,38 +621,25 @@ pub(crate) fn refine_huber(
             value: mm_per_rad.min(delta_mm),
         });
     }
-    // The combined residuals at the current solution (from the residual squares that the
-    // Levenberg-Marquardt call leaves at its solution): the weights, and after the last round the
-    // cost.
-    let weights_of = |d: &[f64]| -> Vec<f64> {
-        d.iter()
-            .map(|&d| if d <= delta_mm { 1.0 } else { delta_mm / d })
-            .collect()
-    };
     let mut squares = residual_squares(&reg.f_a, &reg.f_b, pairs, reg.sensor);
-    let mut d = combined_of(&squares, mm_per_rad);
-    let mut weights = weights_of(&d);
-    for round in 0..rounds.max(1) {
-        reg.robust_rounds += 1;
-        reg.refine_iterations += levenberg_marquardt(
-            pairs,
-            &mut reg,
-            &weights,
-            1.0,
-            1.0 / mm_per_rad,
-            &mut squares,
-            options,
-        );
-        d = combined_of(&squares, mm_per_rad);
-        let new_weights = weights_of(&d);
-        let change = max_change(&new_weights, &weights);
-        weights = new_weights;
-        if round > 0 && change < 1e-4 {
-            break;
-        }
-    }
+    let mut weights = vec![1.0; pairs.len()];
+    let huber = Weighting::Huber { delta: delta_mm };
+    let (sp, sr) = (1.0, 1.0 / mm_per_rad);
+    reg.robust_rounds = 1;
+    reg.refine_iterations = levenberg_marquardt(
+        pairs,
+        &mut reg,
+        &mut weights,
+        sp,
+        sr,
+        huber,
+        &mut squares,
+        options,
+    );
+    // The weights and the cost at the solution (from the residual squares the solver left there).
+    huber.reweigh(&squares, sp, sr, &mut weights);
     let n = pairs.len().max(1) as f64;
-    let cost = d.iter().map(|&d| huber_cost(d, delta_mm)).sum::<f64>() / n;
+    let cost = huber_of(&squares, sp, sr, delta_mm) / n;
     reg.weights = weights;
     Ok((finish(pairs, reg), cost))
 }
@@ -1079,26 +1066,67 @@ fn cost_of(squares: &[[f64; 2]], w: &[f64], sp: f64, sr: f64) -> f64 {
         .sum()
 }
 
-/// Weighted cost `Σ w (|e_p|²/σ_p² + |e_r|²/σ_r²)` at `f_a`, `f_b`, with every pair's
-/// [`residual_squares`] there left in `squares` (so that an accepted step's are not recomputed).
-#[allow(clippy::too_many_arguments)]
-fn cost_into(
+/// The Huber cost `Σ huber_cost(d_k, delta)` of the combined residuals
+/// `d_k = √(|e_p|²/σ_p² + |e_r|²/σ_r²)`, from `[|e_p|², |e_r|²]`.
+fn huber_of(squares: &[[f64; 2]], sp: f64, sr: f64, delta: f64) -> f64 {
+    squares
+        .iter()
+        .map(|&s| huber_cost(cost_term(1.0, s, sp, sr).sqrt(), delta))
+        .sum()
+}
+
+/// How [`levenberg_marquardt`] weighs the pairs, and so which cost it minimises.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Weighting {
+    /// The caller's weights, fixed: the cost `Σ w (|e_p|²/σ_p² + |e_r|²/σ_r²)`.
+    Fixed,
+    /// The Huber cost ([`huber_of`]) with threshold `delta`, the weights `min(1, delta/d_k)` taken
+    /// again at the solution before every linearisation. With them the weighted squares plus a
+    /// constant majorise the Huber cost (equal at the solution, above it elsewhere: the weight's
+    /// excess over Huber is `delta (d − d₀)²/d₀` beyond the threshold), so a step that lowers the
+    /// weighted model lowers the Huber cost: one solver run, where rounds of fixed weights each ran
+    /// one to convergence.
+    Huber {
+        /// The threshold, in the units of the combined residual.
+        delta: f64,
+    },
+}
+
+impl Weighting {
+    /// The cost at residual squares `squares` with weights `w`.
+    fn cost(self, squares: &[[f64; 2]], w: &[f64], sp: f64, sr: f64) -> f64 {
+        match self {
+            Weighting::Fixed => cost_of(squares, w, sp, sr),
+            Weighting::Huber { delta } => huber_of(squares, sp, sr, delta),
+        }
+    }
+
+    /// The weights at residual squares `squares` (the fixed ones stay).
+    fn reweigh(self, squares: &[[f64; 2]], sp: f64, sr: f64, w: &mut [f64]) {
+        if let Weighting::Huber { delta } = self {
+            for (wk, &s) in w.iter_mut().zip(squares) {
+                let d = cost_term(1.0, s, sp, sr).sqrt();
+                *wk = if d <= delta { 1.0 } else { delta / d };
+            }
+        }
+    }
+}
+
+/// Every pair's [`residual_squares`] at `f_a`, `f_b`, into `squares` (its buffer reused: the
+/// solver's trial steps).
+fn squares_into(
     sensor: SensorKind,
     f_a: &Pose,
     f_b: &Pose,
     pairs: &[PosePair],
-    w: &[f64],
-    sp: f64,
-    sr: f64,
     squares: &mut Vec<[f64; 2]>,
-) -> f64 {
+) {
     let f_a_inv = f_a.inverse();
     squares.clear();
     squares.extend(pairs.iter().map(|pair| {
         let (ep, er) = residuals_inv(&f_a_inv, f_b, pair, sensor);
         [ep.norm_squared(), er.norm_squared()]
     }));
-    cost_of(squares, w, sp, sr)
 }
 
 /// Applies a 12-vector update `[α, β, γ, δ]`: `R_A ← R_A exp(α)`, `p_A += β`, `R_B ← R_B exp(γ)`,
@@ -1138,8 +1166,16 @@ fn refine(pairs: &[PosePair], reg: &mut Registration, options: &RegistrationOpti
         if reg.robust_rounds > 1 && change < 1e-3 {
             break;
         }
-        reg.refine_iterations +=
-            levenberg_marquardt(pairs, reg, &weights, sp, sr, &mut squares, options);
+        reg.refine_iterations += levenberg_marquardt(
+            pairs,
+            reg,
+            &mut weights,
+            sp,
+            sr,
+            Weighting::Fixed,
+            &mut squares,
+            options,
+        );
     }
     // The reported weights belong to the final solution.
     reg.weights = robust_weights(&squares, options.robust).0;
@@ -1205,23 +1241,42 @@ impl NormalBlocks {
     }
 }
 
-/// Levenberg-Marquardt on the weighted cost, from the pairs' [`residual_squares`] at the start
-/// (the caller's residual pass), left at the solution; returns the iterations run.
+/// The Levenberg-Marquardt solver stops once a step's predicted decrease of the cost (the
+/// Gauss-Newton model's, `−(2gᵀs + sᵀHs)`) is below this fraction of the mean cost of one pair,
+/// without trying that step. Every cost it minimises is a sum of squared residuals in units of
+/// their own scale (the robust median, or the Huber threshold), so a pair's mean cost is about one
+/// unit of χ², and the decrease left to the optimum is the squared distance to it in standard
+/// errors: the solution is within about √(10⁻⁶) = 0.001 standard errors of the optimum, far below
+/// what the data determine. (Before this stop the solver iterated to rounding: the last step of
+/// a call gained 10⁻¹⁴ of the cost, and a step that rounding made no better was retried up to
+/// ten times, docs/performance.md "wave 11".)
+const PREDICTED_GAIN_STOP: f64 = 1e-6;
+
+/// Levenberg-Marquardt on the cost of `weighting` (weights `w`, which [`Weighting::Huber`]
+/// rewrites), from the pairs' [`residual_squares`] at the start (the caller's residual pass), left
+/// at the solution; returns the iterations run. Stops when a step's predicted gain is below
+/// [`PREDICTED_GAIN_STOP`], when a step gains nothing, when the step is below `options.eps`, or
+/// after `options.lm_max_iter` iterations.
+#[allow(clippy::too_many_arguments)]
 fn levenberg_marquardt(
     pairs: &[PosePair],
     reg: &mut Registration,
-    w: &[f64],
+    w: &mut [f64],
     sp: f64,
     sr: f64,
+    weighting: Weighting,
     squares: &mut Vec<[f64; 2]>,
     options: &RegistrationOptions,
 ) -> usize {
     let mut mu = 1e-6;
-    let mut current = cost_of(squares, w, sp, sr);
+    let mut current = weighting.cost(squares, w, sp, sr);
     let mut trial = Vec::with_capacity(pairs.len());
     let mut iterations = 0;
     for _ in 0..options.lm_max_iter {
         iterations += 1;
+        weighting.reweigh(squares, sp, sr, w);
+        let w: &[f64] = w;
+        let active = w.iter().filter(|&&wk| wk > 0.0).count().max(1) as f64;
         let mut h = Mat12::zeros();
         let mut g = Vec12::zeros();
         let mut acc = NormalBlocks::default();
@@ -1299,8 +1354,14 @@ fn levenberg_marquardt(
                 continue;
             };
             let step = -chol.solve(&g);
+            // Converged: what is left to gain is far below what the data determine.
+            let predicted = -(2.0 * g.dot(&step) + step.dot(&(h * step)));
+            if predicted <= PREDICTED_GAIN_STOP * current / active {
+                break;
+            }
             let (a, b) = apply(&reg.f_a, &reg.f_b, &step);
-            let c = cost_into(reg.sensor, &a, &b, pairs, w, sp, sr, &mut trial);
+            squares_into(reg.sensor, &a, &b, pairs, &mut trial);
+            let c = weighting.cost(&trial, w, sp, sr);
             let rot_step = Vector3::new(step[0], step[1], step[2])
                 .norm()
                 .max(Vector3::new(step[6], step[7], step[8]).norm());
