@@ -225,7 +225,7 @@ fn frame_subsample(sessions: &[Session], n: usize) -> Vec<(usize, usize)> {
 }
 
 /// The pairs of some EM frames at one latency (frames whose reference time is not covered are
-/// left out).
+/// left out), in the frames' order; interpolated on both cores.
 fn pairs_of(
     sessions: &[Session],
     frames: &[(usize, usize)],
@@ -234,7 +234,8 @@ fn pairs_of(
 ) -> Vec<PosePair> {
     let tau_ns = (latency_ms * 1e6).round() as i64;
     frames
-        .iter()
+        .par_iter()
+        .with_min_len(256)
         .filter_map(|&(s, i)| {
             let session = sessions.get(s)?;
             let em = session.em.get(i)?;

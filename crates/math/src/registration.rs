@@ -26,6 +26,7 @@
 //! [`five_dof::axis_convention`].
 
 use nalgebra::{Matrix3, Point3, SMatrix, SVector, UnitQuaternion, Vector3};
+use rayon::prelude::*;
 
 use crate::horn::{horn, horn_rotation_of_sums};
 use crate::{Error, Pose, Result};
@@ -1113,7 +1114,7 @@ impl Weighting {
 }
 
 /// Every pair's [`residual_squares`] at `f_a`, `f_b`, into `squares` (its buffer reused: the
-/// solver's trial steps).
+/// solver's trial steps), on both cores by [`SOLVER_CHUNK`]s of pairs.
 fn squares_into(
     sensor: SensorKind,
     f_a: &Pose,
@@ -1122,12 +1123,20 @@ fn squares_into(
     squares: &mut Vec<[f64; 2]>,
 ) {
     let f_a_inv = f_a.inverse();
-    squares.clear();
-    squares.extend(pairs.iter().map(|pair| {
-        let (ep, er) = residuals_inv(&f_a_inv, f_b, pair, sensor);
-        [ep.norm_squared(), er.norm_squared()]
-    }));
+    pairs
+        .par_iter()
+        .with_min_len(SOLVER_CHUNK)
+        .map(|pair| {
+            let (ep, er) = residuals_inv(&f_a_inv, f_b, pair, sensor);
+            [ep.norm_squared(), er.norm_squared()]
+        })
+        .collect_into_vec(squares);
 }
+
+/// Pairs per task of the solver's passes over the pairs (the normal equations, the trial steps'
+/// residuals): a few thousand pairs, one latency candidate's, make several tasks; each task's
+/// work (about a million instructions) is far above its cost.
+const SOLVER_CHUNK: usize = 512;
 
 /// Applies a 12-vector update `[α, β, γ, δ]`: `R_A ← R_A exp(α)`, `p_A += β`, `R_B ← R_B exp(γ)`,
 /// `p_B += δ`.
@@ -1214,6 +1223,83 @@ struct NormalBlocks {
 }
 
 impl NormalBlocks {
+    /// The blocks of `pairs` (weights `w`) at the registration `reg`.
+    fn of(pairs: &[PosePair], w: &[f64], reg: &Registration, sp: f64, sr: f64) -> NormalBlocks {
+        let mut acc = NormalBlocks::default();
+        let ra_t = reg
+            .f_a
+            .rotation
+            .to_rotation_matrix()
+            .into_inner()
+            .transpose();
+        let pb = reg.f_b.translation.vector;
+        let pa = reg.f_a.translation.vector;
+        for (pair, &wk) in pairs.iter().zip(w) {
+            if wk <= 0.0 {
+                continue;
+            }
+            let rot = pair.reference.rotation.to_rotation_matrix().into_inner();
+            let v = rot * pb + pair.reference.translation.vector - pa;
+            let u = ra_t * v;
+            let ep = pair.em.translation.vector - u;
+            let truth_rot = reg.f_a.rotation.inverse() * pair.reference.rotation * reg.f_b.rotation;
+            // A 5DOF sensor's roll is aligned with the current truth (the minimum over the roll,
+            // whose gradient is this one at fixed roll).
+            let measured = five_dof::measured_rotation(reg.sensor, &truth_rot, &pair.em.rotation);
+            let rm_t = measured.to_rotation_matrix().into_inner().transpose();
+            let e_rot = truth_rot.inverse() * measured;
+            let er = rotation_log(&e_rot);
+            let jinv = right_jacobian_inv(&er);
+            let e_t = e_rot.to_rotation_matrix().into_inner().transpose();
+            // The Jacobian's blocks that are not zero by construction: the position rows depend
+            // on `R_A` (α), `p_A` (β), `p_B` (δ), the orientation rows on `R_A` and `R_B` (γ).
+            let a0 = -skew(&u);
+            let a3 = ra_t;
+            let a9 = -(ra_t * rot);
+            let b0 = jinv * rm_t;
+            let b6 = -(jinv * e_t);
+            let cp = wk / (sp * sp);
+            let cr = wk / (sr * sr);
+            let (wp, wr) = (cp * ep, cr * er);
+            let (a0t, a3t, a9t) = (a0.transpose(), a3.transpose(), a9.transpose());
+            let (b0t, b6t) = (b0.transpose(), b6.transpose());
+            acc.g[0] += a0t * wp + b0t * wr;
+            acc.g[1] += a3t * wp;
+            acc.g[2] += b6t * wr;
+            acc.g[3] += a9t * wp;
+            acc.h00 += cp * (a0t * a0) + cr * (b0t * b0);
+            acc.h03 += cp * (a0t * a3);
+            acc.h06 += cr * (b0t * b6);
+            acc.h09 += cp * (a0t * a9);
+            acc.h33 += cp * (a3t * a3);
+            acc.h39 += cp * (a3t * a9);
+            acc.h66 += cr * (b6t * b6);
+            acc.h99 += cp * (a9t * a9);
+        }
+        acc
+    }
+
+    /// The sum of two pair sets' blocks.
+    fn plus(mut self, other: NormalBlocks) -> NormalBlocks {
+        let (a, b) = (&mut self, &other);
+        for (x, y) in [
+            (&mut a.h00, &b.h00),
+            (&mut a.h03, &b.h03),
+            (&mut a.h06, &b.h06),
+            (&mut a.h09, &b.h09),
+            (&mut a.h33, &b.h33),
+            (&mut a.h39, &b.h39),
+            (&mut a.h66, &b.h66),
+            (&mut a.h99, &b.h99),
+        ] {
+            *x += y;
+        }
+        for (x, y) in a.g.iter_mut().zip(&b.g) {
+            *x += y;
+        }
+        self
+    }
+
     /// The symmetric 12×12 matrix (the upper blocks, mirrored; the others zero) and the gradient.
     fn fill(&self, h: &mut Mat12, g: &mut Vec12) {
         let upper = [
@@ -1279,57 +1365,16 @@ fn levenberg_marquardt(
         let active = w.iter().filter(|&&wk| wk > 0.0).count().max(1) as f64;
         let mut h = Mat12::zeros();
         let mut g = Vec12::zeros();
-        let mut acc = NormalBlocks::default();
-        let ra_t = reg
-            .f_a
-            .rotation
-            .to_rotation_matrix()
-            .into_inner()
-            .transpose();
-        let pb = reg.f_b.translation.vector;
-        let pa = reg.f_a.translation.vector;
-        for (pair, &wk) in pairs.iter().zip(w) {
-            if wk <= 0.0 {
-                continue;
-            }
-            let rot = pair.reference.rotation.to_rotation_matrix().into_inner();
-            let v = rot * pb + pair.reference.translation.vector - pa;
-            let u = ra_t * v;
-            let ep = pair.em.translation.vector - u;
-            let truth_rot = reg.f_a.rotation.inverse() * pair.reference.rotation * reg.f_b.rotation;
-            // A 5DOF sensor's roll is aligned with the current truth (the minimum over the roll,
-            // whose gradient is this one at fixed roll).
-            let measured = five_dof::measured_rotation(reg.sensor, &truth_rot, &pair.em.rotation);
-            let rm_t = measured.to_rotation_matrix().into_inner().transpose();
-            let e_rot = truth_rot.inverse() * measured;
-            let er = rotation_log(&e_rot);
-            let jinv = right_jacobian_inv(&er);
-            let e_t = e_rot.to_rotation_matrix().into_inner().transpose();
-            // The Jacobian's blocks that are not zero by construction: the position rows depend
-            // on `R_A` (α), `p_A` (β), `p_B` (δ), the orientation rows on `R_A` and `R_B` (γ).
-            let a0 = -skew(&u);
-            let a3 = ra_t;
-            let a9 = -(ra_t * rot);
-            let b0 = jinv * rm_t;
-            let b6 = -(jinv * e_t);
-            let cp = wk / (sp * sp);
-            let cr = wk / (sr * sr);
-            let (wp, wr) = (cp * ep, cr * er);
-            let (a0t, a3t, a9t) = (a0.transpose(), a3.transpose(), a9.transpose());
-            let (b0t, b6t) = (b0.transpose(), b6.transpose());
-            acc.g[0] += a0t * wp + b0t * wr;
-            acc.g[1] += a3t * wp;
-            acc.g[2] += b6t * wr;
-            acc.g[3] += a9t * wp;
-            acc.h00 += cp * (a0t * a0) + cr * (b0t * b0);
-            acc.h03 += cp * (a0t * a3);
-            acc.h06 += cr * (b0t * b6);
-            acc.h09 += cp * (a0t * a9);
-            acc.h33 += cp * (a3t * a3);
-            acc.h39 += cp * (a3t * a9);
-            acc.h66 += cr * (b6t * b6);
-            acc.h99 += cp * (a9t * a9);
-        }
+        // By fixed chunks of pairs on both cores, summed in chunk order: the same sums whatever
+        // the threads.
+        let at: &Registration = reg;
+        let acc = pairs
+            .par_chunks(SOLVER_CHUNK)
+            .zip(w.par_chunks(SOLVER_CHUNK))
+            .map(|(pairs, w)| NormalBlocks::of(pairs, w, at, sp, sr))
+            .collect::<Vec<_>>()
+            .into_iter()
+            .fold(NormalBlocks::default(), NormalBlocks::plus);
         acc.fill(&mut h, &mut g);
         if options.hold_f_a {
             // F_A's six parameters out of the step: zero gradient, identity rows and columns.
