@@ -166,78 +166,155 @@ fn interpolate_between(
     t_ns: i64,
     gap: &GapLimit,
 ) -> Option<Interpolated> {
-    let lo = track.get(i.checked_sub(1)?)?;
-    let hi = track.get(i)?;
-    let d = hi.t_ns.checked_sub(lo.t_ns)?;
-    let period = local_period(track, i);
-    if !allowed(d, gap, period) {
-        return None;
-    }
-    let outer_ok = |a: Option<usize>| {
-        a.and_then(|a| spacing(track, a))
-            .is_some_and(|s| allowed(s, gap, period) && 2 * s >= d)
-    };
-    // At most four nodes, on the stack (this runs for every interpolation).
-    let mut idx = [0usize; 4];
-    let mut n_idx = 0;
-    let mut push = |j: usize| {
-        if let Some(slot) = idx.get_mut(n_idx) {
-            *slot = j;
-            n_idx += 1;
+    LocalCubic::new(track, i, gap).map(|c| c.at(t_ns))
+}
+
+/// The local cubic of one reference interval (its nodes, relative to the interval's earlier
+/// sample), kept to be evaluated again at other times within it: a latency search evaluates the
+/// same frames at many candidates, and over a pass most of them stay in their interval
+/// ([`pose_in`]). Evaluated at a time, it gives exactly what [`interpolate_kinematics`] gives.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) struct LocalCubic {
+    /// The interval's ends, ns.
+    lo_t: i64,
+    hi_t: i64,
+    /// The later sample's pose (a time on it gives it as it is).
+    hi_pose: Pose,
+    /// The earlier sample's rotation, which the nodes' rotation vectors are relative to.
+    q_lo: UnitQuaternion<f64>,
+    /// The nodes `(u, [position, rotation vector])`, the first `n` of them.
+    nodes: [(f64, Vector6<f64>); 4],
+    n: usize,
+    /// The local reference period, ns, when known.
+    period: Option<f64>,
+}
+
+impl LocalCubic {
+    /// The local cubic over interval `i − 1 .. i`, or `None` where [`interpolate_kinematics`]
+    /// refuses to interpolate in it (a gap, a half turn).
+    fn new(track: &[Stamped], i: usize, gap: &GapLimit) -> Option<LocalCubic> {
+        let lo = track.get(i.checked_sub(1)?)?;
+        let hi = track.get(i)?;
+        let d = hi.t_ns.checked_sub(lo.t_ns)?;
+        let period = local_period(track, i);
+        if !allowed(d, gap, period) {
+            return None;
         }
-    };
-    if outer_ok(i.checked_sub(2)) {
-        push(i - 2);
-    }
-    push(i - 1);
-    push(i);
-    if outer_ok(Some(i)) {
-        push(i + 1);
-    }
-    // Rotations relative to the earlier neighbour, in one hemisphere.
-    let q_lo = lo.pose.rotation;
-    let q_lo_inv = q_lo.inverse();
-    let mut nodes = [(0.0, Vector6::zeros()); 4];
-    let mut n = 0;
-    for &j in idx.get(..n_idx)? {
-        let s = track.get(j)?;
-        let rel = q_lo_inv * s.pose.rotation;
-        let mut q = *rel.quaternion();
-        if q.w < 0.0 {
-            q = -q;
-        }
-        let rel = UnitQuaternion::new_unchecked(q);
-        // (The angle only when the rotation passes a quarter turn, `w < |v|`: a half turn
-        // cannot be nearer.)
-        let near_half_turn = q.w < q.imag().norm() && std::f64::consts::PI - rel.angle() < 1e-9;
-        if near_half_turn {
-            if j == i {
-                return None;
+        let outer_ok = |a: Option<usize>| {
+            a.and_then(|a| spacing(track, a))
+                .is_some_and(|s| allowed(s, gap, period) && 2 * s >= d)
+        };
+        // At most four nodes, on the stack (this runs for every interpolation).
+        let mut idx = [0usize; 4];
+        let mut n_idx = 0;
+        let mut push = |j: usize| {
+            if let Some(slot) = idx.get_mut(n_idx) {
+                *slot = j;
+                n_idx += 1;
             }
-            continue;
+        };
+        if outer_ok(i.checked_sub(2)) {
+            push(i - 2);
         }
-        let v = rotation_log(&rel);
-        let p = s.pose.translation.vector;
-        let u = (s.t_ns - lo.t_ns) as f64 / d as f64;
-        if let Some(slot) = nodes.get_mut(n) {
-            *slot = (u, Vector6::new(p.x, p.y, p.z, v.x, v.y, v.z));
-            n += 1;
+        push(i - 1);
+        push(i);
+        if outer_ok(Some(i)) {
+            push(i + 1);
+        }
+        // Rotations relative to the earlier neighbour, in one hemisphere.
+        let q_lo = lo.pose.rotation;
+        let q_lo_inv = q_lo.inverse();
+        let mut nodes = [(0.0, Vector6::zeros()); 4];
+        let mut n = 0;
+        for &j in idx.get(..n_idx)? {
+            let s = track.get(j)?;
+            let rel = q_lo_inv * s.pose.rotation;
+            let mut q = *rel.quaternion();
+            if q.w < 0.0 {
+                q = -q;
+            }
+            let rel = UnitQuaternion::new_unchecked(q);
+            // (The angle only when the rotation passes a quarter turn, `w < |v|`: a half turn
+            // cannot be nearer.)
+            let near_half_turn = q.w < q.imag().norm() && std::f64::consts::PI - rel.angle() < 1e-9;
+            if near_half_turn {
+                if j == i {
+                    return None;
+                }
+                continue;
+            }
+            let v = rotation_log(&rel);
+            let p = s.pose.translation.vector;
+            let u = (s.t_ns - lo.t_ns) as f64 / d as f64;
+            if let Some(slot) = nodes.get_mut(n) {
+                *slot = (u, Vector6::new(p.x, p.y, p.z, v.x, v.y, v.z));
+                n += 1;
+            }
+        }
+        (n > 0).then_some(LocalCubic {
+            lo_t: lo.t_ns,
+            hi_t: hi.t_ns,
+            hi_pose: hi.pose,
+            q_lo,
+            nodes,
+            n,
+            period,
+        })
+    }
+
+    /// Whether `t_ns` lies in the interval (after its earlier sample, up to its later one).
+    fn covers(&self, t_ns: i64) -> bool {
+        self.lo_t < t_ns && t_ns <= self.hi_t
+    }
+
+    /// The cubic and its kinematics at `t_ns`.
+    fn at(&self, t_ns: i64) -> Interpolated {
+        let d = self.hi_t - self.lo_t;
+        let nodes = &self.nodes[..self.n.min(4)];
+        let u = (t_ns - self.lo_t) as f64 / d as f64;
+        let (value, d1, d2, last) = newton(nodes, u);
+        let h = d as f64 * 1e-9;
+        let translation = Vector3::new(value[0], value[1], value[2]);
+        let rotation = self.q_lo
+            * UnitQuaternion::from_scaled_axis(Vector3::new(value[3], value[4], value[5]));
+        Interpolated {
+            pose: Pose::from_parts(translation.into(), rotation),
+            velocity: Vector3::new(d1[0], d1[1], d1[2]) / h,
+            acceleration: Vector3::new(d2[0], d2[1], d2[2]) / (h * h),
+            error_mm: last,
+            period_s: self.period.unwrap_or(d as f64) * 1e-9,
         }
     }
-    let nodes = nodes.get(..n)?;
-    let u = (t_ns - lo.t_ns) as f64 / d as f64;
-    let (value, d1, d2, last) = newton(nodes, u);
-    let h = d as f64 * 1e-9;
-    let translation = Vector3::new(value[0], value[1], value[2]);
-    let rotation =
-        q_lo * UnitQuaternion::from_scaled_axis(Vector3::new(value[3], value[4], value[5]));
-    Some(Interpolated {
-        pose: Pose::from_parts(translation.into(), rotation),
-        velocity: Vector3::new(d1[0], d1[1], d1[2]) / h,
-        acceleration: Vector3::new(d2[0], d2[1], d2[2]) / (h * h),
-        error_mm: last,
-        period_s: period.unwrap_or(d as f64) * 1e-9,
-    })
+
+    /// The pose at `t_ns` in the interval, as [`interpolate`] gives it (the later sample's own
+    /// pose on it).
+    fn pose_at(&self, t_ns: i64) -> Pose {
+        if t_ns == self.hi_t {
+            self.hi_pose
+        } else {
+            self.at(t_ns).pose
+        }
+    }
+}
+
+/// [`interpolate`] through `cubic`, the local cubic of the interval this frame was last
+/// interpolated in: evaluated again while `t_ns` stays in that interval, else made for the interval
+/// of `t_ns` (and kept). The same pose as [`interpolate`], bit for bit.
+pub(crate) fn pose_in(
+    track: &[Stamped],
+    t_ns: i64,
+    gap: GapLimit,
+    cubic: &mut Option<LocalCubic>,
+) -> Option<Pose> {
+    if let Some(c) = cubic.as_ref().filter(|c| c.covers(t_ns)) {
+        return Some(c.pose_at(t_ns));
+    }
+    let i = track.partition_point(|s| s.t_ns < t_ns);
+    *cubic = LocalCubic::new(track, i, &gap);
+    match cubic {
+        Some(c) if c.covers(t_ns) => Some(c.pose_at(t_ns)),
+        _ => interpolate(track, t_ns, gap),
+    }
 }
 
 /// The Newton interpolating polynomial through `nodes` at `u`: its value, first and second
@@ -722,5 +799,48 @@ mod tests {
             avg(&still),
             avg(&fast)
         );
+    }
+
+    #[test]
+    fn the_kept_cubic_gives_what_interpolate_gives() {
+        // Irregular spacing, a gap longer than the limit, a repeated stamp, fast rotation.
+        let mut times: Vec<i64> = (0..40)
+            .map(|k| k * 16_000_000 + (k % 3) * 1_500_000)
+            .collect();
+        times.extend((0..20).map(|k| 1_400_000_000 + k * 17_000_000));
+        times.push(*times.last().unwrap());
+        times.extend((1..10).map(|k| 1_800_000_000 + k * 15_000_000));
+        let track = track_of(&times, |s| {
+            (
+                Vector3::new(
+                    80.0 * (7.0 * s).sin(),
+                    30.0 * s,
+                    -250.0 + 10.0 * (3.0 * s).cos(),
+                ),
+                Vector3::new(0.4 * (5.0 * s).sin(), 2.9 * s, 0.3),
+            )
+        });
+        let gap = GapLimit::DEFAULT;
+        let mut cubic = None;
+        // Forward, backward and jumping, with the cache kept across all of them (as a latency
+        // pass keeps it across candidates), on samples and between them.
+        let mut ts: Vec<i64> = (-2..420).map(|k| k * 5_123_457).collect();
+        ts.extend((0..420).rev().map(|k| k * 5_123_457 + 777));
+        ts.extend(times.iter().copied());
+        ts.extend([
+            1_000_000_000,
+            16_000_000,
+            1_700_000_000,
+            1_401_000_000,
+            3_000_000_000,
+        ]);
+        let mut kept = 0;
+        for &t in &ts {
+            let was = cubic;
+            let got = pose_in(&track, t, gap, &mut cubic);
+            assert_eq!(got, interpolate(&track, t, gap), "at {t} ns");
+            kept += usize::from(was.is_some() && was == cubic && got.is_some());
+        }
+        assert!(kept > 200, "the cubic was kept {kept} times");
     }
 }

@@ -37,8 +37,8 @@
 use rayon::prelude::*;
 
 use crate::interp::{
-    DEFAULT_MAX_GAP_NS, DEFAULT_MAX_GAP_PERIODS, GapLimit, Session, count_pairs_at_latency,
-    interpolate, pose_pairs_at_latency,
+    DEFAULT_MAX_GAP_NS, DEFAULT_MAX_GAP_PERIODS, GapLimit, LocalCubic, Session,
+    count_pairs_at_latency, interpolate, pose_in, pose_pairs_at_latency,
 };
 use crate::registration::{
     PosePair, Registration, RegistrationOptions, combined_residuals, median_residuals,
@@ -225,27 +225,46 @@ fn frame_subsample(sessions: &[Session], n: usize) -> Vec<(usize, usize)> {
 }
 
 /// The pairs of some EM frames at one latency (frames whose reference time is not covered are
-/// left out), in the frames' order; interpolated on both cores.
+/// left out), in the frames' order; interpolated on both cores. `cubics` is these frames' cache of
+/// local cubics ([`pose_in`]: a pass evaluates the same frames at many latencies, most of them in
+/// the same reference interval each time); empty or of other frames' length, it starts afresh.
 fn pairs_of(
     sessions: &[Session],
     frames: &[(usize, usize)],
     latency_ms: f64,
     gap: GapLimit,
+    cubics: &mut Vec<Option<LocalCubic>>,
 ) -> Vec<PosePair> {
     let tau_ns = (latency_ms * 1e6).round() as i64;
+    if cubics.len() != frames.len() {
+        cubics.clear();
+        cubics.resize(frames.len(), None);
+    }
     frames
         .par_iter()
+        .zip(cubics.par_iter_mut())
         .with_min_len(256)
-        .filter_map(|&(s, i)| {
+        .filter_map(|(&(s, i), cubic)| {
             let session = sessions.get(s)?;
             let em = session.em.get(i)?;
-            let reference = interpolate(&session.reference, em.t_ns.checked_sub(tau_ns)?, gap)?;
+            let t = em.t_ns.checked_sub(tau_ns)?;
+            let reference = pose_in(&session.reference, t, gap, cubic)?;
             Some(PosePair {
                 em: em.pose,
                 reference,
             })
         })
         .collect()
+}
+
+/// [`pairs_of`] for frames paired at this latency only (no cubics kept).
+fn pairs_once(
+    sessions: &[Session],
+    frames: &[(usize, usize)],
+    latency_ms: f64,
+    gap: GapLimit,
+) -> Vec<PosePair> {
+    pairs_of(sessions, frames, latency_ms, gap, &mut Vec::new())
 }
 
 /// The frames of `frames` that pair at every one of `latencies`.
@@ -295,6 +314,8 @@ pub fn register_at_latency(
 struct Pass<'a> {
     sessions: &'a [Session],
     frames: Vec<(usize, usize)>,
+    /// The frames' local cubics (`pairs_of`).
+    cubics: Vec<Option<LocalCubic>>,
     start: Registration,
     mm_per_rad: f64,
     delta_mm: f64,
@@ -324,7 +345,8 @@ impl<'a> Pass<'a> {
             &[tau0 - reach_ms, tau0, tau0 + reach_ms],
             gap,
         );
-        let pairs = pairs_of(sessions, &frames, tau0, gap);
+        let mut cubics = Vec::new();
+        let pairs = pairs_of(sessions, &frames, tau0, gap, &mut cubics);
         let start = refine_registration(&pairs, &start.f_a, &start.f_b, &options.registration)
             .ok()
             .unwrap_or_else(|| start.clone());
@@ -341,6 +363,7 @@ impl<'a> Pass<'a> {
         Some(Pass {
             sessions,
             frames,
+            cubics,
             start,
             mm_per_rad,
             delta_mm,
@@ -357,7 +380,7 @@ impl<'a> Pass<'a> {
     /// Each minimisation starts from the minimiser of the nearest evaluated latency (the pass's
     /// start before the first): the minimum is the same, reached in fewer iterations.
     fn eval(&mut self, tau: f64) -> f64 {
-        let pairs = pairs_of(self.sessions, &self.frames, tau, self.gap);
+        let pairs = pairs_of(self.sessions, &self.frames, tau, self.gap, &mut self.cubics);
         let start = self
             .solved
             .iter()
@@ -448,7 +471,7 @@ pub fn estimate_latency(sessions: &[Session], options: &LatencyOptions) -> Resul
         .into_par_iter()
         .map(|i| {
             let tau = options.min_ms + i as f64 * options.step_ms;
-            let pairs = pairs_of(sessions, &coarse_frames, tau, options.gap());
+            let pairs = pairs_once(sessions, &coarse_frames, tau, options.gap());
             let reg = register(&pairs, &coarse_opts).ok()?;
             reg.residual.rms_mm.is_finite().then_some((tau, reg))
         })
@@ -517,7 +540,7 @@ pub fn estimate_latency_near(
 ) -> Result<LatencyEstimate> {
     check_near(latency_ms, options)?;
     let coarse_frames = frame_subsample(sessions, options.coarse_pairs);
-    let pairs = pairs_of(sessions, &coarse_frames, latency_ms, options.gap());
+    let pairs = pairs_once(sessions, &coarse_frames, latency_ms, options.gap());
     if pairs.is_empty() {
         return Err(no_overlap(options));
     }
@@ -613,7 +636,13 @@ fn final_pass(
         pass.search(t_new, (t_new - t).abs().max(tol), tol, min, max);
     }
     let (latency_ms, residual_mm, huber_reg) = pass.best.ok_or_else(|| no_overlap(options))?;
-    let pairs = pairs_of(sessions, &pass.frames, latency_ms, options.gap());
+    let pairs = pairs_of(
+        sessions,
+        &pass.frames,
+        latency_ms,
+        options.gap(),
+        &mut pass.cubics,
+    );
     let registration = refine_registration(
         &pairs,
         &huber_reg.f_a,
