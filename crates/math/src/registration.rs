@@ -1333,9 +1333,9 @@ impl NormalBlocks {
 /// their own scale (the robust median, or the Huber threshold), so a pair's mean cost is about one
 /// unit of χ², and the decrease left to the optimum is the squared distance to it in standard
 /// errors: the solution is within about √(10⁻⁶) = 0.001 standard errors of the optimum, far below
-/// what the data determine. (Before this stop the solver iterated to rounding: the last step of
-/// a call gained 10⁻¹⁴ of the cost, and a step that rounding made no better was retried up to
-/// ten times, docs/performance.md "wave 11".)
+/// what the data determine. (Before this stop the solver iterated until rounding stopped it, and
+/// a step that rounding made no better was retried up to ten times, docs/performance.md
+/// "wave 11".)
 const PREDICTED_GAIN_STOP: f64 = 1e-6;
 
 /// Levenberg-Marquardt on the cost of `weighting` (weights `w`, which [`Weighting::Huber`]
