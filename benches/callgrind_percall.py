@@ -17,7 +17,7 @@ import sys
 if len(sys.argv) < 3:
     sys.exit(__doc__)
 text = subprocess.run(
-    ["callgrind_annotate", "--tree=calling", "--inclusive=yes", sys.argv[1]],
+    ["callgrind_annotate", "--threshold=100", "--tree=calling", "--inclusive=yes", sys.argv[1]],
     capture_output=True, text=True, check=True,
 ).stdout
 call = re.compile(r"^\s*([\d,]+) \([ \d.]+%\)\s+>\s+(.+?) \(([\d,]+)x\)")

@@ -32,8 +32,8 @@ use std::fmt;
 use std::str::FromStr;
 
 use super::bernstein::{
-    MAX_BASIS, PENALTY_ORDER, add_penalty_at, basis, check_box_and_coefficients, difference_gram,
-    fit_box, join_outputs, split_outputs,
+    MAX_BASIS, Net, PENALTY_ORDER, add_penalty_at, basis, check_box_and_coefficients,
+    difference_gram, fit_box, join_outputs, split_outputs, unit_coordinates,
 };
 use super::moments::{AxisReach, BernsteinMoments};
 use super::{Aabb, ErrorSample, FitOptions, MAX_DEGREE, ModelSpec};
@@ -213,6 +213,10 @@ pub struct AxisBernsteinModel {
     /// `[e_x, e_y, e_z, r_x, r_y, r_z]` per basis function: `(N+1)³` of `f`, then `(M+1)³` of
     /// each of `g_x`, `g_y`, `g_z`.
     coef: Vec<[f64; 6]>,
+    /// The coefficients of `f` in the layout of its evaluation.
+    f: Net,
+    /// Those of `g_x`, `g_y`, `g_z`, stacked.
+    g: Net,
 }
 
 /// The calibration file's form of an orientation-aware model.
@@ -277,8 +281,11 @@ pub(crate) fn design_row(
     let (n, m) = (spec.degree as usize, spec.axis_degree as usize);
     let mut bn = [[0.0; MAX_BASIS]; 3];
     let mut bm = [[0.0; MAX_BASIS]; 3];
-    for (i, (bni, bmi)) in bn.iter_mut().zip(bm.iter_mut()).enumerate() {
-        let u = (p[i] - bounds.min[i]) / (bounds.max[i] - bounds.min[i]);
+    for ((bni, bmi), u) in bn
+        .iter_mut()
+        .zip(bm.iter_mut())
+        .zip(unit_coordinates(bounds, p))
+    {
         basis(n, u, bni);
         basis(m, u, bmi);
     }
@@ -373,10 +380,14 @@ impl AxisBernsteinModel {
                 reason: format!("axis cone {cone:?} is not a unit axis with an angle in 0..=180"),
             });
         }
+        let (n1, m1) = (spec.degree as usize + 1, spec.axis_degree as usize + 1);
+        let (f, g) = coef.split_at(n1.pow(3).min(coef.len()));
         Ok(AxisBernsteinModel {
             spec,
             bounds,
             cone,
+            f: Net::new(n1, 1, f),
+            g: Net::new(m1, 3, g),
             coef,
         })
     }
@@ -401,10 +412,16 @@ impl AxisBernsteinModel {
         &self.coef
     }
 
-    /// The formula at any position and axis, inside the box and cone or not. Allocation-free.
+    /// The formula at any position and axis, inside the box and cone or not: `f`, then the sum
+    /// of the `a_k g_k`, each by the nets' evaluation of [`super::bernstein`] (the same instance
+    /// as a position-only model's). Allocation-free.
     pub fn eval_unbounded(&self, p: &Point3<f64>, a: &Vector3<f64>) -> [f64; 6] {
-        let s = &self.spec;
-        super::bernstein::eval_with_axis(s.degree, s.axis_degree, &self.bounds, &self.coef, p, a)
+        let u = unit_coordinates(&self.bounds, p);
+        let mut out = self.f.eval(u);
+        for (o, g) in out.iter_mut().zip(self.g.eval_scaled(u, [a.x, a.y, a.z])) {
+            *o += g;
+        }
+        out
     }
 
     /// The predicted `[e_x, e_y, e_z, r_x, r_y, r_z]` at measured position `p` and axis `a`, or

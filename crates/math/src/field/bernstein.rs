@@ -34,8 +34,9 @@
 //! polynomial along that axis.
 
 use faer::{Mat, Side};
-use nalgebra::{Point3, Vector3};
+use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
+use std::fmt;
 
 use super::{Aabb, ErrorField, ErrorSample, FitOptions, MAX_DEGREE, ModelSpec};
 use crate::{Error, Result};
@@ -86,116 +87,304 @@ pub(crate) fn basis<const K: usize>(n: usize, u: f64, out: &mut [f64; K]) {
     }
 }
 
-/// `Σ_{j,k,l} b[0][j]·b[1][k]·b[2][l]·c_{jkl}` over the `n1³` sextuples of `coef` (index
-/// `(j·n1 + k)·n1 + l`, `1 ≤ n1 ≤ MAX_BASIS`; a shorter `coef` contributes only its whole lines,
-/// which the models' constructors rule out): the evaluation of a tensor-product Bernstein field
-/// once the per-axis basis values `b` are known.
-///
-/// One axis at a time: the `z` sums of every line of the net, then the `y` sums, then the `x` sum
-/// (`6·(n1³ + n1² + n1)` multiply-adds), each a short chain of adds that the processor overlaps,
-/// with every loop bound a compile-time constant (one instance per degree: no bounds checks, fully
-/// unrolled). The six outputs are independent lanes of the same arithmetic, so the AVX instance
-/// (taken when the processor has AVX; multiplies and adds only, never fused) gives the same bits
-/// as the baseline one.
-#[inline]
-pub(crate) fn tensor_sum(n1: usize, b: &[[f64; MAX_BASIS]; 3], coef: &[[f64; 6]]) -> [f64; 6] {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx") {
-        // SAFETY: the processor has AVX (checked just above), the only requirement of
-        // `tensor_sum_avx`.
-        return unsafe { tensor_sum_avx(n1, b, coef) };
-    }
-    tensor_sum_any(n1, b, coef)
+/// Calls the instance of an evaluation for this processor: `$fma` (compiled for AVX2 and FMA,
+/// the multiply-adds fused) when it has both, else `$avx` (compiled for AVX, unfused) when it has
+/// AVX, else `$any::<false>` (the baseline, unfused). On one machine every caller gets the same
+/// instance, so the same bits.
+macro_rules! per_processor {
+    ($any:ident, $fma:ident, $avx:ident, ($($arg:expr),*)) => {{
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                // SAFETY: the processor has AVX2 and FMA (checked just above), the only
+                // requirement of the instance.
+                return unsafe { $fma($($arg),*) };
+            }
+            if std::arch::is_x86_feature_detected!("avx") {
+                // SAFETY: the processor has AVX (checked just above), the only requirement of
+                // the instance.
+                return unsafe { $avx($($arg),*) };
+            }
+        }
+        $any::<false>($($arg),*)
+    }};
 }
 
-/// [`tensor_sum`] compiled for AVX.
+/// The coefficients of one tensor-product net (or of several of one degree, one after the other)
+/// in the layout their evaluation reads ([`Net::eval`]), made once when a model is built and never
+/// serialised (the calibration file keeps the coefficient order of the module docs).
+///
+/// A net of `n1` points per axis has `n1²` lines `(j, k)` of `n1` sextuples (`l`); nets stacked
+/// one after the other continue the lines' count. The lines go two at a time in their order,
+/// `(0, 1), (2, 3), …`, with a zero line after the last when their number is odd: for each pair
+/// `(a, b)` and each `l` one cell of twelve values `[a₀ a₁ a₂ a₃ b₀ b₁ b₂ b₃ a₄ a₅ b₄ b₅]`
+/// (subscripts: outputs), so that a pair's `z` sums are three four-wide multiply-adds per `l`
+/// reading the cell in place, with no idle lanes and nothing gathered.
+#[derive(Clone, PartialEq)]
+pub(crate) struct Net {
+    n1: usize,
+    cells: Vec<[f64; 12]>,
+}
+
+impl fmt::Debug for Net {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Net")
+            .field("n1", &self.n1)
+            .field("cells", &self.cells.len())
+            .finish()
+    }
+}
+
+impl Net {
+    /// The layout of `nets` nets of `n1` points per axis from their coefficients (`coef`:
+    /// `nets·n1³` sextuples, net after net, each in the order `(j·n1 + k)·n1 + l`; missing ones
+    /// count as zero, which the models' constructors rule out).
+    pub(crate) fn new(n1: usize, nets: usize, coef: &[[f64; 6]]) -> Net {
+        const ZERO: [f64; 6] = [0.0; 6];
+        let lines = nets * n1 * n1;
+        let at = |line: usize, l: usize| {
+            if line < lines {
+                coef.get(line * n1 + l).unwrap_or(&ZERO)
+            } else {
+                &ZERO
+            }
+        };
+        let pairs = lines.div_ceil(2);
+        let mut cells = Vec::with_capacity(pairs * n1);
+        for pair in 0..pairs {
+            for l in 0..n1 {
+                let (a, b) = (at(2 * pair, l), at(2 * pair + 1, l));
+                cells.push([
+                    a[0], a[1], a[2], a[3], b[0], b[1], b[2], b[3], a[4], a[5], b[4], b[5],
+                ]);
+            }
+        }
+        Net { n1, cells }
+    }
+
+    /// The net's field at normalised coordinates `u`: `Σ_{j,k,l} B_j(u₀)·B_k(u₁)·B_l(u₂)·c_{jkl}`
+    /// with the Bernstein bases of degree `n1 − 1` (the evaluation: [`eval_fixed`]).
+    /// Allocation-free.
+    #[inline]
+    pub(crate) fn eval(&self, u: [f64; 3]) -> [f64; 6] {
+        per_processor!(one_any, one_fma, one_avx, (self, u))
+    }
+
+    /// The sum over three stacked nets `Σ_k s_k·net_k(u)` (an axis model's `Σ_k a_k g_k` with
+    /// `s = a`; the evaluation: [`eval_fixed`]). Allocation-free.
+    #[inline]
+    pub(crate) fn eval_scaled(&self, u: [f64; 3], s: [f64; 3]) -> [f64; 6] {
+        per_processor!(three_any, three_fma, three_avx, (self, u, s))
+    }
+}
+
+/// [`Net::eval`] with fused multiply-adds, compiled for AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn one_fma(net: &Net, u: [f64; 3]) -> [f64; 6] {
+    one_any::<true>(net, u)
+}
+
+/// [`Net::eval`] unfused, compiled for AVX.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx")]
-fn tensor_sum_avx(n1: usize, b: &[[f64; MAX_BASIS]; 3], coef: &[[f64; 6]]) -> [f64; 6] {
-    tensor_sum_any(n1, b, coef)
+fn one_avx(net: &Net, u: [f64; 3]) -> [f64; 6] {
+    one_any::<false>(net, u)
 }
 
-/// [`tensor_sum`] for any `n1`, by its fixed-size instance.
+/// [`Net::eval_scaled`] with fused multiply-adds, compiled for AVX2 and FMA.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn three_fma(net: &Net, u: [f64; 3], s: [f64; 3]) -> [f64; 6] {
+    three_any::<true>(net, u, s)
+}
+
+/// [`Net::eval_scaled`] unfused, compiled for AVX.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+fn three_avx(net: &Net, u: [f64; 3], s: [f64; 3]) -> [f64; 6] {
+    three_any::<false>(net, u, s)
+}
+
+/// [`Net::eval`] for any `n1` up to [`MAX_BASIS`] by its fixed-size instance (`P`, the second
+/// parameter, the number of pairs of lines); zero for any other.
 #[inline(always)]
-fn tensor_sum_any(n1: usize, b: &[[f64; MAX_BASIS]; 3], coef: &[[f64; 6]]) -> [f64; 6] {
-    match n1 {
-        1 => tensor_sum_fixed::<1>(b, coef),
-        2 => tensor_sum_fixed::<2>(b, coef),
-        3 => tensor_sum_fixed::<3>(b, coef),
-        4 => tensor_sum_fixed::<4>(b, coef),
-        5 => tensor_sum_fixed::<5>(b, coef),
-        6 => tensor_sum_fixed::<6>(b, coef),
-        7 => tensor_sum_fixed::<7>(b, coef),
-        8 => tensor_sum_fixed::<8>(b, coef),
-        _ => tensor_sum_fixed::<MAX_BASIS>(b, coef),
+fn one_any<const FUSED: bool>(net: &Net, u: [f64; 3]) -> [f64; 6] {
+    let (c, s) = (&net.cells, [1.0]);
+    match net.n1 {
+        1 => eval_fixed::<1, 1, 1, FUSED>(u, s, c),
+        2 => eval_fixed::<2, 2, 1, FUSED>(u, s, c),
+        3 => eval_fixed::<3, 5, 1, FUSED>(u, s, c),
+        4 => eval_fixed::<4, 8, 1, FUSED>(u, s, c),
+        5 => eval_fixed::<5, 13, 1, FUSED>(u, s, c),
+        6 => eval_fixed::<6, 18, 1, FUSED>(u, s, c),
+        7 => eval_fixed::<7, 25, 1, FUSED>(u, s, c),
+        8 => eval_fixed::<8, 32, 1, FUSED>(u, s, c),
+        9 => eval_fixed::<9, 41, 1, FUSED>(u, s, c),
+        _ => [0.0; 6],
     }
 }
 
-/// `out[o] += w · x[o]` for the six outputs.
+/// [`Net::eval_scaled`] for any `n1` up to `MAX_AXIS_DEGREE + 1`, like [`one_any`].
 #[inline(always)]
-fn add_scaled(out: &mut [f64; 6], w: f64, x: &[f64; 6]) {
-    for (o, v) in out.iter_mut().zip(x) {
-        *o += w * v;
+fn three_any<const FUSED: bool>(net: &Net, u: [f64; 3], s: [f64; 3]) -> [f64; 6] {
+    let c = &net.cells;
+    match net.n1 {
+        1 => eval_fixed::<1, 2, 3, FUSED>(u, s, c),
+        2 => eval_fixed::<2, 6, 3, FUSED>(u, s, c),
+        3 => eval_fixed::<3, 14, 3, FUSED>(u, s, c),
+        4 => eval_fixed::<4, 24, 3, FUSED>(u, s, c),
+        5 => eval_fixed::<5, 38, 3, FUSED>(u, s, c),
+        _ => [0.0; 6],
     }
 }
 
-/// [`tensor_sum`] with `n1 = N1` known at compile time.
+/// `Σ_{n,j,k,l} s_n·B_j(u₀)·B_k(u₁)·B_l(u₂)·c_{njkl}` over `S` stacked nets of `n1 = N1`
+/// points per axis in `P` pairs of lines, all known at compile time (no bounds checks, inner
+/// loops unrolled): the basis of each axis, then per line its weight `(s_n·B_j)·B_k` (`B_j·B_k`
+/// for one net), per pair of lines the `z` sums `Σ_l B_l·c_l` (three four-wide multiply-adds per
+/// `l`), each weighted into accumulators of the even and of the odd lines, added at the end.
+/// `FUSED` (the instance for AVX2 and FMA): the pairs' sums by [`pair_sums_fma`], every
+/// multiply-add fused (one rounding); otherwise a multiply then an add. The two agree to a few
+/// units of `ε·Σ|terms|` (tested against the direct sum).
 #[inline(always)]
-fn tensor_sum_fixed<const N1: usize>(b: &[[f64; MAX_BASIS]; 3], coef: &[[f64; 6]]) -> [f64; 6] {
-    let (lines, _) = coef.as_chunks::<N1>();
-    let (planes, _) = lines.as_chunks::<N1>();
-    let (Some(bx), Some(by), Some(bz)) = (b[0].get(..N1), b[1].get(..N1), b[2].get(..N1)) else {
+fn eval_fixed<const N1: usize, const P: usize, const S: usize, const FUSED: bool>(
+    u: [f64; 3],
+    s: [f64; S],
+    cells: &[[f64; 12]],
+) -> [f64; 6] {
+    const { assert!(2 * P >= S * N1 * N1 && 2 * P <= S * N1 * N1 + 1) };
+    let Some(pairs) = cells.as_chunks::<N1>().0.first_chunk::<P>() else {
         return [0.0; 6];
     };
-    let mut out = [0.0; 6];
-    for (plane, &wx) in planes.iter().zip(bx) {
-        let mut sx = [0.0; 6];
-        // The lines two at a time ([`line_pair_sums`]), then an odd one alone; `sx` takes them
-        // in their order.
-        let (pairs, odd) = plane.as_chunks::<2>();
-        for ([a, b], wy) in pairs.iter().zip(by.chunks_exact(2)) {
-            let (sa, sb) = line_pair_sums(a, b, bz);
-            add_scaled(&mut sx, wy[0], &sa);
-            add_scaled(&mut sx, wy[1], &sb);
-        }
-        if let (Some(line), Some(&wy)) = (odd.first(), by.last()) {
-            let mut sy = [0.0; 6];
-            for (c, &wz) in line.iter().zip(bz) {
-                add_scaled(&mut sy, wz, c);
-            }
-            add_scaled(&mut sx, wy, &sy);
-        }
-        add_scaled(&mut out, wx, &sx);
+    let mut b = [[0.0; MAX_BASIS]; 3];
+    for (bi, ui) in b.iter_mut().zip(u) {
+        basis_fixed::<N1>(ui, bi);
     }
-    out
+    let [bx, by, bz] = &b;
+    // The lines' weights `(s_n·B_j)·B_k`, two per pair (the zero line after an odd count: 0).
+    let mut w = [[0.0; 2]; P];
+    let mut lines = w.as_flattened_mut().as_chunks_mut::<N1>().0.iter_mut();
+    for sn in s {
+        for &bj in &bx[..N1] {
+            let xj = if S == 1 { bj } else { sn * bj };
+            if let Some(line) = lines.next() {
+                for (wk, &bk) in line.iter_mut().zip(&by[..N1]) {
+                    *wk = xj * bk;
+                }
+            }
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    if FUSED {
+        // SAFETY: the fused instance is compiled and called only by `one_fma` and `three_fma`,
+        // which the processor runs only when it has AVX2 and FMA (`per_processor!`), the
+        // requirement of `pair_sums_fma`.
+        return unsafe { pair_sums_fma(pairs, &w, bz) };
+    }
+    // Outputs 0-3 of the even lines and of the odd lines; outputs 4-5 of both, `[4 even, 5 even,
+    // 4 odd, 5 odd]`, as the cells hold them.
+    let (mut even, mut odd, mut high) = ([0.0; 4], [0.0; 4], [0.0; 4]);
+    for (pair, &[wa, wb]) in pairs.iter().zip(&w) {
+        // The `z` sums from their first products.
+        let mut z: [f64; 12] = std::array::from_fn(|i| bz[0] * pair[0][i]);
+        for l in 1..N1 {
+            for (zi, c) in z.iter_mut().zip(&pair[l]) {
+                *zi += bz[l] * c;
+            }
+        }
+        let (za, zb, zh) = (&z[..4], &z[4..8], &z[8..]);
+        let wh = [wa, wa, wb, wb];
+        for i in 0..4 {
+            even[i] += wa * za[i];
+            odd[i] += wb * zb[i];
+            high[i] += wh[i] * zh[i];
+        }
+    }
+    [
+        even[0] + odd[0],
+        even[1] + odd[1],
+        even[2] + odd[2],
+        even[3] + odd[3],
+        high[0] + high[2],
+        high[1] + high[3],
+    ]
 }
 
-/// The `z` sums `Σ_l wz_l·c_l` of two lines of the net at once, each output's products added in
-/// `l` order from 0 (the same bits as one line at a time): outputs 0-3 of each line as a group of
-/// four, outputs 4-5 of both lines as a third, so that four-wide registers carry no idle lanes
-/// (a line alone needs a four-wide and a two-wide operation per coefficient, a pair three
-/// four-wide ones instead of four).
-#[inline(always)]
-fn line_pair_sums<const N1: usize>(
-    a: &[[f64; 6]; N1],
-    b: &[[f64; 6]; N1],
-    bz: &[f64],
-) -> ([f64; 6], [f64; 6]) {
-    let (mut sa, mut sb, mut rest) = ([0.0; 4], [0.0; 4], [0.0; 4]);
-    for ((ca, cb), &w) in a.iter().zip(b).zip(bz) {
-        for i in 0..4 {
-            sa[i] += w * ca[i];
-            sb[i] += w * cb[i];
-        }
-        let r = [ca[4], ca[5], cb[4], cb[5]];
-        for (s, v) in rest.iter_mut().zip(r) {
-            *s += w * v;
-        }
+/// The pairs' sums of [`eval_fixed`] (weights `w`, `z` basis `bz`) with fused multiply-adds in
+/// four-wide registers: per pair and `l` three multiply-adds reading the cell in place, per pair
+/// three into the accumulators (the same operations in the same order as the unfused loop of
+/// [`eval_fixed`], each fused). Written with the intrinsics because the compiler, left to itself,
+/// splits the outputs 4-5 into two two-wide halves (five multiply-adds per `l` instead of three).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn pair_sums_fma<const N1: usize>(
+    pairs: &[[[f64; 12]; N1]],
+    w: &[[f64; 2]],
+    bz: &[f64; MAX_BASIS],
+) -> [f64; 6] {
+    use std::arch::x86_64::{
+        __m256d, _mm_add_pd, _mm256_blend_pd, _mm256_castpd256_pd128, _mm256_extractf128_pd,
+        _mm256_fmadd_pd, _mm256_mul_pd, _mm256_set1_pd, _mm256_setr_pd, _mm256_setzero_pd,
+    };
+    let four = |v: [f64; 4]| _mm256_setr_pd(v[0], v[1], v[2], v[3]);
+    let mut wz = [_mm256_setzero_pd(); N1];
+    for (z, &b) in wz.iter_mut().zip(bz) {
+        *z = _mm256_set1_pd(b);
     }
-    (
-        [sa[0], sa[1], sa[2], sa[3], rest[0], rest[1]],
-        [sb[0], sb[1], sb[2], sb[3], rest[2], rest[3]],
-    )
+    let (mut even, mut odd, mut high) = (
+        _mm256_setzero_pd(),
+        _mm256_setzero_pd(),
+        _mm256_setzero_pd(),
+    );
+    let quarters = |c: &[f64; 12]| {
+        let [a0, a1, a2, a3, b0, b1, b2, b3, h0, h1, h2, h3] = *c;
+        (
+            four([a0, a1, a2, a3]),
+            four([b0, b1, b2, b3]),
+            four([h0, h1, h2, h3]),
+        )
+    };
+    for (pair, &[wa, wb]) in pairs.iter().zip(w) {
+        // The `z` sums from their first products.
+        let (ca, cb, ch) = quarters(&pair[0]);
+        let (mut za, mut zb, mut zh) = (
+            _mm256_mul_pd(wz[0], ca),
+            _mm256_mul_pd(wz[0], cb),
+            _mm256_mul_pd(wz[0], ch),
+        );
+        for l in 1..N1 {
+            let (ca, cb, ch) = quarters(&pair[l]);
+            za = _mm256_fmadd_pd(wz[l], ca, za);
+            zb = _mm256_fmadd_pd(wz[l], cb, zb);
+            zh = _mm256_fmadd_pd(wz[l], ch, zh);
+        }
+        let (wa, wb) = (_mm256_set1_pd(wa), _mm256_set1_pd(wb));
+        even = _mm256_fmadd_pd(wa, za, even);
+        odd = _mm256_fmadd_pd(wb, zb, odd);
+        high = _mm256_fmadd_pd(_mm256_blend_pd::<0b1100>(wa, wb), zh, high);
+    }
+    let lanes = |v: __m256d| -> [f64; 4] {
+        // SAFETY: `__m256d` is four `f64` in lane order, as `[f64; 4]` is.
+        unsafe { std::mem::transmute(v) }
+    };
+    let (e, o) = (lanes(even), lanes(odd));
+    let h = _mm_add_pd(
+        _mm256_castpd256_pd128(high),
+        _mm256_extractf128_pd::<1>(high),
+    );
+    // SAFETY: `__m128d` is two `f64` in lane order, as `[f64; 2]` is.
+    let h: [f64; 2] = unsafe { std::mem::transmute(h) };
+    [
+        e[0] + o[0],
+        e[1] + o[1],
+        e[2] + o[2],
+        e[3] + o[3],
+        h[0],
+        h[1],
+    ]
 }
 
 /// [`basis`] with `n = N1 − 1` known at compile time, into `out[..N1]`: the same products in the
@@ -214,78 +403,11 @@ fn basis_fixed<const N1: usize>(u: f64, out: &mut [f64; MAX_BASIS]) {
     }
 }
 
-/// The tensor-product Bernstein field of `n1 − 1`'th degree at normalised coordinates `u`:
-/// [`basis`] of each axis, then [`tensor_sum`], in one fixed-size instance per degree (compiled
-/// for AVX when the processor has it, like [`tensor_sum`]; the same bits as the two calls).
+/// `p` in the coordinates of `bounds` normalised to the unit cube, `(p − min)/(max − min)` per
+/// axis (the module docs).
 #[inline]
-pub(crate) fn eval_tensor(n1: usize, u: [f64; 3], coef: &[[f64; 6]]) -> [f64; 6] {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx") {
-        // SAFETY: the processor has AVX (checked just above), the only requirement of
-        // `eval_tensor_avx`.
-        return unsafe { eval_tensor_avx(n1, u, coef) };
-    }
-    eval_tensor_any(n1, u, coef)
-}
-
-/// [`eval_tensor`] compiled for AVX.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx")]
-fn eval_tensor_avx(n1: usize, u: [f64; 3], coef: &[[f64; 6]]) -> [f64; 6] {
-    eval_tensor_any(n1, u, coef)
-}
-
-/// [`eval_tensor`] for any `n1`, by its fixed-size instance.
-#[inline(always)]
-fn eval_tensor_any(n1: usize, u: [f64; 3], coef: &[[f64; 6]]) -> [f64; 6] {
-    match n1 {
-        1 => eval_tensor_fixed::<1>(u, coef),
-        2 => eval_tensor_fixed::<2>(u, coef),
-        3 => eval_tensor_fixed::<3>(u, coef),
-        4 => eval_tensor_fixed::<4>(u, coef),
-        5 => eval_tensor_fixed::<5>(u, coef),
-        6 => eval_tensor_fixed::<6>(u, coef),
-        7 => eval_tensor_fixed::<7>(u, coef),
-        8 => eval_tensor_fixed::<8>(u, coef),
-        _ => eval_tensor_fixed::<MAX_BASIS>(u, coef),
-    }
-}
-
-/// [`eval_tensor`] with `n1 = N1` known at compile time.
-#[inline(always)]
-fn eval_tensor_fixed<const N1: usize>(u: [f64; 3], coef: &[[f64; 6]]) -> [f64; 6] {
-    let mut b = [[0.0; MAX_BASIS]; 3];
-    for (bi, ui) in b.iter_mut().zip(u) {
-        basis_fixed::<N1>(ui, bi);
-    }
-    tensor_sum_fixed::<N1>(&b, coef)
-}
-
-/// The orientation-aware field `f(p) + Σ_k a_k g_k(p)` of [`super::axis`] from its coefficients
-/// (`(N+1)³` of `f`, then `(M+1)³` of each `g_k`, `k = x, y, z`) at `p` (box `bounds`) and axis
-/// `a`: [`tensor_sum`] of each part. Allocation-free.
-pub(crate) fn eval_with_axis(
-    degree: u32,
-    axis_degree: u32,
-    bounds: &Aabb,
-    coef: &[[f64; 6]],
-    p: &Point3<f64>,
-    a: &Vector3<f64>,
-) -> [f64; 6] {
-    let (n, m) = (degree as usize, axis_degree as usize);
-    let mut bn = [[0.0; MAX_BASIS]; 3];
-    let mut bm = [[0.0; MAX_BASIS]; 3];
-    for (i, (bni, bmi)) in bn.iter_mut().zip(bm.iter_mut()).enumerate() {
-        let u = (p[i] - bounds.min[i]) / (bounds.max[i] - bounds.min[i]);
-        basis(n, u, bni);
-        basis(m, u, bmi);
-    }
-    let (f, g) = coef.split_at((n + 1).pow(3).min(coef.len()));
-    let mut out = tensor_sum(n + 1, &bn, f);
-    for (ak, gk) in [a.x, a.y, a.z].iter().zip(g.chunks_exact((m + 1).pow(3))) {
-        add_scaled(&mut out, *ak, &tensor_sum(m + 1, &bm, gk));
-    }
-    out
+pub(crate) fn unit_coordinates(bounds: &Aabb, p: &Point3<f64>) -> [f64; 3] {
+    std::array::from_fn(|i| (p[i] - bounds.min[i]) / (bounds.max[i] - bounds.min[i]))
 }
 
 /// A Bernstein polynomial field: degree, box, and `(N+1)³` coefficient sextuples.
@@ -296,6 +418,8 @@ pub struct BernsteinModel {
     bounds: Aabb,
     /// `[e_x, e_y, e_z, r_x, r_y, r_z]` per basis function.
     coef: Vec<[f64; 6]>,
+    /// `coef` in the layout of its evaluation.
+    net: Net,
 }
 
 /// The calibration file's form of a Bernstein model.
@@ -436,6 +560,7 @@ impl BernsteinModel {
         Ok(BernsteinModel {
             degree,
             bounds,
+            net: Net::new(degree as usize + 1, 1, &coef),
             coef,
         })
     }
@@ -462,12 +587,7 @@ impl ErrorField for BernsteinModel {
     }
 
     fn eval_unbounded(&self, p: &Point3<f64>) -> [f64; 6] {
-        let mut u = [0.0; 3];
-        for (i, ui) in u.iter_mut().enumerate() {
-            *ui = (p[i] - self.bounds.min[i]) / (self.bounds.max[i] - self.bounds.min[i]);
-        }
-        // `coef` has exactly (n+1)³ entries (checked at construction).
-        eval_tensor(self.degree as usize + 1, u, &self.coef)
+        self.net.eval(unit_coordinates(&self.bounds, p))
     }
 
     fn spec(&self) -> ModelSpec {
@@ -733,135 +853,177 @@ mod tests {
         }
     }
 
-    /// The direct sum over the basis, coefficient by coefficient (the evaluation before
-    /// [`tensor_sum`]).
-    fn direct_sum(n1: usize, b: &[[f64; MAX_BASIS]; 3], coef: &[[f64; 6]]) -> [f64; 6] {
-        let mut out = [0.0; 6];
+    /// The direct sum over the basis, term by term, `(B_j·B_k)·B_l·c_{jkl}` added with
+    /// Neumaier's compensation (so within `3ε·Σ|terms|` of the exact sum of the exact products,
+    /// the terms' three roundings), and `Σ|terms|` per output.
+    fn direct_sum(n1: usize, b: &[[f64; MAX_BASIS]; 3], coef: &[[f64; 6]]) -> ([f64; 6], [f64; 6]) {
+        let (mut sum, mut comp, mut abs) = ([0.0; 6], [0.0f64; 6], [0.0; 6]);
         for (i, c) in coef.iter().enumerate() {
             let w = b[0][i / (n1 * n1)] * b[1][(i / n1) % n1] * b[2][i % n1];
             for o in 0..6 {
-                out[o] += w * c[o];
+                let t = w * c[o];
+                let s = sum[o] + t;
+                comp[o] += if sum[o].abs() >= t.abs() {
+                    (sum[o] - s) + t
+                } else {
+                    (t - s) + sum[o]
+                };
+                sum[o] = s;
+                abs[o] += t.abs();
+            }
+        }
+        (std::array::from_fn(|o| sum[o] + comp[o]), abs)
+    }
+
+    /// Pseudo-random coefficients of `count` sextuples (a fixed sequence per `seed`).
+    fn coefficients(count: usize, seed: usize) -> Vec<[f64; 6]> {
+        (0..count)
+            .map(|i| std::array::from_fn(|o| ((i * 7 + o * 13 + seed) as f64 * 0.37).sin() * 3.0))
+            .collect()
+    }
+
+    /// Every instance of the evaluation the processor can run, by name: fused (AVX2 and FMA),
+    /// unfused for AVX, and the baseline (unfused, any processor).
+    fn instances(net: &Net, u: [f64; 3], s: Option<[f64; 3]>) -> Vec<(&'static str, [f64; 6])> {
+        let run = |any: fn(&Net, [f64; 3]) -> [f64; 6],
+                   three: fn(&Net, [f64; 3], [f64; 3]) -> [f64; 6]| match s {
+            None => any(net, u),
+            Some(s) => three(net, u, s),
+        };
+        let mut out = vec![("baseline", run(one_any::<false>, three_any::<false>))];
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx") {
+                // SAFETY: the processor has AVX (checked just above).
+                let (one, three) = unsafe { (one_avx(net, u), s.map(|s| three_avx(net, u, s))) };
+                out.push(("avx", three.unwrap_or(one)));
+            }
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                // SAFETY: the processor has AVX2 and FMA (checked just above).
+                let (one, three) = unsafe { (one_fma(net, u), s.map(|s| three_fma(net, u, s))) };
+                out.push(("fma", three.unwrap_or(one)));
             }
         }
         out
     }
 
-    /// The tensor sum one line of the net at a time (its form before [`line_pair_sums`]): the
-    /// reference its bits must equal.
-    fn line_by_line(n1: usize, b: &[[f64; MAX_BASIS]; 3], coef: &[[f64; 6]]) -> [f64; 6] {
-        let mut out = [0.0; 6];
-        for (j, plane) in coef.chunks_exact(n1 * n1).enumerate() {
-            let mut sx = [0.0; 6];
-            for (k, line) in plane.chunks_exact(n1).enumerate() {
-                let mut sy = [0.0; 6];
-                for (l, c) in line.iter().enumerate() {
-                    add_scaled(&mut sy, b[2][l], c);
-                }
-                add_scaled(&mut sx, b[1][k], &sy);
-            }
-            add_scaled(&mut out, b[0][j], &sx);
-        }
-        out
-    }
-
-    #[test]
-    fn tensor_sum_is_the_direct_sum_and_the_same_bits_on_every_path() {
-        for n in 1..=8usize {
-            let n1 = n + 1;
-            let coef: Vec<[f64; 6]> = (0..n1.pow(3))
-                .map(|i| std::array::from_fn(|o| ((i * 7 + o * 13) as f64 * 0.37).sin() * 3.0))
-                .collect();
-            for u in [[0.0, 0.5, 1.0], [0.13, 0.77, 0.31], [0.999, 0.001, 0.62]] {
-                let mut b = [[0.0; MAX_BASIS]; 3];
-                for (bi, ui) in b.iter_mut().zip(u) {
-                    basis(n, ui, bi);
-                }
-                let (fast, plain, direct, lines) = (
-                    tensor_sum(n1, &b, &coef),
-                    tensor_sum_any(n1, &b, &coef),
-                    direct_sum(n1, &b, &coef),
-                    line_by_line(n1, &b, &coef),
-                );
-                for o in 0..6 {
-                    assert_eq!(fast[o].to_bits(), plain[o].to_bits(), "degree {n}");
-                    assert_eq!(fast[o].to_bits(), lines[o].to_bits(), "degree {n}");
-                    assert!(
-                        (fast[o] - direct[o]).abs() < 1e-13,
-                        "degree {n} output {o}: {} vs {}",
-                        fast[o],
-                        direct[o]
-                    );
-                }
-            }
-        }
-    }
-
-    /// The per-degree evaluation ([`eval_tensor`], the model's) gives the bits of the generic
-    /// basis followed by [`tensor_sum`] (the evaluation before it, kept here as the reference), on
-    /// the AVX and the baseline instance, at random points inside and outside the unit cube.
-    #[test]
-    fn eval_tensor_is_basis_then_tensor_sum_bit_for_bit() {
+    /// Points in and around the unit cube (the evaluation takes any: clamping is the caller's).
+    fn unit_points(count: usize) -> Vec<[f64; 3]> {
         let mut x = 0.5f64;
         let mut next = || {
             x = (x * 3.7 + 0.123).fract();
             x * 1.4 - 0.2
         };
+        let mut points = vec![[0.0, 0.5, 1.0], [1.0, 1.0, 1.0], [0.0, 0.0, 0.0]];
+        points.extend((0..count).map(|_| [next(), next(), next()]));
+        points
+    }
+
+    /// How far, in units of `ε·Σ|terms|` of the output, an evaluation may lie from the exact sum
+    /// (the compensated direct sum stands for it): the fused and unfused instances' rounding
+    /// through the `z` sums, the line weights and the accumulation over the pairs (largest seen on
+    /// the points of these tests: under 3; the worst case of the sum's depth is about `n1 + 25`
+    /// at degree 4), plus the reference's own 3.
+    const ULPS_OF_TERMS: f64 = 8.0;
+
+    #[test]
+    fn net_evaluation_is_the_direct_sum_on_every_instance() {
+        let mut worst = 0.0f64;
         for n in 1..=8usize {
             let n1 = n + 1;
-            let coef: Vec<[f64; 6]> = (0..n1.pow(3))
-                .map(|i| std::array::from_fn(|o| ((i * 5 + o * 11) as f64 * 0.29).cos() * 2.0))
-                .collect();
-            for _ in 0..50 {
-                let u = [next(), next(), next()];
+            let coef = coefficients(n1.pow(3), n);
+            let net = Net::new(n1, 1, &coef);
+            for u in unit_points(60) {
                 let mut b = [[0.0; MAX_BASIS]; 3];
                 for (bi, ui) in b.iter_mut().zip(u) {
                     basis(n, ui, bi);
                 }
-                let reference = tensor_sum(n1, &b, &coef);
-                for fast in [eval_tensor(n1, u, &coef), eval_tensor_any(n1, u, &coef)] {
+                let (direct, abs) = direct_sum(n1, &b, &coef);
+                let instances = instances(&net, u, None);
+                // The model's evaluation is the best instance the processor has; the unfused
+                // ones give the same bits.
+                let bits = |v: &[f64; 6]| v.map(f64::to_bits);
+                assert_eq!(bits(&net.eval(u)), bits(&instances[instances.len() - 1].1));
+                for (name, got) in &instances[1..] {
+                    if *name == "avx" {
+                        assert_eq!(bits(got), bits(&instances[0].1), "degree {n} at {u:?}");
+                    }
+                }
+                for (name, got) in &instances {
                     for o in 0..6 {
-                        assert_eq!(
-                            fast[o].to_bits(),
-                            reference[o].to_bits(),
-                            "degree {n} at {u:?}"
+                        let ulps = (got[o] - direct[o]).abs() / (f64::EPSILON * abs[o]);
+                        worst = worst.max(ulps);
+                        assert!(
+                            ulps <= ULPS_OF_TERMS,
+                            "{name}, degree {n} at {u:?}, output {o}: {} vs {} ({ulps} ε·Σ|terms|)",
+                            got[o],
+                            direct[o]
                         );
                     }
                 }
             }
         }
+        eprintln!("worst: {worst} ε·Σ|terms|");
     }
-
+    /// The axis model's evaluation (`f`, then the stacked `g_k` weighted by the axis) is the sum
+    /// over its design row, on every instance, to the same bound as a position-only net.
     #[test]
     fn axis_evaluation_is_the_sum_over_its_design_row() {
-        use crate::field::axis::{AxisModelSpec, design_row};
+        use crate::field::axis::{AxisBernsteinModel, AxisCone, AxisModelSpec, design_row};
         let bounds = Aabb {
             min: [-100.0, -80.0, -300.0],
             max: [100.0, 80.0, -100.0],
         };
-        for (degree, axis_degree) in [(4u32, 2u32), (3, 0), (8, 4), (1, 1)] {
+        let cone = AxisCone {
+            mean: [0.0, 0.0, 1.0],
+            max_angle_deg: 180.0,
+        };
+        for (degree, axis_degree) in [(4u32, 2u32), (3, 0), (8, 4), (1, 1), (2, 3)] {
             let spec = AxisModelSpec {
                 degree,
                 axis_degree,
             };
-            let coef: Vec<[f64; 6]> = (0..spec.parameter_count())
-                .map(|i| std::array::from_fn(|o| ((i * 5 + o * 11) as f64 * 0.29).cos()))
-                .collect();
-            let p = Point3::new(12.0, -33.0, -170.0);
-            let a = Vector3::new(0.3, -0.2, 0.9).normalize();
-            let fast = eval_with_axis(degree, axis_degree, &bounds, &coef, &p, &a);
-            let mut direct = [0.0; 6];
-            design_row(&spec, &bounds, &p, &a).for_each(|i, w| {
-                for o in 0..6 {
-                    direct[o] += w * coef[i][o];
+            let coef = coefficients(spec.parameter_count(), degree as usize);
+            let model = AxisBernsteinModel::from_parts(spec, bounds, cone, coef.clone()).unwrap();
+            let (n1, m1) = (degree as usize + 1, axis_degree as usize + 1);
+            let (f, g) = coef.split_at(n1.pow(3));
+            let (f, g) = (Net::new(n1, 1, f), Net::new(m1, 3, g));
+            for (i, u) in unit_points(20).into_iter().enumerate() {
+                let p = Point3::from(std::array::from_fn(|k| {
+                    bounds.min[k] + u[k] * (bounds.max[k] - bounds.min[k])
+                }));
+                let a = Vector3::new(0.3, -0.2 + 0.05 * i as f64, 0.9).normalize();
+                let (mut direct, mut abs) = ([0.0; 6], [0.0; 6]);
+                design_row(&spec, &bounds, &p, &a).for_each(|i, w| {
+                    for o in 0..6 {
+                        direct[o] += w * coef[i][o];
+                        abs[o] += (w * coef[i][o]).abs();
+                    }
+                });
+                let chosen = model.eval_unbounded(&p, &a);
+                let u = unit_coordinates(&bounds, &p);
+                let fs = instances(&f, u, None);
+                let gs = instances(&g, u, Some([a.x, a.y, a.z]));
+                for ((name, fv), (_, gv)) in fs.iter().zip(&gs) {
+                    let got: [f64; 6] = std::array::from_fn(|o| fv[o] + gv[o]);
+                    // The design row's plain sum has its own depth: the bound of the nets plus
+                    // its number of terms.
+                    let bound = ULPS_OF_TERMS + spec.parameter_count() as f64;
+                    for o in 0..6 {
+                        let ulps = (got[o] - direct[o]).abs() / (f64::EPSILON * abs[o]);
+                        assert!(
+                            ulps <= bound,
+                            "{name}, {spec} output {o}: {} vs {} ({ulps} ε·Σ|terms|)",
+                            got[o],
+                            direct[o]
+                        );
+                    }
+                    if *name == fs[fs.len() - 1].0 {
+                        assert_eq!(got.map(f64::to_bits), chosen.map(f64::to_bits), "{spec}");
+                    }
                 }
-            });
-            for o in 0..6 {
-                assert!(
-                    (fast[o] - direct[o]).abs() < 1e-12,
-                    "{spec} output {o}: {} vs {}",
-                    fast[o],
-                    direct[o]
-                );
             }
         }
     }
