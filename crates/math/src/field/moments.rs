@@ -129,7 +129,7 @@ fn pair_index(k: usize, l: usize) -> usize {
 }
 
 /// `cube[((a·d1 + b)·d1 + c)·W + o] += b[0][a]·b[1][b]·b[2][c]·y[o]` over a cube of side `d1`.
-#[inline]
+#[inline(always)]
 fn add_outer<const W: usize>(
     cube: &mut [f64],
     d1: usize,
@@ -151,6 +151,7 @@ fn add_outer<const W: usize>(
 }
 
 /// The per-axis basis values of degree `n` at the normalised position of `p` in `bounds`.
+#[inline(always)]
 fn basis_at(n: usize, bounds: &Aabb, p: &nalgebra::Point3<f64>) -> [[f64; MAX_MOMENT_BASIS]; 3] {
     let mut b = [[0.0; MAX_MOMENT_BASIS]; 3];
     for (i, bi) in b.iter_mut().enumerate() {
@@ -176,6 +177,7 @@ impl AxisMoments {
     }
 
     /// Adds one sample: `(C+1)³·3 + (2M+1)³·6 + (M+1)³·18` multiply-adds.
+    #[inline(always)]
     fn add(&mut self, bounds: &Aabb, s: &ErrorSample) {
         let (m, c) = (self.axis_degree, self.cross_degree);
         let a = [s.a.x, s.a.y, s.a.z];
@@ -240,6 +242,11 @@ fn product_ratios(p: usize, q: usize) -> Vec<f64> {
 /// Writes the Gram block of the degree-`p` basis (rows from `row0`) against the degree-`q` basis
 /// (columns from `col0`), and its transpose when `mirror`, gathered from `cube` (side `p + q + 1`,
 /// width `width`, component `comp`): `B_{p,i} B_{q,j} = C(p,i) C(q,j) / C(p+q,i+j) · B_{p+q,i+j}`.
+///
+/// Column by column (the matrix is column-major), row index `(i, j, k)` by nested loops: the
+/// factor `ratio(i,a)·ratio(j,b)` is formed once per line of `k`, no index is divided, and each
+/// column is one slice (a block that does not fit in `gram` is left out). Every entry is the same
+/// product in the same order as entry by entry, so the same bits.
 #[allow(clippy::too_many_arguments)]
 fn gather_block(
     gram: &mut faer::Mat<f64>,
@@ -251,16 +258,48 @@ fn gather_block(
     mirror: bool,
 ) {
     let (p1, q1, g1) = (p + 1, q + 1, p + q + 1);
+    let rows = p1 * p1 * p1;
+    let cols = q1 * q1 * q1;
+    if row0 + rows > gram.nrows()
+        || col0 + cols > gram.ncols()
+        || (mirror && (col0 + cols > gram.nrows() || row0 + rows > gram.ncols()))
+        || cube.len() < g1 * g1 * g1 * width
+        || comp >= width
+    {
+        return;
+    }
     let ratio = product_ratios(p, q);
-    for r in 0..p1 * p1 * p1 {
-        let (i, j, k) = (r / (p1 * p1), (r / p1) % p1, r % p1);
-        for c in 0..q1 * q1 * q1 {
-            let (a, b, d) = (c / (q1 * q1), (c / q1) % q1, c % q1);
-            let f = ratio[i * q1 + a] * ratio[j * q1 + b] * ratio[k * q1 + d];
-            let v = f * cube[(((i + a) * g1 + (j + b)) * g1 + (k + d)) * width + comp];
-            gram[(row0 + r, col0 + c)] = v;
-            if mirror {
-                gram[(col0 + c, row0 + r)] = v;
+    // `ratio(k, d)` for the current `d`, contiguous in `k`.
+    let mut ratio_d = [0.0; MAX_MOMENT_BASIS];
+    for a in 0..q1 {
+        for b in 0..q1 {
+            for d in 0..q1 {
+                for (k, r) in ratio_d.iter_mut().take(p1).enumerate() {
+                    *r = ratio[k * q1 + d];
+                }
+                let c = (a * q1 + b) * q1 + d;
+                let column = &mut gram.col_as_slice_mut(col0 + c)[row0..row0 + rows];
+                let mut lines = column.chunks_exact_mut(p1);
+                for i in 0..p1 {
+                    let fa = ratio[i * q1 + a];
+                    for j in 0..p1 {
+                        let fab = fa * ratio[j * q1 + b];
+                        let Some(line) = lines.next() else {
+                            return;
+                        };
+                        let start = (((i + a) * g1 + (j + b)) * g1 + d) * width + comp;
+                        let moments = cube[start..].iter().step_by(width);
+                        for ((out, rk), m) in line.iter_mut().zip(&ratio_d).zip(moments) {
+                            *out = fab * rk * m;
+                        }
+                    }
+                }
+                if mirror {
+                    for r in 0..rows {
+                        let v = gram[(row0 + r, col0 + c)];
+                        gram[(col0 + c, row0 + r)] = v;
+                    }
+                }
             }
         }
     }
@@ -314,9 +353,44 @@ impl BernsteinMoments {
         }
         let n = max_degree as usize;
         let (n1, g1) = (n + 1, 2 * n + 1);
-        let mut gram = vec![0.0; g1 * g1 * g1];
-        let mut rhs = vec![0.0; n1 * n1 * n1 * 6];
-        let mut axis = axes.map(AxisMoments::zeros);
+        let mut moments = BernsteinMoments {
+            max_degree: n,
+            bounds: *bounds,
+            gram: vec![0.0; g1 * g1 * g1],
+            rhs: vec![0.0; n1 * n1 * n1 * 6],
+            axis: axes.map(AxisMoments::zeros),
+            count: samples.len(),
+        };
+        moments.add_samples(samples);
+        Ok(moments)
+    }
+
+    /// Adds every sample of `samples` to the sums (the loop of [`Self::accumulate_with_axes`]).
+    /// Compiled for AVX when the processor has it: the sums are independent lanes of multiplies
+    /// and adds (never fused), so the same bits as the baseline instance, in fewer instructions.
+    fn add_samples(&mut self, samples: &[ErrorSample]) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx") {
+            // SAFETY: the processor has AVX (checked just above), the only requirement of
+            // `add_samples_avx`.
+            return unsafe { self.add_samples_avx(samples) };
+        }
+        self.add_samples_any(samples);
+    }
+
+    /// [`Self::add_samples`] compiled for AVX.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx")]
+    fn add_samples_avx(&mut self, samples: &[ErrorSample]) {
+        self.add_samples_any(samples);
+    }
+
+    /// [`Self::add_samples`]' loop.
+    #[inline(always)]
+    fn add_samples_any(&mut self, samples: &[ErrorSample]) {
+        let n = self.max_degree;
+        let (n1, g1) = (n + 1, 2 * n + 1);
+        let bounds = &self.bounds;
         let mut wide = [[0.0; MAX_MOMENT_BASIS]; 3];
         let mut narrow = [[0.0; MAX_MOMENT_BASIS]; 3];
         for s in samples {
@@ -326,7 +400,7 @@ impl BernsteinMoments {
                 basis(n, u, &mut narrow[i]);
             }
             let w = s.w;
-            for (a, plane) in gram.chunks_exact_mut(g1 * g1).enumerate() {
+            for (a, plane) in self.gram.chunks_exact_mut(g1 * g1).enumerate() {
                 let wa = w * wide[0][a];
                 for (b, line) in plane.chunks_exact_mut(g1).enumerate() {
                     let wab = wa * wide[1][b];
@@ -336,19 +410,11 @@ impl BernsteinMoments {
                 }
             }
             let y = s.outputs().map(|v| v * w);
-            add_outer(&mut rhs, n1, &narrow, &y);
-            if let Some(axis) = axis.as_mut() {
+            add_outer(&mut self.rhs, n1, &narrow, &y);
+            if let Some(axis) = self.axis.as_mut() {
                 axis.add(bounds, s);
             }
         }
-        Ok(BernsteinMoments {
-            max_degree: n,
-            bounds: *bounds,
-            gram,
-            rhs,
-            axis,
-            count: samples.len(),
-        })
     }
 
     /// The largest degree these moments serve.
