@@ -22,6 +22,9 @@ use crate::{Error, Result};
 
 const MAX_MOMENT_BASIS: usize = MAX_WIDE_BASIS;
 
+/// Samples added at once by [`BernsteinMoments::accumulate_with_axes`] (`add_block`).
+const SAMPLE_BLOCK: usize = 4;
+
 /// `C(n, k)` for `n ≤ 16`, `0` for `k > n`.
 fn binomial(n: usize, k: usize) -> f64 {
     if k > n { 0.0 } else { BINOMIAL[n][k] }
@@ -144,6 +147,33 @@ fn add_outer<const W: usize>(
                 let f = bab * bc;
                 for (c, yo) in cell.iter_mut().zip(y) {
                     *c += f * yo;
+                }
+            }
+        }
+    }
+}
+
+/// [`add_outer`] of `K` samples, each cell's terms added one after another in sample order (the
+/// same bits as `K` calls), each cell loaded and stored once.
+#[inline(always)]
+fn add_outer_block<const W: usize, const K: usize>(
+    cube: &mut [f64],
+    d1: usize,
+    b: &[[[f64; MAX_MOMENT_BASIS]; 3]; K],
+    y: &[[f64; W]; K],
+) {
+    for (a, plane) in cube.chunks_exact_mut(d1 * d1 * W).enumerate() {
+        let ba: [f64; K] = std::array::from_fn(|k| b[k][0][a]);
+        for (bb, line) in plane.chunks_exact_mut(d1 * W).enumerate() {
+            let bab: [f64; K] = std::array::from_fn(|k| ba[k] * b[k][1][bb]);
+            for (c, cell) in line.chunks_exact_mut(W).enumerate() {
+                let f: [f64; K] = std::array::from_fn(|k| bab[k] * b[k][2][c]);
+                for (o, x) in cell.iter_mut().enumerate() {
+                    let mut sum = *x;
+                    for k in 0..K {
+                        sum += f[k] * y[k][o];
+                    }
+                    *x = sum;
                 }
             }
         }
@@ -385,34 +415,54 @@ impl BernsteinMoments {
         self.add_samples_any(samples);
     }
 
-    /// [`Self::add_samples`]' loop.
+    /// [`Self::add_samples`]' loop: [`SAMPLE_BLOCK`] samples at a time, then the rest one by one.
     #[inline(always)]
     fn add_samples_any(&mut self, samples: &[ErrorSample]) {
+        let mut blocks = samples.chunks_exact(SAMPLE_BLOCK);
+        for block in blocks.by_ref() {
+            if let Ok(block) = <&[ErrorSample; SAMPLE_BLOCK]>::try_from(block) {
+                self.add_block(block);
+            }
+        }
+        for s in blocks.remainder() {
+            self.add_block(std::array::from_ref(s));
+        }
+    }
+
+    /// Adds the samples of `block`: every sum takes their terms one after another in sample order
+    /// (the same bits as one sample at a time), loaded and stored once per block.
+    #[inline(always)]
+    fn add_block<const K: usize>(&mut self, block: &[ErrorSample; K]) {
         let n = self.max_degree;
         let (n1, g1) = (n + 1, 2 * n + 1);
-        let bounds = &self.bounds;
-        let mut wide = [[0.0; MAX_MOMENT_BASIS]; 3];
-        let mut narrow = [[0.0; MAX_MOMENT_BASIS]; 3];
-        for s in samples {
+        let bounds = self.bounds;
+        let mut wide = [[[0.0; MAX_MOMENT_BASIS]; 3]; K];
+        let mut narrow = [[[0.0; MAX_MOMENT_BASIS]; 3]; K];
+        for ((s, wide), narrow) in block.iter().zip(&mut wide).zip(&mut narrow) {
             for i in 0..3 {
                 let u = (s.p[i] - bounds.min[i]) / (bounds.max[i] - bounds.min[i]);
                 basis(2 * n, u, &mut wide[i]);
                 basis(n, u, &mut narrow[i]);
             }
-            let w = s.w;
-            for (a, plane) in self.gram.chunks_exact_mut(g1 * g1).enumerate() {
-                let wa = w * wide[0][a];
-                for (b, line) in plane.chunks_exact_mut(g1).enumerate() {
-                    let wab = wa * wide[1][b];
-                    for (v, bc) in line.iter_mut().zip(&wide[2][..g1]) {
-                        *v += wab * bc;
+        }
+        for (a, plane) in self.gram.chunks_exact_mut(g1 * g1).enumerate() {
+            let wa: [f64; K] = std::array::from_fn(|k| block[k].w * wide[k][0][a]);
+            for (b, line) in plane.chunks_exact_mut(g1).enumerate() {
+                let wab: [f64; K] = std::array::from_fn(|k| wa[k] * wide[k][1][b]);
+                for (c, v) in line.iter_mut().enumerate() {
+                    let mut sum = *v;
+                    for k in 0..K {
+                        sum += wab[k] * wide[k][2][c];
                     }
+                    *v = sum;
                 }
             }
-            let y = s.outputs().map(|v| v * w);
-            add_outer(&mut self.rhs, n1, &narrow, &y);
-            if let Some(axis) = self.axis.as_mut() {
-                axis.add(bounds, s);
+        }
+        let y: [[f64; 6]; K] = std::array::from_fn(|k| block[k].outputs().map(|v| v * block[k].w));
+        add_outer_block(&mut self.rhs, n1, &narrow, &y);
+        if let Some(axis) = self.axis.as_mut() {
+            for s in block {
+                axis.add(&bounds, s);
             }
         }
     }
