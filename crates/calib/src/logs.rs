@@ -188,15 +188,15 @@ fn read(path: &Path) -> Result<LogData> {
         ..Default::default()
     };
     let mut stream = FrameStream::open(path, &[AURORA_FRAMES, REFERENCE_FRAMES])?;
-    for item in stream.by_ref() {
-        let m = item?;
-        let number = m.frame.tools.iter().find_map(|t| t.frame);
-        let topic = if m.topic == AURORA_FRAMES {
+    while let Some(item) = stream.next_frame() {
+        let (topic, log_time, frame) = item?;
+        let number = frame.tools.iter().find_map(|t| t.frame);
+        let topic = if topic == 0 {
             &mut log.em
         } else {
             &mut log.reference
         };
-        topic.push(m.log_time, number, m.frame.tools.iter().map(obs));
+        topic.push(log_time, number, frame.tools.iter().map(obs));
     }
     for name in [AURORA_FRAMES, REFERENCE_FRAMES] {
         if let Some(t) = stream.reader().truncation() {

@@ -8,7 +8,7 @@ use std::io::{Read, Seek, Write};
 use std::path::Path;
 
 use crate::Result;
-use crate::reader::{LogReader, LogRecord, Message, Truncation};
+use crate::reader::{LogReader, LogRecord, Message, RecordRef, Truncation};
 use crate::schema::{FrameTopic, TrackerFrame};
 use crate::writer::{LogWriter, RawChannel};
 
@@ -58,12 +58,87 @@ pub struct FrameMessage {
     pub frame: TrackerFrame,
 }
 
+/// Messages of the frame topics read ahead by a [`FrameStream`] and decoded at once (rayon).
+const BATCH_MESSAGES: usize = 256;
+
+/// A decoded batch of a [`FrameStream`]: per message its topic index, `log_time` and frame.
+type Decoded = Vec<Result<(usize, u64, TrackerFrame)>>;
+
+/// The bodies of the next messages of a [`FrameStream`]'s topics, read but not decoded.
+#[derive(Debug, Default)]
+struct Batch {
+    // The bodies end to end, and per message its topic index, log_time and body range.
+    bodies: Vec<u8>,
+    pending: Vec<(usize, u64, std::ops::Range<usize>)>,
+    // The error that ended the reading after these messages, in file order.
+    stop: Option<crate::Error>,
+    // The log ended after these messages.
+    last: bool,
+}
+
+impl Batch {
+    // Reads the next messages of `topics` (up to [`BATCH_MESSAGES`], the end of the log or the
+    // first error) into the batch, the metadata maps passed into `metadata`.
+    fn fill<R: Read>(
+        &mut self,
+        reader: &mut LogReader<R>,
+        topics: &[String],
+        metadata: &mut Vec<BTreeMap<String, String>>,
+    ) {
+        self.bodies.clear();
+        self.pending.clear();
+        while self.pending.len() < BATCH_MESSAGES && self.stop.is_none() && !self.last {
+            let (bodies, pending) = (&mut self.bodies, &mut self.pending);
+            let record = reader.next_record_with(|r| match r {
+                RecordRef::Message(m) => {
+                    let Some(topic) = topics.iter().position(|t| *t == m.channel.topic) else {
+                        return Ok(());
+                    };
+                    m.channel.check_tracker_frame(m.log_time)?;
+                    let start = bodies.len();
+                    bodies.extend_from_slice(m.data);
+                    pending.push((topic, m.log_time, start..bodies.len()));
+                    Ok(())
+                }
+                RecordRef::Other(LogRecord::Metadata { map, .. }) => {
+                    metadata.push(map);
+                    Ok(())
+                }
+                RecordRef::Other(_) => Ok(()),
+            });
+            match record {
+                None => self.last = true,
+                Some(Ok(Ok(()))) => {}
+                Some(Ok(Err(e)) | Err(e)) => self.stop = Some(e),
+            }
+        }
+    }
+
+    // Every message decoded (rayon), in order.
+    fn decode(&self, topics: &[String]) -> Decoded {
+        use rayon::prelude::*;
+        self.pending
+            .par_iter()
+            .map(|(topic, log_time, body)| {
+                let name = topics.get(*topic).map_or("", String::as_str);
+                let data = self.bodies.get(body.clone()).unwrap_or(&[]);
+                TrackerFrame::decode(name, *log_time, data).map(|f| (*topic, *log_time, f))
+            })
+            .collect()
+    }
+}
+
 /// Streams the tracker frames of some topics, first arrival of each (handle, frame number) kept.
 ///
 /// A tool record whose frame number was already seen for its handle on its topic (among the
 /// last 64) is dropped; a message left with no tools is dropped. Tools without a frame number
-/// (disabled, unoccupied) are kept. Other topics are skipped; any malformed frame is an error
-/// naming topic and `log_time`.
+/// (disabled, unoccupied) are kept. Other topics are skipped (their bodies are not copied); any
+/// malformed frame is an error naming topic and `log_time`, and ends the stream.
+///
+/// The bodies of the topics' messages are read in batches of [`BATCH_MESSAGES`]; a batch is
+/// decoded on the rayon pool (its messages at once) while the next one is read, then
+/// de-duplicated and yielded in file order: the frames, and the first error in file order, are
+/// those of decoding one message after another.
 #[derive(Debug)]
 pub struct FrameStream<R: Read> {
     reader: LogReader<R>,
@@ -71,6 +146,14 @@ pub struct FrameStream<R: Read> {
     recent: HashMap<(usize, u8), RecentFrames>,
     duplicates: Vec<u64>,
     metadata: Vec<BTreeMap<String, String>>,
+    // The batch read after the one being yielded (not decoded yet), and the buffers of the last
+    // one yielded, for reuse.
+    ahead: Option<Batch>,
+    spare: Batch,
+    // The batch being yielded, decoded, and what ended the reading after it.
+    decoded: std::vec::IntoIter<Result<(usize, u64, TrackerFrame)>>,
+    stop: Option<crate::Error>,
+    ended: bool,
 }
 
 impl FrameStream<File> {
@@ -80,7 +163,7 @@ impl FrameStream<File> {
     }
 }
 
-impl<R: Read> FrameStream<R> {
+impl<R: Read + Send> FrameStream<R> {
     /// Streams `topics` of `reader`.
     pub fn new(reader: LogReader<R>, topics: &[&str]) -> Self {
         FrameStream {
@@ -89,10 +172,15 @@ impl<R: Read> FrameStream<R> {
             recent: HashMap::new(),
             duplicates: vec![0; topics.len()],
             metadata: Vec::new(),
+            ahead: None,
+            spare: Batch::default(),
+            decoded: Vec::new().into_iter(),
+            stop: None,
+            ended: false,
         }
     }
 
-    /// The key-value maps of the metadata records passed so far, in file order (a session's
+    /// The key-value maps of the metadata records read so far, in file order (a session's
     /// metadata is a few small records: they are kept so that one pass over the log serves both).
     pub fn metadata(&self) -> &[BTreeMap<String, String>] {
         &self.metadata
@@ -116,50 +204,105 @@ impl<R: Read> FrameStream<R> {
     pub fn reader(&self) -> &LogReader<R> {
         &self.reader
     }
+
+    /// The next de-duplicated frame: the index of its topic (in the order given to
+    /// [`FrameStream::new`]), its `log_time` and the frame (the iterator's item without the topic's
+    /// name).
+    pub fn next_frame(&mut self) -> Option<Result<(usize, u64, TrackerFrame)>> {
+        loop {
+            match self.decoded.next() {
+                Some(Ok((topic, log_time, mut frame))) => {
+                    let before = frame.tools.len();
+                    let recent = &mut self.recent;
+                    frame.tools.retain(|tool| match tool.frame {
+                        Some(n) => recent
+                            .entry((topic, tool.handle))
+                            .or_insert_with(RecentFrames::new)
+                            .insert(n),
+                        None => true,
+                    });
+                    if let Some(count) = self.duplicates.get_mut(topic) {
+                        *count += (before - frame.tools.len()) as u64;
+                    }
+                    if !frame.tools.is_empty() {
+                        return Some(Ok((topic, log_time, frame)));
+                    }
+                }
+                Some(Err(e)) => {
+                    self.end();
+                    return Some(Err(e));
+                }
+                None => {
+                    if let Some(e) = self.stop.take() {
+                        self.end();
+                        return Some(Err(e));
+                    }
+                    if self.ended {
+                        return None;
+                    }
+                    self.next_batch();
+                }
+            }
+        }
+    }
+
+    // Nothing more is yielded.
+    fn end(&mut self) {
+        self.ended = true;
+        self.stop = None;
+        self.ahead = None;
+        self.decoded = Vec::new().into_iter();
+    }
+
+    // Decodes the batch read ahead (the first one is read here) while the next one is read.
+    fn next_batch(&mut self) {
+        let FrameStream {
+            reader,
+            topics,
+            metadata,
+            ahead,
+            spare,
+            ..
+        } = self;
+        let mut batch = match ahead.take() {
+            Some(b) => b,
+            None => {
+                let mut b = std::mem::take(spare);
+                b.fill(reader, topics, metadata);
+                b
+            }
+        };
+        let decoded = if batch.stop.is_some() || batch.last {
+            batch.decode(topics)
+        } else {
+            let mut next = std::mem::take(spare);
+            let (decoded, ()) = rayon::join(
+                || batch.decode(topics),
+                || next.fill(reader, topics, metadata),
+            );
+            *ahead = Some(next);
+            decoded
+        };
+        self.decoded = decoded.into_iter();
+        self.stop = batch.stop.take();
+        self.ended = batch.last;
+        self.spare = batch;
+    }
 }
 
-impl<R: Read> Iterator for FrameStream<R> {
+impl<R: Read + Send> Iterator for FrameStream<R> {
     type Item = Result<FrameMessage>;
 
     fn next(&mut self) -> Option<Result<FrameMessage>> {
-        loop {
-            let message = match self.reader.next_record()? {
-                Ok(LogRecord::Message(m)) => m,
-                Ok(LogRecord::Metadata { map, .. }) => {
-                    self.metadata.push(map);
-                    continue;
-                }
-                Ok(LogRecord::Attachment { .. }) => continue,
-                Err(e) => return Some(Err(e)),
-            };
-            let Some(topic_index) = self.topics.iter().position(|t| t == message.topic()) else {
-                continue;
-            };
-            let mut frame = match message.tracker_frame() {
-                Ok(f) => f,
-                Err(e) => return Some(Err(e)),
-            };
-            let before = frame.tools.len();
-            let recent = &mut self.recent;
-            frame.tools.retain(|tool| match tool.frame {
-                Some(n) => recent
-                    .entry((topic_index, tool.handle))
-                    .or_insert_with(RecentFrames::new)
-                    .insert(n),
-                None => true,
-            });
-            if let Some(count) = self.duplicates.get_mut(topic_index) {
-                *count += (before - frame.tools.len()) as u64;
-            }
-            if frame.tools.is_empty() {
-                continue;
-            }
-            return Some(Ok(FrameMessage {
-                topic: message.topic().to_owned(),
-                log_time: message.log_time,
-                frame,
-            }));
-        }
+        let (topic, log_time, frame) = match self.next_frame()? {
+            Ok(f) => f,
+            Err(e) => return Some(Err(e)),
+        };
+        Some(Ok(FrameMessage {
+            topic: self.topics.get(topic).cloned().unwrap_or_default(),
+            log_time,
+            frame,
+        }))
     }
 }
 

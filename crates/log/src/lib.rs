@@ -51,7 +51,8 @@ pub use frames::{
 };
 pub use mcap::write::NoSeek;
 pub use reader::{
-    ChannelInfo, LogReader, LogRecord, Message, ReaderOptions, ReaderStats, SchemaInfo, Truncation,
+    ChannelInfo, LogReader, LogRecord, Message, MessageRef, ReaderOptions, ReaderStats, RecordRef,
+    SchemaInfo, Truncation,
 };
 pub use schema::{
     AURORA_CORRECTED, AURORA_FRAMES, AlarmState, EVENTS, Event, ExpectedError, FOXGLOVE_CORRECTED,

@@ -102,32 +102,82 @@ impl Message {
 
     /// The schema name (empty when the channel has no schema).
     pub fn schema_name(&self) -> &str {
-        self.channel.schema.as_ref().map_or("", |s| s.name.as_str())
+        self.channel.schema_name()
     }
 
     /// Decodes a tracker frame, checking schema, encoding and the contract's rules; every error
     /// names the topic and `log_time`.
     pub fn tracker_frame(&self) -> Result<TrackerFrame> {
-        if self.schema_name() != TRACKER_FRAME_SCHEMA
-            || self.channel.message_encoding != MESSAGE_ENCODING
-        {
-            return Err(Error::WrongSchema {
-                topic: self.topic().to_owned(),
-                log_time: self.log_time,
-                expected: format!("{TRACKER_FRAME_SCHEMA} ({MESSAGE_ENCODING})"),
-                found: format!(
-                    "{} ({})",
-                    if self.schema_name().is_empty() {
-                        "no schema"
-                    } else {
-                        self.schema_name()
-                    },
-                    self.channel.message_encoding
-                ),
-            });
-        }
+        self.channel.check_tracker_frame(self.log_time)?;
         TrackerFrame::decode(self.topic(), self.log_time, &self.data)
     }
+}
+
+impl ChannelInfo {
+    /// The schema name (empty when the channel has no schema).
+    pub fn schema_name(&self) -> &str {
+        self.schema.as_ref().map_or("", |s| s.name.as_str())
+    }
+
+    /// Checks that the channel carries tracker frames (schema and encoding); the error names the
+    /// topic and the `log_time` of the message at hand.
+    pub fn check_tracker_frame(&self, log_time: u64) -> Result<()> {
+        if self.schema_name() == TRACKER_FRAME_SCHEMA && self.message_encoding == MESSAGE_ENCODING {
+            return Ok(());
+        }
+        Err(Error::WrongSchema {
+            topic: self.topic.clone(),
+            log_time,
+            expected: format!("{TRACKER_FRAME_SCHEMA} ({MESSAGE_ENCODING})"),
+            found: format!(
+                "{} ({})",
+                if self.schema_name().is_empty() {
+                    "no schema"
+                } else {
+                    self.schema_name()
+                },
+                self.message_encoding
+            ),
+        })
+    }
+}
+
+/// A message as [`LogReader::next_record_with`] lends it: its body borrowed from the reader.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MessageRef<'a> {
+    /// Its channel (topic, schema).
+    pub channel: &'a Arc<ChannelInfo>,
+    /// Sequence number.
+    pub sequence: u32,
+    /// `log_time`, ns.
+    pub log_time: u64,
+    /// `publish_time`, ns.
+    pub publish_time: u64,
+    /// The message body.
+    pub data: &'a [u8],
+}
+
+impl MessageRef<'_> {
+    /// The owned message.
+    pub fn to_message(&self) -> Message {
+        Message {
+            channel: Arc::clone(self.channel),
+            sequence: self.sequence,
+            log_time: self.log_time,
+            publish_time: self.publish_time,
+            data: self.data.to_vec(),
+        }
+    }
+}
+
+/// A record as [`LogReader::next_record_with`] lends it: a [`LogRecord`] whose message body is
+/// borrowed from the reader.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum RecordRef<'a> {
+    /// A message.
+    Message(MessageRef<'a>),
+    /// Any other record, owned (metadata, attachments: a few per log).
+    Other(LogRecord),
 }
 
 /// A metadata or attachment record, or a message, in file order.
@@ -278,19 +328,29 @@ impl<R: Read> LogReader<R> {
     /// The next message, metadata or attachment record; `None` at the end (check
     /// [`LogReader::truncation`]). After an error the reader yields nothing more.
     pub fn next_record(&mut self) -> Option<Result<LogRecord>> {
+        self.next_record_with(|r| match r {
+            RecordRef::Message(m) => LogRecord::Message(m.to_message()),
+            RecordRef::Other(o) => o,
+        })
+    }
+
+    /// The next record lent to `f` (a message's body not copied), and what `f` made of it; `None`
+    /// at the end, as [`LogReader::next_record`] (which is this with a copy).
+    pub fn next_record_with<T>(&mut self, f: impl FnOnce(RecordRef<'_>) -> T) -> Option<Result<T>> {
         if self.done {
             return None;
         }
-        let result = self.next_inner();
+        let result = self.next_inner(f);
         match &result {
             None | Some(Err(_)) => self.done = true,
-            Some(Ok(LogRecord::Message(_))) => self.stats.messages += 1,
+            Some(Ok((true, _))) => self.stats.messages += 1,
             Some(Ok(_)) => {}
         }
-        result
+        result.map(|r| r.map(|(_, t)| t))
     }
 
-    fn next_inner(&mut self) -> Option<Result<LogRecord>> {
+    // The next record to `f`, and whether it was a message.
+    fn next_inner<T>(&mut self, f: impl FnOnce(RecordRef<'_>) -> T) -> Option<Result<(bool, T)>> {
         loop {
             let event = match self.linear.next_event()? {
                 Ok(event) => event,
@@ -361,28 +421,31 @@ impl<R: Read> LogReader<R> {
                                     log_time: header.log_time,
                                 }));
                             };
-                            return Some(Ok(LogRecord::Message(Message {
-                                channel: Arc::clone(channel),
+                            let message = MessageRef {
+                                channel,
                                 sequence: header.sequence,
                                 log_time: header.log_time,
                                 publish_time: header.publish_time,
-                                data: data.into_owned(),
-                            })));
+                                data: &data,
+                            };
+                            return Some(Ok((true, f(RecordRef::Message(message)))));
                         }
                         Record::Metadata(m) => {
-                            return Some(Ok(LogRecord::Metadata {
+                            let record = LogRecord::Metadata {
                                 name: m.name,
                                 map: m.metadata,
-                            }));
+                            };
+                            return Some(Ok((false, f(RecordRef::Other(record)))));
                         }
                         Record::Attachment { header, data, .. } => {
-                            return Some(Ok(LogRecord::Attachment {
+                            let record = LogRecord::Attachment {
                                 log_time: header.log_time,
                                 create_time: header.create_time,
                                 name: header.name,
                                 media_type: header.media_type,
                                 data: data.into_owned(),
-                            }));
+                            };
+                            return Some(Ok((false, f(RecordRef::Other(record)))));
                         }
                         _ => {}
                     }
@@ -724,6 +787,59 @@ mod tests {
         .collect::<Result<Vec<_>>>()
         .unwrap();
         assert_eq!(frames.len(), 1);
+    }
+
+    /// Frames are read in batches and decoded at once (`FrameStream`): every frame before the
+    /// first bad message is still yielded, in order, then that message's error (not the wrong
+    /// schema after it, read in the same or the next batch), then nothing.
+    #[test]
+    fn batched_decoding_keeps_file_order_up_to_the_first_error() {
+        let metadata = BTreeMap::new();
+        let schema = Some(("emcal.TrackerFrame", "jsonschema", &b"{}"[..]));
+        let bytes = write_log(LogOptions::default(), |w| {
+            for i in 0..700u32 {
+                w.frame(FrameTopic::AuroraFrames, &em_frame(u64::from(i) * 1000, i))?;
+            }
+            let bad = RawChannel {
+                topic: REFERENCE_FRAMES,
+                message_encoding: "json",
+                metadata: &metadata,
+                schema,
+            };
+            w.raw_message(bad, 700_500, 700_500, b"{\"tools\": [")?;
+            let wrong = RawChannel {
+                topic: AURORA_CORRECTED,
+                message_encoding: "json",
+                metadata: &metadata,
+                schema: None,
+            };
+            w.raw_message(wrong, 700_600, 700_600, br#"{"tools":[]}"#)?;
+            w.frame(FrameTopic::AuroraFrames, &em_frame(800_000, 800))
+        });
+        let stream = FrameStream::new(
+            LogReader::new(Cursor::new(&bytes[..]), Default::default()),
+            &[AURORA_FRAMES, REFERENCE_FRAMES, AURORA_CORRECTED],
+        );
+        let items: Vec<Result<FrameMessage>> = stream.collect();
+        assert_eq!(items.len(), 701);
+        for (i, item) in items.iter().take(700).enumerate() {
+            let m = item.as_ref().unwrap();
+            assert_eq!(
+                (m.topic.as_str(), m.log_time),
+                (AURORA_FRAMES, i as u64 * 1000)
+            );
+        }
+        assert!(
+            matches!(
+                &items[700],
+                Err(Error::Malformed {
+                    log_time: 700_500,
+                    ..
+                })
+            ),
+            "{:?}",
+            items[700]
+        );
     }
 
     #[test]
